@@ -1,0 +1,75 @@
+"""Shared pieces of the micro-benchmarks: median timing, the printed table and --json output."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+
+
+def parser(description: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=description)
+    p.add_argument("--repeats", type=int, default=7, help="timed repeats per case (median reported)")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    p.add_argument("--json", type=Path, default=None, help="write the results here as JSON")
+    return p
+
+
+def setup(args: argparse.Namespace) -> int:
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    return torch.get_num_threads()
+
+
+def compare(ours: Callable[[], object], anchor: Callable[[], object], repeats: int) -> tuple[float, float]:
+    """Median wall times of ours() and anchor(), measured alternately so that both see the same
+    machine (on a shared machine speed drifts from second to second)."""
+    ours()
+    anchor()
+    times_ours, times_anchor = [], []
+    for _ in range(repeats):
+        for fn, times in ((ours, times_ours), (anchor, times_anchor)):
+            start = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - start)
+    return statistics.median(times_ours), statistics.median(times_anchor)
+
+
+def row(name: str, ours: Callable[[], object], anchor_name: str, anchor: Callable[[], object], repeats: int) -> dict:
+    """One table row: ours against its anchor, timed by compare()."""
+    seconds, anchor_seconds = compare(ours, anchor, repeats)
+    return {"name": name, "seconds": seconds, "anchor": anchor_name, "anchor_seconds": anchor_seconds}
+
+
+def report(title: str, rows: list[dict], args: argparse.Namespace, extra: dict | None = None) -> None:
+    """Prints rows (each with name, seconds, anchor, and optionally note) as a table with the
+    ratio anchor/ours (> 1: ours is faster) and writes them to --json."""
+    print(f"\n## {title}\n")
+    print(f"| case | ours (ms) | anchor | anchor (ms) | speed-up |")
+    print(f"|---|---:|---|---:|---:|")
+    for row in rows:
+        ratio = row["anchor_seconds"] / row["seconds"]
+        row["speedup"] = ratio
+        print(
+            f"| {row['name']} | {row['seconds'] * 1e3:.3f} | {row['anchor']} | "
+            f"{row['anchor_seconds'] * 1e3:.3f} | {ratio:.2f}x |"
+        )
+    if args.json is not None:
+        payload = {
+            "title": title,
+            "threads": torch.get_num_threads(),
+            "torch": torch.__version__,
+            "machine": platform.machine(),
+            "processor": platform.processor(),
+            "repeats": args.repeats,
+            "rows": rows,
+            **(extra or {}),
+        }
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(payload, indent=2))
