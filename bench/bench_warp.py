@@ -1,9 +1,11 @@
 """Bilinear flow warp: perceptcore.warp against F.grid_sample(align_corners=True) on the same grid.
 
 The grid for grid_sample is built once, outside the timed region, so the anchor is grid_sample
-alone. Cases: forward; forward + backward (gradients for image and flow); and, since grid_sample
-has no forward-mode AD at all, a jacfwd-style vmap over 16 flow tangents against the same
-transform through perceptcore's pure-torch warp (the CUDA path).
+alone. Cases: forward; forward against the memory floor (one broadcast add that reads the image
+and a flow channel's worth per pixel and writes an output: the traffic both kernels cannot
+avoid); forward + backward (gradients for image and flow); and, since grid_sample has no
+forward-mode AD at all, a jacfwd-style vmap over 16 flow tangents against the same transform
+through perceptcore's pure-torch warp (the CUDA path).
 """
 
 from __future__ import annotations
@@ -58,6 +60,13 @@ def main() -> None:
         out = F.grid_sample(image_g, grid_g, align_corners=True, padding_mode="border")
         torch.autograd.grad(out, (image_g, grid_g), grad_out)
 
+    # The bytes a warp must move at the least: read the image and the flow, write the output.
+    # Both kernels here move exactly these; once they no longer fit in cache, this is the floor.
+    sink = torch.empty_like(image)
+
+    def memory_floor():
+        torch.add(image, flow[:, :1], out=sink)
+
     tangents = torch.randn(16, 1, 2, S, S)
     one_image, one_flow = image[:1], flow[:1]
 
@@ -69,6 +78,7 @@ def main() -> None:
     r = args.repeats
     rows = [
         row(f"forward B={B} C={C} {S}x{S}", forward_ours, "grid_sample", forward_anchor, r),
+        row(f"forward B={B} C={C} {S}x{S}", forward_ours, "memory floor (read image + flow, write out)", memory_floor, r),
         row(f"forward+backward B={B} C={C} {S}x{S}", backward_ours, "grid_sample", backward_anchor, r),
         row(f"vmap(jvp) 16 flow tangents, B=1 C={C} {S}x{S}", jacfwd_like(perceptcore.warp),
             "pure-torch warp", jacfwd_like(_pure_torch.warp_bilinear), r),

@@ -246,7 +246,8 @@ def warp(image: Tensor, flow: Tensor, padding: str = "border") -> Tensor:
     check_same("flow", flow, "image", image)
     if padding not in _PADDINGS:
         raise ValueError(f"padding must be one of {sorted(_PADDINGS)}, got {padding!r}")
-    if image.device.type != "cpu":
+    if image.device.type != "cpu" or H < 2 or W < 2:
+        # The C++ kernels read 2x2 neighbourhoods; a one-pixel-wide image takes the torch path.
         return _pure_torch.warp_bilinear(image, flow, padding)
     if torch.compiler.is_compiling():
         return _warp_bilinear(image, flow, padding)

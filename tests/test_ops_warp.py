@@ -1,0 +1,193 @@
+"""perceptcore.warp against grid_sample, an independent NumPy bilinear, and its own derivatives."""
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+import perceptcore
+from perceptcore import _pure_torch
+from perceptcore.ops import _warp_bilinear, _warp_bilinear_backward, _warp_bilinear_jvp
+
+PADDINGS = ["border", "zeros"]
+
+
+def sample_inputs(dtype=torch.float64, requires_grad=False):
+    """(image, flow) pairs over shapes, flow scales and edge cases, shared by the tests below."""
+    cases = []
+    for B, C, H, W, scale in [
+        (1, 1, 2, 2, 1.0),
+        (2, 3, 9, 11, 3.0),
+        (1, 2, 5, 37, 6.0),
+        (3, 1, 17, 16, 0.3),
+        (1, 3, 33, 70, 2.0),  # W not a multiple of the 16-lane vector width
+        (2, 4, 16, 16, 40.0),  # most samples far outside the image
+    ]:
+        image = torch.rand(B, C, H, W, dtype=dtype)
+        flow = torch.randn(B, 2, H, W, dtype=dtype) * scale
+        cases.append((image.requires_grad_(requires_grad), flow.requires_grad_(requires_grad)))
+    return cases
+
+
+def flow_to_grid(flow):
+    _, _, H, W = flow.shape
+    ys, xs = torch.meshgrid(torch.arange(H, dtype=flow.dtype), torch.arange(W, dtype=flow.dtype), indexing="ij")
+    return torch.stack([(xs + flow[:, 0]) * 2 / (W - 1) - 1, (ys + flow[:, 1]) * 2 / (H - 1) - 1], -1)
+
+
+def reference_warp(image, flow, padding):
+    """Bilinear sampling written pixel by pixel in NumPy float64, from the definition."""
+    image = image.detach().double().numpy()
+    flow = flow.detach().double().numpy()
+    B, C, H, W = image.shape
+    out = np.zeros_like(image)
+    for b in range(B):
+        for y in range(H):
+            for x in range(W):
+                sx, sy = x + flow[b, 0, y, x], y + flow[b, 1, y, x]
+                if not (np.isfinite(sx) and np.isfinite(sy)):
+                    out[b, :, y, x] = np.nan
+                    continue
+                if padding == "border":
+                    sx, sy = min(max(sx, 0.0), W - 1.0), min(max(sy, 0.0), H - 1.0)
+                x0, y0 = int(np.floor(sx)), int(np.floor(sy))
+                tx, ty = sx - x0, sy - y0
+                for cx, cy, w in ((x0, y0, (1 - tx) * (1 - ty)), (x0 + 1, y0, tx * (1 - ty)),
+                                  (x0, y0 + 1, (1 - tx) * ty), (x0 + 1, y0 + 1, tx * ty)):  # fmt: skip
+                    if 0 <= cx < W and 0 <= cy < H:
+                        out[b, :, y, x] += w * image[b, :, cy, cx]
+    return out
+
+
+@pytest.mark.parametrize("padding", PADDINGS)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_matches_grid_sample(padding, dtype):
+    for image, flow in sample_inputs(dtype):
+        ours = perceptcore.warp(image, flow, padding)
+        theirs = F.grid_sample(image, flow_to_grid(flow), align_corners=True, padding_mode=padding)
+        tol = 1e-4 if dtype == torch.float32 else 1e-10
+        torch.testing.assert_close(ours, theirs, atol=tol, rtol=0)
+
+
+@pytest.mark.parametrize("padding", PADDINGS)
+def test_matches_numpy_reference_including_non_finite_flow(padding):
+    for image, flow in sample_inputs(torch.float32)[:4]:
+        flow[0, 0, 0, 0] = float("nan")
+        flow[0, 1, -1, -1] = float("inf")
+        ours = perceptcore.warp(image, flow, padding).double().numpy()
+        np.testing.assert_allclose(ours, reference_warp(image, flow, padding), atol=2e-5, rtol=0)
+        assert np.isnan(ours[0, :, 0, 0]).all() and np.isnan(ours[0, :, -1, -1]).all()
+
+
+@pytest.mark.parametrize("padding", PADDINGS)
+def test_float32_kernels_match_float64(padding):
+    for image, flow in sample_inputs(torch.float64):
+        grad_out = torch.randn_like(image)
+        results = {}
+        for dtype in (torch.float32, torch.float64):
+            i = image.to(dtype).requires_grad_()
+            f = flow.to(dtype).requires_grad_()
+            out = perceptcore.warp(i, f, padding)
+            results[dtype] = (out, *torch.autograd.grad(out, (i, f), grad_out.to(dtype)))
+        for a, b in zip(results[torch.float32], results[torch.float64]):
+            torch.testing.assert_close(a.double(), b, atol=5e-4, rtol=1e-4)
+
+
+@pytest.mark.parametrize("padding", PADDINGS)
+def test_pure_torch_path_matches_cpp(padding):
+    for image, flow in sample_inputs(torch.float64, requires_grad=True):
+        ours = perceptcore.warp(image, flow, padding)
+        torch_path = _pure_torch.warp_bilinear(image, flow, padding)
+        torch.testing.assert_close(ours, torch_path, atol=1e-12, rtol=0)
+        grad_out = torch.randn_like(ours)
+        for a, b in zip(torch.autograd.grad(ours, (image, flow), grad_out), torch.autograd.grad(torch_path, (image, flow), grad_out)):
+            torch.testing.assert_close(a, b, atol=1e-10, rtol=0)
+
+
+def test_one_pixel_wide_image_takes_torch_path():
+    image = torch.rand(1, 2, 1, 5, dtype=torch.float64)
+    flow = torch.randn(1, 2, 1, 5, dtype=torch.float64)
+    np.testing.assert_allclose(perceptcore.warp(image, flow).numpy(), reference_warp(image, flow, "border"), atol=1e-12)
+
+
+def test_zero_flow_is_identity():
+    image = torch.rand(2, 3, 8, 9)
+    assert torch.equal(perceptcore.warp(image, torch.zeros(2, 2, 8, 9)), image)
+
+
+@pytest.mark.parametrize("padding", PADDINGS)
+def test_gradcheck_reverse_and_forward_mode(padding):
+    for image, flow in sample_inputs(torch.float64, requires_grad=True)[:4]:
+        assert torch.autograd.gradcheck(
+            lambda i, f: perceptcore.warp(i, f, padding), (image, flow), check_forward_ad=True
+        )
+
+
+@pytest.mark.parametrize("padding", PADDINGS)
+def test_jacfwd_agrees_with_jacrev(padding):
+    image, flow = sample_inputs(torch.float64)[1]
+
+    def fn(i, f):
+        return perceptcore.warp(i, f, padding)
+
+    forward = torch.func.jacfwd(fn, argnums=(0, 1))(image, flow)
+    reverse = torch.func.jacrev(fn, argnums=(0, 1))(image, flow)
+    for a, b in zip(forward, reverse):
+        assert a.abs().max() > 0  # forward mode must not give silent zeros
+        torch.testing.assert_close(a, b, atol=1e-12, rtol=0)
+
+
+def test_vmap_over_batched_primals_and_of_jacfwd():
+    image, flow = sample_inputs(torch.float64)[1]
+    images = torch.stack([image, image.flip(-1)])
+    flows = torch.stack([flow, -flow])
+    out = torch.func.vmap(perceptcore.warp)(images, flows)
+    torch.testing.assert_close(out[1], perceptcore.warp(images[1], flows[1]))
+    jac = torch.func.vmap(torch.func.jacfwd(lambda f, i: perceptcore.warp(i, f)))(flows, images)
+    torch.testing.assert_close(jac[1], torch.func.jacrev(lambda f: perceptcore.warp(images[1], f))(flows[1]))
+
+
+def test_compile_fullgraph_forward_and_backward():
+    torch._dynamo.reset()
+    image, flow = (t.float().requires_grad_() for t in sample_inputs()[1])
+
+    def loss(i, f):
+        return (perceptcore.warp(i, f) ** 2).sum()
+
+    compiled = torch.compile(loss, fullgraph=True)
+    value = compiled(image, flow)
+    grads = torch.autograd.grad(value, (image, flow))
+    expected = torch.autograd.grad(loss(image, flow), (image, flow))
+    torch.testing.assert_close(value, loss(image, flow))
+    for a, b in zip(grads, expected):
+        torch.testing.assert_close(a, b)
+
+
+@pytest.mark.parametrize("padding", PADDINGS)
+def test_opcheck(padding):
+    for image, flow in sample_inputs(torch.float64)[:3]:
+        torch.library.opcheck(_warp_bilinear, (image, flow, padding))
+        torch.library.opcheck(_warp_bilinear_backward, (torch.randn_like(image), image, flow, padding))
+        tangent = torch.randn(3, *flow.shape, dtype=flow.dtype)
+        torch.library.opcheck(_warp_bilinear_jvp, (image, flow, None, tangent, padding))
+        torch.library.opcheck(_warp_bilinear_jvp, (image, flow, torch.randn(3, *image.shape, dtype=image.dtype), None, padding))
+    image, flow = (t.requires_grad_() for t in sample_inputs(torch.float64)[1])
+    torch.library.opcheck(_warp_bilinear, (image, flow, padding))
+
+
+@pytest.mark.parametrize(
+    ("image", "flow", "padding", "error", "match"),
+    [
+        (torch.rand(3, 8, 8), torch.zeros(1, 2, 8, 8), "border", ValueError, r"image must have shape \[\*, \*, \*, \*\], got shape \[3, 8, 8\]"),
+        (torch.rand(1, 3, 8, 8), torch.zeros(1, 3, 8, 8), "border", ValueError, r"flow must have shape \[1, 2, 8, 8\], got shape \[1, 3, 8, 8\]"),
+        (torch.rand(2, 3, 8, 8), torch.zeros(1, 2, 8, 8), "border", ValueError, r"flow must have shape \[2, 2, 8, 8\]"),
+        (torch.rand(1, 3, 8, 8), torch.zeros(1, 2, 8, 7), "border", ValueError, r"flow must have shape"),
+        (torch.rand(1, 3, 8, 8), torch.zeros(1, 2, 8, 8, dtype=torch.float64), "border", TypeError, r"flow has dtype torch.float64 but image has torch.float32"),
+        (torch.rand(1, 3, 8, 8).half(), torch.zeros(1, 2, 8, 8).half(), "border", TypeError, r"image must be float32 or float64"),
+        (np.zeros((1, 3, 8, 8)), torch.zeros(1, 2, 8, 8), "border", TypeError, r"image must be a torch.Tensor"),
+        (torch.rand(1, 3, 8, 8), torch.zeros(1, 2, 8, 8), "reflection", ValueError, r"padding must be one of \['border', 'zeros'\], got 'reflection'"),
+    ],
+)  # fmt: skip
+def test_bad_input(image, flow, padding, error, match):
+    with pytest.raises(error, match=match):
+        perceptcore.warp(image, flow, padding)
