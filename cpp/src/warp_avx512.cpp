@@ -172,8 +172,11 @@ PERCEPTCORE_AVX512 void warp_backward_row_avx512(const float* grad_row, const fl
                                                  std::int64_t C, std::int64_t H, std::int64_t W,
                                                  bool border) {
   const std::int64_t plane = H * W;
-  alignas(64) float contribution[4][16];
+  // Each lane's contributions as (left, right) pairs, for the neighbourhood's top and bottom rows.
+  alignas(64) float pairs[2][32];
   alignas(64) std::int32_t base[16];
+  const __m512i pair_lo = _mm512_setr_epi32(0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22, 7, 23);
+  const __m512i pair_hi = _mm512_setr_epi32(8, 24, 9, 25, 10, 26, 11, 27, 12, 28, 13, 29, 14, 30, 15, 31);
   for (std::int64_t x = 0; x < W; x += 16) {
     const Block k = make_block(flow_x, flow_y, x, y, H, W, border);
     // Non-finite positions have zero weights and zero derivatives.
@@ -195,19 +198,28 @@ PERCEPTCORE_AVX512 void warp_backward_row_avx512(const float* grad_row, const fl
       const __m512 lower = _mm512_fmadd_ps(k.px1, v.v11, _mm512_mul_ps(k.px0, v.v01));
       sum_x = _mm512_fmadd_ps(g, _mm512_fmadd_ps(k.dx1, right, _mm512_mul_ps(k.dx0, left)), sum_x);
       sum_y = _mm512_fmadd_ps(g, _mm512_fmadd_ps(k.dy1, lower, _mm512_mul_ps(k.dy0, upper)), sum_y);
-      // The scatter can hit one pixel from several lanes: done in order, two adjacent at once.
-      _mm512_store_ps(contribution[0], _mm512_mul_ps(w00, g));
-      _mm512_store_ps(contribution[1], _mm512_mul_ps(w10, g));
-      _mm512_store_ps(contribution[2], _mm512_mul_ps(w01, g));
-      _mm512_store_ps(contribution[3], _mm512_mul_ps(w11, g));
+      const __m512 c00 = _mm512_mul_ps(w00, g), c10 = _mm512_mul_ps(w10, g);
+      const __m512 c01 = _mm512_mul_ps(w01, g), c11 = _mm512_mul_ps(w11, g);
+      _mm512_store_ps(pairs[0], _mm512_permutex2var_ps(c00, pair_lo, c10));
+      _mm512_store_ps(pairs[0] + 16, _mm512_permutex2var_ps(c00, pair_hi, c10));
+      _mm512_store_ps(pairs[1], _mm512_permutex2var_ps(c01, pair_lo, c11));
+      _mm512_store_ps(pairs[1] + 16, _mm512_permutex2var_ps(c01, pair_hi, c11));
+      // The scatter can hit one pixel from several lanes, so it is scalar and in order, two
+      // adjacent floats (one 64-bit load, add, store) at a time. Neighbouring lanes' pairs often
+      // overlap by one float; even lanes go before odd ones so that no add waits on a store
+      // it half overlaps, which the CPU cannot forward.
       float* gi = grad_image_b + c * plane;
-      for (int i = 0; i < lanes; ++i) {
-        float* top = gi + base[i];
-        float* bottom = top + W;
-        top[0] += contribution[0][i];
-        top[1] += contribution[1][i];
-        bottom[0] += contribution[2][i];
-        bottom[1] += contribution[3][i];
+      for (int row = 0; row < 2; ++row) {
+        float* at = gi + row * W;
+        for (int parity = 0; parity < 2; ++parity) {
+          for (int i = parity; i < lanes; i += 2) {
+            // __m64 may alias float, so these 64-bit accesses are well defined.
+            auto* p = reinterpret_cast<__m64*>(at + base[i]);
+            const auto* add = reinterpret_cast<const __m64*>(pairs[row] + 2 * i);
+            const __m128 zero = _mm_setzero_ps();
+            _mm_storel_pi(p, _mm_add_ps(_mm_loadl_pi(zero, p), _mm_loadl_pi(zero, add)));
+          }
+        }
       }
     }
     _mm512_mask_storeu_ps(grad_flow_x + x, k.valid, sum_x);
