@@ -27,14 +27,21 @@ def setup(args: argparse.Namespace) -> int:
     return torch.get_num_threads()
 
 
+SETTLE_SECONDS = 0.15
+
+
 def compare(ours: Callable[[], object], anchor: Callable[[], object], repeats: int) -> tuple[float, float]:
-    """Median wall times of ours() and anchor(), measured alternately so that both see the same
-    machine (on a shared machine speed drifts from second to second)."""
-    ours()
-    anchor()
+    """Median wall times of ours() and anchor(), measured in alternation so that both see the
+    same machine (a shared machine's speed drifts from second to second). Thread pools keep
+    busy-waiting after their work (torch's OpenMP workers for milliseconds, NumPy's OpenBLAS
+    workers for up to about 0.1 s) and would slow down whichever side runs next on a machine
+    with few cores; so before each side's turn the pools are left SETTLE_SECONDS to go idle,
+    and each timed call follows an untimed call of the same function."""
     times_ours, times_anchor = [], []
     for _ in range(repeats):
         for fn, times in ((ours, times_ours), (anchor, times_anchor)):
+            time.sleep(SETTLE_SECONDS)
+            fn()
             start = time.perf_counter()
             fn()
             times.append(time.perf_counter() - start)

@@ -32,3 +32,42 @@ def test_core_imports_without_torch():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "NeighborIndex"
+
+
+def test_kernels_run_in_a_forked_child():
+    # The parent's OpenMP team does not survive fork(); the child must fall back to threads of
+    # its own rather than wait for it forever.
+    code = """
+import os, torch, perceptcore
+x = torch.rand(256, 256); (x @ x).sum()
+image, flow = torch.rand(4, 3, 32, 32), torch.randn(4, 2, 32, 32)
+expected = perceptcore.warp(image, flow)
+pid = os.fork()
+if pid == 0:
+    ok = torch.equal(perceptcore.warp(image, flow), expected)
+    index = perceptcore.NeighborIndex(torch.rand(500, 4), torch.arange(500))
+    ok = ok and index.query(torch.rand(64, 4), 3)[0].shape == (64, 3)
+    os._exit(0 if ok else 1)
+_, status = os.waitpid(pid, 0)
+print(os.waitstatus_to_exitcode(status))
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    assert out.stdout.strip() == "0"
+
+
+def test_results_do_not_depend_on_the_thread_count():
+    import torch
+
+    image, flow = torch.rand(8, 3, 40, 40), torch.randn(8, 2, 40, 40) * 3
+    states, queries = torch.rand(3000, 4), torch.rand(300, 4)
+    index = perceptcore.NeighborIndex(states, torch.arange(3000) // 7)
+    before = torch.get_num_threads()
+    results = []
+    try:
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            results.append((perceptcore.warp(image, flow), *index.query(queries, 5)))
+    finally:
+        torch.set_num_threads(before)
+    for a, b in zip(*results):
+        assert torch.equal(a, b)

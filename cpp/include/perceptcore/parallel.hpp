@@ -3,10 +3,12 @@
 // OpenMP runtime already loaded into its global symbol scope: torch loads its libgomp so, and
 // its workers spin for a while after every torch operation, so a second set of threads would
 // fight them for the cores. The runtime is found by name at run time (dlsym), so the core
-// neither links OpenMP nor knows of torch; without one it falls back to std::thread.
+// neither links OpenMP nor knows of torch; without one it falls back to std::thread, and so
+// does a forked child process, whose copy of libgomp would wait forever for the parent's team.
 #pragma once
 
 #include <dlfcn.h>
+#include <pthread.h>
 
 #include <algorithm>
 #include <atomic>
@@ -28,8 +30,13 @@ struct OpenMP {
   bool found() const { return parallel && thread_num && num_threads; }
 };
 
+inline std::atomic<bool> forked_child{false};
+inline const bool fork_handler_registered =
+    pthread_atfork(nullptr, nullptr, [] { forked_child.store(true); }) == 0;
+
 // Looked up until found (the extension may load before the runtime does), then kept.
 inline OpenMP loaded_openmp() {
+  if (forked_child.load()) return {};
   static std::atomic<bool> cached{false};
   static OpenMP runtime;
   if (cached.load(std::memory_order_acquire)) return runtime;
