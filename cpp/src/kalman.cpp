@@ -6,6 +6,7 @@
 #include <vector>
 
 #include "perceptcore/parallel.hpp"
+#include "target_clones.hpp"
 
 namespace perceptcore {
 namespace {
@@ -31,13 +32,6 @@ struct Moments {
     utr += o.utr;
   }
 };
-
-#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
-#define PERCEPTCORE_CLONES \
-  __attribute__((target_clones("arch=x86-64-v4", "arch=x86-64-v3", "default")))
-#else
-#define PERCEPTCORE_CLONES
-#endif
 
 // Adds rows [begin, end) of U^T [J | residual] into acc_u [n + 1, r], as outer products one
 // row at a time: acc_u[j][:] += U[i, :] * a_ij with a_i = [J_i, residual_i]. U, the largest

@@ -7,6 +7,7 @@
 #include <vector>
 
 #include "perceptcore/parallel.hpp"
+#include "target_clones.hpp"
 #include "warp_avx512.hpp"
 
 // Each kernel works a row of W output pixels at a time in two passes. A branch-free "plan" pass
@@ -14,15 +15,8 @@
 // 2x2 neighbourhood (base, base + 1, base + W, base + W + 1) always lies inside the image, and
 // four weights with padding, clamping and out-of-image corners folded in. A second pass then
 // reads those four pixels in each channel: adjacent loads, no gathers, no bounds checks.
-// The plan is compiled for x86-64-v4 (AVX-512), v3 (AVX2, FMA) and baseline, picked by CPU
-// features when the library loads (GCC target_clones), so the extension stays portable.
-#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
-#define PERCEPTCORE_CLONES \
-  __attribute__((target_clones("arch=x86-64-v4", "arch=x86-64-v3", "default")))
-#else
-#define PERCEPTCORE_CLONES
-#endif
-
+// The plan is compiled per ISA (target_clones.hpp); on CPUs with AVX-512 the float32 forward and
+// backward use the intrinsics kernels of warp_avx512.cpp instead.
 namespace perceptcore {
 namespace {
 
@@ -173,7 +167,6 @@ void gather_row(const T* plane, const RowPlan<T>& plan, std::int64_t W, T* out) 
                     plan.weight[2].data(), plan.weight[3].data(), W, out);
 }
 
-template <class T>
 void check_plane(std::int64_t H, std::int64_t W) {
   if (H < 2 || W < 2) throw std::invalid_argument("warp: image height and width must be >= 2");
   if (H * W >= (std::int64_t{1} << 31)) throw std::invalid_argument("warp: H * W must be < 2^31");
@@ -184,7 +177,7 @@ void check_plane(std::int64_t H, std::int64_t W) {
 template <class T>
 void warp_bilinear(const T* image, const T* flow, T* out, std::int64_t B, std::int64_t C,
                    std::int64_t H, std::int64_t W, Padding padding, int num_threads) {
-  check_plane<T>(H, W);
+  check_plane(H, W);
   const std::int64_t plane = H * W;
   bool avx512 = false;
   if constexpr (std::is_same_v<T, float>) avx512 = detail::warp_avx512_available();
@@ -214,7 +207,7 @@ template <class T>
 void warp_bilinear_backward(const T* grad_out, const T* image, const T* flow, T* grad_image,
                             T* grad_flow, std::int64_t B, std::int64_t C, std::int64_t H,
                             std::int64_t W, Padding padding, int num_threads) {
-  check_plane<T>(H, W);
+  check_plane(H, W);
   const std::int64_t plane = H * W;
   bool avx512 = false;
   if constexpr (std::is_same_v<T, float>) avx512 = detail::warp_avx512_available();
@@ -268,7 +261,7 @@ void warp_bilinear_jvp(const T* image, const T* flow, const T* image_tangent,
                        const T* flow_tangent, T* out, std::int64_t V, std::int64_t B,
                        std::int64_t C, std::int64_t H, std::int64_t W, Padding padding,
                        int num_threads) {
-  check_plane<T>(H, W);
+  check_plane(H, W);
   const std::int64_t plane = H * W;
   const std::int64_t image_size = B * C * plane, flow_size = B * 2 * plane;
   parallel_for(B * H, num_threads, 8, [&](std::int64_t begin, std::int64_t end) {
