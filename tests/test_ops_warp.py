@@ -191,3 +191,13 @@ def test_opcheck(padding):
 def test_bad_input(image, flow, padding, error, match):
     with pytest.raises(error, match=match):
         perceptcore.warp(image, flow, padding)
+
+
+def test_ops_called_directly_reject_bad_arguments():
+    image, flow = torch.rand(1, 3, 8, 8), torch.zeros(1, 2, 8, 8)
+    with pytest.raises(ValueError, match="padding must be one of"):
+        torch.ops.perceptcore.warp_bilinear(image, flow, "reflection")
+    with pytest.raises(ValueError, match="flow: wrong shape"):
+        torch.ops.perceptcore.warp_bilinear(image, torch.zeros(1, 2, 8, 7), "border")
+    with pytest.raises(TypeError, match="flow: wrong dtype"):
+        torch.ops.perceptcore.warp_bilinear(image, flow.double(), "border")

@@ -38,6 +38,12 @@ def _num_threads() -> int:
     return torch.get_num_threads()
 
 
+def _padding_code(padding: str) -> int:
+    if padding not in _PADDINGS:
+        raise ValueError(f"padding must be one of {sorted(_PADDINGS)}, got {padding!r}")
+    return _PADDINGS[padding]
+
+
 def _np(x: Tensor) -> np.ndarray:
     """A zero-copy NumPy view of a CPU tensor (made contiguous first if it is not)."""
     return x.detach().contiguous().numpy()
@@ -51,7 +57,7 @@ def _np(x: Tensor) -> np.ndarray:
 def _warp_bilinear(image: Tensor, flow: Tensor, padding: str) -> Tensor:
     image = image.contiguous()
     out = torch.empty_like(image)
-    _core.warp_bilinear(_np(image), _np(flow), out.numpy(), _PADDINGS[padding], _num_threads())
+    _core.warp_bilinear(_np(image), _np(flow), out.numpy(), _padding_code(padding), _num_threads())
     return out
 
 
@@ -73,7 +79,7 @@ def _warp_bilinear_backward(
         _np(flow),
         grad_image.numpy(),
         grad_flow.numpy(),
-        _PADDINGS[padding],
+        _padding_code(padding),
         _num_threads(),
     )
     return grad_image, grad_flow
@@ -104,7 +110,7 @@ def _warp_bilinear_jvp(
         None if image_tangent is None else _np(image_tangent),
         None if flow_tangent is None else _np(flow_tangent),
         out.numpy(),
-        _PADDINGS[padding],
+        _padding_code(padding),
         _num_threads(),
     )
     return out
@@ -244,8 +250,7 @@ def warp(image: Tensor, flow: Tensor, padding: str = "border") -> Tensor:
     B, _, H, W = image.shape
     check_tensor(flow, "flow", (B, 2, H, W))
     check_same("flow", flow, "image", image)
-    if padding not in _PADDINGS:
-        raise ValueError(f"padding must be one of {sorted(_PADDINGS)}, got {padding!r}")
+    _padding_code(padding)
     if image.device.type != "cpu" or H < 2 or W < 2:
         # The C++ kernels read 2x2 neighbourhoods; a one-pixel-wide image takes the torch path.
         return _pure_torch.warp_bilinear(image, flow, padding)
