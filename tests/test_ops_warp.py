@@ -1,5 +1,9 @@
 """perceptcore.warp against grid_sample, an independent NumPy bilinear, and its own derivatives."""
 
+import os
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 import torch
@@ -201,3 +205,31 @@ def test_ops_called_directly_reject_bad_arguments():
         torch.ops.perceptcore.warp_bilinear(image, torch.zeros(1, 2, 8, 7), "border")
     with pytest.raises(TypeError, match="flow: wrong dtype"):
         torch.ops.perceptcore.warp_bilinear(image, flow.double(), "border")
+
+
+def test_portable_float32_kernels_match_float64():
+    # On CPUs with AVX-512 the float32 forward and backward use intrinsics kernels; the portable
+    # ones, which other CPUs run, are checked here in a process that switches the former off.
+    code = """
+import torch, perceptcore
+torch.manual_seed(0)
+worst = 0.0
+for padding in ("border", "zeros"):
+    for shape in ((2, 3, 9, 11), (1, 2, 33, 70)):
+        image = torch.rand(*shape, dtype=torch.float64)
+        flow = torch.randn(shape[0], 2, *shape[2:], dtype=torch.float64) * 3
+        flow[0, 0, 0, 0] = float("nan")
+        grad = torch.randn_like(image)
+        results = []
+        for dtype in (torch.float32, torch.float64):
+            i, f = image.to(dtype).requires_grad_(), flow.to(dtype).requires_grad_()
+            out = perceptcore.warp(i, f, padding)
+            results.append([out, *torch.autograd.grad(out, (i, f), grad.to(dtype))])
+        for a, b in zip(*results):
+            assert torch.equal(a.isnan(), b.isnan())
+            worst = max(worst, (a.double() - b).nan_to_num().abs().max().item())
+print(worst)
+"""
+    env = {**os.environ, "PERCEPTCORE_DISABLE_AVX512": "1"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
+    assert float(out.stdout) < 1e-4

@@ -8,6 +8,7 @@
 #if defined(__x86_64__) && defined(__GNUC__)
 #include <immintrin.h>
 
+#include <cstdlib>
 #include <limits>
 
 // GCC 12's own intrinsics headers trip this warning (their `__Y = __Y` placeholders).
@@ -17,7 +18,12 @@
 
 namespace perceptcore::detail {
 
-bool warp_avx512_available() { return __builtin_cpu_supports("avx512f"); }
+// PERCEPTCORE_DISABLE_AVX512 (any value) forces the portable kernels, e.g. to test them here.
+bool warp_avx512_available() {
+  static const bool available =
+      __builtin_cpu_supports("avx512f") && std::getenv("PERCEPTCORE_DISABLE_AVX512") == nullptr;
+  return available;
+}
 
 namespace {
 
