@@ -60,8 +60,8 @@ def main() -> None:
         out = F.grid_sample(image_g, grid_g, align_corners=True, padding_mode="border")
         torch.autograd.grad(out, (image_g, grid_g), grad_out)
 
-    # The bytes a warp must move at the least: read the image and the flow, write the output.
-    # Both kernels here move exactly these; once they no longer fit in cache, this is the floor.
+    # Nearly the bytes a warp must move: read the image and one flow channel's worth, write an
+    # output (a warp also reads the second flow channel). Out of cache, this is the floor.
     sink = torch.empty_like(image)
 
     def memory_floor():

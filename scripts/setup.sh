@@ -2,7 +2,7 @@
 # Prepares a checkout on a fresh Debian machine, doing only what is missing: the Debian packages
 # the C++ core builds against, a virtual environment in .venv, torch (CPU build 2.13.0 unless a
 # torch >= 2.13 is already there, e.g. a CUDA build you installed), and perceptcore itself.
-# Sourced by scripts/main.sh and scripts/test.sh; safe to run again.
+# Run by scripts/main.sh and scripts/test.sh; safe to run again.
 set -euo pipefail
 repo="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$repo"

@@ -6,8 +6,10 @@
 
 namespace perceptcore {
 
-// A KD-tree over N points of dimension `dim`, each tagged with a trajectory id. The index owns a
-// copy of its points and ids, so the caller's buffers may go away after construction.
+// An index over N points of dimension `dim`, each tagged with a trajectory id: each trajectory's
+// points are grouped into small clusters, and a nanoflann KD-tree indexes the clusters' centres
+// (knn.cpp says why). The index owns a copy of its points and ids, so the caller's buffers may
+// go away after construction.
 class NeighborIndex {
  public:
   NeighborIndex(const double* states, const std::int64_t* trajectory, std::int64_t num_points,
