@@ -1,0 +1,53 @@
+"""A contact sheet of a store's frames, to look at what a dataset holds."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .._io import atomic_output
+from .store import PerceptDataset
+
+# Mask colours (RGB) blended over the image: robot red, occluder blue.
+_MASK_COLOURS = {1: (230, 40, 40), 2: (40, 90, 230)}
+
+
+def contact_sheet(dataset: PerceptDataset, count: int = 16, columns: int = 4) -> np.ndarray:
+    """RGB uint8 grid of ``count`` frames spread evenly over the dataset; with masks, each frame
+    is shown beside a copy with the robot tinted red and occluders blue."""
+    if len(dataset) == 0:
+        raise ValueError(f"{dataset!r} has no frames to show")
+    items = np.unique(np.linspace(0, len(dataset) - 1, min(count, len(dataset))).round().astype(np.int64))
+    images = dataset.images(items).numpy()
+    tiles = []
+    for item, image in zip(items, images):
+        if dataset.has_masks:
+            mask = dataset[int(item)]["mask"].numpy()
+            tinted = image.astype(np.float32)
+            for value, colour in _MASK_COLOURS.items():
+                tinted[mask == value] = 0.4 * tinted[mask == value] + 0.6 * np.array(colour, np.float32)
+            image = np.concatenate([image, tinted.astype(np.uint8)], axis=1)
+        tiles.append(np.pad(image, ((1, 1), (1, 1), (0, 0)), constant_values=255))
+    while len(tiles) % columns:
+        tiles.append(np.full_like(tiles[0], 255))
+    rows = [np.concatenate(tiles[i : i + columns], axis=1) for i in range(0, len(tiles), columns)]
+    return np.concatenate(rows, axis=0)
+
+
+def preview(path: str | os.PathLike, out: str | os.PathLike, *, split: str | None = None, count: int = 16,
+            scale: int | None = None) -> Path:  # fmt: skip
+    """Writes :func:`contact_sheet` of the store at ``path`` as a PNG; small frames are enlarged
+    (nearest neighbour) to about 128 pixels unless ``scale`` is given."""
+    dataset = PerceptDataset(path, split)
+    sheet = contact_sheet(dataset, count)
+    factor = scale or max(1, 128 // dataset.image_size[0])
+    sheet = cv2.resize(sheet, None, fx=factor, fy=factor, interpolation=cv2.INTER_NEAREST)
+    ok, png = cv2.imencode(".png", cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise RuntimeError("OpenCV could not encode the PNG")
+    with atomic_output(out) as tmp:
+        tmp.write_bytes(png.tobytes())
+    return Path(out)

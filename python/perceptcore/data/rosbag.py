@@ -1,0 +1,133 @@
+"""ROS bags (ROS1 ``.bag`` files, ROS2 bag folders with sqlite3 or mcap storage) into a store,
+read with ``rosbags`` (no ROS install).
+
+One image topic (``sensor_msgs/Image`` in rgb8, bgr8, rgba8, bgra8 or mono8, or
+``sensor_msgs/CompressedImage``) and one ``sensor_msgs/JointState`` topic. Joints are picked by
+name in each message (publishers order them differently; messages without all of them, such as
+a gripper's own joint states, are skipped). Images are paired with the joints at their header
+stamps as :mod:`perceptcore.data.pairing` describes, centre-cropped and resized.
+"""
+
+from __future__ import annotations
+
+import os
+from importlib.metadata import version
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from .pairing import Recording, pair_with_joints, square_resize, store_recordings
+from .splits import DEFAULT_SPLITS
+
+IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
+JOINT_TYPE = "sensor_msgs/msg/JointState"
+_CHANNELS = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1}
+_TO_RGB = {"bgr8": cv2.COLOR_BGR2RGB, "rgba8": cv2.COLOR_RGBA2RGB, "bgra8": cv2.COLOR_BGRA2RGB, "mono8": cv2.COLOR_GRAY2RGB}
+
+
+class BagError(ValueError):
+    """A bag that cannot be imported as asked (missing topic, unknown joint, bad message)."""
+
+
+def _stamp(msg) -> float:
+    return msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+
+
+def decode_image(msg, msgtype: str, where: str) -> np.ndarray:
+    """An Image or CompressedImage message as RGB uint8 [H, W, 3]."""
+    if msgtype.endswith("CompressedImage"):
+        bgr = cv2.imdecode(np.asarray(msg.data, np.uint8), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise BagError(f"{where}: a CompressedImage ({msg.format!r}) cannot be decoded")
+        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    channels = _CHANNELS.get(msg.encoding)
+    if channels is None:
+        raise BagError(f"{where}: image encoding {msg.encoding!r} is not supported; use one of {', '.join(_CHANNELS)}")
+    H, W, step = int(msg.height), int(msg.width), int(msg.step)
+    data = np.asarray(msg.data, np.uint8)
+    if step < W * channels or data.size < H * step:
+        raise BagError(f"{where}: image data ({data.size} bytes, step {step}) does not fit {W}x{H} {msg.encoding}")
+    image = data[: H * step].reshape(H, step)[:, : W * channels].reshape(H, W, channels)
+    return cv2.cvtColor(image, _TO_RGB[msg.encoding]) if msg.encoding in _TO_RGB else image.copy()
+
+
+def read_bag(bag: str | os.PathLike, image_topic: str, joint_topic: str, joints: list[str], size: int,
+             max_gap: float, progress: bool = True) -> Recording:  # fmt: skip
+    """Reads one bag's images (resized) and joint samples and pairs them."""
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    path = Path(bag)
+    name = str(bag)
+    if not path.exists():
+        raise FileNotFoundError(f"bag {name!r} does not exist")
+    try:
+        with AnyReader([path], default_typestore=get_typestore(Stores.LATEST)) as reader:
+            topics = {c.topic: c.msgtype for c in reader.connections}
+            for topic, allowed in ((image_topic, IMAGE_TYPES), (joint_topic, (JOINT_TYPE,))):
+                if topic not in topics:
+                    listing = ", ".join(f"{t} ({m})" for t, m in sorted(topics.items())) or "none"
+                    raise BagError(f"bag {name!r} has no topic {topic!r}; its topics: {listing}")
+                if topics[topic] not in allowed:
+                    raise BagError(f"topic {topic!r} in bag {name!r} is {topics[topic]}, not {' or '.join(allowed)}")
+            connections = [c for c in reader.connections if c.topic in (image_topic, joint_topic)]
+            total = sum(c.msgcount for c in connections)
+            image_times, images, joint_times, positions, seen = [], [], [], [], set()
+            for connection, _, raw in tqdm(reader.messages(connections=connections), total=total, unit="msg",
+                                           desc=f"read {path.name}", disable=not progress):  # fmt: skip
+                msg = reader.deserialize(raw, connection.msgtype)
+                t = _stamp(msg)
+                if connection.topic == image_topic:
+                    where = f"bag {name!r}, {image_topic} at {t:.6f} s"
+                    images.append(square_resize(decode_image(msg, connection.msgtype, where), size))
+                    image_times.append(t)
+                    continue
+                names = list(msg.name)
+                seen.update(names)
+                if not all(j in names for j in joints):
+                    continue
+                if len(msg.position) < len(names):
+                    raise BagError(f"bag {name!r}, {joint_topic} at {t:.6f} s: {len(names)} names but {len(msg.position)} positions")
+                sample = np.array([msg.position[names.index(j)] for j in joints], np.float64)
+                if not np.isfinite(sample).all():
+                    bad = [j for j, v in zip(joints, sample) if not np.isfinite(v)]
+                    raise BagError(f"bag {name!r}, {joint_topic} at {t:.6f} s: joint {', '.join(bad)} is NaN or infinite")
+                joint_times.append(t)
+                positions.append(sample)
+    except (BagError, FileNotFoundError):
+        raise
+    except Exception as err:  # rosbags reports a damaged bag with many exception types
+        raise BagError(f"bag {name!r} cannot be read: {type(err).__name__}: {err}") from None
+    unknown = [j for j in joints if j not in seen]
+    if unknown:
+        raise BagError(f"joint {', '.join(map(repr, unknown))} is not in {joint_topic!r} of bag {name!r}; it has {', '.join(sorted(seen)) or 'no joints'}")  # fmt: skip
+    if not images:
+        raise BagError(f"topic {image_topic!r} in bag {name!r} has no messages")
+    if not joint_times:
+        raise BagError(f"no message on {joint_topic!r} in bag {name!r} has all of {', '.join(joints)}")
+    order = np.argsort(image_times, kind="stable")
+    times = np.asarray(image_times)[order]
+    stacked = np.stack(images)[order]
+    return Recording(name, stacked, times, pair_with_joints(times, np.asarray(joint_times), np.stack(positions), max_gap))
+
+
+def import_rosbags(bags: list[str], out: str | os.PathLike, *, image_topic: str, joint_topic: str, joints: list[str],
+                   size: int = 64, max_gap: float = 0.1, splits: str = DEFAULT_SPLITS, seed: int = 0,
+                   robot: str = "unknown", progress: bool = True) -> Path:  # fmt: skip
+    """Imports one or more bags into the store at ``out``; each bag is at least one trajectory."""
+    if not bags:
+        raise ValueError("give at least one bag")
+    if not joints:
+        raise ValueError("--joints names no joint")
+    if not 8 <= size <= 1024 or not max_gap > 0:
+        raise ValueError(f"--size must be in [8, 1024] and --max-gap > 0, got {size} and {max_gap}")
+    recordings = [read_bag(bag, image_topic, joint_topic, joints, size, max_gap, progress) for bag in bags]
+    source = {
+        "importer": "perceptcore data import-rosbag", "perceptcore": version("perceptcore"),
+        "bags": [str(b) for b in bags], "image_topic": image_topic, "joint_topic": joint_topic,
+        "joints": joints, "size": size, "max_gap": max_gap, "splits": splits, "seed": seed,
+    }  # fmt: skip
+    return store_recordings(out, recordings, joint_names=joints, size=size, robot=robot, source=source,
+                            splits=splits, seed=seed)  # fmt: skip

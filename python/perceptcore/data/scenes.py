@@ -1,0 +1,227 @@
+"""PyBullet robot scenes rendered by the CPU TinyRenderer (no GPU, no display).
+
+``arm4``: a kuka_iiwa (pybullet_data) on a textured table over a checkered floor, its first four
+joints driven, the paper's 4-dof WAM analogue. ``dual6``: two such arms side by side, the first
+three joints of each, the 6-dof PR2 analogue. ``occluder=True`` adds a static box that hides part
+of the arm in some poses. ``scene="urdf"`` loads a user's robot, drives the named joints and
+places the camera to see its whole workspace.
+
+Joints are sampled within scene ranges (inside the joint limits) chosen so that the arm stays in
+view and above the table; poses in which a robot touches the table, the occluder or the other
+robot are rejected by the samplers.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import math
+import os
+import sys
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+KUKA = "kuka_iiwa/model.urdf"
+SCENES = ("arm4", "dual6", "urdf")
+NEAR, FAR = 0.05, 10.0
+MASK_BACKGROUND, MASK_ROBOT, MASK_OCCLUDER = 0, 1, 2
+
+
+@dataclass(frozen=True)
+class RobotSpec:
+    urdf: str
+    base: tuple[float, float, float]
+    joints: tuple[str, ...]  # driven joints, by their URDF names
+    low: tuple[float, ...] | None = None  # sampling range; None: the joint limits
+    high: tuple[float, ...] | None = None
+    prefix: str = ""  # prepended to joint names in the store (two arms of one model)
+    base_yaw: float = 0.0
+
+
+@dataclass(frozen=True)
+class SceneSpec:
+    name: str
+    robots: tuple[RobotSpec, ...]
+    table: bool
+    occluder: bool
+    eye: tuple[float, float, float] | None  # None: placed from the robot's workspace
+    target: tuple[float, float, float] | None
+    fov: float = 46.0
+    occluder_pose: tuple[float, float, float] = (0.75, 0.3, 1.12)
+    occluder_half: tuple[float, float, float] = (0.04, 0.09, 0.24)
+
+
+TABLE_TOP = 0.626  # height of pybullet_data's table/table.urdf
+_KUKA_JOINTS = tuple(f"lbr_iiwa_joint_{i}" for i in range(1, 8))
+
+
+def make_scene(name: str, *, occluder: bool = False, urdf: str | None = None, joints: list[str] | None = None) -> SceneSpec:
+    """The scene called ``name`` (arm4, dual6, or urdf with ``urdf`` and ``joints``)."""
+    if name == "arm4":
+        arm = RobotSpec(KUKA, (0.0, 0.0, TABLE_TOP), _KUKA_JOINTS[:4], (-1.5, -1.0, -1.5, -1.8), (1.5, 1.0, 1.5, 1.8))
+        return SceneSpec("arm4", (arm,), True, occluder, (1.8, 0.4, 1.5), (0.0, 0.0, 1.28))
+    if name == "dual6":
+        low, high = (-1.2, -0.9, -1.5), (1.2, 0.9, 1.5)
+        left = RobotSpec(KUKA, (0.0, 0.45, TABLE_TOP), _KUKA_JOINTS[:3], low, high, "left_")
+        right = RobotSpec(KUKA, (0.0, -0.45, TABLE_TOP), _KUKA_JOINTS[:3], low, high, "right_")
+        return SceneSpec("dual6", (left, right), True, occluder, (2.3, 0.0, 1.6), (0.0, 0.0, 1.22), fov=50.0,
+                         occluder_pose=(0.9, 0.1, 1.05))  # fmt: skip
+    if name == "urdf":
+        if not urdf or not joints:
+            raise ValueError("scene 'urdf' needs --urdf FILE and --joints a,b,c")
+        if not Path(urdf).is_file():
+            raise FileNotFoundError(f"--urdf {urdf!r} does not exist")
+        return SceneSpec("urdf", (RobotSpec(str(Path(urdf).resolve()), (0.0, 0.0, 0.0), tuple(joints)),), False,
+                         occluder, None, None, fov=50.0)  # fmt: skip
+    raise ValueError(f"unknown scene {name!r}; choose one of {', '.join(SCENES)}")
+
+
+@contextlib.contextmanager
+def _quiet_native_output() -> Iterator[None]:
+    """PyBullet's C code prints banners on file descriptors 1 and 2 when it loads and connects;
+    keep them out of our output (Python exceptions are still raised and shown)."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = [os.dup(1), os.dup(2)]
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 1)
+            os.dup2(null.fileno(), 2)
+        yield
+    finally:
+        ctypes.CDLL(None).fflush(None)  # what C's stdio buffered goes to /dev/null too
+        for fd, copy in enumerate(saved, start=1):
+            os.dup2(copy, fd)
+            os.close(copy)
+
+
+class Renderer:
+    """One PyBullet DIRECT client holding a scene; renders RGB, masks and depth for joint states."""
+
+    def __init__(self, spec: SceneSpec, size: int) -> None:
+        with _quiet_native_output():
+            import pybullet
+            import pybullet_data
+            from pybullet_utils.bullet_client import BulletClient
+
+            self.p = p = BulletClient(connection_mode=pybullet.DIRECT)
+        self.spec, self.size = spec, size
+        p.setAdditionalSearchPath(pybullet_data.getDataPath())
+        p.loadURDF("plane.urdf")
+        self.obstacles = []
+        if spec.table:
+            self.obstacles.append(p.loadURDF("table/table.urdf", [0, 0, 0], useFixedBase=True))
+        self.robots, self.joint_ids, names, low, high = [], [], [], [], []
+        for robot in spec.robots:
+            try:
+                body = p.loadURDF(robot.urdf, robot.base, p.getQuaternionFromEuler([0, 0, robot.base_yaw]),
+                                  useFixedBase=True)  # fmt: skip
+            except pybullet.error as err:
+                raise ValueError(f"PyBullet cannot load the URDF {robot.urdf!r} ({err})") from None
+            by_name = {p.getJointInfo(body, j)[1].decode(): j for j in range(p.getNumJoints(body))}
+            for joint in robot.joints:
+                if joint not in by_name:
+                    raise ValueError(f"joint {joint!r} is not in {robot.urdf!r}; it has {', '.join(by_name)}")
+                info = p.getJointInfo(body, by_name[joint])
+                if info[2] not in (p.JOINT_REVOLUTE, p.JOINT_PRISMATIC):
+                    raise ValueError(f"joint {joint!r} of {robot.urdf!r} is fixed, not revolute or prismatic")
+                self.joint_ids.append((body, by_name[joint]))
+                names.append(robot.prefix + joint)
+                lo, hi = info[8], info[9]
+                if not lo < hi:  # a continuous joint has no limits
+                    lo, hi = -math.pi, math.pi
+                low.append(lo)
+                high.append(hi)
+            if robot.low is not None:
+                low[-len(robot.joints) :] = np.maximum(robot.low, low[-len(robot.joints) :])
+                high[-len(robot.joints) :] = np.minimum(robot.high, high[-len(robot.joints) :])
+            self.robots.append(body)
+        self.joint_names = names
+        self.low, self.high = np.array(low, np.float64), np.array(high, np.float64)
+        if spec.eye is None:
+            self.eye, self.target = self._place_camera()
+        else:
+            self.eye, self.target = np.array(spec.eye), np.array(spec.target)
+        self.occluder = None
+        if spec.occluder:
+            shape = p.createVisualShape(p.GEOM_BOX, halfExtents=spec.occluder_half, rgbaColor=[0.35, 0.55, 0.3, 1])
+            collision = p.createCollisionShape(p.GEOM_BOX, halfExtents=spec.occluder_half)
+            pose = spec.occluder_pose if spec.eye is not None else tuple(0.55 * self.eye + 0.45 * self.target)
+            self.occluder = p.createMultiBody(0, collision, shape, pose)
+            self.obstacles.append(self.occluder)
+        self.view = p.computeViewMatrix(self.eye.tolist(), self.target.tolist(), [0, 0, 1])
+        self.projection = p.computeProjectionMatrixFOV(spec.fov, 1.0, NEAR, FAR)
+
+    def _place_camera(self) -> tuple[np.ndarray, np.ndarray]:
+        """Looks at the workspace's bounding sphere (from poses spread over the ranges) from the
+        front, a little from the side and above, at a distance where the sphere fills the view."""
+        rng = np.random.default_rng(0)
+        points = []
+        for state in rng.uniform(self.low, self.high, (64, len(self.low))):
+            self.set_state(state)
+            for body in self.robots:
+                for link in range(-1, self.p.getNumJoints(body)):
+                    lo, hi = self.p.getAABB(body, link)
+                    points += [lo, hi]
+        points = np.array(points)
+        centre = (points.min(0) + points.max(0)) / 2
+        radius = float(np.linalg.norm(points - centre, axis=1).max())
+        direction = np.array([1.0, 0.25, 0.35]) / np.linalg.norm([1.0, 0.25, 0.35])
+        distance = radius / math.sin(math.radians(self.spec.fov) / 2)
+        return centre + distance * direction, centre
+
+    @property
+    def dof(self) -> int:
+        return len(self.joint_ids)
+
+    def set_state(self, state: np.ndarray) -> None:
+        for (body, joint), value in zip(self.joint_ids, state):
+            self.p.resetJointState(body, joint, float(value))
+
+    def in_collision(self, state: np.ndarray) -> bool:
+        """Whether a robot touches the table, the occluder or another robot in this state (the
+        links standing on the table, the base and the first link, are not counted)."""
+        self.set_state(state)
+        self.p.performCollisionDetection()
+        for i, body in enumerate(self.robots):
+            for other in self.obstacles + self.robots[i + 1 :]:
+                for contact in self.p.getClosestPoints(body, other, 0.0):
+                    if contact[3] >= 1 and contact[8] < 0:
+                        return True
+        return False
+
+    def render(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """rgb uint8 [S, S, 3], mask uint8 [S, S] (0 background, 1 robot, 2 occluder) and depth
+        float32 [S, S] in metres for one joint state."""
+        import pybullet
+
+        self.set_state(state)
+        S = self.size
+        _, _, rgba, zbuffer, seg = self.p.getCameraImage(S, S, self.view, self.projection, shadow=0,
+                                                         lightDirection=[1, 1, 2], renderer=pybullet.ER_TINY_RENDERER)  # fmt: skip
+        rgb = np.asarray(rgba, np.uint8).reshape(S, S, 4)[:, :, :3].copy()
+        seg = np.asarray(seg).reshape(S, S)
+        mask = np.zeros((S, S), np.uint8)
+        mask[np.isin(seg, self.robots)] = MASK_ROBOT
+        if self.occluder is not None:
+            mask[seg == self.occluder] = MASK_OCCLUDER
+        z = np.asarray(zbuffer, np.float64).reshape(S, S)
+        depth = (NEAR * FAR / (FAR - (FAR - NEAR) * z)).astype(np.float32)
+        return rgb, mask, depth
+
+    def intrinsics(self) -> np.ndarray:
+        """3x3 pinhole K in pixels, pixel centres at integer coordinates (OpenCV convention)."""
+        f = (self.size / 2) / math.tan(math.radians(self.spec.fov) / 2)
+        c = (self.size - 1) / 2
+        return np.array([[f, 0, c], [0, f, c], [0, 0, 1]])
+
+    def extrinsics(self) -> np.ndarray:
+        """4x4 world-to-camera transform with OpenCV axes (x right, y down, z forward)."""
+        gl = np.array(self.view, np.float64).reshape(4, 4).T  # PyBullet's matrices are column-major
+        return np.diag([1.0, -1.0, -1.0, 1.0]) @ gl
+
+    def close(self) -> None:
+        self.p.disconnect()

@@ -1,0 +1,197 @@
+"""Simulated datasets: joint states sampled in one of three modes, rendered in parallel, stored.
+
+Modes: ``uniform`` (independent frames, joints uniform within the scene's ranges; each frame is
+its own trajectory), ``linear`` (straight joint-space lines from a random start towards a random
+goal, slowed so that no joint exceeds ``max_speed``), ``smooth`` (a sum of three sinusoids per
+joint, so velocity and acceleration vary, within the ranges and the same speed bound). Poses in
+collision are resampled. States come from one seeded generator in the main process and rendering
+is deterministic, so the same arguments give the same bytes with any number of workers.
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing
+import os
+from importlib.metadata import version
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from .scenes import Renderer, SceneSpec, make_scene
+from .splits import DEFAULT_SPLITS, assign_splits, parse_splits
+from .store import StoreWriter
+
+MODES = ("uniform", "linear", "smooth")
+CHUNK = 16  # frames per rendering task
+MAX_TRIES = 1000
+
+
+def _free_state(renderer: Renderer, rng: np.random.Generator) -> np.ndarray:
+    for _ in range(MAX_TRIES):
+        state = rng.uniform(renderer.low, renderer.high)
+        if not renderer.in_collision(state):
+            return state
+    raise ValueError(f"found no collision-free state in {MAX_TRIES} tries; check the joint ranges")
+
+
+def _free_path(renderer: Renderer, make_path) -> np.ndarray:
+    for _ in range(MAX_TRIES):
+        path = make_path()
+        if not any(renderer.in_collision(state) for state in path):
+            return path
+    raise ValueError(f"found no collision-free trajectory in {MAX_TRIES} tries; lower --frames or check the ranges")
+
+
+def linear_path(renderer: Renderer, rng: np.random.Generator, frames: int, fps: float, max_speed: float) -> np.ndarray:
+    """[frames, n]: from a free start towards a random goal, scaled so no joint is faster than
+    ``max_speed`` (rad/s)."""
+    start = _free_state(renderer, rng)
+    goal = rng.uniform(renderer.low, renderer.high)
+    duration = (frames - 1) / fps
+    step = goal - start
+    peak = np.abs(step).max() / max(duration, 1e-12)
+    if peak > max_speed:
+        step *= max_speed / peak
+    return start + np.linspace(0.0, 1.0, frames)[:, None] * step
+
+
+def smooth_path(renderer: Renderer, rng: np.random.Generator, frames: int, fps: float, max_speed: float) -> np.ndarray:
+    """[frames, n]: per joint, centre + sum of three sinusoids with 1 to 3 periods over the
+    trajectory and random phases; amplitudes scaled to keep within the ranges and under
+    ``max_speed`` (rad/s) everywhere."""
+    n = renderer.dof
+    t = np.arange(frames) / fps
+    duration = max((frames - 1) / fps, 1e-12)
+    freq = rng.uniform(1.0, 3.0, (3, n)) / duration
+    phase = rng.uniform(0, 2 * math.pi, (3, n))
+    amp = rng.uniform(-1.0, 1.0, (3, n))
+    half = (renderer.high - renderer.low) / 2
+    # Bounds: |x - centre| <= sum |a| and |dx/dt| <= sum 2 pi f |a|.
+    scale = np.minimum(0.8 * half / np.abs(amp).sum(0), max_speed / (2 * math.pi * freq * np.abs(amp)).sum(0))
+    amp *= scale
+    reach = np.abs(amp).sum(0)
+    centre = rng.uniform(renderer.low + reach, renderer.high - reach)
+    wave = (amp[:, None, :] * np.sin(2 * math.pi * freq[:, None, :] * t[None, :, None] + phase[:, None, :])).sum(0)
+    return centre + wave
+
+
+def sample_states(renderer: Renderer, mode: str, rng: np.random.Generator, *, n: int, trajectories: int,
+                  frames: int, fps: float, max_speed: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """(states [N, n], trajectory [N], time [N]) for the mode."""
+    if mode == "uniform":
+        states = np.stack([_free_state(renderer, rng) for _ in range(n)])
+        return states, np.arange(n, dtype=np.int64), np.zeros(n)
+    make = {"linear": linear_path, "smooth": smooth_path}.get(mode)
+    if make is None:
+        raise ValueError(f"unknown mode {mode!r}; choose one of {', '.join(MODES)}")
+    paths = [_free_path(renderer, lambda: make(renderer, rng, frames, fps, max_speed)) for _ in range(trajectories)]
+    trajectory = np.repeat(np.arange(trajectories, dtype=np.int64), frames)
+    time = np.tile(np.arange(frames) / fps, trajectories)
+    return np.concatenate(paths), trajectory, time
+
+
+def _render_all(renderer: Renderer, states: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(rgb [b, S, S, 3], masks [b, S, S], depth [b, S, S]) for states [b, n]."""
+    rgb, masks, depth = zip(*(renderer.render(state) for state in states))
+    return np.stack(rgb), np.stack(masks), np.stack(depth)
+
+
+_worker_renderer: Renderer | None = None
+
+
+def _init_worker(spec: SceneSpec, size: int) -> None:
+    global _worker_renderer
+    _worker_renderer = Renderer(spec, size)
+
+
+def _render_chunk(states: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    assert _worker_renderer is not None, "_init_worker has not run in this process"
+    return _render_all(_worker_renderer, states)
+
+
+def generate(
+    out: str | os.PathLike,
+    *,
+    scene: str = "arm4",
+    mode: str = "uniform",
+    n: int = 1000,
+    trajectories: int = 10,
+    frames: int = 450,
+    size: int = 64,
+    seed: int = 0,
+    workers: int = 1,
+    occluder: bool = False,
+    urdf: str | None = None,
+    joints: list[str] | None = None,
+    splits: str = DEFAULT_SPLITS,
+    max_speed_deg: float = 10.0,
+    fps: float = 30.0,
+    depth: bool = False,
+    progress: bool = True,
+) -> Path:
+    """Renders a simulated dataset into the store at ``out`` and returns its path.
+
+    ``n`` frames for ``uniform``; ``trajectories`` x ``frames`` at ``fps`` for ``linear`` and
+    ``smooth``. Masks are always stored, depth with ``depth=True``. See the module docstring.
+    """
+    if mode not in MODES:
+        raise ValueError(f"unknown mode {mode!r}; choose one of {', '.join(MODES)}")
+    for name, value in (("n", n), ("trajectories", trajectories), ("frames", frames), ("workers", workers)):
+        if value < 1:
+            raise ValueError(f"--{name} must be >= 1, got {value}")
+    if not 8 <= size <= 1024:
+        raise ValueError(f"--size must be in [8, 1024], got {size}")
+    if not (max_speed_deg > 0 and fps > 0):
+        raise ValueError(f"--max-speed and --fps must be > 0, got {max_speed_deg} and {fps}")
+    split_sizes = parse_splits(splits)
+    spec = make_scene(scene, occluder=occluder, urdf=urdf, joints=joints)
+    renderer = Renderer(spec, size)
+    try:
+        rng = np.random.default_rng(seed)
+        states, trajectory, time = sample_states(renderer, mode, rng, n=n, trajectories=trajectories, frames=frames,
+                                                 fps=fps, max_speed=math.radians(max_speed_deg))  # fmt: skip
+        source = {
+            "generator": "perceptcore data generate",
+            "perceptcore": version("perceptcore"),
+            "pybullet": version("pybullet"),
+            "scene": scene, "mode": mode, "occluder": occluder, "size": size, "seed": seed,
+            "splits": splits, "depth": depth, "urdf": urdf, "joints": joints,
+            **({"n": n} if mode == "uniform" else {"trajectories": trajectories, "frames": frames,
+                                                    "fps": fps, "max_speed_deg": max_speed_deg}),
+        }  # fmt: skip
+        robot = Path(spec.robots[0].urdf).stem if scene == "urdf" else "kuka_iiwa"
+        if len(spec.robots) > 1:
+            robot = f"{len(spec.robots)}x {robot}"
+        chunks = [states[i : i + CHUNK] for i in range(0, len(states), CHUNK)]
+        with (
+            StoreWriter(out, joint_names=renderer.joint_names, image_size=size, robot=robot, source=source,
+                        fps=0.0 if mode == "uniform" else fps, masks=True, depth=depth,
+                        camera_intrinsics=renderer.intrinsics(), camera_extrinsics=renderer.extrinsics()) as writer,
+            tqdm(total=len(states), unit="frame", desc=f"render {scene} {mode}", disable=not progress) as bar,
+        ):  # fmt: skip
+            pool = None
+            if workers == 1:
+                results = (_render_all(renderer, chunk) for chunk in chunks)
+            else:
+                # spawn: PyBullet clients and torch's thread pools do not survive a fork well.
+                pool = multiprocessing.get_context("spawn").Pool(workers, _init_worker, (spec, size))
+                results = pool.imap(_render_chunk, chunks)
+            try:
+                start = 0
+                for chunk, (rgb, masks, dep) in zip(chunks, results):
+                    stop = start + len(chunk)
+                    batch = {"images": rgb, "states": chunk.astype(np.float32), "trajectory": trajectory[start:stop],
+                             "time": time[start:stop], "masks": masks}  # fmt: skip
+                    if depth:
+                        batch["depth"] = dep
+                    writer.append(**batch)
+                    bar.update(len(chunk))
+                    start = stop
+            finally:
+                if pool is not None:
+                    pool.terminate()
+            return writer.close(assign_splits(trajectory, split_sizes, seed))
+    finally:
+        renderer.close()

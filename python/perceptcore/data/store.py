@@ -1,0 +1,296 @@
+"""The HDF5 dataset store: one file per dataset, a flat layout, splits stored in the file.
+
+Layout (schema version 1)::
+
+    images      uint8   [N, H, W, 3]  RGB, chunked one frame per chunk, lzf
+    states      float32 [N, n]        joint positions, radians
+    trajectory  int64   [N]           recording id; frames of one id are in time order
+    time        float64 [N]           seconds
+    masks       uint8   [N, H, W]     optional: 0 background, 1 robot, 2 occluder
+    depth       float32 [N, H, W]     optional: metres along the optical axis
+    splits/<name> int64 [*]           sorted frame indices of reference, train, val, test
+
+File attributes: ``schema_version``, ``robot``, ``joint_names``, ``image_size`` [H, W], ``fps``
+(0 where frames are independent), ``camera_intrinsics`` 3x3 K in pixels and
+``camera_extrinsics`` 4x4 world-to-camera (OpenCV axes: x right, y down, z forward) where known,
+and ``source``: JSON of the command or generator config that made the file.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import h5py
+import numpy as np
+import torch
+
+from .._io import temporary_beside
+
+SCHEMA_VERSION = 1
+REQUIRED = ("images", "states", "trajectory", "time")
+
+
+class StoreWriter:
+    """Writes a store frame batch by frame batch into a temporary file that is renamed into place
+    by :meth:`close` (and removed if the ``with`` block raises)."""
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        *,
+        joint_names: list[str],
+        image_size: int,
+        robot: str,
+        source: dict,
+        fps: float = 0.0,
+        masks: bool = False,
+        depth: bool = False,
+        camera_intrinsics: np.ndarray | None = None,
+        camera_extrinsics: np.ndarray | None = None,
+    ) -> None:
+        self.path = Path(path)
+        self._tmp = temporary_beside(self.path)
+        self._file = h5py.File(self._tmp, "w")
+        f, S, n = self._file, image_size, len(joint_names)
+        attrs = {
+            "schema_version": SCHEMA_VERSION,
+            "robot": robot,
+            "joint_names": np.array(joint_names, dtype=h5py.string_dtype()),
+            "image_size": np.array([S, S], dtype=np.int64),
+            "fps": float(fps),
+            "source": json.dumps(source, sort_keys=True),
+        }
+        if camera_intrinsics is not None:
+            attrs["camera_intrinsics"] = np.asarray(camera_intrinsics, dtype=np.float64)
+        if camera_extrinsics is not None:
+            attrs["camera_extrinsics"] = np.asarray(camera_extrinsics, dtype=np.float64)
+        f.attrs.update(attrs)
+        # No time stamps in the file, so that the same input gives the same bytes.
+        opts = {"track_times": False}
+        self._data = {
+            "images": f.create_dataset("images", (0, S, S, 3), np.uint8, maxshape=(None, S, S, 3),
+                                       chunks=(1, S, S, 3), compression="lzf", **opts),
+            "states": f.create_dataset("states", (0, n), np.float32, maxshape=(None, n), chunks=(4096, n), **opts),
+            "trajectory": f.create_dataset("trajectory", (0,), np.int64, maxshape=(None,), chunks=(4096,), **opts),
+            "time": f.create_dataset("time", (0,), np.float64, maxshape=(None,), chunks=(4096,), **opts),
+        }  # fmt: skip
+        if masks:
+            self._data["masks"] = f.create_dataset("masks", (0, S, S), np.uint8, maxshape=(None, S, S),
+                                                   chunks=(1, S, S), compression="lzf", **opts)  # fmt: skip
+        if depth:
+            self._data["depth"] = f.create_dataset("depth", (0, S, S), np.float32, maxshape=(None, S, S),
+                                                   chunks=(1, S, S), compression="lzf", **opts)  # fmt: skip
+        self._opts = opts
+        self._n = 0
+
+    def __enter__(self) -> StoreWriter:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self.abort()
+
+    def abort(self) -> None:
+        """Discards the file unless :meth:`close` has put it in place."""
+        if self._file.id.valid:
+            self._file.close()
+        self._tmp.unlink(missing_ok=True)
+
+    def __len__(self) -> int:
+        return self._n
+
+    def append(self, **arrays: np.ndarray) -> None:
+        """Appends a batch: images [b, S, S, 3] uint8, states [b, n], trajectory [b], time [b],
+        and masks / depth when the store has them."""
+        if set(arrays) != set(self._data):
+            raise ValueError(f"append needs exactly {sorted(self._data)}, got {sorted(arrays)}")
+        b = len(arrays["states"])
+        for name, value in arrays.items():
+            ds = self._data[name]
+            value = np.asarray(value)
+            if value.shape != (b, *ds.shape[1:]):
+                raise ValueError(f"{name} must have shape {[b, *ds.shape[1:]]}, got {list(value.shape)}")
+            if name == "states" and not np.isfinite(value).all():
+                raise ValueError("states contain NaN or infinite values")
+            ds.resize(self._n + b, axis=0)
+            ds[self._n :] = value
+        self._n += b
+
+    def close(self, splits: dict[str, np.ndarray]) -> Path:
+        """Writes the splits, closes the file and renames it into place; returns the path."""
+        if self._n == 0:
+            raise ValueError(f"no frames to write to {str(self.path)!r}")
+        group = self._file.create_group("splits", track_order=True)
+        for name, indices in splits.items():
+            group.create_dataset(name, data=np.asarray(indices, dtype=np.int64), **self._opts)
+        self._file.close()
+        os.replace(self._tmp, self.path)
+        return self.path
+
+
+def _open_h5(path: str | os.PathLike) -> h5py.File:
+    """Opens a store for reading, with errors that name the file and what is wrong with it."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"dataset {str(path)!r} does not exist")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as err:
+        raise ValueError(f"dataset {str(path)!r} is not a readable HDF5 file ({err})") from None
+    missing = [name for name in REQUIRED if name not in f]
+    version = f.attrs.get("schema_version")
+    if missing or version is None:
+        f.close()
+        what = f"lacks {', '.join(missing)}" if missing else "has no schema_version"
+        raise ValueError(f"dataset {str(path)!r} is not a perceptcore store: it {what}")
+    if int(version) > SCHEMA_VERSION:
+        f.close()
+        raise ValueError(f"dataset {str(path)!r} has schema version {int(version)}; this perceptcore reads up to {SCHEMA_VERSION}")
+    return f
+
+
+def _attrs(f: h5py.File) -> dict:
+    out = {}
+    for key, value in f.attrs.items():
+        if isinstance(value, np.ndarray) and value.dtype.kind in "OS":
+            value = [v.decode() if isinstance(v, bytes) else str(v) for v in value]
+        elif isinstance(value, bytes):
+            value = value.decode()
+        out[key] = value
+    out["source"] = json.loads(out.get("source", "{}"))
+    return out
+
+
+class PerceptDataset(torch.utils.data.Dataset):
+    """Random access to one split of a store, as a torch ``Dataset``.
+
+    Each item is a dict: ``image`` float32 [3, H, W] in [0, 1], ``state`` float32 [n],
+    ``trajectory`` and ``index`` (the frame's index in the file) int64, ``time`` float64, and
+    ``mask`` uint8 [H, W] / ``depth`` float32 [H, W] where the store has them. The HDF5 file is
+    opened lazily once per process, so the dataset works with ``DataLoader(num_workers > 0)``.
+
+    Small per-frame arrays (states, trajectory, time, indices) are read into memory at once and
+    are available as tensors: :attr:`states`, :attr:`trajectory`, :attr:`time`, :attr:`indices`.
+    """
+
+    def __init__(self, path: str | os.PathLike, split: str | None = None) -> None:
+        self.path = Path(path)
+        with _open_h5(self.path) as f:
+            self.attrs = _attrs(f)
+            available = list(f["splits"]) if "splits" in f else []
+            if split is None:
+                indices = np.arange(len(f["states"]), dtype=np.int64)
+            elif split not in available:
+                raise ValueError(f"dataset {str(self.path)!r} has no split {split!r}; it has {available or 'none'}")
+            else:
+                indices = f["splits"][split][()]
+            self.split = split
+            self.splits = available
+            self.has_masks = "masks" in f
+            self.has_depth = "depth" in f
+            self.indices = torch.from_numpy(indices)
+            self.states = torch.from_numpy(f["states"][()][indices])
+            self.trajectory = torch.from_numpy(f["trajectory"][()][indices])
+            self.time = torch.from_numpy(f["time"][()][indices])
+        self._file: h5py.File | None = None
+        self._pid: int | None = None
+
+    @property
+    def joint_names(self) -> list[str]:
+        return list(self.attrs["joint_names"])
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        H, W = self.attrs["image_size"]
+        return int(H), int(W)
+
+    @property
+    def fps(self) -> float:
+        return float(self.attrs["fps"])
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def _h5(self) -> h5py.File:
+        # A handle must not cross a fork: each worker process opens its own.
+        if self._file is None or self._pid != os.getpid():
+            self._file = h5py.File(self.path, "r")
+            self._pid = os.getpid()
+        return self._file
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_file"] = None
+        state["_pid"] = None
+        return state
+
+    def images(self, items: torch.Tensor | np.ndarray | list[int]) -> torch.Tensor:
+        """Images of the given items of this split as uint8 [b, H, W, 3] (as stored)."""
+        rows = self.indices[torch.as_tensor(items, dtype=torch.int64)].numpy()
+        order = np.argsort(rows, kind="stable")
+        images = self._h5()["images"]
+        out = np.empty((len(rows), *images.shape[1:]), np.uint8)
+        for i in order:
+            images.read_direct(out, np.s_[rows[i]], np.s_[i])
+        return torch.from_numpy(out)
+
+    def __getitem__(self, item: int) -> dict[str, torch.Tensor]:
+        if not -len(self) <= item < len(self):
+            raise IndexError(f"item {item} is out of range for a split of {len(self)} frames")
+        row = int(self.indices[item])
+        f = self._h5()
+        image = torch.from_numpy(f["images"][row]).permute(2, 0, 1).float().div_(255)
+        sample = {
+            "image": image,
+            "state": self.states[item],
+            "trajectory": self.trajectory[item],
+            "time": self.time[item],
+            "index": self.indices[item],
+        }
+        if self.has_masks:
+            sample["mask"] = torch.from_numpy(f["masks"][row])
+        if self.has_depth:
+            sample["depth"] = torch.from_numpy(f["depth"][row])
+        return sample
+
+    def __repr__(self) -> str:
+        H, W = self.image_size
+        return (
+            f"PerceptDataset({str(self.path)!r}, split={self.split!r}: {len(self)} frames, "
+            f"{len(torch.unique(self.trajectory))} trajectories, {len(self.joint_names)} joints, {H}x{W})"
+        )
+
+
+def open(path: str | os.PathLike, split: str | None = None) -> PerceptDataset:  # noqa: A001
+    """Opens a store as a :class:`PerceptDataset`; ``split`` picks one of its named splits
+    (``reference``, ``train``, ``val``, ``test``), None gives every frame."""
+    return PerceptDataset(path, split)
+
+
+def info(path: str | os.PathLike) -> dict:
+    """A summary of a store: frames, trajectories, splits, joint ranges, image size, attributes."""
+    with _open_h5(path) as f:
+        attrs = _attrs(f)
+        states = f["states"][()]
+        trajectory = f["trajectory"][()]
+        splits = {}
+        for name in f["splits"] if "splits" in f else []:
+            rows = f["splits"][name][()]
+            splits[name] = {"frames": len(rows), "trajectories": len(np.unique(trajectory[rows]))}
+        return {
+            "path": str(path),
+            "frames": len(states),
+            "trajectories": len(np.unique(trajectory)),
+            "image_size": [int(v) for v in attrs["image_size"]],
+            "robot": attrs["robot"],
+            "fps": float(attrs["fps"]),
+            "joints": {
+                name: {"min": float(states[:, j].min()), "max": float(states[:, j].max())}
+                for j, name in enumerate(attrs["joint_names"])
+            },
+            "splits": splits,
+            "optional": [name for name in ("masks", "depth") if name in f],
+            "schema_version": int(attrs["schema_version"]),
+            "source": attrs["source"],
+        }

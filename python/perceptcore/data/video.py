@@ -1,0 +1,112 @@
+"""A video file plus a CSV joint log into a store, through OpenCV.
+
+Frame i of the video is at time ``video_start + i / fps`` on the CSV's clock (fps from the file
+unless given). The CSV has a header row, a time column in seconds and one column per joint;
+frames are paired with the joints as :mod:`perceptcore.data.pairing` describes.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+from importlib.metadata import version
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from .pairing import Recording, pair_with_joints, square_resize, store_recordings
+from .splits import DEFAULT_SPLITS
+
+
+def read_joint_csv(path: str | os.PathLike, time_column: str, joints: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    """(times [j], positions [j, n]) from a CSV; errors name the file, the row and the column."""
+    name = str(path)
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"CSV {name!r} does not exist")
+    with open(path, newline="") as f:
+        reader = csv.reader(f)
+        header = next(reader, None)
+        if header is None:
+            raise ValueError(f"CSV {name!r} is empty")
+        header = [h.strip() for h in header]
+        missing = [c for c in [time_column, *joints] if c not in header]
+        if missing:
+            raise ValueError(f"CSV {name!r} has no column {', '.join(map(repr, missing))}; its columns: {', '.join(header)}")
+        columns = [header.index(c) for c in [time_column, *joints]]
+        rows = []
+        for line, row in enumerate(reader, start=2):
+            if not row or all(not v.strip() for v in row):
+                continue
+            try:
+                values = [float(row[c]) for c in columns]
+            except (ValueError, IndexError):
+                raise ValueError(f"CSV {name!r}, line {line}: not a number in column {time_column!r} or {', '.join(joints)}") from None
+            bad = [c for c, v in zip([time_column, *joints], values) if not math.isfinite(v)]
+            if bad:
+                raise ValueError(f"CSV {name!r}, line {line}: {', '.join(bad)} is NaN or infinite")
+            rows.append(values)
+    if not rows:
+        raise ValueError(f"CSV {name!r} has a header but no rows")
+    data = np.array(rows)
+    if np.any(np.diff(data[:, 0]) <= 0):
+        line = int(np.flatnonzero(np.diff(data[:, 0]) <= 0)[0]) + 3
+        raise ValueError(f"CSV {name!r}, line {line}: times in {time_column!r} must increase")
+    return data[:, 0], data[:, 1:]
+
+
+def read_video(path: str | os.PathLike, size: int, fps: float | None, progress: bool = True) -> tuple[np.ndarray, float]:
+    """All frames of a video as RGB uint8 [m, size, size, 3] (centre-cropped, resized), and its fps."""
+    name = str(path)
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"video {name!r} does not exist")
+    capture = cv2.VideoCapture(name)
+    try:
+        if not capture.isOpened():
+            raise ValueError(f"video {name!r} cannot be opened by OpenCV")
+        file_fps = capture.get(cv2.CAP_PROP_FPS)
+        if fps is None:
+            if not (file_fps > 0 and math.isfinite(file_fps)):
+                raise ValueError(f"video {name!r} does not say its frame rate; give --fps")
+            fps = float(file_fps)
+        count = int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) or None
+        frames = []
+        with tqdm(total=count, unit="frame", desc=f"read {Path(path).name}", disable=not progress) as bar:
+            while True:
+                ok, bgr = capture.read()
+                if not ok:
+                    break
+                frames.append(square_resize(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), size))
+                bar.update()
+    finally:
+        capture.release()
+    if not frames:
+        raise ValueError(f"video {name!r} has no frame OpenCV can decode")
+    return np.stack(frames), fps
+
+
+def import_video(video: str | os.PathLike, csv_path: str | os.PathLike, out: str | os.PathLike, *, joints: list[str],
+                 size: int = 64, time_column: str = "time", video_start: float = 0.0, fps: float | None = None,
+                 max_gap: float = 0.1, splits: str = DEFAULT_SPLITS, seed: int = 0, robot: str = "unknown",
+                 progress: bool = True) -> Path:  # fmt: skip
+    """Imports a video and its joint log into the store at ``out`` (see the module docstring)."""
+    if not joints:
+        raise ValueError("--joints names no joint")
+    if not 8 <= size <= 1024 or not max_gap > 0 or (fps is not None and not fps > 0):
+        raise ValueError(f"--size must be in [8, 1024], --max-gap and --fps > 0; got {size}, {max_gap}, {fps}")
+    joint_times, positions = read_joint_csv(csv_path, time_column, joints)
+    images, fps = read_video(video, size, fps, progress)
+    times = video_start + np.arange(len(images)) / fps
+    pairing = pair_with_joints(times, joint_times, positions, max_gap)
+    if not pairing.keep.any():
+        raise ValueError(f"no frame of {str(video)!r} (times {times[0]:.3f} to {times[-1]:.3f} s) lies within "
+                         f"--max-gap of the joint log's times ({joint_times[0]:.3f} to {joint_times[-1]:.3f} s)")  # fmt: skip
+    source = {
+        "importer": "perceptcore data import-video", "perceptcore": version("perceptcore"),
+        "video": str(video), "csv": str(csv_path), "joints": joints, "size": size, "time_column": time_column,
+        "video_start": video_start, "fps": fps, "max_gap": max_gap, "splits": splits, "seed": seed,
+    }  # fmt: skip
+    return store_recordings(out, [Recording(str(video), images, times, pairing)], joint_names=joints, size=size,
+                            robot=robot, source=source, splits=splits, seed=seed)  # fmt: skip

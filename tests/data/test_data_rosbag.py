@@ -1,0 +1,187 @@
+"""The ROS bag importer on real bags that rosbags writes here: ROS1, and ROS2 with sqlite3 and
+mcap storage. Ground truth: joint i moves as (i + 1) * t + 0.1 i, so the interpolated state of
+each image is known; image k is filled with a colour that encodes k."""
+
+import re
+
+import cv2
+import numpy as np
+import pytest
+from rosbags.rosbag1 import Writer as Writer1
+from rosbags.rosbag2 import StoragePlugin
+from rosbags.rosbag2 import Writer as Writer2
+from rosbags.typesys import Stores, get_typestore
+
+import perceptcore.data as data
+from perceptcore.cli import main
+from perceptcore.data.rosbag import BagError, import_rosbags
+
+JOINTS = ["shoulder", "elbow", "wrist"]
+
+
+def truth(t):
+    return np.stack([(i + 1) * np.asarray(t) + 0.1 * i for i in range(len(JOINTS))], axis=-1)
+
+
+def colour(k):
+    return np.array([10 * k % 250, 100, 255 - 10 * k % 250], np.uint8)  # RGB
+
+
+def write_bag(path, kind, *, image_times, joint_times, encoding="rgb8", compressed=False, nan_at=None,
+              joint_msgtype="sensor_msgs/msg/JointState", shape=(24, 32)):  # fmt: skip
+    ts = get_typestore(Stores.ROS1_NOETIC if kind == "ros1" else Stores.ROS2_HUMBLE)
+    T = ts.types
+    if kind == "ros1":
+        writer, serialize = Writer1(path), ts.serialize_ros1
+    else:
+        plugin = StoragePlugin.MCAP if kind == "mcap" else StoragePlugin.SQLITE3
+        writer, serialize = Writer2(path, version=9, storage_plugin=plugin), ts.serialize_cdr
+
+    def header(t):
+        stamp = T["builtin_interfaces/msg/Time"](sec=int(t), nanosec=int(round((t - int(t)) * 1e9)))
+        fields = {"seq": 0} if kind == "ros1" else {}
+        return T["std_msgs/msg/Header"](**fields, stamp=stamp, frame_id="cam")
+
+    rng = np.random.default_rng(0)
+    messages = []
+    for t in joint_times:
+        names = JOINTS + ["gripper"]
+        order = rng.permutation(len(names))  # publishers order joints differently
+        pos = np.append(truth(t), 0.5)
+        if nan_at is not None and abs(t - nan_at) < 1e-9:
+            pos[1] = np.nan
+        msg = T["sensor_msgs/msg/JointState"](header=header(t), name=[names[i] for i in order], position=pos[order],
+                                              velocity=np.zeros(0), effort=np.zeros(0))  # fmt: skip
+        messages.append((t, "/joint_states", msg, joint_msgtype))
+    H, W = shape
+    for k, t in enumerate(image_times):
+        rgb = np.tile(colour(k), (H, W, 1))
+        if compressed:
+            ok, png = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+            msg = T["sensor_msgs/msg/CompressedImage"](header=header(t), format="png", data=png.ravel())
+            messages.append((t, "/camera/image", msg, "sensor_msgs/msg/CompressedImage"))
+            continue
+        pixels = {"rgb8": rgb, "bgr8": rgb[..., ::-1], "rgba8": np.dstack([rgb, np.full((H, W), 255, np.uint8)]),
+                  "bgra8": np.dstack([rgb[..., ::-1], np.full((H, W), 255, np.uint8)]),
+                  "mono8": rgb[..., :1], "16UC1": np.zeros((H, W, 2), np.uint8)}[encoding]  # fmt: skip
+        msg = T["sensor_msgs/msg/Image"](header=header(t), height=H, width=W, encoding=encoding, is_bigendian=0,
+                                         step=W * pixels.shape[2], data=np.ascontiguousarray(pixels).ravel())  # fmt: skip
+        messages.append((t, "/camera/image", msg, "sensor_msgs/msg/Image"))
+    with writer:
+        connections = {}
+        for t, topic, msg, msgtype in sorted(messages, key=lambda m: m[0]):
+            if topic not in connections:
+                real = msg.__msgtype__
+                connections[topic] = writer.add_connection(topic, real, typestore=ts) if msgtype == real else \
+                    writer.add_connection(topic, msgtype, typestore=ts)  # fmt: skip
+            writer.write(connections[topic], int(t * 1e9) + 7, serialize(msg, msg.__msgtype__))
+    return path
+
+
+def bag_name(tmp_path, kind, name="rec"):
+    return tmp_path / (f"{name}.bag" if kind == "ros1" else name)
+
+
+IMAGE_TIMES = 100.0 + np.arange(0, 3.0, 1 / 15)  # 45 images at 15 fps from t = 100 s
+# Joints at 50 Hz with a gap from 100.98 to 101.61 s: images in it are dropped and a new trajectory starts.
+JOINT_TIMES = 100.0 + np.concatenate([np.arange(-0.2, 0.99, 0.02), np.arange(1.61, 3.2, 0.02)])
+
+
+@pytest.mark.parametrize("kind", ["ros1", "sqlite3", "mcap"])
+def test_import_pairs_by_header_stamp(tmp_path, kind):
+    bag = write_bag(bag_name(tmp_path, kind), kind, image_times=IMAGE_TIMES, joint_times=JOINT_TIMES)
+    out = import_rosbags([str(bag)], tmp_path / "out.h5", image_topic="/camera/image", joint_topic="/joint_states",
+                         joints=JOINTS, size=16, max_gap=0.1, progress=False)  # fmt: skip
+    ds = data.open(out)
+    kept = (IMAGE_TIMES < 100.98) | (IMAGE_TIMES > 101.61)
+    expected_times = IMAGE_TIMES[kept]
+    np.testing.assert_allclose(ds.time.numpy(), expected_times, atol=1e-6)
+    np.testing.assert_allclose(ds.states.numpy(), truth(expected_times), atol=1e-4)
+    assert ds.joint_names == JOINTS
+    # One trajectory before the gap, one after.
+    after = expected_times > 101.5
+    assert (ds.trajectory.numpy() == after.astype(int)).all()
+    images = ds.images(range(len(ds))).numpy()
+    for row, k in enumerate(np.flatnonzero(kept)):
+        assert np.abs(images[row].astype(int) - colour(k)).max() <= 1
+    assert abs(ds.fps - 15.0) < 1e-6
+
+
+@pytest.mark.parametrize("encoding", ["bgr8", "rgba8", "bgra8", "mono8"])
+def test_encodings(tmp_path, encoding):
+    bag = write_bag(tmp_path / "e.bag", "ros1", image_times=IMAGE_TIMES[:3], joint_times=JOINT_TIMES, encoding=encoding)
+    ds = data.open(import_rosbags([str(bag)], tmp_path / "o.h5", image_topic="/camera/image", joint_topic="/joint_states",
+                                  joints=JOINTS, size=8, progress=False))  # fmt: skip
+    image = ds.images([1]).numpy()[0]
+    want = np.full(3, colour(1)[0]) if encoding == "mono8" else colour(1)
+    assert (image == want).all()
+
+
+def test_compressed_images_and_several_bags(tmp_path):
+    a = write_bag(tmp_path / "a.bag", "ros1", image_times=IMAGE_TIMES[:5], joint_times=JOINT_TIMES, compressed=True)
+    b = write_bag(tmp_path / "b.bag", "ros1", image_times=IMAGE_TIMES[:4], joint_times=JOINT_TIMES)
+    ds = data.open(import_rosbags([str(a), str(b)], tmp_path / "o.h5", image_topic="/camera/image",
+                                  joint_topic="/joint_states", joints=JOINTS, size=8, progress=False))  # fmt: skip
+    assert len(ds) == 9 and ds.trajectory.tolist() == [0] * 5 + [1] * 4  # each bag its own trajectory
+    assert (ds.images([2]).numpy()[0] == colour(2)).all()
+
+
+def _cli(tmp_path, bag, *extra):
+    return main(["data", "import-rosbag", str(bag), "--image-topic", "/camera/image", "--joint-topic", "/joint_states",
+                 "--joints", ",".join(JOINTS), "--size", "8", "-o", str(tmp_path / "out.h5"), *extra])  # fmt: skip
+
+
+def test_cli_import_and_info(tmp_path, capsys):
+    bag = write_bag(tmp_path / "r.bag", "ros1", image_times=IMAGE_TIMES, joint_times=JOINT_TIMES)
+    assert _cli(tmp_path, bag) == 0
+    out = capsys.readouterr().out
+    assert "frames, 2 trajectories" in out and "joint shoulder" in out
+
+
+@pytest.mark.parametrize(
+    "make, extra, message",
+    [
+        (dict(), ["--image-topic", "/cam/missing"], "has no topic '/cam/missing'; its topics: /camera/image"),
+        (dict(), ["--joints", "shoulder,knee"], "joint 'knee' is not in '/joint_states' .* it has elbow, gripper, shoulder, wrist"),
+        (dict(nan_at=JOINT_TIMES[3]), [], "joint elbow is NaN"),
+        (dict(encoding="16UC1"), [], "encoding '16UC1' is not supported"),
+        (dict(joint_times=JOINT_TIMES + 50), [], "no image has joint samples within --max-gap"),
+        (dict(image_times=[]), [], "topic '/camera/image' .* has no messages|has no topic '/camera/image'"),
+        (dict(joint_msgtype="std_msgs/msg/String"), [], "is std_msgs/msg/String, not sensor_msgs/msg/JointState"),
+    ],
+)  # fmt: skip
+def test_bad_bags(tmp_path, error_line, make, extra, message, leftovers):
+    if make.get("joint_msgtype"):
+        bag = _bag_with_wrong_type(tmp_path / "in.bag")
+    else:
+        bag = write_bag(tmp_path / "in.bag", "ros1", **{"image_times": IMAGE_TIMES[:5], "joint_times": JOINT_TIMES, **make})
+    assert _cli(tmp_path, bag, *extra) == 1
+    assert re.search(message, error_line())
+    assert leftovers(tmp_path) == ["in.bag"]
+
+
+
+def _bag_with_wrong_type(path):
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    with Writer1(path) as w:
+        c = w.add_connection("/joint_states", "std_msgs/msg/String", typestore=ts)
+        w.write(c, 1, ts.serialize_ros1(ts.types["std_msgs/msg/String"](data="x"), "std_msgs/msg/String"))
+        c = w.add_connection("/camera/image", "sensor_msgs/msg/Image", typestore=ts)
+    return path
+
+
+@pytest.mark.parametrize("content", [b"", b"#ROSBAG V2.0\n" + bytes(range(256)) * 8])
+def test_corrupt_or_empty_files(tmp_path, error_line, content, leftovers):
+    (tmp_path / "in.bag").write_bytes(content)
+    assert _cli(tmp_path, tmp_path / "in.bag") == 1
+    assert "in.bag' cannot be read" in error_line()
+    assert leftovers(tmp_path) == ["in.bag"]
+
+
+def test_missing_bag(tmp_path):
+    with pytest.raises(FileNotFoundError, match="nowhere.bag"):
+        import_rosbags(["nowhere.bag"], tmp_path / "o.h5", image_topic="/i", joint_topic="/j", joints=["a"])
+
+
+def test_bag_error_is_a_value_error():
+    assert issubclass(BagError, ValueError)

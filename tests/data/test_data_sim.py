@@ -1,0 +1,85 @@
+import numpy as np
+import pybullet_data
+import pytest
+
+import perceptcore.data as data
+from perceptcore.data import sim
+
+
+@pytest.mark.parametrize("scene, occluder, dof", [("arm4", False, 4), ("arm4", True, 4), ("dual6", False, 6)])
+@pytest.mark.parametrize("mode", sim.MODES)
+def test_scene_and_mode(tmp_path, scene, occluder, dof, mode):
+    path = sim.generate(tmp_path / "d.h5", scene=scene, occluder=occluder, mode=mode, n=4, trajectories=2, frames=3,
+                        size=32, seed=1, progress=False)  # fmt: skip
+    ds = data.open(path)
+    assert len(ds) == (4 if mode == "uniform" else 6) and ds.states.shape[1] == dof
+    masks = np.stack([ds[i]["mask"].numpy() for i in range(len(ds))])
+    assert (masks == 1).any(axis=(1, 2)).all(), "the robot is in every frame"
+    assert (masks == 2).any() == occluder
+    images = ds.images(range(len(ds))).numpy()
+    assert images.std() > 20, "a textured scene, not a blank image"
+    if scene == "dual6":
+        assert ds.joint_names[0].startswith("left_") and ds.joint_names[3].startswith("right_")
+
+
+def test_robot_changes_the_image(arm4_uniform):
+    ds = data.open(arm4_uniform)
+    a, b = ds[0], ds[1]
+    assert not np.array_equal(a["state"], b["state"])
+    assert (a["mask"] != b["mask"]).sum() > 10
+
+
+def test_same_seed_same_bytes_with_any_workers(tmp_path):
+    kw = dict(scene="arm4", mode="linear", trajectories=2, frames=4, size=16, seed=7, progress=False)
+    one = sim.generate(tmp_path / "one.h5", workers=1, **kw)
+    two = sim.generate(tmp_path / "two.h5", workers=2, **kw)
+    assert one.read_bytes() == two.read_bytes()
+    other = sim.generate(tmp_path / "other.h5", workers=1, **{**kw, "seed": 8})
+    assert other.read_bytes() != one.read_bytes()
+
+
+def test_linear_speed_bound_and_smooth_curvature(tmp_path):
+    lin = data.open(sim.generate(tmp_path / "l.h5", mode="linear", trajectories=3, frames=30, size=16, seed=2,
+                                 max_speed_deg=10.0, progress=False))  # fmt: skip
+    smooth = data.open(sim.generate(tmp_path / "s.h5", mode="smooth", trajectories=3, frames=30, size=16, seed=2,
+                                    max_speed_deg=10.0, progress=False))  # fmt: skip
+    for ds in (lin, smooth):
+        for t in np.unique(ds.trajectory):
+            states = ds.states[ds.trajectory == t].double().numpy()
+            speed = np.abs(np.diff(states, axis=0)) * 30.0
+            assert speed.max() <= np.radians(10.0) * 1.001
+            assert np.all(np.diff(ds.time[ds.trajectory == t].numpy()) > 0)
+            accel = np.abs(np.diff(states, 2, axis=0)).max()
+            if ds is lin:
+                assert accel < 1e-5, "linear: constant velocity"
+            else:
+                assert accel > 1e-6, "smooth: varying velocity"
+
+
+def test_user_urdf(tmp_path):
+    urdf = f"{pybullet_data.getDataPath()}/kuka_iiwa/model.urdf"
+    path = sim.generate(tmp_path / "u.h5", scene="urdf", urdf=urdf, joints=["lbr_iiwa_joint_2", "lbr_iiwa_joint_4"],
+                        n=3, size=32, progress=False)  # fmt: skip
+    ds = data.open(path)
+    assert ds.joint_names == ["lbr_iiwa_joint_2", "lbr_iiwa_joint_4"] and ds.attrs["robot"] == "model"
+    assert all((ds[i]["mask"] == 1).any() for i in range(3))
+
+
+@pytest.mark.parametrize(
+    "kw, message",
+    [
+        (dict(scene="arm5"), "unknown scene 'arm5'"),
+        (dict(mode="spiral"), "unknown mode 'spiral'"),
+        (dict(n=0), "--n must be >= 1"),
+        (dict(size=4), "--size must be in"),
+        (dict(scene="urdf"), "needs --urdf FILE and --joints"),
+        (dict(scene="urdf", urdf="nowhere.urdf", joints=["a"]), "--urdf 'nowhere.urdf' does not exist"),
+        (dict(scene="urdf", urdf=f"{pybullet_data.getDataPath()}/kuka_iiwa/model.urdf", joints=["elbow"]),
+         "joint 'elbow' is not in .*; it has lbr_iiwa_joint_1"),
+        (dict(splits="train=2.5"), "--splits"),
+    ],
+)  # fmt: skip
+def test_generate_rejects(tmp_path, kw, message, leftovers):
+    with pytest.raises((ValueError, FileNotFoundError), match=message):
+        sim.generate(tmp_path / "bad.h5", **{"n": 2, "size": 16, "progress": False, **kw})
+    assert leftovers(tmp_path) == []
