@@ -165,20 +165,20 @@ def generate(
         if len(spec.robots) > 1:
             robot = f"{len(spec.robots)}x {robot}"
         chunks = [states[i : i + CHUNK] for i in range(0, len(states), CHUNK)]
-        with (
-            StoreWriter(out, joint_names=renderer.joint_names, image_size=size, robot=robot, source=source,
-                        fps=0.0 if mode == "uniform" else fps, masks=True, depth=depth,
-                        camera_intrinsics=renderer.intrinsics(), camera_extrinsics=renderer.extrinsics()) as writer,
-            tqdm(total=len(states), unit="frame", desc=f"render {scene} {mode}", disable=not progress) as bar,
-        ):  # fmt: skip
-            pool = None
-            if workers == 1:
-                results = (_render_all(renderer, chunk) for chunk in chunks)
-            else:
-                # spawn: PyBullet clients and torch's thread pools do not survive a fork well.
-                pool = multiprocessing.get_context("spawn").Pool(workers, _init_worker, (spec, size))
-                results = pool.imap(_render_chunk, chunks)
-            try:
+        pool = None
+        if workers > 1:
+            # Forked before any file or progress-bar thread exists; each worker opens its own
+            # PyBullet client. Fork starts in milliseconds where spawn re-imports torch.
+            method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
+            pool = multiprocessing.get_context(method).Pool(workers, _init_worker, (spec, size))
+        try:
+            results = pool.imap(_render_chunk, chunks) if pool else (_render_all(renderer, c) for c in chunks)
+            with (
+                StoreWriter(out, joint_names=renderer.joint_names, image_size=size, robot=robot, source=source,
+                            fps=0.0 if mode == "uniform" else fps, masks=True, depth=depth,
+                            camera_intrinsics=renderer.intrinsics(), camera_extrinsics=renderer.extrinsics()) as writer,
+                tqdm(total=len(states), unit="frame", desc=f"render {scene} {mode}", disable=not progress) as bar,
+            ):  # fmt: skip
                 start = 0
                 for chunk, (rgb, masks, dep) in zip(chunks, results):
                     stop = start + len(chunk)
@@ -189,9 +189,9 @@ def generate(
                     writer.append(**batch)
                     bar.update(len(chunk))
                     start = stop
-            finally:
-                if pool is not None:
-                    pool.terminate()
-            return writer.close(assign_splits(trajectory, split_sizes, seed))
+                return writer.close(assign_splits(trajectory, split_sizes, seed))
+        finally:
+            if pool is not None:
+                pool.terminate()
     finally:
         renderer.close()

@@ -14,6 +14,10 @@ File attributes: ``schema_version``, ``robot``, ``joint_names``, ``image_size`` 
 (0 where frames are independent), ``camera_intrinsics`` 3x3 K in pixels and
 ``camera_extrinsics`` 4x4 world-to-camera (OpenCV axes: x right, y down, z forward) where known,
 and ``source``: JSON of the command or generator config that made the file.
+
+Frames are compressed by perceptcore's own LZF writer (HDF5's lzf filter reads them): the
+filter's compressor starts from uninitialised memory, so it would make the same data into
+different files from run to run.
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ import numpy as np
 import torch
 
 from .._io import temporary_beside
+from ..ops import lzf_compress
 
 SCHEMA_VERSION = 1
 REQUIRED = ("images", "states", "trajectory", "time")
@@ -114,7 +119,17 @@ class StoreWriter:
             if name == "states" and not np.isfinite(value).all():
                 raise ValueError("states contain NaN or infinite values")
             ds.resize(self._n + b, axis=0)
-            ds[self._n :] = value
+            if ds.compression == "lzf":
+                for i, frame in enumerate(value.astype(ds.dtype, copy=False)):
+                    # Our deterministic LZF instead of the filter's (see perceptcore/lzf.hpp).
+                    packed = lzf_compress(frame)
+                    offset = (self._n + i,) + (0,) * (ds.ndim - 1)
+                    if packed is None:  # stored raw, with the filter marked as skipped
+                        ds.id.write_direct_chunk(offset, np.ascontiguousarray(frame).tobytes(), filter_mask=1)
+                    else:
+                        ds.id.write_direct_chunk(offset, packed)
+            else:
+                ds[self._n :] = value
         self._n += b
 
     def close(self, splits: dict[str, np.ndarray]) -> Path:
