@@ -68,7 +68,7 @@ def make_scene(name: str, *, occluder: bool = False, urdf: str | None = None, jo
         left = RobotSpec(KUKA, (0.0, 0.45, TABLE_TOP), _KUKA_JOINTS[:3], low, high, "left_")
         right = RobotSpec(KUKA, (0.0, -0.45, TABLE_TOP), _KUKA_JOINTS[:3], low, high, "right_")
         return SceneSpec("dual6", (left, right), True, occluder, (2.3, 0.0, 1.6), (0.0, 0.0, 1.22), fov=50.0,
-                         occluder_pose=(0.9, 0.1, 1.05))  # fmt: skip
+                         occluder_pose=(0.9, 0.3, 1.1))  # fmt: skip
     if name == "urdf":
         if not urdf or not joints:
             raise ValueError("scene 'urdf' needs --urdf FILE and --joints a,b,c")
