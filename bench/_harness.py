@@ -58,8 +58,8 @@ def report(title: str, rows: list[dict], args: argparse.Namespace, extra: dict |
     """Prints rows (each with name, seconds, anchor, and optionally note) as a table with the
     ratio anchor/ours (> 1: ours is faster) and writes them to --json."""
     print(f"\n## {title}\n")
-    print(f"| case | ours (ms) | anchor | anchor (ms) | speed-up |")
-    print(f"|---|---:|---|---:|---:|")
+    print("| case | ours (ms) | anchor | anchor (ms) | speed-up |")
+    print("|---|---:|---|---:|---:|")
     for row in rows:
         ratio = row["anchor_seconds"] / row["seconds"]
         row["speedup"] = ratio

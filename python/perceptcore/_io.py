@@ -29,3 +29,15 @@ def atomic_output(path: str | os.PathLike) -> Iterator[Path]:
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def write_png(path: str | os.PathLike, rgb) -> Path:
+    """Writes an RGB uint8 [H, W, 3] array as a PNG, atomically."""
+    import cv2
+
+    ok, png = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise RuntimeError("OpenCV could not encode the PNG")
+    with atomic_output(path) as tmp:
+        tmp.write_bytes(png.tobytes())
+    return Path(path)

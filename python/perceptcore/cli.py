@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
 from collections.abc import Sequence
@@ -137,17 +138,98 @@ def _run_data(args: argparse.Namespace) -> None:
         print(f"wrote {preview(args.file, args.output, split=args.split, count=args.count)}")
 
 
+def _add_train(commands: argparse._SubParsersAction) -> None:
+    train = commands.add_parser("train", help="train a model into a run folder")
+    sub = train.add_subparsers(dest="what", required=True, metavar="WHAT")
+    f = sub.add_parser("forward", help="a forward model: k-NN-FLOW, DECONV, GAN or 1-NN")
+    f.add_argument("--model", choices=["knnflow", "deconv", "gan", "nn"], required=True)
+    f.add_argument("--k", type=int, default=1, help="references per image, for knnflow (default 1)")
+    f.add_argument("--data", required=True, metavar="DATA.h5", help="a store with reference, train and val splits")
+    f.add_argument("--preset", choices=["small", "paper"], default="small")
+    f.add_argument("--flow-scale", type=float, default=None, help="pixels per unit of raw flow (default size / 8)")
+    budget = f.add_mutually_exclusive_group()
+    budget.add_argument("--epochs", type=int, default=None, help="default 10 unless --minutes is given")
+    budget.add_argument("--minutes", type=float, default=None, help="a time budget instead of --epochs")
+    f.add_argument("--batch-size", type=int, default=32)
+    f.add_argument("--lr", type=float, default=1e-3)
+    f.add_argument("--weight-decay", type=float, default=1e-5)
+    f.add_argument("--seed", type=int, default=0)
+    f.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda, cuda:1 ...")
+    f.add_argument("--resume", action="store_true", help="continue the run in RUN_DIR")
+    f.add_argument("--tensorboard", action="store_true", help="log to RUN_DIR/tensorboard")
+    f.add_argument("-o", "--output", required=True, metavar="RUN_DIR")
+
+
+def _add_eval_predict(commands: argparse._SubParsersAction) -> None:
+    ev = commands.add_parser("eval", help="evaluate trained models")
+    sub = ev.add_subparsers(dest="what", required=True, metavar="WHAT")
+    f = sub.add_parser("forward", help="mean L1 and RMS pixel error of forward models, and an image grid")
+    f.add_argument("runs", nargs="+", metavar="RUN_DIR")
+    f.add_argument("--data", required=True, metavar="DATA.h5")
+    f.add_argument("--split", default="test")
+    f.add_argument("--references", default=None, metavar="REF.h5", help="reference images for k-NN models "
+                   "(default: the data each run was trained on)")  # fmt: skip
+    f.add_argument("--device", default="auto")
+    f.add_argument("-o", "--output", required=True, metavar="OUT_DIR")
+
+    p = commands.add_parser("predict", help="the predicted video of a trajectory (MP4 and GIF)")
+    p.add_argument("run", metavar="RUN_DIR")
+    source = p.add_mutually_exclusive_group(required=True)
+    source.add_argument("--states", metavar="STATES.csv", help="a CSV with a column per joint (radians)")
+    source.add_argument("--data", metavar="DATA.h5", help="a store; with --trajectory, shown beside the truth")
+    p.add_argument("--trajectory", type=int, default=None)
+    p.add_argument("--fps", type=float, default=None, help="video frame rate (default: the data's, or 30)")
+    p.add_argument("--references", default=None, metavar="REF.h5")
+    p.add_argument("--device", default="auto")
+    p.add_argument("-o", "--output", required=True, metavar="OUT.mp4")
+
+
+def _run_train(args: argparse.Namespace) -> None:
+    from .experiments.train_forward import TrainOptions, train_forward
+
+    options = TrainOptions(epochs=args.epochs, minutes=args.minutes, batch_size=args.batch_size, lr=args.lr,
+                           weight_decay=args.weight_decay, seed=args.seed, device=args.device,
+                           tensorboard=args.tensorboard)  # fmt: skip
+    config = train_forward(args.output, data=args.data, model=args.model, k=args.k, preset=args.preset,
+                           flow_scale=args.flow_scale, options=options, resume=args.resume)  # fmt: skip
+    if int(os.environ.get("RANK", "0")) == 0:
+        last = config["history"][-1] if config["history"] else {}
+        print(f"wrote {args.output}: {config['name']}, {config['epoch']} epochs, {config['seconds']:.0f} s, "
+              f"val loss {last.get('val_loss', float('nan')):.5f}")  # fmt: skip
+
+
+def _run_eval(args: argparse.Namespace) -> None:
+    from .experiments.eval_forward import evaluate_forward, table_markdown
+
+    table = evaluate_forward(args.runs, args.data, args.output, split=args.split, references=args.references,
+                             device=args.device)  # fmt: skip
+    print(table_markdown(table))
+    print(f"wrote {args.output}/table.md, table.json, grid.png")
+
+
+def _run_predict(args: argparse.Namespace) -> None:
+    from .experiments.predict import predict_video
+
+    done = predict_video(args.run, args.output, states_csv=args.states, data=args.data, trajectory=args.trajectory,
+                         fps=args.fps, references=args.references, device=args.device)  # fmt: skip
+    print(f"wrote {done['video']} and {done['gif']}: {done['frames']} frames of {done['model']}"
+          f"{' beside the recorded images' if done['side_by_side'] else ''}; "
+          f"predicted at {done['predict_fps']:.1f} frames/s")  # fmt: skip
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="perceptcore", description=__doc__.splitlines()[0])
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _add_data(commands)
+    _add_train(commands)
+    _add_eval_predict(commands)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        {"data": _run_data}[args.command](args)
+        {"data": _run_data, "train": _run_train, "eval": _run_eval, "predict": _run_predict}[args.command](args)
     except USER_ERRORS as err:
         print(f"perceptcore: error: {err}", file=sys.stderr)
         return 1

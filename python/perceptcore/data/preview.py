@@ -8,7 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .._io import atomic_output
+from .._io import write_png
 from .store import PerceptDataset
 
 # Mask colours (RGB) blended over the image: robot red, occluder blue.
@@ -45,9 +45,4 @@ def preview(path: str | os.PathLike, out: str | os.PathLike, *, split: str | Non
     sheet = contact_sheet(dataset, count)
     factor = scale or max(1, 128 // dataset.image_size[0])
     sheet = cv2.resize(sheet, None, fx=factor, fy=factor, interpolation=cv2.INTER_NEAREST)
-    ok, png = cv2.imencode(".png", cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR))
-    if not ok:
-        raise RuntimeError("OpenCV could not encode the PNG")
-    with atomic_output(out) as tmp:
-        tmp.write_bytes(png.tobytes())
-    return Path(out)
+    return write_png(out, sheet)

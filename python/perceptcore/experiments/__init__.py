@@ -1,0 +1,1 @@
+"""The experiments behind the CLI: training, evaluation tables, prediction videos."""

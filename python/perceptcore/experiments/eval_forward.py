@@ -1,0 +1,80 @@
+"""Evaluating forward models (``perceptcore eval forward``): the paper's Tables I / II and Fig. 5.
+
+Metrics, with pixels in [0, 1] and ``o``, ``ô`` the true and predicted images:
+
+- **mean L1**: mean |o - ô| over every pixel and channel of every test image;
+- **RMS**: sqrt(mean (o - ô)²) per image (over its pixels and channels), averaged over images.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .._io import atomic_output, write_png
+from ..data import open as open_dataset
+from ..models.checkpoint import load_model
+from .figures import labelled_grid, to_uint8
+from .training import resolve_device
+
+
+def image_errors(predicted: torch.Tensor, truth: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per image: (mean |o - ô|, sqrt(mean (o - ô)²)) for [B, 3, H, W] batches."""
+    diff = (predicted.double() - truth.double()).flatten(1)
+    return diff.abs().mean(1), diff.pow(2).mean(1).sqrt()
+
+
+def evaluate_forward(runs: list[str | os.PathLike], data: str | os.PathLike, out_dir: str | os.PathLike, *,
+                     split: str = "test", references: str | os.PathLike | None = None, columns: int = 8,
+                     batch_size: int = 64, device: str = "auto", progress: bool = True) -> dict:  # fmt: skip
+    """Evaluates each run on ``split`` of ``data``; writes table.md, table.json and grid.png to
+    ``out_dir`` and returns the table."""
+    if not runs:
+        raise ValueError("give at least one run folder")
+    out = Path(out_dir)
+    dev = resolve_device(device)
+    test = open_dataset(data, split=split)
+    if len(test) == 0:
+        raise ValueError(f"split {split!r} of {str(data)!r} is empty")
+    truth = test.images(range(len(test)))
+    shown = np.unique(np.linspace(0, len(test) - 1, min(columns, len(test))).round().astype(np.int64))
+    grid_rows = [("ground truth", truth[shown].numpy())]
+    rows = []
+    for run in runs:
+        model, config = load_model(run, data=references, device=dev)
+        if model.dof != test.states.shape[1] or model.image_size != test.image_size[0]:
+            raise ValueError(f"run {str(run)!r} models {model.dof} joints at {model.image_size}px; "
+                             f"{str(data)!r} has {test.states.shape[1]} joints at {test.image_size[0]}px")  # fmt: skip
+        l1, rms = [], []
+        for items in tqdm(torch.arange(len(test)).split(batch_size), desc=f"eval {config['name']}", unit="batch",
+                          disable=not progress):  # fmt: skip
+            predicted = model.predict(test.states[items], batch_size)
+            target = truth[items].permute(0, 3, 1, 2).float() / 255
+            a, b = image_errors(predicted, target)
+            l1.append(a)
+            rms.append(b)
+        l1, rms = torch.cat(l1), torch.cat(rms)
+        rows.append({"model": config["name"], "run": str(run), "mean_l1": float(l1.mean()), "rms": float(rms.mean()),
+                     "frames": len(test), "epochs": config.get("epoch", 0)})  # fmt: skip
+        grid_rows.append((config["name"], to_uint8(model.predict(test.states[shown]))))
+    out.mkdir(parents=True, exist_ok=True)
+    table = {"data": str(data), "split": split, "metrics": __doc__.split("Metrics, ")[1].strip(), "rows": rows}
+    with atomic_output(out / "table.json") as tmp:
+        tmp.write_text(json.dumps(table, indent=2))
+    with atomic_output(out / "table.md") as tmp:
+        tmp.write_text(table_markdown(table))
+    write_png(out / "grid.png", labelled_grid(grid_rows, scale=max(1, 128 // test.image_size[0])))
+    return table
+
+
+def table_markdown(table: dict) -> str:
+    name = Path(table["data"]).stem
+    lines = [f"RGB prediction error on {name} ({table['split']} split, {table['rows'][0]['frames']} frames; "
+             "pixels in [0, 1])", "", f"| Model | {name} mean L1 | {name} RMS |", "|---|---:|---:|"]  # fmt: skip
+    lines += [f"| {r['model']} | {r['mean_l1']:.5f} | {r['rms']:.4f} |" for r in table["rows"]]
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,63 @@
+"""Pictures and videos: labelled image grids, MP4 and GIF (written atomically)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from .._io import atomic_output
+
+
+def to_uint8(images: torch.Tensor) -> np.ndarray:
+    """[N, 3, H, W] floats in [0, 1] -> [N, H, W, 3] uint8 RGB."""
+    return (images.clamp(0, 1) * 255).round().byte().permute(0, 2, 3, 1).cpu().numpy()
+
+
+def labelled_grid(rows: list[tuple[str, np.ndarray]], scale: int = 1, label_width: int = 110) -> np.ndarray:
+    """RGB grid: one row per (label, images [N, H, W, 3]), the label on a white left margin."""
+    tiles = []
+    for label, images in rows:
+        strip = np.concatenate([np.pad(im, ((1, 1), (1, 1), (0, 0)), constant_values=255) for im in images], axis=1)
+        strip = cv2.resize(strip, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
+        margin = np.full((strip.shape[0], label_width, 3), 255, np.uint8)
+        cv2.putText(margin, label, (4, strip.shape[0] // 2 + 5), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+        tiles.append(np.concatenate([margin, strip], axis=1))
+    return np.concatenate(tiles, axis=0)
+
+
+def write_mp4(path: str | os.PathLike, frames: np.ndarray, fps: float) -> Path:
+    """frames [T, H, W, 3] RGB uint8 as an MPEG-4 (mp4v) video."""
+    T, H, W, _ = frames.shape
+    with atomic_output(path) as tmp:
+        mp4 = tmp.with_suffix(".mp4")  # OpenCV picks the container by the file name
+        writer = cv2.VideoWriter(str(mp4), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (W, H))
+        try:
+            if not writer.isOpened():
+                raise RuntimeError(f"OpenCV cannot write an MP4 video to {str(path)!r}")
+            for frame in frames:
+                writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+            writer.release()
+            mp4.replace(tmp)
+        finally:
+            writer.release()
+            mp4.unlink(missing_ok=True)
+    return Path(path)
+
+
+def write_gif(path: str | os.PathLike, frames: np.ndarray, fps: float) -> Path:
+    animation = cv2.Animation()
+    animation.frames = [cv2.cvtColor(f, cv2.COLOR_RGB2BGR) for f in frames]
+    animation.durations = [max(int(round(1000 / fps)), 10)] * len(frames)
+    with atomic_output(path) as tmp:
+        gif = tmp.with_suffix(".gif")
+        try:
+            if not cv2.imwriteanimation(str(gif), animation):
+                raise RuntimeError(f"OpenCV cannot write a GIF to {str(path)!r}")
+            gif.replace(tmp)
+        finally:
+            gif.unlink(missing_ok=True)
+    return Path(path)

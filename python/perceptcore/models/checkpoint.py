@@ -1,0 +1,98 @@
+"""Run folders: a model's weights (``weights.pt``, tensors only, loadable with
+``weights_only=True``), the optimiser state for resuming (``optimizer.pt``) and ``config.json``
+(what the model is, which data it learned from, how it was trained, how far it got).
+
+A k-NN model's reference images are not copied into the run: ``config.json`` names the dataset
+and split they come from, and :func:`load_model` reopens them (``data=`` points elsewhere when the
+file has moved).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import torch
+
+from .._io import atomic_output
+from .forward import CGAN, Deconv, ForwardModel, KNNFlow, NearestNeighbor, ReferenceSet
+from .presets import TrunkConfig
+
+FORWARD_MODELS = ("knnflow", "deconv", "gan", "nn")
+
+
+def build_forward(config: dict) -> ForwardModel:
+    """A fresh forward model from a run config's ``model`` section."""
+    kind, dof = config["model"], int(config["dof"])
+    if kind == "nn":
+        return NearestNeighbor(dof, int(config["image_size"]))
+    trunk = TrunkConfig.from_dict(config["trunk"])
+    if kind == "knnflow":
+        return KNNFlow(dof, int(config["k"]), trunk, config.get("flow_scale"))
+    if kind == "deconv":
+        return Deconv(dof, trunk)
+    if kind == "gan":
+        return CGAN(dof, trunk, int(config.get("latent", 8)), float(config.get("condition_noise", 0.05)))
+    raise ValueError(f"unknown forward model {kind!r}; choose one of {', '.join(FORWARD_MODELS)}")
+
+
+def model_name(config: dict) -> str:
+    """The paper's name for a model: 2-NN-FLOW, DECONV, GAN, 1-NN."""
+    kind = config["model"]
+    return {"knnflow": f"{config.get('k', 1)}-NN-FLOW", "deconv": "DECONV", "gan": "GAN", "nn": "1-NN"}[kind]
+
+
+def _write_json(path: Path, payload: dict) -> None:
+    with atomic_output(path) as tmp:
+        tmp.write_text(json.dumps(payload, indent=2, sort_keys=True))
+
+
+def save_run(run_dir: str | os.PathLike, model: torch.nn.Module, config: dict,
+             optimizers: dict[str, torch.optim.Optimizer] | None = None) -> None:  # fmt: skip
+    """Writes weights, optimiser states and config (each file replaced atomically)."""
+    run = Path(run_dir)
+    run.mkdir(parents=True, exist_ok=True)
+    with atomic_output(run / "weights.pt") as tmp:
+        torch.save(model.state_dict(), tmp)
+    if optimizers:
+        with atomic_output(run / "optimizer.pt") as tmp:
+            torch.save({name: opt.state_dict() for name, opt in optimizers.items()}, tmp)
+    _write_json(run / "config.json", config)
+
+
+def read_config(run_dir: str | os.PathLike) -> dict:
+    path = Path(run_dir) / "config.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{str(run_dir)!r} is not a run folder: it has no config.json")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{str(path)!r} is not valid JSON ({err})") from None
+
+
+def load_weights(run_dir: str | os.PathLike, name: str = "weights.pt") -> dict:
+    path = Path(run_dir) / name
+    if not path.is_file():
+        raise FileNotFoundError(f"run folder {str(run_dir)!r} has no {name}")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # a truncated or foreign file: torch raises several kinds
+        raise ValueError(f"{str(path)!r} cannot be loaded ({type(err).__name__}: {err})") from None
+
+
+def load_model(run_dir: str | os.PathLike, *, data: str | os.PathLike | None = None,
+               device: str | torch.device = "cpu") -> tuple[ForwardModel, dict]:  # fmt: skip
+    """A trained forward model and its run config; k-NN models get their reference set from
+    ``data`` (default: the dataset the run was trained on)."""
+    from ..data import open as open_dataset
+
+    config = read_config(run_dir)
+    if config.get("kind") != "forward":
+        raise ValueError(f"run {str(run_dir)!r} is a {config.get('kind')!r} run, not a forward model")
+    model = build_forward(config["model"])
+    if isinstance(model, KNNFlow | NearestNeighbor):
+        references = open_dataset(data or config["data"], split=config["model"].get("reference_split", "reference"))
+        model.set_references(ReferenceSet.from_dataset(references))
+    model.load_state_dict(load_weights(run_dir))
+    return model.to(device).eval(), config

@@ -1,0 +1,300 @@
+"""Forward perceptual models: joint state -> camera image.
+
+- :class:`KNNFlow` (the paper's k-NN-FLOW): the k reference (state, image) pairs nearest to the
+  state, from distinct trajectories; one branch network (weights shared over the k) maps the
+  state and a reference state to a pixel flow and, for k > 1, a confidence logit map; each
+  reference image is warped by its flow and the k warped images are blended per pixel by a
+  softmax over the confidences.
+- :class:`Deconv`: the same trunk painting RGB directly (Dosovitskiy / Tatarchenko style).
+- :class:`CGAN`: a DCGAN-style generator and discriminator conditioned on the joint vector.
+- :class:`NearestNeighbor`: the image of the nearest reference state.
+
+Every model has ``predict(states [T, n]) -> images [T, 3, H, W]`` in [0, 1].
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from ..ops import NeighborIndex, warp
+from .presets import TrunkConfig
+
+
+class StateNormalizer(nn.Module):
+    """Maps joint states to roughly unit scale with the reference set's mean and spread."""
+
+    def __init__(self, n: int) -> None:
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(n))
+        self.register_buffer("scale", torch.ones(n))
+
+    def fit(self, states: Tensor) -> None:
+        self.mean.copy_(states.mean(0))
+        self.scale.copy_(states.std(0).clamp_min(1e-3) if len(states) > 1 else torch.ones_like(self.scale))
+
+    def forward(self, x: Tensor) -> Tensor:
+        return (x - self.mean) / self.scale
+
+
+class Trunk(nn.Module):
+    """Vector [B, d] -> map [B, out_channels, S, S] (see :class:`TrunkConfig`)."""
+
+    def __init__(self, in_features: int, out_channels: int, config: TrunkConfig) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        width = in_features
+        for hidden in config.fc:
+            layers += [nn.Linear(width, hidden), nn.LeakyReLU(0.2)]
+            width = hidden
+        layers += [nn.Linear(width, config.bottleneck * 64), nn.LeakyReLU(0.2)]
+        self.fc = nn.Sequential(*layers)
+        self.bottleneck = config.bottleneck
+        stages: list[nn.Module] = []
+        channels = config.bottleneck
+        for out in config.channels:
+            stages += [
+                nn.ConvTranspose2d(channels, out, 4, stride=2, padding=1),
+                nn.LeakyReLU(0.2),
+                nn.Conv2d(out, out, 3, padding=1),
+                nn.LeakyReLU(0.2),
+            ]
+            channels = out
+        self.up = nn.Sequential(*stages)
+        self.head = nn.Conv2d(channels, out_channels, 3, padding=1)
+
+    def forward(self, v: Tensor) -> Tensor:
+        h = self.fc(v).view(len(v), self.bottleneck, 8, 8)
+        return self.head(self.up(h))
+
+
+class ReferenceSet:
+    """The reference (state, image) pairs a k-NN model draws from, with their NeighborIndex.
+
+    ``images`` stay uint8 [N, H, W, 3] as stored (a 64 px set of 10k frames is 123 MB) and are
+    converted per batch."""
+
+    def __init__(self, states: Tensor, images: Tensor, trajectory: Tensor) -> None:
+        if not (len(states) == len(images) == len(trajectory)) or len(states) == 0:
+            raise ValueError(f"a reference set needs matching, non-empty states, images and trajectory; got "
+                             f"{len(states)}, {len(images)}, {len(trajectory)}")  # fmt: skip
+        self.states = states.float()
+        self.images = images
+        self.trajectory = trajectory
+        self.index = NeighborIndex(self.states, trajectory)
+
+    @staticmethod
+    def from_dataset(dataset) -> ReferenceSet:
+        """All frames of a :class:`perceptcore.data.PerceptDataset` split."""
+        return ReferenceSet(dataset.states, dataset.images(range(len(dataset))), dataset.trajectory)
+
+    def __len__(self) -> int:
+        return len(self.states)
+
+    def neighbours(self, states: Tensor, k: int, exclude: Tensor | None = None) -> Tensor:
+        """Indices [B, k] of the k nearest references from distinct trajectories."""
+        indices, _ = self.index.query(states.detach().cpu().float(), k, exclude=exclude)
+        if bool((indices < 0).any()):
+            raise ValueError(f"the reference set has fewer than k = {k} eligible trajectories")
+        return indices
+
+    def gather(self, indices: Tensor, device: torch.device) -> tuple[Tensor, Tensor]:
+        """(states [B, k, n], images [B, k, 3, H, W] float in [0, 1]) of reference indices [B, k]."""
+        flat = indices.reshape(-1)
+        images = self.images[flat].to(device).permute(0, 3, 1, 2).float().div_(255)
+        B, k = indices.shape
+        return self.states[flat].to(device).view(B, k, -1), images.view(B, k, *images.shape[1:])
+
+
+class ForwardModel(nn.Module):
+    """Common interface: ``predict(states)`` in batches, without gradients."""
+
+    kind = "forward"
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.render(x)
+
+    @torch.no_grad()
+    def predict(self, states: Tensor | np.ndarray, batch_size: int = 64) -> Tensor:
+        """Images [T, 3, H, W] in [0, 1] for joint states [T, n] (radians)."""
+        states = torch.as_tensor(states, dtype=torch.float32)
+        if states.dim() != 2 or states.shape[1] != self.dof:
+            raise ValueError(f"states must have shape [T, {self.dof}], got {list(states.shape)}")
+        if not bool(torch.isfinite(states).all()):
+            raise ValueError("states contain NaN or infinite values")
+        was_training = self.training
+        self.eval()
+        device = next(iter(self.buffers())).device
+        try:
+            out = [self.render(chunk.to(device)).cpu() for chunk in states.split(batch_size)]
+        finally:
+            self.train(was_training)
+        return torch.cat(out) if out else torch.empty(0, 3, self.image_size, self.image_size)
+
+
+class KNNFlow(ForwardModel):
+    """k-NN-FLOW. ``render(x)`` picks the k nearest references itself; ``blend(x, ref_states,
+    ref_images)`` is the differentiable part, for training and for Jacobians in the EKF.
+
+    Args:
+        dof: number of joints n.
+        k: references blended per image.
+        config: trunk sizes.
+        flow_scale: the branch's raw output times this is the flow in pixels; with the head
+            initialised near zero the untrained model starts as plain k-NN.
+    """
+
+    def __init__(self, dof: int, k: int, config: TrunkConfig, flow_scale: float | None = None) -> None:
+        super().__init__()
+        self.dof, self.k, self.config = dof, k, config
+        self.image_size = config.image_size
+        self.flow_scale = float(flow_scale if flow_scale is not None else config.image_size / 8)
+        self.normalizer = StateNormalizer(dof)
+        self.branch = Trunk(3 * dof, 3 if k > 1 else 2, config)
+        nn.init.normal_(self.branch.head.weight, std=1e-3)
+        nn.init.zeros_(self.branch.head.bias)
+        self.references: ReferenceSet | None = None
+
+    def set_references(self, references: ReferenceSet) -> None:
+        if references.states.shape[1] != self.dof or references.images.shape[1] != self.image_size:
+            raise ValueError(f"references of shape {list(references.states.shape)} with {references.images.shape[1]}px "
+                             f"images do not fit a {self.dof}-joint {self.image_size}px model")  # fmt: skip
+        self.references = references
+        self.normalizer.fit(references.states)
+
+    def flow_and_confidence(self, x: Tensor, ref_states: Tensor) -> tuple[Tensor, Tensor | None]:
+        """Flow [B, k, 2, S, S] in pixels and confidence logits [B, k, S, S] (None for k = 1)."""
+        B, k, n = ref_states.shape
+        xn = self.normalizer(x).unsqueeze(1).expand(B, k, n)
+        rn = self.normalizer(ref_states)
+        out = self.branch(torch.cat([xn, rn, xn - rn], dim=-1).reshape(B * k, 3 * n))
+        S = self.image_size
+        flow = (out[:, :2] * self.flow_scale).view(B, k, 2, S, S)
+        confidence = out[:, 2].view(B, k, S, S) if out.shape[1] > 2 else None
+        return flow, confidence
+
+    def blend(self, x: Tensor, ref_states: Tensor, ref_images: Tensor) -> Tensor:
+        """Images [B, 3, S, S] for states x [B, n] from references ([B, k, n], [B, k, 3, S, S])."""
+        return self.blend_pyramid(x, ref_states, ref_images, (1,))[0]
+
+    def blend_pyramid(self, x: Tensor, ref_states: Tensor, ref_images: Tensor, scales: tuple[int, ...]) -> list[Tensor]:
+        """:meth:`blend` at each scale s (images [B, 3, S/s, S/s]): the references, the flow
+        (in coarse pixels) and the confidences average-pooled by s, then warped and blended.
+        Training on coarse scales too gives the flow wide basins: bilinear warping only sees a
+        pixel's neighbours, so at full resolution alone an arm displaced by many pixels has no
+        gradient towards its place."""
+        flow, confidence = self.flow_and_confidence(x, ref_states)
+        B, k = ref_states.shape[:2]
+        S = self.image_size
+        flow = flow.reshape(B * k, 2, S, S)
+        images = ref_images.reshape(B * k, 3, S, S)
+        outputs = []
+        for s in scales:
+            f, im = (flow, images) if s == 1 else (F.avg_pool2d(flow, s) / s, F.avg_pool2d(images, s))
+            warped = warp(im, f).view(B, k, 3, S // s, S // s)
+            if confidence is None:
+                outputs.append(warped[:, 0])
+                continue
+            c = confidence if s == 1 else F.avg_pool2d(confidence, s)
+            outputs.append((torch.softmax(c, dim=1).unsqueeze(2) * warped).sum(1))
+        return outputs
+
+    def forward(self, x: Tensor, ref_states: Tensor | None = None, ref_images: Tensor | None = None,
+                scales: tuple[int, ...] | None = None) -> Tensor | list[Tensor]:  # fmt: skip
+        """:meth:`render`; with references :meth:`blend`, or :meth:`blend_pyramid` given scales."""
+        if ref_states is None:
+            return self.render(x)
+        if scales is not None:
+            return self.blend_pyramid(x, ref_states, ref_images, scales)
+        return self.blend(x, ref_states, ref_images)
+
+    def _refs(self) -> ReferenceSet:
+        if self.references is None:
+            raise RuntimeError("this KNNFlow has no reference set; call set_references() (load() does)")
+        return self.references
+
+    def render(self, x: Tensor) -> Tensor:
+        refs = self._refs()
+        ref_states, ref_images = refs.gather(refs.neighbours(x, self.k), x.device)
+        return self.blend(x, ref_states, ref_images)
+
+
+class Deconv(ForwardModel):
+    """State -> RGB with the same trunk (a sigmoid keeps pixels in [0, 1])."""
+
+    def __init__(self, dof: int, config: TrunkConfig) -> None:
+        super().__init__()
+        self.dof, self.config, self.image_size = dof, config, config.image_size
+        self.normalizer = StateNormalizer(dof)
+        self.trunk = Trunk(dof, 3, config)
+
+    def render(self, x: Tensor) -> Tensor:
+        return torch.sigmoid(self.trunk(self.normalizer(x)))
+
+
+class Discriminator(nn.Module):
+    """DCGAN discriminator: strided convolutions down to 4 x 4, then the joint vector joins the
+    features in a fully-connected layer; one real/fake logit per image."""
+
+    def __init__(self, dof: int, image_size: int, width: int = 32) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        channels, size, out = 3, image_size, width
+        while size > 4:
+            # No batch norm on the first layer, as in DCGAN.
+            norm = nn.BatchNorm2d(out) if channels != 3 else nn.Identity()
+            layers += [nn.Conv2d(channels, out, 4, stride=2, padding=1), norm, nn.LeakyReLU(0.2)]
+            channels, size, out = out, size // 2, min(2 * out, 256)
+        self.features = nn.Sequential(*layers)
+        self.head = nn.Sequential(nn.Linear(channels * 16 + dof, 256), nn.LeakyReLU(0.2), nn.Linear(256, 1))
+
+    def forward(self, image: Tensor, xn: Tensor) -> Tensor:
+        f = self.features(image * 2 - 1).flatten(1)
+        return self.head(torch.cat([f, xn], dim=1)).squeeze(1)
+
+
+class CGAN(ForwardModel):
+    """Joint-conditioned GAN. The generator is the trunk (state + noise -> RGB); during training
+    Gaussian noise of std ``condition_noise`` (in normalised units) on the condition stabilises
+    the adversarial game, as the paper describes."""
+
+    def __init__(self, dof: int, config: TrunkConfig, latent: int = 8, condition_noise: float = 0.05) -> None:
+        super().__init__()
+        self.dof, self.config, self.image_size = dof, config, config.image_size
+        self.latent, self.condition_noise = latent, condition_noise
+        self.normalizer = StateNormalizer(dof)
+        self.generator = Trunk(dof + latent, 3, config)
+        self.discriminator = Discriminator(dof, config.image_size)
+
+    def generate(self, xn: Tensor, z: Tensor | None = None) -> Tensor:
+        if z is None:
+            z = torch.zeros(len(xn), self.latent, device=xn.device)  # the mode, for prediction
+        return torch.sigmoid(self.generator(torch.cat([xn, z], dim=1)))
+
+    def render(self, x: Tensor) -> Tensor:
+        return self.generate(self.normalizer(x))
+
+
+class NearestNeighbor(ForwardModel):
+    """The image of the nearest reference state: the non-parametric baseline."""
+
+    def __init__(self, dof: int, image_size: int) -> None:
+        super().__init__()
+        self.dof, self.image_size = dof, image_size
+        self.register_buffer("_device_marker", torch.zeros(0))
+        self.references: ReferenceSet | None = None
+
+    def set_references(self, references: ReferenceSet) -> None:
+        self.references = references
+
+    def render(self, x: Tensor) -> Tensor:
+        if self.references is None:
+            raise RuntimeError("this NearestNeighbor has no reference set; call set_references()")
+        _, images = self.references.gather(self.references.neighbours(x, 1), x.device)
+        return images[:, 0]
+
+
+def parameter_count(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())

@@ -1,0 +1,148 @@
+"""Training, evaluation and prediction of forward models through the CLI, on a tiny dataset."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import pytest
+import torch
+
+from perceptcore.cli import main
+from perceptcore.models import load_model
+
+
+def _train(tmp_path, data, model, *extra, name=None):
+    run = tmp_path / (name or model)
+    args = ["train", "forward", "--model", model, "--data", str(data), "--epochs", "1", "--batch-size", "16",
+            "--device", "cpu", "-o", str(run), *extra]  # fmt: skip
+    assert main(args) == 0
+    return run
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory, tiny_arm4):
+    tmp = tmp_path_factory.mktemp("runs")
+    return {
+        "knn2": _train(tmp, tiny_arm4, "knnflow", "--k", "2", name="knn2"),
+        "deconv": _train(tmp, tiny_arm4, "deconv"),
+        "gan": _train(tmp, tiny_arm4, "gan"),
+        "nn": _train(tmp, tiny_arm4, "nn"),
+    }
+
+
+def test_run_folder_loads_with_weights_only(runs):
+    for run in runs.values():
+        config = json.loads((run / "config.json").read_text())
+        assert config["kind"] == "forward" and config["history"]
+        torch.load(run / "weights.pt", weights_only=True)
+        model, cfg = load_model(run)
+        assert model.predict(torch.zeros(2, 4)).shape == (2, 3, 32, 32)
+    assert json.loads((runs["knn2"] / "config.json").read_text())["name"] == "2-NN-FLOW"
+
+
+def test_resume_continues_the_epoch_count(tmp_path, tiny_arm4):
+    run = _train(tmp_path, tiny_arm4, "knnflow")
+    before = torch.load(run / "weights.pt", weights_only=True)
+    _train(tmp_path, tiny_arm4, "knnflow", "--resume")
+    config = json.loads((run / "config.json").read_text())
+    assert config["epoch"] == 2 and [h["epoch"] for h in config["history"]] == [1, 2]
+    after = torch.load(run / "weights.pt", weights_only=True)
+    assert any(not torch.equal(before[k], after[k]) for k in before)
+
+
+def test_refuses_to_overwrite_a_run(tmp_path, tiny_arm4, capsys):
+    _train(tmp_path, tiny_arm4, "deconv")
+    assert main(["train", "forward", "--model", "deconv", "--data", str(tiny_arm4), "--epochs", "1",
+                 "-o", str(tmp_path / "deconv")]) == 1  # fmt: skip
+    assert "already holds a run; pass --resume" in capsys.readouterr().err
+
+
+def test_training_lowers_the_validation_loss(tmp_path, tiny_arm4):
+    run = _train(tmp_path, tiny_arm4, "deconv", "--epochs", "8", "--lr", "3e-3")
+    history = json.loads((run / "config.json").read_text())["history"]
+    assert history[-1]["val_loss"] < 0.5 * history[0]["val_loss"]
+
+
+def test_eval_writes_tables_and_grid(tmp_path, runs, tiny_arm4, capsys):
+    out = tmp_path / "eval"
+    assert main(["eval", "forward", *map(str, runs.values()), "--data", str(tiny_arm4), "--device", "cpu",
+                 "-o", str(out)]) == 0  # fmt: skip
+    table = json.loads((out / "table.json").read_text())
+    assert [r["model"] for r in table["rows"]] == ["2-NN-FLOW", "DECONV", "GAN", "1-NN"]
+    assert all(0 < r["mean_l1"] < r["rms"] < 1 for r in table["rows"])
+    assert "| 2-NN-FLOW |" in (out / "table.md").read_text() and "| 1-NN |" in capsys.readouterr().out
+    grid = cv2.imread(str(out / "grid.png"))
+    assert grid.shape[0] == 5 * 34 * 4, "a row for the ground truth and each of the four models"
+
+
+def test_metrics_match_a_direct_computation(tmp_path, runs, tiny_arm4):
+    import perceptcore.data as data
+
+    test = data.open(tiny_arm4, split="test")
+    model, _ = load_model(runs["nn"])
+    pred = model.predict(test.states).double()
+    truth = test.images(range(len(test))).permute(0, 3, 1, 2).double() / 255
+    from perceptcore.experiments.eval_forward import evaluate_forward
+
+    row = evaluate_forward([runs["nn"]], tiny_arm4, tmp_path, progress=False)["rows"][0]
+    assert row["mean_l1"] == pytest.approx(float((pred - truth).abs().mean()))
+    assert row["rms"] == pytest.approx(float((pred - truth).pow(2).mean((1, 2, 3)).sqrt().mean()))
+
+
+def test_predict_video_from_data_and_csv(tmp_path, runs, capsys):
+    from perceptcore.data import sim
+
+    smooth = sim.generate(tmp_path / "smooth.h5", mode="smooth", trajectories=1, frames=12, size=32, progress=False)
+    out = tmp_path / "pred.mp4"
+    assert main(["predict", str(runs["knn2"]), "--data", str(smooth), "--trajectory", "0", "--device", "cpu",
+                 "-o", str(out)]) == 0  # fmt: skip
+    assert "12 frames of 2-NN-FLOW beside the recorded images" in capsys.readouterr().out
+    video = cv2.VideoCapture(str(out))
+    assert int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == 12 and int(video.get(cv2.CAP_PROP_FRAME_WIDTH)) == 64
+    ok, gif = cv2.imreadanimation(str(out.with_suffix(".gif")))
+    assert ok and len(gif.frames) == 12
+    csv = tmp_path / "states.csv"
+    csv.write_text("time,lbr_iiwa_joint_1,lbr_iiwa_joint_2,lbr_iiwa_joint_3,lbr_iiwa_joint_4\n0,0,0,0,0\n0.1,0.1,0,0,0\n")
+    assert main(["predict", str(runs["deconv"]), "--states", str(csv), "-o", str(tmp_path / "p2.mp4")]) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["p2.gif", "p2.mp4", "pred.gif", "pred.mp4", "smooth.h5", "states.csv"]
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["predict", "{run}", "--states", "{tmp}/none.csv", "-o", "{tmp}/x.mp4"], "none.csv' does not exist"),
+        (["predict", "{run}", "--data", "{data}", "-o", "{tmp}/x.mp4"], "--data needs --trajectory"),
+        (["predict", "{run}", "--data", "{data}", "--trajectory", "99999", "-o", "{tmp}/x.mp4"], "no trajectory 99999"),
+        (["predict", "{run}", "--data", "{data}", "--trajectory", "0", "-o", "{tmp}/x.avi"], "name it .mp4"),
+        (["predict", "{tmp}", "--data", "{data}", "--trajectory", "0", "-o", "{tmp}/x.mp4"], "not a run folder"),
+        (["eval", "forward", "{run}", "--data", "{data}", "--split", "nope", "-o", "{tmp}/e"], "has no split 'nope'"),
+        (["train", "forward", "--model", "knnflow", "--k", "11", "--data", "{data}", "-o", "{tmp}/r"], "--k must be in"),
+        (["train", "forward", "--model", "deconv", "--data", "{tmp}/none.h5", "-o", "{tmp}/r"], "none.h5' does not exist"),
+        (["train", "forward", "--model", "deconv", "--data", "{data}", "--device", "cuda:7", "-o", "{tmp}/r"], "CUDA|cuda"),
+    ],
+)  # fmt: skip
+def test_bad_input(tmp_path, runs, tiny_arm4, capsys, args, message):
+    if "cuda:7" in args and torch.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    filled = [a.format(run=runs["nn"], data=tiny_arm4, tmp=tmp_path) for a in args]
+    assert main(filled) == 1
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err.startswith("perceptcore: error: ") and __import__("re").search(message, err), err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_ddp_with_two_cpu_processes(tmp_path, tiny_arm4):
+    torchrun = Path(sys.executable).with_name("torchrun")
+    run = tmp_path / "ddp"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    done = subprocess.run([str(torchrun), "--nproc_per_node", "2", "--master_port", "29517", "-m", "perceptcore.cli",
+                           "train", "forward", "--model", "knnflow", "--data", str(tiny_arm4), "--epochs", "1",
+                           "--batch-size", "8", "--device", "cpu", "-o", str(run)],
+                          capture_output=True, text=True, timeout=300, env=env)  # fmt: skip
+    assert done.returncode == 0, done.stderr[-3000:]
+    config = json.loads((run / "config.json").read_text())
+    assert config["epoch"] == 1 and config["history"][0]["samples_per_s"] > 0
+    assert done.stdout.count("wrote ") == 1, "only rank 0 reports and writes"
