@@ -152,7 +152,7 @@ def _add_train(commands: argparse._SubParsersAction) -> None:
     budget.add_argument("--minutes", type=float, default=None, help="a time budget instead of --epochs")
     f.add_argument("--batch-size", type=int, default=32)
     f.add_argument("--lr", type=float, default=1e-3)
-    f.add_argument("--weight-decay", type=float, default=1e-5)
+    f.add_argument("--weight-decay", type=float, default=1e-4, help="decoupled (AdamW), default 1e-4")
     f.add_argument("--seed", type=int, default=0)
     f.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda, cuda:1 ...")
     f.add_argument("--resume", action="store_true", help="continue the run in RUN_DIR")

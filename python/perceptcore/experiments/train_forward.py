@@ -1,6 +1,7 @@
 """Training forward models (``perceptcore train forward``).
 
-L2 loss on pixels plus weight decay, Adam. A k-NN-FLOW training sample draws its k references
+L2 loss on pixels plus weight decay, Adam (AdamW: decoupled weight decay; the paper's coupled
+L2 term, Adam's ``weight_decay``, at 1e-5 kept the flow from learning at all here). A k-NN-FLOW training sample draws its k references
 at random from its 10 nearest reference states (distinct trajectories, never its own
 trajectory), as the paper does against over-fitting; validation uses the k nearest. The GAN
 trains adversarially (its validation loss is still the pixel L2, for comparison). The 1-NN
@@ -29,7 +30,6 @@ from ..models.presets import trunk_preset
 from .training import Budget, TensorBoard, distributed, resolve_device, seed_everything
 
 CANDIDATES = 10  # references a training sample draws from
-PYRAMID = (1, 2, 4, 8)  # k-NN-FLOW's L2 loss is summed over these scales (see KNNFlow.blend_pyramid)
 
 
 @dataclasses.dataclass
@@ -38,7 +38,7 @@ class TrainOptions:
     minutes: float | None = None
     batch_size: int = 32
     lr: float = 1e-3
-    weight_decay: float = 1e-5
+    weight_decay: float = 1e-4
     seed: int = 0
     device: str = "auto"
     max_val: int = 512  # validation frames used each epoch
@@ -191,11 +191,11 @@ def _trainable(net) -> dict[str, torch.nn.Module]:
 def _optimizers(net, opts: TrainOptions) -> dict[str, torch.optim.Optimizer]:
     if isinstance(net, CGAN):
         # DCGAN's settings.
-        return {name: torch.optim.Adam(m.parameters(), lr=2e-4, betas=(0.5, 0.999), weight_decay=opts.weight_decay)
+        return {name: torch.optim.AdamW(m.parameters(), lr=2e-4, betas=(0.5, 0.999), weight_decay=opts.weight_decay)
                 for name, m in _trainable(net).items()}  # fmt: skip
     if isinstance(net, NearestNeighbor):
         return {}
-    return {"model": torch.optim.Adam(net.parameters(), lr=opts.lr, weight_decay=opts.weight_decay)}
+    return {"model": torch.optim.AdamW(net.parameters(), lr=opts.lr, weight_decay=opts.weight_decay)}
 
 
 def _resume(run: Path, fresh: dict, net, optimizers) -> dict:
@@ -221,10 +221,10 @@ def _step(net, ddp, optimizers, train: Split, rows, refs, candidates, generator,
     module = ddp.get("model", net)
     if isinstance(net, KNNFlow):
         ref_states, ref_images = refs.gather(_draw(candidates[rows], net.k, generator), device)
-        outputs = module(x, ref_states, ref_images, scales=PYRAMID)
-        loss = sum(F.mse_loss(out, target if s == 1 else F.avg_pool2d(target, s)) for s, out in zip(PYRAMID, outputs))
+        out = module(x, ref_states, ref_images)
     else:
-        loss = F.mse_loss(module(x), target)
+        out = module(x)
+    loss = F.mse_loss(out, target)
     opt.zero_grad(set_to_none=True)
     loss.backward()
     opt.step()

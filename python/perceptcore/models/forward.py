@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ..ops import NeighborIndex, warp
@@ -177,38 +176,17 @@ class KNNFlow(ForwardModel):
 
     def blend(self, x: Tensor, ref_states: Tensor, ref_images: Tensor) -> Tensor:
         """Images [B, 3, S, S] for states x [B, n] from references ([B, k, n], [B, k, 3, S, S])."""
-        return self.blend_pyramid(x, ref_states, ref_images, (1,))[0]
-
-    def blend_pyramid(self, x: Tensor, ref_states: Tensor, ref_images: Tensor, scales: tuple[int, ...]) -> list[Tensor]:
-        """:meth:`blend` at each scale s (images [B, 3, S/s, S/s]): the references, the flow
-        (in coarse pixels) and the confidences average-pooled by s, then warped and blended.
-        Training on coarse scales too gives the flow wide basins: bilinear warping only sees a
-        pixel's neighbours, so at full resolution alone an arm displaced by many pixels has no
-        gradient towards its place."""
         flow, confidence = self.flow_and_confidence(x, ref_states)
         B, k = ref_states.shape[:2]
         S = self.image_size
-        flow = flow.reshape(B * k, 2, S, S)
-        images = ref_images.reshape(B * k, 3, S, S)
-        outputs = []
-        for s in scales:
-            f, im = (flow, images) if s == 1 else (F.avg_pool2d(flow, s) / s, F.avg_pool2d(images, s))
-            warped = warp(im, f).view(B, k, 3, S // s, S // s)
-            if confidence is None:
-                outputs.append(warped[:, 0])
-                continue
-            c = confidence if s == 1 else F.avg_pool2d(confidence, s)
-            outputs.append((torch.softmax(c, dim=1).unsqueeze(2) * warped).sum(1))
-        return outputs
+        warped = warp(ref_images.reshape(B * k, 3, S, S), flow.reshape(B * k, 2, S, S)).view(B, k, 3, S, S)
+        if confidence is None:
+            return warped[:, 0]
+        return (torch.softmax(confidence, dim=1).unsqueeze(2) * warped).sum(1)
 
-    def forward(self, x: Tensor, ref_states: Tensor | None = None, ref_images: Tensor | None = None,
-                scales: tuple[int, ...] | None = None) -> Tensor | list[Tensor]:  # fmt: skip
-        """:meth:`render`; with references :meth:`blend`, or :meth:`blend_pyramid` given scales."""
-        if ref_states is None:
-            return self.render(x)
-        if scales is not None:
-            return self.blend_pyramid(x, ref_states, ref_images, scales)
-        return self.blend(x, ref_states, ref_images)
+    def forward(self, x: Tensor, ref_states: Tensor | None = None, ref_images: Tensor | None = None) -> Tensor:
+        """:meth:`blend` with the given references, else :meth:`render`."""
+        return self.render(x) if ref_states is None else self.blend(x, ref_states, ref_images)
 
     def _refs(self) -> ReferenceSet:
         if self.references is None:
