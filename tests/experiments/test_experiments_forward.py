@@ -146,3 +146,27 @@ def test_ddp_with_two_cpu_processes(tmp_path, tiny_arm4):
     config = json.loads((run / "config.json").read_text())
     assert config["epoch"] == 1 and config["history"][0]["samples_per_s"] > 0
     assert done.stdout.count("wrote ") == 1, "only rank 0 reports and writes"
+
+
+def test_data_with_other_joints_is_rejected(tmp_path, runs, capsys):
+    from perceptcore.data import sim
+
+    dual = sim.generate(tmp_path / "dual6.h5", scene="dual6", n=10, size=32, progress=False)
+    assert main(["eval", "forward", str(runs["deconv"]), "--data", str(dual), "--split", "train",
+                 "-o", str(tmp_path / "e")]) == 1  # fmt: skip
+    assert "models 4 joints at 32px" in capsys.readouterr().err
+    assert main(["predict", str(runs["deconv"]), "--data", str(dual), "--trajectory", "0", "-o", str(tmp_path / "p.mp4")]) == 1
+    assert "the run models 4 joints but the states have 6" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["dual6.h5"]
+
+
+def test_tensorboard_needs_its_package(tmp_path, tiny_arm4, capsys):
+    try:
+        import tensorboard  # noqa: F401
+    except ImportError:
+        assert main(["train", "forward", "--model", "nn", "--data", str(tiny_arm4), "--tensorboard", "-o",
+                     str(tmp_path / "r")]) == 1  # fmt: skip
+        assert "pip install tensorboard" in capsys.readouterr().err
+    else:
+        _train(tmp_path, tiny_arm4, "deconv", "--tensorboard")
+        assert any((tmp_path / "deconv" / "tensorboard").iterdir())

@@ -103,3 +103,70 @@ def test_predict_rejects_bad_states(refs):
         model.predict(torch.tensor([[0.0, np.nan, 0.0, 0.0]]))
     with pytest.raises(RuntimeError, match="no reference set"):
         KNNFlow(4, 1, trunk_preset("small", 32)).predict(torch.zeros(1, 4))
+
+
+def _zero_flow(model: KNNFlow, confidence_std: float = 0.0) -> None:
+    with torch.no_grad():
+        model.branch.head.weight.zero_()
+        model.branch.head.bias.zero_()
+        if model.k > 1 and confidence_std:
+            model.branch.head.weight[2].normal_(std=confidence_std)
+
+
+def test_zero_flow_reproduces_the_neighbour_exactly(refs):
+    model = KNNFlow(4, 1, trunk_preset("small", 32))
+    model.set_references(refs)
+    _zero_flow(model)
+    x = refs.states[10:14] + 0.02
+    idx = refs.neighbours(x, 1)
+    expected = refs.images[idx[:, 0]].permute(0, 3, 1, 2).float() / 255
+    assert torch.equal(model.predict(x), expected)
+
+
+def test_blend_weights_sum_to_one(refs):
+    # k identical references and zero flow: any convex blend returns the image itself.
+    model = KNNFlow(4, 5, trunk_preset("small", 32))
+    model.set_references(refs)
+    _zero_flow(model, confidence_std=10.0)
+    x = refs.states[:3] + 0.02
+    ref_states = refs.states[refs.neighbours(x, 5)]
+    image = torch.rand(3, 1, 3, 32, 32).expand(3, 5, 3, 32, 32)
+    _, confidence = model.flow_and_confidence(x, ref_states)
+    assert confidence.std() > 0.3, "the confidences differ from pixel to pixel and reference to reference"
+    torch.testing.assert_close(model(x, ref_states, image), image[:, 0], atol=1e-6, rtol=0)
+
+
+@pytest.mark.parametrize("kind", ["knnflow", "deconv", "gan"])
+def test_paper_preset_shapes(kind):
+    paper = PRESETS["paper"]
+    model = {"knnflow": lambda: KNNFlow(4, 2, paper), "deconv": lambda: Deconv(4, paper), "gan": lambda: CGAN(4, paper)}[kind]()
+    if kind == "knnflow":
+        g = torch.Generator().manual_seed(0)
+        model.set_references(ReferenceSet(torch.rand(4, 4, generator=g), torch.randint(0, 255, (4, 256, 256, 3), dtype=torch.uint8),
+                                          torch.arange(4)))  # fmt: skip
+    out = model.predict(torch.rand(1, 4))
+    assert out.shape == (1, 3, 256, 256)
+    if kind == "gan":
+        assert model.discriminator(out, torch.zeros(1, 4)).shape == (1,)
+
+
+def test_checkpoint_round_trip_and_corrupt_files(tmp_path, refs, tiny_arm4):
+    from perceptcore.experiments.train_forward import model_section
+    from perceptcore.models import build_forward, load_model, save_run
+
+    section = model_section("knnflow", 2, "small", 4, 32, "reference", None)
+    model = build_forward(section)
+    model.set_references(refs)
+    with torch.no_grad():
+        model.branch.head.weight.normal_(std=0.05)  # a non-trivial flow
+    config = {"kind": "forward", "name": "2-NN-FLOW", "model": section, "data": str(tiny_arm4), "joint_names": []}
+    save_run(tmp_path / "run", model, config)
+    loaded, _ = load_model(tmp_path / "run")
+    x = refs.states[:6] + 0.03
+    assert torch.equal(loaded.predict(x), model.predict(x))
+    (tmp_path / "run" / "weights.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match=r"weights.pt' cannot be loaded"):
+        load_model(tmp_path / "run")
+    (tmp_path / "run" / "config.json").write_text("{broken")
+    with pytest.raises(ValueError, match="config.json' is not valid JSON"):
+        load_model(tmp_path / "run")

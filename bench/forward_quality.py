@@ -1,0 +1,79 @@
+"""Forward-model quality, the paper's Table I protocol on this machine (a benchmark, not a test).
+
+Renders arm4 (and with --scene dual6, dual6) uniform at 64x64: 20k train, 10k reference, 1k test
+frames (plus a small validation split), trains 1-, 2-, 5-NN-FLOW, DECONV and the GAN for at most
+--minutes each with the small preset, evaluates all with 1-NN on the test split and prints the
+table, the training minutes and samples/s of each model, and the paper's margin checks:
+1-NN-FLOW mean L1 <= 0.25x DECONV and <= 0.22x 1-NN, RMS <= 0.66x DECONV and <= 0.29x 1-NN.
+Stages already done (the dataset, a finished run) are reused when the script is run again.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from perceptcore.data import info, sim
+from perceptcore.experiments.eval_forward import evaluate_forward, table_markdown
+from perceptcore.experiments.train_forward import TrainOptions, train_forward
+from perceptcore.models.checkpoint import read_config
+
+MODELS = [("knnflow", 1), ("knnflow", 2), ("knnflow", 5), ("deconv", 1), ("gan", 1), ("nn", 1)]
+PAPER_MARGINS = {("DECONV", "mean_l1"): 0.25, ("1-NN", "mean_l1"): 0.22, ("DECONV", "rms"): 0.66, ("1-NN", "rms"): 0.29}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--scene", default="arm4", choices=["arm4", "dual6"])
+    p.add_argument("--minutes", type=float, default=30.0, help="training budget per model (default 30)")
+    p.add_argument("--train", type=int, default=20000)
+    p.add_argument("--reference", type=int, default=10000)
+    p.add_argument("--test", type=int, default=1000)
+    p.add_argument("--val", type=int, default=500)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--models", default=",".join(f"{m}{k}" for m, k in MODELS), help="e.g. knnflow1,deconv1,nn1")
+    p.add_argument("-o", "--output", type=Path, default=Path("results/forward_quality"))
+    args = p.parse_args()
+    out = args.output / args.scene
+    out.mkdir(parents=True, exist_ok=True)
+    data = out / "data.h5"
+    total = args.train + args.reference + args.test + args.val
+    if not data.is_file() or info(data)["frames"] != total:
+        splits = f"reference={args.reference},train={args.train},val={args.val},test={args.test}"
+        sim.generate(data, scene=args.scene, mode="uniform", n=total, size=64, seed=0, workers=args.workers,
+                     splits=splits)  # fmt: skip
+    runs = []
+    for model, k in MODELS:
+        if f"{model}{k}" not in args.models.split(","):
+            continue
+        run = out / f"{model}{k}"
+        if not (run / "config.json").is_file():
+            train_forward(run, data=data, model=model, k=k, preset="small", options=TrainOptions(minutes=args.minutes))
+        runs.append(run)
+    table = evaluate_forward(runs, data, out / "eval")
+    print("\n" + table_markdown(table))
+    print("| Model | training minutes | epochs | samples/s |\n|---|---:|---:|---:|")
+    for run in runs:
+        c = read_config(run)
+        rate = c["history"][-1].get("samples_per_s", 0.0) if c["history"] else 0.0
+        print(f"| {c['name']} | {c['seconds'] / 60:.1f} | {c['epoch']} | {rate:.0f} |")
+    rows = {r["model"]: r for r in table["rows"]}
+    checks = []
+    for flow in ("1-NN-FLOW", "2-NN-FLOW"):
+        for other in ("DECONV", "GAN", "1-NN"):
+            for metric in ("mean_l1", "rms"):
+                if flow in rows and other in rows:
+                    checks.append({"model": flow, "vs": other, "metric": metric,
+                                   "ratio": rows[flow][metric] / rows[other][metric]})  # fmt: skip
+    print("\n| check | ratio | bar | met |\n|---|---:|---:|---|")
+    for c in checks:
+        bar = PAPER_MARGINS.get((c["vs"], c["metric"])) if c["model"] == "1-NN-FLOW" else None
+        bar = bar if bar is not None else 1.0
+        c["bar"], c["met"] = bar, c["ratio"] < bar
+        print(f"| {c['model']} {c['metric']} / {c['vs']} | {c['ratio']:.3f} | < {bar:g} | {'yes' if c['met'] else 'NO'} |")
+    (out / "quality.json").write_text(json.dumps({"table": table, "checks": checks}, indent=2))
+
+
+if __name__ == "__main__":
+    main()
