@@ -27,6 +27,16 @@ def _names(text: str) -> list[str]:
     return names
 
 
+def _ints(text: str) -> list[int]:
+    try:
+        values = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of integers") from None
+    if not values or min(values) < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: widths must be positive integers")
+    return values
+
+
 def _add_data(commands: argparse._SubParsersAction) -> None:
     data = commands.add_parser("data", help="make, import and inspect datasets (HDF5 stores)")
     sub = data.add_subparsers(dest="action", required=True, metavar="ACTION")
@@ -147,6 +157,9 @@ def _add_train(commands: argparse._SubParsersAction) -> None:
     f.add_argument("--data", required=True, metavar="DATA.h5", help="a store with reference, train and val splits")
     f.add_argument("--preset", choices=["small", "paper"], default="small")
     f.add_argument("--flow-scale", type=float, default=None, help="pixels per unit of raw flow (default size / 8)")
+    f.add_argument("--fc", type=_ints, default=None, help="override the preset's FC widths, e.g. 64,128,256,256,512")
+    f.add_argument("--bottleneck", type=int, default=None, help="override the channels at 8x8")
+    f.add_argument("--channels", type=_ints, default=None, help="override the up-sampling widths, e.g. 32,16,8")
     budget = f.add_mutually_exclusive_group()
     budget.add_argument("--epochs", type=int, default=None, help="default 10 unless --minutes is given")
     budget.add_argument("--minutes", type=float, default=None, help="a time budget instead of --epochs")
@@ -190,8 +203,9 @@ def _run_train(args: argparse.Namespace) -> None:
     options = TrainOptions(epochs=args.epochs, minutes=args.minutes, batch_size=args.batch_size, lr=args.lr,
                            weight_decay=args.weight_decay, seed=args.seed, device=args.device,
                            tensorboard=args.tensorboard)  # fmt: skip
+    widths = {"fc": args.fc, "bottleneck": args.bottleneck, "channels": args.channels}
     config = train_forward(args.output, data=args.data, model=args.model, k=args.k, preset=args.preset,
-                           flow_scale=args.flow_scale, options=options, resume=args.resume)  # fmt: skip
+                           flow_scale=args.flow_scale, widths=widths, options=options, resume=args.resume)  # fmt: skip
     if int(os.environ.get("RANK", "0")) == 0:
         last = config["history"][-1] if config["history"] else {}
         print(f"wrote {args.output}: {config['name']}, {config['epoch']} epochs, {config['seconds']:.0f} s, "

@@ -53,6 +53,14 @@ def test_resume_continues_the_epoch_count(tmp_path, tiny_arm4):
     assert any(not torch.equal(before[k], after[k]) for k in before)
 
 
+def test_widths_override_the_preset(tmp_path, tiny_arm4):
+    run = _train(tmp_path, tiny_arm4, "deconv", "--fc", "16,16", "--bottleneck", "8", "--channels", "8,4")
+    trunk = json.loads((run / "config.json").read_text())["model"]["trunk"]
+    assert trunk == {"image_size": 32, "fc": [16, 16], "bottleneck": 8, "channels": [8, 4]}
+    model, _ = load_model(run)
+    assert model.trunk.head.in_channels == 4
+
+
 def test_refuses_to_overwrite_a_run(tmp_path, tiny_arm4, capsys):
     _train(tmp_path, tiny_arm4, "deconv")
     assert main(["train", "forward", "--model", "deconv", "--data", str(tiny_arm4), "--epochs", "1",
@@ -121,6 +129,7 @@ def test_predict_video_from_data_and_csv(tmp_path, runs, capsys):
         (["eval", "forward", "{run}", "--data", "{data}", "--split", "nope", "-o", "{tmp}/e"], "has no split 'nope'"),
         (["train", "forward", "--model", "knnflow", "--k", "11", "--data", "{data}", "-o", "{tmp}/r"], "--k must be in"),
         (["train", "forward", "--model", "deconv", "--data", "{tmp}/none.h5", "-o", "{tmp}/r"], "none.h5' does not exist"),
+        (["train", "forward", "--model", "deconv", "--data", "{data}", "--channels", "8", "-o", "{tmp}/r"], "needs 2 stage widths"),
         (["train", "forward", "--model", "deconv", "--data", "{data}", "--device", "cuda:7", "-o", "{tmp}/r"], "CUDA|cuda"),
     ],
 )  # fmt: skip

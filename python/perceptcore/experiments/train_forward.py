@@ -26,7 +26,7 @@ from tqdm import tqdm
 from ..data import open as open_dataset
 from ..models.checkpoint import FORWARD_MODELS, build_forward, load_weights, model_name, read_config, save_run
 from ..models.forward import CGAN, KNNFlow, NearestNeighbor, ReferenceSet
-from ..models.presets import trunk_preset
+from ..models.presets import TrunkConfig, trunk_preset
 from .training import Budget, TensorBoard, distributed, resolve_device, seed_everything
 
 CANDIDATES = 10  # references a training sample draws from
@@ -69,11 +69,17 @@ class Split:
 
 
 def model_section(model: str, k: int, preset: str, dof: int, image_size: int, reference_split: str,
-                  flow_scale: float | None) -> dict:  # fmt: skip
+                  flow_scale: float | None, widths: dict | None = None) -> dict:  # fmt: skip
+    """The run config's ``model`` section; ``widths`` (fc, bottleneck, channels) override the preset's."""
     section = {"model": model, "k": k if model == "knnflow" else 1, "dof": dof, "image_size": image_size,
                "preset": preset, "reference_split": reference_split}  # fmt: skip
     if model != "nn":
-        section["trunk"] = trunk_preset(preset, image_size).to_dict()
+        trunk = trunk_preset(preset, image_size).to_dict()
+        unknown = set(widths or {}) - {"fc", "bottleneck", "channels"}
+        if unknown:
+            raise ValueError(f"unknown width {', '.join(sorted(unknown))}; widths are fc, bottleneck and channels")
+        trunk.update({key: value for key, value in (widths or {}).items() if value is not None})
+        section["trunk"] = TrunkConfig.from_dict(trunk).to_dict()
     if model == "knnflow":
         section["flow_scale"] = flow_scale if flow_scale is not None else image_size / 8
     return section
@@ -97,7 +103,8 @@ def _draw(candidates: torch.Tensor, k: int, generator: torch.Generator) -> torch
 
 
 def train_forward(run_dir: str | os.PathLike, *, data: str | os.PathLike, model: str, k: int = 1,
-                  preset: str = "small", flow_scale: float | None = None, options: TrainOptions | None = None,
+                  preset: str = "small", flow_scale: float | None = None, widths: dict | None = None,
+                  options: TrainOptions | None = None,
                   resume: bool = False) -> dict:  # fmt: skip
     """Trains (or resumes) a forward model into ``run_dir``; returns the run config."""
     opts = options or TrainOptions()
@@ -117,7 +124,7 @@ def train_forward(run_dir: str | os.PathLike, *, data: str | os.PathLike, model:
         val = Split(data, "val", opts.max_val)
         refs = ReferenceSet.from_dataset(open_dataset(data, split="reference"))
         dof, image_size = train.states.shape[1], train.images.shape[1]
-        section = model_section(model, k, preset, dof, image_size, "reference", flow_scale)
+        section = model_section(model, k, preset, dof, image_size, "reference", flow_scale, widths)
         config = {"kind": "forward", "name": model_name(section), "model": section, "data": data,
                   "joint_names": train.dataset.joint_names, "train": dataclasses.asdict(opts),
                   "epoch": 0, "step": 0, "history": [], "seconds": 0.0}  # fmt: skip
