@@ -165,6 +165,8 @@ def _add_train(commands: argparse._SubParsersAction) -> None:
     budget.add_argument("--minutes", type=float, default=None, help="a time budget instead of --epochs")
     f.add_argument("--batch-size", type=int, default=32)
     f.add_argument("--lr", type=float, default=1e-3)
+    f.add_argument("--lr-schedule", choices=["cosine", "constant"], default="cosine",
+                   help="cosine: decay to lr / 100 over the --epochs or --minutes budget (default)")
     f.add_argument("--weight-decay", type=float, default=1e-4, help="decoupled (AdamW), default 1e-4")
     f.add_argument("--seed", type=int, default=0)
     f.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda, cuda:1 ...")
@@ -201,7 +203,7 @@ def _run_train(args: argparse.Namespace) -> None:
     from .experiments.train_forward import TrainOptions, train_forward
 
     options = TrainOptions(epochs=args.epochs, minutes=args.minutes, batch_size=args.batch_size, lr=args.lr,
-                           weight_decay=args.weight_decay, seed=args.seed, device=args.device,
+                           weight_decay=args.weight_decay, lr_schedule=args.lr_schedule, seed=args.seed, device=args.device,
                            tensorboard=args.tensorboard)  # fmt: skip
     widths = {"fc": args.fc, "bottleneck": args.bottleneck, "channels": args.channels}
     config = train_forward(args.output, data=args.data, model=args.model, k=args.k, preset=args.preset,

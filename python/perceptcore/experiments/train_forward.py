@@ -27,7 +27,7 @@ from ..data import open as open_dataset
 from ..models.checkpoint import FORWARD_MODELS, build_forward, load_weights, model_name, read_config, save_run
 from ..models.forward import CGAN, KNNFlow, NearestNeighbor, ReferenceSet
 from ..models.presets import TrunkConfig, trunk_preset
-from .training import Budget, TensorBoard, distributed, resolve_device, seed_everything
+from .training import Budget, TensorBoard, cosine_lr, distributed, resolve_device, seed_everything
 
 CANDIDATES = 10  # references a training sample draws from
 
@@ -39,6 +39,7 @@ class TrainOptions:
     batch_size: int = 32
     lr: float = 1e-3
     weight_decay: float = 1e-4
+    lr_schedule: str = "cosine"  # or "constant"
     seed: int = 0
     device: str = "auto"
     max_val: int = 512  # validation frames used each epoch
@@ -112,6 +113,8 @@ def train_forward(run_dir: str | os.PathLike, *, data: str | os.PathLike, model:
         raise ValueError(f"unknown forward model {model!r}; choose one of {', '.join(FORWARD_MODELS)}")
     if k < 1 or k > CANDIDATES:
         raise ValueError(f"--k must be in [1, {CANDIDATES}], got {k}")
+    if opts.lr_schedule not in ("cosine", "constant"):
+        raise ValueError(f"--lr-schedule must be cosine or constant, got {opts.lr_schedule!r}")
     if opts.batch_size < 1:
         raise ValueError(f"--batch-size must be >= 1, got {opts.batch_size}")
     run = Path(run_dir)
@@ -135,6 +138,9 @@ def train_forward(run_dir: str | os.PathLike, *, data: str | os.PathLike, model:
             net.normalizer.fit(refs.states)
         net.to(device)
         optimizers = _optimizers(net, opts)
+        for opt in optimizers.values():
+            for group in opt.param_groups:
+                group["initial_lr"] = group["lr"]
         if resume and (run / "config.json").is_file():
             config = _resume(run, config, net, optimizers)
         elif resume:
@@ -157,7 +163,13 @@ def train_forward(run_dir: str | os.PathLike, *, data: str | os.PathLike, model:
                 bar = tqdm(batches, desc=f"{config['name']} epoch {epoch + 1}", unit="batch",
                            disable=not (opts.progress and dd.main))  # fmt: skip
                 total, seen, t0 = 0.0, 0, time.monotonic()
-                for rows in bar:
+                for i, rows in enumerate(bar):
+                    if opts.lr_schedule == "cosine":
+                        # Ranks average their progress so that they keep identical weights.
+                        progress = dd.mean(budget.progress(epoch - first_epoch + i / len(batches)))
+                        for opt in optimizers.values():
+                            for group in opt.param_groups:
+                                group["lr"] = cosine_lr(group["initial_lr"], progress)
                     loss = _step(net, ddp, optimizers, train, rows, refs, candidates, generator, device)
                     total += loss * len(rows)
                     seen += len(rows)

@@ -3,6 +3,7 @@ budget, the progress bar, optional TensorBoard."""
 
 from __future__ import annotations
 
+import math
 import os
 import random
 import time
@@ -99,6 +100,20 @@ class Budget:
 
     def more_epochs(self, done: int) -> bool:
         return (self.epochs is None or done < self.epochs) and not self.out_of_time()
+
+    def progress(self, epochs_done: float) -> float:
+        """How much of the budget is spent, in [0, 1]: the larger of the time and epoch shares."""
+        shares = [0.0]
+        if self.minutes is not None:
+            shares.append((time.monotonic() - self.start) / (60 * self.minutes))
+        if self.epochs is not None:
+            shares.append(epochs_done / self.epochs)
+        return min(max(shares), 1.0)
+
+
+def cosine_lr(base: float, progress: float) -> float:
+    """Cosine decay from ``base`` to base / 100 over the budget."""
+    return base * (0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * progress)))
 
 
 class TensorBoard:
