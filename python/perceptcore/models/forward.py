@@ -214,16 +214,17 @@ class Deconv(ForwardModel):
 
 class Discriminator(nn.Module):
     """DCGAN discriminator: strided convolutions down to 4 x 4, then the joint vector joins the
-    features in a fully-connected layer; one real/fake logit per image."""
+    features in a fully-connected layer; one real/fake logit per image. No batch norm: with it,
+    the discriminator told real from fake by the statistics of the batch it was shown (real and
+    fake together when it learns, fake alone when it teaches the generator) and the generator
+    learnt nothing."""
 
     def __init__(self, dof: int, image_size: int, width: int = 32) -> None:
         super().__init__()
         layers: list[nn.Module] = []
         channels, size, out = 3, image_size, width
         while size > 4:
-            # No batch norm on the first layer, as in DCGAN.
-            norm = nn.BatchNorm2d(out) if channels != 3 else nn.Identity()
-            layers += [nn.Conv2d(channels, out, 4, stride=2, padding=1), norm, nn.LeakyReLU(0.2)]
+            layers += [nn.Conv2d(channels, out, 4, stride=2, padding=1), nn.LeakyReLU(0.2)]
             channels, size, out = out, size // 2, min(2 * out, 256)
         self.features = nn.Sequential(*layers)
         self.head = nn.Sequential(nn.Linear(channels * 16 + dof, 256), nn.LeakyReLU(0.2), nn.Linear(256, 1))
