@@ -147,7 +147,7 @@ def test_ddp_with_two_cpu_processes(tmp_path, tiny_arm4):
     torchrun = Path(sys.executable).with_name("torchrun")
     run = tmp_path / "ddp"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    done = subprocess.run([str(torchrun), "--nproc_per_node", "2", "--master_port", "29517", "-m", "perceptcore.cli",
+    done = subprocess.run([str(torchrun), "--standalone", "--nproc_per_node", "2", "-m", "perceptcore.cli",
                            "train", "forward", "--model", "knnflow", "--data", str(tiny_arm4), "--epochs", "1",
                            "--batch-size", "8", "--device", "cpu", "-o", str(run)],
                           capture_output=True, text=True, timeout=300, env=env)  # fmt: skip
