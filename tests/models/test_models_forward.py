@@ -153,6 +153,7 @@ def test_paper_preset_shapes(kind):
 def test_checkpoint_round_trip_and_corrupt_files(tmp_path, refs, tiny_arm4):
     from perceptcore.experiments.train_forward import model_section
     from perceptcore.models import build_forward, load_model, save_run
+    from perceptcore.models.checkpoint import CONV_LAYOUT
 
     section = model_section("knnflow", 2, "small", 4, 32, "reference", None)
     model = build_forward(section)
@@ -163,7 +164,7 @@ def test_checkpoint_round_trip_and_corrupt_files(tmp_path, refs, tiny_arm4):
     save_run(tmp_path / "run", model, config)
     loaded, _ = load_model(tmp_path / "run")
     x = refs.states[:6] + 0.03
-    assert torch.equal(loaded.predict(x), model.predict(x))
+    assert torch.equal(loaded.predict(x), model.to(memory_format=CONV_LAYOUT).predict(x))
     (tmp_path / "run" / "weights.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match=r"weights.pt' cannot be loaded"):
         load_model(tmp_path / "run")

@@ -24,7 +24,7 @@ from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
 from ..data import open as open_dataset
-from ..models.checkpoint import FORWARD_MODELS, build_forward, load_weights, model_name, read_config, save_run
+from ..models.checkpoint import CONV_LAYOUT, FORWARD_MODELS, build_forward, load_weights, model_name, read_config, save_run
 from ..models.forward import CGAN, KNNFlow, NearestNeighbor, ReferenceSet
 from ..models.presets import TrunkConfig, trunk_preset
 from .training import Budget, TensorBoard, cosine_lr, distributed, resolve_device, seed_everything
@@ -136,7 +136,7 @@ def train_forward(run_dir: str | os.PathLike, *, data: str | os.PathLike, model:
             net.set_references(refs)
         else:
             net.normalizer.fit(refs.states)
-        net.to(device)
+        net.to(device, memory_format=CONV_LAYOUT)
         optimizers = _optimizers(net, opts)
         for opt in optimizers.values():
             for group in opt.param_groups:
