@@ -9,14 +9,15 @@ from pathlib import Path
 
 
 def temporary_beside(path: str | os.PathLike) -> Path:
-    """A temporary name in ``path``'s folder (so that a rename into place is atomic), after
-    checking that ``path`` can be written there."""
+    """A temporary name in ``path``'s folder (so that a rename into place is atomic), ending in
+    ``path``'s extension (OpenCV picks the format by it), after checking that ``path`` can be
+    written there."""
     path = Path(path)
     if path.is_dir():
         raise IsADirectoryError(f"output {str(path)!r} is a directory")
     if not path.parent.is_dir():
         raise FileNotFoundError(f"output folder {str(path.parent)!r} does not exist")
-    return path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    return path.with_name(f".{path.name}.{os.getpid()}.tmp{path.suffix}")
 
 
 @contextlib.contextmanager

@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -133,14 +134,13 @@ def test_predict_video_from_data_and_csv(tmp_path, runs, capsys):
         (["train", "forward", "--model", "deconv", "--data", "{data}", "--device", "cuda:7", "-o", "{tmp}/r"], "CUDA|cuda"),
     ],
 )  # fmt: skip
-def test_bad_input(tmp_path, runs, tiny_arm4, capsys, args, message):
+def test_bad_input(tmp_path, runs, tiny_arm4, error_line, leftovers, args, message):
     if "cuda:7" in args and torch.cuda.is_available():
         pytest.skip("this machine has CUDA")
     filled = [a.format(run=runs["nn"], data=tiny_arm4, tmp=tmp_path) for a in args]
     assert main(filled) == 1
-    err = capsys.readouterr().err.strip().splitlines()[-1]
-    assert err.startswith("perceptcore: error: ") and __import__("re").search(message, err), err
-    assert list(tmp_path.iterdir()) == []
+    assert re.search(message, error_line())
+    assert leftovers(tmp_path) == []
 
 
 def test_ddp_with_two_cpu_processes(tmp_path, tiny_arm4):

@@ -39,7 +39,7 @@ REQUIRED = ("images", "states", "trajectory", "time")
 
 class StoreWriter:
     """Writes a store frame batch by frame batch into a temporary file that is renamed into place
-    by :meth:`close` (and removed if the ``with`` block raises)."""
+    by :meth:`close`; leaving the ``with`` block without ``close()`` (an exception) removes it."""
 
     def __init__(
         self,

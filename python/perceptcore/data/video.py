@@ -7,7 +7,6 @@ frames are paired with the joints as :mod:`perceptcore.data.pairing` describes.
 
 from __future__ import annotations
 
-import csv
 import math
 import os
 from importlib.metadata import version
@@ -17,43 +16,17 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from .csvfile import read_columns
 from .pairing import Recording, pair_with_joints, square_resize, store_recordings
 from .splits import DEFAULT_SPLITS
 
 
 def read_joint_csv(path: str | os.PathLike, time_column: str, joints: list[str]) -> tuple[np.ndarray, np.ndarray]:
     """(times [j], positions [j, n]) from a CSV; errors name the file, the row and the column."""
-    name = str(path)
-    if not Path(path).is_file():
-        raise FileNotFoundError(f"CSV {name!r} does not exist")
-    with open(path, newline="") as f:
-        reader = csv.reader(f)
-        header = next(reader, None)
-        if header is None:
-            raise ValueError(f"CSV {name!r} is empty")
-        header = [h.strip() for h in header]
-        missing = [c for c in [time_column, *joints] if c not in header]
-        if missing:
-            raise ValueError(f"CSV {name!r} has no column {', '.join(map(repr, missing))}; its columns: {', '.join(header)}")
-        columns = [header.index(c) for c in [time_column, *joints]]
-        rows = []
-        for line, row in enumerate(reader, start=2):
-            if not row or all(not v.strip() for v in row):
-                continue
-            try:
-                values = [float(row[c]) for c in columns]
-            except (ValueError, IndexError):
-                raise ValueError(f"CSV {name!r}, line {line}: not a number in column {time_column!r} or {', '.join(joints)}") from None
-            bad = [c for c, v in zip([time_column, *joints], values) if not math.isfinite(v)]
-            if bad:
-                raise ValueError(f"CSV {name!r}, line {line}: {', '.join(bad)} is NaN or infinite")
-            rows.append(values)
-    if not rows:
-        raise ValueError(f"CSV {name!r} has a header but no rows")
-    data = np.array(rows)
+    data = read_columns(path, [time_column, *joints])
     if np.any(np.diff(data[:, 0]) <= 0):
         line = int(np.flatnonzero(np.diff(data[:, 0]) <= 0)[0]) + 3
-        raise ValueError(f"CSV {name!r}, line {line}: times in {time_column!r} must increase")
+        raise ValueError(f"CSV {str(path)!r}, line {line}: times in {time_column!r} must increase")
     return data[:, 0], data[:, 1:]
 
 

@@ -33,18 +33,14 @@ def write_mp4(path: str | os.PathLike, frames: np.ndarray, fps: float) -> Path:
     """frames [T, H, W, 3] RGB uint8 as an MPEG-4 (mp4v) video."""
     T, H, W, _ = frames.shape
     with atomic_output(path) as tmp:
-        mp4 = tmp.with_suffix(".mp4")  # OpenCV picks the container by the file name
-        writer = cv2.VideoWriter(str(mp4), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (W, H))
+        writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (W, H))
         try:
             if not writer.isOpened():
                 raise RuntimeError(f"OpenCV cannot write an MP4 video to {str(path)!r}")
             for frame in frames:
                 writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
-            writer.release()
-            mp4.replace(tmp)
         finally:
             writer.release()
-            mp4.unlink(missing_ok=True)
     return Path(path)
 
 
@@ -53,11 +49,6 @@ def write_gif(path: str | os.PathLike, frames: np.ndarray, fps: float) -> Path:
     animation.frames = [cv2.cvtColor(f, cv2.COLOR_RGB2BGR) for f in frames]
     animation.durations = [max(int(round(1000 / fps)), 10)] * len(frames)
     with atomic_output(path) as tmp:
-        gif = tmp.with_suffix(".gif")
-        try:
-            if not cv2.imwriteanimation(str(gif), animation):
-                raise RuntimeError(f"OpenCV cannot write a GIF to {str(path)!r}")
-            gif.replace(tmp)
-        finally:
-            gif.unlink(missing_ok=True)
+        if not cv2.imwriteanimation(str(tmp), animation):
+            raise RuntimeError(f"OpenCV cannot write a GIF to {str(path)!r}")
     return Path(path)

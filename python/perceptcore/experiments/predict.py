@@ -7,8 +7,6 @@ shown beside the prediction.
 
 from __future__ import annotations
 
-import csv
-import math
 import os
 import time
 from pathlib import Path
@@ -17,37 +15,10 @@ import numpy as np
 import torch
 
 from ..data import open as open_dataset
+from ..data.csvfile import read_columns
 from ..models.checkpoint import load_model
 from .figures import to_uint8, write_gif, write_mp4
 from .training import resolve_device
-
-
-def read_states_csv(path: str | os.PathLike, joints: list[str]) -> torch.Tensor:
-    """[T, n] joint states from a CSV with a header naming (at least) the given joints."""
-    name = str(path)
-    if not Path(path).is_file():
-        raise FileNotFoundError(f"states CSV {name!r} does not exist")
-    with open(path, newline="") as f:
-        reader = csv.reader(f)
-        header = [h.strip() for h in next(reader, [])]
-        missing = [j for j in joints if j not in header]
-        if missing:
-            raise ValueError(f"states CSV {name!r} has no column {', '.join(map(repr, missing))}; its columns: {', '.join(header) or 'none'}")  # fmt: skip
-        columns = [header.index(j) for j in joints]
-        rows = []
-        for line, row in enumerate(reader, start=2):
-            if not any(v.strip() for v in row):
-                continue
-            try:
-                values = [float(row[c]) for c in columns]
-            except (ValueError, IndexError):
-                raise ValueError(f"states CSV {name!r}, line {line}: not a number in a joint column") from None
-            if not all(math.isfinite(v) for v in values):
-                raise ValueError(f"states CSV {name!r}, line {line}: a joint is NaN or infinite")
-            rows.append(values)
-    if not rows:
-        raise ValueError(f"states CSV {name!r} has no rows")
-    return torch.tensor(rows, dtype=torch.float32)
 
 
 def predict_video(run: str | os.PathLike, out: str | os.PathLike, *, states_csv: str | os.PathLike | None = None,
@@ -63,7 +34,7 @@ def predict_video(run: str | os.PathLike, out: str | os.PathLike, *, states_csv:
     model, config = load_model(run, data=references, device=resolve_device(device))
     truth = None
     if states_csv is not None:
-        states = read_states_csv(states_csv, config["joint_names"])
+        states = torch.from_numpy(read_columns(states_csv, config["joint_names"], "states CSV")).float()
         rate = fps or 30.0
     else:
         if trajectory is None:

@@ -154,7 +154,7 @@ def train_forward(run_dir: str | os.PathLike, *, data: str | os.PathLike, model:
         started = time.monotonic() - config["seconds"]
         try:
             if model == "nn":
-                config["history"].append({"epoch": 0, "val_loss": _validate(net, val, refs, device)})
+                config["history"].append({"epoch": 0, "val_loss": _validate(net, val, device)})
             first_epoch = config["epoch"]  # --epochs counts the epochs of this call, also on --resume
             while model != "nn" and not dd.any(not budget.more_epochs(config["epoch"] - first_epoch)):
                 epoch = config["epoch"]
@@ -180,7 +180,7 @@ def train_forward(run_dir: str | os.PathLike, *, data: str | os.PathLike, model:
                     if dd.any(budget.out_of_time()):
                         break
                 bar.close()
-                val_loss = _validate(net, val, refs, device)
+                val_loss = _validate(net, val, device)
                 train_loss = dd.mean(total / max(seen, 1))
                 config["epoch"] = epoch + 1
                 config["history"].append({"epoch": epoch + 1, "train_loss": train_loss, "val_loss": val_loss,
@@ -208,13 +208,10 @@ def _trainable(net) -> dict[str, torch.nn.Module]:
 
 
 def _optimizers(net, opts: TrainOptions) -> dict[str, torch.optim.Optimizer]:
-    if isinstance(net, CGAN):
-        # DCGAN's settings.
-        return {name: torch.optim.AdamW(m.parameters(), lr=2e-4, betas=(0.5, 0.999), weight_decay=opts.weight_decay)
-                for name, m in _trainable(net).items()}  # fmt: skip
-    if isinstance(net, NearestNeighbor):
-        return {}
-    return {"model": torch.optim.AdamW(net.parameters(), lr=opts.lr, weight_decay=opts.weight_decay)}
+    # The GAN gets DCGAN's settings.
+    lr, betas = (2e-4, (0.5, 0.999)) if isinstance(net, CGAN) else (opts.lr, (0.9, 0.999))
+    return {name: torch.optim.AdamW(m.parameters(), lr=lr, betas=betas, weight_decay=opts.weight_decay)
+            for name, m in _trainable(net).items()}  # fmt: skip
 
 
 def _resume(run: Path, fresh: dict, net, optimizers) -> dict:
@@ -274,7 +271,7 @@ def _gan_step(net: CGAN, ddp, optimizers, x, target, generator) -> float:
 
 
 @torch.no_grad()
-def _validate(net, val: Split, refs: ReferenceSet, device: torch.device, batch_size: int = 64) -> float:
+def _validate(net, val: Split, device: torch.device, batch_size: int = 64) -> float:
     """Mean pixel L2 on the validation frames with the model's own prediction path."""
     net.eval()
     total = 0.0
