@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 from collections.abc import Iterator
 from pathlib import Path
@@ -42,3 +43,12 @@ def write_png(path: str | os.PathLike, rgb) -> Path:
     with atomic_output(path) as tmp:
         tmp.write_bytes(png.tobytes())
     return Path(path)
+
+
+def write_results(folder: str | os.PathLike, stem: str, payload: dict, markdown: str) -> None:
+    """``folder/stem.json`` (the payload) and ``folder/stem.md`` (its table), each atomically."""
+    folder = Path(folder)
+    with atomic_output(folder / f"{stem}.json") as tmp:
+        tmp.write_text(json.dumps(payload, indent=2))
+    with atomic_output(folder / f"{stem}.md") as tmp:
+        tmp.write_text(markdown)

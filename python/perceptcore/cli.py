@@ -160,6 +160,16 @@ def _add_train(commands: argparse._SubParsersAction) -> None:
     f.add_argument("--fc", type=_ints, default=None, help="override the preset's FC widths, e.g. 64,128,256,256,512")
     f.add_argument("--bottleneck", type=int, default=None, help="override the channels at 8x8")
     f.add_argument("--channels", type=_ints, default=None, help="override the up-sampling widths, e.g. 32,16,8")
+    _add_training_options(f)
+    i = sub.add_parser("inverse", help="the inverse CNN (image -> joint state)")
+    i.add_argument("--data", required=True, metavar="DATA.h5", help="a store with training splits and a val split")
+    i.add_argument("--preset", choices=["small", "paper"], default="small")
+    i.add_argument("--train-splits", default="train,reference", help="splits to learn from (default train,reference)")
+    i.add_argument("--dropout", type=float, default=None, help="override the preset's dropout")
+    _add_training_options(i)
+
+
+def _add_training_options(f: argparse.ArgumentParser) -> None:
     budget = f.add_mutually_exclusive_group()
     budget.add_argument("--epochs", type=int, default=None, help="default 10 unless --minutes is given")
     budget.add_argument("--minutes", type=float, default=None, help="a time budget instead of --epochs")
@@ -186,6 +196,12 @@ def _add_eval_predict(commands: argparse._SubParsersAction) -> None:
                    "(default: the data each run was trained on)")  # fmt: skip
     f.add_argument("--device", default="auto")
     f.add_argument("-o", "--output", required=True, metavar="OUT_DIR")
+    i = sub.add_parser("inverse", help="RMSE per joint (degrees) of an inverse model")
+    i.add_argument("run", metavar="RUN_DIR")
+    i.add_argument("--data", required=True, metavar="DATA.h5")
+    i.add_argument("--split", default="test")
+    i.add_argument("--device", default="auto")
+    i.add_argument("-o", "--output", required=True, metavar="OUT_DIR")
 
     p = commands.add_parser("predict", help="the predicted video of a trajectory (MP4 and GIF)")
     p.add_argument("run", metavar="RUN_DIR")
@@ -199,15 +215,79 @@ def _add_eval_predict(commands: argparse._SubParsersAction) -> None:
     p.add_argument("-o", "--output", required=True, metavar="OUT.mp4")
 
 
+def _offsets(text: str) -> list[float]:
+    try:
+        values = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of degrees") from None
+    if not values or not all(math.isfinite(v) for v in values):
+        raise argparse.ArgumentTypeError(f"{text!r}: offsets must be finite numbers of degrees")
+    return values
+
+
+def _add_track(commands: argparse._SubParsersAction) -> None:
+    t = commands.add_parser("track", help="track test trajectories: inverse model, forward-model EKFs, hybrid")
+    t.add_argument("--inverse", required=True, metavar="RUN", help="an inverse-model run")
+    t.add_argument("--forward", required=True, action="append", metavar="RUN",
+                   help="a forward-model run (k-NN-FLOW, DECONV or GAN); repeat for several")  # fmt: skip
+    t.add_argument("--data", required=True, metavar="TEST.h5", help="a store of test trajectories")
+    t.add_argument("--trajectory", type=int, action="append", default=None, metavar="ID",
+                   help="a trajectory to track (repeat for several; default: all)")  # fmt: skip
+    t.add_argument("--offsets", type=_offsets, default=[10.0, 20.0], help="EKF prior offsets in degrees (default 10,20)")
+    t.add_argument("--rank", type=int, default=16, help="rank of the fitted pixel noise (default 16)")
+    t.add_argument("--gamma", type=float, default=1e-6, help="process noise Q = gamma I (default 1e-6)")
+    t.add_argument("--dt", type=float, default=1.0, help="transition time step (default 1: constant velocity)")
+    t.add_argument("--device", default="cpu")
+    t.add_argument("-o", "--output", required=True, metavar="OUT_DIR")
+
+
+def _add_occlusion(commands: argparse._SubParsersAction) -> None:
+    o = commands.add_parser("occlusion", help="occlusion detection from flow symmetry, scored against the simulator")
+    o.add_argument("--forward", required=True, metavar="RUN", help="a k-NN-FLOW run")
+    o.add_argument("--data", required=True, metavar="DATA.h5", help="a store with val, test and reference splits")
+    o.add_argument("--pairs", type=int, default=200, help="state pairs from each of val and test (default 200)")
+    o.add_argument("--threshold", type=float, default=None, help="symmetry threshold in pixels (default: tuned on val)")
+    o.add_argument("--seed", type=int, default=0)
+    o.add_argument("--device", default="cpu")
+    o.add_argument("-o", "--output", required=True, metavar="OUT_DIR")
+
+
+def _run_occlusion(args: argparse.Namespace) -> None:
+    from .experiments.occlusion import occlusion_experiment, results_markdown
+
+    results = occlusion_experiment(args.forward, args.data, args.output, pairs=args.pairs, threshold=args.threshold,
+                                   seed=args.seed, device=args.device)  # fmt: skip
+    print(results_markdown(results))
+    print(f"wrote {args.output}/results.md, results.json, occlusion.png")
+
+
+def _run_track(args: argparse.Namespace) -> None:
+    from .experiments.track import results_markdown, track_experiment
+
+    results = track_experiment(args.inverse, args.forward, args.data, args.output, trajectories=args.trajectory,
+                               offsets=tuple(args.offsets), rank=args.rank, gamma=args.gamma, dt=args.dt,
+                               device=args.device)  # fmt: skip
+    print(results_markdown(results))
+    print(f"wrote {args.output}/results.md, results.json and {len(results['runs'])} plots")
+
+
 def _run_train(args: argparse.Namespace) -> None:
-    from .experiments.train_forward import TrainOptions, train_forward
+    from .experiments.training import TrainOptions
 
     options = TrainOptions(epochs=args.epochs, minutes=args.minutes, batch_size=args.batch_size, lr=args.lr,
                            weight_decay=args.weight_decay, lr_schedule=args.lr_schedule, seed=args.seed, device=args.device,
                            tensorboard=args.tensorboard)  # fmt: skip
-    widths = {"fc": args.fc, "bottleneck": args.bottleneck, "channels": args.channels}
-    config = train_forward(args.output, data=args.data, model=args.model, k=args.k, preset=args.preset,
-                           flow_scale=args.flow_scale, widths=widths, options=options, resume=args.resume)  # fmt: skip
+    if args.what == "inverse":
+        from .experiments.train_inverse import train_inverse
+
+        config = train_inverse(args.output, data=args.data, preset=args.preset, train_splits=args.train_splits,
+                               dropout=args.dropout, options=options, resume=args.resume)  # fmt: skip
+    else:
+        from .experiments.train_forward import train_forward
+
+        widths = {"fc": args.fc, "bottleneck": args.bottleneck, "channels": args.channels}
+        config = train_forward(args.output, data=args.data, model=args.model, k=args.k, preset=args.preset,
+                               flow_scale=args.flow_scale, widths=widths, options=options, resume=args.resume)  # fmt: skip
     if int(os.environ.get("RANK", "0")) == 0:
         last = config["history"][-1] if config["history"] else {}
         print(f"wrote {args.output}: {config['name']}, {config['epoch']} epochs, {config['seconds']:.0f} s, "
@@ -215,6 +295,13 @@ def _run_train(args: argparse.Namespace) -> None:
 
 
 def _run_eval(args: argparse.Namespace) -> None:
+    if args.what == "inverse":
+        from .experiments.train_inverse import evaluate_inverse, inverse_table_markdown
+
+        print(inverse_table_markdown(evaluate_inverse(args.run, args.data, args.output, split=args.split,
+                                                      device=args.device)))  # fmt: skip
+        print(f"wrote {args.output}/table.md, table.json")
+        return
     from .experiments.eval_forward import evaluate_forward, table_markdown
 
     table = evaluate_forward(args.runs, args.data, args.output, split=args.split, references=args.references,
@@ -239,13 +326,17 @@ def build_parser() -> argparse.ArgumentParser:
     _add_data(commands)
     _add_train(commands)
     _add_eval_predict(commands)
+    _add_track(commands)
+    _add_occlusion(commands)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        {"data": _run_data, "train": _run_train, "eval": _run_eval, "predict": _run_predict}[args.command](args)
+        commands = {"data": _run_data, "train": _run_train, "eval": _run_eval, "predict": _run_predict, "track": _run_track,
+                    "occlusion": _run_occlusion}
+        commands[args.command](args)
     except USER_ERRORS as err:
         print(f"perceptcore: error: {err}", file=sys.stderr)
         return 1

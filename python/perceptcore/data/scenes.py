@@ -212,6 +212,39 @@ class Renderer:
         depth = (NEAR * FAR / (FAR - (FAR - NEAR) * z)).astype(np.float32)
         return rgb, mask, depth
 
+    def surface(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """What each pixel sees in this state: body id int [S, S] (-1 for nothing), link index
+        int [S, S] (-1 for a base) and depth float64 [S, S] in metres."""
+        import pybullet
+
+        self.set_state(state)
+        S = self.size
+        _, _, _, zbuffer, seg = self.p.getCameraImage(
+            S, S, self.view, self.projection, shadow=0, renderer=pybullet.ER_TINY_RENDERER,
+            flags=pybullet.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX,
+        )  # fmt: skip
+        seg = np.asarray(seg, np.int64).reshape(S, S)
+        body = np.where(seg >= 0, seg & ((1 << 24) - 1), -1)
+        link = np.where(seg >= 0, (seg >> 24) - 1, -1)
+        z = np.asarray(zbuffer, np.float64).reshape(S, S)
+        return body, link, NEAR * FAR / (FAR - (FAR - NEAR) * z)
+
+    def link_poses(self, state: np.ndarray) -> dict[tuple[int, int], np.ndarray]:
+        """4x4 world pose of every robot link (link -1: the base) in this state."""
+        self.set_state(state)
+        poses = {}
+        for body in self.robots:
+            for link in range(-1, self.p.getNumJoints(body)):
+                if link < 0:
+                    position, orientation = self.p.getBasePositionAndOrientation(body)
+                else:
+                    position, orientation = self.p.getLinkState(body, link, computeForwardKinematics=True)[4:6]
+                T = np.eye(4)
+                T[:3, :3] = np.array(self.p.getMatrixFromQuaternion(orientation)).reshape(3, 3)
+                T[:3, 3] = position
+                poses[(body, link)] = T
+        return poses
+
     def intrinsics(self) -> np.ndarray:
         """3x3 pinhole K in pixels, pixel centres at integer coordinates (OpenCV convention)."""
         f = (self.size / 2) / math.tan(math.radians(self.spec.fov) / 2)

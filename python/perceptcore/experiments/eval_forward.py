@@ -8,7 +8,6 @@ Metrics, with pixels in [0, 1] and ``o``, ``ô`` the true and predicted images:
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 
@@ -16,7 +15,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .._io import atomic_output, write_png
+from .._io import write_png, write_results
 from ..data import open as open_dataset
 from ..models.checkpoint import load_model
 from .figures import labelled_grid, to_uint8
@@ -64,10 +63,7 @@ def evaluate_forward(runs: list[str | os.PathLike], data: str | os.PathLike, out
         grid_rows.append((config["name"], to_uint8(model.predict(test.states[shown]))))
     out.mkdir(parents=True, exist_ok=True)
     table = {"data": str(data), "split": split, "metrics": __doc__.split("Metrics, ")[1].strip(), "rows": rows}
-    with atomic_output(out / "table.json") as tmp:
-        tmp.write_text(json.dumps(table, indent=2))
-    with atomic_output(out / "table.md") as tmp:
-        tmp.write_text(table_markdown(table))
+    write_results(out, "table", table, table_markdown(table))
     write_png(out / "grid.png", labelled_grid(grid_rows, scale=max(1, 128 // test.image_size[0])))
     return table
 

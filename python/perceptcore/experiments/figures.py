@@ -52,3 +52,32 @@ def write_gif(path: str | os.PathLike, frames: np.ndarray, fps: float) -> Path:
         if not cv2.imwriteanimation(str(tmp), animation):
             raise RuntimeError(f"OpenCV cannot write a GIF to {str(path)!r}")
     return Path(path)
+
+
+def plot_tracking(path: str | os.PathLike, truth: np.ndarray, estimates: np.ndarray, joint_names: list[str],
+                  title: str, rmse_deg: list[float]) -> Path:  # fmt: skip
+    """The paper's Fig. 7: a row per joint, truth (red) and estimate (black) in degrees over the
+    frames, the joint's RMSE in its title."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import pyplot as plt
+
+    n = truth.shape[1]
+    fig, axes = plt.subplots(n, 1, figsize=(7, 1.6 * n + 0.6), sharex=True, squeeze=False)
+    frames = np.arange(len(truth))
+    for j, ax in enumerate(axes[:, 0]):
+        ax.plot(frames, np.degrees(truth[:, j]), color="tab:red", lw=1.5, label="ground truth")
+        ax.plot(frames, np.degrees(estimates[:, j]), color="black", lw=1.0, label="estimate")
+        rmse = "diverged" if not np.isfinite(rmse_deg[j]) else f"RMSE {rmse_deg[j]:.2f}°"
+        ax.set_title(f"{joint_names[j]}: {rmse}", fontsize=9)
+        ax.set_ylabel("degrees", fontsize=8)
+        ax.tick_params(labelsize=7)
+    axes[0, 0].legend(fontsize=7, loc="upper right")
+    axes[-1, 0].set_xlabel("frame", fontsize=8)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    with atomic_output(path) as tmp:
+        fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    return Path(path)

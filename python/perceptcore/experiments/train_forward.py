@@ -13,60 +13,21 @@ The splits are read into memory as uint8 (a 64 px split of 20k frames is 245 MB)
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
-import time
 from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 from torch.nn.parallel import DistributedDataParallel
-from tqdm import tqdm
 
 from ..data import open as open_dataset
-from ..models.checkpoint import CONV_LAYOUT, FORWARD_MODELS, build_forward, load_weights, model_name, read_config, save_run
+from ..models.checkpoint import CONV_LAYOUT, FORWARD_MODELS, build_forward, model_name, save_run
 from ..models.forward import CGAN, KNNFlow, NearestNeighbor, ReferenceSet
 from ..models.presets import TrunkConfig, trunk_preset
-from .training import Budget, TensorBoard, cosine_lr, distributed, resolve_device, seed_everything
+from .training import (Budget, Split, TrainOptions, distributed, fit, prepare_run, resolve_device, seed_everything,
+                       set_initial_lr)
 
 CANDIDATES = 10  # references a training sample draws from
-
-
-@dataclasses.dataclass
-class TrainOptions:
-    epochs: int | None = None
-    minutes: float | None = None
-    batch_size: int = 32
-    lr: float = 1e-3
-    weight_decay: float = 1e-4
-    lr_schedule: str = "cosine"  # or "constant"
-    seed: int = 0
-    device: str = "auto"
-    max_val: int = 512  # validation frames used each epoch
-    tensorboard: bool = False
-    progress: bool = True
-
-
-class Split:
-    """One split in memory: states [N, n], images uint8 [N, H, W, 3], trajectory [N]."""
-
-    def __init__(self, path, name: str, limit: int | None = None) -> None:
-        ds = open_dataset(path, split=name)
-        if len(ds) == 0:
-            raise ValueError(f"split {name!r} of {str(path)!r} is empty")
-        items = torch.arange(len(ds))
-        if limit is not None and len(ds) > limit:
-            items = torch.linspace(0, len(ds) - 1, limit).round().long()
-        self.dataset = ds
-        self.states = ds.states[items].float()
-        self.trajectory = ds.trajectory[items]
-        self.images = ds.images(items)
-
-    def __len__(self) -> int:
-        return len(self.states)
-
-    def targets(self, rows: torch.Tensor, device: torch.device) -> torch.Tensor:
-        return self.images[rows].to(device).permute(0, 3, 1, 2).float().div_(255)
 
 
 def model_section(model: str, k: int, preset: str, dof: int, image_size: int, reference_split: str,
@@ -113,10 +74,7 @@ def train_forward(run_dir: str | os.PathLike, *, data: str | os.PathLike, model:
         raise ValueError(f"unknown forward model {model!r}; choose one of {', '.join(FORWARD_MODELS)}")
     if k < 1 or k > CANDIDATES:
         raise ValueError(f"--k must be in [1, {CANDIDATES}], got {k}")
-    if opts.lr_schedule not in ("cosine", "constant"):
-        raise ValueError(f"--lr-schedule must be cosine or constant, got {opts.lr_schedule!r}")
-    if opts.batch_size < 1:
-        raise ValueError(f"--batch-size must be >= 1, got {opts.batch_size}")
+    opts.check()
     run = Path(run_dir)
     data = str(Path(data).resolve())
     budget = Budget(opts.epochs, opts.minutes)
@@ -138,65 +96,23 @@ def train_forward(run_dir: str | os.PathLike, *, data: str | os.PathLike, model:
             net.normalizer.fit(refs.states)
         net.to(device, memory_format=CONV_LAYOUT)
         optimizers = _optimizers(net, opts)
-        for opt in optimizers.values():
-            for group in opt.param_groups:
-                group["initial_lr"] = group["lr"]
-        if resume and (run / "config.json").is_file():
-            config = _resume(run, config, net, optimizers)
-        elif resume:
-            raise FileNotFoundError(f"--resume: {str(run)!r} has no run to resume")
-        elif (run / "config.json").is_file():
-            raise FileExistsError(f"{str(run)!r} already holds a run; pass --resume to continue it or pick a new folder")
-        ddp = {name: DistributedDataParallel(m) for name, m in _trainable(net).items()} if dd.world > 1 else {}
-        candidates = _candidates(refs, train, net.k) if isinstance(net, KNNFlow) else None
-        board = TensorBoard(run, opts.tensorboard and dd.main)
-        generator = torch.Generator().manual_seed(opts.seed * 1000 + dd.rank)
-        started = time.monotonic() - config["seconds"]
-        try:
-            if model == "nn":
-                config["history"].append({"epoch": 0, "val_loss": _validate(net, val, device)})
-            first_epoch = config["epoch"]  # --epochs counts the epochs of this call, also on --resume
-            while model != "nn" and not dd.any(not budget.more_epochs(config["epoch"] - first_epoch)):
-                epoch = config["epoch"]
-                order = dd.shard(torch.randperm(len(train), generator=torch.Generator().manual_seed(opts.seed + epoch)))
-                batches = order.split(opts.batch_size)
-                bar = tqdm(batches, desc=f"{config['name']} epoch {epoch + 1}", unit="batch",
-                           disable=not (opts.progress and dd.main))  # fmt: skip
-                total, seen, t0 = 0.0, 0, time.monotonic()
-                for i, rows in enumerate(bar):
-                    if opts.lr_schedule == "cosine":
-                        # Ranks average their progress so that they keep identical weights.
-                        progress = dd.mean(budget.progress(epoch - first_epoch + i / len(batches)))
-                        for opt in optimizers.values():
-                            for group in opt.param_groups:
-                                group["lr"] = cosine_lr(group["initial_lr"], progress)
-                    loss = _step(net, ddp, optimizers, train, rows, refs, candidates, generator, device)
-                    total += loss * len(rows)
-                    seen += len(rows)
-                    config["step"] += 1
-                    rate = seen * dd.world / max(time.monotonic() - t0, 1e-9)
-                    bar.set_postfix(loss=f"{loss:.5f}", samples_s=f"{rate:.0f}")
-                    board.scalar("train/loss", loss, config["step"])
-                    if dd.any(budget.out_of_time()):
-                        break
-                bar.close()
-                val_loss = _validate(net, val, device)
-                train_loss = dd.mean(total / max(seen, 1))
-                config["epoch"] = epoch + 1
-                config["history"].append({"epoch": epoch + 1, "train_loss": train_loss, "val_loss": val_loss,
-                                          "samples_per_s": seen * dd.world / max(time.monotonic() - t0, 1e-9)})  # fmt: skip
-                board.scalar("val/loss", val_loss, config["step"])
-                config["seconds"] = time.monotonic() - started
-                if dd.main:
-                    tqdm.write(f"{config['name']} epoch {epoch + 1}: train {train_loss:.5f}  val {val_loss:.5f}",
-                               file=None)  # fmt: skip
-                    save_run(run, net, config, optimizers)
-            config["seconds"] = time.monotonic() - started
+        set_initial_lr(optimizers)
+        config = prepare_run(run, config, net, optimizers, resume)
+        if model == "nn":  # nothing to learn: validated and saved
+            net.eval()
+            config["history"].append({"epoch": 0, "val_loss": _validate(net, val, device)})
             if dd.main:
                 save_run(run, net, config, optimizers)
-        finally:
-            board.close()
-    return config
+            return config
+        ddp = {name: DistributedDataParallel(m) for name, m in _trainable(net).items()} if dd.world > 1 else {}
+        candidates = _candidates(refs, train, net.k) if isinstance(net, KNNFlow) else None
+        generator = torch.Generator().manual_seed(opts.seed * 1000 + dd.rank)
+
+        def step(rows: torch.Tensor) -> float:
+            return _step(net, ddp, optimizers, train, rows, refs, candidates, generator, device)
+
+        return fit(run, net, optimizers, config, opts, budget, dd, len(train), step,
+                   lambda: {"val_loss": _validate(net, val, device)})  # fmt: skip
 
 
 def _trainable(net) -> dict[str, torch.nn.Module]:
@@ -212,20 +128,6 @@ def _optimizers(net, opts: TrainOptions) -> dict[str, torch.optim.Optimizer]:
     lr, betas = (2e-4, (0.5, 0.999)) if isinstance(net, CGAN) else (opts.lr, (0.9, 0.999))
     return {name: torch.optim.AdamW(m.parameters(), lr=lr, betas=betas, weight_decay=opts.weight_decay)
             for name, m in _trainable(net).items()}  # fmt: skip
-
-
-def _resume(run: Path, fresh: dict, net, optimizers) -> dict:
-    config = read_config(run)
-    for key in ("model", "data"):
-        if config.get(key) != json.loads(json.dumps(fresh[key])):  # as stored: tuples become lists
-            raise ValueError(f"--resume: the run in {str(run)!r} has a different {key} ({config.get(key)!r})")
-    net.load_state_dict(load_weights(run))
-    if optimizers:
-        states = load_weights(run, "optimizer.pt")
-        for name, opt in optimizers.items():
-            opt.load_state_dict(states[name])
-    config["train"] = fresh["train"]
-    return config
 
 
 def _step(net, ddp, optimizers, train: Split, rows, refs, candidates, generator, device) -> float:
@@ -273,10 +175,8 @@ def _gan_step(net: CGAN, ddp, optimizers, x, target, generator) -> float:
 @torch.no_grad()
 def _validate(net, val: Split, device: torch.device, batch_size: int = 64) -> float:
     """Mean pixel L2 on the validation frames with the model's own prediction path."""
-    net.eval()
     total = 0.0
     for rows in torch.arange(len(val)).split(batch_size):
         total += float(F.mse_loss(net.render(val.states[rows].to(device)), val.targets(rows, device), reduction="sum"))
-    net.train()
     return total / (len(val) * 3 * val.images.shape[1] * val.images.shape[2])
 

@@ -1,18 +1,78 @@
 """What every training command shares: device choice, seeds, torchrun/DDP set-up, the time
-budget, the progress bar, optional TensorBoard."""
+budget, the splits in memory, the epoch loop with its progress bar, checkpoints and optional
+TensorBoard."""
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import math
 import os
 import random
 import time
+from collections.abc import Callable
 from contextlib import contextmanager
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
 import torch.distributed as dist
+from tqdm import tqdm
+
+from ..data import open as open_dataset
+from ..models.checkpoint import load_weights, read_config, save_run
+
+
+@dataclasses.dataclass
+class TrainOptions:
+    epochs: int | None = None
+    minutes: float | None = None
+    batch_size: int = 32
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    lr_schedule: str = "cosine"  # or "constant"
+    seed: int = 0
+    device: str = "auto"
+    max_val: int = 512  # validation frames used each epoch
+    tensorboard: bool = False
+    progress: bool = True
+
+    def check(self) -> None:
+        if self.lr_schedule not in ("cosine", "constant"):
+            raise ValueError(f"--lr-schedule must be cosine or constant, got {self.lr_schedule!r}")
+        if self.batch_size < 1:
+            raise ValueError(f"--batch-size must be >= 1, got {self.batch_size}")
+        if self.tensorboard:
+            TensorBoard.check_available()
+
+
+class Split:
+    """One or more splits in memory: states [N, n], images uint8 [N, H, W, 3], trajectory [N].
+    ``name`` may join splits with commas (``train,reference``); ``limit`` takes evenly spaced frames."""
+
+    def __init__(self, path, name: str, limit: int | None = None) -> None:
+        parts = [open_dataset(path, split=part.strip()) for part in name.split(",")]
+        if sum(len(ds) for ds in parts) == 0:
+            raise ValueError(f"split {name!r} of {str(path)!r} is empty")
+        states, trajectory, images = [], [], []
+        for ds in parts:
+            items = torch.arange(len(ds))
+            states.append(ds.states.float())
+            trajectory.append(ds.trajectory)
+            images.append(ds.images(items))
+        self.dataset = parts[0]
+        self.states, self.trajectory, self.images = torch.cat(states), torch.cat(trajectory), torch.cat(images)
+        if limit is not None and len(self.states) > limit:
+            keep = torch.linspace(0, len(self.states) - 1, limit).round().long()
+            self.states, self.trajectory, self.images = self.states[keep], self.trajectory[keep], self.images[keep]
+
+    def __len__(self) -> int:
+        return len(self.states)
+
+    def targets(self, rows: torch.Tensor, device: torch.device) -> torch.Tensor:
+        """Images of ``rows`` as float [b, 3, H, W] in [0, 1] on ``device``."""
+        return self.images[rows].to(device).permute(0, 3, 1, 2).float().div_(255)
 
 
 def resolve_device(name: str) -> torch.device:
@@ -122,11 +182,17 @@ class TensorBoard:
     def __init__(self, run_dir, enabled: bool) -> None:
         self.writer = None
         if enabled:
-            try:
-                from torch.utils.tensorboard import SummaryWriter
-            except ImportError:
-                raise ValueError("--tensorboard needs the tensorboard package: pip install tensorboard") from None
+            self.check_available()
+            from torch.utils.tensorboard import SummaryWriter
+
             self.writer = SummaryWriter(str(run_dir / "tensorboard"))
+
+    @staticmethod
+    def check_available() -> None:
+        try:
+            import torch.utils.tensorboard  # noqa: F401
+        except ImportError:
+            raise ValueError("--tensorboard needs the tensorboard package: pip install tensorboard") from None
 
     def scalar(self, name: str, value: float, step: int) -> None:
         if self.writer is not None:
@@ -135,3 +201,87 @@ class TensorBoard:
     def close(self) -> None:
         if self.writer is not None:
             self.writer.close()
+
+
+def set_initial_lr(optimizers: dict[str, torch.optim.Optimizer]) -> None:
+    for opt in optimizers.values():
+        for group in opt.param_groups:
+            group["initial_lr"] = group["lr"]
+
+
+def prepare_run(run: Path, config: dict, net: torch.nn.Module, optimizers: dict, resume: bool) -> dict:
+    """The config to train on: the fresh one, or (``resume``) the stored run's, after checking
+    that it is the same model on the same data and loading its weights and optimiser states."""
+    if resume and (run / "config.json").is_file():
+        stored = read_config(run)
+        for key in ("model", "data"):
+            if stored.get(key) != json.loads(json.dumps(config[key])):  # as stored: tuples become lists
+                raise ValueError(f"--resume: the run in {str(run)!r} has a different {key} ({stored.get(key)!r})")
+        net.load_state_dict(load_weights(run))
+        if optimizers:
+            states = load_weights(run, "optimizer.pt")
+            for name, opt in optimizers.items():
+                opt.load_state_dict(states[name])
+        stored["train"] = config["train"]
+        return stored
+    if resume:
+        raise FileNotFoundError(f"--resume: {str(run)!r} has no run to resume")
+    if (run / "config.json").is_file():
+        raise FileExistsError(f"{str(run)!r} already holds a run; pass --resume to continue it or pick a new folder")
+    return config
+
+
+def fit(run: Path, net: torch.nn.Module, optimizers: dict[str, torch.optim.Optimizer], config: dict,
+        opts: TrainOptions, budget: Budget, dd: Distributed, n_train: int,
+        step: Callable[[torch.Tensor], float], validate: Callable[[], dict]) -> dict:  # fmt: skip
+    """The epoch loop: shuffled (and, under torchrun, sharded) batches of row indices into
+    ``step`` (which returns the batch loss), the learning-rate schedule, a progress bar with loss
+    and samples/s, ``validate`` (a dict with at least ``val_loss``) after each epoch, the history
+    in ``config`` and a checkpoint after each epoch. Returns the final config."""
+    board = TensorBoard(run, opts.tensorboard and dd.main)
+    started = time.monotonic() - config["seconds"]
+    try:
+        first_epoch = config["epoch"]  # --epochs counts the epochs of this call, also on --resume
+        while not dd.any(not budget.more_epochs(config["epoch"] - first_epoch)):
+            epoch = config["epoch"]
+            order = dd.shard(torch.randperm(n_train, generator=torch.Generator().manual_seed(opts.seed + epoch)))
+            batches = order.split(opts.batch_size)
+            bar = tqdm(batches, desc=f"{config['name']} epoch {epoch + 1}", unit="batch",
+                       disable=not (opts.progress and dd.main))  # fmt: skip
+            total, seen, t0 = 0.0, 0, time.monotonic()
+            for i, rows in enumerate(bar):
+                if opts.lr_schedule == "cosine":
+                    # Ranks average their progress so that they keep identical weights.
+                    progress = dd.mean(budget.progress(epoch - first_epoch + i / len(batches)))
+                    for opt in optimizers.values():
+                        for group in opt.param_groups:
+                            group["lr"] = cosine_lr(group["initial_lr"], progress)
+                loss = step(rows)
+                total += loss * len(rows)
+                seen += len(rows)
+                config["step"] += 1
+                rate = seen * dd.world / max(time.monotonic() - t0, 1e-9)
+                bar.set_postfix(loss=f"{loss:.5f}", samples_s=f"{rate:.0f}")
+                board.scalar("train/loss", loss, config["step"])
+                if dd.any(budget.out_of_time()):
+                    break
+            bar.close()
+            net.eval()
+            with torch.no_grad():
+                metrics = validate()
+            net.train()
+            train_loss = dd.mean(total / max(seen, 1))
+            config["epoch"] = epoch + 1
+            config["history"].append({"epoch": epoch + 1, "train_loss": train_loss, **metrics,
+                                      "samples_per_s": seen * dd.world / max(time.monotonic() - t0, 1e-9)})  # fmt: skip
+            board.scalar("val/loss", metrics["val_loss"], config["step"])
+            config["seconds"] = time.monotonic() - started
+            if dd.main:
+                tqdm.write(f"{config['name']} epoch {epoch + 1}: train {train_loss:.5f}  val {metrics['val_loss']:.5f}")
+                save_run(run, net, config, optimizers)
+        config["seconds"] = time.monotonic() - started
+        if dd.main:
+            save_run(run, net, config, optimizers)
+    finally:
+        board.close()
+    return config

@@ -17,6 +17,7 @@ import torch
 
 from .._io import atomic_output
 from .forward import CGAN, Deconv, ForwardModel, KNNFlow, NearestNeighbor, ReferenceSet
+from .inverse import InverseCNN, InverseConfig
 from .presets import TrunkConfig
 
 FORWARD_MODELS = ("knnflow", "deconv", "gan", "nn")
@@ -40,10 +41,16 @@ def build_forward(config: dict) -> ForwardModel:
     raise ValueError(f"unknown forward model {kind!r}; choose one of {', '.join(FORWARD_MODELS)}")
 
 
+def build_inverse(config: dict) -> InverseCNN:
+    """A fresh inverse model from a run config's ``model`` section."""
+    return InverseCNN(int(config["dof"]), InverseConfig.from_dict(config["cnn"]))
+
+
 def model_name(config: dict) -> str:
-    """The paper's name for a model: 2-NN-FLOW, DECONV, GAN, 1-NN."""
+    """The paper's name for a model: 2-NN-FLOW, DECONV, GAN, 1-NN, INVERSE."""
     kind = config["model"]
-    return {"knnflow": f"{config.get('k', 1)}-NN-FLOW", "deconv": "DECONV", "gan": "GAN", "nn": "1-NN"}[kind]
+    names = {"deconv": "DECONV", "gan": "GAN", "nn": "1-NN", "inverse": "INVERSE"}
+    return f"{config.get('k', 1)}-NN-FLOW" if kind == "knnflow" else names[kind]
 
 
 def _write_json(path: Path, payload: dict) -> None:
@@ -84,15 +91,21 @@ def load_weights(run_dir: str | os.PathLike, name: str = "weights.pt") -> dict:
         raise ValueError(f"{str(path)!r} cannot be loaded ({type(err).__name__}: {err})") from None
 
 
-def load_model(run_dir: str | os.PathLike, *, data: str | os.PathLike | None = None,
-               device: str | torch.device = "cpu") -> tuple[ForwardModel, dict]:  # fmt: skip
-    """A trained forward model and its run config; k-NN models get their reference set from
-    ``data`` (default: the dataset the run was trained on)."""
+def load_model(run_dir: str | os.PathLike, *, kind: str | None = "forward", data: str | os.PathLike | None = None,
+               device: str | torch.device = "cpu") -> tuple[ForwardModel | InverseCNN, dict]:  # fmt: skip
+    """A trained model and its run config. ``kind`` (forward, inverse, or None for either) is
+    what the caller needs; k-NN models get their reference set from ``data`` (default: the
+    dataset the run was trained on)."""
     from ..data import open as open_dataset
 
     config = read_config(run_dir)
-    if config.get("kind") != "forward":
-        raise ValueError(f"run {str(run_dir)!r} is a {config.get('kind')!r} run, not a forward model")
+    if config.get("kind") not in ("forward", "inverse") or (kind is not None and config["kind"] != kind):
+        raise ValueError(f"run {str(run_dir)!r} is a {config.get('kind')!r} run, not a{'n' if kind == 'inverse' else ''} "
+                         f"{kind or 'forward or inverse'} model")  # fmt: skip
+    if config["kind"] == "inverse":
+        model = build_inverse(config["model"])
+        model.load_state_dict(load_weights(run_dir))
+        return model.to(device, memory_format=CONV_LAYOUT).eval(), config
     model = build_forward(config["model"])
     if isinstance(model, KNNFlow | NearestNeighbor):
         references = open_dataset(data or config["data"], split=config["model"].get("reference_split", "reference"))

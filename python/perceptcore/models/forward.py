@@ -14,6 +14,8 @@ Every model has ``predict(states [T, n]) -> images [T, 3, H, W]`` in [0, 1].
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import torch
 from torch import Tensor, nn
@@ -99,12 +101,13 @@ class ReferenceSet:
             raise ValueError(f"the reference set has fewer than k = {k} eligible trajectories")
         return indices
 
-    def gather(self, indices: Tensor, device: torch.device) -> tuple[Tensor, Tensor]:
-        """(states [B, k, n], images [B, k, 3, H, W] float in [0, 1]) of reference indices [B, k]."""
+    def gather(self, indices: Tensor, device: torch.device,
+               dtype: torch.dtype = torch.float32) -> tuple[Tensor, Tensor]:  # fmt: skip
+        """(states [B, k, n], images [B, k, 3, H, W] in [0, 1]) of reference indices [B, k]."""
         flat = indices.reshape(-1)
-        images = self.images[flat].to(device).permute(0, 3, 1, 2).float().div_(255)
+        images = self.images[flat].to(device).permute(0, 3, 1, 2).to(dtype).div_(255)
         B, k = indices.shape
-        return self.states[flat].to(device).view(B, k, -1), images.view(B, k, *images.shape[1:])
+        return self.states[flat].to(device, dtype).view(B, k, -1), images.view(B, k, *images.shape[1:])
 
 
 class ForwardModel(nn.Module):
@@ -114,6 +117,11 @@ class ForwardModel(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         return self.render(x)
+
+    def measurement_function(self, x: Tensor) -> Callable[[Tensor], Tensor]:
+        """g(v) -> image [3, S, S] for one state v [n], differentiable in v (for the EKF's
+        Jacobian), with anything that is not (a k-NN model's choice of references) fixed at x."""
+        return lambda v: self.render(v.unsqueeze(0))[0]
 
     @torch.no_grad()
     def predict(self, states: Tensor | np.ndarray, batch_size: int = 64) -> Tensor:
@@ -195,8 +203,13 @@ class KNNFlow(ForwardModel):
 
     def render(self, x: Tensor) -> Tensor:
         refs = self._refs()
-        ref_states, ref_images = refs.gather(refs.neighbours(x, self.k), x.device)
+        ref_states, ref_images = refs.gather(refs.neighbours(x, self.k), x.device, x.dtype)
         return self.blend(x, ref_states, ref_images)
+
+    def measurement_function(self, x: Tensor) -> Callable[[Tensor], Tensor]:
+        refs = self._refs()
+        ref_states, ref_images = refs.gather(refs.neighbours(x.unsqueeze(0), self.k), x.device, x.dtype)
+        return lambda v: self.blend(v.unsqueeze(0), ref_states, ref_images)[0]
 
 
 class Deconv(ForwardModel):
@@ -268,10 +281,13 @@ class NearestNeighbor(ForwardModel):
     def set_references(self, references: ReferenceSet) -> None:
         self.references = references
 
+    def measurement_function(self, x: Tensor) -> Callable[[Tensor], Tensor]:
+        raise ValueError("1-NN is piecewise constant in the state (its Jacobian is zero): an EKF cannot use it")
+
     def render(self, x: Tensor) -> Tensor:
         if self.references is None:
             raise RuntimeError("this NearestNeighbor has no reference set; call set_references()")
-        _, images = self.references.gather(self.references.neighbours(x, 1), x.device)
+        _, images = self.references.gather(self.references.neighbours(x, 1), x.device, x.dtype)
         return images[:, 0]
 
 

@@ -1,0 +1,175 @@
+"""The occlusion experiment (``perceptcore occlusion``): the paper's Fig. 6, and a benchmark it
+did not have.
+
+Pairs (x1, x2): x1 a frame of the split, x2 one of its 10 nearest states in the data's
+reference split (another trajectory), drawn at random: the moves the forward model learnt
+flows for. The symmetry threshold is tuned on val pairs (the best IoU on a grid) and applied to
+test pairs. Where the data came from ``perceptcore data generate``, the simulator gives ground
+truth (:mod:`perceptcore.data.visibility`) and the experiment reports precision, recall and IoU
+of the occluded robot pixels, pooled over the test pairs.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .._io import write_png, write_results
+from ..data import open as open_dataset
+from ..models.checkpoint import load_model
+from ..models.forward import KNNFlow
+from ..occlusion import flow_between, symmetry_error
+from ..ops import NeighborIndex
+from .figures import labelled_grid
+from .training import resolve_device
+
+THRESHOLDS = (0.25, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0)
+MOVING = 0.5  # flow length (pixels) that marks a robot pixel where the store has no masks
+
+
+def _renderer(store):
+    """The simulator that rendered a store, or None for recorded data."""
+    source = store.attrs.get("source", {})
+    if source.get("generator") != "perceptcore data generate":
+        return None
+    from ..data.scenes import Renderer, make_scene
+
+    spec = make_scene(source["scene"], occluder=bool(source.get("occluder")), urdf=source.get("urdf"),
+                      joints=source.get("joints"))  # fmt: skip
+    return Renderer(spec, int(source["size"]))
+
+
+def _pairs(store, split: str, count: int, rng: np.random.Generator) -> list[tuple[int, int]]:
+    """(frame of ``split``, frame of the reference split) index pairs into the file."""
+    frames = open_dataset(store.path, split=split)
+    if len(frames) == 0:
+        raise ValueError(f"split {split!r} of {str(store.path)!r} is empty")
+    pool = open_dataset(store.path, split="reference") if "reference" in store.splits else frames
+    index = NeighborIndex(pool.states.float(), pool.trajectory)
+    chosen = np.unique(np.linspace(0, len(frames) - 1, min(count, len(frames))).round().astype(np.int64))
+    near, _ = index.query(frames.states[chosen].float(), 10, exclude=frames.trajectory[chosen])
+    pairs = []
+    for row, candidates in zip(chosen, near.numpy()):
+        candidates = candidates[candidates >= 0]
+        if len(candidates):
+            pairs.append((int(frames.indices[row]), int(pool.indices[rng.choice(candidates)])))
+    return pairs
+
+
+def _evaluate_pairs(model: KNNFlow, store, renderer, pairs, desc: str, progress: bool) -> list[dict]:
+    """Symmetry error, robot pixels and (with a simulator) true occlusion of each pair."""
+    states = open_dataset(store.path).states
+    out = []
+    for i1, i2 in tqdm(pairs, desc=desc, unit="pair", disable=not progress):
+        x1, x2 = states[i1].numpy(), states[i2].numpy()
+        item = {"i1": i1, "i2": i2, "error": symmetry_error(model, torch.from_numpy(x1), torch.from_numpy(x2)).numpy()}
+        if renderer is not None:
+            from ..data.visibility import occlusion_truth
+
+            item["robot"], item["truth"] = occlusion_truth(renderer, x1.astype(np.float64), x2.astype(np.float64))
+        elif store.has_masks:
+            item["robot"] = store[_position(store, i1)]["mask"].numpy() == 1
+        else:
+            item["robot"] = flow_between(model, x1, x2).norm(dim=0).numpy() > MOVING
+        out.append(item)
+    return out
+
+
+def _position(store, index: int) -> int:
+    return int(torch.nonzero(store.indices == index)[0])
+
+
+def scores(items: list[dict], threshold: float) -> dict:
+    """Precision, recall and IoU of predicted against true occluded robot pixels, pooled."""
+    tp = fp = fn = 0
+    for item in items:
+        predicted = item["robot"] & (item["error"] > threshold)
+        truth = item["truth"]
+        tp += int((predicted & truth).sum())
+        fp += int((predicted & ~truth).sum())
+        fn += int((~predicted & truth).sum())
+    return {"threshold_px": threshold, "precision": tp / max(tp + fp, 1), "recall": tp / max(tp + fn, 1),
+            "iou": tp / max(tp + fp + fn, 1), "true_occluded_pixels": tp + fn, "predicted_occluded_pixels": tp + fp}  # fmt: skip
+
+
+def overlay(image: np.ndarray, robot: np.ndarray, occluded: np.ndarray) -> np.ndarray:
+    """o1 with occluded robot pixels red and visible ones green (half blended)."""
+    out = image.astype(np.float32)
+    colour = np.zeros_like(out)
+    colour[robot & ~occluded] = (0, 200, 0)
+    colour[robot & occluded] = (230, 0, 0)
+    out[robot] = 0.35 * out[robot] + 0.65 * colour[robot]
+    return out.round().astype(np.uint8)
+
+
+def occlusion_experiment(forward_run: str | os.PathLike, data: str | os.PathLike, output: str | os.PathLike, *,
+                         pairs: int = 200, threshold: float | None = None, figure_rows: int = 6, seed: int = 0,
+                         device: str = "cpu", progress: bool = True) -> dict:  # fmt: skip
+    """Tunes the threshold on val pairs (unless given), scores test pairs, writes ``results.md``,
+    ``results.json`` and ``occlusion.png`` (rows: o1, o2, prediction on o1, truth on o1)."""
+    if pairs < 1:
+        raise ValueError(f"--pairs must be >= 1, got {pairs}")
+    model, config = load_model(forward_run, device=resolve_device(device))
+    if not isinstance(model, KNNFlow):
+        raise ValueError(f"run {str(forward_run)!r} is {config['name']}: occlusion detection needs a k-NN-FLOW model")
+    store = open_dataset(data)
+    if store.states.shape[1] != model.dof or store.image_size[0] != model.image_size:
+        raise ValueError(f"{str(data)!r} has {store.states.shape[1]} joints and {store.image_size[0]}px images; the "
+                         f"model takes {model.dof} joints and {model.image_size}px")  # fmt: skip
+    renderer = _renderer(store)
+    rng = np.random.default_rng(seed)
+    try:
+        test = _evaluate_pairs(model, store, renderer, _pairs(store, "test", pairs, rng), "test pairs", progress)
+        tuning = []
+        if renderer is not None and threshold is None:
+            val = _evaluate_pairs(model, store, renderer, _pairs(store, "val", pairs, rng), "val pairs", progress)
+            tuning = [scores(val, t) for t in THRESHOLDS]
+            threshold = max(tuning, key=lambda s: s["iou"])["threshold_px"]
+    finally:
+        if renderer is not None:
+            renderer.close()
+    threshold = 1.0 if threshold is None else float(threshold)
+    results = {"forward": str(forward_run), "model": config["name"], "data": str(data), "pairs": len(test),
+               "threshold_px": threshold, "tuning_on_val": tuning,
+               "test": scores(test, threshold) if renderer is not None else None}  # fmt: skip
+    out = Path(output)
+    out.mkdir(parents=True, exist_ok=True)
+    # The figure shows the test pairs with the most occluded robot pixels (truth where known).
+    key = (lambda it: it["truth"].sum()) if renderer is not None else (lambda it: (it["robot"] & (it["error"] > threshold)).sum())
+    shown = sorted(test, key=key, reverse=True)[:figure_rows]
+    images = open_dataset(data)
+    columns = {"o1": [], "o2": [], "predicted": [], "truth": []}
+    for it in shown:
+        o1 = images.images([_position(images, it["i1"])])[0].numpy()
+        o2 = images.images([_position(images, it["i2"])])[0].numpy()
+        columns["o1"].append(o1)
+        columns["o2"].append(o2)
+        columns["predicted"].append(overlay(o1, it["robot"], it["error"] > threshold))
+        if renderer is not None:
+            columns["truth"].append(overlay(o1, it["robot"], it["truth"]))
+    rows = [(name, np.stack(v)) for name, v in columns.items() if v]
+    write_png(out / "occlusion.png", labelled_grid(rows, scale=max(1, 128 // model.image_size)))
+    write_results(out, "results", results, results_markdown(results))
+    return results
+
+
+def results_markdown(results: dict) -> str:
+    lines = [f"Occlusion detection with {results['model']} on {Path(results['data']).name}: {results['pairs']} test "
+             f"pairs, symmetry threshold {results['threshold_px']:g} px", ""]  # fmt: skip
+    if results["test"] is None:
+        lines.append("No ground truth: the data was not rendered by the simulator.")
+        return "\n".join(lines) + "\n"
+    t = results["test"]
+    lines += ["| precision | recall | IoU | true occluded px | predicted occluded px |", "|---:|---:|---:|---:|---:|",
+              f"| {t['precision']:.3f} | {t['recall']:.3f} | {t['iou']:.3f} | {t['true_occluded_pixels']} | "
+              f"{t['predicted_occluded_pixels']} |"]  # fmt: skip
+    if results["tuning_on_val"]:
+        lines += ["", "Threshold tuning on val pairs:", "", "| threshold (px) | precision | recall | IoU |",
+                  "|---:|---:|---:|---:|"]  # fmt: skip
+        lines += [f"| {s['threshold_px']:g} | {s['precision']:.3f} | {s['recall']:.3f} | {s['iou']:.3f} |"
+                  for s in results["tuning_on_val"]]  # fmt: skip
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,157 @@
+"""The tracking experiment (``perceptcore track``), the paper's Fig. 7 protocol and more.
+
+For each trajectory of the test data it runs the inverse tracker, a forward-model EKF per
+forward model and prior offset, and a hybrid per forward model; it reports the RMSE of each
+joint in degrees (over all frames, and over the second half, where a filter that converges has
+converged), the frames per second of each tracker, and plots each estimate against the truth.
+
+Decisions where the paper is silent: an EKF's prior mean is the true first state plus the
+offset on every joint, its prior covariance (offset)² I (the prior is honest about its error);
+the pixel noise of a forward model and the error covariance of the inverse model are fitted on
+the val split of the data each was trained on; a filter whose state stops being finite is
+recorded as diverged and stopped.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .._io import write_results
+from ..data import open as open_dataset
+from ..models.checkpoint import load_model
+from ..tracking import ForwardEKF, HybridTracker, InverseTracker, fit_pixel_noise, fit_state_noise
+from .figures import plot_tracking
+from .train_inverse import joint_errors
+from .training import Split, resolve_device
+
+NOISE_FRAMES = 512  # val frames the noise models are fitted on
+
+
+def forward_residuals(model, split: Split, batch_size: int = 64) -> torch.Tensor:
+    """Observed minus predicted images [N, 3 H W] over a split."""
+    out = []
+    for rows in torch.arange(len(split)).split(batch_size):
+        out.append((split.targets(rows, torch.device("cpu")) - model.predict(split.states[rows])).flatten(1))
+    return torch.cat(out)
+
+
+def run_tracker(tracker, images: torch.Tensor, dof: int, desc: str, progress: bool) -> tuple[np.ndarray, float, bool]:
+    """Runs a tracker over frames uint8 [T, S, S, 3]: (estimates [T, n], NaN from a divergence
+    on, frames per second, whether it diverged)."""
+    estimates, diverged = [], False
+    start = time.perf_counter()
+    for t, frame in enumerate(tqdm(images, desc=desc, unit="frame", leave=False, disable=not progress)):
+        if t:
+            tracker.predict()
+        tracker.update(frame)
+        if not bool(torch.isfinite(tracker.x).all()):
+            diverged = True
+            break
+        estimates.append(tracker.x.numpy().copy())
+    seconds = time.perf_counter() - start
+    out = np.full((len(images), dof), np.nan)
+    if estimates:
+        out[: len(estimates)] = np.stack(estimates)
+    return out, len(estimates) / max(seconds, 1e-9), diverged
+
+
+def rmse_deg(estimates: np.ndarray, truth: np.ndarray) -> list[float]:
+    return [math.degrees(v) for v in np.sqrt(np.mean((estimates - truth) ** 2, axis=0))]
+
+
+def track_experiment(inverse_run: str | os.PathLike, forward_runs: list[str | os.PathLike], data: str | os.PathLike,
+                     output: str | os.PathLike, *, trajectories: list[int] | None = None,
+                     offsets: tuple[float, ...] = (10.0, 20.0), rank: int = 16, gamma: float = 1e-6, dt: float = 1.0,
+                     device: str = "cpu", progress: bool = True) -> dict:  # fmt: skip
+    """Runs every tracker on every chosen trajectory of ``data``; writes ``results.md``,
+    ``results.json`` and one Fig. 7-style PNG per trajectory, tracker and offset to ``output``."""
+    dev = resolve_device(device)
+    inverse, inv_config = load_model(inverse_run, kind="inverse", device=dev)
+    inverse_val = Split(inv_config["data"], "val", NOISE_FRAMES)
+    inverse_noise = fit_state_noise(joint_errors(inverse, inverse_val, dev))
+    forwards = []
+    for run in forward_runs:
+        model, config = load_model(run, device=dev)
+        if model.dof != inverse.dof or model.image_size != inverse.image_size:
+            raise ValueError(f"forward run {str(run)!r} ({model.dof} joints, {model.image_size}px) does not match the "
+                             f"inverse model ({inverse.dof} joints, {inverse.image_size}px)")  # fmt: skip
+        model.measurement_function(torch.zeros(model.dof, device=dev))  # 1-NN fails here, before any work
+        noise = fit_pixel_noise(forward_residuals(model, Split(config["data"], "val", NOISE_FRAMES)), rank)
+        forwards.append((config["name"], model, noise))
+    store = open_dataset(data)
+    if store.states.shape[1] != inverse.dof or store.image_size[0] != inverse.image_size:
+        raise ValueError(f"{str(data)!r} has {store.states.shape[1]} joints and {store.image_size[0]}px images; the "
+                         f"models take {inverse.dof} joints and {inverse.image_size}px")  # fmt: skip
+    available = sorted(set(store.trajectory.tolist()))
+    chosen = trajectories if trajectories else available
+    missing = sorted(set(chosen) - set(available))
+    if missing:
+        raise ValueError(f"{str(data)!r} has no trajectory {missing[0]}; it has {available[0]}..{available[-1]}")
+    out = Path(output)
+    out.mkdir(parents=True, exist_ok=True)
+    names = store.joint_names
+    runs: list[dict] = []
+    for traj in chosen:
+        rows = torch.nonzero(store.trajectory == traj).flatten()
+        rows = rows[torch.argsort(store.time[rows])]
+        truth = store.states[rows].double().numpy()
+        images = store.images(rows)
+        trackers = [("INVERSE", None, InverseTracker(inverse, inverse_noise))]
+        for name, model, noise in forwards:
+            for offset in offsets:
+                x0 = torch.as_tensor(truth[0]) + math.radians(offset)
+                P0 = math.radians(offset) ** 2 * torch.eye(len(x0), dtype=torch.float64)
+                trackers.append((f"EKF({name})", offset, ForwardEKF(model, noise, x0, P0, dt=dt, gamma=gamma)))
+            trackers.append((f"HYBRID({name})", None, HybridTracker(inverse, model, noise, inverse_noise, dt=dt,
+                                                                     gamma=gamma)))  # fmt: skip
+        for name, offset, tracker in trackers:
+            label = name + (f" +{offset:g}°" if offset is not None else "")
+            estimates, fps, diverged = run_tracker(tracker, images, len(names), f"trajectory {traj} {label}", progress)
+            half = len(truth) // 2
+            result = {"trajectory": int(traj), "tracker": name, "offset_deg": offset, "label": label,
+                      "frames": len(truth), "fps": fps, "diverged": diverged,
+                      "rmse_deg": rmse_deg(estimates, truth), "second_half_rmse_deg": rmse_deg(estimates[half:], truth[half:])}  # fmt: skip
+            slug = label.replace("(", "_").replace(")", "").replace(" +", "_").replace("°", "deg").replace("-", "")
+            plot_tracking(out / f"trajectory{traj}_{slug.lower()}.png", truth, estimates, names,
+                          f"{label}, trajectory {traj}", result["rmse_deg"])  # fmt: skip
+            runs.append(result)
+    results = {"data": str(data), "inverse": str(inverse_run), "forward": [str(r) for r in forward_runs],
+               "offsets_deg": list(offsets), "noise_rank": rank, "gamma": gamma, "dt": dt, "joint_names": names,
+               "runs": runs, "summary": summarize(runs)}  # fmt: skip
+    write_results(out, "results", results, results_markdown(results))
+    return results
+
+
+def summarize(runs: list[dict]) -> list[dict]:
+    """Per tracker label, over trajectories: mean RMSE per joint, mean second-half RMSE, mean fps."""
+    summary = []
+    for label in dict.fromkeys(r["label"] for r in runs):
+        mine = [r for r in runs if r["label"] == label]
+        summary.append({"label": label, "trajectories": len(mine), "diverged": sum(r["diverged"] for r in mine),
+                        "rmse_deg": np.mean([r["rmse_deg"] for r in mine], axis=0).tolist(),
+                        "second_half_rmse_deg": np.mean([r["second_half_rmse_deg"] for r in mine], axis=0).tolist(),
+                        "fps": float(np.mean([r["fps"] for r in mine]))})  # fmt: skip
+    return summary
+
+
+def results_markdown(results: dict) -> str:
+    names = results["joint_names"]
+    n = len(names)
+
+    def fmt(values):
+        return " | ".join("diverged" if not np.isfinite(v) else f"{v:.2f}" for v in values)
+
+    lines = [f"Tracking RMSE per joint (degrees) on {Path(results['data']).name}, mean over "
+             f"{results['summary'][0]['trajectories']} trajectories: all frames, then the second half", "",
+             "| Tracker | " + " | ".join(names) + " | " + " | ".join(f"{j} (2nd half)" for j in names) + " | frames/s |",
+             "|---|" + "---:|" * (2 * n + 1)]  # fmt: skip
+    for s in results["summary"]:
+        lines.append(f"| {s['label']} | {fmt(s['rmse_deg'])} | {fmt(s['second_half_rmse_deg'])} | {s['fps']:.1f} |")
+    return "\n".join(lines) + "\n"

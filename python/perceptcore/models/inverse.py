@@ -1,0 +1,122 @@
+"""The inverse perceptual model: camera image -> joint state.
+
+:class:`InverseCNN` follows the paper's modified VGG CNN-S: five convolutional layers, then four
+fully-connected layers with dropout, trained with an L2 loss on the joints. Batch norm after each
+convolution replaces CNN-S's local response normalisation (it trains faster and better on CPU);
+the network regresses joints normalised by the training set's mean and spread, so that every
+joint weighs the same in the loss, and :meth:`InverseCNN.predict` returns radians.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from .forward import StateNormalizer
+
+
+@dataclass(frozen=True)
+class InverseConfig:
+    """Five convolutions (out channels, kernel, stride, max-pool after: 1 for none), then the
+    hidden widths of the fully-connected layers (the fourth FC layer emits the joints)."""
+
+    image_size: int
+    convs: tuple[tuple[int, int, int, int], ...]
+    fc: tuple[int, ...]
+    dropout: float = 0.5
+
+    def __post_init__(self) -> None:
+        if len(self.convs) != 5 or len(self.fc) != 3:
+            raise ValueError(f"an inverse CNN has 5 convolutions and 3 hidden FC layers, got {len(self.convs)} "
+                             f"and {len(self.fc)}")  # fmt: skip
+        if not 0 <= self.dropout < 1:
+            raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @staticmethod
+    def from_dict(d: dict) -> InverseConfig:
+        return InverseConfig(int(d["image_size"]), tuple(tuple(int(v) for v in c) for c in d["convs"]),
+                             tuple(int(v) for v in d["fc"]), float(d.get("dropout", 0.5)))  # fmt: skip
+
+
+INVERSE_PRESETS = {
+    # VGG CNN-S at 256x256: 96@7x7/2 pool 3, 256@5x5 pool 2, 512@3x3 x3 pool 3; FC 4096, 4096, 1024.
+    "paper": InverseConfig(256, ((96, 7, 2, 3), (256, 5, 1, 2), (512, 3, 1, 1), (512, 3, 1, 1), (512, 3, 1, 3)),
+                           (4096, 4096, 1024)),  # fmt: skip
+    # 64x64 on 2 CPU cores: the same shape, narrower, pooled early (2x the samples/s of pooling
+    # after the second convolution).
+    "small": InverseConfig(64, ((32, 5, 2, 2), (64, 3, 1, 1), (128, 3, 1, 2), (128, 3, 1, 1), (128, 3, 1, 2)),
+                           (512, 256, 128), dropout=0.2),  # fmt: skip
+}
+
+
+def inverse_preset(name: str, image_size: int | None = None) -> InverseConfig:
+    """The named preset for ``image_size`` (the layers are the same at any size: the first FC
+    layer takes whatever the convolutions leave)."""
+    if name not in INVERSE_PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose one of {', '.join(INVERSE_PRESETS)}")
+    base = INVERSE_PRESETS[name]
+    return base if image_size is None else dataclasses.replace(base, image_size=int(image_size))
+
+
+class InverseCNN(nn.Module):
+    """Image [B, 3, H, W] in [0, 1] -> joint state [B, n] in radians."""
+
+    kind = "inverse"
+
+    def __init__(self, dof: int, config: InverseConfig) -> None:
+        super().__init__()
+        self.dof, self.config, self.image_size = dof, config, config.image_size
+        self.normalizer = StateNormalizer(dof)
+        layers: list[nn.Module] = []
+        channels, size = 3, config.image_size
+        for out, kernel, stride, pool in config.convs:
+            layers += [nn.Conv2d(channels, out, kernel, stride=stride, padding=kernel // 2, bias=False),
+                       nn.BatchNorm2d(out), nn.ReLU(inplace=True)]  # fmt: skip
+            size = (size + 2 * (kernel // 2) - kernel) // stride + 1
+            if pool > 1:
+                layers.append(nn.MaxPool2d(pool))
+                size //= pool
+            channels = out
+        if size < 1:
+            raise ValueError(f"a {config.image_size}px image is too small for these convolutions")
+        self.features = nn.Sequential(*layers)
+        fc: list[nn.Module] = []
+        width = channels * size * size
+        for hidden in config.fc:
+            fc += [nn.Linear(width, hidden), nn.ReLU(inplace=True), nn.Dropout(config.dropout)]
+            width = hidden
+        fc.append(nn.Linear(width, dof))
+        self.head = nn.Sequential(*fc)
+
+    def forward(self, image: Tensor) -> Tensor:
+        normalized = self.head(self.features(image * 2 - 1).flatten(1))
+        return self.normalizer.mean + self.normalizer.scale * normalized
+
+    @torch.no_grad()
+    def predict(self, images: Tensor | np.ndarray, batch_size: int = 128) -> Tensor:
+        """Joint states [T, n] (radians) for images [T, 3, H, W] in [0, 1] or uint8 [T, H, W, 3]."""
+        images = torch.as_tensor(images)
+        if images.dtype == torch.uint8:
+            if images.dim() != 4 or images.shape[-1] != 3:
+                raise ValueError(f"uint8 images must have shape [T, H, W, 3], got {list(images.shape)}")
+            images = images.permute(0, 3, 1, 2).float().div(255)
+        S = self.image_size
+        if images.dim() != 4 or tuple(images.shape[1:]) != (3, S, S):
+            raise ValueError(f"images must have shape [T, 3, {S}, {S}] for this {S}px model, got {list(images.shape)}")
+        if not bool(torch.isfinite(images).all()):
+            raise ValueError("images contain NaN or infinite values")
+        was_training = self.training
+        self.eval()
+        device = self.normalizer.mean.device
+        try:
+            out = [self(chunk.to(device).float()).cpu() for chunk in images.split(batch_size)]
+        finally:
+            self.train(was_training)
+        return torch.cat(out) if out else torch.empty(0, self.dof)

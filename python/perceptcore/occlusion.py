@@ -1,0 +1,60 @@
+"""Occlusion detection from forward/backward flow symmetry (the paper's Sec. IV-D).
+
+The k-NN-FLOW branch, given (x, x_r), predicts where each pixel of the image at x lies in the
+reference image at x_r; with the inputs swapped it gives the flow the other way. A pixel p of o1
+that stays visible at x2 comes back to itself, :math:`f_{12}(p) + f_{21}(p + f_{12}(p)) = 0`; a
+pixel that the move hides (behind an occluder or another link) lands on something else whose
+flow does not point back. Only states are used: no image at x2 is needed.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from .models.forward import KNNFlow
+from .ops import warp
+
+
+def flow_between(model: KNNFlow, x1: Tensor, x2: Tensor) -> Tensor:
+    """Flow [2, S, S] in pixels on o1's grid: where each pixel of o1 is in o2."""
+    if not isinstance(model, KNNFlow):
+        raise ValueError(f"occlusion detection needs a k-NN-FLOW model (it has a flow), got {type(model).__name__}")
+    device = model.normalizer.mean.device
+    x1, x2 = (torch.as_tensor(x, dtype=torch.float32, device=device).flatten() for x in (x1, x2))
+    for name, x in (("x1", x1), ("x2", x2)):
+        if len(x) != model.dof:
+            raise ValueError(f"{name} must have {model.dof} joints for this model, got {len(x)}")
+        if not bool(torch.isfinite(x).all()):
+            raise ValueError(f"{name} contains NaN or infinite values")
+    with torch.no_grad():
+        flow, _ = model.flow_and_confidence(x1.unsqueeze(0), x2.view(1, 1, -1))
+    return flow[0, 0].cpu()
+
+
+def symmetry_error(model: KNNFlow, x1: Tensor, x2: Tensor) -> Tensor:
+    """|f12(p) + f21(p + f12(p))| [S, S] in pixels, for every pixel p of o1."""
+    f12 = flow_between(model, x1, x2)
+    f21 = flow_between(model, x2, x1)
+    back = warp(f21.unsqueeze(0), f12.unsqueeze(0))[0]  # f21 sampled where each pixel of o1 goes
+    return (f12 + back).norm(dim=0)
+
+
+def detect_occlusion(model: KNNFlow, x1: Tensor, x2: Tensor, threshold: float = 1.0, robot: Tensor | None = None,
+                     moving: float = 0.5) -> Tensor:  # fmt: skip
+    """Robot pixels of o1 predicted hidden at x2: bool [S, S].
+
+    Args:
+        model: a k-NN-FLOW forward model.
+        x1, x2: joint states [n] (radians).
+        threshold: symmetry error, in pixels, above which a pixel counts as occluded.
+        robot: bool [S, S], the robot's pixels in o1 (a store's mask); None: the pixels whose
+            flow to x2 is longer than ``moving`` pixels.
+    """
+    error = symmetry_error(model, x1, x2)
+    if robot is None:
+        robot = flow_between(model, x1, x2).norm(dim=0) > moving
+    robot = torch.as_tensor(robot, dtype=torch.bool)
+    if robot.shape != error.shape:
+        raise ValueError(f"robot mask must be [{error.shape[0]}, {error.shape[1]}], got {list(robot.shape)}")
+    return robot & (error > threshold)

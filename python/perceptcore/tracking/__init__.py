@@ -1,0 +1,15 @@
+"""Tracking joint state from images: the inverse model, a forward-model EKF, and both."""
+
+from .filters import ForwardEKF, HybridTracker, InverseTracker, linearize, lowrank_log_likelihood
+from .noise import PixelNoise, fit_pixel_noise, fit_state_noise
+
+__all__ = [
+    "ForwardEKF",
+    "HybridTracker",
+    "InverseTracker",
+    "PixelNoise",
+    "fit_pixel_noise",
+    "fit_state_noise",
+    "linearize",
+    "lowrank_log_likelihood",
+]

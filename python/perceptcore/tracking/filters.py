@@ -1,0 +1,178 @@
+"""Trackers: joint state from camera images, frame by frame.
+
+All three share a filterpy-like interface: ``predict()`` then ``update(image)`` per frame, and
+readable ``x`` (state [n], radians), ``P`` (covariance [n, n]), ``y`` (the last image residual,
+observed minus predicted, flattened; None where there is none) and ``log_likelihood`` (of the
+last image under the prediction; None where there is none). States and covariances are float64.
+
+- :class:`InverseTracker`: the inverse model's estimate of each frame; no prior, no dynamics.
+- :class:`ForwardEKF`: an extended Kalman filter whose measurement model is a forward model.
+  Its Jacobian is exact, by forward-mode AD through the network and the warp (n JVPs); the
+  update is :func:`perceptcore.kalman_update` with low-rank plus isotropic pixel noise.
+- :class:`HybridTracker`: the inverse model starts the filter and enters every frame as a second,
+  direct measurement of the state; the forward-model EKF then refines with the image.
+
+Transition (the paper's): :math:`\\hat x_{t+1} = x_t + (x_t - x_{t-1}) \\Delta t`, with
+:math:`P \\leftarrow P + \\gamma I`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ..ops import kalman_update
+from .noise import PixelNoise
+
+
+def as_image(image: Tensor | np.ndarray, size: int) -> Tensor:
+    """One frame as float32 [3, S, S] in [0, 1], from that or from uint8 [S, S, 3]."""
+    image = torch.as_tensor(image)
+    if image.dtype == torch.uint8:
+        if tuple(image.shape) != (size, size, 3):
+            raise ValueError(f"a uint8 image must have shape [{size}, {size}, 3] for this model, got {list(image.shape)}")
+        image = image.permute(2, 0, 1).float().div(255)
+    if tuple(image.shape) != (3, size, size):
+        raise ValueError(f"image must have shape [3, {size}, {size}] for this model, got {list(image.shape)}")
+    image = image.float()
+    if not bool(torch.isfinite(image).all()):
+        raise ValueError("image contains NaN or infinite values")
+    return image
+
+
+def linearize(model, x: Tensor) -> tuple[Tensor, Tensor]:
+    """(g(x) [m], J [m, n]) of a forward model at state x [n]: J by ``torch.func.jacfwd``, one
+    JVP per joint through the network and the warp, with a k-NN model's references fixed at x."""
+    reference = next(iter(model.buffers()))  # the model's device and dtype
+    x = x.to(reference.device, reference.dtype)
+    g = model.measurement_function(x)
+
+    def flat(v: Tensor) -> tuple[Tensor, Tensor]:
+        out = g(v).reshape(-1)
+        return out, out
+
+    with torch.no_grad():  # no reverse-mode graph: forward mode only
+        J, out = torch.func.jacfwd(flat, has_aux=True)(x)
+    return out.cpu(), J.cpu()
+
+
+def lowrank_log_likelihood(r: Tensor, J: Tensor, P: Tensor, noise: PixelNoise) -> float:
+    """log N(r; 0, J P J^T + R) in O(m (n + r)^2), by the matrix determinant lemma and Woodbury:
+    with W = [J U] and D = diag(P, s), S = sigma2 I + W D W^T and M = I + W^T W D / sigma2,
+    log det S = m log sigma2 + log det M and r^T S^-1 r = (r^T r - (W^T r)^T D M^-1 W^T r / sigma2) / sigma2."""
+    m, s2 = r.numel(), noise.sigma2
+    W = torch.cat([J, noise.U], dim=1)
+    D = torch.block_diag(P, torch.diag(noise.s))
+    M = torch.eye(W.shape[1], dtype=W.dtype) + (W.T @ W) @ D / s2
+    Wr = W.T @ r
+    quad = (r @ r - Wr @ (D @ torch.linalg.solve(M, Wr)) / s2) / s2
+    logdet = m * math.log(s2) + torch.linalg.slogdet(M)[1]
+    return float(-0.5 * (quad + logdet + m * math.log(2 * math.pi)))
+
+
+class _Dynamics:
+    """The first-order transition shared by the filters."""
+
+    def __init__(self, x0: Tensor, P0: Tensor, dt: float, gamma: float) -> None:
+        x0 = torch.as_tensor(x0, dtype=torch.float64).flatten()
+        P0 = torch.as_tensor(P0, dtype=torch.float64)
+        n = len(x0)
+        if tuple(P0.shape) != (n, n):
+            raise ValueError(f"P0 must be [{n}, {n}] for a {n}-joint state, got {list(P0.shape)}")
+        if not (bool(torch.isfinite(x0).all()) and bool(torch.isfinite(P0).all())):
+            raise ValueError("the prior x0, P0 contains NaN or infinite values")
+        if not gamma >= 0 or not dt >= 0:
+            raise ValueError(f"gamma and dt must be >= 0, got {gamma}, {dt}")
+        self.x, self.P = x0.clone(), 0.5 * (P0 + P0.T)
+        self.x_prev = self.x.clone()
+        self.dt, self.Q = dt, gamma * torch.eye(n, dtype=torch.float64)
+        self.y: Tensor | None = None
+        self.log_likelihood: float | None = None
+
+    def predict(self) -> None:
+        x = self.x + (self.x - self.x_prev) * self.dt
+        self.x_prev = self.x
+        self.x, self.P = x, self.P + self.Q
+
+
+class ForwardEKF(_Dynamics):
+    """EKF with a forward model as the measurement model.
+
+    Args:
+        model: a trained forward model (k-NN-FLOW, DECONV or GAN; 1-NN has no Jacobian).
+        noise: pixel noise fitted on held-out frames (:func:`perceptcore.tracking.fit_pixel_noise`).
+        x0, P0: the prior mean [n] and covariance [n, n], radians.
+        dt: the transition's time step (1: constant velocity per frame).
+        gamma: process noise Q = gamma I.
+    """
+
+    def __init__(self, model, noise: PixelNoise, x0, P0, *, dt: float = 1.0, gamma: float = 1e-6) -> None:
+        super().__init__(x0, P0, dt, gamma)
+        if len(self.x) != model.dof:
+            raise ValueError(f"the prior has {len(self.x)} joints but the forward model {model.dof}")
+        m = 3 * model.image_size**2
+        if noise.U.shape[0] != m:
+            raise ValueError(f"the pixel noise is for {noise.U.shape[0]} values, the model's images have {m}")
+        self.model, self.noise = model, noise.to(torch.float64)
+
+    def update(self, image: Tensor | np.ndarray) -> None:
+        z = as_image(image, self.model.image_size).reshape(-1).double()
+        g, J = linearize(self.model, self.x)
+        J = J.double()
+        self.y = z - g.double()
+        self.log_likelihood = lowrank_log_likelihood(self.y, J, self.P, self.noise)
+        self.x, self.P = kalman_update(self.x, self.P, J, self.y, self.noise.U, self.noise.s, self.noise.sigma2)
+
+
+class InverseTracker:
+    """Each frame's state is the inverse model's estimate. ``P`` is the inverse model's fitted
+    error covariance when given (else None); ``predict()`` does nothing."""
+
+    def __init__(self, model, covariance: Tensor | None = None) -> None:
+        self.model = model
+        self.x: Tensor | None = None
+        self.P = None if covariance is None else torch.as_tensor(covariance, dtype=torch.float64)
+        self.y: Tensor | None = None
+        self.log_likelihood: float | None = None
+
+    def predict(self) -> None:
+        pass
+
+    def update(self, image: Tensor | np.ndarray) -> None:
+        frame = as_image(image, self.model.image_size)
+        self.x = self.model.predict(frame.unsqueeze(0))[0].double()
+
+
+class HybridTracker(ForwardEKF):
+    """The inverse model's estimate, with its fitted error covariance ``inverse_noise`` [n, n],
+    is the prior of the first frame and a direct measurement of the state in every later frame
+    (a linear Kalman update); the image then updates the state through the forward model."""
+
+    def __init__(self, inverse, forward, noise: PixelNoise, inverse_noise: Tensor, *, dt: float = 1.0,
+                 gamma: float = 1e-6) -> None:  # fmt: skip
+        n = forward.dof
+        if inverse.dof != n or inverse.image_size != forward.image_size:
+            raise ValueError(f"the inverse model ({inverse.dof} joints, {inverse.image_size}px) and the forward model "
+                             f"({n} joints, {forward.image_size}px) do not match")  # fmt: skip
+        super().__init__(forward, noise, torch.zeros(n), torch.eye(n), dt=dt, gamma=gamma)
+        self.inverse = inverse
+        self.R_inverse = torch.as_tensor(inverse_noise, dtype=torch.float64)
+        if tuple(self.R_inverse.shape) != (n, n):
+            raise ValueError(f"inverse_noise must be [{n}, {n}], got {list(self.R_inverse.shape)}")
+        self.started = False
+
+    def update(self, image: Tensor | np.ndarray) -> None:
+        frame = as_image(image, self.model.image_size)
+        z = self.inverse.predict(frame.unsqueeze(0))[0].double()
+        if not self.started:
+            self.x, self.P, self.x_prev, self.started = z, self.R_inverse.clone(), z.clone(), True
+        else:
+            S = self.P + self.R_inverse
+            K = torch.linalg.solve(S, self.P).T  # P S^-1 (both symmetric)
+            self.x = self.x + K @ (z - self.x)
+            I_K = torch.eye(len(z), dtype=torch.float64) - K
+            self.P = I_K @ self.P @ I_K.T + K @ self.R_inverse @ K.T  # Joseph form: stays symmetric PSD
+        super().update(frame)

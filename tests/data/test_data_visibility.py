@@ -1,0 +1,43 @@
+"""Ground-truth occlusion from the simulator on hand-built poses."""
+
+import numpy as np
+import pytest
+
+from perceptcore.data.scenes import Renderer, make_scene
+from perceptcore.data.visibility import occlusion_truth
+
+ARM_LEFT = np.array([-0.8, 0.5, 0.0, -0.8])  # the arm reaches left of the box, in full view
+BEHIND_BOX = np.array([0.6, 0.5, 0.0, -0.8])  # swung right: the lower arm goes behind the box
+
+
+@pytest.fixture(scope="module")
+def renderers():
+    made = {occluder: Renderer(make_scene("arm4", occluder=occluder), 64) for occluder in (False, True)}
+    yield made
+    for r in made.values():
+        r.close()
+
+
+def test_back_projected_pixels_lie_on_their_links(renderers):
+    r = renderers[True]
+    body, link, depth = r.surface(ARM_LEFT)
+    v, u = np.nonzero(np.isin(body, r.robots))
+    rays = np.linalg.inv(r.intrinsics()) @ np.stack([u, v, np.ones_like(u)])
+    world = (np.linalg.inv(r.extrinsics()) @ np.vstack([rays * depth[v, u], np.ones(len(u))]))[:3].T
+    for (b, li), point in zip(zip(body[v, u], link[v, u]), world):
+        low, high = (np.array(c) for c in r.p.getAABB(int(b), int(li)))
+        assert np.all(point > low - 0.02) and np.all(point < high + 0.02)
+
+
+def test_nothing_is_occluded_without_a_move(renderers):
+    robot, occluded = occlusion_truth(renderers[True], ARM_LEFT, ARM_LEFT)
+    assert robot.sum() > 200 and not occluded.any()
+
+
+def test_the_box_hides_the_arm_that_moves_behind_it(renderers):
+    robot, with_box = occlusion_truth(renderers[True], ARM_LEFT, BEHIND_BOX)
+    robot_free, without_box = occlusion_truth(renderers[False], ARM_LEFT, BEHIND_BOX)
+    assert not (robot & ~robot_free).any(), "the box can only hide robot pixels"
+    assert not (without_box & robot & ~with_box).any(), "what another link hides stays hidden with the box"
+    assert with_box.sum() - (without_box & robot).sum() > 50
+    assert with_box.sum() < robot.sum(), "part of the arm stays in view"

@@ -1,0 +1,156 @@
+"""The inverse model, the tracking experiment and the occlusion experiment through the CLI, on
+tiny datasets."""
+
+import json
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from perceptcore.cli import main
+from perceptcore.models import load_model
+
+
+def _train(tmp, data, what, *extra, name):
+    run = tmp / name
+    extra = extra if "--batch-size" in extra else ("--batch-size", "16", *extra)
+    assert main(["train", what, "--data", str(data), "--device", "cpu", "-o", str(run), *extra]) == 0
+    return run
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory, tiny_arm4):
+    tmp = tmp_path_factory.mktemp("runs")
+    return {
+        "inverse": _train(tmp, tiny_arm4, "inverse", "--epochs", "3", name="inverse"),
+        "knn2": _train(tmp, tiny_arm4, "forward", "--model", "knnflow", "--k", "2", "--epochs", "1", name="knn2"),
+        "deconv": _train(tmp, tiny_arm4, "forward", "--model", "deconv", "--epochs", "1", name="deconv"),
+        "nn": _train(tmp, tiny_arm4, "forward", "--model", "nn", name="nn"),
+    }
+
+
+@pytest.fixture(scope="module")
+def smooth(tmp_path_factory):
+    from perceptcore.data import sim
+
+    path = tmp_path_factory.mktemp("smooth") / "smooth.h5"
+    return sim.generate(path, scene="arm4", mode="smooth", trajectories=2, frames=8, size=32, seed=2, progress=False,
+                        splits="test=1.0")  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def occluder(tmp_path_factory):
+    from perceptcore.data import sim
+
+    path = tmp_path_factory.mktemp("occluder") / "occluder.h5"
+    return sim.generate(path, scene="arm4", occluder=True, n=120, size=32, seed=4, progress=False,
+                        splits="reference=0.5,train=0.3,val=0.1,test=0.1")  # fmt: skip
+
+
+def test_inverse_run_folder_and_evaluation(tmp_path, runs, tiny_arm4, capsys):
+    config = json.loads((runs["inverse"] / "config.json").read_text())
+    assert config["kind"] == "inverse" and config["train_splits"] == "train,reference"
+    assert [h["epoch"] for h in config["history"]] == [1, 2, 3]
+    assert all(len(h["val_rmse_deg"]) == 4 for h in config["history"])
+    torch.load(runs["inverse"] / "weights.pt", weights_only=True)
+    model, _ = load_model(runs["inverse"], kind="inverse")
+    again, _ = load_model(runs["inverse"], kind=None)
+    images = torch.rand(3, 3, 32, 32)
+    assert torch.equal(model.predict(images), again.predict(images)), "the checkpoint round trip is exact"
+    assert main(["eval", "inverse", str(runs["inverse"]), "--data", str(tiny_arm4), "-o", str(tmp_path / "e")]) == 0
+    table = json.loads((tmp_path / "e" / "table.json").read_text())
+    assert table["frames"] == 16 and len(table["rmse_deg"]) == 4 and all(np.isfinite(table["rmse_deg"]))
+    assert "| INVERSE |" in capsys.readouterr().out and (tmp_path / "e" / "table.md").is_file()
+
+
+def test_inverse_training_lowers_the_loss(tmp_path, tiny_arm4):
+    run = _train(tmp_path, tiny_arm4, "inverse", "--epochs", "25", "--batch-size", "32", "--lr", "3e-3", "--dropout", "0",
+                 "--train-splits", "train", name="inv")  # fmt: skip
+    history = json.loads((run / "config.json").read_text())["history"]
+    assert history[-1]["train_loss"] < 0.7 * history[0]["train_loss"]
+
+
+def test_track_writes_tables_and_plots(tmp_path, runs, smooth, capsys):
+    out = tmp_path / "track"
+    assert main(["track", "--inverse", str(runs["inverse"]), "--forward", str(runs["knn2"]), "--forward",
+                 str(runs["deconv"]), "--data", str(smooth), "--trajectory", "1", "--offsets", "10", "--rank", "4",
+                 "-o", str(out)]) == 0  # fmt: skip
+    results = json.loads((out / "results.json").read_text())
+    labels = [r["label"] for r in results["runs"]]
+    assert labels == ["INVERSE", "EKF(2-NN-FLOW) +10°", "HYBRID(2-NN-FLOW)", "EKF(DECONV) +10°", "HYBRID(DECONV)"]
+    for r in results["runs"]:
+        assert r["trajectory"] == 1 and r["frames"] == 8 and r["fps"] > 0 and len(r["rmse_deg"]) == 4
+        assert r["diverged"] or all(np.isfinite(r["rmse_deg"]))
+    printed = capsys.readouterr().out
+    assert "| EKF(DECONV) +10° |" in printed and (out / "results.md").read_text() in printed
+    plots = sorted(p.name for p in out.glob("*.png"))
+    assert len(plots) == 5 and "trajectory1_ekf_2nnflow_10deg.png" in plots
+    image = cv2.imread(str(out / plots[0]))
+    assert image is not None and image.shape[0] > 300 and image.std() > 10
+
+
+def test_occlusion_experiment_scores_against_the_simulator(tmp_path, occluder, capsys):
+    run = _train(tmp_path, occluder, "forward", "--model", "knnflow", "--epochs", "1", name="knn1")
+    out = tmp_path / "occ"
+    assert main(["occlusion", "--forward", str(run), "--data", str(occluder), "--pairs", "6", "-o", str(out)]) == 0
+    results = json.loads((out / "results.json").read_text())
+    assert results["pairs"] == 6 and len(results["tuning_on_val"]) == 10
+    test = results["test"]
+    assert all(0 <= test[k] <= 1 for k in ("precision", "recall", "iou"))
+    assert test["true_occluded_pixels"] > 0, "some robot pixels of these pairs are hidden at x2"
+    grid = cv2.imread(str(out / "occlusion.png"))
+    assert grid is not None and grid.shape[0] == 4 * (4 * 34)  # o1, o2, predicted, truth; 4x scaled tiles
+    assert "precision | recall | IoU" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["track", "--inverse", "{inverse}", "--forward", "{nn}", "--data", "{smooth}", "-o", "{tmp}/t"], "piecewise constant"),
+        (["track", "--inverse", "{inverse}", "--forward", "{knn2}", "--data", "{smooth}", "--trajectory", "9",
+          "-o", "{tmp}/t"], "has no trajectory 9"),
+        (["track", "--inverse", "{knn2}", "--forward", "{knn2}", "--data", "{smooth}", "-o", "{tmp}/t"], "not an inverse model"),
+        (["eval", "inverse", "{knn2}", "--data", "{smooth}", "--split", "test", "-o", "{tmp}/e"], "not an inverse model"),
+        (["occlusion", "--forward", "{deconv}", "--data", "{smooth}", "-o", "{tmp}/o"], "needs a k-NN-FLOW"),
+        (["occlusion", "--forward", "{knn2}", "--data", "{smooth}", "--pairs", "0", "-o", "{tmp}/o"], "--pairs must be"),
+        (["train", "inverse", "--data", "{smooth}", "-o", "{tmp}/r"], "has no split 'train'"),
+    ],
+)  # fmt: skip
+def test_bad_input(tmp_path, runs, smooth, error_line, leftovers, args, message):
+    filled = [a.format(tmp=tmp_path, smooth=smooth, **runs) for a in args]
+    assert main(filled) == 1
+    assert re.search(message, error_line())
+    assert leftovers(tmp_path) == []
+
+
+def test_models_and_data_of_other_robots_are_rejected(tmp_path, runs, capsys):
+    from perceptcore.data import sim
+
+    dual = sim.generate(tmp_path / "dual6.h5", scene="dual6", mode="smooth", trajectories=1, frames=4, size=32,
+                        progress=False)  # fmt: skip
+    assert main(["track", "--inverse", str(runs["inverse"]), "--forward", str(runs["knn2"]), "--data", str(dual),
+                 "-o", str(tmp_path / "t")]) == 1  # fmt: skip
+    assert "has 6 joints and 32px images; the models take 4 joints" in capsys.readouterr().err
+    assert main(["eval", "inverse", str(runs["inverse"]), "--data", str(dual), "--split", "train",
+                 "-o", str(tmp_path / "e")]) == 1  # fmt: skip
+    assert "takes 32px images of 4 joints" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["dual6.h5"]
+
+
+def test_inverse_ddp_with_two_cpu_processes(tmp_path, tiny_arm4):
+    torchrun = Path(sys.executable).with_name("torchrun")
+    run = tmp_path / "ddp"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    done = subprocess.run([str(torchrun), "--standalone", "--nproc_per_node", "2", "-m", "perceptcore.cli", "train",
+                           "inverse", "--data", str(tiny_arm4), "--epochs", "1", "--batch-size", "8", "--device", "cpu",
+                           "-o", str(run)], capture_output=True, text=True, timeout=300, env=env)  # fmt: skip
+    assert done.returncode == 0, done.stderr[-3000:]
+    config = json.loads((run / "config.json").read_text())
+    assert config["kind"] == "inverse" and config["epoch"] == 1
+    assert done.stdout.count("wrote ") == 1, "only rank 0 reports and writes"

@@ -1,0 +1,55 @@
+"""The inverse CNN: shapes for both presets, input checks, checkpoints."""
+
+import pytest
+import torch
+
+from perceptcore.models import INVERSE_PRESETS, InverseCNN, InverseConfig, build_inverse, inverse_preset
+
+
+@pytest.mark.parametrize("preset", ["small", "paper"])
+def test_shapes_of_both_presets(preset):
+    config = INVERSE_PRESETS[preset]
+    with torch.device("meta"):  # the paper's CNN has 10^8 weights: shapes only
+        net = InverseCNN(4, config)
+        out = net(torch.empty(2, 3, config.image_size, config.image_size))
+    assert out.shape == (2, 4)
+    assert len([m for m in net.features if isinstance(m, torch.nn.Conv2d)]) == 5
+    assert len([m for m in net.head if isinstance(m, torch.nn.Linear)]) == 4
+    assert any(isinstance(m, torch.nn.Dropout) for m in net.head)
+
+
+def test_predict_takes_float_or_uint8_and_returns_radians():
+    net = InverseCNN(3, inverse_preset("small", 32))
+    net.normalizer.mean.copy_(torch.tensor([1.0, -2.0, 0.5]))
+    net.normalizer.scale.zero_()  # output = the mean, whatever the image
+    images = torch.rand(5, 3, 32, 32)
+    assert torch.allclose(net.predict(images), net.normalizer.mean.expand(5, 3))
+    as_bytes = (images * 255).round().byte().permute(0, 2, 3, 1)
+    assert net.predict(as_bytes).shape == (5, 3)
+
+
+@pytest.mark.parametrize(
+    ("images", "message"),
+    [
+        (torch.rand(2, 3, 16, 16), r"\[T, 3, 32, 32\] for this 32px model"),
+        (torch.rand(3, 32, 32), r"\[T, 3, 32, 32\]"),
+        (torch.full((1, 3, 32, 32), float("nan")), "NaN"),
+        (torch.zeros(1, 32, 32, 4, dtype=torch.uint8), r"\[T, H, W, 3\]"),
+    ],
+)
+def test_predict_rejects_bad_images(images, message):
+    with pytest.raises(ValueError, match=message):
+        InverseCNN(4, inverse_preset("small", 32)).predict(images)
+
+
+def test_config_round_trip_and_checks():
+    config = inverse_preset("small", 48)
+    assert InverseConfig.from_dict(config.to_dict()) == config
+    net = build_inverse({"dof": 2, "cnn": config.to_dict()})
+    assert net.predict(torch.rand(1, 3, 48, 48)).shape == (1, 2)
+    with pytest.raises(ValueError, match="5 convolutions"):
+        InverseConfig(64, config.convs[:4], config.fc)
+    with pytest.raises(ValueError, match="too small"):
+        InverseCNN(2, inverse_preset("small", 8))
+    with pytest.raises(ValueError, match="unknown preset"):
+        inverse_preset("huge")

@@ -1,0 +1,51 @@
+"""Occlusion detection from flow symmetry, on models whose flows are known."""
+
+import pytest
+import torch
+
+from perceptcore.models import Deconv, KNNFlow, trunk_preset
+from perceptcore.occlusion import detect_occlusion, flow_between, symmetry_error
+
+
+def _constant_flow_model(dx: float) -> KNNFlow:
+    """A 1-NN-FLOW whose flow is dx pixels along x for any pair of states."""
+    model = KNNFlow(2, 1, trunk_preset("small", 16))
+    torch.nn.init.zeros_(model.branch.head.weight)
+    with torch.no_grad():
+        model.branch.head.bias.copy_(torch.tensor([dx / model.flow_scale, 0.0]))
+    return model.eval()
+
+
+def test_flow_and_symmetry_of_a_known_flow():
+    x1, x2 = torch.tensor([0.1, 0.2]), torch.tensor([-0.3, 0.4])
+    model = _constant_flow_model(1.5)
+    flow = flow_between(model, x1, x2)
+    assert flow.shape == (2, 16, 16)
+    assert torch.allclose(flow[0], torch.full((16, 16), 1.5)) and torch.allclose(flow[1], torch.zeros(16, 16))
+    # Both ways the same flow: nothing comes back, every pixel is 3 px off.
+    assert torch.allclose(symmetry_error(model, x1, x2), torch.full((16, 16), 3.0))
+    assert torch.allclose(symmetry_error(_constant_flow_model(0.0), x1, x2), torch.zeros(16, 16))
+
+
+def test_detection_keeps_to_the_robot_and_the_threshold():
+    x1, x2 = torch.tensor([0.1, 0.2]), torch.tensor([-0.3, 0.4])
+    model = _constant_flow_model(1.5)
+    robot = torch.zeros(16, 16, dtype=torch.bool)
+    robot[4:8, 4:8] = True
+    assert torch.equal(detect_occlusion(model, x1, x2, threshold=2.0, robot=robot), robot)
+    assert not detect_occlusion(model, x1, x2, threshold=4.0, robot=robot).any()
+    # Without a mask, the robot is where the flow moves pixels: here everywhere.
+    assert detect_occlusion(model, x1, x2, threshold=2.0).all()
+    assert not detect_occlusion(_constant_flow_model(0.0), x1, x2, threshold=0.1).any()
+
+
+def test_bad_input():
+    model = _constant_flow_model(1.0)
+    with pytest.raises(ValueError, match="x2 must have 2 joints"):
+        flow_between(model, torch.zeros(2), torch.zeros(3))
+    with pytest.raises(ValueError, match="x1 contains NaN"):
+        flow_between(model, torch.tensor([float("nan"), 0.0]), torch.zeros(2))
+    with pytest.raises(ValueError, match="robot mask must be"):
+        detect_occlusion(model, torch.zeros(2), torch.ones(2), robot=torch.ones(8, 8, dtype=torch.bool))
+    with pytest.raises(ValueError, match="needs a k-NN-FLOW"):
+        flow_between(Deconv(2, trunk_preset("small", 16)), torch.zeros(2), torch.ones(2))

@@ -1,0 +1,210 @@
+"""Trackers against references: exact Jacobians, the closed-form Kalman filter, dense Gaussians."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from perceptcore.models import Deconv, KNNFlow, ReferenceSet, trunk_preset
+from perceptcore.tracking import (ForwardEKF, HybridTracker, InverseTracker, PixelNoise, fit_pixel_noise,
+                                  fit_state_noise, linearize, lowrank_log_likelihood)  # fmt: skip
+
+
+class LinearCamera(nn.Module):
+    """A toy forward model g(x) = A x + b with images of 3 x S x S values."""
+
+    def __init__(self, dof: int, size: int) -> None:
+        super().__init__()
+        self.dof, self.image_size = dof, size
+        m = 3 * size * size
+        self.register_buffer("A", torch.randn(m, dof, dtype=torch.float64) * 0.05)
+        self.register_buffer("b", torch.full((m,), 0.5, dtype=torch.float64))
+
+    def measurement_function(self, x):
+        return lambda v: (self.A @ v + self.b).view(3, self.image_size, self.image_size)
+
+
+def _central_differences(g, x, eps=1e-6):
+    columns = [(g(x + eps * e) - g(x - eps * e)).reshape(-1) / (2 * eps) for e in torch.eye(len(x), dtype=x.dtype)]
+    return torch.stack(columns, dim=1)
+
+
+@pytest.mark.parametrize("kind", ["knnflow1", "knnflow2", "deconv"])
+def test_jacobian_matches_central_differences(kind):
+    trunk = trunk_preset("small", 16)
+    if kind == "deconv":
+        model = Deconv(4, trunk)
+    else:
+        model = KNNFlow(4, int(kind[-1]), trunk)
+        torch.nn.init.normal_(model.branch.head.weight, std=0.05)  # flows of a few pixels
+        model.set_references(ReferenceSet(torch.rand(50, 4), torch.randint(0, 256, (50, 16, 16, 3), dtype=torch.uint8),
+                                          torch.arange(50)))  # fmt: skip
+    model = model.double().eval()
+    x = torch.rand(4, dtype=torch.float64)
+    g, J = linearize(model, x)
+    assert J.shape == (3 * 16 * 16, 4) and J.dtype == torch.float64
+    numeric = _central_differences(model.measurement_function(x), x)
+    assert float(J.abs().max()) > 1e-4, "a zero Jacobian would pass trivially"
+    assert torch.allclose(J, numeric, rtol=1e-5, atol=1e-7)
+    assert torch.allclose(g, model.measurement_function(x)(x).reshape(-1))
+
+
+def test_nearest_neighbour_has_no_jacobian():
+    from perceptcore.models import NearestNeighbor
+
+    with pytest.raises(ValueError, match="piecewise constant"):
+        linearize(NearestNeighbor(4, 16), torch.zeros(4))
+
+
+def _dense_kalman(x, x_prev, P, A, b, R, Q, z, dt, first):
+    if not first:
+        x, x_prev = x + (x - x_prev) * dt, x
+        P = P + Q
+    S = A @ P @ A.T + R
+    K = P @ A.T @ np.linalg.inv(S)
+    r = z - (A @ x + b)
+    loglik = -0.5 * (r @ np.linalg.solve(S, r) + np.linalg.slogdet(S)[1] + len(r) * math.log(2 * math.pi))
+    return x + K @ r, x_prev, (np.eye(len(x)) - K @ A) @ P, loglik, r
+
+
+def test_ekf_on_a_linear_gaussian_model_is_the_kalman_filter():
+    torch.manual_seed(3)
+    camera = LinearCamera(3, 4)
+    m = 3 * 4 * 4
+    U, _ = torch.linalg.qr(torch.randn(m, 5, dtype=torch.float64))
+    noise = PixelNoise(U, torch.tensor([0.3, 0.2, 0.1, 0.05, 0.0], dtype=torch.float64), 0.01)
+    R = (U @ torch.diag(noise.s) @ U.T).numpy() + 0.01 * np.eye(m)
+    x0, P0 = torch.tensor([0.1, -0.2, 0.3], dtype=torch.float64), 0.04 * torch.eye(3, dtype=torch.float64)
+    ekf = ForwardEKF(camera, noise, x0, P0, dt=0.5, gamma=1e-4)
+    x, x_prev, P = x0.numpy(), x0.numpy(), P0.numpy()
+    A, b = camera.A.numpy(), camera.b.numpy()
+    for t in range(6):
+        truth = np.array([0.05 * t, 0.02 * t, -0.03 * t])
+        image = torch.from_numpy(A @ truth + b + 0.02 * np.random.default_rng(t).standard_normal(m)).view(3, 4, 4)
+        if t:
+            ekf.predict()
+        ekf.update(image.float())
+        z = image.float().double().reshape(-1).numpy()
+        x, x_prev, P, loglik, residual = _dense_kalman(x, x_prev, P, A, b, R, 1e-4 * np.eye(3), z, 0.5, t == 0)
+        assert np.allclose(ekf.x.numpy(), x, atol=1e-9)
+        assert np.allclose(ekf.P.numpy(), P, atol=1e-10)
+        assert np.allclose(ekf.y.numpy(), residual, atol=1e-12)
+        assert ekf.log_likelihood == pytest.approx(loglik, rel=1e-9)
+
+
+def test_lowrank_log_likelihood_matches_a_dense_gaussian():
+    m, n = 60, 3
+    J = torch.randn(m, n, dtype=torch.float64) * 0.1
+    P = torch.tensor([[0.3, 0.1, 0.0], [0.1, 0.2, 0.0], [0.0, 0.0, 1e-12]], dtype=torch.float64)  # near singular
+    noise = fit_pixel_noise(torch.randn(40, m, dtype=torch.float64) * 0.2, rank=6)
+    r = torch.randn(m, dtype=torch.float64) * 0.3
+    S = J @ P @ J.T + noise.U @ torch.diag(noise.s) @ noise.U.T + noise.sigma2 * torch.eye(m, dtype=torch.float64)
+    dense = torch.distributions.MultivariateNormal(torch.zeros(m, dtype=torch.float64), S).log_prob(r)
+    assert lowrank_log_likelihood(r, J, P, noise) == pytest.approx(float(dense), rel=1e-10)
+
+
+def test_pixel_noise_is_the_ppca_fit_of_the_residuals():
+    m, rank = 40, 3
+    basis, _ = torch.linalg.qr(torch.randn(m, rank, dtype=torch.float64))
+    residuals = torch.randn(4000, rank, dtype=torch.float64) * torch.tensor([2.0, 1.0, 0.5]) @ basis.T
+    residuals += 0.1 * torch.randn(4000, m, dtype=torch.float64)
+    noise = fit_pixel_noise(residuals, rank)
+    assert noise.U.shape == (m, rank) and torch.allclose(noise.U.T @ noise.U, torch.eye(rank, dtype=torch.float64))
+    assert noise.sigma2 == pytest.approx(0.01, rel=0.1)
+    assert torch.allclose(noise.s, torch.tensor([4.0, 1.0, 0.25], dtype=torch.float64), rtol=0.1)
+    assert torch.allclose(noise.U @ noise.U.T @ basis, basis, atol=0.05), "the top directions are the true ones"
+    with pytest.raises(ValueError, match="residuals must be"):
+        fit_pixel_noise(torch.zeros(1, m))
+
+
+def test_state_noise_is_the_second_moment():
+    errors = torch.tensor([[1.0, 0.0], [0.0, 2.0], [1.0, 2.0]])
+    assert torch.allclose(fit_state_noise(errors), torch.tensor([[2.0, 2.0], [2.0, 8.0]], dtype=torch.float64) / 3)
+
+
+class _Oracle(nn.Module):
+    """An inverse model that reads the state off a LinearCamera image exactly (least squares)."""
+
+    def __init__(self, camera: LinearCamera) -> None:
+        super().__init__()
+        self.camera, self.dof, self.image_size = camera, camera.dof, camera.image_size
+
+    def predict(self, images):
+        flat = images.reshape(len(images), -1).double() - self.camera.b
+        return torch.linalg.lstsq(self.camera.A, flat.T).solution.T
+
+
+def test_hybrid_and_inverse_trackers_follow_the_state():
+    camera = LinearCamera(2, 4)
+    noise = PixelNoise(torch.zeros(48, 0, dtype=torch.float64), torch.zeros(0, dtype=torch.float64), 1e-4)
+    inverse = _Oracle(camera)
+    hybrid = HybridTracker(inverse, camera, noise, 1e-4 * torch.eye(2), gamma=1.0)  # loose dynamics: the data lead
+    plain = InverseTracker(inverse)
+    for t in range(5):
+        truth = torch.tensor([0.1 * t, -0.05 * t], dtype=torch.float64)
+        image = camera.measurement_function(truth)(truth).float()
+        for tracker in (hybrid, plain):
+            if t:
+                tracker.predict()
+            tracker.update(image)
+            assert torch.allclose(tracker.x, truth, atol=1e-3)
+    assert plain.P is None and plain.y is None
+    assert hybrid.log_likelihood is not None and hybrid.y.shape == (48,)
+
+
+def test_trackers_reject_bad_input():
+    camera = LinearCamera(2, 4)
+    noise = PixelNoise(torch.zeros(48, 0, dtype=torch.float64), torch.zeros(0, dtype=torch.float64), 1e-2)
+    with pytest.raises(ValueError, match="P0 must be"):
+        ForwardEKF(camera, noise, torch.zeros(2), torch.eye(3))
+    with pytest.raises(ValueError, match="the prior has 3 joints but the forward model 2"):
+        ForwardEKF(camera, noise, torch.zeros(3), torch.eye(3))
+    with pytest.raises(ValueError, match="NaN"):
+        ForwardEKF(camera, noise, torch.tensor([0.0, float("nan")]), torch.eye(2))
+    wrong = PixelNoise(torch.zeros(12, 0, dtype=torch.float64), torch.zeros(0, dtype=torch.float64), 1e-2)
+    with pytest.raises(ValueError, match="pixel noise is for 12 values"):
+        ForwardEKF(camera, wrong, torch.zeros(2), torch.eye(2))
+    ekf = ForwardEKF(camera, noise, torch.zeros(2), torch.eye(2))
+    with pytest.raises(ValueError, match=r"\[3, 4, 4\]"):
+        ekf.update(torch.zeros(3, 8, 8))
+    with pytest.raises(ValueError, match=r"uint8 image must have shape \[4, 4, 3\]"):
+        ekf.update(torch.zeros(8, 8, 3, dtype=torch.uint8))
+    with pytest.raises(ValueError, match="NaN"):
+        ekf.update(torch.full((3, 4, 4), float("nan")))
+
+
+class BlobCamera(nn.Module):
+    """A nonlinear toy forward model: a Gaussian blob whose centre is the 2-D state."""
+
+    dof, image_size = 2, 16
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.register_buffer("grid", torch.stack(torch.meshgrid(torch.arange(16.0), torch.arange(16.0), indexing="xy")))
+
+    def render(self, x):
+        centre = 7.5 + 5 * x.view(-1, 2, 1, 1)
+        g = torch.exp(-((self.grid - centre) ** 2).sum(1) / 8.0)
+        return torch.stack([g, 0.5 * g, 1 - g], 1)
+
+    def measurement_function(self, x):
+        return lambda v: self.render(v)[0]
+
+
+@pytest.mark.parametrize("offset", [0.2, 0.4])
+def test_ekf_on_a_nonlinear_model_converges_from_a_bad_prior(offset):
+    camera = BlobCamera()
+    truth = torch.tensor([0.3, -0.2])
+    frame = camera.render(truth)[0] + 0.01 * torch.randn(3, 16, 16)
+    noise = PixelNoise(torch.zeros(768, 0, dtype=torch.float64), torch.zeros(0, dtype=torch.float64), 1e-4)
+    ekf = ForwardEKF(camera, noise, truth + offset, offset**2 * torch.eye(2), dt=0.0, gamma=1e-4)
+    errors = []
+    for t in range(10):
+        if t:
+            ekf.predict()
+        ekf.update(frame)
+        errors.append(float((ekf.x - truth).norm()))
+    assert errors[-1] < 0.05 * offset and errors[-1] < errors[0]
+    assert float(torch.linalg.eigvalsh(ekf.P).max()) < 1e-3, "the filter is confident once it has converged"
