@@ -1,13 +1,10 @@
 #!/usr/bin/env bash
-# The main job (for now): set up, then run the micro-benchmarks of the C++ core and the trackers, each
-# against its anchor in one process. Tables go to the terminal, JSON to bench/results/.
+# The main job: set up, then `perceptcore demo` (the paper's Fig. 1 loop from nothing: render a
+# small arm4 dataset, train a 1-NN-FLOW and an inverse CNN briefly, estimate a state from a
+# camera image, plan a path from it, predict the video along it). Writes ./demo/report.md.
+# Extra arguments go to `perceptcore demo`.
 set -euo pipefail
 repo="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 bash "$repo/scripts/setup.sh"
-cd "$repo/bench"
-mkdir -p results
-for name in warp knn kalman tracking; do
-  echo
-  echo "[main] bench_$name.py"
-  ../.venv/bin/python "bench_$name.py" --json "results/$name.json" "$@"
-done
+cd "$repo"
+.venv/bin/perceptcore demo -o demo "$@"

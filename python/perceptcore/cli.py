@@ -252,6 +252,37 @@ def _add_occlusion(commands: argparse._SubParsersAction) -> None:
     o.add_argument("-o", "--output", required=True, metavar="OUT_DIR")
 
 
+def _add_demo(commands: argparse._SubParsersAction) -> None:
+    d = commands.add_parser("demo", help="the paper's Fig. 1 loop from nothing, in minutes: estimate, plan, predict")
+    d.add_argument("-o", "--output", default="demo", metavar="DIR", help="where it writes (default ./demo)")
+    d.add_argument("--frames", type=int, default=6000, help="frames rendered for training (default 6000)")
+    d.add_argument("--size", type=int, default=64, help="image size (default 64)")
+    d.add_argument("--minutes", type=float, default=2.5, help="training budget of each model (default 2.5)")
+    d.add_argument("--track-frames", type=int, default=150, help="frames of the unseen trajectory (default 150)")
+    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--workers", type=int, default=2, help="rendering processes (default 2)")
+
+
+def _run_demo(args: argparse.Namespace) -> None:
+    from .experiments.demo import DemoOptions, run_demo
+
+    started = time.monotonic()
+    options = DemoOptions(frames=args.frames, size=args.size, forward_minutes=args.minutes, inverse_minutes=args.minutes,
+                          track_frames=args.track_frames, seed=args.seed, workers=args.workers)  # fmt: skip
+    results = run_demo(args.output, options)
+    loop = results["loop"]
+    print(f"\ninverse model: the true state {_deg(loop['true_state_deg'])} was estimated as {_deg(loop['estimate_deg'])}")
+    print(f"predicted {loop['path_frames']} frames along the planned path: mean L1 {loop['prediction_mean_l1']:.4f} "
+          f"against the simulator")  # fmt: skip
+    out = args.output
+    print(f"wrote {out}/report.md, {out}/demo_prediction.mp4 (and .gif, _strip.png), {out}/demo_tracking.png "
+          f"in {time.monotonic() - started:.0f} s")  # fmt: skip
+
+
+def _deg(values: list[float]) -> str:
+    return "(" + ", ".join(f"{v:.1f}°" for v in values) + ")"
+
+
 def _run_occlusion(args: argparse.Namespace) -> None:
     from .experiments.occlusion import occlusion_experiment, results_markdown
 
@@ -328,6 +359,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_eval_predict(commands)
     _add_track(commands)
     _add_occlusion(commands)
+    _add_demo(commands)
     return parser
 
 
@@ -335,7 +367,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         commands = {"data": _run_data, "train": _run_train, "eval": _run_eval, "predict": _run_predict, "track": _run_track,
-                    "occlusion": _run_occlusion}
+                    "occlusion": _run_occlusion, "demo": _run_demo}
         commands[args.command](args)
     except USER_ERRORS as err:
         print(f"perceptcore: error: {err}", file=sys.stderr)
