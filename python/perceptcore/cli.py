@@ -252,6 +252,24 @@ def _add_occlusion(commands: argparse._SubParsersAction) -> None:
     o.add_argument("-o", "--output", required=True, metavar="OUT_DIR")
 
 
+def _add_reproduce(commands: argparse._SubParsersAction) -> None:
+    r = commands.add_parser("reproduce", help="every experiment of the paper into DIR/report.md and report.html")
+    r.add_argument("--preset", choices=["tiny", "small", "paper"], default="small",
+                   help="small: 2 CPU cores, under two hours (default); paper: 256 px, for a GPU; tiny: minutes")  # fmt: skip
+    r.add_argument("--stages", type=_names, default=None,
+                   help="only these stages or groups (data, train, eval, video, track, occlusion, report)")  # fmt: skip
+    r.add_argument("--device", default="auto")
+    r.add_argument("-o", "--output", required=True, metavar="DIR")
+
+
+def _run_reproduce(args: argparse.Namespace) -> None:
+    from .experiments.reproduce import reproduce
+
+    done = reproduce(args.output, args.preset, args.stages, device=args.device)
+    ran = [name for name, d in done.items() if not d["cached"]]
+    print(f"wrote {args.output}/report.md and report.html ({len(ran)} stages run, {len(done) - len(ran)} cached)")
+
+
 def _add_demo(commands: argparse._SubParsersAction) -> None:
     d = commands.add_parser("demo", help="the paper's Fig. 1 loop from nothing, in minutes: estimate, plan, predict")
     d.add_argument("-o", "--output", default="demo", metavar="DIR", help="where it writes (default ./demo)")
@@ -360,6 +378,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_track(commands)
     _add_occlusion(commands)
     _add_demo(commands)
+    _add_reproduce(commands)
     return parser
 
 
@@ -367,7 +386,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         commands = {"data": _run_data, "train": _run_train, "eval": _run_eval, "predict": _run_predict, "track": _run_track,
-                    "occlusion": _run_occlusion, "demo": _run_demo}
+                    "occlusion": _run_occlusion, "demo": _run_demo,
+                    "reproduce": _run_reproduce}
         commands[args.command](args)
     except USER_ERRORS as err:
         print(f"perceptcore: error: {err}", file=sys.stderr)

@@ -1,0 +1,327 @@
+"""``perceptcore reproduce``: every experiment of the paper, and ours past it, into one report.
+
+Stages (``--stages`` picks groups or single stages by name):
+
+- ``data/<set>``: arm4 and dual6 uniform (Table I), arm4 linear trajectories (Table II, the
+  real-robot protocol scaled from its 500 trajectories), arm4 smooth test trajectories
+  (tracking) and arm4 uniform with the occluder (occlusion);
+- ``train/<set>/<model>``: 1-, 2-, 5-NN-FLOW, DECONV, GAN and 1-NN on each of the first three,
+  the inverse CNN on arm4 uniform, a 1-NN-FLOW on the occluder set;
+- ``eval/table1``, ``eval/table2``, ``video`` (a Fig. 5b-style strip), ``track``, ``occlusion``;
+- ``report``: ``report.md`` and a self-contained ``report.html``.
+
+Each stage is cached in ``DIR/stages/<name>/`` under a key of its configuration and of the keys
+of the stages it reads: a rerun, or a run after an interruption, redoes only what changed or is
+missing. A stage left out by ``--stages`` must already be done with the same configuration.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import platform
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from importlib.metadata import version
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .._io import atomic_output, write_png
+from ..data import open as open_dataset
+from ..data import sim
+from ..models.checkpoint import load_model
+from .eval_forward import evaluate_forward
+from .figures import labelled_grid, to_uint8
+from .occlusion import occlusion_experiment
+from .report import Report
+from .track import track_experiment
+from .train_forward import train_forward
+from .train_inverse import evaluate_inverse, train_inverse
+from .training import TrainOptions
+
+FORWARD = (("knnflow", 5), ("knnflow", 2), ("knnflow", 1), ("deconv", 1), ("gan", 1), ("nn", 1))  # the paper's order
+NAMES = {("knnflow", 5): "5-NN-FLOW", ("knnflow", 2): "2-NN-FLOW", ("knnflow", 1): "1-NN-FLOW", ("deconv", 1): "DECONV",
+         ("gan", 1): "GAN", ("nn", 1): "1-NN"}  # fmt: skip
+# The paper's Tables I (simulated WAM and PR2) and II (real WAM): (mean L1, RMS).
+PAPER_TABLE1 = {
+    "arm4": {"5-NN-FLOW": (0.00255, 0.02319), "2-NN-FLOW": (0.00222, 0.02171), "1-NN-FLOW": (0.00183, 0.01905),
+             "DECONV": (0.00726, 0.02871), "GAN": (0.03552, 0.04262), "1-NN": (0.00838, 0.06471)},
+    "dual6": {"5-NN-FLOW": (0.00878, 0.04546), "2-NN-FLOW": (0.00867, 0.04843), "1-NN-FLOW": (0.00616, 0.03868),
+              "DECONV": (0.01567, 0.04566), "GAN": (0.12373, 0.08151), "1-NN": (0.02617, 0.12283)},
+}  # fmt: skip
+PAPER_TABLE2 = {"5-NN-FLOW": (0.01246, 0.02852), "2-NN-FLOW": (0.01084, 0.02269), "1-NN-FLOW": (0.01223, 0.02510),
+                "DECONV": (0.01303, 0.02832), "GAN": (0.01417, 0.03017), "1-NN": (0.01786, 0.05210)}  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Preset:
+    size: int
+    uniform: dict  # split counts of the uniform sets
+    linear_trajectories: int
+    linear_frames: int
+    smooth_trajectories: int
+    smooth_frames: int
+    forward_minutes: float | None  # budget per forward model (None: forward_epochs)
+    inverse_minutes: float | None
+    epochs: int | None  # instead of minutes (tiny)
+    model_preset: str
+    pairs: int
+    offsets: tuple[float, ...] = (10.0, 20.0)
+
+
+PRESETS = {
+    # End-to-end in minutes, for tests: tiny data, one epoch each.
+    "tiny": Preset(32, {"reference": 60, "train": 60, "val": 20, "test": 20}, 30, 6, 1, 16, None, None, 1, "small", 8),
+    # 2 CPU cores, within two hours.
+    "small": Preset(64, {"reference": 4000, "train": 6000, "val": 500, "test": 1000}, 100, 60, 3, 450, 5.0, 10.0,
+                    None, "small", 200),
+    # The paper's sizes: for a GPU.
+    "paper": Preset(256, {"reference": 10000, "train": 20000, "val": 1000, "test": 1000}, 500, 100, 5, 450, 60.0, 60.0,
+                    None, "paper", 500),
+}  # fmt: skip
+GROUPS = ("data", "train", "eval", "video", "track", "occlusion", "report")
+
+
+class Pipeline:
+    """Runs named stages, each cached under the key of its configuration."""
+
+    def __init__(self, out: Path, selected: list[str] | None, progress: bool) -> None:
+        self.out, self.selected, self.progress = out, selected, progress
+        self.done: dict[str, dict] = {}
+
+    def _wanted(self, name: str) -> bool:
+        return self.selected is None or any(name == s or name.startswith(s.rstrip("/") + "/") for s in self.selected)
+
+    def run(self, name: str, config: dict, fn: Callable[[Path], dict]) -> dict:
+        """The stage's result: cached when its key matches, else computed by ``fn(folder)``."""
+        key = hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode()).hexdigest()[:16]
+        folder = self.out / "stages" / name
+        record = folder / "stage.json"
+        if record.is_file():
+            stored = json.loads(record.read_text())
+            if stored["key"] == key:
+                self.done[name] = {**stored, "cached": True}
+                if self.progress:
+                    print(f"[reproduce] {name}: cached")
+                return stored["result"]
+        if not self._wanted(name):
+            raise ValueError(f"stage {name} is not done with this configuration; run it (add it to --stages)")
+        if folder.exists():
+            shutil.rmtree(folder)  # an interrupted or outdated stage starts over
+        folder.mkdir(parents=True)
+        if self.progress:
+            print(f"[reproduce] {name}: running")
+        started = time.monotonic()
+        result = fn(folder)
+        entry = {"key": key, "config": config, "result": result, "seconds": time.monotonic() - started}
+        with atomic_output(record) as tmp:
+            tmp.write_text(json.dumps(entry, indent=2, default=str))
+        self.done[name] = {**entry, "cached": False}
+        return result
+
+
+def reproduce(output: str | os.PathLike, preset: str = "small", stages: list[str] | None = None,
+              device: str = "auto", progress: bool = True) -> dict:  # fmt: skip
+    """Runs (or resumes) the whole reproduction into ``output``; returns the stage records."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
+    for s in stages or []:
+        if s.split("/")[0] not in GROUPS:
+            raise ValueError(f"--stages: unknown stage {s!r}; groups are {', '.join(GROUPS)}")
+    p = PRESETS[preset]
+    if preset == "paper" and not torch.cuda.is_available():
+        print("[reproduce] the paper preset trains 256 px models for hours each: it is meant for a GPU")
+    out = Path(output)
+    out.mkdir(parents=True, exist_ok=True)
+    pipe = Pipeline(out, stages, progress)
+    base = {"preset": dataclasses.asdict(p), "perceptcore": version("perceptcore")}
+
+    splits = ",".join(f"{k}={v}" for k, v in p.uniform.items())
+    n_uniform = sum(p.uniform.values())
+    data_specs = {
+        "arm4_uniform": dict(scene="arm4", mode="uniform", n=n_uniform, splits=splits, seed=0),
+        "dual6_uniform": dict(scene="dual6", mode="uniform", n=n_uniform, splits=splits, seed=1),
+        "arm4_linear": dict(scene="arm4", mode="linear", trajectories=p.linear_trajectories, frames=p.linear_frames,
+                            splits="reference=0.3,train=0.5,val=0.1,test=0.1", seed=2),
+        "arm4_smooth": dict(scene="arm4", mode="smooth", trajectories=p.smooth_trajectories, frames=p.smooth_frames,
+                            splits="test=1.0", seed=3),
+        "arm4_occluder": dict(scene="arm4", mode="uniform", n=n_uniform, occluder=True, splits=splits, seed=4),
+    }  # fmt: skip
+    data: dict[str, dict] = {}
+    for name, spec in data_specs.items():
+
+        def make(folder: Path, name=name, spec=spec) -> dict:
+            path = sim.generate(folder / f"{name}.h5", size=p.size, workers=2, progress=progress, **spec)
+            return {"path": str(path)}
+
+        data[name] = {"path": pipe.run(f"data/{name}", {**base, **spec}, make)["path"],
+                      "key": pipe.done[f"data/{name}"]["key"]}  # fmt: skip
+
+    def options(minutes: float | None, batch_size: int = 32) -> TrainOptions:
+        return TrainOptions(epochs=p.epochs, minutes=minutes, batch_size=batch_size, device=device, progress=progress)
+
+    runs: dict[tuple[str, str], str] = {}
+    for set_name in ("arm4_uniform", "dual6_uniform", "arm4_linear"):
+        for model, k in FORWARD:
+            tag = f"{model}{k}"
+
+            def fit(folder: Path, set_name=set_name, model=model, k=k) -> dict:
+                train_forward(folder / "run", data=data[set_name]["path"], model=model, k=k, preset=p.model_preset,
+                              options=options(p.forward_minutes))  # fmt: skip
+                return {"run": str(folder / "run")}
+
+            config = {**base, "data": data[set_name]["key"], "model": model, "k": k, "device": device}
+            runs[(set_name, tag)] = pipe.run(f"train/{set_name}/{tag}", config, fit)["run"]
+
+    def fit_inverse(folder: Path) -> dict:
+        train_inverse(folder / "run", data=data["arm4_uniform"]["path"], preset=p.model_preset,
+                      options=options(p.inverse_minutes, 64))  # fmt: skip
+        return {"run": str(folder / "run")}
+
+    runs[("arm4_uniform", "inverse")] = pipe.run("train/arm4_uniform/inverse",
+                                                 {**base, "data": data["arm4_uniform"]["key"], "device": device},
+                                                 fit_inverse)["run"]  # fmt: skip
+
+    def fit_occluder(folder: Path) -> dict:
+        train_forward(folder / "run", data=data["arm4_occluder"]["path"], model="knnflow", k=1, preset=p.model_preset,
+                      options=options(p.forward_minutes))  # fmt: skip
+        return {"run": str(folder / "run")}
+
+    runs[("arm4_occluder", "knnflow1")] = pipe.run("train/arm4_occluder/knnflow1",
+                                                   {**base, "data": data["arm4_occluder"]["key"], "device": device},
+                                                   fit_occluder)["run"]  # fmt: skip
+
+    def keys(*names: str) -> dict:
+        return {n: pipe.done[n]["key"] for n in names}
+
+    tables = {}
+    for table, sets in (("table1", ("arm4_uniform", "dual6_uniform")), ("table2", ("arm4_linear",))):
+
+        def evaluate(folder: Path, sets=sets) -> dict:
+            return {s: evaluate_forward([runs[(s, f"{m}{k}")] for m, k in FORWARD], data[s]["path"], folder / s,
+                                        device=device, progress=progress)["rows"] for s in sets}  # fmt: skip
+
+        names = [f"train/{s}/{m}{k}" for s in sets for m, k in FORWARD]
+        tables[table] = pipe.run(f"eval/{table}", {**base, **keys(*names)}, evaluate)
+
+    def video(folder: Path) -> dict:
+        return video_strip(folder, data["arm4_linear"]["path"],
+                           [runs[("arm4_linear", t)] for t in ("knnflow1", "deconv1", "gan1")], device)  # fmt: skip
+
+    strip = pipe.run("video", {**base, **keys(*(f"train/arm4_linear/{t}" for t in ("knnflow1", "deconv1", "gan1")))},
+                     video)  # fmt: skip
+
+    def track(folder: Path) -> dict:
+        results = track_experiment(runs[("arm4_uniform", "inverse")],
+                                   [runs[("arm4_uniform", "knnflow2")], runs[("arm4_uniform", "deconv1")]],
+                                   data["arm4_smooth"]["path"], folder, offsets=p.offsets, progress=progress)  # fmt: skip
+        return {"summary": results["summary"], "joint_names": results["joint_names"], "folder": str(folder)}
+
+    tracking = pipe.run("track", {**base, **keys("train/arm4_uniform/inverse", "train/arm4_uniform/knnflow2",
+                                                 "train/arm4_uniform/deconv1", "data/arm4_smooth")}, track)  # fmt: skip
+
+    def occlusion(folder: Path) -> dict:
+        results = occlusion_experiment(runs[("arm4_occluder", "knnflow1")], data["arm4_occluder"]["path"], folder,
+                                       pairs=p.pairs, progress=progress)  # fmt: skip
+        return {**results, "folder": str(folder)}
+
+    occluded = pipe.run("occlusion", {**base, **keys("train/arm4_occluder/knnflow1")}, occlusion)
+
+    def inverse_eval(folder: Path) -> dict:
+        return evaluate_inverse(runs[("arm4_uniform", "inverse")], data["arm4_uniform"]["path"], folder, device=device)
+
+    inverse = pipe.run("eval/inverse", {**base, **keys("train/arm4_uniform/inverse")}, inverse_eval)
+
+    def report(folder: Path) -> dict:
+        write_report(out, preset, tables, strip, tracking, occluded, inverse, pipe.done)
+        return {"report": str(out / "report.md")}
+
+    # The report always reflects this run's stage times, so it is never cached.
+    pipe.run("report", {**base, "time": time.time()}, report)
+    return pipe.done
+
+
+def video_strip(folder: Path, data: str, runs: list[str], device: str) -> dict:
+    """Fig. 5b: ground truth and each model along a test trajectory at t = 1, 20, 40, ..."""
+    test = open_dataset(data, split="test")
+    first = int(test.trajectory[0])
+    rows = torch.nonzero(test.trajectory == first).flatten()
+    rows = rows[torch.argsort(test.time[rows])]
+    shown = rows[np.unique(np.r_[0, np.arange(19, len(rows), 20)])[:8]]
+    grid = [("ground truth", test.images(shown).numpy())]
+    for run in runs:
+        model, config = load_model(run, device="cpu")
+        grid.append((config["name"], to_uint8(model.predict(test.states[shown]))))
+    write_png(folder / "strip.png", labelled_grid(grid, scale=max(1, 128 // test.image_size[0])))
+    return {"strip": str(folder / "strip.png"), "frames": [int(i) for i in (shown - rows[0]).tolist()]}
+
+
+def _machine() -> list[list[str]]:
+    cpu = platform.processor() or platform.machine()
+    try:
+        names = [line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                 if line.startswith("model name")]  # fmt: skip
+        cpu = names[0] if names else cpu
+    except OSError:
+        pass
+    gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "none"
+    rows = [["CPU", f"{cpu} ({os.cpu_count()} cores, torch {torch.get_num_threads()} threads)"], ["GPU", gpu],
+            ["Python", platform.python_version()], ["platform", platform.platform()]]  # fmt: skip
+    rows += [[pkg, version(pkg)] for pkg in ("perceptcore", "torch", "numpy", "pybullet", "h5py")]
+    return rows
+
+
+def write_report(out: Path, preset: str, tables: dict, strip: dict, tracking: dict, occluded: dict, inverse: dict,
+                 done: dict) -> None:  # fmt: skip
+    r = Report(f"perceptcore reproduction of Lambert et al. (ICRA 2018), preset {preset}")
+    r.paragraph("Pixels in [0, 1]. Mean L1: mean |o - ô| over all pixels and channels of all test images. RMS: "
+                "sqrt(mean (o - ô)²) per image, averaged over images. Paper numbers are the paper's own, on its "
+                "256 px renders of a WAM and a PR2; ours are PyBullet analogues (kuka_iiwa arms) at this preset's "
+                "size and training budget.")  # fmt: skip
+    r.heading("Table I: forward models on simulated data (uniform states)")
+    header = ["Model", "arm4 L1", "arm4 RMS", "paper WAM L1", "paper WAM RMS", "dual6 L1", "dual6 RMS", "paper PR2 L1",
+              "paper PR2 RMS"]  # fmt: skip
+    ours = {s: {row["model"]: row for row in rows} for s, rows in tables["table1"].items()}
+    rows = []
+    for name in NAMES.values():
+        a, d = ours["arm4_uniform"][name], ours["dual6_uniform"][name]
+        pa, pd = PAPER_TABLE1["arm4"][name], PAPER_TABLE1["dual6"][name]
+        rows.append([name, f"{a['mean_l1']:.5f}", f"{a['rms']:.4f}", f"{pa[0]:.5f}", f"{pa[1]:.4f}", f"{d['mean_l1']:.5f}",
+                     f"{d['rms']:.4f}", f"{pd[0]:.5f}", f"{pd[1]:.4f}"])  # fmt: skip
+    r.table(header, rows)
+    r.image(out / "stages" / "eval" / "table1" / "arm4_uniform" / "grid.png", "Fig. 5 analogue, arm4: ground truth, then each model")
+    r.image(out / "stages" / "eval" / "table1" / "dual6_uniform" / "grid.png", "Fig. 5 analogue, dual6")
+    r.heading("Table II: forward models, trajectory protocol (arm4 linear trajectories; the paper's real WAM)")
+    linear = {row["model"]: row for row in tables["table2"]["arm4_linear"]}
+    r.table(["Model", "arm4 L1", "arm4 RMS", "paper real WAM L1", "paper real WAM RMS"],
+            [[n, f"{linear[n]['mean_l1']:.5f}", f"{linear[n]['rms']:.4f}", f"{PAPER_TABLE2[n][0]:.5f}",
+              f"{PAPER_TABLE2[n][1]:.4f}"] for n in NAMES.values()])  # fmt: skip
+    r.image(strip["strip"], f"Fig. 5b analogue: a test trajectory at frames {', '.join(str(f + 1) for f in strip['frames'])}")
+    r.heading("Inverse model")
+    r.table(["Model", *inverse["joint_names"]], [["RMSE (degrees)", *(f"{v:.2f}" for v in inverse["rmse_deg"])]])
+    r.heading("Tracking (Fig. 7 analogue)")
+    names = tracking["joint_names"]
+    r.table(["Tracker", *names, *(f"{n} 2nd half" for n in names), "frames/s"],
+            [[s["label"], *(f"{v:.2f}" for v in s["rmse_deg"]), *(f"{v:.2f}" for v in s["second_half_rmse_deg"]),
+              f"{s['fps']:.1f}"] for s in tracking["summary"]])  # fmt: skip
+    for png in sorted(Path(tracking["folder"]).glob("trajectory0_*.png")):
+        r.image(png, f"trajectory 0: {png.stem.split('_', 1)[1]}")
+    r.heading("Occlusion detection (Fig. 6 analogue)")
+    if occluded["test"] is not None:
+        t = occluded["test"]
+        r.table(["pairs", "threshold (px)", "precision", "recall", "IoU"],
+                [[str(occluded["pairs"]), f"{occluded['threshold_px']:g}", f"{t['precision']:.3f}", f"{t['recall']:.3f}",
+                  f"{t['iou']:.3f}"]])  # fmt: skip
+    r.image(Path(occluded["folder"]) / "occlusion.png", "rows: o1, o2, predicted (red: occluded at x2), ground truth")
+    r.heading("Time per stage")
+    r.table(["stage", "seconds", ""], [[name, f"{d['seconds']:.0f}", "cached" if d["cached"] else ""]
+                                       for name, d in done.items()])  # fmt: skip
+    r.heading("Versions and hardware")
+    r.table(["", ""], _machine())
+    r.write(out)
