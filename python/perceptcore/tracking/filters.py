@@ -60,14 +60,16 @@ def linearize(model, x: Tensor) -> tuple[Tensor, Tensor]:
 
 
 def lowrank_log_likelihood(r: Tensor, J: Tensor, P: Tensor, noise: PixelNoise) -> float:
-    """log N(r; 0, J P J^T + R) in O(m (n + r)^2), by the matrix determinant lemma and Woodbury:
+    """log N(r; 0, J P J^T + R) in O(m n (n + r)), by the matrix determinant lemma and Woodbury:
     with W = [J U] and D = diag(P, s), S = sigma2 I + W D W^T and M = I + W^T W D / sigma2,
     log det S = m log sigma2 + log det M and r^T S^-1 r = (r^T r - (W^T r)^T D M^-1 W^T r / sigma2) / sigma2."""
-    m, s2 = r.numel(), noise.sigma2
-    W = torch.cat([J, noise.U], dim=1)
+    m, s2, U = r.numel(), noise.sigma2, noise.U
+    JtU = J.T @ U
+    # W^T W from its blocks, with U^T U = I (U is orthonormal): no m x (n + r) copy.
+    G = torch.cat([torch.cat([J.T @ J, JtU], 1), torch.cat([JtU.T, torch.eye(U.shape[1], dtype=J.dtype)], 1)])
     D = torch.block_diag(P, torch.diag(noise.s))
-    M = torch.eye(W.shape[1], dtype=W.dtype) + (W.T @ W) @ D / s2
-    Wr = W.T @ r
+    M = torch.eye(G.shape[0], dtype=G.dtype) + G @ D / s2
+    Wr = torch.cat([J.T @ r, U.T @ r])
     quad = (r @ r - Wr @ (D @ torch.linalg.solve(M, Wr)) / s2) / s2
     logdet = m * math.log(s2) + torch.linalg.slogdet(M)[1]
     return float(-0.5 * (quad + logdet + m * math.log(2 * math.pi)))
