@@ -37,7 +37,8 @@ def build_forward(config: dict) -> ForwardModel:
     if kind == "deconv":
         return Deconv(dof, trunk)
     if kind == "gan":
-        return CGAN(dof, trunk, int(config.get("latent", 8)), float(config.get("condition_noise", 0.05)))
+        return CGAN(dof, trunk, int(config.get("latent", 8)), float(config.get("condition_noise", 0.05)),
+                    float(config.get("reconstruction", 0.0)))  # runs from before the L1 term had none
     raise ValueError(f"unknown forward model {kind!r}; choose one of {', '.join(FORWARD_MODELS)}")
 
 

@@ -250,12 +250,15 @@ class Discriminator(nn.Module):
 class CGAN(ForwardModel):
     """Joint-conditioned GAN. The generator is the trunk (state + noise -> RGB); during training
     Gaussian noise of std ``condition_noise`` (in normalised units) on the condition stabilises
-    the adversarial game, as the paper describes."""
+    the adversarial game, as the paper describes. ``reconstruction`` weighs a pix2pix-style L1
+    term in the generator's loss (0: the pure adversarial loss, which on 2 CPU cores still gave
+    noise after 7 minutes)."""
 
-    def __init__(self, dof: int, config: TrunkConfig, latent: int = 8, condition_noise: float = 0.05) -> None:
+    def __init__(self, dof: int, config: TrunkConfig, latent: int = 8, condition_noise: float = 0.05,
+                 reconstruction: float = 100.0) -> None:  # fmt: skip
         super().__init__()
         self.dof, self.config, self.image_size = dof, config, config.image_size
-        self.latent, self.condition_noise = latent, condition_noise
+        self.latent, self.condition_noise, self.reconstruction = latent, condition_noise, reconstruction
         self.normalizer = StateNormalizer(dof)
         self.generator = Trunk(dof + latent, 3, config)
         self.discriminator = Discriminator(dof, config.image_size)
