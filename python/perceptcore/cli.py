@@ -238,6 +238,7 @@ def _add_track(commands: argparse._SubParsersAction) -> None:
     t.add_argument("--rank", type=int, default=16, help="rank of the fitted pixel noise (default 16)")
     t.add_argument("--gamma", type=float, default=1e-6, help="process noise Q = gamma I (default 1e-6)")
     t.add_argument("--dt", type=float, default=1.0, help="transition time step (default 1: constant velocity)")
+    t.add_argument("--iterations", type=int, default=1, help="linearisations per update (1: EKF, more: iterated EKF)")
     t.add_argument("--device", default="cpu")
     t.add_argument("-o", "--output", required=True, metavar="OUT_DIR")
 
@@ -316,7 +317,7 @@ def _run_track(args: argparse.Namespace) -> None:
 
     results = track_experiment(args.inverse, args.forward, args.data, args.output, trajectories=args.trajectory,
                                offsets=tuple(args.offsets), rank=args.rank, gamma=args.gamma, dt=args.dt,
-                               device=args.device)  # fmt: skip
+                               iterations=args.iterations, device=args.device)  # fmt: skip
     print(results_markdown(results))
     print(f"wrote {args.output}/results.md, results.json and {len(results['runs'])} plots")
 

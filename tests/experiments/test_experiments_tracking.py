@@ -116,6 +116,8 @@ def test_occlusion_experiment_scores_against_the_simulator(tmp_path, occluder, c
         (["track", "--inverse", "{inverse}", "--forward", "{knn2}", "--data", "{smooth}", "--trajectory", "9",
           "-o", "{tmp}/t"], "has no trajectory 9"),
         (["track", "--inverse", "{knn2}", "--forward", "{knn2}", "--data", "{smooth}", "-o", "{tmp}/t"], "not an inverse model"),
+        (["track", "--inverse", "{inverse}", "--forward", "{knn2}", "--data", "{smooth}", "--iterations", "0",
+          "-o", "{tmp}/t"], "iterations must be >= 1"),
         (["eval", "inverse", "{knn2}", "--data", "{smooth}", "--split", "test", "-o", "{tmp}/e"], "not an inverse model"),
         (["occlusion", "--forward", "{deconv}", "--data", "{smooth}", "-o", "{tmp}/o"], "needs a k-NN-FLOW"),
         (["occlusion", "--forward", "{knn2}", "--data", "{smooth}", "--pairs", "0", "-o", "{tmp}/o"], "--pairs must be"),

@@ -208,3 +208,24 @@ def test_ekf_on_a_nonlinear_model_converges_from_a_bad_prior(offset):
         errors.append(float((ekf.x - truth).norm()))
     assert errors[-1] < 0.05 * offset and errors[-1] < errors[0]
     assert float(torch.linalg.eigvalsh(ekf.P).max()) < 1e-3, "the filter is confident once it has converged"
+
+
+def test_iterated_ekf_is_the_ekf_on_a_linear_model_and_better_far_from_the_truth():
+    camera = LinearCamera(3, 4)
+    noise = PixelNoise(torch.zeros(48, 0, dtype=torch.float64), torch.zeros(0, dtype=torch.float64), 1e-3)
+    image = camera.measurement_function(None)(torch.tensor([0.2, -0.1, 0.3], dtype=torch.float64)).float()
+    one, three = (ForwardEKF(camera, noise, torch.zeros(3), 0.1 * torch.eye(3), iterations=i) for i in (1, 3))
+    one.update(image)
+    three.update(image)
+    assert torch.allclose(one.x, three.x, atol=1e-12) and torch.allclose(one.P, three.P, atol=1e-12)
+    blob, truth = BlobCamera(), torch.tensor([0.3, -0.2])
+    frame = blob.render(truth)[0]
+    pixel = PixelNoise(torch.zeros(768, 0, dtype=torch.float64), torch.zeros(0, dtype=torch.float64), 1e-4)
+    errors = []
+    for iterations in (1, 5):
+        ekf = ForwardEKF(blob, pixel, truth + 0.5, 0.25 * torch.eye(2), iterations=iterations)
+        ekf.update(frame)
+        errors.append(float((ekf.x - truth).norm()))
+    assert errors[1] < 0.1 * errors[0], "relinearising reaches what one linearisation cannot"
+    with pytest.raises(ValueError, match="iterations must be >= 1"):
+        ForwardEKF(camera, noise, torch.zeros(3), torch.eye(3), iterations=0)

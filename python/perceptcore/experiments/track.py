@@ -69,9 +69,11 @@ def rmse_deg(estimates: np.ndarray, truth: np.ndarray) -> list[float]:
 def track_experiment(inverse_run: str | os.PathLike, forward_runs: list[str | os.PathLike], data: str | os.PathLike,
                      output: str | os.PathLike, *, trajectories: list[int] | None = None,
                      offsets: tuple[float, ...] = (10.0, 20.0), rank: int = 16, gamma: float = 1e-6, dt: float = 1.0,
-                     device: str = "cpu", progress: bool = True) -> dict:  # fmt: skip
+                     iterations: int = 1, device: str = "cpu", progress: bool = True) -> dict:  # fmt: skip
     """Runs every tracker on every chosen trajectory of ``data``; writes ``results.md``,
     ``results.json`` and one Fig. 7-style PNG per trajectory, tracker and offset to ``output``."""
+    if iterations < 1:
+        raise ValueError(f"iterations must be >= 1, got {iterations}")
     dev = resolve_device(device)
     inverse, inv_config = load_model(inverse_run, kind="inverse", device=dev)
     inverse_val = Split(inv_config["data"], "val", NOISE_FRAMES)
@@ -97,6 +99,7 @@ def track_experiment(inverse_run: str | os.PathLike, forward_runs: list[str | os
     out = Path(output)
     out.mkdir(parents=True, exist_ok=True)
     names = store.joint_names
+    filter_name = "EKF" if iterations == 1 else f"IEKF{iterations}"
     runs: list[dict] = []
     for traj in chosen:
         rows = torch.nonzero(store.trajectory == traj).flatten()
@@ -108,9 +111,10 @@ def track_experiment(inverse_run: str | os.PathLike, forward_runs: list[str | os
             for offset in offsets:
                 x0 = torch.as_tensor(truth[0]) + math.radians(offset)
                 P0 = math.radians(offset) ** 2 * torch.eye(len(x0), dtype=torch.float64)
-                trackers.append((f"EKF({name})", offset, ForwardEKF(model, noise, x0, P0, dt=dt, gamma=gamma)))
-            trackers.append((f"HYBRID({name})", None, HybridTracker(inverse, model, noise, inverse_noise, dt=dt,
-                                                                     gamma=gamma)))  # fmt: skip
+                ekf = ForwardEKF(model, noise, x0, P0, dt=dt, gamma=gamma, iterations=iterations)
+                trackers.append((f"{filter_name}({name})", offset, ekf))
+            hybrid = HybridTracker(inverse, model, noise, inverse_noise, dt=dt, gamma=gamma, iterations=iterations)
+            trackers.append((f"HYBRID{'' if iterations == 1 else iterations}({name})", None, hybrid))
         for name, offset, tracker in trackers:
             label = name + (f" +{offset:g}°" if offset is not None else "")
             estimates, fps, diverged = run_tracker(tracker, images, len(names), f"trajectory {traj} {label}", progress)
@@ -123,7 +127,8 @@ def track_experiment(inverse_run: str | os.PathLike, forward_runs: list[str | os
                           f"{label}, trajectory {traj}", result["rmse_deg"])  # fmt: skip
             runs.append(result)
     results = {"data": str(data), "inverse": str(inverse_run), "forward": [str(r) for r in forward_runs],
-               "offsets_deg": list(offsets), "noise_rank": rank, "gamma": gamma, "dt": dt, "joint_names": names,
+               "offsets_deg": list(offsets), "noise_rank": rank, "gamma": gamma, "dt": dt, "iterations": iterations,
+               "joint_names": names,
                "runs": runs, "summary": summarize(runs)}  # fmt: skip
     write_results(out, "results", results, results_markdown(results))
     return results

@@ -109,10 +109,16 @@ class ForwardEKF(_Dynamics):
         x0, P0: the prior mean [n] and covariance [n, n], radians.
         dt: the transition's time step (1: constant velocity per frame).
         gamma: process noise Q = gamma I.
+        iterations: linearisations per update; 1 is the EKF, more the iterated EKF (Gauss-Newton
+            on the same prior, relinearised at each new estimate), for priors far from the truth.
     """
 
-    def __init__(self, model, noise: PixelNoise, x0, P0, *, dt: float = 1.0, gamma: float = 1e-6) -> None:
+    def __init__(self, model, noise: PixelNoise, x0, P0, *, dt: float = 1.0, gamma: float = 1e-6,
+                 iterations: int = 1) -> None:  # fmt: skip
         super().__init__(x0, P0, dt, gamma)
+        if iterations < 1:
+            raise ValueError(f"iterations must be >= 1, got {iterations}")
+        self.iterations = iterations
         if len(self.x) != model.dof:
             raise ValueError(f"the prior has {len(self.x)} joints but the forward model {model.dof}")
         m = 3 * model.image_size**2
@@ -122,11 +128,18 @@ class ForwardEKF(_Dynamics):
 
     def update(self, image: Tensor | np.ndarray) -> None:
         z = as_image(image, self.model.image_size).reshape(-1).double()
-        g, J = linearize(self.model, self.x)
-        J = J.double()
-        self.y = z - g.double()
-        self.log_likelihood = lowrank_log_likelihood(self.y, J, self.P, self.noise)
-        self.x, self.P = kalman_update(self.x, self.P, J, self.y, self.noise.U, self.noise.s, self.noise.sigma2)
+        prior, P = self.x, self.P
+        estimate = prior
+        for i in range(self.iterations):
+            g, J = linearize(self.model, estimate)
+            g, J = g.double(), J.double()
+            if i == 0:
+                self.y = z - g
+                self.log_likelihood = lowrank_log_likelihood(self.y, J, P, self.noise)
+            # The iterated EKF's residual: the measurement linearised at the estimate, seen from the prior.
+            residual = z - g - J @ (prior - estimate)
+            estimate, self.P = kalman_update(prior, P, J, residual, self.noise.U, self.noise.s, self.noise.sigma2)
+        self.x = estimate
 
 
 class InverseTracker:
@@ -154,12 +167,12 @@ class HybridTracker(ForwardEKF):
     (a linear Kalman update); the image then updates the state through the forward model."""
 
     def __init__(self, inverse, forward, noise: PixelNoise, inverse_noise: Tensor, *, dt: float = 1.0,
-                 gamma: float = 1e-6) -> None:  # fmt: skip
+                 gamma: float = 1e-6, iterations: int = 1) -> None:  # fmt: skip
         n = forward.dof
         if inverse.dof != n or inverse.image_size != forward.image_size:
             raise ValueError(f"the inverse model ({inverse.dof} joints, {inverse.image_size}px) and the forward model "
                              f"({n} joints, {forward.image_size}px) do not match")  # fmt: skip
-        super().__init__(forward, noise, torch.zeros(n), torch.eye(n), dt=dt, gamma=gamma)
+        super().__init__(forward, noise, torch.zeros(n), torch.eye(n), dt=dt, gamma=gamma, iterations=iterations)
         self.inverse = inverse
         self.R_inverse = torch.as_tensor(inverse_noise, dtype=torch.float64)
         if tuple(self.R_inverse.shape) != (n, n):
