@@ -28,7 +28,8 @@ CHUNK = 16  # frames per rendering task
 MAX_TRIES = 1000
 
 
-def _free_state(renderer: Renderer, rng: np.random.Generator) -> np.ndarray:
+def free_state(renderer: Renderer, rng: np.random.Generator) -> np.ndarray:
+    """A random joint state within the ranges in which no robot touches anything."""
     for _ in range(MAX_TRIES):
         state = rng.uniform(renderer.low, renderer.high)
         if not renderer.in_collision(state):
@@ -47,7 +48,7 @@ def _free_path(renderer: Renderer, make_path) -> np.ndarray:
 def linear_path(renderer: Renderer, rng: np.random.Generator, frames: int, fps: float, max_speed: float) -> np.ndarray:
     """[frames, n]: from a free start towards a random goal, scaled so no joint is faster than
     ``max_speed`` (rad/s)."""
-    start = _free_state(renderer, rng)
+    start = free_state(renderer, rng)
     goal = rng.uniform(renderer.low, renderer.high)
     duration = (frames - 1) / fps
     step = goal - start
@@ -81,7 +82,7 @@ def sample_states(renderer: Renderer, mode: str, rng: np.random.Generator, *, n:
                   frames: int, fps: float, max_speed: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
     """(states [N, n], trajectory [N], time [N]) for the mode."""
     if mode == "uniform":
-        states = np.stack([_free_state(renderer, rng) for _ in range(n)])
+        states = np.stack([free_state(renderer, rng) for _ in range(n)])
         return states, np.arange(n, dtype=np.int64), np.zeros(n)
     make = {"linear": linear_path, "smooth": smooth_path}.get(mode)
     if make is None:

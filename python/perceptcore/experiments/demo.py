@@ -57,13 +57,6 @@ def plan_path(renderer: Renderer, start: np.ndarray, goal: np.ndarray, fps: floa
     return None if any(renderer.in_collision(state) for state in path) else path
 
 
-def _free_state(renderer: Renderer, rng: np.random.Generator) -> np.ndarray:
-    while True:
-        state = rng.uniform(renderer.low, renderer.high)
-        if not renderer.in_collision(state):
-            return state
-
-
 def _clear(out: Path) -> None:
     """Removes what an earlier demo wrote into ``out`` (only the demo's own names)."""
     for path in [*out.glob("data/demo_*.h5"), *out.glob("runs/demo_*"), *out.glob("demo_*"), out / "report.md"]:
@@ -140,13 +133,13 @@ def _figure1_loop(out: Path, forward, inverse, opts: DemoOptions) -> dict:
     renderer = Renderer(make_scene("arm4"), opts.size)
     try:
         rng = np.random.default_rng(opts.seed + 2)
-        current = _free_state(renderer, rng)
+        current = sim.free_state(renderer, rng)
         image, _, _ = renderer.render(current)
         estimate = inverse.predict(torch.from_numpy(image[None]))[0].double().numpy()
         estimate = np.clip(estimate, renderer.low, renderer.high)
         path = None
         while path is None:
-            path = plan_path(renderer, estimate, _free_state(renderer, rng), opts.fps, math.radians(opts.max_speed_deg))
+            path = plan_path(renderer, estimate, sim.free_state(renderer, rng), opts.fps, math.radians(opts.max_speed_deg))
         truth = np.stack([renderer.render(state)[0] for state in path])
     finally:
         renderer.close()

@@ -61,8 +61,9 @@ def _pairs(store, split: str, count: int, rng: np.random.Generator) -> list[tupl
 
 
 def _evaluate_pairs(model: KNNFlow, store, renderer, pairs, desc: str, progress: bool) -> list[dict]:
-    """Symmetry error, robot pixels and (with a simulator) true occlusion of each pair."""
-    states = open_dataset(store.path).states
+    """Symmetry error, robot pixels and (with a simulator) true occlusion of each pair (``store``
+    holds the whole file, so a frame's index in the file is its item)."""
+    states = store.states
     out = []
     for i1, i2 in tqdm(pairs, desc=desc, unit="pair", disable=not progress):
         x1, x2 = states[i1].numpy(), states[i2].numpy()
@@ -72,15 +73,11 @@ def _evaluate_pairs(model: KNNFlow, store, renderer, pairs, desc: str, progress:
 
             item["robot"], item["truth"] = occlusion_truth(renderer, x1.astype(np.float64), x2.astype(np.float64))
         elif store.has_masks:
-            item["robot"] = store[_position(store, i1)]["mask"].numpy() == 1
+            item["robot"] = store[i1]["mask"].numpy() == 1
         else:
             item["robot"] = flow_between(model, x1, x2).norm(dim=0).numpy() > MOVING
         out.append(item)
     return out
-
-
-def _position(store, index: int) -> int:
-    return int(torch.nonzero(store.indices == index)[0])
 
 
 def scores(items: list[dict], threshold: float) -> dict:
@@ -141,11 +138,9 @@ def occlusion_experiment(forward_run: str | os.PathLike, data: str | os.PathLike
     # The figure shows the test pairs with the most occluded robot pixels (truth where known).
     key = (lambda it: it["truth"].sum()) if renderer is not None else (lambda it: (it["robot"] & (it["error"] > threshold)).sum())
     shown = sorted(test, key=key, reverse=True)[:figure_rows]
-    images = open_dataset(data)
     columns = {"o1": [], "o2": [], "predicted": [], "truth": []}
     for it in shown:
-        o1 = images.images([_position(images, it["i1"])])[0].numpy()
-        o2 = images.images([_position(images, it["i2"])])[0].numpy()
+        o1, o2 = store.images([it["i1"], it["i2"]]).numpy()
         columns["o1"].append(o1)
         columns["o2"].append(o2)
         columns["predicted"].append(overlay(o1, it["robot"], it["error"] > threshold))

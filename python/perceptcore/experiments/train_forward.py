@@ -25,8 +25,8 @@ from ..data import open as open_dataset
 from ..models.checkpoint import CONV_LAYOUT, FORWARD_MODELS, build_forward, model_name, save_run
 from ..models.forward import CGAN, KNNFlow, NearestNeighbor, ReferenceSet
 from ..models.presets import TrunkConfig, trunk_preset
-from .training import (Budget, Split, TrainOptions, distributed, fit, prepare_run, resolve_device, seed_everything,
-                       set_initial_lr)
+from .training import (Budget, Split, TrainOptions, distributed, fit, prepare_run, resolve_device,
+                       seed_everything)
 
 CANDIDATES = 10  # references a training sample draws from
 
@@ -102,7 +102,6 @@ def train_forward(run_dir: str | os.PathLike, *, data: str | os.PathLike, model:
             net.normalizer.fit(refs.states)
         net.to(device, memory_format=CONV_LAYOUT)
         optimizers = _optimizers(net, opts)
-        set_initial_lr(optimizers)
         config = prepare_run(run, config, net, optimizers, resume)
         if model == "nn":  # nothing to learn: validated and saved
             net.eval()

@@ -20,8 +20,8 @@ from torch.nn.parallel import DistributedDataParallel
 from .._io import write_results
 from ..models.checkpoint import CONV_LAYOUT, build_inverse, load_model
 from ..models.inverse import InverseCNN, InverseConfig, inverse_preset
-from .training import (Budget, Split, TrainOptions, distributed, fit, prepare_run, resolve_device, seed_everything,
-                       set_initial_lr)  # fmt: skip
+from .training import (Budget, Split, TrainOptions, distributed, fit, prepare_run, resolve_device,
+                       seed_everything)  # fmt: skip
 
 
 def inverse_section(preset: str, dof: int, image_size: int, dropout: float | None = None) -> dict:
@@ -56,7 +56,6 @@ def train_inverse(run_dir: str | os.PathLike, *, data: str | os.PathLike, preset
         net.normalizer.fit(train.states)
         net.to(device, memory_format=CONV_LAYOUT)
         optimizers = {"model": torch.optim.AdamW(net.parameters(), lr=opts.lr, weight_decay=opts.weight_decay)}
-        set_initial_lr(optimizers)
         config = prepare_run(run, config, net, optimizers, resume)
         module = DistributedDataParallel(net) if dd.world > 1 else net
         opt = optimizers["model"]

@@ -53,19 +53,22 @@ class Split:
 
     def __init__(self, path, name: str, limit: int | None = None) -> None:
         parts = [open_dataset(path, split=part.strip()) for part in name.split(",")]
-        if sum(len(ds) for ds in parts) == 0:
+        total = sum(len(ds) for ds in parts)
+        if total == 0:
             raise ValueError(f"split {name!r} of {str(path)!r} is empty")
+        keep = torch.arange(total)
+        if limit is not None and total > limit:
+            keep = torch.linspace(0, total - 1, limit).round().long()
         states, trajectory, images = [], [], []
-        for ds in parts:
-            items = torch.arange(len(ds))
-            states.append(ds.states.float())
-            trajectory.append(ds.trajectory)
+        start = 0
+        for ds in parts:  # only the kept frames' images are read
+            items = keep[(keep >= start) & (keep < start + len(ds))] - start
+            start += len(ds)
+            states.append(ds.states[items].float())
+            trajectory.append(ds.trajectory[items])
             images.append(ds.images(items))
         self.dataset = parts[0]
         self.states, self.trajectory, self.images = torch.cat(states), torch.cat(trajectory), torch.cat(images)
-        if limit is not None and len(self.states) > limit:
-            keep = torch.linspace(0, len(self.states) - 1, limit).round().long()
-            self.states, self.trajectory, self.images = self.states[keep], self.trajectory[keep], self.images[keep]
 
     def __len__(self) -> int:
         return len(self.states)
@@ -203,15 +206,13 @@ class TensorBoard:
             self.writer.close()
 
 
-def set_initial_lr(optimizers: dict[str, torch.optim.Optimizer]) -> None:
+def prepare_run(run: Path, config: dict, net: torch.nn.Module, optimizers: dict, resume: bool) -> dict:
+    """The config to train on: the fresh one, or (``resume``) the stored run's, after checking
+    that it is the same model on the same data and loading its weights and optimiser states.
+    Records each optimiser's starting learning rate for the schedule (a resumed state brings its own)."""
     for opt in optimizers.values():
         for group in opt.param_groups:
             group["initial_lr"] = group["lr"]
-
-
-def prepare_run(run: Path, config: dict, net: torch.nn.Module, optimizers: dict, resume: bool) -> dict:
-    """The config to train on: the fresh one, or (``resume``) the stored run's, after checking
-    that it is the same model on the same data and loading its weights and optimiser states."""
     if resume and (run / "config.json").is_file():
         stored = read_config(run)
         for key in ("model", "data"):
