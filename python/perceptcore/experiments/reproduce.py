@@ -79,7 +79,7 @@ PRESETS = {
     # End-to-end in minutes, for tests: tiny data, one epoch each.
     "tiny": Preset(32, {"reference": 60, "train": 60, "val": 20, "test": 20}, 30, 6, 1, 16, None, None, 1, "small", 8),
     # 2 CPU cores, within two hours.
-    "small": Preset(64, {"reference": 4000, "train": 6000, "val": 500, "test": 1000}, 100, 60, 3, 450, 5.0, 10.0,
+    "small": Preset(64, {"reference": 4000, "train": 6000, "val": 500, "test": 1000}, 100, 60, 3, 450, 4.5, 9.0,
                     None, "small", 200),
     # The paper's sizes: for a GPU.
     "paper": Preset(256, {"reference": 10000, "train": 20000, "val": 1000, "test": 1000}, 500, 100, 5, 450, 60.0, 60.0,
