@@ -239,6 +239,8 @@ def _add_track(commands: argparse._SubParsersAction) -> None:
     t.add_argument("--gamma", type=float, default=1e-6, help="process noise Q = gamma I (default 1e-6)")
     t.add_argument("--dt", type=float, default=1.0, help="transition time step (default 1: constant velocity)")
     t.add_argument("--iterations", type=int, default=1, help="linearisations per update (1: EKF, more: iterated EKF)")
+    t.add_argument("--blur", type=float, default=0.0, metavar="PIXELS",
+                   help="EKFs compare images blurred by a Gaussian of this sigma (default 0: none)")
     t.add_argument("--device", default="cpu")
     t.add_argument("-o", "--output", required=True, metavar="OUT_DIR")
 
@@ -317,7 +319,7 @@ def _run_track(args: argparse.Namespace) -> None:
 
     results = track_experiment(args.inverse, args.forward, args.data, args.output, trajectories=args.trajectory,
                                offsets=tuple(args.offsets), rank=args.rank, gamma=args.gamma, dt=args.dt,
-                               iterations=args.iterations, device=args.device)  # fmt: skip
+                               iterations=args.iterations, blur=args.blur, device=args.device)  # fmt: skip
     print(results_markdown(results))
     print(f"wrote {args.output}/results.md, results.json and {len(results['runs'])} plots")
 

@@ -80,8 +80,9 @@ def test_track_writes_tables_and_plots(tmp_path, runs, smooth, capsys):
     out = tmp_path / "track"
     assert main(["track", "--inverse", str(runs["inverse"]), "--forward", str(runs["knn2"]), "--forward",
                  str(runs["deconv"]), "--data", str(smooth), "--trajectory", "1", "--offsets", "10", "--rank", "4",
-                 "-o", str(out)]) == 0  # fmt: skip
+                 "--blur", "1", "-o", str(out)]) == 0  # fmt: skip
     results = json.loads((out / "results.json").read_text())
+    assert results["blur_px"] == 1
     labels = [r["label"] for r in results["runs"]]
     assert labels == ["INVERSE", "EKF(2-NN-FLOW) +10°", "HYBRID(2-NN-FLOW)", "EKF(DECONV) +10°", "HYBRID(DECONV)"]
     for r in results["runs"]:
@@ -118,6 +119,8 @@ def test_occlusion_experiment_scores_against_the_simulator(tmp_path, occluder, c
         (["track", "--inverse", "{knn2}", "--forward", "{knn2}", "--data", "{smooth}", "-o", "{tmp}/t"], "not an inverse model"),
         (["track", "--inverse", "{inverse}", "--forward", "{knn2}", "--data", "{smooth}", "--iterations", "0",
           "-o", "{tmp}/t"], "iterations must be >= 1"),
+        (["track", "--inverse", "{inverse}", "--forward", "{knn2}", "--data", "{smooth}", "--blur", "-1",
+          "-o", "{tmp}/t"], "blur must be >= 0"),
         (["eval", "inverse", "{knn2}", "--data", "{smooth}", "--split", "test", "-o", "{tmp}/e"], "not an inverse model"),
         (["occlusion", "--forward", "{deconv}", "--data", "{smooth}", "-o", "{tmp}/o"], "needs a k-NN-FLOW"),
         (["occlusion", "--forward", "{knn2}", "--data", "{smooth}", "--pairs", "0", "-o", "{tmp}/o"], "--pairs must be"),

@@ -9,7 +9,7 @@ from torch import nn
 
 from perceptcore.models import Deconv, KNNFlow, ReferenceSet, trunk_preset
 from perceptcore.tracking import (ForwardEKF, HybridTracker, InverseTracker, PixelNoise, fit_pixel_noise,
-                                  fit_state_noise, linearize, lowrank_log_likelihood)  # fmt: skip
+                                  fit_state_noise, gaussian_blur, linearize, lowrank_log_likelihood)  # fmt: skip
 
 
 class LinearCamera(nn.Module):
@@ -180,13 +180,14 @@ class BlobCamera(nn.Module):
 
     dof, image_size = 2, 16
 
-    def __init__(self) -> None:
+    def __init__(self, spread: float = 8.0) -> None:
         super().__init__()
+        self.spread = spread  # twice the blob's variance, pixels squared
         self.register_buffer("grid", torch.stack(torch.meshgrid(torch.arange(16.0), torch.arange(16.0), indexing="xy")))
 
     def render(self, x):
         centre = 7.5 + 5 * x.view(-1, 2, 1, 1)
-        g = torch.exp(-((self.grid - centre) ** 2).sum(1) / 8.0)
+        g = torch.exp(-((self.grid - centre) ** 2).sum(1) / self.spread)
         return torch.stack([g, 0.5 * g, 1 - g], 1)
 
     def measurement_function(self, x):
@@ -229,3 +230,36 @@ def test_iterated_ekf_is_the_ekf_on_a_linear_model_and_better_far_from_the_truth
     assert errors[1] < 0.1 * errors[0], "relinearising reaches what one linearisation cannot"
     with pytest.raises(ValueError, match="iterations must be >= 1"):
         ForwardEKF(camera, noise, torch.zeros(3), torch.eye(3), iterations=0)
+
+
+def test_gaussian_blur_is_a_normalised_separable_gaussian():
+    delta = torch.zeros(2, 3, 9, 9, dtype=torch.float64)
+    delta[..., 4, 4] = 1
+    taps = torch.exp(-0.5 * torch.arange(-3.0, 4.0, dtype=torch.float64) ** 2)
+    taps /= taps.sum()
+    blurred = gaussian_blur(delta, 1.0)
+    assert torch.allclose(blurred[1, 2, 1:8, 1:8], torch.outer(taps, taps), atol=1e-12)
+    assert torch.allclose(gaussian_blur(torch.full((3, 9, 9), 0.3), 1.5), torch.full((3, 9, 9), 0.3))
+    assert gaussian_blur(delta, 0.0) is delta
+    with pytest.raises(ValueError, match="sigma must be >= 0"):
+        gaussian_blur(delta, -1.0)
+    with pytest.raises(ValueError, match="too wide"):
+        gaussian_blur(delta, 3.0)
+
+
+def test_blurred_ekf_converges_where_a_sharp_image_is_too_far_to_linearise():
+    camera, truth, offset = BlobCamera(spread=1.0), torch.tensor([0.3, -0.2]), 0.4
+    frame = camera.render(truth)[0]
+    noise = PixelNoise(torch.zeros(768, 0, dtype=torch.float64), torch.zeros(0, dtype=torch.float64), 1e-4)
+    errors = []
+    for blur in (0.0, 1.0):
+        ekf = ForwardEKF(camera, noise, truth + offset, offset**2 * torch.eye(2), dt=0.0, gamma=1e-4, blur=blur)
+        for t in range(10):
+            if t:
+                ekf.predict()
+            ekf.update(frame)
+        errors.append(float((ekf.x - truth).norm()))
+    assert errors[0] > 0.1 and errors[1] < 1e-3, errors
+    g, J = linearize(camera, truth.double(), blur=1.0)
+    assert torch.allclose(J, gaussian_blur(linearize(camera, truth.double())[1].T.reshape(2, 3, 16, 16), 1.0)
+                          .reshape(2, -1).T, atol=1e-10), "blurring commutes with the Jacobian"  # fmt: skip

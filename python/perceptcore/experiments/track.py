@@ -26,7 +26,7 @@ from tqdm import tqdm
 from .._io import write_results
 from ..data import open as open_dataset
 from ..models.checkpoint import load_model
-from ..tracking import ForwardEKF, HybridTracker, InverseTracker, fit_pixel_noise, fit_state_noise
+from ..tracking import ForwardEKF, HybridTracker, InverseTracker, fit_pixel_noise, fit_state_noise, gaussian_blur
 from .figures import plot_tracking
 from .train_inverse import joint_errors
 from .training import Split, resolve_device
@@ -34,11 +34,12 @@ from .training import Split, resolve_device
 NOISE_FRAMES = 512  # val frames the noise models are fitted on
 
 
-def forward_residuals(model, split: Split, batch_size: int = 64) -> torch.Tensor:
-    """Observed minus predicted images [N, 3 H W] over a split."""
+def forward_residuals(model, split: Split, blur: float = 0.0, batch_size: int = 64) -> torch.Tensor:
+    """Observed minus predicted images [N, 3 H W] over a split, blurred by ``blur`` pixels."""
     out = []
     for rows in torch.arange(len(split)).split(batch_size):
-        out.append((split.targets(rows, torch.device("cpu")) - model.predict(split.states[rows])).flatten(1))
+        residual = split.targets(rows, torch.device("cpu")) - model.predict(split.states[rows])
+        out.append(gaussian_blur(residual, blur).flatten(1))
     return torch.cat(out)
 
 
@@ -69,11 +70,14 @@ def rmse_deg(estimates: np.ndarray, truth: np.ndarray) -> list[float]:
 def track_experiment(inverse_run: str | os.PathLike, forward_runs: list[str | os.PathLike], data: str | os.PathLike,
                      output: str | os.PathLike, *, trajectories: list[int] | None = None,
                      offsets: tuple[float, ...] = (10.0, 20.0), rank: int = 16, gamma: float = 1e-6, dt: float = 1.0,
-                     iterations: int = 1, device: str = "cpu", progress: bool = True) -> dict:  # fmt: skip
+                     iterations: int = 1, blur: float = 0.0, device: str = "cpu",
+                     progress: bool = True) -> dict:  # fmt: skip
     """Runs every tracker on every chosen trajectory of ``data``; writes ``results.md``,
     ``results.json`` and one Fig. 7-style PNG per trajectory, tracker and offset to ``output``."""
     if iterations < 1:
         raise ValueError(f"iterations must be >= 1, got {iterations}")
+    if not blur >= 0:
+        raise ValueError(f"blur must be >= 0 pixels, got {blur}")
     dev = resolve_device(device)
     inverse, inv_config = load_model(inverse_run, kind="inverse", device=dev)
     inverse_val = Split(inv_config["data"], "val", NOISE_FRAMES)
@@ -85,7 +89,7 @@ def track_experiment(inverse_run: str | os.PathLike, forward_runs: list[str | os
             raise ValueError(f"forward run {str(run)!r} ({model.dof} joints, {model.image_size}px) does not match the "
                              f"inverse model ({inverse.dof} joints, {inverse.image_size}px)")  # fmt: skip
         model.measurement_function(torch.zeros(model.dof, device=dev))  # 1-NN fails here, before any work
-        noise = fit_pixel_noise(forward_residuals(model, Split(config["data"], "val", NOISE_FRAMES)), rank)
+        noise = fit_pixel_noise(forward_residuals(model, Split(config["data"], "val", NOISE_FRAMES), blur), rank)
         forwards.append((config["name"], model, noise))
     store = open_dataset(data)
     if store.states.shape[1] != inverse.dof or store.image_size[0] != inverse.image_size:
@@ -111,9 +115,10 @@ def track_experiment(inverse_run: str | os.PathLike, forward_runs: list[str | os
             for offset in offsets:
                 x0 = torch.as_tensor(truth[0]) + math.radians(offset)
                 P0 = math.radians(offset) ** 2 * torch.eye(len(x0), dtype=torch.float64)
-                ekf = ForwardEKF(model, noise, x0, P0, dt=dt, gamma=gamma, iterations=iterations)
+                ekf = ForwardEKF(model, noise, x0, P0, dt=dt, gamma=gamma, iterations=iterations, blur=blur)
                 trackers.append((f"{filter_name}({name})", offset, ekf))
-            hybrid = HybridTracker(inverse, model, noise, inverse_noise, dt=dt, gamma=gamma, iterations=iterations)
+            hybrid = HybridTracker(inverse, model, noise, inverse_noise, dt=dt, gamma=gamma, iterations=iterations,
+                                   blur=blur)  # fmt: skip
             trackers.append((f"HYBRID{'' if iterations == 1 else iterations}({name})", None, hybrid))
         for name, offset, tracker in trackers:
             label = name + (f" +{offset:g}°" if offset is not None else "")
@@ -128,6 +133,7 @@ def track_experiment(inverse_run: str | os.PathLike, forward_runs: list[str | os
             runs.append(result)
     results = {"data": str(data), "inverse": str(inverse_run), "forward": [str(r) for r in forward_runs],
                "offsets_deg": list(offsets), "noise_rank": rank, "gamma": gamma, "dt": dt, "iterations": iterations,
+               "blur_px": blur,
                "joint_names": names,
                "runs": runs, "summary": summarize(runs)}  # fmt: skip
     write_results(out, "results", results, results_markdown(results))

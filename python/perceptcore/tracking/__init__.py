@@ -1,6 +1,6 @@
 """Tracking joint state from images: the inverse model, a forward-model EKF, and both."""
 
-from .filters import ForwardEKF, HybridTracker, InverseTracker, linearize, lowrank_log_likelihood
+from .filters import ForwardEKF, HybridTracker, InverseTracker, gaussian_blur, linearize, lowrank_log_likelihood
 from .noise import PixelNoise, fit_pixel_noise, fit_state_noise
 
 __all__ = [
@@ -10,6 +10,7 @@ __all__ = [
     "PixelNoise",
     "fit_pixel_noise",
     "fit_state_noise",
+    "gaussian_blur",
     "linearize",
     "lowrank_log_likelihood",
 ]

@@ -9,6 +9,7 @@ last image under the prediction; None where there is none). States and covarianc
 - :class:`ForwardEKF`: an extended Kalman filter whose measurement model is a forward model.
   Its Jacobian is exact, by forward-mode AD through the network and the warp (n JVPs); the
   update is :func:`perceptcore.kalman_update` with low-rank plus isotropic pixel noise.
+  ``blur`` compares Gaussian-blurred images instead of raw ones, for a wider basin.
 - :class:`HybridTracker`: the inverse model starts the filter and enters every frame as a second,
   direct measurement of the state; the forward-model EKF then refines with the image.
 
@@ -43,15 +44,38 @@ def as_image(image: Tensor | np.ndarray, size: int) -> Tensor:
     return image
 
 
-def linearize(model, x: Tensor) -> tuple[Tensor, Tensor]:
-    """(g(x) [m], J [m, n]) of a forward model at state x [n]: J by ``torch.func.jacfwd``, one
-    JVP per joint through the network and the warp, with a k-NN model's references fixed at x."""
+def gaussian_blur(images: Tensor, sigma: float) -> Tensor:
+    """Images [..., C, H, W] blurred by a separable Gaussian of ``sigma`` pixels (reflected at
+    the border); ``sigma`` 0 returns them unchanged. Linear, so it commutes with Jacobians."""
+    if not sigma >= 0:
+        raise ValueError(f"blur sigma must be >= 0, got {sigma}")
+    if sigma == 0:
+        return images
+    radius = max(1, math.ceil(3 * sigma))
+    taps = torch.arange(-radius, radius + 1, dtype=images.dtype, device=images.device)
+    kernel = torch.exp(-0.5 * (taps / sigma) ** 2)
+    kernel = kernel / kernel.sum()
+    shape = images.shape
+    c = shape[-3]
+    x = images.reshape(-1, c, *shape[-2:])
+    if min(shape[-2:]) <= radius:
+        raise ValueError(f"blur sigma {sigma} is too wide for {shape[-2]}x{shape[-1]} images")
+    x = torch.nn.functional.pad(x, (radius, radius, radius, radius), mode="reflect")
+    x = torch.nn.functional.conv2d(x, kernel.view(1, 1, 1, -1).expand(c, 1, 1, -1), groups=c)
+    x = torch.nn.functional.conv2d(x, kernel.view(1, 1, -1, 1).expand(c, 1, -1, 1), groups=c)
+    return x.reshape(shape)
+
+
+def linearize(model, x: Tensor, blur: float = 0.0) -> tuple[Tensor, Tensor]:
+    """(g(x) [m], J [m, n]) of a forward model at state x [n], its image blurred by ``blur``
+    pixels: J by ``torch.func.jacfwd``, one JVP per joint through the network and the warp, with
+    a k-NN model's references fixed at x."""
     reference = next(iter(model.buffers()))  # the model's device and dtype
     x = x.to(reference.device, reference.dtype)
     g = model.measurement_function(x)
 
     def flat(v: Tensor) -> tuple[Tensor, Tensor]:
-        out = g(v).reshape(-1)
+        out = gaussian_blur(g(v), blur).reshape(-1)
         return out, out
 
     with torch.no_grad():  # no reverse-mode graph: forward mode only
@@ -111,14 +135,19 @@ class ForwardEKF(_Dynamics):
         gamma: process noise Q = gamma I.
         iterations: linearisations per update; 1 is the EKF, more the iterated EKF (Gauss-Newton
             on the same prior, relinearised at each new estimate), for priors far from the truth.
+        blur: Gaussian sigma in pixels applied to the observed and the predicted image alike (0:
+            none). A sharp image's Jacobian only sees a pixel or two around each edge; blurred,
+            the linearisation holds over a wider offset. ``noise`` must be fitted on residuals
+            blurred the same way.
     """
 
     def __init__(self, model, noise: PixelNoise, x0, P0, *, dt: float = 1.0, gamma: float = 1e-6,
-                 iterations: int = 1) -> None:  # fmt: skip
+                 iterations: int = 1, blur: float = 0.0) -> None:  # fmt: skip
         super().__init__(x0, P0, dt, gamma)
         if iterations < 1:
             raise ValueError(f"iterations must be >= 1, got {iterations}")
-        self.iterations = iterations
+        gaussian_blur(torch.zeros(3, model.image_size, model.image_size), blur)  # checks blur
+        self.iterations, self.blur = iterations, blur
         if len(self.x) != model.dof:
             raise ValueError(f"the prior has {len(self.x)} joints but the forward model {model.dof}")
         m = 3 * model.image_size**2
@@ -127,11 +156,11 @@ class ForwardEKF(_Dynamics):
         self.model, self.noise = model, noise.to(torch.float64)
 
     def update(self, image: Tensor | np.ndarray) -> None:
-        z = as_image(image, self.model.image_size).reshape(-1).double()
+        z = gaussian_blur(as_image(image, self.model.image_size), self.blur).reshape(-1).double()
         prior, P = self.x, self.P
         estimate = prior
         for i in range(self.iterations):
-            g, J = linearize(self.model, estimate)
+            g, J = linearize(self.model, estimate, self.blur)
             g, J = g.double(), J.double()
             if i == 0:
                 self.y = z - g
@@ -167,12 +196,13 @@ class HybridTracker(ForwardEKF):
     (a linear Kalman update); the image then updates the state through the forward model."""
 
     def __init__(self, inverse, forward, noise: PixelNoise, inverse_noise: Tensor, *, dt: float = 1.0,
-                 gamma: float = 1e-6, iterations: int = 1) -> None:  # fmt: skip
+                 gamma: float = 1e-6, iterations: int = 1, blur: float = 0.0) -> None:  # fmt: skip
         n = forward.dof
         if inverse.dof != n or inverse.image_size != forward.image_size:
             raise ValueError(f"the inverse model ({inverse.dof} joints, {inverse.image_size}px) and the forward model "
                              f"({n} joints, {forward.image_size}px) do not match")  # fmt: skip
-        super().__init__(forward, noise, torch.zeros(n), torch.eye(n), dt=dt, gamma=gamma, iterations=iterations)
+        super().__init__(forward, noise, torch.zeros(n), torch.eye(n), dt=dt, gamma=gamma, iterations=iterations,
+                         blur=blur)  # fmt: skip
         self.inverse = inverse
         self.R_inverse = torch.as_tensor(inverse_noise, dtype=torch.float64)
         if tuple(self.R_inverse.shape) != (n, n):
