@@ -216,14 +216,19 @@ def _add_eval_predict(commands: argparse._SubParsersAction) -> None:
     p.add_argument("-o", "--output", required=True, metavar="OUT.mp4")
 
 
-def _offsets(text: str) -> list[float]:
-    try:
-        values = [float(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of degrees") from None
-    if not values or not all(math.isfinite(v) for v in values):
-        raise argparse.ArgumentTypeError(f"{text!r}: offsets must be finite numbers of degrees")
-    return values
+def _numbers(unit: str):
+    """An argparse type: a comma-separated list of finite numbers (of ``unit``)."""
+
+    def parse(text: str) -> list[float]:
+        try:
+            values = [float(v) for v in text.split(",") if v.strip()]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of {unit}") from None
+        if not values or not all(math.isfinite(v) for v in values):
+            raise argparse.ArgumentTypeError(f"{text!r}: values must be finite numbers of {unit}")
+        return values
+
+    return parse
 
 
 def _add_track(commands: argparse._SubParsersAction) -> None:
@@ -234,13 +239,13 @@ def _add_track(commands: argparse._SubParsersAction) -> None:
     t.add_argument("--data", required=True, metavar="TEST.h5", help="a store of test trajectories")
     t.add_argument("--trajectory", type=int, action="append", default=None, metavar="ID",
                    help="a trajectory to track (repeat for several; default: all)")  # fmt: skip
-    t.add_argument("--offsets", type=_offsets, default=[10.0, 20.0], help="EKF prior offsets in degrees (default 10,20)")
+    t.add_argument("--offsets", type=_numbers("degrees"), default=[10.0, 20.0], help="EKF prior offsets in degrees (default 10,20)")
     t.add_argument("--rank", type=int, default=16, help="rank of the fitted pixel noise (default 16)")
     t.add_argument("--gamma", type=float, default=1e-6, help="process noise Q = gamma I (default 1e-6)")
     t.add_argument("--dt", type=float, default=1.0, help="transition time step (default 1: constant velocity)")
     t.add_argument("--iterations", type=int, default=1, help="linearisations per update (1: EKF, more: iterated EKF)")
-    t.add_argument("--blur", type=float, default=0.0, metavar="PIXELS",
-                   help="EKFs compare images blurred by a Gaussian of this sigma (default 0: none)")
+    t.add_argument("--blur", type=_numbers("pixels"), default=[0.0], metavar="PIXELS",
+                   help="EKFs compare images blurred by a Gaussian of this sigma; a list runs each (default 0: none)")
     t.add_argument("--device", default="cpu")
     t.add_argument("-o", "--output", required=True, metavar="OUT_DIR")
 
@@ -319,7 +324,7 @@ def _run_track(args: argparse.Namespace) -> None:
 
     results = track_experiment(args.inverse, args.forward, args.data, args.output, trajectories=args.trajectory,
                                offsets=tuple(args.offsets), rank=args.rank, gamma=args.gamma, dt=args.dt,
-                               iterations=args.iterations, blur=args.blur, device=args.device)  # fmt: skip
+                               iterations=args.iterations, blurs=tuple(args.blur), device=args.device)  # fmt: skip
     print(results_markdown(results))
     print(f"wrote {args.output}/results.md, results.json and {len(results['runs'])} plots")
 

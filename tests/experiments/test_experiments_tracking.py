@@ -80,18 +80,20 @@ def test_track_writes_tables_and_plots(tmp_path, runs, smooth, capsys):
     out = tmp_path / "track"
     assert main(["track", "--inverse", str(runs["inverse"]), "--forward", str(runs["knn2"]), "--forward",
                  str(runs["deconv"]), "--data", str(smooth), "--trajectory", "1", "--offsets", "10", "--rank", "4",
-                 "--blur", "1", "-o", str(out)]) == 0  # fmt: skip
+                 "--blur", "0,1", "-o", str(out)]) == 0  # fmt: skip
     results = json.loads((out / "results.json").read_text())
-    assert results["blur_px"] == 1
+    assert results["blur_px"] == [0, 1]
     labels = [r["label"] for r in results["runs"]]
-    assert labels == ["INVERSE", "EKF(2-NN-FLOW) +10°", "HYBRID(2-NN-FLOW)", "EKF(DECONV) +10°", "HYBRID(DECONV)"]
+    assert labels == ["INVERSE", "EKF(2-NN-FLOW) +10°", "HYBRID(2-NN-FLOW)", "EKF(2-NN-FLOW, blur 1px) +10°",
+                      "HYBRID(2-NN-FLOW, blur 1px)", "EKF(DECONV) +10°", "HYBRID(DECONV)", "EKF(DECONV, blur 1px) +10°",
+                      "HYBRID(DECONV, blur 1px)"]  # fmt: skip
     for r in results["runs"]:
         assert r["trajectory"] == 1 and r["frames"] == 8 and r["fps"] > 0 and len(r["rmse_deg"]) == 4
         assert r["diverged"] or all(np.isfinite(r["rmse_deg"]))
     printed = capsys.readouterr().out
     assert "| EKF(DECONV) +10° |" in printed and (out / "results.md").read_text() in printed
     plots = sorted(p.name for p in out.glob("*.png"))
-    assert len(plots) == 5 and "trajectory1_ekf_2nnflow_10deg.png" in plots
+    assert len(plots) == 9 and {"trajectory1_ekf_2nnflow_10deg.png", "trajectory1_ekf_deconv_blur1px_10deg.png"} <= set(plots)
     image = cv2.imread(str(out / plots[0]))
     assert image is not None and image.shape[0] > 300 and image.std() > 10
 
@@ -119,7 +121,7 @@ def test_occlusion_experiment_scores_against_the_simulator(tmp_path, occluder, c
         (["track", "--inverse", "{knn2}", "--forward", "{knn2}", "--data", "{smooth}", "-o", "{tmp}/t"], "not an inverse model"),
         (["track", "--inverse", "{inverse}", "--forward", "{knn2}", "--data", "{smooth}", "--iterations", "0",
           "-o", "{tmp}/t"], "iterations must be >= 1"),
-        (["track", "--inverse", "{inverse}", "--forward", "{knn2}", "--data", "{smooth}", "--blur", "-1",
+        (["track", "--inverse", "{inverse}", "--forward", "{knn2}", "--data", "{smooth}", "--blur", "1,-1",
           "-o", "{tmp}/t"], "blur must be >= 0"),
         (["eval", "inverse", "{knn2}", "--data", "{smooth}", "--split", "test", "-o", "{tmp}/e"], "not an inverse model"),
         (["occlusion", "--forward", "{deconv}", "--data", "{smooth}", "-o", "{tmp}/o"], "needs a k-NN-FLOW"),

@@ -86,6 +86,8 @@ PRESETS = {
                     None, "paper", 500),
 }  # fmt: skip
 GROUPS = ("data", "train", "eval", "video", "track", "occlusion", "report")
+# The tracking stage runs each EKF on sharp images (the paper's) and blurred by 1 px (ours, wider basin).
+TRACK_BLURS = (0.0, 1.0)
 
 
 class Pipeline:
@@ -220,11 +222,13 @@ def reproduce(output: str | os.PathLike, preset: str = "small", stages: list[str
     def track(folder: Path) -> dict:
         results = track_experiment(runs[("arm4_uniform", "inverse")],
                                    [runs[("arm4_uniform", "knnflow2")], runs[("arm4_uniform", "deconv1")]],
-                                   data["arm4_smooth"]["path"], folder, offsets=p.offsets, progress=progress)  # fmt: skip
+                                   data["arm4_smooth"]["path"], folder, offsets=p.offsets, blurs=TRACK_BLURS,
+                                   progress=progress)  # fmt: skip
         return {"summary": results["summary"], "joint_names": results["joint_names"], "folder": str(folder)}
 
     tracking = pipe.run("track", {**base, **keys("train/arm4_uniform/inverse", "train/arm4_uniform/knnflow2",
-                                                 "train/arm4_uniform/deconv1", "data/arm4_smooth")}, track)  # fmt: skip
+                                                 "train/arm4_uniform/deconv1", "data/arm4_smooth"),
+                                  "blurs": TRACK_BLURS}, track)  # fmt: skip
 
     def occlusion(folder: Path) -> dict:
         results = occlusion_experiment(runs[("arm4_occluder", "knnflow1")], data["arm4_occluder"]["path"], folder,

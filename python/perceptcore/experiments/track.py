@@ -34,12 +34,11 @@ from .training import Split, resolve_device
 NOISE_FRAMES = 512  # val frames the noise models are fitted on
 
 
-def forward_residuals(model, split: Split, blur: float = 0.0, batch_size: int = 64) -> torch.Tensor:
-    """Observed minus predicted images [N, 3 H W] over a split, blurred by ``blur`` pixels."""
+def forward_residuals(model, split: Split, batch_size: int = 64) -> torch.Tensor:
+    """Observed minus predicted images [N, 3, H, W] over a split."""
     out = []
     for rows in torch.arange(len(split)).split(batch_size):
-        residual = split.targets(rows, torch.device("cpu")) - model.predict(split.states[rows])
-        out.append(gaussian_blur(residual, blur).flatten(1))
+        out.append(split.targets(rows, torch.device("cpu")) - model.predict(split.states[rows]))
     return torch.cat(out)
 
 
@@ -70,14 +69,15 @@ def rmse_deg(estimates: np.ndarray, truth: np.ndarray) -> list[float]:
 def track_experiment(inverse_run: str | os.PathLike, forward_runs: list[str | os.PathLike], data: str | os.PathLike,
                      output: str | os.PathLike, *, trajectories: list[int] | None = None,
                      offsets: tuple[float, ...] = (10.0, 20.0), rank: int = 16, gamma: float = 1e-6, dt: float = 1.0,
-                     iterations: int = 1, blur: float = 0.0, device: str = "cpu",
+                     iterations: int = 1, blurs: tuple[float, ...] = (0.0,), device: str = "cpu",
                      progress: bool = True) -> dict:  # fmt: skip
     """Runs every tracker on every chosen trajectory of ``data``; writes ``results.md``,
-    ``results.json`` and one Fig. 7-style PNG per trajectory, tracker and offset to ``output``."""
+    ``results.json`` and one Fig. 7-style PNG per trajectory, tracker and offset to ``output``.
+    Each forward model's EKFs and hybrid run once per image blur in ``blurs`` (pixels; 0: none)."""
     if iterations < 1:
         raise ValueError(f"iterations must be >= 1, got {iterations}")
-    if not blur >= 0:
-        raise ValueError(f"blur must be >= 0 pixels, got {blur}")
+    if not blurs or not all(b >= 0 for b in blurs):
+        raise ValueError(f"blur must be >= 0 pixels, got {list(blurs)}")
     dev = resolve_device(device)
     inverse, inv_config = load_model(inverse_run, kind="inverse", device=dev)
     inverse_val = Split(inv_config["data"], "val", NOISE_FRAMES)
@@ -89,8 +89,10 @@ def track_experiment(inverse_run: str | os.PathLike, forward_runs: list[str | os
             raise ValueError(f"forward run {str(run)!r} ({model.dof} joints, {model.image_size}px) does not match the "
                              f"inverse model ({inverse.dof} joints, {inverse.image_size}px)")  # fmt: skip
         model.measurement_function(torch.zeros(model.dof, device=dev))  # 1-NN fails here, before any work
-        noise = fit_pixel_noise(forward_residuals(model, Split(config["data"], "val", NOISE_FRAMES), blur), rank)
-        forwards.append((config["name"], model, noise))
+        residuals = forward_residuals(model, Split(config["data"], "val", NOISE_FRAMES))
+        for blur in blurs:
+            noise = fit_pixel_noise(gaussian_blur(residuals, blur).flatten(1), rank)
+            forwards.append((config["name"] + (f", blur {blur:g}px" if blur else ""), model, noise, blur))
     store = open_dataset(data)
     if store.states.shape[1] != inverse.dof or store.image_size[0] != inverse.image_size:
         raise ValueError(f"{str(data)!r} has {store.states.shape[1]} joints and {store.image_size[0]}px images; the "
@@ -111,7 +113,7 @@ def track_experiment(inverse_run: str | os.PathLike, forward_runs: list[str | os
         truth = store.states[rows].double().numpy()
         images = store.images(rows)
         trackers = [("INVERSE", None, InverseTracker(inverse, inverse_noise))]
-        for name, model, noise in forwards:
+        for name, model, noise, blur in forwards:
             for offset in offsets:
                 x0 = torch.as_tensor(truth[0]) + math.radians(offset)
                 P0 = math.radians(offset) ** 2 * torch.eye(len(x0), dtype=torch.float64)
@@ -127,13 +129,14 @@ def track_experiment(inverse_run: str | os.PathLike, forward_runs: list[str | os
             result = {"trajectory": int(traj), "tracker": name, "offset_deg": offset, "label": label,
                       "frames": len(truth), "fps": fps, "diverged": diverged,
                       "rmse_deg": rmse_deg(estimates, truth), "second_half_rmse_deg": rmse_deg(estimates[half:], truth[half:])}  # fmt: skip
-            slug = label.replace("(", "_").replace(")", "").replace(" +", "_").replace("°", "deg").replace("-", "")
+            slug = label.replace(", blur ", "_blur").replace("(", "_").replace(")", "").replace(" +", "_")
+            slug = slug.replace("°", "deg").replace("-", "")
             plot_tracking(out / f"trajectory{traj}_{slug.lower()}.png", truth, estimates, names,
                           f"{label}, trajectory {traj}", result["rmse_deg"])  # fmt: skip
             runs.append(result)
     results = {"data": str(data), "inverse": str(inverse_run), "forward": [str(r) for r in forward_runs],
                "offsets_deg": list(offsets), "noise_rank": rank, "gamma": gamma, "dt": dt, "iterations": iterations,
-               "blur_px": blur,
+               "blur_px": list(blurs),
                "joint_names": names,
                "runs": runs, "summary": summarize(runs)}  # fmt: skip
     write_results(out, "results", results, results_markdown(results))
