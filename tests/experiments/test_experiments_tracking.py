@@ -83,6 +83,7 @@ def test_track_writes_tables_and_plots(tmp_path, runs, smooth, capsys):
                  "--blur", "0,1", "-o", str(out)]) == 0  # fmt: skip
     results = json.loads((out / "results.json").read_text())
     assert results["blur_px"] == [0, 1]
+    assert results["bounded"] is True
     labels = [r["label"] for r in results["runs"]]
     assert labels == ["INVERSE", "EKF(2-NN-FLOW) +10°", "HYBRID(2-NN-FLOW)", "EKF(2-NN-FLOW, blur 1px) +10°",
                       "HYBRID(2-NN-FLOW, blur 1px)", "EKF(DECONV) +10°", "HYBRID(DECONV)", "EKF(DECONV, blur 1px) +10°",

@@ -263,3 +263,25 @@ def test_blurred_ekf_converges_where_a_sharp_image_is_too_far_to_linearise():
     g, J = linearize(camera, truth.double(), blur=1.0)
     assert torch.allclose(J, gaussian_blur(linearize(camera, truth.double())[1].T.reshape(2, 3, 16, 16), 1.0)
                           .reshape(2, -1).T, atol=1e-10), "blurring commutes with the Jacobian"  # fmt: skip
+
+
+def test_bounds_keep_the_estimate_within_the_joint_limits():
+    camera, truth = BlobCamera(), torch.tensor([0.3, -0.2])
+    frame = camera.render(truth)[0]
+    noise = PixelNoise(torch.zeros(768, 0, dtype=torch.float64), torch.zeros(0, dtype=torch.float64), 1e-4)
+    prior = dict(x0=truth + 0.1, P0=0.01 * torch.eye(2), dt=0.0, gamma=1e-4)
+    free = ForwardEKF(camera, noise, **prior)
+    wide = ForwardEKF(camera, noise, **prior, bounds=([-1.0, -1.0], [1.0, 1.0]))
+    tight = ForwardEKF(camera, noise, **prior, bounds=([-1.0, -1.0], [0.2, 1.0]))
+    for t in range(5):
+        for ekf in (free, wide, tight):
+            if t:
+                ekf.predict()
+            ekf.update(frame)
+        assert float(tight.x[0]) <= 0.2
+    assert torch.equal(free.x, wide.x), "bounds that are not reached change nothing"
+    assert float(tight.x[0]) == 0.2 and abs(float(free.x[0]) - 0.3) < 1e-3
+    with pytest.raises(ValueError, match="bounds must be"):
+        ForwardEKF(camera, noise, **prior, bounds=([0.0, 0.0], [-1.0, 1.0]))
+    with pytest.raises(ValueError, match="bounds must be"):
+        ForwardEKF(camera, noise, **prior, bounds=([0.0], [1.0]))

@@ -86,7 +86,8 @@ PRESETS = {
                     None, "paper", 500),
 }  # fmt: skip
 GROUPS = ("data", "train", "eval", "video", "track", "occlusion", "report")
-# The tracking stage runs each EKF on sharp images (the paper's) and blurred by 1 px (ours, wider basin).
+# The tracking stage runs each EKF on sharp images (the paper's) and blurred by 1 px (ours, wider basin),
+# its estimates kept within the training joint range.
 TRACK_BLURS = (0.0, 1.0)
 
 
@@ -228,7 +229,7 @@ def reproduce(output: str | os.PathLike, preset: str = "small", stages: list[str
 
     tracking = pipe.run("track", {**base, **keys("train/arm4_uniform/inverse", "train/arm4_uniform/knnflow2",
                                                  "train/arm4_uniform/deconv1", "data/arm4_smooth"),
-                                  "blurs": TRACK_BLURS}, track)  # fmt: skip
+                                  "blurs": TRACK_BLURS, "bounded": True}, track)  # fmt: skip
 
     def occlusion(folder: Path) -> dict:
         results = occlusion_experiment(runs[("arm4_occluder", "knnflow1")], data["arm4_occluder"]["path"], folder,

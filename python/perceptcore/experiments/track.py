@@ -9,7 +9,8 @@ Decisions where the paper is silent: an EKF's prior mean is the true first state
 offset on every joint, its prior covariance (offset)² I (the prior is honest about its error);
 the pixel noise of a forward model and the error covariance of the inverse model are fitted on
 the val split of the data each was trained on; a filter whose state stops being finite is
-recorded as diverged and stopped.
+recorded as diverged and stopped. EKF estimates are kept within the joint range of the forward
+model's training split (``bounded``), where its images mean something.
 """
 
 from __future__ import annotations
@@ -69,8 +70,8 @@ def rmse_deg(estimates: np.ndarray, truth: np.ndarray) -> list[float]:
 def track_experiment(inverse_run: str | os.PathLike, forward_runs: list[str | os.PathLike], data: str | os.PathLike,
                      output: str | os.PathLike, *, trajectories: list[int] | None = None,
                      offsets: tuple[float, ...] = (10.0, 20.0), rank: int = 16, gamma: float = 1e-6, dt: float = 1.0,
-                     iterations: int = 1, blurs: tuple[float, ...] = (0.0,), device: str = "cpu",
-                     progress: bool = True) -> dict:  # fmt: skip
+                     iterations: int = 1, blurs: tuple[float, ...] = (0.0,), bounded: bool = True,
+                     device: str = "cpu", progress: bool = True) -> dict:  # fmt: skip
     """Runs every tracker on every chosen trajectory of ``data``; writes ``results.md``,
     ``results.json`` and one Fig. 7-style PNG per trajectory, tracker and offset to ``output``.
     Each forward model's EKFs and hybrid run once per image blur in ``blurs`` (pixels; 0: none)."""
@@ -90,9 +91,11 @@ def track_experiment(inverse_run: str | os.PathLike, forward_runs: list[str | os
                              f"inverse model ({inverse.dof} joints, {inverse.image_size}px)")  # fmt: skip
         model.measurement_function(torch.zeros(model.dof, device=dev))  # 1-NN fails here, before any work
         residuals = forward_residuals(model, Split(config["data"], "val", NOISE_FRAMES))
+        seen = open_dataset(config["data"], split="train").states.double()
+        bounds = (seen.min(0).values, seen.max(0).values) if bounded else None
         for blur in blurs:
             noise = fit_pixel_noise(gaussian_blur(residuals, blur).flatten(1), rank)
-            forwards.append((config["name"] + (f", blur {blur:g}px" if blur else ""), model, noise, blur))
+            forwards.append((config["name"] + (f", blur {blur:g}px" if blur else ""), model, noise, blur, bounds))
     store = open_dataset(data)
     if store.states.shape[1] != inverse.dof or store.image_size[0] != inverse.image_size:
         raise ValueError(f"{str(data)!r} has {store.states.shape[1]} joints and {store.image_size[0]}px images; the "
@@ -113,14 +116,15 @@ def track_experiment(inverse_run: str | os.PathLike, forward_runs: list[str | os
         truth = store.states[rows].double().numpy()
         images = store.images(rows)
         trackers = [("INVERSE", None, InverseTracker(inverse, inverse_noise))]
-        for name, model, noise, blur in forwards:
+        for name, model, noise, blur, bounds in forwards:
             for offset in offsets:
                 x0 = torch.as_tensor(truth[0]) + math.radians(offset)
                 P0 = math.radians(offset) ** 2 * torch.eye(len(x0), dtype=torch.float64)
-                ekf = ForwardEKF(model, noise, x0, P0, dt=dt, gamma=gamma, iterations=iterations, blur=blur)
+                ekf = ForwardEKF(model, noise, x0, P0, dt=dt, gamma=gamma, iterations=iterations, blur=blur,
+                                 bounds=bounds)  # fmt: skip
                 trackers.append((f"{filter_name}({name})", offset, ekf))
             hybrid = HybridTracker(inverse, model, noise, inverse_noise, dt=dt, gamma=gamma, iterations=iterations,
-                                   blur=blur)  # fmt: skip
+                                   blur=blur, bounds=bounds)  # fmt: skip
             trackers.append((f"HYBRID{'' if iterations == 1 else iterations}({name})", None, hybrid))
         for name, offset, tracker in trackers:
             label = name + (f" +{offset:g}°" if offset is not None else "")
@@ -136,7 +140,7 @@ def track_experiment(inverse_run: str | os.PathLike, forward_runs: list[str | os
             runs.append(result)
     results = {"data": str(data), "inverse": str(inverse_run), "forward": [str(r) for r in forward_runs],
                "offsets_deg": list(offsets), "noise_rank": rank, "gamma": gamma, "dt": dt, "iterations": iterations,
-               "blur_px": list(blurs),
+               "blur_px": list(blurs), "bounded": bounded,
                "joint_names": names,
                "runs": runs, "summary": summarize(runs)}  # fmt: skip
     write_results(out, "results", results, results_markdown(results))

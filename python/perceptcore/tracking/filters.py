@@ -139,10 +139,13 @@ class ForwardEKF(_Dynamics):
             none). A sharp image's Jacobian only sees a pixel or two around each edge; blurred,
             the linearisation holds over a wider offset. ``noise`` must be fitted on residuals
             blurred the same way.
+        bounds: (low [n], high [n]) joint limits, radians, or None. Each estimate is projected
+            into them (the projection method for constrained Kalman filters): outside the states
+            it was trained on, a forward model extrapolates and its Jacobian means nothing.
     """
 
     def __init__(self, model, noise: PixelNoise, x0, P0, *, dt: float = 1.0, gamma: float = 1e-6,
-                 iterations: int = 1, blur: float = 0.0) -> None:  # fmt: skip
+                 iterations: int = 1, blur: float = 0.0, bounds: tuple | None = None) -> None:  # fmt: skip
         super().__init__(x0, P0, dt, gamma)
         if iterations < 1:
             raise ValueError(f"iterations must be >= 1, got {iterations}")
@@ -154,6 +157,13 @@ class ForwardEKF(_Dynamics):
         if noise.U.shape[0] != m:
             raise ValueError(f"the pixel noise is for {noise.U.shape[0]} values, the model's images have {m}")
         self.model, self.noise = model, noise.to(torch.float64)
+        self.bounds = None
+        if bounds is not None:
+            low, high = (torch.as_tensor(b, dtype=torch.float64).flatten() for b in bounds)
+            if low.shape != self.x.shape or high.shape != self.x.shape or not bool((low <= high).all()):
+                raise ValueError(f"bounds must be (low, high) of {len(self.x)} joints each with low <= high, got "
+                                 f"{list(low.shape)} and {list(high.shape)}")  # fmt: skip
+            self.bounds = (low, high)
 
     def update(self, image: Tensor | np.ndarray) -> None:
         z = gaussian_blur(as_image(image, self.model.image_size), self.blur).reshape(-1).double()
@@ -168,6 +178,8 @@ class ForwardEKF(_Dynamics):
             # The iterated EKF's residual: the measurement linearised at the estimate, seen from the prior.
             residual = z - g - J @ (prior - estimate)
             estimate, self.P = kalman_update(prior, P, J, residual, self.noise.U, self.noise.s, self.noise.sigma2)
+            if self.bounds is not None:
+                estimate = torch.maximum(torch.minimum(estimate, self.bounds[1]), self.bounds[0])
         self.x = estimate
 
 
@@ -196,13 +208,14 @@ class HybridTracker(ForwardEKF):
     (a linear Kalman update); the image then updates the state through the forward model."""
 
     def __init__(self, inverse, forward, noise: PixelNoise, inverse_noise: Tensor, *, dt: float = 1.0,
-                 gamma: float = 1e-6, iterations: int = 1, blur: float = 0.0) -> None:  # fmt: skip
+                 gamma: float = 1e-6, iterations: int = 1, blur: float = 0.0,
+                 bounds: tuple | None = None) -> None:  # fmt: skip
         n = forward.dof
         if inverse.dof != n or inverse.image_size != forward.image_size:
             raise ValueError(f"the inverse model ({inverse.dof} joints, {inverse.image_size}px) and the forward model "
                              f"({n} joints, {forward.image_size}px) do not match")  # fmt: skip
         super().__init__(forward, noise, torch.zeros(n), torch.eye(n), dt=dt, gamma=gamma, iterations=iterations,
-                         blur=blur)  # fmt: skip
+                         blur=blur, bounds=bounds)  # fmt: skip
         self.inverse = inverse
         self.R_inverse = torch.as_tensor(inverse_noise, dtype=torch.float64)
         if tuple(self.R_inverse.shape) != (n, n):
