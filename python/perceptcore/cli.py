@@ -239,7 +239,8 @@ def _add_track(commands: argparse._SubParsersAction) -> None:
     t.add_argument("--data", required=True, metavar="TEST.h5", help="a store of test trajectories")
     t.add_argument("--trajectory", type=int, action="append", default=None, metavar="ID",
                    help="a trajectory to track (repeat for several; default: all)")  # fmt: skip
-    t.add_argument("--offsets", type=_numbers("degrees"), default=[10.0, 20.0], help="EKF prior offsets in degrees (default 10,20)")
+    t.add_argument("--offsets", type=_numbers("degrees"), default=[10.0, 20.0],
+                   help="EKF prior offsets in degrees (default 10,20)")
     t.add_argument("--rank", type=int, default=16, help="rank of the fitted pixel noise (default 16)")
     t.add_argument("--gamma", type=float, default=1e-6, help="process noise Q = gamma I (default 1e-6)")
     t.add_argument("--dt", type=float, default=1.0, help="transition time step (default 1: constant velocity)")
@@ -326,7 +327,8 @@ def _run_track(args: argparse.Namespace) -> None:
 
     results = track_experiment(args.inverse, args.forward, args.data, args.output, trajectories=args.trajectory,
                                offsets=tuple(args.offsets), rank=args.rank, gamma=args.gamma, dt=args.dt,
-                               iterations=args.iterations, blurs=tuple(args.blur), bounded=not args.unbounded, device=args.device)  # fmt: skip
+                               iterations=args.iterations, blurs=tuple(args.blur), bounded=not args.unbounded,
+                               device=args.device)  # fmt: skip
     print(results_markdown(results))
     print(f"wrote {args.output}/results.md, results.json and {len(results['runs'])} plots")
 

@@ -44,22 +44,29 @@ def as_image(image: Tensor | np.ndarray, size: int) -> Tensor:
     return image
 
 
+def blur_radius(sigma: float, size: int) -> int:
+    """The kernel radius of a Gaussian blur of ``sigma`` pixels on ``size``-pixel images (0 for
+    no blur); raises where sigma is negative or the kernel does not fit the image."""
+    if not sigma >= 0:
+        raise ValueError(f"blur sigma must be >= 0, got {sigma}")
+    radius = max(1, math.ceil(3 * sigma)) if sigma > 0 else 0
+    if radius >= size:
+        raise ValueError(f"blur sigma {sigma} is too wide for {size}x{size} images")
+    return radius
+
+
 def gaussian_blur(images: Tensor, sigma: float) -> Tensor:
     """Images [..., C, H, W] blurred by a separable Gaussian of ``sigma`` pixels (reflected at
     the border); ``sigma`` 0 returns them unchanged. Linear, so it commutes with Jacobians."""
-    if not sigma >= 0:
-        raise ValueError(f"blur sigma must be >= 0, got {sigma}")
-    if sigma == 0:
+    shape = images.shape
+    radius = blur_radius(sigma, min(shape[-2:]))
+    if radius == 0:
         return images
-    radius = max(1, math.ceil(3 * sigma))
     taps = torch.arange(-radius, radius + 1, dtype=images.dtype, device=images.device)
     kernel = torch.exp(-0.5 * (taps / sigma) ** 2)
     kernel = kernel / kernel.sum()
-    shape = images.shape
     c = shape[-3]
     x = images.reshape(-1, c, *shape[-2:])
-    if min(shape[-2:]) <= radius:
-        raise ValueError(f"blur sigma {sigma} is too wide for {shape[-2]}x{shape[-1]} images")
     x = torch.nn.functional.pad(x, (radius, radius, radius, radius), mode="reflect")
     x = torch.nn.functional.conv2d(x, kernel.view(1, 1, 1, -1).expand(c, 1, 1, -1), groups=c)
     x = torch.nn.functional.conv2d(x, kernel.view(1, 1, -1, 1).expand(c, 1, -1, 1), groups=c)
@@ -149,7 +156,7 @@ class ForwardEKF(_Dynamics):
         super().__init__(x0, P0, dt, gamma)
         if iterations < 1:
             raise ValueError(f"iterations must be >= 1, got {iterations}")
-        gaussian_blur(torch.zeros(3, model.image_size, model.image_size), blur)  # checks blur
+        blur_radius(blur, model.image_size)
         self.iterations, self.blur = iterations, blur
         if len(self.x) != model.dof:
             raise ValueError(f"the prior has {len(self.x)} joints but the forward model {model.dof}")
@@ -179,7 +186,7 @@ class ForwardEKF(_Dynamics):
             residual = z - g - J @ (prior - estimate)
             estimate, self.P = kalman_update(prior, P, J, residual, self.noise.U, self.noise.s, self.noise.sigma2)
             if self.bounds is not None:
-                estimate = torch.maximum(torch.minimum(estimate, self.bounds[1]), self.bounds[0])
+                estimate = torch.clamp(estimate, *self.bounds)
         self.x = estimate
 
 
