@@ -93,6 +93,21 @@ def test_dense_linear_trajectories_where_query_then_filter_fails():
     check_result(states, trajectory, queries, 10, exclude, indices, dist2)
 
 
+@pytest.mark.parametrize("offset", [0.0, 1e4])
+def test_winding_trajectories_far_from_the_origin(offset):
+    # Random walks: the index cuts them into pieces that stray from their lines, and the bounds
+    # it prunes with must hold when the coordinates are large next to the steps.
+    rng = np.random.default_rng(5)
+    steps = rng.normal(0, 0.05, (60, 400, 5)).cumsum(axis=1) + rng.uniform(-2, 2, (60, 1, 5))
+    states, trajectory = steps.reshape(-1, 5) + offset, np.repeat(np.arange(60), 400)
+    index = perceptcore.NeighborIndex(states, trajectory)
+    pick = rng.integers(0, len(states), 50)
+    queries = np.concatenate([states[pick] + rng.normal(0, 0.02, (50, 5)), rng.uniform(-4, 4, (10, 5)) + offset])
+    exclude = np.concatenate([trajectory[pick], rng.integers(0, 60, 10)])
+    for k in (1, 5, 20):
+        check_result(states, trajectory, queries, k, exclude, *index.query(queries, k, exclude=exclude))
+
+
 def test_fewer_trajectories_than_k_pads_with_minus_one_and_inf():
     states = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [3.0, 0.0]])
     index = perceptcore.NeighborIndex(states, np.array([5, 5, 9, 9]))

@@ -1,5 +1,6 @@
 #include "perceptcore/knn.hpp"
 
+#include <Eigen/Dense>
 #include <nanoflann.hpp>
 
 #include <algorithm>
@@ -10,30 +11,44 @@
 #include <unordered_map>
 
 #include "perceptcore/parallel.hpp"
+#include "target_clones.hpp"
 
 // The search is exact but does not visit every point near the query. Each trajectory's points
-// are split into small spatial clusters ("chunks", at most kChunk points, by recursive median
-// splits); nanoflann's KD-tree indexes the chunks' centres. A chunk with centre c and radius R
-// cannot hold a point nearer than (|q - c| - R)^2, so whole chunks are skipped when they belong
-// to the excluded trajectory, to a trajectory already found nearer, or lie beyond the k-th
-// trajectory. Only the other chunks' points are measured. Along densely sampled trajectories
-// this skips most of the points inside the k-th trajectory's radius, which a point-by-point
-// search with the same constraint would all have to visit.
+// are split into short, thin pieces ("chunks", at most kChunk points lying close to their
+// principal line, by recursive median splits), and nanoflann builds a KD-tree over the chunks'
+// centres. The search walks that tree with each node's box grown to hold its chunks' points, so
+// that a box's distance bounds every point below it. A chunk is skipped when its box or its
+// capsule (the segment its points span along their line, widened by their farthest distance
+// from it) lies beyond the k-th trajectory or beyond its own trajectory's best point so far, or
+// when it belongs to the excluded trajectory. Inside a chunk the points are sorted along the
+// line, so a scan outwards from the query's position stops as soon as the distance along the
+// line and to it rule out the rest. Along densely sampled trajectories this measures a few
+// points per trajectory near the query, where a point-by-point search with the same constraint
+// visits every point inside the k-th trajectory's radius.
+
+// Everything the search calls is inlined into search_all, so that all of it is compiled for the
+// vector units that search_all's clone was picked for.
+#define PERCEPTCORE_INLINE [[gnu::always_inline]] inline
 
 namespace perceptcore {
 namespace {
 
 #if NANOFLANN_VERSION < 0x150
-using SearchParameters = nanoflann::SearchParams;
+template <class Tree>
+const auto& leaf_order(const Tree& t) { return t.vAcc; }
+template <class Tree>
+const auto* root_of(const Tree& t) { return t.root_node; }
 #else
-using SearchParameters = nanoflann::SearchParameters;
+template <class Tree>
+const auto& leaf_order(const Tree& t) { return t.vAcc_; }
+template <class Tree>
+const auto* root_of(const Tree& t) { return t.root_node_; }
 #endif
 
-constexpr std::int64_t kChunk = 8;
+constexpr std::size_t kChunk = 32;       // points a chunk holds at most
+constexpr std::size_t kLeafChunks = 64;  // chunks a tree leaf holds at most
 
-// nanoflann's dataset adaptor over the chunk centres. DIM > 0 fixes the dimension at compile
-// time, so the distance loop unrolls.
-template <int DIM>
+// nanoflann's dataset adaptor over the chunk centres.
 struct CentreCloud {
   const double* centres;
   std::int64_t count;
@@ -41,8 +56,7 @@ struct CentreCloud {
 
   std::size_t kdtree_get_point_count() const { return static_cast<std::size_t>(count); }
   double kdtree_get_pt(std::size_t i, std::size_t d) const {
-    const std::int64_t stride = DIM > 0 ? DIM : dim;
-    return centres[static_cast<std::int64_t>(i) * stride + static_cast<std::int64_t>(d)];
+    return centres[static_cast<std::int64_t>(i) * dim + static_cast<std::int64_t>(d)];
   }
   template <class BBox>
   bool kdtree_get_bbox(BBox&) const {
@@ -50,117 +64,265 @@ struct CentreCloud {
   }
 };
 
-// What the search reads of one chunk, in one cache line's quarter.
+using CentreTree = nanoflann::KDTreeSingleIndexAdaptor<
+    nanoflann::L2_Simple_Adaptor<double, CentreCloud, double, std::size_t>, CentreCloud, -1, std::size_t>;
+
+// What the search reads of a chunk once its box is near enough. The line runs through `centre`
+// along the unit `direction`; the points span [t_low, t_high] along it and lie within rho of it.
 struct ChunkInfo {
-  std::int64_t trajectory;
-  double radius;  // rounded up
-  std::int64_t begin, end;  // its points
+  std::int32_t trajectory;   // dense id, 0 .. trajectories - 1
+  std::int32_t size;         // points
+  std::int64_t begin;        // first point
+  double t_low, t_high, rho;
+};
+
+// A tree node: two children, or (child1 < 0) a leaf over chunks [first, last).
+struct Node {
+  std::int32_t child1, child2, first, last;
 };
 
 }  // namespace
 
-// The chunks, in Morton (Z-) order of their centres so that chunks near in space are near in
-// memory, and their points, chunk by chunk.
-struct NeighborIndex::Chunks {
+struct NeighborIndex::Layout {
   std::int64_t dim = 0;
-  std::vector<ChunkInfo> info;
-  std::vector<double> centre;                // [chunks, dim]
-  std::vector<double> points;                // [N, dim]
-  std::vector<std::int64_t> original_index;  // position in the caller's states of each point
-  double max_radius = 0;
+  std::vector<ChunkInfo> info;               // chunks in the order of the tree's leaves
+  std::vector<double> line;                  // [chunks, 2, dim]: centre, direction
+  std::vector<double> low, high;             // [dim, chunks]: the chunks' boxes, dimension-major
+  std::vector<double> points;                // [N, 1 + dim]: position along the line, then x
+  std::vector<std::int64_t> original_index;  // the caller's index of each point
+  std::vector<Node> nodes;                   // nodes[0] is the root
+  std::vector<double> node_box;              // [nodes, 2, dim]: low corner, high corner
+  std::unordered_map<std::int64_t, std::int32_t> dense;  // the caller's id -> dense id
 };
 
 namespace {
 
-// A result set over chunk centres (nanoflann's duck-typed interface: addPoint, worstDist, full)
-// that keeps the k nearest trajectories, each with its nearest point measured so far. The
-// worst distance it reports, (sqrt(d_k) + max_radius)^2, is the farthest a centre can be and
-// still hold a point nearer than the k-th trajectory: the tree prunes exactly.
-class DistinctTrajectoryResultSet {
+template <int DIM>
+PERCEPTCORE_INLINE double box_dist2(const double* query, const double* box, std::int64_t dim) {
+  const std::int64_t n = DIM > 0 ? DIM : dim;
+  double d = 0;
+  for (std::int64_t j = 0; j < n; ++j) {
+    const double gap = std::max(std::max(box[j] - query[j], query[j] - box[n + j]), 0.0);
+    d += gap * gap;
+  }
+  return d;
+}
+
+// Per-thread scratch that outlives one query: the slot holding each trajectory (or -1) and the
+// depth-first stack.
+struct Scratch {
+  std::vector<std::int32_t> slot_of;
+  std::vector<std::int64_t> slot_trajectory;
+  std::vector<std::pair<double, std::int32_t>> stack;
+};
+
+// One query's search: keeps the k nearest trajectories, each with its nearest point measured
+// so far, in slots sorted by distance; worst_ is the k-th slot's distance once all are filled.
+template <int DIM>
+class DistinctSearch {
  public:
-  DistinctTrajectoryResultSet(const NeighborIndex::Chunks& chunks, const double* query,
-                              std::int64_t k, bool has_exclude, std::int64_t excluded,
-                              std::int64_t* indices, double* dist2, std::int64_t* slot_trajectory)
-      : c_(chunks),
+  DistinctSearch(const NeighborIndex::Layout& layout, const double* query, std::int64_t k,
+                 std::int32_t excluded, std::int64_t* indices, double* dist2, Scratch& scratch)
+      : L_(layout),
         query_(query),
+        dim_(DIM > 0 ? DIM : layout.dim),
         k_(k),
-        has_exclude_(has_exclude),
         excluded_(excluded),
         indices_(indices),
         dist2_(dist2),
-        trajectory_(slot_trajectory) {}
+        slot_of_(scratch.slot_of.data()),
+        trajectory_(scratch.slot_trajectory.data()),
+        stack_(scratch.stack) {}
 
-  bool full() const { return count_ == k_; }
-  double worstDist() const { return worst_centre_; }
-
-  template <class Index>
-  bool addPoint(double centre_dist2, Index chunk_index) {
-    // nanoflann tests a leaf against the worst distance as it was on entering the leaf.
-    if (centre_dist2 >= worst_centre_) return true;
-    const ChunkInfo& chunk = c_.info[static_cast<std::size_t>(chunk_index)];
-    const std::int64_t traj = chunk.trajectory;
-    if (has_exclude_ && traj == excluded_) return true;
-    const double gap = std::sqrt(centre_dist2) - chunk.radius;
-    const double bound = gap > 0 ? gap * gap : 0.0;  // no point of the chunk is nearer
-    std::int64_t slot = 0;
-    while (slot < count_ && trajectory_[slot] != traj) ++slot;
-    double best = slot < count_ ? dist2_[slot] : (count_ == k_ ? dist2_[k_ - 1] : kInf);
-    if (bound >= best) return true;
-    std::int64_t best_point = -1;
-    const std::int64_t dim = c_.dim;
-    for (std::int64_t p = chunk.begin; p < chunk.end; ++p) {
-      const double* x = c_.points.data() + p * dim;
-      double d = 0;
-      for (std::int64_t j = 0; j < dim; ++j) {
-        const double diff = query_[j] - x[j];
-        d += diff * diff;
+  // Depth first, nearer child first, pruning by the boxes.
+  PERCEPTCORE_INLINE void run() {
+    stack_.clear();
+    stack_.emplace_back(0.0, 0);
+    while (!stack_.empty()) {
+      const auto [d, index] = stack_.back();
+      stack_.pop_back();
+      if (d >= worst_) continue;
+      const Node& node = L_.nodes[static_cast<std::size_t>(index)];
+      if (node.child1 < 0) {
+        leaf(node.first, node.last - node.first);
+        continue;
       }
+      const double d1 = box_dist2<DIM>(query_, node_box(node.child1), dim_);
+      const double d2 = box_dist2<DIM>(query_, node_box(node.child2), dim_);
+      if (d1 <= d2) {
+        stack_.emplace_back(d2, node.child2);
+        stack_.emplace_back(d1, node.child1);
+      } else {
+        stack_.emplace_back(d1, node.child1);
+        stack_.emplace_back(d2, node.child2);
+      }
+    }
+    // Hand back the slots' points by the caller's indices, and leave slot_of clean.
+    for (std::int64_t j = 0; j < count_; ++j) {
+      slot_of_[trajectory_[j]] = -1;
+      indices_[j] = L_.original_index[static_cast<std::size_t>(indices_[j])];
+    }
+  }
+
+ private:
+  PERCEPTCORE_INLINE const double* node_box(std::int32_t i) const {
+    return L_.node_box.data() + static_cast<std::int64_t>(i) * 2 * dim_;
+  }
+
+  // The chunks [first, first + n) of a leaf: their box distances together (the dimension-major
+  // boxes let the compiler vectorise this), then the near ones one by one.
+  PERCEPTCORE_INLINE void leaf(std::int32_t first, std::int64_t n) {
+    double bound[kLeafChunks];
+    const auto stride = static_cast<std::int64_t>(L_.info.size());
+    for (std::int64_t i = 0; i < n; ++i) bound[i] = 0;
+    for (std::int64_t j = 0; j < dim_; ++j) {
+      const double* lo = L_.low.data() + j * stride + first;
+      const double* hi = L_.high.data() + j * stride + first;
+      const double x = query_[j];
+      for (std::int64_t i = 0; i < n; ++i) {
+        const double gap = std::max(std::max(lo[i] - x, x - hi[i]), 0.0);
+        bound[i] += gap * gap;
+      }
+    }
+    for (std::int64_t i = 0; i < n; ++i) {
+      if (bound[i] < worst_) chunk(first + static_cast<std::int32_t>(i), bound[i]);
+    }
+  }
+
+  PERCEPTCORE_INLINE void chunk(std::int32_t c, double bound) {
+    const ChunkInfo& info = L_.info[static_cast<std::size_t>(c)];
+    if (info.trajectory == excluded_) return;
+    const std::int32_t slot = slot_of_[info.trajectory];
+    double best = slot >= 0 ? dist2_[slot] : worst_;
+    if (bound >= best) return;
+    // The capsule: no point is nearer than the segment less rho, nor than the line less rho.
+    const double* centre = L_.line.data() + static_cast<std::int64_t>(c) * 2 * dim_;
+    const double* direction = centre + dim_;
+    double t = 0, r2 = 0;
+    for (std::int64_t j = 0; j < dim_; ++j) {
+      const double v = query_[j] - centre[j];
+      t += v * direction[j];
+      r2 += v * v;
+    }
+    // Both differences cancel when the query is far from the chunk: less a few roundings of
+    // r2, they never bound above a true distance.
+    const double slack = 8 * std::numeric_limits<double>::epsilon() * r2;
+    const double tc = std::min(std::max(t, info.t_low), info.t_high);
+    const double gap = std::sqrt(std::max(r2 - 2 * t * tc + tc * tc - slack, 0.0)) - info.rho;
+    if (gap > 0 && gap * gap >= best) return;
+    const double off = std::sqrt(std::max(r2 - t * t - slack, 0.0)) - info.rho;
+    const double off2 = off > 0 ? off * off : 0.0;
+    // Scan outwards from the query's position along the line, each side until its distance
+    // along the line alone (with off2) is too far.
+    const std::int64_t stride = 1 + dim_;
+    const double* base = L_.points.data() + info.begin * stride;
+    std::int64_t hi = 0;
+    while (hi < info.size && base[hi * stride] < t) ++hi;
+    std::int64_t best_point = -1;
+    for (std::int64_t p = hi; p < info.size; ++p) {
+      const double s = base[p * stride] - t;
+      if (s * s + off2 >= best) break;
+      const double d = point_dist2(base + p * stride + 1);
       if (d < best) {
         best = d;
         best_point = p;
       }
     }
-    if (best_point >= 0) place(slot, traj, best, best_point);
-    return true;
+    for (std::int64_t p = hi - 1; p >= 0; --p) {
+      const double s = t - base[p * stride];
+      if (s * s + off2 >= best) break;
+      const double d = point_dist2(base + p * stride + 1);
+      if (d < best) {
+        best = d;
+        best_point = p;
+      }
+    }
+    if (best_point >= 0) place(slot, info.trajectory, best, info.begin + best_point);
   }
 
- private:
-  static constexpr double kInf = std::numeric_limits<double>::infinity();
+  PERCEPTCORE_INLINE double point_dist2(const double* x) const {
+    double d = 0;
+    for (std::int64_t j = 0; j < dim_; ++j) {
+      const double diff = query_[j] - x[j];
+      d += diff * diff;
+    }
+    return d;
+  }
 
   // Puts trajectory traj at distance d: into its own slot (if held), a new one, or the last.
-  void place(std::int64_t slot, std::int64_t traj, double d, std::int64_t point) {
-    if (slot == count_) slot = count_ < k_ ? count_++ : k_ - 1;
+  PERCEPTCORE_INLINE void place(std::int32_t slot, std::int32_t traj, double d, std::int64_t point) {
+    if (slot < 0) {
+      if (count_ < k_) {
+        slot = static_cast<std::int32_t>(count_++);
+      } else {
+        slot = static_cast<std::int32_t>(k_ - 1);
+        slot_of_[trajectory_[slot]] = -1;
+      }
+    }
     while (slot > 0 && dist2_[slot - 1] > d) {
       dist2_[slot] = dist2_[slot - 1];
       indices_[slot] = indices_[slot - 1];
       trajectory_[slot] = trajectory_[slot - 1];
+      slot_of_[trajectory_[slot]] = slot;
       --slot;
     }
     dist2_[slot] = d;
     indices_[slot] = point;
     trajectory_[slot] = traj;
-    if (count_ == k_) {
-      const double reach = std::sqrt(dist2_[k_ - 1]) + c_.max_radius;
-      worst_centre_ = reach * reach;
-    }
+    slot_of_[traj] = slot;
+    if (count_ == k_) worst_ = dist2_[k_ - 1];
   }
 
-  const NeighborIndex::Chunks& c_;
+  const NeighborIndex::Layout& L_;
   const double* query_;
+  std::int64_t dim_;
   std::int64_t k_;
-  bool has_exclude_;
-  std::int64_t excluded_;
+  std::int32_t excluded_;
   std::int64_t* indices_;
   double* dist2_;
+  std::int32_t* slot_of_;
   std::int64_t* trajectory_;
+  std::vector<std::pair<double, std::int32_t>>& stack_;
   std::int64_t count_ = 0;
-  double worst_centre_ = kInf;
+  double worst_ = std::numeric_limits<double>::infinity();
 };
+
+template <int DIM>
+PERCEPTCORE_INLINE void search_rows(const NeighborIndex::Layout& L, const double* queries,
+                        const std::int64_t* rows, std::int64_t n, std::int64_t k,
+                        const std::int32_t* excluded, std::int64_t* indices, double* dist2,
+                        Scratch& scratch) {
+  for (std::int64_t r = 0; r < n; ++r) {
+    const std::int64_t q = rows[r];
+    std::int64_t* row_indices = indices + q * k;
+    double* row_dist2 = dist2 + q * k;
+    std::fill(row_indices, row_indices + k, std::int64_t{-1});
+    std::fill(row_dist2, row_dist2 + k, std::numeric_limits<double>::infinity());
+    DistinctSearch<DIM>(L, queries + q * L.dim, k, excluded[q], row_indices, row_dist2, scratch).run();
+  }
+}
+
+// The queries rows[0:n], each answered in full; compiled for the machine's vector units.
+PERCEPTCORE_CLONES void search_all(const NeighborIndex::Layout& L, const double* queries,
+                                   const std::int64_t* rows, std::int64_t n, std::int64_t k,
+                                   const std::int32_t* excluded, std::int64_t* indices,
+                                   double* dist2, Scratch& scratch) {
+  switch (L.dim) {
+    case 1: return search_rows<1>(L, queries, rows, n, k, excluded, indices, dist2, scratch);
+    case 2: return search_rows<2>(L, queries, rows, n, k, excluded, indices, dist2, scratch);
+    case 3: return search_rows<3>(L, queries, rows, n, k, excluded, indices, dist2, scratch);
+    case 4: return search_rows<4>(L, queries, rows, n, k, excluded, indices, dist2, scratch);
+    case 5: return search_rows<5>(L, queries, rows, n, k, excluded, indices, dist2, scratch);
+    case 6: return search_rows<6>(L, queries, rows, n, k, excluded, indices, dist2, scratch);
+    case 7: return search_rows<7>(L, queries, rows, n, k, excluded, indices, dist2, scratch);
+    case 8: return search_rows<8>(L, queries, rows, n, k, excluded, indices, dist2, scratch);
+    default: return search_rows<-1>(L, queries, rows, n, k, excluded, indices, dist2, scratch);
+  }
+}
 
 // A Morton (Z-order) permutation of n points [n, dim]: neighbours in space end up near each
 // other in the permutation.
-std::vector<std::int64_t> morton_order(const std::vector<double>& points, std::int64_t n,
-                                       std::int64_t dim) {
+std::vector<std::int64_t> morton_order(const double* points, std::int64_t n, std::int64_t dim) {
   const int bits = static_cast<int>(std::min<std::int64_t>(21, 63 / dim));
   const std::int64_t used = std::min<std::int64_t>(dim, 63);
   std::vector<double> lo(dim, std::numeric_limits<double>::infinity());
@@ -189,158 +351,198 @@ std::vector<std::int64_t> morton_order(const std::vector<double>& points, std::i
   return order;
 }
 
-// Splits points[ids[lo:hi]] (one trajectory's) into chunks by recursive median splits along the
-// widest axis, until a chunk has at most kChunk points and a bounding-box diagonal of at most
-// `cap` (or a single point). Appends each chunk's ids to `out`, its end to `ends` and its
-// diagonal to `diagonals`.
+// The principal line of a group of points: their mean, their principal direction (unit), the
+// span of their positions along it, and the farthest any of them lies from it.
+struct Line {
+  Eigen::VectorXd centre, direction;
+  double t_low = 0, t_high = 0, rho = 0;
+};
+
+Line fit_line(const double* points, std::int64_t dim, const std::int64_t* ids, std::size_t n) {
+  Eigen::MatrixXd x(static_cast<Eigen::Index>(n), dim);
+  for (std::size_t i = 0; i < n; ++i) {
+    x.row(static_cast<Eigen::Index>(i)) = Eigen::Map<const Eigen::RowVectorXd>(points + ids[i] * dim, dim);
+  }
+  Line line;
+  line.centre = x.colwise().mean().transpose();
+  x.rowwise() -= line.centre.transpose();
+  line.direction = Eigen::VectorXd::Unit(dim, 0);
+  if (n > 1) {
+    const Eigen::SelfAdjointEigenSolver<Eigen::MatrixXd> eig(x.transpose() * x);
+    if (eig.info() == Eigen::Success) line.direction = eig.eigenvectors().col(dim - 1).normalized();
+  }
+  const Eigen::VectorXd t = x * line.direction;
+  line.t_low = t.minCoeff();
+  line.t_high = t.maxCoeff();
+  line.rho = std::sqrt((x - t * line.direction.transpose()).rowwise().squaredNorm().maxCoeff());
+  return line;
+}
+
+// Splits points[ids[lo:hi]] (one trajectory's) by recursive median splits along the widest axis
+// until a piece has at most max_points points within `cap` of its principal line (or is a single
+// point). Appends each piece's ids to `out`, its end to `ends` and its length along the line to
+// `lengths`.
 void split_chunks(const double* points, std::int64_t dim, std::vector<std::int64_t>& ids,
-                  std::size_t lo, std::size_t hi, double cap, std::vector<std::int64_t>& out,
-                  std::vector<std::int64_t>& ends, std::vector<double>& diagonals) {
+                  std::size_t lo, std::size_t hi, std::size_t max_points, double cap,
+                  std::vector<std::int64_t>& out, std::vector<std::int64_t>& ends,
+                  std::vector<double>& lengths) {
+  if (hi - lo <= max_points) {
+    const Line line = fit_line(points, dim, ids.data() + lo, hi - lo);
+    if (hi - lo == 1 || line.rho <= cap) {
+      out.insert(out.end(), ids.begin() + lo, ids.begin() + hi);
+      ends.push_back(static_cast<std::int64_t>(out.size()));
+      lengths.push_back(line.t_high - line.t_low);
+      return;
+    }
+  }
   std::int64_t axis = 0;
-  double widest = -1, diagonal2 = 0;
+  double widest = -1;
   for (std::int64_t d = 0; d < dim; ++d) {
     double a = std::numeric_limits<double>::infinity(), b = -a;
     for (std::size_t i = lo; i < hi; ++i) {
       a = std::min(a, points[ids[i] * dim + d]);
       b = std::max(b, points[ids[i] * dim + d]);
     }
-    diagonal2 += (b - a) * (b - a);
     if (b - a > widest) {
       widest = b - a;
       axis = d;
     }
-  }
-  const double diagonal = std::sqrt(diagonal2);
-  if (hi - lo == 1 || (hi - lo <= static_cast<std::size_t>(kChunk) && diagonal <= cap)) {
-    out.insert(out.end(), ids.begin() + lo, ids.begin() + hi);
-    ends.push_back(static_cast<std::int64_t>(out.size()));
-    diagonals.push_back(diagonal);
-    return;
   }
   const std::size_t mid = lo + (hi - lo) / 2;
   std::nth_element(ids.begin() + lo, ids.begin() + mid, ids.begin() + hi,
                    [&](std::int64_t a, std::int64_t b) {
                      return points[a * dim + axis] < points[b * dim + axis];
                    });
-  split_chunks(points, dim, ids, lo, mid, cap, out, ends, diagonals);
-  split_chunks(points, dim, ids, mid, hi, cap, out, ends, diagonals);
+  split_chunks(points, dim, ids, lo, mid, max_points, cap, out, ends, lengths);
+  split_chunks(points, dim, ids, mid, hi, max_points, cap, out, ends, lengths);
 }
 
-}  // namespace
-
-struct NeighborIndex::Tree {
-  virtual ~Tree() = default;
-  virtual void find(DistinctTrajectoryResultSet& result, const double* query) const = 0;
-};
-
-namespace {
-
-template <int DIM>
-struct KDTree final : NeighborIndex::Tree {
-  using Metric = nanoflann::L2_Simple_Adaptor<double, CentreCloud<DIM>, double, std::size_t>;
-  using Index = nanoflann::KDTreeSingleIndexAdaptor<Metric, CentreCloud<DIM>, DIM, std::size_t>;
-
-  CentreCloud<DIM> cloud;
-  Index index;
-
-  KDTree(const double* centres, std::int64_t count, std::int64_t dim)
-      : cloud{centres, count, dim},
-        index(static_cast<std::size_t>(dim), cloud, nanoflann::KDTreeSingleIndexAdaptorParams(8)) {}
-
-  void find(DistinctTrajectoryResultSet& result, const double* query) const override {
-    index.findNeighbors(result, query, SearchParameters());
+// Copies nanoflann's tree below `node` into layout.nodes (depth first) and returns its index;
+// a leaf's chunks are [first, last) of the tree's leaf order, and every box holds its chunks.
+template <class TreeNode>
+std::int32_t flatten(const TreeNode* node, NeighborIndex::Layout& layout) {
+  const auto index = static_cast<std::int32_t>(layout.nodes.size());
+  const std::int64_t dim = layout.dim;
+  layout.nodes.push_back(Node{-1, -1, 0, 0});
+  layout.node_box.resize(layout.node_box.size() + 2 * dim);
+  std::fill(layout.node_box.end() - 2 * dim, layout.node_box.end() - dim, std::numeric_limits<double>::infinity());
+  std::fill(layout.node_box.end() - dim, layout.node_box.end(), -std::numeric_limits<double>::infinity());
+  auto grow = [&](std::int64_t d, double low, double high) {
+    double* own = layout.node_box.data() + static_cast<std::int64_t>(index) * 2 * dim;
+    own[d] = std::min(own[d], low);
+    own[dim + d] = std::max(own[dim + d], high);
+  };
+  if (node->child1 == nullptr) {
+    const auto first = static_cast<std::int32_t>(node->node_type.lr.left);
+    const auto last = static_cast<std::int32_t>(node->node_type.lr.right);
+    layout.nodes[index].first = first;
+    layout.nodes[index].last = last;
+    const auto chunks = static_cast<std::int64_t>(layout.info.size());
+    for (std::int32_t c = first; c < last; ++c) {
+      for (std::int64_t d = 0; d < dim; ++d) grow(d, layout.low[d * chunks + c], layout.high[d * chunks + c]);
+    }
+    return index;
   }
-};
-
-std::unique_ptr<NeighborIndex::Tree> make_tree(const double* centres, std::int64_t n, std::int64_t dim) {
-  switch (dim) {
-    case 1: return std::make_unique<KDTree<1>>(centres, n, dim);
-    case 2: return std::make_unique<KDTree<2>>(centres, n, dim);
-    case 3: return std::make_unique<KDTree<3>>(centres, n, dim);
-    case 4: return std::make_unique<KDTree<4>>(centres, n, dim);
-    case 5: return std::make_unique<KDTree<5>>(centres, n, dim);
-    case 6: return std::make_unique<KDTree<6>>(centres, n, dim);
-    case 7: return std::make_unique<KDTree<7>>(centres, n, dim);
-    case 8: return std::make_unique<KDTree<8>>(centres, n, dim);
-    default: return std::make_unique<KDTree<-1>>(centres, n, dim);
+  const std::int32_t a = flatten(node->child1, layout);
+  const std::int32_t b = flatten(node->child2, layout);
+  layout.nodes[index].child1 = a;
+  layout.nodes[index].child2 = b;
+  for (const std::int32_t child : {a, b}) {
+    const double* box = layout.node_box.data() + static_cast<std::int64_t>(child) * 2 * dim;
+    for (std::int64_t d = 0; d < dim; ++d) grow(d, box[d], box[dim + d]);
   }
+  return index;
 }
 
 }  // namespace
 
 NeighborIndex::NeighborIndex(const double* states, const std::int64_t* trajectory,
                              std::int64_t num_points, std::int64_t dim)
-    : num_points_(num_points), dim_(dim), chunks_(std::make_unique<Chunks>()) {
+    : num_points_(num_points), dim_(dim), layout_(std::make_unique<Layout>()) {
   if (num_points < 1) throw std::invalid_argument("NeighborIndex needs at least one point");
   if (dim < 1) throw std::invalid_argument("NeighborIndex needs dim >= 1");
-  // Group the points by trajectory (in order of first appearance), then chunk each group.
-  std::unordered_map<std::int64_t, std::vector<std::int64_t>> members;
-  std::vector<std::int64_t> trajectories;
+  Layout& L = *layout_;
+  L.dim = dim;
+  // Group the points by trajectory (dense ids in order of first appearance), then chunk each.
+  std::vector<std::vector<std::int64_t>> members;
   for (std::int64_t i = 0; i < num_points; ++i) {
-    auto& m = members[trajectory[i]];
-    if (m.empty()) trajectories.push_back(trajectory[i]);
-    m.push_back(i);
+    const auto [it, added] = L.dense.emplace(trajectory[i], static_cast<std::int32_t>(members.size()));
+    if (added) members.emplace_back();
+    members[static_cast<std::size_t>(it->second)].push_back(i);
   }
-  num_trajectories_ = static_cast<std::int64_t>(trajectories.size());
-  // The tree prunes with the largest chunk radius, so a few wide chunks (sparse stretches of a
-  // trajectory) would cost every query: a first pass measures typical chunks, the second splits
-  // chunks wider than twice the median further.
-  std::vector<std::int64_t> order, ends, chunk_trajectory;
-  std::vector<double> diagonals;
-  auto chunk_all = [&](double cap) {
+  num_trajectories_ = static_cast<std::int64_t>(members.size());
+  // A chunk may stray from its line by a quarter of the length of a typical 8-point piece:
+  // along a straight trajectory chunks grow to kChunk points, along a winding one they stay
+  // short enough for the capsule to bound them tightly.
+  std::vector<std::int64_t> order, ends;
+  std::vector<std::int32_t> chunk_trajectory;
+  std::vector<double> lengths;
+  auto chunk_all = [&](std::size_t max_points, double cap) {
     order.clear();
     ends.clear();
     chunk_trajectory.clear();
-    diagonals.clear();
-    for (std::int64_t t : trajectories) {
-      auto& ids = members[t];
+    lengths.clear();
+    for (std::size_t t = 0; t < members.size(); ++t) {
       const std::size_t before = ends.size();
-      split_chunks(states, dim, ids, 0, ids.size(), cap, order, ends, diagonals);
-      chunk_trajectory.insert(chunk_trajectory.end(), ends.size() - before, t);
+      split_chunks(states, dim, members[t], 0, members[t].size(), max_points, cap, order, ends, lengths);
+      chunk_trajectory.insert(chunk_trajectory.end(), ends.size() - before, static_cast<std::int32_t>(t));
     }
   };
-  chunk_all(std::numeric_limits<double>::infinity());
-  std::nth_element(diagonals.begin(), diagonals.begin() + diagonals.size() / 2, diagonals.end());
-  chunk_all(2 * diagonals[diagonals.size() / 2]);
+  chunk_all(8, std::numeric_limits<double>::infinity());
+  std::nth_element(lengths.begin(), lengths.begin() + lengths.size() / 2, lengths.end());
+  chunk_all(kChunk, 0.25 * lengths[lengths.size() / 2]);
 
   const auto num_chunks = static_cast<std::int64_t>(ends.size());
-  std::vector<double> centre(num_chunks * dim, 0.0);
-  for (std::int64_t k = 0, p = 0; k < num_chunks; ++k) {
-    const double size = static_cast<double>(ends[k] - p);
-    for (; p < ends[k]; ++p) {
-      for (std::int64_t d = 0; d < dim; ++d) centre[k * dim + d] += states[order[p] * dim + d] / size;
-    }
+  std::vector<Line> lines(num_chunks);
+  std::vector<double> centres(num_chunks * dim);
+  for (std::int64_t c = 0; c < num_chunks; ++c) {
+    const std::int64_t first = c == 0 ? 0 : ends[c - 1];
+    lines[c] = fit_line(states, dim, order.data() + first, static_cast<std::size_t>(ends[c] - first));
+    Eigen::Map<Eigen::VectorXd>(centres.data() + c * dim, dim) = lines[c].centre;
   }
-  // Lay the chunks out in Morton order of their centres, measuring each one's radius.
-  Chunks& c = *chunks_;
-  c.dim = dim;
-  c.info.resize(num_chunks);
-  c.centre.resize(num_chunks * dim);
-  c.points.resize(num_points * dim);
-  c.original_index.resize(num_points);
-  const std::vector<std::int64_t> chunk_order = morton_order(centre, num_chunks, dim);
+  const CentreCloud cloud{centres.data(), num_chunks, dim};
+  const CentreTree tree(static_cast<std::size_t>(dim), cloud,
+                        nanoflann::KDTreeSingleIndexAdaptorParams(kLeafChunks));
+
+  // Lay the chunks out in the order of the tree's leaves, each one's points contiguous and
+  // sorted along its line.
+  L.info.resize(num_chunks);
+  L.line.resize(num_chunks * 2 * dim);
+  L.low.assign(num_chunks * dim, std::numeric_limits<double>::infinity());
+  L.high.assign(num_chunks * dim, -std::numeric_limits<double>::infinity());
+  L.points.resize(num_points * (1 + dim));
+  L.original_index.resize(num_points);
+  const auto& chunk_order = leaf_order(tree);
   std::int64_t written = 0;
-  for (std::int64_t k = 0; k < num_chunks; ++k) {
-    const std::int64_t from = chunk_order[k];
-    const std::int64_t first = from == 0 ? 0 : ends[from - 1];
-    const double* cen = centre.data() + from * dim;
-    std::copy(cen, cen + dim, c.centre.begin() + k * dim);
-    double r2 = 0;
-    const std::int64_t begin = written;
-    for (std::int64_t p = first; p < ends[from]; ++p, ++written) {
-      const double* x = states + order[p] * dim;
-      std::copy(x, x + dim, c.points.begin() + written * dim);
-      c.original_index[written] = order[p];
-      double d2 = 0;
-      for (std::int64_t d = 0; d < dim; ++d) d2 += (x[d] - cen[d]) * (x[d] - cen[d]);
-      r2 = std::max(r2, d2);
+  std::vector<std::pair<double, std::int64_t>> along;
+  for (std::int64_t c = 0; c < num_chunks; ++c) {
+    const auto from = static_cast<std::int64_t>(chunk_order[c]);
+    const Line& line = lines[from];
+    Eigen::Map<Eigen::VectorXd>(L.line.data() + c * 2 * dim, dim) = line.centre;
+    Eigen::Map<Eigen::VectorXd>(L.line.data() + c * 2 * dim + dim, dim) = line.direction;
+    along.clear();
+    for (std::int64_t p = from == 0 ? 0 : ends[from - 1]; p < ends[from]; ++p) {
+      const Eigen::Map<const Eigen::VectorXd> x(states + order[p] * dim, dim);
+      along.emplace_back((x - line.centre).dot(line.direction), order[p]);
     }
-    // Rounded up so that the bound |q - c| - R never exceeds a true distance.
-    const double radius = std::sqrt(r2) * (1 + 1e-12) + 1e-300;
-    c.info[k] = ChunkInfo{chunk_trajectory[from], radius, begin, written};
-    c.max_radius = std::max(c.max_radius, radius);
+    std::sort(along.begin(), along.end());
+    const std::int64_t begin = written;
+    for (const auto& [t, i] : along) {
+      double* row = L.points.data() + written * (1 + dim);
+      row[0] = t;
+      std::copy(states + i * dim, states + (i + 1) * dim, row + 1);
+      L.original_index[written] = i;
+      for (std::int64_t d = 0; d < dim; ++d) {
+        L.low[d * num_chunks + c] = std::min(L.low[d * num_chunks + c], row[1 + d]);
+        L.high[d * num_chunks + c] = std::max(L.high[d * num_chunks + c], row[1 + d]);
+      }
+      ++written;
+    }
+    // rho rounded up, so that the capsule never bounds above a true distance.
+    L.info[c] = ChunkInfo{chunk_trajectory[from], static_cast<std::int32_t>(written - begin), begin,
+                          line.t_low, line.t_high, line.rho * (1 + 1e-9) + 1e-12};
   }
-  tree_ = make_tree(c.centre.data(), num_chunks, dim);
+  flatten(root_of(tree), L);
 }
 
 NeighborIndex::~NeighborIndex() = default;
@@ -349,21 +551,22 @@ void NeighborIndex::knn_distinct(const double* queries, std::int64_t num_queries
                                  const std::int64_t* exclude, std::int64_t* indices,
                                  double* dist2, int num_threads) const {
   if (k < 1) throw std::invalid_argument("k must be >= 1");
-  parallel_for(num_queries, num_threads, 16, [&](std::int64_t begin, std::int64_t end) {
-    std::vector<std::int64_t> slot_trajectory(static_cast<std::size_t>(k));
-    for (std::int64_t q = begin; q < end; ++q) {
-      std::int64_t* row_indices = indices + q * k;
-      double* row_dist2 = dist2 + q * k;
-      std::fill(row_indices, row_indices + k, std::int64_t{-1});
-      std::fill(row_dist2, row_dist2 + k, std::numeric_limits<double>::infinity());
-      DistinctTrajectoryResultSet result(*chunks_, queries + q * dim_, k, exclude != nullptr,
-                                         exclude != nullptr ? exclude[q] : 0, row_indices,
-                                         row_dist2, slot_trajectory.data());
-      tree_->find(result, queries + q * dim_);
-      for (std::int64_t j = 0; j < k && row_indices[j] >= 0; ++j) {
-        row_indices[j] = chunks_->original_index[row_indices[j]];
-      }
+  const Layout& L = *layout_;
+  // Queries near each other in space go one after another, so each finds the last one's
+  // chunks still in cache; a trajectory the index does not hold excludes nothing.
+  const std::vector<std::int64_t> rows = morton_order(queries, num_queries, dim_);
+  std::vector<std::int32_t> excluded(static_cast<std::size_t>(num_queries), -1);
+  if (exclude != nullptr) {
+    for (std::int64_t q = 0; q < num_queries; ++q) {
+      const auto it = L.dense.find(exclude[q]);
+      if (it != L.dense.end()) excluded[q] = it->second;
     }
+  }
+  parallel_for(num_queries, num_threads, 16, [&](std::int64_t begin, std::int64_t end) {
+    Scratch scratch;
+    scratch.slot_of.assign(static_cast<std::size_t>(num_trajectories_), -1);
+    scratch.slot_trajectory.resize(static_cast<std::size_t>(k));
+    search_all(L, queries, rows.data() + begin, end - begin, k, excluded.data(), indices, dist2, scratch);
   });
 }
 

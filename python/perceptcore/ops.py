@@ -288,9 +288,10 @@ def _(handle, queries, k, exclude):
 class NeighborIndex:
     r"""Exact k-nearest-neighbour search over joint states, at most one result per trajectory.
 
-    Built once: each trajectory's states are grouped into small clusters and a KD-tree
-    (nanoflann) indexes their centres, so whole clusters are skipped; the search is exact. The
-    index keeps its own copy of the data.
+    Built once: each trajectory's states are cut into short, thin pieces, and a KD-tree built by
+    nanoflann over the pieces' centres finds them; whole pieces are skipped by their boxes and
+    capsules, so along densely sampled trajectories only a few states per trajectory are
+    measured. The search is exact. The index keeps its own copy of the data.
     :meth:`query` returns, for each query, the nearest point of each of the k nearest trajectories
     by squared L2 distance:
 

@@ -7,8 +7,8 @@
 namespace perceptcore {
 
 // An index over N points of dimension `dim`, each tagged with a trajectory id: each trajectory's
-// points are grouped into small clusters, and a nanoflann KD-tree indexes the clusters' centres
-// (knn.cpp says why). The index owns a copy of its points and ids, so the caller's buffers may
+// points are grouped into short, thin pieces, and a KD-tree built by nanoflann over the pieces'
+// centres finds them (knn.cpp says how). The index owns a copy of its points and ids, so the caller's buffers may
 // go away after construction.
 class NeighborIndex {
  public:
@@ -30,15 +30,13 @@ class NeighborIndex {
                     const std::int64_t* exclude, std::int64_t* indices, double* dist2,
                     int num_threads) const;
 
-  struct Chunks;  // the points, grouped into small per-trajectory clusters
-  struct Tree;    // nanoflann's KD-tree over the clusters' centres
+  struct Layout;  // the pieces, their points and the tree, laid out for the search
 
  private:
   std::int64_t num_points_;
   std::int64_t dim_;
   std::int64_t num_trajectories_;
-  std::unique_ptr<Chunks> chunks_;
-  std::unique_ptr<Tree> tree_;
+  std::unique_ptr<Layout> layout_;
 };
 
 }  // namespace perceptcore
