@@ -29,7 +29,7 @@ def reference_update(mean, cov, J, residual, U, s, sigma2):
     return mean + K @ residual, (torch.eye(len(mean), dtype=torch.float64) - K @ J) @ cov
 
 
-SIZES = [(1, 1, 0), (5, 2, 1), (40, 3, 0), (120, 4, 8), (300, 6, 32), (257, 5, 13), (2000, 4, 32)]
+SIZES = [(1, 1, 0), (5, 2, 1), (40, 3, 0), (120, 4, 8), (300, 6, 32), (257, 5, 13), (2000, 4, 32), (500, 8, 40), (150, 9, 20)]
 
 
 @pytest.mark.parametrize(("m", "n", "r"), SIZES)
@@ -43,8 +43,9 @@ def test_matches_dense_textbook_update(m, n, r, sigma2):
     assert torch.equal(cov, cov.T)
 
 
-def test_float32_close_to_float64():
-    problem = make_problem(196_608 // 16, 4, 32)
+@pytest.mark.parametrize(("n", "r"), [(4, 32), (3, 20), (9, 5)])
+def test_float32_close_to_float64(n, r):
+    problem = make_problem(196_608 // 16, n, r)
     mean64, cov64 = perceptcore.kalman_update(*problem, 0.05)
     mean32, cov32 = perceptcore.kalman_update(*(t.float() for t in problem), 0.05)
     assert mean32.dtype == torch.float32 and cov32.dtype == torch.float32

@@ -2,6 +2,7 @@
 
 #include <Eigen/Dense>
 
+#include <cstring>
 #include <stdexcept>
 #include <vector>
 
@@ -33,25 +34,80 @@ struct Moments {
   }
 };
 
-// Adds rows [begin, end) of U^T [J | residual] into acc_u [n + 1, r], as outer products one
-// row at a time: acc_u[j][:] += U[i, :] * a_ij with a_i = [J_i, residual_i]. U, the largest
-// input, is read exactly once and the accumulator stays in L1. Compiled per ISA (the r-long
-// inner loop vectorises).
+// Adds rows [begin, end) of U^T [J | residual], for U's columns [t0, r), into acc_u [n + 1, r],
+// as outer products one row at a time: acc_u[j][t] += U[i, t] * a_ij with a_i = [J_i,
+// residual_i].
 template <class T>
-PERCEPTCORE_CLONES void accumulate_rows(const T* __restrict jacobian, const T* __restrict residual,
-                                        const T* __restrict U, std::int64_t n, std::int64_t r,
-                                        std::int64_t begin, std::int64_t end, T* __restrict acc_u) {
+[[gnu::always_inline]] inline void accumulate_columns(const T* jacobian, const T* residual,
+                                                      const T* U, std::int64_t n, std::int64_t r,
+                                                      std::int64_t begin, std::int64_t end,
+                                                      std::int64_t t0, T* acc_u) {
   for (std::int64_t i = begin; i < end; ++i) {
     const T* u = U + i * r;
-    const T* ji = jacobian + i * n;
-    const T res = residual[i];
-    for (std::int64_t j = 0; j < n; ++j) {
-      const T a = ji[j];
+    for (std::int64_t j = 0; j <= n; ++j) {
+      const T a = j < n ? jacobian[i * n + j] : residual[i];
       T* acc = acc_u + j * r;
-      for (std::int64_t t = 0; t < r; ++t) acc[t] += u[t] * a;
+      for (std::int64_t t = t0; t < r; ++t) acc[t] += u[t] * a;
     }
-    T* acc = acc_u + n * r;
-    for (std::int64_t t = 0; t < r; ++t) acc[t] += u[t] * res;
+  }
+}
+
+// GCC's generic 64-byte vectors, lowered to each clone's ISA.
+template <class T>
+struct Wide;
+template <>
+struct Wide<float> {
+  typedef float type __attribute__((vector_size(64)));
+};
+template <>
+struct Wide<double> {
+  typedef double type __attribute__((vector_size(64)));
+};
+
+// The same for all of U's columns and a fixed n + 1 = N1: a tile of one 512-bit vector's width
+// of columns at a time, whose N1 accumulators stay in registers over all the rows (summing
+// straight into acc_u would store and reload every accumulator at every row). U, the largest
+// input, is still read once.
+template <class T, int N1>
+[[gnu::always_inline]] inline void accumulate_tiles(const T* __restrict jacobian,
+                                                    const T* __restrict residual,
+                                                    const T* __restrict U, std::int64_t r,
+                                                    std::int64_t begin, std::int64_t end,
+                                                    T* __restrict acc_u) {
+  constexpr int kWidth = 64 / sizeof(T);
+  using Vector = typename Wide<T>::type;
+  constexpr int n = N1 - 1;
+  std::int64_t t0 = 0;
+  for (; t0 + kWidth <= r; t0 += kWidth) {
+    Vector acc[N1] = {};
+    for (std::int64_t i = begin; i < end; ++i) {
+      Vector u;
+      std::memcpy(&u, U + i * r + t0, sizeof(u));
+      for (int j = 0; j < n; ++j) acc[j] += u * jacobian[i * n + j];
+      acc[n] += u * residual[i];
+    }
+    for (int j = 0; j < N1; ++j) {
+      for (int t = 0; t < kWidth; ++t) acc_u[j * r + t0 + t] += acc[j][t];
+    }
+  }
+  if (t0 < r) accumulate_columns(jacobian, residual, U, n, r, begin, end, t0, acc_u);
+}
+
+// Compiled per ISA: the tiles vectorise.
+template <class T>
+PERCEPTCORE_CLONES void accumulate_rows(const T* jacobian, const T* residual, const T* U,
+                                        std::int64_t n, std::int64_t r, std::int64_t begin,
+                                        std::int64_t end, T* acc_u) {
+  switch (n) {
+    case 1: return accumulate_tiles<T, 2>(jacobian, residual, U, r, begin, end, acc_u);
+    case 2: return accumulate_tiles<T, 3>(jacobian, residual, U, r, begin, end, acc_u);
+    case 3: return accumulate_tiles<T, 4>(jacobian, residual, U, r, begin, end, acc_u);
+    case 4: return accumulate_tiles<T, 5>(jacobian, residual, U, r, begin, end, acc_u);
+    case 5: return accumulate_tiles<T, 6>(jacobian, residual, U, r, begin, end, acc_u);
+    case 6: return accumulate_tiles<T, 7>(jacobian, residual, U, r, begin, end, acc_u);
+    case 7: return accumulate_tiles<T, 8>(jacobian, residual, U, r, begin, end, acc_u);
+    case 8: return accumulate_tiles<T, 9>(jacobian, residual, U, r, begin, end, acc_u);
+    default: return accumulate_columns(jacobian, residual, U, n, r, begin, end, 0, acc_u);
   }
 }
 
