@@ -145,7 +145,9 @@ void kalman_update_lowrank(const T* mean, const T* cov, const T* jacobian, const
                            const T* U, const T* s, double sigma2, std::int64_t n, std::int64_t m,
                            std::int64_t r, T* mean_out, T* cov_out, int num_threads) {
   if (!(sigma2 > 0)) throw std::invalid_argument("sigma2 must be > 0");
-  const std::int64_t chunks = std::max(1, num_threads);
+  // Partial moments over fixed row ranges, summed in order: the result does not depend on which
+  // thread took which range.
+  const std::int64_t chunks = std::max(1, num_threads) * kChunksPerThread;
   std::vector<Moments> partial(static_cast<std::size_t>(chunks), Moments(n, r));
   parallel_for(chunks, num_threads, 1, [&](std::int64_t c0, std::int64_t c1) {
     for (std::int64_t c = c0; c < c1; ++c) {

@@ -22,12 +22,10 @@ namespace perceptcore {
 
 namespace detail {
 
-// The parts of libgomp's stable ABI that a parallel region needs.
+// The part of libgomp's stable ABI that a parallel region needs.
 struct OpenMP {
   void (*parallel)(void (*)(void*), void*, unsigned, unsigned) = nullptr;  // GOMP_parallel
-  int (*thread_num)() = nullptr;                                            // omp_get_thread_num
-  int (*num_threads)() = nullptr;                                           // omp_get_num_threads
-  bool found() const { return parallel && thread_num && num_threads; }
+  bool found() const { return parallel != nullptr; }
 };
 
 inline std::atomic<bool> forked_child{false};
@@ -42,8 +40,6 @@ inline OpenMP loaded_openmp() {
   if (cached.load(std::memory_order_acquire)) return runtime;
   OpenMP found;
   found.parallel = reinterpret_cast<decltype(found.parallel)>(dlsym(RTLD_DEFAULT, "GOMP_parallel"));
-  found.thread_num = reinterpret_cast<decltype(found.thread_num)>(dlsym(RTLD_DEFAULT, "omp_get_thread_num"));
-  found.num_threads = reinterpret_cast<decltype(found.num_threads)>(dlsym(RTLD_DEFAULT, "omp_get_num_threads"));
   if (found.found()) {
     static std::once_flag once;
     std::call_once(once, [&] { runtime = found; cached.store(true, std::memory_order_release); });
@@ -54,48 +50,47 @@ inline OpenMP loaded_openmp() {
 }  // namespace detail
 
 // Calls fn(begin, end) on disjoint chunks covering [0, n), on at most num_threads threads and
-// with at least min_chunk items a chunk. The first exception thrown by any chunk is rethrown
-// here once every chunk has finished.
+// with at least min_chunk items a chunk. The chunks, up to kChunksPerThread a thread, are fixed
+// by n, num_threads and min_chunk alone, and handed out as threads come free: a thread that
+// starts late (on a shared virtual machine a core can take milliseconds to come back from idle)
+// takes fewer, where a fixed share each would make the call wait for it. The first exception
+// thrown by any chunk is rethrown here once every chunk has finished.
+inline constexpr std::int64_t kChunksPerThread = 8;
+
 template <class Fn>
 void parallel_for(std::int64_t n, int num_threads, std::int64_t min_chunk, Fn&& fn) {
   if (n <= 0) return;
   const std::int64_t grain = std::max<std::int64_t>(min_chunk, 1);
-  const std::int64_t chunks = std::min<std::int64_t>(std::max(num_threads, 1), (n + grain - 1) / grain);
-  if (chunks <= 1) {
+  const std::int64_t most = (n + grain - 1) / grain;
+  const std::int64_t threads = std::min<std::int64_t>(std::max(num_threads, 1), most);
+  if (threads <= 1) {
     fn(std::int64_t{0}, n);
     return;
   }
+  const std::int64_t chunks = std::min(threads * kChunksPerThread, most);
+  std::atomic<std::int64_t> next{0};
   std::exception_ptr error;
   std::mutex error_mutex;
-  auto run = [&](std::int64_t c) {
-    try {
-      fn(n * c / chunks, n * (c + 1) / chunks);
-    } catch (...) {
-      std::lock_guard<std::mutex> lock(error_mutex);
-      if (!error) error = std::current_exception();
+  auto run = [&] {
+    for (std::int64_t c = next.fetch_add(1); c < chunks; c = next.fetch_add(1)) {
+      try {
+        fn(n * c / chunks, n * (c + 1) / chunks);
+      } catch (...) {
+        std::lock_guard<std::mutex> lock(error_mutex);
+        if (!error) error = std::current_exception();
+      }
     }
   };
   const detail::OpenMP openmp = detail::loaded_openmp();
   if (openmp.found()) {
-    using Run = decltype(run);
-    struct Region {
-      Run* body;
-      std::int64_t chunks;
-      const detail::OpenMP* openmp;
-    } region{&run, chunks, &openmp};
     // A team may come out smaller than asked (nested regions): its threads share the chunks.
-    openmp.parallel(
-        [](void* data) {
-          auto* r = static_cast<Region*>(data);
-          const int team = r->openmp->num_threads();
-          for (std::int64_t c = r->openmp->thread_num(); c < r->chunks; c += team) (*r->body)(c);
-        },
-        &region, static_cast<unsigned>(chunks), 0);
+    openmp.parallel([](void* body) { (*static_cast<decltype(run)*>(body))(); }, &run,
+                    static_cast<unsigned>(threads), 0);
   } else {
     std::vector<std::thread> workers;
-    workers.reserve(static_cast<std::size_t>(chunks - 1));
-    for (std::int64_t c = 1; c < chunks; ++c) workers.emplace_back(run, c);
-    run(0);
+    workers.reserve(static_cast<std::size_t>(threads - 1));
+    for (std::int64_t t = 1; t < threads; ++t) workers.emplace_back(run);
+    run();
     for (auto& w : workers) w.join();
   }
   if (error) std::rethrow_exception(error);
