@@ -12,22 +12,26 @@ from pathlib import Path
 
 import torch
 
+SETTLE_SECONDS = 0.15
+_settle = SETTLE_SECONDS
+
 
 def parser(description: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=description)
     p.add_argument("--repeats", type=int, default=7, help="timed repeats per case (median reported)")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     p.add_argument("--json", type=Path, default=None, help="write the results here as JSON")
+    p.add_argument("--settle", type=float, default=SETTLE_SECONDS,
+                   help="seconds of idle before each side's turn (0: back to back)")  # fmt: skip
     return p
 
 
 def setup(args: argparse.Namespace) -> int:
+    global _settle
+    _settle = args.settle
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     return torch.get_num_threads()
-
-
-SETTLE_SECONDS = 0.15
 
 
 def compare(ours: Callable[[], object], anchor: Callable[[], object], repeats: int) -> tuple[float, float]:
@@ -35,12 +39,14 @@ def compare(ours: Callable[[], object], anchor: Callable[[], object], repeats: i
     same machine (a shared machine's speed drifts from second to second). Thread pools keep
     busy-waiting after their work (torch's OpenMP workers for milliseconds, NumPy's OpenBLAS
     workers for up to about 0.1 s) and would slow down whichever side runs next on a machine
-    with few cores; so before each side's turn the pools are left SETTLE_SECONDS to go idle,
-    and each timed call follows an untimed call of the same function."""
+    with few cores; so before each side's turn the pools are left --settle seconds to go idle,
+    and each timed call follows an untimed call of the same function. On a shared virtual machine
+    the idle itself can cost: a core may come back from it slowly for a while, which weighs most on
+    short multi-threaded calls; --settle 0 times the two back to back instead."""
     times_ours, times_anchor = [], []
     for _ in range(repeats):
         for fn, times in ((ours, times_ours), (anchor, times_anchor)):
-            time.sleep(SETTLE_SECONDS)
+            time.sleep(_settle)
             fn()
             start = time.perf_counter()
             fn()
@@ -75,6 +81,7 @@ def report(title: str, rows: list[dict], args: argparse.Namespace, extra: dict |
             "machine": platform.machine(),
             "processor": platform.processor(),
             "repeats": args.repeats,
+            "settle": _settle,
             "rows": rows,
             **(extra or {}),
         }
