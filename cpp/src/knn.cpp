@@ -435,6 +435,10 @@ std::int32_t flatten(const TreeNode* node, NeighborIndex::Layout& layout) {
   if (node->child1 == nullptr) {
     const auto first = static_cast<std::int32_t>(node->node_type.lr.left);
     const auto last = static_cast<std::int32_t>(node->node_type.lr.right);
+    // The search keeps a leaf's bounds on the stack.
+    if (last - first > static_cast<std::int32_t>(kLeafChunks)) {
+      throw std::logic_error("nanoflann made a leaf larger than asked for");
+    }
     layout.nodes[index].first = first;
     layout.nodes[index].last = last;
     const auto chunks = static_cast<std::int64_t>(layout.info.size());
