@@ -380,18 +380,17 @@ Line fit_line(const double* points, std::int64_t dim, const std::int64_t* ids, s
 
 // Splits points[ids[lo:hi]] (one trajectory's) by recursive median splits along the widest axis
 // until a piece has at most max_points points within `cap` of its principal line (or is a single
-// point). Appends each piece's ids to `out`, its end to `ends` and its length along the line to
-// `lengths`.
+// point). Appends each piece's ids to `out`, its end to `ends` and its line to `lines`.
 void split_chunks(const double* points, std::int64_t dim, std::vector<std::int64_t>& ids,
                   std::size_t lo, std::size_t hi, std::size_t max_points, double cap,
                   std::vector<std::int64_t>& out, std::vector<std::int64_t>& ends,
-                  std::vector<double>& lengths) {
+                  std::vector<Line>& lines) {
   if (hi - lo <= max_points) {
-    const Line line = fit_line(points, dim, ids.data() + lo, hi - lo);
+    Line line = fit_line(points, dim, ids.data() + lo, hi - lo);
     if (hi - lo == 1 || line.rho <= cap) {
       out.insert(out.end(), ids.begin() + lo, ids.begin() + hi);
       ends.push_back(static_cast<std::int64_t>(out.size()));
-      lengths.push_back(line.t_high - line.t_low);
+      lines.push_back(std::move(line));
       return;
     }
   }
@@ -413,8 +412,8 @@ void split_chunks(const double* points, std::int64_t dim, std::vector<std::int64
                    [&](std::int64_t a, std::int64_t b) {
                      return points[a * dim + axis] < points[b * dim + axis];
                    });
-  split_chunks(points, dim, ids, lo, mid, max_points, cap, out, ends, lengths);
-  split_chunks(points, dim, ids, mid, hi, max_points, cap, out, ends, lengths);
+  split_chunks(points, dim, ids, lo, mid, max_points, cap, out, ends, lines);
+  split_chunks(points, dim, ids, mid, hi, max_points, cap, out, ends, lines);
 }
 
 // Copies nanoflann's tree below `node` into layout.nodes (depth first) and returns its index;
@@ -480,28 +479,27 @@ NeighborIndex::NeighborIndex(const double* states, const std::int64_t* trajector
   // short enough for the capsule to bound them tightly.
   std::vector<std::int64_t> order, ends;
   std::vector<std::int32_t> chunk_trajectory;
-  std::vector<double> lengths;
+  std::vector<Line> lines;
   auto chunk_all = [&](std::size_t max_points, double cap) {
     order.clear();
     ends.clear();
     chunk_trajectory.clear();
-    lengths.clear();
+    lines.clear();
     for (std::size_t t = 0; t < members.size(); ++t) {
       const std::size_t before = ends.size();
-      split_chunks(states, dim, members[t], 0, members[t].size(), max_points, cap, order, ends, lengths);
+      split_chunks(states, dim, members[t], 0, members[t].size(), max_points, cap, order, ends, lines);
       chunk_trajectory.insert(chunk_trajectory.end(), ends.size() - before, static_cast<std::int32_t>(t));
     }
   };
   chunk_all(8, std::numeric_limits<double>::infinity());
+  std::vector<double> lengths;
+  for (const Line& line : lines) lengths.push_back(line.t_high - line.t_low);
   std::nth_element(lengths.begin(), lengths.begin() + lengths.size() / 2, lengths.end());
   chunk_all(kChunk, 0.25 * lengths[lengths.size() / 2]);
 
   const auto num_chunks = static_cast<std::int64_t>(ends.size());
-  std::vector<Line> lines(num_chunks);
   std::vector<double> centres(num_chunks * dim);
   for (std::int64_t c = 0; c < num_chunks; ++c) {
-    const std::int64_t first = c == 0 ? 0 : ends[c - 1];
-    lines[c] = fit_line(states, dim, order.data() + first, static_cast<std::size_t>(ends[c] - first));
     Eigen::Map<Eigen::VectorXd>(centres.data() + c * dim, dim) = lines[c].centre;
   }
   const CentreCloud cloud{centres.data(), num_chunks, dim};

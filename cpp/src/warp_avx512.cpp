@@ -59,7 +59,7 @@ struct Block {
   __mmask16 live;   // valid lanes with a finite sample position
   __m512 px0, px1, py0, py1;  // axis weights of the neighbourhood's pixels
   __m512 dx0, dx1, dy0, dy1;  // their derivatives along the sample's x and y (with clamp gradient)
-  __m256i base_lo, base_hi;   // neighbourhood base offsets, lanes 0-7 and 8-15
+  alignas(64) std::int32_t base[16];  // neighbourhood base offsets
 };
 
 PERCEPTCORE_AVX512 inline Block make_block(const float* flow_x, const float* flow_y,
@@ -127,8 +127,7 @@ PERCEPTCORE_AVX512 inline Block make_block(const float* flow_x, const float* flo
   // Lanes past the row's end or with a non-finite position read pixel 0.
   const __m512i base = _mm512_maskz_mov_epi32(
       k.live, _mm512_add_epi32(_mm512_mullo_epi32(by, _mm512_set1_epi32(static_cast<int>(W))), bx));
-  k.base_lo = _mm512_castsi512_si256(base);
-  k.base_hi = _mm512_extracti64x4_epi64(base, 1);
+  _mm512_store_si512(k.base, base);
   return k;
 }
 
@@ -179,11 +178,8 @@ PERCEPTCORE_AVX512 void warp_forward_row_avx512(const float* image_b, const floa
     const __m512 w10 = _mm512_mask_mov_ps(_mm512_mul_ps(k.px1, k.py0), bad, nan);
     const __m512 w01 = _mm512_mask_mov_ps(_mm512_mul_ps(k.px0, k.py1), bad, nan);
     const __m512 w11 = _mm512_mask_mov_ps(_mm512_mul_ps(k.px1, k.py1), bad, nan);
-    alignas(64) std::int32_t base[16];
-    _mm256_store_si256(reinterpret_cast<__m256i*>(base), k.base_lo);
-    _mm256_store_si256(reinterpret_cast<__m256i*>(base + 8), k.base_hi);
     for (std::int64_t c = 0; c < C; ++c) {
-      const Values v = load_values(image_b + c * plane, base, W);
+      const Values v = load_values(image_b + c * plane, k.base, W);
       __m512 out = _mm512_mul_ps(w00, v.v00);
       out = _mm512_fmadd_ps(w10, v.v10, out);
       out = _mm512_fmadd_ps(w01, v.v01, out);
@@ -202,7 +198,6 @@ PERCEPTCORE_AVX512 void warp_backward_row_avx512(const float* grad_row, const fl
   const std::int64_t plane = H * W;
   // Each lane's contributions as (left, right) pairs, for the neighbourhood's top and bottom rows.
   alignas(64) float pairs[2][32];
-  alignas(64) std::int32_t base[16];
   const __m512i pair_lo = _mm512_setr_epi32(0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22, 7, 23);
   const __m512i pair_hi = _mm512_setr_epi32(8, 24, 9, 25, 10, 26, 11, 27, 12, 28, 13, 29, 14, 30, 15, 31);
   for (std::int64_t x = 0; x < W; x += 16) {
@@ -212,13 +207,11 @@ PERCEPTCORE_AVX512 void warp_backward_row_avx512(const float* grad_row, const fl
     const __m512 w10 = _mm512_maskz_mul_ps(k.live, k.px1, k.py0);
     const __m512 w01 = _mm512_maskz_mul_ps(k.live, k.px0, k.py1);
     const __m512 w11 = _mm512_maskz_mul_ps(k.live, k.px1, k.py1);
-    _mm256_store_si256(reinterpret_cast<__m256i*>(base), k.base_lo);
-    _mm256_store_si256(reinterpret_cast<__m256i*>(base + 8), k.base_hi);
     const int lanes = static_cast<int>(W - x < 16 ? W - x : 16);
     __m512 sum_x = _mm512_setzero_ps(), sum_y = _mm512_setzero_ps();
     for (std::int64_t c = 0; c < C; ++c) {
       const __m512 g = _mm512_maskz_loadu_ps(k.valid, grad_row + c * plane + x);
-      const Values v = load_values(image_b + c * plane, base, W);
+      const Values v = load_values(image_b + c * plane, k.base, W);
       // d out / d sx = dx0 (py0 v00 + py1 v01) + dx1 (py0 v10 + py1 v11), likewise for y.
       const __m512 left = _mm512_fmadd_ps(k.py1, v.v01, _mm512_mul_ps(k.py0, v.v00));
       const __m512 right = _mm512_fmadd_ps(k.py1, v.v11, _mm512_mul_ps(k.py0, v.v10));
@@ -242,7 +235,7 @@ PERCEPTCORE_AVX512 void warp_backward_row_avx512(const float* grad_row, const fl
         for (int parity = 0; parity < 2; ++parity) {
           for (int i = parity; i < lanes; i += 2) {
             // __m64 may alias float, so these 64-bit accesses are well defined.
-            auto* p = reinterpret_cast<__m64*>(at + base[i]);
+            auto* p = reinterpret_cast<__m64*>(at + k.base[i]);
             const auto* add = reinterpret_cast<const __m64*>(pairs[row] + 2 * i);
             const __m128 zero = _mm_setzero_ps();
             _mm_storel_pi(p, _mm_add_ps(_mm_loadl_pi(zero, p), _mm_loadl_pi(zero, add)));
