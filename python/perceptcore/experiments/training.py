@@ -141,6 +141,9 @@ def distributed(device: torch.device):
     dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
     try:
         yield Distributed(dist.get_rank(), world, local), device
+        # Ranks leave together: gloo aborts a process (std::terminate) whose peer has already
+        # torn the group down, which made 2-process runs fail now and then at the very end.
+        dist.barrier()
     finally:
         dist.destroy_process_group()
 
