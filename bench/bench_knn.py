@@ -5,7 +5,12 @@ subset of them the reference set, other frames the queries, k distinct trajector
 the query's own trajectory excluded. Anchors, in one run and on the same threads:
   * cKDTree with grown-k filtering: query k0 = 64 neighbours, keep the nearest per trajectory
     (skipping the excluded one), and double k0 for the queries still short of k;
-  * cKDTree's plain, unconstrained k-nearest query: the speed of light for a KD-tree.
+  * cKDTree's plain, unconstrained k-nearest query: the speed of light for a KD-tree;
+  * cKDTree's ball query at each query's answer radius (the distance of its k-th distinct
+    trajectory, known here in advance): what any search that visits every reference point
+    inside the answer must at least pay. The constrained answer's ball holds far more points
+    than the plain query's k (the median count is printed), which is why a distinct-trajectory
+    search cannot match the plain query.
 """
 
 from __future__ import annotations
@@ -79,6 +84,8 @@ def main() -> None:
     d_ours = ((states[ours_idx.numpy()] - queries[:, None]) ** 2).sum(-1)
     d_theirs = ((states[theirs_idx] - queries[:, None]) ** 2).sum(-1)
     agree = bool(np.allclose(d_ours, d_theirs))
+    radius = np.sqrt(d_ours[:, -1])
+    inside = np.array([len(hits) for hits in tree.query_ball_point(queries, radius, workers=threads)])
 
     r = args.repeats
     n = len(states)
@@ -87,15 +94,19 @@ def main() -> None:
             "cKDTree grown-k filter", lambda: grown_k_filter(tree, trajectory, queries, args.k, exclude, threads), r),
         row(f"distinct k={args.k} + exclusion, N={n}, M={args.queries}", lambda: index.query(queries, args.k, exclude=exclude),
             f"cKDTree plain k={args.k} (no constraint)", lambda: tree.query(queries, k=args.k, workers=threads), r),
+        row(f"distinct k={args.k} + exclusion, N={n}, M={args.queries}", lambda: index.query(queries, args.k, exclude=exclude),
+            "cKDTree ball query at the answer's radius", lambda: tree.query_ball_point(queries, radius, workers=threads), r),
     ]  # fmt: skip
     for entry in rows:
         entry["us_per_query"] = entry["seconds"] / args.queries * 1e6
         entry["anchor_us_per_query"] = entry["anchor_seconds"] / args.queries * 1e6
     title = f"kNN ({n} references from {args.trajectories} linear trajectories x {args.frames} frames, {args.dim}-D, {threads} threads)"
     report(title, rows, args,
-           {"results_agree_with_grown_k": agree})  # fmt: skip
+           {"results_agree_with_grown_k": agree, "median_points_inside_answer": float(np.median(inside))})  # fmt: skip
     print(f"\nper query: ours {rows[0]['us_per_query']:.2f} us, grown-k {rows[0]['anchor_us_per_query']:.2f} us, "
           f"plain cKDTree {rows[1]['anchor_us_per_query']:.2f} us; distances agree with grown-k: {agree}")  # fmt: skip
+    print(f"reference points within the answer's radius: median {np.median(inside):.0f} "
+          f"(the plain query's ball holds {args.k})")
 
 
 if __name__ == "__main__":

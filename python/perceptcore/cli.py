@@ -160,7 +160,8 @@ def _add_train(commands: argparse._SubParsersAction) -> None:
     f.add_argument("--fc", type=_ints, default=None, help="override the preset's FC widths, e.g. 64,128,256,256,512")
     f.add_argument("--bottleneck", type=int, default=None, help="override the channels at 8x8")
     f.add_argument("--channels", type=_ints, default=None, help="override the up-sampling widths, e.g. 32,16,8")
-    f.add_argument("--gan-l1", type=float, default=100.0, help="weight of the GAN generator's L1 term (0: pure cGAN)")
+    f.add_argument("--gan-l2", type=float, default=1e5,
+                   help="weight of the GAN generator's pixel L2 term, relative to its adversarial term (0: pure cGAN)")
     _add_training_options(f)
     i = sub.add_parser("inverse", help="the inverse CNN (image -> joint state)")
     i.add_argument("--data", required=True, metavar="DATA.h5", help="a store with training splits and a val split")
@@ -349,7 +350,7 @@ def _run_train(args: argparse.Namespace) -> None:
 
         widths = {"fc": args.fc, "bottleneck": args.bottleneck, "channels": args.channels}
         config = train_forward(args.output, data=args.data, model=args.model, k=args.k, preset=args.preset,
-                               flow_scale=args.flow_scale, widths=widths, gan_l1=args.gan_l1, options=options,
+                               flow_scale=args.flow_scale, widths=widths, gan_l2=args.gan_l2, options=options,
                                resume=args.resume)  # fmt: skip
     if int(os.environ.get("RANK", "0")) == 0:
         last = config["history"][-1] if config["history"] else {}

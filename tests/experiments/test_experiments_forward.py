@@ -42,7 +42,7 @@ def test_run_folder_loads_with_weights_only(runs):
         model, cfg = load_model(run)
         assert model.predict(torch.zeros(2, 4)).shape == (2, 3, 32, 32)
     assert json.loads((runs["knn2"] / "config.json").read_text())["name"] == "2-NN-FLOW"
-    assert json.loads((runs["gan"] / "config.json").read_text())["model"]["reconstruction"] == 100.0
+    assert json.loads((runs["gan"] / "config.json").read_text())["model"]["l2"] == 1e5
 
 
 def test_resume_continues_the_epoch_count(tmp_path, tiny_arm4):
@@ -130,7 +130,7 @@ def test_predict_video_from_data_and_csv(tmp_path, runs, capsys):
         (["predict", "{tmp}", "--data", "{data}", "--trajectory", "0", "-o", "{tmp}/x.mp4"], "not a run folder"),
         (["eval", "forward", "{run}", "--data", "{data}", "--split", "nope", "-o", "{tmp}/e"], "has no split 'nope'"),
         (["train", "forward", "--model", "knnflow", "--k", "11", "--data", "{data}", "-o", "{tmp}/r"], "--k must be in"),
-        (["train", "forward", "--model", "gan", "--gan-l1", "-1", "--data", "{data}", "-o", "{tmp}/r"], "--gan-l1 must be >= 0"),
+        (["train", "forward", "--model", "gan", "--gan-l2", "-1", "--data", "{data}", "-o", "{tmp}/r"], "--gan-l2 must be >= 0"),
         (["train", "forward", "--model", "deconv", "--data", "{tmp}/none.h5", "-o", "{tmp}/r"], "none.h5' does not exist"),
         (["train", "forward", "--model", "deconv", "--data", "{data}", "--channels", "8", "-o", "{tmp}/r"], "needs 2 stage widths"),
         (["train", "forward", "--model", "deconv", "--data", "{data}", "--device", "cuda:7", "-o", "{tmp}/r"], "CUDA|cuda"),

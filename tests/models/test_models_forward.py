@@ -94,6 +94,20 @@ def test_deconv_and_gan_predict_in_range(tiny_arm4):
         assert out.shape == (3, 3, 32, 32) and 0 <= out.min() and out.max() <= 1 + 1e-6
 
 
+def test_gan_discriminator_is_spectrally_normalised():
+    # Each weight's largest singular value is 1 once the power iteration has settled (in train
+    # mode every forward pass takes a step of it).
+    D = CGAN(4, trunk_preset("small", 32)).discriminator
+    image, xn = torch.rand(2, 3, 32, 32), torch.zeros(2, 4)
+    for _ in range(30):
+        D(image, xn)
+    weights = [m.weight for m in D.modules() if isinstance(m, (torch.nn.Conv2d, torch.nn.Linear))]
+    assert len(weights) == 5
+    for w in weights:
+        sigma = float(torch.linalg.matrix_norm(w.detach().flatten(1), ord=2))
+        assert abs(sigma - 1) < 0.05, sigma
+
+
 def test_predict_rejects_bad_states(refs):
     model = NearestNeighbor(4, 32)
     model.set_references(refs)

@@ -4,9 +4,10 @@ L2 loss on pixels plus weight decay, Adam (AdamW: decoupled weight decay; the pa
 L2 term, Adam's ``weight_decay``, at 1e-5 kept the flow from learning at all here). A k-NN-FLOW
 training sample draws its k references at random from its 10 nearest reference states (distinct
 trajectories, never its own trajectory), as the paper does against over-fitting; validation
-uses the k nearest. The GAN trains adversarially with a pix2pix-style L1 term in the generator's
-loss (``--gan-l1``, default 100; 0 gives the pure cGAN); its validation loss is still the pixel
-L2, for comparison. The 1-NN baseline has nothing to learn: it is evaluated and saved.
+uses the k nearest. The GAN trains adversarially with a pixel L2 term in the generator's loss
+(``--gan-l2``: its weight relative to the adversarial term, default 1e5; 0 gives the pure cGAN);
+its validation loss is the pixel L2, as for the other models. The 1-NN baseline has nothing to
+learn: it is evaluated and saved.
 
 The splits are read into memory as uint8 (a 64 px split of 20k frames is 245 MB).
 """
@@ -32,9 +33,9 @@ CANDIDATES = 10  # references a training sample draws from
 
 
 def model_section(model: str, k: int, preset: str, dof: int, image_size: int, reference_split: str,
-                  flow_scale: float | None, widths: dict | None = None, gan_l1: float = 100.0) -> dict:  # fmt: skip
+                  flow_scale: float | None, widths: dict | None = None, gan_l2: float = 1e5) -> dict:  # fmt: skip
     """The run config's ``model`` section; ``widths`` (fc, bottleneck, channels) override the
-    preset's; ``gan_l1`` weighs the GAN generator's L1 term."""
+    preset's; ``gan_l2`` weighs the GAN generator's L2 term."""
     section = {"model": model, "k": k if model == "knnflow" else 1, "dof": dof, "image_size": image_size,
                "preset": preset, "reference_split": reference_split}  # fmt: skip
     if model != "nn":
@@ -47,9 +48,10 @@ def model_section(model: str, k: int, preset: str, dof: int, image_size: int, re
     if model == "knnflow":
         section["flow_scale"] = flow_scale if flow_scale is not None else image_size / 8
     if model == "gan":
-        if not gan_l1 >= 0:
-            raise ValueError(f"--gan-l1 must be >= 0, got {gan_l1}")
-        section["reconstruction"] = float(gan_l1)
+        if not gan_l2 >= 0:
+            raise ValueError(f"--gan-l2 must be >= 0, got {gan_l2}")
+        section["l2"] = float(gan_l2)
+        section["latent"] = 0
     return section
 
 
@@ -72,7 +74,7 @@ def _draw(candidates: torch.Tensor, k: int, generator: torch.Generator) -> torch
 
 def train_forward(run_dir: str | os.PathLike, *, data: str | os.PathLike, model: str, k: int = 1,
                   preset: str = "small", flow_scale: float | None = None, widths: dict | None = None,
-                  gan_l1: float = 100.0, options: TrainOptions | None = None,
+                  gan_l2: float = 1e5, options: TrainOptions | None = None,
                   resume: bool = False) -> dict:  # fmt: skip
     """Trains (or resumes) a forward model into ``run_dir``; returns the run config."""
     opts = options or TrainOptions()
@@ -91,7 +93,7 @@ def train_forward(run_dir: str | os.PathLike, *, data: str | os.PathLike, model:
         val = Split(data, "val", opts.max_val)
         refs = ReferenceSet.from_dataset(open_dataset(data, split="reference"))
         dof, image_size = train.states.shape[1], train.images.shape[1]
-        section = model_section(model, k, preset, dof, image_size, "reference", flow_scale, widths, gan_l1)
+        section = model_section(model, k, preset, dof, image_size, "reference", flow_scale, widths, gan_l2)
         config = {"kind": "forward", "name": model_name(section), "model": section, "data": data,
                   "joint_names": train.dataset.joint_names, "train": dataclasses.asdict(opts),
                   "epoch": 0, "step": 0, "history": [], "seconds": 0.0}  # fmt: skip
@@ -129,9 +131,10 @@ def _trainable(net) -> dict[str, torch.nn.Module]:
 
 
 def _optimizers(net, opts: TrainOptions) -> dict[str, torch.optim.Optimizer]:
-    # The GAN gets DCGAN's settings.
-    lr, betas = (2e-4, (0.5, 0.999)) if isinstance(net, CGAN) else (opts.lr, (0.9, 0.999))
-    return {name: torch.optim.AdamW(m.parameters(), lr=lr, betas=betas, weight_decay=opts.weight_decay)
+    # The GAN's discriminator gets DCGAN's settings; its generator keeps --lr, with DCGAN's momentum.
+    settings = {"model": (opts.lr, 0.9), "generator": (opts.lr, 0.5), "discriminator": (2e-4, 0.5)}
+    return {name: torch.optim.AdamW(m.parameters(), lr=settings[name][0], betas=(settings[name][1], 0.999),
+                                    weight_decay=opts.weight_decay)
             for name, m in _trainable(net).items()}  # fmt: skip
 
 
@@ -168,11 +171,14 @@ def _gan_step(net: CGAN, ddp, optimizers, x, target, generator) -> float:
     optimizers["discriminator"].zero_grad(set_to_none=True)
     d_loss.backward()
     optimizers["discriminator"].step()
-    # Generator: the non-saturating loss, plus the L1 term.
+    # Generator: the non-saturating loss and the pixel L2 term, their weights scaled to sum to 1.
+    # An L1 term (pix2pix's) learnt slower: its gradient is as large for a background pixel off by
+    # a hair as for a link painted in the wrong place (1500 steps on arm4: val MSE 0.0140 against
+    # 0.0120). The loss's overall scale matters under Adam only through its epsilon, but there it
+    # does: L2 weighted x100 rather than x1 learnt slower (0.0119 against 0.0087 after 1000 steps).
     g_out = D(fake, noisy)
-    g_loss = F.binary_cross_entropy_with_logits(g_out, torch.ones_like(g_out))
-    if net.reconstruction > 0:
-        g_loss = g_loss + net.reconstruction * F.l1_loss(fake, target)
+    g_loss = (F.binary_cross_entropy_with_logits(g_out, torch.ones_like(g_out)) +
+              net.l2 * F.mse_loss(fake, target)) / (1 + net.l2)  # fmt: skip
     optimizers["generator"].zero_grad(set_to_none=True)
     g_loss.backward()
     optimizers["generator"].step()

@@ -38,7 +38,7 @@ def build_forward(config: dict) -> ForwardModel:
         return Deconv(dof, trunk)
     if kind == "gan":
         return CGAN(dof, trunk, int(config.get("latent", 8)), float(config.get("condition_noise", 0.05)),
-                    float(config.get("reconstruction", 0.0)))  # runs from before the L1 term had none
+                    float(config.get("l2", 0.0)))  # runs from before the L2 term had none
     raise ValueError(f"unknown forward model {kind!r}; choose one of {', '.join(FORWARD_MODELS)}")
 
 

@@ -230,17 +230,20 @@ class Discriminator(nn.Module):
     features in a fully-connected layer; one real/fake logit per image. No batch norm: with it,
     the discriminator told real from fake by the statistics of the batch it was shown (real and
     fake together when it learns, fake alone when it teaches the generator) and the generator
-    learnt nothing."""
+    learnt nothing. Its layers are spectrally normalised (Miyato et al. 2018), which bounds the
+    gradient it hands the generator (at most 2 per image, in [0, 1] pixels), so that a fixed
+    weight on the generator's L2 term keeps that term in charge."""
 
     def __init__(self, dof: int, image_size: int, width: int = 32) -> None:
         super().__init__()
+        sn = nn.utils.parametrizations.spectral_norm
         layers: list[nn.Module] = []
         channels, size, out = 3, image_size, width
         while size > 4:
-            layers += [nn.Conv2d(channels, out, 4, stride=2, padding=1), nn.LeakyReLU(0.2)]
+            layers += [sn(nn.Conv2d(channels, out, 4, stride=2, padding=1)), nn.LeakyReLU(0.2)]
             channels, size, out = out, size // 2, min(2 * out, 256)
         self.features = nn.Sequential(*layers)
-        self.head = nn.Sequential(nn.Linear(channels * 16 + dof, 256), nn.LeakyReLU(0.2), nn.Linear(256, 1))
+        self.head = nn.Sequential(sn(nn.Linear(channels * 16 + dof, 256)), nn.LeakyReLU(0.2), sn(nn.Linear(256, 1)))
 
     def forward(self, image: Tensor, xn: Tensor) -> Tensor:
         f = self.features(image * 2 - 1).flatten(1)
@@ -248,17 +251,22 @@ class Discriminator(nn.Module):
 
 
 class CGAN(ForwardModel):
-    """Joint-conditioned GAN. The generator is the trunk (state + noise -> RGB); during training
-    Gaussian noise of std ``condition_noise`` (in normalised units) on the condition stabilises
-    the adversarial game, as the paper describes. ``reconstruction`` weighs a pix2pix-style L1
-    term in the generator's loss (0: the pure adversarial loss, which on 2 CPU cores still gave
-    noise after 7 minutes)."""
+    """Joint-conditioned GAN. The generator is the trunk (state [+ latent noise] -> RGB); during
+    training Gaussian noise of std ``condition_noise`` (in normalised units) on the condition
+    stabilises the adversarial game, as the paper describes. No latent noise by default
+    (``latent`` 0): the image is a function of the state, and a generator fed 8 noise inputs next
+    to the 4 joints learnt slower (L2 alone, 1000 steps on arm4: val MSE 0.0121 against 0.0087). ``l2`` is how many times the adversarial term the
+    generator's pixel L2 term weighs (0: the pure adversarial loss, which on 2 CPU cores still
+    gave noise after 7 minutes). The default, 1e5, is what it takes: a batch's mean squared error
+    hands each image a gradient some thousand times smaller than the discriminator's can be, and
+    with 1e3 the generator's error rose epoch after epoch (4.5 minutes on arm4: RMS 0.124 against
+    0.089 with 1e5)."""
 
-    def __init__(self, dof: int, config: TrunkConfig, latent: int = 8, condition_noise: float = 0.05,
-                 reconstruction: float = 100.0) -> None:  # fmt: skip
+    def __init__(self, dof: int, config: TrunkConfig, latent: int = 0, condition_noise: float = 0.05,
+                 l2: float = 1e5) -> None:  # fmt: skip
         super().__init__()
         self.dof, self.config, self.image_size = dof, config, config.image_size
-        self.latent, self.condition_noise, self.reconstruction = latent, condition_noise, reconstruction
+        self.latent, self.condition_noise, self.l2 = latent, condition_noise, l2
         self.normalizer = StateNormalizer(dof)
         self.generator = Trunk(dof + latent, 3, config)
         self.discriminator = Discriminator(dof, config.image_size)
