@@ -255,9 +255,9 @@ class CGAN(ForwardModel):
     training Gaussian noise of std ``condition_noise`` (in normalised units) on the condition
     stabilises the adversarial game, as the paper describes. No latent noise by default
     (``latent`` 0): the image is a function of the state, and a generator fed 8 noise inputs next
-    to the 4 joints learnt slower (L2 alone, 1000 steps on arm4: val MSE 0.0121 against 0.0087). ``l2`` is how many times the adversarial term the
-    generator's pixel L2 term weighs (0: the pure adversarial loss, which on 2 CPU cores still
-    gave noise after 7 minutes). The default, 1e5, is what it takes: a batch's mean squared error
+    to the 4 joints learnt slower (L2 alone, 1000 steps on arm4: val MSE 0.0121 against 0.0087).
+    ``l2`` is how many times the adversarial term the generator's pixel L2 term weighs (0: the
+    pure adversarial loss, which on 2 CPU cores still gave noise after 7 minutes). The default, 1e5, is what it takes: a batch's mean squared error
     hands each image a gradient some thousand times smaller than the discriminator's can be, and
     with 1e3 the generator's error rose epoch after epoch (4.5 minutes on arm4: RMS 0.124 against
     0.089 with 1e5)."""
