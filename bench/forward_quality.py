@@ -23,34 +23,47 @@ MODELS = [("knnflow", 1), ("knnflow", 2), ("knnflow", 5), ("deconv", 1), ("gan",
 PAPER_MARGINS = {("DECONV", "mean_l1"): 0.25, ("1-NN", "mean_l1"): 0.22, ("DECONV", "rms"): 0.66, ("1-NN", "rms"): 0.29}
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--scene", default="arm4", choices=["arm4", "dual6"])
+def add_data_arguments(p: argparse.ArgumentParser) -> None:
+    """The split sizes and budget of the issues' protocol (also used by tracking_quality.py)."""
     p.add_argument("--minutes", type=float, default=30.0, help="training budget per model (default 30)")
     p.add_argument("--train", type=int, default=20000)
     p.add_argument("--reference", type=int, default=10000)
     p.add_argument("--test", type=int, default=1000)
     p.add_argument("--val", type=int, default=500)
     p.add_argument("--workers", type=int, default=2)
+
+
+def uniform_data(folder: Path, scene: str, args: argparse.Namespace, occluder: bool = False) -> Path:
+    """``folder/data.h5``: the scene's uniform states at 64x64 in the protocol's splits, rendered
+    unless a file with that many frames is there."""
+    folder.mkdir(parents=True, exist_ok=True)
+    data = folder / "data.h5"
+    total = args.train + args.reference + args.test + args.val
+    if not data.is_file() or info(data)["frames"] != total:
+        splits = f"reference={args.reference},train={args.train},val={args.val},test={args.test}"
+        sim.generate(data, scene=scene, mode="uniform", n=total, size=64, seed=4 if occluder else 0, occluder=occluder,
+                     workers=args.workers, splits=splits)  # fmt: skip
+    return data
+
+
+def forward_run(folder: Path, data: Path, model: str, k: int, minutes: float) -> Path:
+    """``folder/<model><k>``, trained for ``minutes`` with the small preset unless already done."""
+    run = folder / f"{model}{k}"
+    if not (run / "config.json").is_file():
+        train_forward(run, data=data, model=model, k=k, preset="small", options=TrainOptions(minutes=minutes))
+    return run
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--scene", default="arm4", choices=["arm4", "dual6"])
+    add_data_arguments(p)
     p.add_argument("--models", default=",".join(f"{m}{k}" for m, k in MODELS), help="e.g. knnflow1,deconv1,nn1")
     p.add_argument("-o", "--output", type=Path, default=Path("results/forward_quality"))
     args = p.parse_args()
     out = args.output / args.scene
-    out.mkdir(parents=True, exist_ok=True)
-    data = out / "data.h5"
-    total = args.train + args.reference + args.test + args.val
-    if not data.is_file() or info(data)["frames"] != total:
-        splits = f"reference={args.reference},train={args.train},val={args.val},test={args.test}"
-        sim.generate(data, scene=args.scene, mode="uniform", n=total, size=64, seed=0, workers=args.workers,
-                     splits=splits)  # fmt: skip
-    runs = []
-    for model, k in MODELS:
-        if f"{model}{k}" not in args.models.split(","):
-            continue
-        run = out / f"{model}{k}"
-        if not (run / "config.json").is_file():
-            train_forward(run, data=data, model=model, k=k, preset="small", options=TrainOptions(minutes=args.minutes))
-        runs.append(run)
+    data = uniform_data(out, args.scene, args)
+    runs = [forward_run(out, data, model, k, args.minutes) for model, k in MODELS if f"{model}{k}" in args.models.split(",")]
     table = evaluate_forward(runs, data, out / "eval")
     print("\n" + table_markdown(table))
     print("| Model | training minutes | epochs | samples/s |\n|---|---:|---:|---:|")

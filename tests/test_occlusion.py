@@ -27,6 +27,18 @@ def test_flow_and_symmetry_of_a_known_flow():
     assert torch.allclose(symmetry_error(_constant_flow_model(0.0), x1, x2), torch.zeros(16, 16))
 
 
+def test_slack_lets_the_round_trip_start_near_the_landing_point():
+    x1, x2 = torch.tensor([0.1, 0.2]), torch.tensor([-0.3, 0.4])
+    model = _constant_flow_model(1.5)  # 3 px off without slack; each pixel of slack takes one off along x
+    assert torch.allclose(symmetry_error(model, x1, x2, slack=1), torch.full((16, 16), 2.0))
+    assert torch.allclose(symmetry_error(model, x1, x2, slack=2), torch.full((16, 16), 1.0))
+    robot = torch.ones(16, 16, dtype=torch.bool)
+    assert detect_occlusion(model, x1, x2, threshold=1.5, robot=robot).all()
+    assert not detect_occlusion(model, x1, x2, threshold=1.5, robot=robot, slack=2).any()
+    with pytest.raises(ValueError, match="slack must be a whole number"):
+        symmetry_error(model, x1, x2, slack=-1)
+
+
 def test_detection_keeps_to_the_robot_and_the_threshold():
     x1, x2 = torch.tensor([0.1, 0.2]), torch.tensor([-0.3, 0.4])
     model = _constant_flow_model(1.5)

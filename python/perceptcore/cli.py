@@ -168,6 +168,10 @@ def _add_train(commands: argparse._SubParsersAction) -> None:
     i.add_argument("--preset", choices=["small", "paper"], default="small")
     i.add_argument("--train-splits", default="train,reference", help="splits to learn from (default train,reference)")
     i.add_argument("--dropout", type=float, default=None, help="override the preset's dropout")
+    i.add_argument("--head", choices=["flatten", "keypoints"], default=None,
+                   help="override how the FC layers read the last convolution: every activation (flatten, the "
+                        "paper's and the paper preset's) or each map's soft-argmax position (keypoints, the small "
+                        "preset's)")  # fmt: skip
     _add_training_options(i)
 
 
@@ -260,6 +264,8 @@ def _add_occlusion(commands: argparse._SubParsersAction) -> None:
     o.add_argument("--data", required=True, metavar="DATA.h5", help="a store with val, test and reference splits")
     o.add_argument("--pairs", type=int, default=200, help="state pairs from each of val and test (default 200)")
     o.add_argument("--threshold", type=float, default=None, help="symmetry threshold in pixels (default: tuned on val)")
+    o.add_argument("--slack", type=int, default=None,
+                   help="pixels of slack in the flow round trip, 0 for the paper's exact check (default: 0 or 1, tuned on val)")
     o.add_argument("--seed", type=int, default=0)
     o.add_argument("--device", default="cpu")
     o.add_argument("-o", "--output", required=True, metavar="OUT_DIR")
@@ -318,7 +324,7 @@ def _run_occlusion(args: argparse.Namespace) -> None:
     from .experiments.occlusion import occlusion_experiment, results_markdown
 
     results = occlusion_experiment(args.forward, args.data, args.output, pairs=args.pairs, threshold=args.threshold,
-                                   seed=args.seed, device=args.device)  # fmt: skip
+                                   slack=args.slack, seed=args.seed, device=args.device)  # fmt: skip
     print(results_markdown(results))
     print(f"wrote {args.output}/results.md, results.json, occlusion.png")
 
@@ -344,7 +350,7 @@ def _run_train(args: argparse.Namespace) -> None:
         from .experiments.train_inverse import train_inverse
 
         config = train_inverse(args.output, data=args.data, preset=args.preset, train_splits=args.train_splits,
-                               dropout=args.dropout, options=options, resume=args.resume)  # fmt: skip
+                               dropout=args.dropout, head=args.head, options=options, resume=args.resume)  # fmt: skip
     else:
         from .experiments.train_forward import train_forward
 

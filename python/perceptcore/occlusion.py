@@ -32,16 +32,29 @@ def flow_between(model: KNNFlow, x1: Tensor, x2: Tensor) -> Tensor:
     return flow[0, 0].cpu()
 
 
-def symmetry_error(model: KNNFlow, x1: Tensor, x2: Tensor) -> Tensor:
-    """|f12(p) + f21(p + f12(p))| [S, S] in pixels, for every pixel p of o1."""
+def symmetry_error(model: KNNFlow, x1: Tensor, x2: Tensor, slack: int = 0) -> Tensor:
+    """|f12(p) + f21(p + f12(p))| [S, S] in pixels, for every pixel p of o1.
+
+    ``slack`` > 0 lets the round trip start from any pixel within ``slack`` pixels (the L-inf
+    ball) of where p lands, and keeps the smallest error: a flow a pixel off at the silhouette
+    lands on the background, whose flow means nothing, while a hidden pixel lands on a surface
+    whose flow points elsewhere all around."""
+    if slack < 0 or slack != int(slack):
+        raise ValueError(f"slack must be a whole number of pixels >= 0, got {slack}")
     f12 = flow_between(model, x1, x2)
     f21 = flow_between(model, x2, x1)
-    back = warp(f21.unsqueeze(0), f12.unsqueeze(0))[0]  # f21 sampled where each pixel of o1 goes
-    return (f12 + back).norm(dim=0)
+    best = None
+    for dy in range(-slack, slack + 1):
+        for dx in range(-slack, slack + 1):
+            shift = torch.tensor([dx, dy], dtype=f12.dtype).view(2, 1, 1)
+            back = warp(f21.unsqueeze(0), (f12 + shift).unsqueeze(0))[0]  # f21 where the shifted landing point is
+            error = (f12 + shift + back).norm(dim=0)
+            best = error if best is None else torch.minimum(best, error)
+    return best
 
 
 def detect_occlusion(model: KNNFlow, x1: Tensor, x2: Tensor, threshold: float = 1.0, robot: Tensor | None = None,
-                     moving: float = 0.5) -> Tensor:  # fmt: skip
+                     moving: float = 0.5, slack: int = 0) -> Tensor:  # fmt: skip
     """Robot pixels of o1 predicted hidden at x2: bool [S, S].
 
     Args:
@@ -50,8 +63,9 @@ def detect_occlusion(model: KNNFlow, x1: Tensor, x2: Tensor, threshold: float = 
         threshold: symmetry error, in pixels, above which a pixel counts as occluded.
         robot: bool [S, S], the robot's pixels in o1 (a store's mask); None: the pixels whose
             flow to x2 is longer than ``moving`` pixels.
+        slack: pixels of slack in the round trip (see :func:`symmetry_error`).
     """
-    error = symmetry_error(model, x1, x2)
+    error = symmetry_error(model, x1, x2, slack)
     if robot is None:
         robot = flow_between(model, x1, x2).norm(dim=0) > moving
     robot = torch.as_tensor(robot, dtype=torch.bool)

@@ -104,7 +104,9 @@ def test_occlusion_experiment_scores_against_the_simulator(tmp_path, occluder, c
     out = tmp_path / "occ"
     assert main(["occlusion", "--forward", str(run), "--data", str(occluder), "--pairs", "6", "-o", str(out)]) == 0
     results = json.loads((out / "results.json").read_text())
-    assert results["pairs"] == 6 and len(results["tuning_on_val"]) == 10
+    assert results["pairs"] == 6 and len(results["tuning_on_val"]) == 20  # 10 thresholds x slack 0 and 1
+    best = max(results["tuning_on_val"], key=lambda s: s["iou"])
+    assert (results["threshold_px"], results["slack_px"]) == (best["threshold_px"], best["slack_px"])
     test = results["test"]
     assert all(0 <= test[k] <= 1 for k in ("precision", "recall", "iou"))
     assert test["true_occluded_pixels"] > 0, "some robot pixels of these pairs are hidden at x2"
@@ -127,6 +129,7 @@ def test_occlusion_experiment_scores_against_the_simulator(tmp_path, occluder, c
         (["eval", "inverse", "{knn2}", "--data", "{smooth}", "--split", "test", "-o", "{tmp}/e"], "not an inverse model"),
         (["occlusion", "--forward", "{deconv}", "--data", "{smooth}", "-o", "{tmp}/o"], "needs a k-NN-FLOW"),
         (["occlusion", "--forward", "{knn2}", "--data", "{smooth}", "--pairs", "0", "-o", "{tmp}/o"], "--pairs must be"),
+        (["occlusion", "--forward", "{knn2}", "--data", "{smooth}", "--slack", "-1", "-o", "{tmp}/o"], "--slack must be"),
         (["train", "inverse", "--data", "{smooth}", "-o", "{tmp}/r"], "has no split 'train'"),
     ],
 )  # fmt: skip

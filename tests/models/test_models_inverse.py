@@ -1,9 +1,12 @@
 """The inverse CNN: shapes for both presets, input checks, checkpoints."""
 
+import dataclasses
+
 import pytest
 import torch
 
 from perceptcore.models import INVERSE_PRESETS, InverseCNN, InverseConfig, build_inverse, inverse_preset
+from perceptcore.models.inverse import spatial_soft_argmax
 
 
 @pytest.mark.parametrize("preset", ["small", "paper"])
@@ -50,6 +53,46 @@ def test_config_round_trip_and_checks():
     with pytest.raises(ValueError, match="5 convolutions"):
         InverseConfig(64, config.convs[:4], config.fc)
     with pytest.raises(ValueError, match="too small"):
-        InverseCNN(2, inverse_preset("small", 8))
+        InverseCNN(2, inverse_preset("small", 2))
+    with pytest.raises(ValueError, match="unknown inverse head"):
+        dataclasses.replace(config, head="pooled")
     with pytest.raises(ValueError, match="unknown preset"):
         inverse_preset("huge")
+
+
+def test_configs_saved_before_the_head_option_load_as_flatten():
+    saved = inverse_preset("paper", 64).to_dict()
+    del saved["head"]
+    assert InverseConfig.from_dict(saved).head == "flatten"
+
+
+def test_spatial_soft_argmax_finds_each_maps_peak():
+    maps = torch.zeros(2, 3, 5, 7)
+    maps[0, 0, 0, 0] = maps[0, 1, 4, 6] = maps[1, 2, 2, 3] = 50.0  # peaks: top left, bottom right, centre
+    points = spatial_soft_argmax(maps)  # [x0 x1 x2 y0 y1 y2]
+    assert points.shape == (2, 6)
+    assert torch.allclose(points[0, [0, 3]], torch.tensor([-1.0, -1.0]), atol=1e-4)
+    assert torch.allclose(points[0, [1, 4]], torch.tensor([1.0, 1.0]), atol=1e-4)
+    assert torch.allclose(points[1, [2, 5]], torch.zeros(2), atol=1e-4)
+    assert torch.allclose(points[1, [0, 3]], torch.zeros(2), atol=1e-6)  # a flat map: its mean is the centre
+
+
+def test_the_keypoint_head_learns_a_joint_from_where_a_blob_is():
+    torch.manual_seed(0)
+    net = InverseCNN(1, dataclasses.replace(inverse_preset("small", 32), dropout=0.0))
+    x = torch.rand(32, 1) * 2 - 1  # the joint: the blob's column
+    cols = torch.arange(32).float()
+    centre = (x + 1) / 2 * 24 + 4
+    blob = torch.exp(-((cols - centre) ** 2) / 8)  # [32, 32]
+    images = blob[:, None, None, :].expand(32, 3, 32, 32).contiguous()
+    net.normalizer.mean.zero_()
+    net.normalizer.scale.fill_(1.0)
+    optimiser = torch.optim.Adam(net.parameters(), lr=3e-3)
+    first = None
+    for _ in range(40):
+        loss = torch.nn.functional.mse_loss(net(images), x)
+        first = loss.item() if first is None else first
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+    assert loss.item() < 0.1 * first

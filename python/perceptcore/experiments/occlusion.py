@@ -3,8 +3,9 @@ did not have.
 
 Pairs (x1, x2): x1 a frame of the split, x2 one of its 10 nearest states in the data's
 reference split (another trajectory), drawn at random: the moves the forward model learnt
-flows for. The symmetry threshold is tuned on val pairs (the best IoU on a grid) and applied to
-test pairs. Where the data came from ``perceptcore data generate``, the simulator gives ground
+flows for. The symmetry threshold and the round trip's slack (0 or 1 pixel, see
+:func:`perceptcore.occlusion.symmetry_error`) are tuned on val pairs (the best IoU on a grid)
+and applied to test pairs. Where the data came from ``perceptcore data generate``, the simulator gives ground
 truth (:mod:`perceptcore.data.visibility`) and the experiment reports precision, recall and IoU
 of the occluded robot pixels, pooled over the test pairs.
 """
@@ -28,6 +29,7 @@ from .figures import labelled_grid
 from .training import resolve_device
 
 THRESHOLDS = (0.25, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0)
+SLACKS = (0, 1)
 MOVING = 0.5  # flow length (pixels) that marks a robot pixel where the store has no masks
 
 
@@ -60,14 +62,16 @@ def _pairs(store, split: str, count: int, rng: np.random.Generator) -> list[tupl
     return pairs
 
 
-def _evaluate_pairs(model: KNNFlow, store, renderer, pairs, desc: str, progress: bool) -> list[dict]:
-    """Symmetry error, robot pixels and (with a simulator) true occlusion of each pair (``store``
-    holds the whole file, so a frame's index in the file is its item)."""
+def _evaluate_pairs(model: KNNFlow, store, renderer, pairs, slacks: tuple[int, ...], desc: str,
+                    progress: bool) -> list[dict]:  # fmt: skip
+    """Symmetry error (for each slack), robot pixels and (with a simulator) true occlusion of
+    each pair (``store`` holds the whole file, so a frame's index in the file is its item)."""
     states = store.states
     out = []
     for i1, i2 in tqdm(pairs, desc=desc, unit="pair", disable=not progress):
         x1, x2 = states[i1].numpy(), states[i2].numpy()
-        item = {"i1": i1, "i2": i2, "error": symmetry_error(model, torch.from_numpy(x1), torch.from_numpy(x2)).numpy()}
+        errors = {s: symmetry_error(model, torch.from_numpy(x1), torch.from_numpy(x2), s).numpy() for s in slacks}
+        item = {"i1": i1, "i2": i2, "error": errors}
         if renderer is not None:
             from ..data.visibility import occlusion_truth
 
@@ -80,16 +84,16 @@ def _evaluate_pairs(model: KNNFlow, store, renderer, pairs, desc: str, progress:
     return out
 
 
-def scores(items: list[dict], threshold: float) -> dict:
+def scores(items: list[dict], threshold: float, slack: int = 0) -> dict:
     """Precision, recall and IoU of predicted against true occluded robot pixels, pooled."""
     tp = fp = fn = 0
     for item in items:
-        predicted = item["robot"] & (item["error"] > threshold)
+        predicted = item["robot"] & (item["error"][slack] > threshold)
         truth = item["truth"]
         tp += int((predicted & truth).sum())
         fp += int((predicted & ~truth).sum())
         fn += int((~predicted & truth).sum())
-    return {"threshold_px": threshold, "precision": tp / max(tp + fp, 1), "recall": tp / max(tp + fn, 1),
+    return {"threshold_px": threshold, "slack_px": slack, "precision": tp / max(tp + fp, 1), "recall": tp / max(tp + fn, 1),
             "iou": tp / max(tp + fp + fn, 1), "true_occluded_pixels": tp + fn, "predicted_occluded_pixels": tp + fp}  # fmt: skip
 
 
@@ -104,12 +108,15 @@ def overlay(image: np.ndarray, robot: np.ndarray, occluded: np.ndarray) -> np.nd
 
 
 def occlusion_experiment(forward_run: str | os.PathLike, data: str | os.PathLike, output: str | os.PathLike, *,
-                         pairs: int = 200, threshold: float | None = None, figure_rows: int = 6, seed: int = 0,
-                         device: str = "cpu", progress: bool = True) -> dict:  # fmt: skip
-    """Tunes the threshold on val pairs (unless given), scores test pairs, writes ``results.md``,
-    ``results.json`` and ``occlusion.png`` (rows: o1, o2, prediction on o1, truth on o1)."""
+                         pairs: int = 200, threshold: float | None = None, slack: int | None = None,
+                         figure_rows: int = 6, seed: int = 0, device: str = "cpu", progress: bool = True) -> dict:  # fmt: skip
+    """Tunes the threshold and slack on val pairs (each unless given), scores test pairs, writes
+    ``results.md``, ``results.json`` and ``occlusion.png`` (rows: o1, o2, prediction on o1,
+    truth on o1)."""
     if pairs < 1:
         raise ValueError(f"--pairs must be >= 1, got {pairs}")
+    if slack is not None and (slack < 0 or slack != int(slack)):
+        raise ValueError(f"--slack must be a whole number of pixels >= 0, got {slack}")
     model, config = load_model(forward_run, device=resolve_device(device))
     if not isinstance(model, KNNFlow):
         raise ValueError(f"run {str(forward_run)!r} is {config['name']}: occlusion detection needs a k-NN-FLOW model")
@@ -119,31 +126,37 @@ def occlusion_experiment(forward_run: str | os.PathLike, data: str | os.PathLike
                          f"model takes {model.dof} joints and {model.image_size}px")  # fmt: skip
     renderer = _renderer(store)
     rng = np.random.default_rng(seed)
+    tune = renderer is not None and (threshold is None or slack is None)
+    slacks = SLACKS if tune and slack is None else (0 if slack is None else int(slack),)
     try:
-        test = _evaluate_pairs(model, store, renderer, _pairs(store, "test", pairs, rng), "test pairs", progress)
+        test = _evaluate_pairs(model, store, renderer, _pairs(store, "test", pairs, rng), slacks, "test pairs", progress)
         tuning = []
-        if renderer is not None and threshold is None:
-            val = _evaluate_pairs(model, store, renderer, _pairs(store, "val", pairs, rng), "val pairs", progress)
-            tuning = [scores(val, t) for t in THRESHOLDS]
-            threshold = max(tuning, key=lambda s: s["iou"])["threshold_px"]
+        if tune:
+            val = _evaluate_pairs(model, store, renderer, _pairs(store, "val", pairs, rng), slacks, "val pairs", progress)
+            tuning = [scores(val, t, s) for s in slacks for t in (THRESHOLDS if threshold is None else (threshold,))]
+            best = max(tuning, key=lambda s: s["iou"])
+            threshold, slack = best["threshold_px"], best["slack_px"]
     finally:
         if renderer is not None:
             renderer.close()
     threshold = 1.0 if threshold is None else float(threshold)
+    slack = slacks[0] if slack is None else int(slack)
     results = {"forward": str(forward_run), "model": config["name"], "data": str(data), "pairs": len(test),
-               "threshold_px": threshold, "tuning_on_val": tuning,
-               "test": scores(test, threshold) if renderer is not None else None}  # fmt: skip
+               "threshold_px": threshold, "slack_px": slack, "tuning_on_val": tuning,
+               "test": scores(test, threshold, slack) if renderer is not None else None}  # fmt: skip
     out = Path(output)
     out.mkdir(parents=True, exist_ok=True)
-    # The figure shows the test pairs with the most occluded robot pixels (truth where known).
-    key = (lambda it: it["truth"].sum()) if renderer is not None else (lambda it: (it["robot"] & (it["error"] > threshold)).sum())
-    shown = sorted(test, key=key, reverse=True)[:figure_rows]
+    def shown_first(it: dict) -> int:
+        """The figure shows the test pairs with the most occluded robot pixels (truth where known)."""
+        return int(it["truth"].sum()) if renderer is not None else int((it["robot"] & (it["error"][slack] > threshold)).sum())
+
+    shown = sorted(test, key=shown_first, reverse=True)[:figure_rows]
     columns = {"o1": [], "o2": [], "predicted": [], "truth": []}
     for it in shown:
         o1, o2 = store.images([it["i1"], it["i2"]]).numpy()
         columns["o1"].append(o1)
         columns["o2"].append(o2)
-        columns["predicted"].append(overlay(o1, it["robot"], it["error"] > threshold))
+        columns["predicted"].append(overlay(o1, it["robot"], it["error"][slack] > threshold))
         if renderer is not None:
             columns["truth"].append(overlay(o1, it["robot"], it["truth"]))
     rows = [(name, np.stack(v)) for name, v in columns.items() if v]
@@ -154,7 +167,7 @@ def occlusion_experiment(forward_run: str | os.PathLike, data: str | os.PathLike
 
 def results_markdown(results: dict) -> str:
     lines = [f"Occlusion detection with {results['model']} on {Path(results['data']).name}: {results['pairs']} test "
-             f"pairs, symmetry threshold {results['threshold_px']:g} px", ""]  # fmt: skip
+             f"pairs, symmetry threshold {results['threshold_px']:g} px, slack {results['slack_px']} px", ""]  # fmt: skip
     if results["test"] is None:
         lines.append("No ground truth: the data was not rendered by the simulator.")
         return "\n".join(lines) + "\n"
@@ -163,8 +176,8 @@ def results_markdown(results: dict) -> str:
               f"| {t['precision']:.3f} | {t['recall']:.3f} | {t['iou']:.3f} | {t['true_occluded_pixels']} | "
               f"{t['predicted_occluded_pixels']} |"]  # fmt: skip
     if results["tuning_on_val"]:
-        lines += ["", "Threshold tuning on val pairs:", "", "| threshold (px) | precision | recall | IoU |",
-                  "|---:|---:|---:|---:|"]  # fmt: skip
-        lines += [f"| {s['threshold_px']:g} | {s['precision']:.3f} | {s['recall']:.3f} | {s['iou']:.3f} |"
+        lines += ["", "Tuning on val pairs:", "", "| threshold (px) | slack (px) | precision | recall | IoU |",
+                  "|---:|---:|---:|---:|---:|"]  # fmt: skip
+        lines += [f"| {s['threshold_px']:g} | {s['slack_px']} | {s['precision']:.3f} | {s['recall']:.3f} | {s['iou']:.3f} |"
                   for s in results["tuning_on_val"]]  # fmt: skip
     return "\n".join(lines) + "\n"

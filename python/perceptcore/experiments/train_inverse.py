@@ -24,17 +24,20 @@ from .training import (Budget, Split, TrainOptions, distributed, fit, prepare_ru
                        seed_everything)  # fmt: skip
 
 
-def inverse_section(preset: str, dof: int, image_size: int, dropout: float | None = None) -> dict:
+def inverse_section(preset: str, dof: int, image_size: int, dropout: float | None = None,
+                    head: str | None = None) -> dict:  # fmt: skip
     """The run config's ``model`` section of an inverse model."""
     cnn = inverse_preset(preset, image_size)
     if dropout is not None:
         cnn = dataclasses.replace(cnn, dropout=dropout)
+    if head is not None:
+        cnn = dataclasses.replace(cnn, head=head)
     return {"model": "inverse", "dof": dof, "image_size": image_size, "preset": preset,
             "cnn": InverseConfig.from_dict(cnn.to_dict()).to_dict()}  # fmt: skip
 
 
 def train_inverse(run_dir: str | os.PathLike, *, data: str | os.PathLike, preset: str = "small",
-                  train_splits: str = "train,reference", dropout: float | None = None,
+                  train_splits: str = "train,reference", dropout: float | None = None, head: str | None = None,
                   options: TrainOptions | None = None, resume: bool = False) -> dict:  # fmt: skip
     """Trains (or resumes) an inverse CNN into ``run_dir``; returns the run config."""
     opts = options or TrainOptions()
@@ -48,7 +51,7 @@ def train_inverse(run_dir: str | os.PathLike, *, data: str | os.PathLike, preset
         train = Split(data, train_splits)
         val = Split(data, "val", opts.max_val)
         dof, image_size = train.states.shape[1], train.images.shape[1]
-        section = inverse_section(preset, dof, image_size, dropout)
+        section = inverse_section(preset, dof, image_size, dropout, head)
         config = {"kind": "inverse", "name": "INVERSE", "model": section, "data": data, "train_splits": train_splits,
                   "joint_names": train.dataset.joint_names, "train": dataclasses.asdict(opts),
                   "epoch": 0, "step": 0, "history": [], "seconds": 0.0}  # fmt: skip

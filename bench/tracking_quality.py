@@ -1,0 +1,97 @@
+"""Inverse model, trackers and occlusion detection against issue 5's targets (a benchmark, not a test).
+
+arm4 at 64x64 with the small presets, each model trained for at most --minutes on this machine:
+the inverse CNN, 2-NN-FLOW and DECONV on arm4 uniform (the data and forward runs of
+forward_quality.py, shared when both write to the same -o), a 1-NN-FLOW on arm4 uniform with the
+occluder. Then the tracking experiment on three 450-frame smooth test trajectories (EKFs from
+10 and 20 degree prior offsets, on sharp and 1 px blurred images, and the hybrids) and the
+occlusion experiment on 200 test pairs. Prints the inverse model's test RMSE, the tracking
+table, the occlusion scores and each target with whether it is met:
+
+- inverse RMSE <= 2 degrees on every joint (test split);
+- an EKF from a 10 degree offset converges: second-half RMSE below 2 degrees on every joint;
+- the hybrid's RMSE <= the inverse tracker's on every joint;
+- occlusion IoU >= 0.5;
+- EKF >= 30 updates/s and inverse tracker >= 100 frames/s.
+
+Stages already done (a dataset, a finished run) are reused when the script is run again.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from forward_quality import add_data_arguments, forward_run, uniform_data
+
+from perceptcore.data import info, sim
+from perceptcore.experiments.occlusion import occlusion_experiment, results_markdown
+from perceptcore.experiments.track import results_markdown as track_markdown
+from perceptcore.experiments.track import track_experiment
+from perceptcore.experiments.train_inverse import evaluate_inverse, inverse_table_markdown, train_inverse
+from perceptcore.experiments.training import TrainOptions
+
+SMOOTH = {"trajectories": 3, "frames": 450}
+
+
+def smooth_data(folder: Path, workers: int) -> Path:
+    """``folder/smooth.h5``: the tracking experiment's test trajectories, rendered unless there."""
+    data = folder / "smooth.h5"
+    if not data.is_file() or info(data)["frames"] != SMOOTH["trajectories"] * SMOOTH["frames"]:
+        sim.generate(data, scene="arm4", mode="smooth", size=64, seed=3, workers=workers, splits="test=1.0", **SMOOTH)
+    return data
+
+
+def targets(inverse: dict, tracking: dict, occlusion: dict) -> list[tuple[str, str, bool]]:
+    """(target, what was measured, met) for each of the issue's bars."""
+    rows = [("inverse RMSE <= 2 deg, every joint", ", ".join(f"{v:.2f}" for v in inverse["rmse_deg"]),
+             max(inverse["rmse_deg"]) <= 2.0)]  # fmt: skip
+    summary = {s["label"]: s for s in tracking["summary"]}
+    reference = summary["INVERSE"]
+    for label, s in summary.items():
+        if label.startswith("EKF") and label.endswith("+10°"):
+            half = s["second_half_rmse_deg"]
+            rows.append((f"{label}: 2nd-half RMSE < 2 deg, every joint", ", ".join(f"{v:.2f}" for v in half),
+                         max(half) < 2.0))  # fmt: skip
+            rows.append((f"{label}: >= 30 updates/s", f"{s['fps']:.0f}", s["fps"] >= 30))
+        if label.startswith("HYBRID"):
+            worse = [a - b for a, b in zip(s["rmse_deg"], reference["rmse_deg"])]
+            rows.append((f"{label}: RMSE <= inverse, every joint", "difference " + ", ".join(f"{v:+.2f}" for v in worse),
+                         max(worse) <= 0.0))  # fmt: skip
+    rows.append(("inverse tracker >= 100 frames/s", f"{reference['fps']:.0f}", reference["fps"] >= 100))
+    test = occlusion["test"]
+    rows.append(("occlusion IoU >= 0.5", f"{test['iou']:.3f}", test["iou"] >= 0.5))
+    return rows
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_data_arguments(p)
+    p.add_argument("-o", "--output", type=Path, default=Path("results/forward_quality"))
+    args = p.parse_args()
+    arm4 = args.output / "arm4"
+    data = uniform_data(arm4, "arm4", args)
+    smooth = smooth_data(arm4, args.workers)
+    occluder_folder = args.output / "arm4_occluder"
+    occluder = uniform_data(occluder_folder, "arm4", args, occluder=True)
+    inverse_run = arm4 / "inverse"
+    if not (inverse_run / "config.json").is_file():
+        train_inverse(inverse_run, data=data, preset="small", options=TrainOptions(minutes=args.minutes, batch_size=64))
+    forward = [forward_run(arm4, data, "knnflow", 2, args.minutes), forward_run(arm4, data, "deconv", 1, args.minutes)]
+    occlusion_run = forward_run(occluder_folder, occluder, "knnflow", 1, args.minutes)
+    inverse = evaluate_inverse(inverse_run, data, arm4 / "inverse_eval")
+    tracking = track_experiment(inverse_run, forward, smooth, arm4 / "track", blurs=(0.0, 1.0))
+    occlusion = occlusion_experiment(occlusion_run, occluder, occluder_folder / "occlusion")
+    print("\n" + inverse_table_markdown(inverse) + "\n" + track_markdown(tracking) + "\n" + results_markdown(occlusion))
+    rows = targets(inverse, tracking, occlusion)
+    print("| target | measured | met |\n|---|---|---|")
+    for target, measured, met in rows:
+        print(f"| {target} | {measured} | {'yes' if met else 'NO'} |")
+    summary = {"inverse": inverse, "tracking": tracking["summary"], "occlusion": occlusion["test"],
+               "targets": [{"target": t, "measured": m, "met": ok} for t, m, ok in rows]}  # fmt: skip
+    (args.output / "tracking_quality.json").write_text(json.dumps(summary, indent=2))
+
+
+if __name__ == "__main__":
+    main()
