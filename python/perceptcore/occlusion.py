@@ -39,18 +39,25 @@ def symmetry_error(model: KNNFlow, x1: Tensor, x2: Tensor, slack: int = 0) -> Te
     ball) of where p lands, and keeps the smallest error: a flow a pixel off at the silhouette
     lands on the background, whose flow means nothing, while a hidden pixel lands on a surface
     whose flow points elsewhere all around."""
-    if slack < 0 or slack != int(slack):
-        raise ValueError(f"slack must be a whole number of pixels >= 0, got {slack}")
+    return symmetry_errors(model, x1, x2, (slack,))[slack]
+
+
+def symmetry_errors(model: KNNFlow, x1: Tensor, x2: Tensor, slacks: tuple[int, ...]) -> dict[int, Tensor]:
+    """:func:`symmetry_error` for each slack in ``slacks``, from one pair of flows and one
+    batched warp over the shifts of the largest slack."""
+    for slack in slacks:
+        if slack < 0 or slack != int(slack):
+            raise ValueError(f"slack must be a whole number of pixels >= 0, got {slack}")
     f12 = flow_between(model, x1, x2)
     f21 = flow_between(model, x2, x1)
-    best = None
-    for dy in range(-slack, slack + 1):
-        for dx in range(-slack, slack + 1):
-            shift = torch.tensor([dx, dy], dtype=f12.dtype).view(2, 1, 1)
-            back = warp(f21.unsqueeze(0), (f12 + shift).unsqueeze(0))[0]  # f21 where the shifted landing point is
-            error = (f12 + shift + back).norm(dim=0)
-            best = error if best is None else torch.minimum(best, error)
-    return best
+    reach = int(max(slacks))
+    offsets = torch.arange(-reach, reach + 1, dtype=f12.dtype)
+    shifts = torch.cartesian_prod(offsets, offsets).flip(1)  # (dx, dy) pairs, [(2 reach + 1)^2, 2]
+    landing = f12 + shifts[:, :, None, None]  # each shifted landing point, [shifts, 2, S, S]
+    back = warp(f21.expand(len(shifts), -1, -1, -1).contiguous(), landing)  # f21 sampled there
+    errors = (landing + back).norm(dim=1)
+    spread = shifts.abs().amax(dim=1)
+    return {s: errors[spread <= s].amin(dim=0) for s in slacks}
 
 
 def detect_occlusion(model: KNNFlow, x1: Tensor, x2: Tensor, threshold: float = 1.0, robot: Tensor | None = None,

@@ -23,7 +23,7 @@ from .._io import write_png, write_results
 from ..data import open as open_dataset
 from ..models.checkpoint import load_model
 from ..models.forward import KNNFlow
-from ..occlusion import flow_between, symmetry_error
+from ..occlusion import flow_between, symmetry_errors
 from ..ops import NeighborIndex
 from .figures import labelled_grid
 from .training import resolve_device
@@ -70,8 +70,8 @@ def _evaluate_pairs(model: KNNFlow, store, renderer, pairs, slacks: tuple[int, .
     out = []
     for i1, i2 in tqdm(pairs, desc=desc, unit="pair", disable=not progress):
         x1, x2 = states[i1].numpy(), states[i2].numpy()
-        errors = {s: symmetry_error(model, torch.from_numpy(x1), torch.from_numpy(x2), s).numpy() for s in slacks}
-        item = {"i1": i1, "i2": i2, "error": errors}
+        errors = symmetry_errors(model, torch.from_numpy(x1), torch.from_numpy(x2), slacks)
+        item = {"i1": i1, "i2": i2, "error": {s: e.numpy() for s, e in errors.items()}}
         if renderer is not None:
             from ..data.visibility import occlusion_truth
 
