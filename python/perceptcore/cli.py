@@ -254,6 +254,8 @@ def _add_track(commands: argparse._SubParsersAction) -> None:
                    help="EKFs compare images blurred by a Gaussian of this sigma; a list runs each (default 0: none)")
     t.add_argument("--unbounded", action="store_true",
                    help="let EKF estimates leave the joint range the forward model was trained on (the paper's EKF)")
+    t.add_argument("--calibrate", action="store_true",
+                   help="scale the pixel noise fitted to val residuals until it is consistent on held-out val frames")
     t.add_argument("--device", default="cpu")
     t.add_argument("-o", "--output", required=True, metavar="OUT_DIR")
 
@@ -335,7 +337,7 @@ def _run_track(args: argparse.Namespace) -> None:
     results = track_experiment(args.inverse, args.forward, args.data, args.output, trajectories=args.trajectory,
                                offsets=tuple(args.offsets), rank=args.rank, gamma=args.gamma, dt=args.dt,
                                iterations=args.iterations, blurs=tuple(args.blur), bounded=not args.unbounded,
-                               device=args.device)  # fmt: skip
+                               calibrate=args.calibrate, device=args.device)  # fmt: skip
     print(results_markdown(results))
     print(f"wrote {args.output}/results.md, results.json and {len(results['runs'])} plots")
 

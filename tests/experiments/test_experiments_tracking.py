@@ -80,10 +80,13 @@ def test_track_writes_tables_and_plots(tmp_path, runs, smooth, capsys):
     out = tmp_path / "track"
     assert main(["track", "--inverse", str(runs["inverse"]), "--forward", str(runs["knn2"]), "--forward",
                  str(runs["deconv"]), "--data", str(smooth), "--trajectory", "1", "--offsets", "10", "--rank", "4",
-                 "--blur", "0,1", "-o", str(out)]) == 0  # fmt: skip
+                 "--blur", "0,1", "--calibrate", "-o", str(out)]) == 0  # fmt: skip
     results = json.loads((out / "results.json").read_text())
     assert results["blur_px"] == [0, 1]
     assert results["bounded"] is True
+    calibration = results["noise_calibration"]
+    assert [c["forward"] for c in calibration] == ["2-NN-FLOW", "2-NN-FLOW, blur 1px", "DECONV", "DECONV, blur 1px"]
+    assert all(c["calibrated"] and c["alpha"] > 0 and len(c["truth_step_rms_deg"]) == 4 for c in calibration)
     labels = [r["label"] for r in results["runs"]]
     assert labels == ["INVERSE", "EKF(2-NN-FLOW) +10°", "HYBRID(2-NN-FLOW)", "EKF(2-NN-FLOW, blur 1px) +10°",
                       "HYBRID(2-NN-FLOW, blur 1px)", "EKF(DECONV) +10°", "HYBRID(DECONV)", "EKF(DECONV, blur 1px) +10°",

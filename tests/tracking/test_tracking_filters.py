@@ -9,7 +9,8 @@ from torch import nn
 
 from perceptcore.models import Deconv, KNNFlow, ReferenceSet, trunk_preset
 from perceptcore.tracking import (ForwardEKF, HybridTracker, InverseTracker, PixelNoise, fit_pixel_noise,
-                                  fit_state_noise, gaussian_blur, linearize, lowrank_log_likelihood)  # fmt: skip
+                                  fit_state_noise, gaussian_blur, image_steps, linearize,
+                                  lowrank_log_likelihood)  # fmt: skip
 
 
 class LinearCamera(nn.Module):
@@ -117,6 +118,40 @@ def test_pixel_noise_is_the_ppca_fit_of_the_residuals():
     assert torch.allclose(noise.U @ noise.U.T @ basis, basis, atol=0.05), "the top directions are the true ones"
     with pytest.raises(ValueError, match="residuals must be"):
         fit_pixel_noise(torch.zeros(1, m))
+
+
+def _lowrank_noise(m: int, s: list[float], sigma2: float) -> PixelNoise:
+    U, _ = torch.linalg.qr(torch.randn(m, len(s), dtype=torch.float64))
+    return PixelNoise(U, torch.tensor(s, dtype=torch.float64), sigma2)
+
+
+def test_pixel_noise_solve_is_the_dense_inverse():
+    noise = _lowrank_noise(30, [2.0, 0.5], 0.1)
+    R = noise.U @ torch.diag(noise.s) @ noise.U.T + noise.sigma2 * torch.eye(30, dtype=torch.float64)
+    v = torch.randn(30, 5, dtype=torch.float64)
+    assert torch.allclose(noise.solve(v), torch.linalg.solve(R, v))
+    assert torch.allclose(noise.solve(v[:, 0]), torch.linalg.solve(R, v[:, 0]))
+    assert torch.allclose(noise.scaled(3.0).solve(v), torch.linalg.solve(3 * R, v))
+    with pytest.raises(ValueError, match="noise scale"):
+        noise.scaled(0.0)
+
+
+def test_image_steps_recover_a_state_error_and_the_noise_scale():
+    m, n, frames = 60, 3, 3000
+    J = torch.randn(m, n, dtype=torch.float64)
+    truth = _lowrank_noise(m, [4.0, 1.0], 0.04)
+    error = torch.tensor([0.1, -0.2, 0.3], dtype=torch.float64)
+    steps, sizes = image_steps([J], [J @ error], truth)
+    assert torch.allclose(steps[0], error), "a noiseless residual of a state error steps back to the truth"
+    # Residuals drawn from the true R: a noise model that says R / 4 is 4 times short.
+    draws = (truth.U * truth.s.sqrt()) @ torch.randn(2, frames, dtype=torch.float64)
+    draws += truth.sigma2**0.5 * torch.randn(m, frames, dtype=torch.float64)
+    _, right = image_steps([J] * frames, draws.T, truth)
+    _, short = image_steps([J] * frames, draws.T, truth.scaled(0.25))
+    assert float(right.mean()) / n == pytest.approx(1.0, abs=0.08)
+    assert float(short.mean()) / n == pytest.approx(4.0, rel=0.08)
+    with pytest.raises(ValueError, match="at least one frame"):
+        image_steps([], [], truth)
 
 
 def test_state_noise_is_the_second_moment():

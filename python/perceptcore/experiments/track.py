@@ -8,7 +8,10 @@ converged), the frames per second of each tracker, and plots each estimate again
 Decisions where the paper is silent: an EKF's prior mean is the true first state plus the
 offset on every joint, its prior covariance (offset)² I (the prior is honest about its error);
 the pixel noise of a forward model and the error covariance of the inverse model are fitted on
-the val split of the data each was trained on; a filter whose state stops being finite is
+the val split of the data each was trained on (every fourth val frame left out, to measure the
+pixel noise's consistency and the image-only step from the truth with
+:func:`perceptcore.tracking.image_steps`; ``calibrate`` scales R by what it finds, which made
+the EKFs on arm4 worse, so it is off by default); a filter whose state stops being finite is
 recorded as diverged and stopped. EKF estimates are kept within the joint range of the forward
 model's training split (``bounded``), where its images mean something.
 """
@@ -27,12 +30,14 @@ from tqdm import tqdm
 from .._io import write_results
 from ..data import open as open_dataset
 from ..models.checkpoint import load_model
-from ..tracking import ForwardEKF, HybridTracker, InverseTracker, fit_pixel_noise, fit_state_noise, gaussian_blur
+from ..tracking import (ForwardEKF, HybridTracker, InverseTracker, PixelNoise, fit_pixel_noise, fit_state_noise,
+                        gaussian_blur, image_steps, linearize)  # fmt: skip
 from .figures import plot_tracking
 from .train_inverse import joint_errors
 from .training import Split, resolve_device
 
 NOISE_FRAMES = 512  # val frames the noise models are fitted on
+CALIBRATION_EVERY = 4  # every fourth of them calibrates the pixel noise's scale instead
 
 
 def forward_residuals(model, split: Split, batch_size: int = 64) -> torch.Tensor:
@@ -41,6 +46,15 @@ def forward_residuals(model, split: Split, batch_size: int = 64) -> torch.Tensor
     for rows in torch.arange(len(split)).split(batch_size):
         out.append(split.targets(rows, torch.device("cpu")) - model.predict(split.states[rows]))
     return torch.cat(out)
+
+
+def calibrate_pixel_noise(model, noise: PixelNoise, split: Split, rows: torch.Tensor, blur: float) -> dict:
+    """The scale ``alpha`` that makes ``noise`` consistent on ``rows`` of a split (see
+    :func:`perceptcore.tracking.image_steps`) and the image-only steps' RMS per joint, degrees."""
+    observed = gaussian_blur(split.targets(rows, torch.device("cpu")), blur).flatten(1)
+    linear = [linearize(model, split.states[i].double(), blur) for i in rows.tolist()]
+    steps, sizes = image_steps([J for _, J in linear], [z - g for z, (g, _) in zip(observed, linear)], noise)
+    return {"alpha": float(sizes.mean()) / model.dof, "truth_step_rms_deg": rmse_deg(steps.numpy(), 0.0)}
 
 
 def run_tracker(tracker, images: torch.Tensor, dof: int, desc: str, progress: bool) -> tuple[np.ndarray, float, bool]:
@@ -71,10 +85,11 @@ def track_experiment(inverse_run: str | os.PathLike, forward_runs: list[str | os
                      output: str | os.PathLike, *, trajectories: list[int] | None = None,
                      offsets: tuple[float, ...] = (10.0, 20.0), rank: int = 16, gamma: float = 1e-6, dt: float = 1.0,
                      iterations: int = 1, blurs: tuple[float, ...] = (0.0,), bounded: bool = True,
-                     device: str = "cpu", progress: bool = True) -> dict:  # fmt: skip
+                     calibrate: bool = False, device: str = "cpu", progress: bool = True) -> dict:  # fmt: skip
     """Runs every tracker on every chosen trajectory of ``data``; writes ``results.md``,
     ``results.json`` and one Fig. 7-style PNG per trajectory, tracker and offset to ``output``.
-    Each forward model's EKFs and hybrid run once per image blur in ``blurs`` (pixels; 0: none)."""
+    Each forward model's EKFs and hybrid run once per image blur in ``blurs`` (pixels; 0: none);
+    ``calibrate`` scales each pixel noise to its held-out frames (default: the residual fit as is)."""
     if iterations < 1:
         raise ValueError(f"iterations must be >= 1, got {iterations}")
     if not blurs or not all(b >= 0 for b in blurs):
@@ -83,19 +98,26 @@ def track_experiment(inverse_run: str | os.PathLike, forward_runs: list[str | os
     inverse, inv_config = load_model(inverse_run, kind="inverse", device=dev)
     inverse_val = Split(inv_config["data"], "val", NOISE_FRAMES)
     inverse_noise = fit_state_noise(joint_errors(inverse, inverse_val, dev))
-    forwards = []
+    forwards, calibration = [], []
     for run in forward_runs:
         model, config = load_model(run, device=dev)
         if model.dof != inverse.dof or model.image_size != inverse.image_size:
             raise ValueError(f"forward run {str(run)!r} ({model.dof} joints, {model.image_size}px) does not match the "
                              f"inverse model ({inverse.dof} joints, {inverse.image_size}px)")  # fmt: skip
         model.measurement_function(torch.zeros(model.dof, device=dev))  # 1-NN fails here, before any work
-        residuals = forward_residuals(model, Split(config["data"], "val", NOISE_FRAMES))
+        val = Split(config["data"], "val", NOISE_FRAMES)
+        held_out = torch.arange(len(val)) % CALIBRATION_EVERY == CALIBRATION_EVERY - 1
+        residuals = forward_residuals(model, val)[~held_out]
         seen = open_dataset(config["data"], split="train").states.double()
         bounds = (seen.min(0).values, seen.max(0).values) if bounded else None
         for blur in blurs:
+            name = config["name"] + (f", blur {blur:g}px" if blur else "")
             noise = fit_pixel_noise(gaussian_blur(residuals, blur).flatten(1), rank)
-            forwards.append((config["name"] + (f", blur {blur:g}px" if blur else ""), model, noise, blur, bounds))
+            fit = calibrate_pixel_noise(model, noise, val, torch.nonzero(held_out).flatten(), blur)
+            calibration.append({"forward": name, "calibrated": calibrate, **fit})
+            if calibrate:
+                noise = noise.scaled(fit["alpha"])
+            forwards.append((name, model, noise, blur, bounds))
     store = open_dataset(data)
     if store.states.shape[1] != inverse.dof or store.image_size[0] != inverse.image_size:
         raise ValueError(f"{str(data)!r} has {store.states.shape[1]} joints and {store.image_size[0]}px images; the "
@@ -140,7 +162,7 @@ def track_experiment(inverse_run: str | os.PathLike, forward_runs: list[str | os
             runs.append(result)
     results = {"data": str(data), "inverse": str(inverse_run), "forward": [str(r) for r in forward_runs],
                "offsets_deg": list(offsets), "noise_rank": rank, "gamma": gamma, "dt": dt, "iterations": iterations,
-               "blur_px": list(blurs), "bounded": bounded,
+               "blur_px": list(blurs), "bounded": bounded, "noise_calibration": calibration,
                "joint_names": names,
                "runs": runs, "summary": summarize(runs)}  # fmt: skip
     write_results(out, "results", results, results_markdown(results))
@@ -172,4 +194,11 @@ def results_markdown(results: dict) -> str:
              "|---|" + "---:|" * (2 * n + 1)]  # fmt: skip
     for s in results["summary"]:
         lines.append(f"| {s['label']} | {fmt(s['rmse_deg'])} | {fmt(s['second_half_rmse_deg'])} | {s['fps']:.1f} |")
+    lines += ["", "Pixel noise on held-out val frames at their true states: alpha, the factor the residual fit "
+              "under-states R by (applied where calibrated), and the RMS of the image-only Gauss-Newton step from "
+              "the truth per joint (degrees): how far one image alone moves an estimate that starts at the truth", "",
+              "| Forward model | alpha | calibrated | " + " | ".join(names) + " |", "|---|---:|---|" + "---:|" * n]  # fmt: skip
+    for c in results["noise_calibration"]:
+        lines.append(f"| {c['forward']} | {c['alpha']:.1f} | {'yes' if c['calibrated'] else 'no'} | "
+                     f"{fmt(c['truth_step_rms_deg'])} |")  # fmt: skip
     return "\n".join(lines) + "\n"

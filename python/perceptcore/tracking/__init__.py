@@ -1,7 +1,7 @@
 """Tracking joint state from images: the inverse model, a forward-model EKF, and both."""
 
 from .filters import ForwardEKF, HybridTracker, InverseTracker, gaussian_blur, linearize, lowrank_log_likelihood
-from .noise import PixelNoise, fit_pixel_noise, fit_state_noise
+from .noise import PixelNoise, fit_pixel_noise, fit_state_noise, image_steps
 
 __all__ = [
     "ForwardEKF",
@@ -11,6 +11,7 @@ __all__ = [
     "fit_pixel_noise",
     "fit_state_noise",
     "gaussian_blur",
+    "image_steps",
     "linearize",
     "lowrank_log_likelihood",
 ]
