@@ -45,11 +45,14 @@ def symmetry_error(model: KNNFlow, x1: Tensor, x2: Tensor, slack: int = 0) -> Te
 def symmetry_errors(model: KNNFlow, x1: Tensor, x2: Tensor, slacks: tuple[int, ...]) -> dict[int, Tensor]:
     """:func:`symmetry_error` for each slack in ``slacks``, from one pair of flows and one
     batched warp over the shifts of the largest slack."""
+    return _round_trip_errors(flow_between(model, x1, x2), flow_between(model, x2, x1), slacks)
+
+
+def _round_trip_errors(f12: Tensor, f21: Tensor, slacks: tuple[int, ...]) -> dict[int, Tensor]:
+    """:func:`symmetry_errors` from the two flows [2, S, S]."""
     for slack in slacks:
         if slack < 0 or slack != int(slack):
             raise ValueError(f"slack must be a whole number of pixels >= 0, got {slack}")
-    f12 = flow_between(model, x1, x2)
-    f21 = flow_between(model, x2, x1)
     reach = int(max(slacks))
     offsets = torch.arange(-reach, reach + 1, dtype=f12.dtype)
     shifts = torch.cartesian_prod(offsets, offsets).flip(1)  # (dx, dy) pairs, [(2 reach + 1)^2, 2]
@@ -72,9 +75,10 @@ def detect_occlusion(model: KNNFlow, x1: Tensor, x2: Tensor, threshold: float = 
             flow to x2 is longer than ``moving`` pixels.
         slack: pixels of slack in the round trip (see :func:`symmetry_error`).
     """
-    error = symmetry_error(model, x1, x2, slack)
+    f12 = flow_between(model, x1, x2)
+    error = _round_trip_errors(f12, flow_between(model, x2, x1), (slack,))[slack]
     if robot is None:
-        robot = flow_between(model, x1, x2).norm(dim=0) > moving
+        robot = f12.norm(dim=0) > moving
     robot = torch.as_tensor(robot, dtype=torch.bool)
     if robot.shape != error.shape:
         raise ValueError(f"robot mask must be [{error.shape[0]}, {error.shape[1]}], got {list(robot.shape)}")
