@@ -3,9 +3,10 @@
 arm4 at 64x64 with the small presets, each model trained for at most --minutes on this machine:
 the inverse CNN, 2-NN-FLOW and DECONV on arm4 uniform (the data and forward runs of
 forward_quality.py, shared when both write to the same -o), a 1-NN-FLOW on arm4 uniform with the
-occluder. Then the tracking experiment on three 450-frame smooth test trajectories (EKFs from
-10 and 20 degree prior offsets, on sharp and 1 px blurred images, and the hybrids) and the
-occlusion experiment on 200 test pairs. Prints the inverse model's test RMSE, the tracking
+occluder. Then the process noise gamma is chosen on three smooth val trajectories (rendered
+with another seed), and with it the tracking experiment runs on three 450-frame smooth test
+trajectories (EKFs from 10 and 20 degree prior offsets, on sharp and 1 px blurred images, and
+the hybrids); last, the occlusion experiment on 200 test pairs. Prints the inverse model's test RMSE, the tracking
 table, the occlusion scores and each target with whether it is met:
 
 - inverse RMSE <= 2 degrees on every joint (test split);
@@ -22,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from statistics import mean
 
 from forward_quality import add_data_arguments, forward_run, uniform_data
 
@@ -33,14 +35,27 @@ from perceptcore.experiments.train_inverse import evaluate_inverse, inverse_tabl
 from perceptcore.experiments.training import TrainOptions
 
 SMOOTH = {"trajectories": 3, "frames": 450}
+GAMMAS = (1e-8, 1e-7, 1e-6, 1e-5)  # process noise candidates, rad^2 per frame
 
 
-def smooth_data(folder: Path, workers: int) -> Path:
-    """``folder/smooth.h5``: the tracking experiment's test trajectories, rendered unless there."""
-    data = folder / "smooth.h5"
+def smooth_data(folder: Path, workers: int, name: str = "smooth", seed: int = 3) -> Path:
+    """``folder/NAME.h5``: smooth trajectories for tracking, rendered unless there."""
+    data = folder / f"{name}.h5"
     if not data.is_file() or info(data)["frames"] != SMOOTH["trajectories"] * SMOOTH["frames"]:
-        sim.generate(data, scene="arm4", mode="smooth", size=64, seed=3, workers=workers, splits="test=1.0", **SMOOTH)
+        sim.generate(data, scene="arm4", mode="smooth", size=64, seed=seed, workers=workers, splits="test=1.0",
+                     **SMOOTH)  # fmt: skip
     return data
+
+
+def select_gamma(inverse_run: Path, forward: list[Path], val: Path, folder: Path) -> tuple[float, list[dict]]:
+    """The gamma of GAMMAS whose EKFs (from 10 degrees) and hybrids track the val trajectories
+    best: the least mean, over those trackers, of each one's worst joint's second-half RMSE."""
+    scores = []
+    for gamma in GAMMAS:
+        results = track_experiment(inverse_run, forward, val, folder / f"gamma_{gamma:g}", offsets=(10.0,), gamma=gamma)
+        filters = [s for s in results["summary"] if s["label"] != "INVERSE"]
+        scores.append({"gamma": gamma, "worst_joint_deg": mean(max(s["second_half_rmse_deg"]) for s in filters)})
+    return min(scores, key=lambda s: s["worst_joint_deg"])["gamma"], scores
 
 
 def targets(inverse: dict, tracking: dict, occlusion: dict) -> list[tuple[str, str, bool]]:
@@ -73,6 +88,7 @@ def main() -> None:
     arm4 = args.output / "arm4"
     data = uniform_data(arm4, "arm4", args)
     smooth = smooth_data(arm4, args.workers)
+    smooth_val = smooth_data(arm4, args.workers, "smooth_val", seed=4)
     occluder_folder = args.output / "arm4_occluder"
     occluder = uniform_data(occluder_folder, "arm4", args, occluder=True)
     inverse_run = arm4 / "inverse"
@@ -81,14 +97,21 @@ def main() -> None:
     forward = [forward_run(arm4, data, "knnflow", 2, args.minutes), forward_run(arm4, data, "deconv", 1, args.minutes)]
     occlusion_run = forward_run(occluder_folder, occluder, "knnflow", 1, args.minutes)
     inverse = evaluate_inverse(inverse_run, data, arm4 / "inverse_eval")
-    tracking = track_experiment(inverse_run, forward, smooth, arm4 / "track", blurs=(0.0, 1.0))
+    gamma, gamma_scores = select_gamma(inverse_run, forward, smooth_val, arm4 / "track_val")
+    tracking = track_experiment(inverse_run, forward, smooth, arm4 / "track", blurs=(0.0, 1.0), gamma=gamma)
     occlusion = occlusion_experiment(occlusion_run, occluder, occluder_folder / "occlusion")
-    print("\n" + inverse_table_markdown(inverse) + "\n" + track_markdown(tracking) + "\n" + results_markdown(occlusion))
+    print("\n" + inverse_table_markdown(inverse))
+    print("Process noise on the smooth val trajectories (mean over the EKFs from 10 deg and the hybrids of the worst "
+          "joint's 2nd-half RMSE, deg):\n\n| gamma | worst joint |\n|---:|---:|")  # fmt: skip
+    for score in gamma_scores:
+        print(f"| {score['gamma']:g}{' (chosen)' if score['gamma'] == gamma else ''} | {score['worst_joint_deg']:.2f} |")
+    print("\n" + track_markdown(tracking) + "\n" + results_markdown(occlusion))
     rows = targets(inverse, tracking, occlusion)
     print("| target | measured | met |\n|---|---|---|")
     for target, measured, met in rows:
         print(f"| {target} | {measured} | {'yes' if met else 'NO'} |")
-    summary = {"inverse": inverse, "tracking": tracking["summary"], "occlusion": occlusion["test"],
+    summary = {"inverse": inverse, "gamma": gamma, "gamma_scores": gamma_scores, "tracking": tracking["summary"],
+               "occlusion": occlusion["test"],
                "targets": [{"target": t, "measured": m, "met": ok} for t, m, ok in rows]}  # fmt: skip
     (args.output / "tracking_quality.json").write_text(json.dumps(summary, indent=2))
 

@@ -254,8 +254,9 @@ def _add_track(commands: argparse._SubParsersAction) -> None:
                    help="EKFs compare images blurred by a Gaussian of this sigma; a list runs each (default 0: none)")
     t.add_argument("--unbounded", action="store_true",
                    help="let EKF estimates leave the joint range the forward model was trained on (the paper's EKF)")
-    t.add_argument("--calibrate", action="store_true",
-                   help="scale the pixel noise fitted to val residuals until it is consistent on held-out val frames")
+    t.add_argument("--calibrate", action=argparse.BooleanOptionalAction, default=True,
+                   help="scale the pixel noise fitted to val residuals until it is consistent on held-out val frames "
+                        "(default; --no-calibrate: the residual fit as is)")  # fmt: skip
     t.add_argument("--device", default="cpu")
     t.add_argument("-o", "--output", required=True, metavar="OUT_DIR")
 

@@ -80,7 +80,7 @@ def test_track_writes_tables_and_plots(tmp_path, runs, smooth, capsys):
     out = tmp_path / "track"
     assert main(["track", "--inverse", str(runs["inverse"]), "--forward", str(runs["knn2"]), "--forward",
                  str(runs["deconv"]), "--data", str(smooth), "--trajectory", "1", "--offsets", "10", "--rank", "4",
-                 "--blur", "0,1", "--calibrate", "-o", str(out)]) == 0  # fmt: skip
+                 "--blur", "0,1", "-o", str(out)]) == 0  # fmt: skip
     results = json.loads((out / "results.json").read_text())
     assert results["blur_px"] == [0, 1]
     assert results["bounded"] is True

@@ -59,15 +59,19 @@ def test_nearest_neighbour_has_no_jacobian():
         linearize(NearestNeighbor(4, 16), torch.zeros(4))
 
 
-def _dense_kalman(x, x_prev, P, A, b, R, Q, z, dt, first):
+def _dense_kalman(s, S, A, b, R, Q, z, dt, first):
+    """The textbook Kalman filter on the stacked state s = (x_t, x_{t-1}) [2n], covariance S."""
+    n = len(A[0])
+    eye, zero = np.eye(n), np.zeros((n, n))
     if not first:
-        x, x_prev = x + (x - x_prev) * dt, x
-        P = P + Q
-    S = A @ P @ A.T + R
-    K = P @ A.T @ np.linalg.inv(S)
-    r = z - (A @ x + b)
-    loglik = -0.5 * (r @ np.linalg.solve(S, r) + np.linalg.slogdet(S)[1] + len(r) * math.log(2 * math.pi))
-    return x + K @ r, x_prev, (np.eye(len(x)) - K @ A) @ P, loglik, r
+        F = np.block([[(1 + dt) * eye, -dt * eye], [eye, zero]])
+        s, S = F @ s, F @ S @ F.T + np.block([[Q, zero], [zero, zero]])
+    H = np.hstack([A, np.zeros_like(A)])
+    innovation = H @ S @ H.T + R
+    K = S @ H.T @ np.linalg.inv(innovation)
+    r = z - (H @ s + b)
+    loglik = -0.5 * (r @ np.linalg.solve(innovation, r) + np.linalg.slogdet(innovation)[1] + len(r) * math.log(2 * math.pi))
+    return s + K @ r, (np.eye(2 * n) - K @ H) @ S, loglik, r
 
 
 def test_ekf_on_a_linear_gaussian_model_is_the_kalman_filter():
@@ -79,7 +83,7 @@ def test_ekf_on_a_linear_gaussian_model_is_the_kalman_filter():
     R = (U @ torch.diag(noise.s) @ U.T).numpy() + 0.01 * np.eye(m)
     x0, P0 = torch.tensor([0.1, -0.2, 0.3], dtype=torch.float64), 0.04 * torch.eye(3, dtype=torch.float64)
     ekf = ForwardEKF(camera, noise, x0, P0, dt=0.5, gamma=1e-4)
-    x, x_prev, P = x0.numpy(), x0.numpy(), P0.numpy()
+    s, S = np.concatenate([x0.numpy(), x0.numpy()]), np.tile(P0.numpy(), (2, 2))  # at rest: x_{-1} = x_0
     A, b = camera.A.numpy(), camera.b.numpy()
     for t in range(6):
         truth = np.array([0.05 * t, 0.02 * t, -0.03 * t])
@@ -88,11 +92,14 @@ def test_ekf_on_a_linear_gaussian_model_is_the_kalman_filter():
             ekf.predict()
         ekf.update(image.float())
         z = image.float().double().reshape(-1).numpy()
-        x, x_prev, P, loglik, residual = _dense_kalman(x, x_prev, P, A, b, R, 1e-4 * np.eye(3), z, 0.5, t == 0)
-        assert np.allclose(ekf.x.numpy(), x, atol=1e-9)
-        assert np.allclose(ekf.P.numpy(), P, atol=1e-10)
+        s, S, loglik, residual = _dense_kalman(s, S, A, b, R, 1e-4 * np.eye(3), z, 0.5, t == 0)
+        assert np.allclose(ekf.x.numpy(), s[:3], atol=1e-9) and np.allclose(ekf.x_prev.numpy(), s[3:], atol=1e-9)
+        assert np.allclose(ekf.P.numpy(), S[:3, :3], atol=1e-10)
+        assert np.allclose(ekf.P_prev.numpy(), S[3:, 3:], atol=1e-10)
+        assert np.allclose(ekf.C.numpy(), S[:3, 3:], atol=1e-10)
         assert np.allclose(ekf.y.numpy(), residual, atol=1e-12)
         assert ekf.log_likelihood == pytest.approx(loglik, rel=1e-9)
+    assert not np.allclose(ekf.x.numpy(), ekf.x_prev.numpy()), "the velocity was learned, not left at zero"
 
 
 def test_lowrank_log_likelihood_matches_a_dense_gaussian():

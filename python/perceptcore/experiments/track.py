@@ -10,8 +10,8 @@ offset on every joint, its prior covariance (offset)² I (the prior is honest ab
 the pixel noise of a forward model and the error covariance of the inverse model are fitted on
 the val split of the data each was trained on (every fourth val frame left out, to measure the
 pixel noise's consistency and the image-only step from the truth with
-:func:`perceptcore.tracking.image_steps`; ``calibrate`` scales R by what it finds, which made
-the EKFs on arm4 worse, so it is off by default); a filter whose state stops being finite is
+:func:`perceptcore.tracking.image_steps`; ``calibrate``, the default, scales R by what it finds:
+the residual fit alone is hundreds of times too sure of each image); a filter whose state stops being finite is
 recorded as diverged and stopped. EKF estimates are kept within the joint range of the forward
 model's training split (``bounded``), where its images mean something.
 """
@@ -85,11 +85,11 @@ def track_experiment(inverse_run: str | os.PathLike, forward_runs: list[str | os
                      output: str | os.PathLike, *, trajectories: list[int] | None = None,
                      offsets: tuple[float, ...] = (10.0, 20.0), rank: int = 16, gamma: float = 1e-6, dt: float = 1.0,
                      iterations: int = 1, blurs: tuple[float, ...] = (0.0,), bounded: bool = True,
-                     calibrate: bool = False, device: str = "cpu", progress: bool = True) -> dict:  # fmt: skip
+                     calibrate: bool = True, device: str = "cpu", progress: bool = True) -> dict:  # fmt: skip
     """Runs every tracker on every chosen trajectory of ``data``; writes ``results.md``,
     ``results.json`` and one Fig. 7-style PNG per trajectory, tracker and offset to ``output``.
     Each forward model's EKFs and hybrid run once per image blur in ``blurs`` (pixels; 0: none);
-    ``calibrate`` scales each pixel noise to its held-out frames (default: the residual fit as is)."""
+    ``calibrate`` scales each pixel noise to its held-out frames (False: the residual fit as is)."""
     if iterations < 1:
         raise ValueError(f"iterations must be >= 1, got {iterations}")
     if not blurs or not all(b >= 0 for b in blurs):

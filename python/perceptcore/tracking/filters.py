@@ -13,8 +13,13 @@ last image under the prediction; None where there is none). States and covarianc
 - :class:`HybridTracker`: the inverse model starts the filter and enters every frame as a second,
   direct measurement of the state; the forward-model EKF then refines with the image.
 
-Transition (the paper's): :math:`\\hat x_{t+1} = x_t + (x_t - x_{t-1}) \\Delta t`, with
-:math:`P \\leftarrow P + \\gamma I`.
+Transition (the paper's): :math:`\\hat x_{t+1} = x_t + (x_t - x_{t-1}) \\Delta t` plus process
+noise :math:`Q = \\gamma I`. The filters keep the joint Gaussian of the current and the previous
+state, so the covariance follows the transition exactly, velocity included: each measurement of
+:math:`x_t` also corrects :math:`x_{t-1}` through their cross-covariance (the Kalman filter on the
+stacked state :math:`(x_t, x_{t-1})`). Without that, a filter that takes :math:`P + Q` as the
+prediction's covariance is too sure of the velocity it extrapolates, and with an honest pixel
+noise it turns each image's correction into velocity and runs away.
 """
 
 from __future__ import annotations
@@ -107,7 +112,9 @@ def lowrank_log_likelihood(r: Tensor, J: Tensor, P: Tensor, noise: PixelNoise) -
 
 
 class _Dynamics:
-    """The first-order transition shared by the filters."""
+    """The transition shared by the filters, on the joint Gaussian of (x_t, x_{t-1}): mean x, x_prev,
+    covariances P, P_prev and C = Cov(x_t, x_{t-1}). The prior's velocity is zero and certain
+    (x_prev = x0, fully correlated); Q then lets it grow."""
 
     def __init__(self, x0: Tensor, P0: Tensor, dt: float, gamma: float) -> None:
         x0 = torch.as_tensor(x0, dtype=torch.float64).flatten()
@@ -119,16 +126,32 @@ class _Dynamics:
             raise ValueError("the prior x0, P0 contains NaN or infinite values")
         if not gamma >= 0 or not dt >= 0:
             raise ValueError(f"gamma and dt must be >= 0, got {gamma}, {dt}")
-        self.x, self.P = x0.clone(), 0.5 * (P0 + P0.T)
-        self.x_prev = self.x.clone()
         self.dt, self.Q = dt, gamma * torch.eye(n, dtype=torch.float64)
+        self.restart(x0, 0.5 * (P0 + P0.T))
         self.y: Tensor | None = None
         self.log_likelihood: float | None = None
 
+    def restart(self, x: Tensor, P: Tensor) -> None:
+        """Sets the state to N(x, P) at rest: no velocity, none uncertain."""
+        self.x, self.P = x.clone(), P.clone()
+        self.x_prev, self.P_prev, self.C = x.clone(), P.clone(), P.clone()
+
     def predict(self) -> None:
-        x = self.x + (self.x - self.x_prev) * self.dt
-        self.x_prev = self.x
-        self.x, self.P = x, self.P + self.Q
+        a, b = 1 + self.dt, -self.dt  # x_{t+1} = a x_t + b x_{t-1}
+        x = a * self.x + b * self.x_prev
+        P = a * a * self.P + b * b * self.P_prev + a * b * (self.C + self.C.T) + self.Q
+        C = a * self.P + b * self.C.T  # Cov(x_{t+1}, x_t)
+        self.x_prev, self.P_prev = self.x, self.P
+        self.x, self.P, self.C = x, 0.5 * (P + P.T), C
+
+    def condition(self, x: Tensor, P: Tensor) -> None:
+        """Takes (x, P), a measurement update of the current state, and carries it to the previous
+        state by their cross-covariance (the measurement does not see x_{t-1} directly)."""
+        L = self.C.T @ torch.linalg.pinv(self.P, hermitian=True)  # the regression of x_{t-1} on x_t
+        self.x_prev = self.x_prev + L @ (x - self.x)
+        P_prev = self.P_prev - L @ (self.P - P) @ L.T
+        self.P_prev, self.C = 0.5 * (P_prev + P_prev.T), P @ L.T
+        self.x, self.P = x, P
 
 
 class ForwardEKF(_Dynamics):
@@ -175,7 +198,7 @@ class ForwardEKF(_Dynamics):
     def update(self, image: Tensor | np.ndarray) -> None:
         z = gaussian_blur(as_image(image, self.model.image_size), self.blur).reshape(-1).double()
         prior, P = self.x, self.P
-        estimate = prior
+        estimate, posterior = prior, P
         for i in range(self.iterations):
             g, J = linearize(self.model, estimate, self.blur)
             g, J = g.double(), J.double()
@@ -184,10 +207,10 @@ class ForwardEKF(_Dynamics):
                 self.log_likelihood = lowrank_log_likelihood(self.y, J, P, self.noise)
             # The iterated EKF's residual: the measurement linearised at the estimate, seen from the prior.
             residual = z - g - J @ (prior - estimate)
-            estimate, self.P = kalman_update(prior, P, J, residual, self.noise.U, self.noise.s, self.noise.sigma2)
+            estimate, posterior = kalman_update(prior, P, J, residual, self.noise.U, self.noise.s, self.noise.sigma2)
             if self.bounds is not None:
                 estimate = torch.clamp(estimate, *self.bounds)
-        self.x = estimate
+        self.condition(estimate, posterior)
 
 
 class InverseTracker:
@@ -233,11 +256,12 @@ class HybridTracker(ForwardEKF):
         frame = as_image(image, self.model.image_size)
         z = self.inverse.predict(frame.unsqueeze(0))[0].double()
         if not self.started:
-            self.x, self.P, self.x_prev, self.started = z, self.R_inverse.clone(), z.clone(), True
+            self.restart(z, self.R_inverse)
+            self.started = True
         else:
             S = self.P + self.R_inverse
             K = torch.linalg.solve(S, self.P).T  # P S^-1 (both symmetric)
-            self.x = self.x + K @ (z - self.x)
             I_K = torch.eye(len(z), dtype=torch.float64) - K
-            self.P = I_K @ self.P @ I_K.T + K @ self.R_inverse @ K.T  # Joseph form: stays symmetric PSD
+            # Joseph form: stays symmetric PSD
+            self.condition(self.x + K @ (z - self.x), I_K @ self.P @ I_K.T + K @ self.R_inverse @ K.T)
         super().update(frame)
