@@ -45,11 +45,11 @@ def symmetry_error(model: KNNFlow, x1: Tensor, x2: Tensor, slack: int = 0) -> Te
 def symmetry_errors(model: KNNFlow, x1: Tensor, x2: Tensor, slacks: tuple[int, ...]) -> dict[int, Tensor]:
     """:func:`symmetry_error` for each slack in ``slacks``, from one pair of flows and one
     batched warp over the shifts of the largest slack."""
-    return _round_trip_errors(flow_between(model, x1, x2), flow_between(model, x2, x1), slacks)
+    return round_trip_errors(flow_between(model, x1, x2), flow_between(model, x2, x1), slacks)
 
 
-def _round_trip_errors(f12: Tensor, f21: Tensor, slacks: tuple[int, ...]) -> dict[int, Tensor]:
-    """:func:`symmetry_errors` from the two flows [2, S, S]."""
+def round_trip_errors(f12: Tensor, f21: Tensor, slacks: tuple[int, ...]) -> dict[int, Tensor]:
+    """:func:`symmetry_errors` from the two flows [2, S, S] (any flows: a model's or the truth's)."""
     for slack in slacks:
         if slack < 0 or slack != int(slack):
             raise ValueError(f"slack must be a whole number of pixels >= 0, got {slack}")
@@ -76,7 +76,7 @@ def detect_occlusion(model: KNNFlow, x1: Tensor, x2: Tensor, threshold: float = 
         slack: pixels of slack in the round trip (see :func:`symmetry_error`).
     """
     f12 = flow_between(model, x1, x2)
-    error = _round_trip_errors(f12, flow_between(model, x2, x1), (slack,))[slack]
+    error = round_trip_errors(f12, flow_between(model, x2, x1), (slack,))[slack]
     if robot is None:
         robot = f12.norm(dim=0) > moving
     robot = torch.as_tensor(robot, dtype=torch.bool)

@@ -1,10 +1,12 @@
-"""Ground-truth occlusion from the simulator on hand-built poses."""
+"""Ground-truth occlusion and flow from the simulator on hand-built poses."""
 
 import numpy as np
 import pytest
+import torch
 
 from perceptcore.data.scenes import Renderer, make_scene
-from perceptcore.data.visibility import occlusion_truth
+from perceptcore.data.visibility import carry, occlusion_truth, true_flow
+from perceptcore.occlusion import round_trip_errors
 
 ARM_LEFT = np.array([-0.8, 0.5, 0.0, -0.8])  # the arm reaches left of the box, in full view
 BEHIND_BOX = np.array([0.6, 0.5, 0.0, -0.8])  # swung right: the lower arm goes behind the box
@@ -41,3 +43,18 @@ def test_the_box_hides_the_arm_that_moves_behind_it(renderers):
     assert not (without_box & robot & ~with_box).any(), "what another link hides stays hidden with the box"
     assert with_box.sum() - (without_box & robot).sum() > 50
     assert with_box.sum() < robot.sum(), "part of the arm stays in view"
+
+
+def test_true_flows_come_back_where_the_arm_stays_in_view(renderers):
+    r = renderers[True]
+    robot, occluded, flow = carry(r, ARM_LEFT, ARM_LEFT)
+    assert np.abs(flow).max() < 1e-9 and not occluded.any()
+    nudged = ARM_LEFT + np.array([0.1, 0.05, 0.05, 0.05])
+    robot, occluded, f12 = carry(r, ARM_LEFT, nudged)
+    assert np.array_equal(true_flow(r, ARM_LEFT, nudged), f12)
+    assert np.abs(f12[:, ~robot]).max() == 0 and np.abs(f12[:, robot]).max() > 0.3, "only the robot moves"
+    error = round_trip_errors(torch.from_numpy(f12), torch.from_numpy(true_flow(r, nudged, ARM_LEFT)), (0,))[0].numpy()
+    assert np.percentile(error[robot & ~occluded], 90) < 0.25
+    robot, occluded, f12 = carry(r, ARM_LEFT, BEHIND_BOX)
+    error = round_trip_errors(torch.from_numpy(f12), torch.from_numpy(true_flow(r, BEHIND_BOX, ARM_LEFT)), (0,))[0].numpy()
+    assert np.median(error[occluded]) > 3 * np.median(error[robot & ~occluded]), "what the box hides does not come back"

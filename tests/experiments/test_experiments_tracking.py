@@ -113,9 +113,12 @@ def test_occlusion_experiment_scores_against_the_simulator(tmp_path, occluder, c
     test = results["test"]
     assert all(0 <= test[k] <= 1 for k in ("precision", "recall", "iou"))
     assert test["true_occluded_pixels"] > 0, "some robot pixels of these pairs are hidden at x2"
+    oracle = results["true_flow_test"]
+    assert oracle["true_occluded_pixels"] == test["true_occluded_pixels"] and 0 <= oracle["iou"] <= 1
     grid = cv2.imread(str(out / "occlusion.png"))
     assert grid is not None and grid.shape[0] == 4 * (4 * 34)  # o1, o2, predicted, truth; 4x scaled tiles
-    assert "precision | recall | IoU" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "precision | recall | IoU" in printed and "on the simulator's true flows" in printed
 
 
 @pytest.mark.parametrize(

@@ -20,6 +20,20 @@ from .scenes import Renderer
 def occlusion_truth(renderer: Renderer, x1: np.ndarray, x2: np.ndarray,
                     tolerance: float = 0.03) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """(robot bool [S, S]: the robot's pixels in o1, occluded bool [S, S]: those hidden in o2)."""
+    robot, occluded, _ = carry(renderer, x1, x2, tolerance)
+    return robot, occluded
+
+
+def true_flow(renderer: Renderer, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
+    """Flow float32 [2, S, S] in pixels on o1's grid, (x, y): where each robot pixel of o1 is
+    in o2, seen or hidden; 0 on the rest of the scene, which does not move."""
+    return carry(renderer, x1, x2)[2]
+
+
+def carry(renderer: Renderer, x1: np.ndarray, x2: np.ndarray,
+          tolerance: float = 0.03) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """(robot, occluded, flow): :func:`occlusion_truth` and :func:`true_flow` from one carrying
+    of o1's robot pixels to x2."""
     body1, link1, depth1 = renderer.surface(x1)
     poses1 = renderer.link_poses(x1)
     robot = np.isin(body1, renderer.robots)
@@ -38,13 +52,18 @@ def occlusion_truth(renderer: Renderer, x1: np.ndarray, x2: np.ndarray,
     camera2 = (E @ moved)[:3]
     z2 = camera2[2]
     pixels = K @ camera2
-    u2, v2 = np.round(pixels[0] / z2).astype(np.int64), np.round(pixels[1] / z2).astype(np.int64)
+    ahead = z2 > 0
     S = renderer.size
-    inside = (z2 > 0) & (u2 >= 0) & (u2 < S) & (v2 >= 0) & (v2 < S)
+    flow = np.zeros((2, S, S), np.float32)
+    flow[0, v[ahead], u[ahead]] = pixels[0, ahead] / z2[ahead] - u[ahead]
+    flow[1, v[ahead], u[ahead]] = pixels[1, ahead] / z2[ahead] - v[ahead]
+    u2 = np.round(u + flow[0, v, u]).astype(np.int64)
+    v2 = np.round(v + flow[1, v, u]).astype(np.int64)
+    inside = ahead & (u2 >= 0) & (u2 < S) & (v2 >= 0) & (v2 < S)
     hidden = ~inside
     vi, ui = v2[inside], u2[inside]
     other = (body2[vi, ui] != body1[v, u][inside]) | (link2[vi, ui] != link1[v, u][inside])
     hidden[inside] = other & (depth2[vi, ui] < z2[inside] - tolerance)
     occluded = np.zeros((S, S), bool)
     occluded[v, u] = hidden
-    return robot, occluded
+    return robot, occluded, flow

@@ -7,7 +7,10 @@ flows for. The symmetry threshold and the round trip's slack (0 or 1 pixel, see
 :func:`perceptcore.occlusion.symmetry_error`) are tuned on val pairs (the best IoU on a grid)
 and applied to test pairs. Where the data came from ``perceptcore data generate``, the simulator gives ground
 truth (:mod:`perceptcore.data.visibility`) and the experiment reports precision, recall and IoU
-of the occluded robot pixels, pooled over the test pairs.
+of the occluded robot pixels, pooled over the test pairs. It also runs the same detector on the
+simulator's true flows (:func:`perceptcore.data.visibility.true_flow`), its threshold and slack
+tuned alike: what a perfect flow network would score, which tells the detector's own limit from
+the forward model's.
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ from .._io import write_png, write_results
 from ..data import open as open_dataset
 from ..models.checkpoint import load_model
 from ..models.forward import KNNFlow
-from ..occlusion import flow_between, symmetry_errors
+from ..occlusion import flow_between, round_trip_errors, symmetry_errors
 from ..ops import NeighborIndex
 from .figures import labelled_grid
 from .training import resolve_device
@@ -64,8 +67,9 @@ def _pairs(store, split: str, count: int, rng: np.random.Generator) -> list[tupl
 
 def _evaluate_pairs(model: KNNFlow, store, renderer, pairs, slacks: tuple[int, ...], desc: str,
                     progress: bool) -> list[dict]:  # fmt: skip
-    """Symmetry error (for each slack), robot pixels and (with a simulator) true occlusion of
-    each pair (``store`` holds the whole file, so a frame's index in the file is its item)."""
+    """Symmetry error (for each slack), robot pixels and (with a simulator) true occlusion and
+    the symmetry error of the true flows, of each pair (``store`` holds the whole file, so a
+    frame's index in the file is its item)."""
     states = store.states
     out = []
     for i1, i2 in tqdm(pairs, desc=desc, unit="pair", disable=not progress):
@@ -73,9 +77,12 @@ def _evaluate_pairs(model: KNNFlow, store, renderer, pairs, slacks: tuple[int, .
         errors = symmetry_errors(model, torch.from_numpy(x1), torch.from_numpy(x2), slacks)
         item = {"i1": i1, "i2": i2, "error": {s: e.numpy() for s, e in errors.items()}}
         if renderer is not None:
-            from ..data.visibility import occlusion_truth
+            from ..data.visibility import carry, true_flow
 
-            item["robot"], item["truth"] = occlusion_truth(renderer, x1.astype(np.float64), x2.astype(np.float64))
+            x1, x2 = x1.astype(np.float64), x2.astype(np.float64)
+            item["robot"], item["truth"], f12 = carry(renderer, x1, x2)
+            oracle = round_trip_errors(torch.from_numpy(f12), torch.from_numpy(true_flow(renderer, x2, x1)), slacks)
+            item["oracle_error"] = {s: e.numpy() for s, e in oracle.items()}
         elif store.has_masks:
             item["robot"] = store[i1]["mask"].numpy() == 1
         else:
@@ -84,11 +91,12 @@ def _evaluate_pairs(model: KNNFlow, store, renderer, pairs, slacks: tuple[int, .
     return out
 
 
-def scores(items: list[dict], threshold: float, slack: int = 0) -> dict:
-    """Precision, recall and IoU of predicted against true occluded robot pixels, pooled."""
+def scores(items: list[dict], threshold: float, slack: int = 0, error: str = "error") -> dict:
+    """Precision, recall and IoU of predicted against true occluded robot pixels, pooled;
+    ``error`` "oracle_error" scores the detector on the true flows."""
     tp = fp = fn = 0
     for item in items:
-        predicted = item["robot"] & (item["error"][slack] > threshold)
+        predicted = item["robot"] & (item[error][slack] > threshold)
         truth = item["truth"]
         tp += int((predicted & truth).sum())
         fp += int((predicted & ~truth).sum())
@@ -127,23 +135,29 @@ def occlusion_experiment(forward_run: str | os.PathLike, data: str | os.PathLike
     renderer = _renderer(store)
     rng = np.random.default_rng(seed)
     tune = renderer is not None and (threshold is None or slack is None)
-    slacks = SLACKS if tune and slack is None else (0 if slack is None else int(slack),)
+    chosen = SLACKS if tune and slack is None else (0 if slack is None else int(slack),)
+    slacks = tuple(sorted(set(chosen) | set(SLACKS))) if renderer is not None else chosen  # the true flows' tuning
     try:
         test = _evaluate_pairs(model, store, renderer, _pairs(store, "test", pairs, rng), slacks, "test pairs", progress)
-        tuning = []
-        if tune:
+        tuning, oracle = [], None
+        if renderer is not None:
             val = _evaluate_pairs(model, store, renderer, _pairs(store, "val", pairs, rng), slacks, "val pairs", progress)
-            tuning = [scores(val, t, s) for s in slacks for t in (THRESHOLDS if threshold is None else (threshold,))]
+            grid = [(t, s) for s in SLACKS for t in THRESHOLDS]
+            best = max((scores(val, t, s, "oracle_error") for t, s in grid), key=lambda r: r["iou"])
+            oracle = scores(test, best["threshold_px"], best["slack_px"], "oracle_error")
+        if tune:
+            tuning = [scores(val, t, s) for s in chosen for t in (THRESHOLDS if threshold is None else (threshold,))]
             best = max(tuning, key=lambda s: s["iou"])
             threshold, slack = best["threshold_px"], best["slack_px"]
     finally:
         if renderer is not None:
             renderer.close()
     threshold = 1.0 if threshold is None else float(threshold)
-    slack = slacks[0] if slack is None else int(slack)
+    slack = chosen[0] if slack is None else int(slack)
     results = {"forward": str(forward_run), "model": config["name"], "data": str(data), "pairs": len(test),
                "threshold_px": threshold, "slack_px": slack, "tuning_on_val": tuning,
-               "test": scores(test, threshold, slack) if renderer is not None else None}  # fmt: skip
+               "test": scores(test, threshold, slack) if renderer is not None else None,
+               "true_flow_test": oracle}  # fmt: skip
     out = Path(output)
     out.mkdir(parents=True, exist_ok=True)
     def shown_first(it: dict) -> int:
@@ -175,6 +189,11 @@ def results_markdown(results: dict) -> str:
     lines += ["| precision | recall | IoU | true occluded px | predicted occluded px |", "|---:|---:|---:|---:|---:|",
               f"| {t['precision']:.3f} | {t['recall']:.3f} | {t['iou']:.3f} | {t['true_occluded_pixels']} | "
               f"{t['predicted_occluded_pixels']} |"]  # fmt: skip
+    o = results.get("true_flow_test")
+    if o is not None:
+        lines += ["", f"The same detector on the simulator's true flows (threshold {o['threshold_px']:g} px, slack "
+                  f"{o['slack_px']} px, tuned on val): precision {o['precision']:.3f}, recall {o['recall']:.3f}, "
+                  f"IoU {o['iou']:.3f}, {o['predicted_occluded_pixels']} predicted occluded px."]  # fmt: skip
     if results["tuning_on_val"]:
         lines += ["", "Tuning on val pairs:", "", "| threshold (px) | slack (px) | precision | recall | IoU |",
                   "|---:|---:|---:|---:|---:|"]  # fmt: skip
