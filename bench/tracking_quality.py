@@ -93,7 +93,7 @@ def main() -> None:
     occluder = uniform_data(occluder_folder, "arm4", args, occluder=True)
     inverse_run = arm4 / "inverse"
     if not (inverse_run / "config.json").is_file():
-        train_inverse(inverse_run, data=data, preset="small", options=TrainOptions(minutes=args.minutes, batch_size=64))
+        train_inverse(inverse_run, data=data, preset="small", options=TrainOptions(minutes=args.minutes))
     forward = [forward_run(arm4, data, "knnflow", 2, args.minutes), forward_run(arm4, data, "deconv", 1, args.minutes)]
     occlusion_run = forward_run(occluder_folder, occluder, "knnflow", 1, args.minutes)
     inverse = evaluate_inverse(inverse_run, data, arm4 / "inverse_eval")

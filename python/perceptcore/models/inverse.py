@@ -11,8 +11,10 @@ convolution to the FC layers. ``keypoints`` makes the last convolution plain (no
 ReLU), takes a softmax over each of its maps and feeds the FC layers the expected image position
 of each map (a spatial soft-argmax, as in Levine et al.'s visuomotor policies): two numbers per
 map that move smoothly with the link a map locks onto. The small preset uses it: trained 30
-minutes on arm4, its test RMSE per joint was 2.2, 1.5, 3.8, 3.7 degrees against 4.2, 2.5, 5.1,
-4.8 with ``flatten``.
+minutes on arm4 (dropout 0.2, batch 64), its test RMSE per joint was 2.2, 1.5, 3.8, 3.7 degrees
+against 4.2, 2.5, 5.1, 4.8 with ``flatten``. The small preset has no dropout: a regression to a
+fraction of a degree has no use for noise on its features, and 30 minutes without it (batch 32)
+reached 1.15, 0.77, 2.55, 2.19 degrees.
 """
 
 from __future__ import annotations
@@ -65,9 +67,9 @@ INVERSE_PRESETS = {
     # VGG CNN-S at 256x256: 96@7x7/2 pool 3, 256@5x5 pool 2, 512@3x3 x3 pool 3; FC 4096, 4096, 1024.
     "paper": InverseConfig(256, ((96, 7, 2, 3), (256, 5, 1, 2), (512, 3, 1, 1), (512, 3, 1, 1), (512, 3, 1, 3)),
                            (4096, 4096, 1024)),  # fmt: skip
-    # 64x64 on 2 CPU cores: the same shape, narrower; 64 keypoint maps at 16x16.
+    # 64x64 on 2 CPU cores: the same shape, narrower; 64 keypoint maps at 16x16; no dropout.
     "small": InverseConfig(64, ((32, 5, 2, 1), (64, 3, 1, 2), (128, 3, 1, 1), (128, 3, 1, 1), (64, 3, 1, 1)),
-                           (512, 256, 128), dropout=0.2, head="keypoints"),  # fmt: skip
+                           (512, 256, 128), dropout=0.0, head="keypoints"),  # fmt: skip
 }
 
 
