@@ -13,8 +13,8 @@ of each map (a spatial soft-argmax, as in Levine et al.'s visuomotor policies): 
 map that move smoothly with the link a map locks onto. The small preset uses it: trained 30
 minutes on arm4 (dropout 0.2, batch 64), its test RMSE per joint was 2.2, 1.5, 3.8, 3.7 degrees
 against 4.2, 2.5, 5.1, 4.8 with ``flatten``. The small preset has no dropout: a regression to a
-fraction of a degree has no use for noise on its features, and 30 minutes without it (batch 32)
-reached 1.15, 0.77, 2.55, 2.19 degrees.
+fraction of a degree has no use for noise on its features: 30 minutes at batch 32 reached 1.15,
+0.77, 2.55, 2.19 degrees without it and 2.35, 1.58, 3.73, 3.55 with 0.2.
 """
 
 from __future__ import annotations
