@@ -31,6 +31,8 @@ def add_data_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--test", type=int, default=1000)
     p.add_argument("--val", type=int, default=500)
     p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--precision", choices=["fp32", "bf16"], default="bf16",
+                   help="training precision (default bf16: this machine has AMX-BF16; use fp32 on CPUs without)")
 
 
 def uniform_data(folder: Path, scene: str, args: argparse.Namespace, occluder: bool = False) -> Path:
@@ -46,11 +48,13 @@ def uniform_data(folder: Path, scene: str, args: argparse.Namespace, occluder: b
     return data
 
 
-def forward_run(folder: Path, data: Path, model: str, k: int, minutes: float) -> Path:
-    """``folder/<model><k>``, trained for ``minutes`` with the small preset unless already done."""
+def forward_run(folder: Path, data: Path, model: str, k: int, args: argparse.Namespace) -> Path:
+    """``folder/<model><k>``, trained for --minutes at --precision with the small preset unless
+    already done."""
     run = folder / f"{model}{k}"
     if not (run / "config.json").is_file():
-        train_forward(run, data=data, model=model, k=k, preset="small", options=TrainOptions(minutes=minutes))
+        options = TrainOptions(minutes=args.minutes, precision=args.precision)
+        train_forward(run, data=data, model=model, k=k, preset="small", options=options)
     return run
 
 
@@ -63,7 +67,7 @@ def main() -> None:
     args = p.parse_args()
     out = args.output / args.scene
     data = uniform_data(out, args.scene, args)
-    runs = [forward_run(out, data, model, k, args.minutes) for model, k in MODELS if f"{model}{k}" in args.models.split(",")]
+    runs = [forward_run(out, data, model, k, args) for model, k in MODELS if f"{model}{k}" in args.models.split(",")]
     table = evaluate_forward(runs, data, out / "eval")
     print("\n" + table_markdown(table))
     print("| Model | training minutes | epochs | samples/s |\n|---|---:|---:|---:|")

@@ -1,9 +1,9 @@
 """Inverse model, trackers and occlusion detection against issue 5's targets (a benchmark, not a test).
 
 arm4 at 64x64 with the small presets, each model trained for at most --minutes on this machine:
-the inverse CNN, 2-NN-FLOW and DECONV on arm4 uniform (the data and forward runs of
-forward_quality.py, shared when both write to the same -o), a 1-NN-FLOW on arm4 uniform with the
-occluder. Then the process noise gamma is chosen on three smooth val trajectories (rendered
+the inverse CNN on --inverse-frames uniform frames of its own, 2-NN-FLOW and DECONV on arm4
+uniform (the data and forward runs of forward_quality.py, shared when both write to the same -o),
+a 1-NN-FLOW on arm4 uniform with the occluder. Then the process noise gamma is chosen on three smooth val trajectories (rendered
 with another seed), and with it the tracking experiment runs on three 450-frame smooth test
 trajectories (EKFs from 10 and 20 degree prior offsets, on sharp and 1 px blurred images, and
 the hybrids); last, the occlusion experiment on 200 test pairs. Prints the inverse model's test RMSE, the tracking
@@ -47,6 +47,19 @@ def smooth_data(folder: Path, workers: int, name: str = "smooth", seed: int = 3)
     return data
 
 
+def inverse_data(folder: Path, args: argparse.Namespace) -> Path:
+    """``folder/inverse_data.h5``: --inverse-frames uniform arm4 frames at 64x64 (and --val for
+    validation) with a seed of their own, rendered unless there. In simulation frames are cheap
+    (90k render in about 4 minutes here), and with the 30k frames of the forward models the
+    inverse CNN's test RMSE was 1.5 to 1.9 times its training RMSE."""
+    data = folder / "inverse_data.h5"
+    total = args.inverse_frames + args.val
+    if not data.is_file() or info(data)["frames"] != total:
+        sim.generate(data, scene="arm4", mode="uniform", n=total, size=64, seed=5, workers=args.workers,
+                     splits=f"train={args.inverse_frames},val={args.val}")  # fmt: skip
+    return data
+
+
 def select_gamma(inverse_run: Path, forward: list[Path], val: Path, folder: Path) -> tuple[float, list[dict]]:
     """The gamma of GAMMAS whose EKFs (from 10 degrees) and hybrids track the val trajectories
     best: the least mean, over those trackers, of each one's worst joint's second-half RMSE."""
@@ -83,6 +96,9 @@ def targets(inverse: dict, tracking: dict, occlusion: dict) -> list[tuple[str, s
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_data_arguments(p)
+    p.add_argument("--inverse-frames", type=int, default=90000,
+                   help="uniform arm4 frames rendered for the inverse CNN alone (default 90000; 0: it learns from "
+                        "the forward models' 20k train and 10k reference frames)")  # fmt: skip
     p.add_argument("-o", "--output", type=Path, default=Path("results/forward_quality"))
     args = p.parse_args()
     arm4 = args.output / "arm4"
@@ -93,9 +109,12 @@ def main() -> None:
     occluder = uniform_data(occluder_folder, "arm4", args, occluder=True)
     inverse_run = arm4 / "inverse"
     if not (inverse_run / "config.json").is_file():
-        train_inverse(inverse_run, data=data, preset="small", options=TrainOptions(minutes=args.minutes))
-    forward = [forward_run(arm4, data, "knnflow", 2, args.minutes), forward_run(arm4, data, "deconv", 1, args.minutes)]
-    occlusion_run = forward_run(occluder_folder, occluder, "knnflow", 1, args.minutes)
+        own = args.inverse_frames > 0
+        frames, splits = (inverse_data(arm4, args), "train") if own else (data, "train,reference")
+        train_inverse(inverse_run, data=frames, preset="small", train_splits=splits,
+                      options=TrainOptions(minutes=args.minutes, precision=args.precision))  # fmt: skip
+    forward = [forward_run(arm4, data, "knnflow", 2, args), forward_run(arm4, data, "deconv", 1, args)]
+    occlusion_run = forward_run(occluder_folder, occluder, "knnflow", 1, args)
     inverse = evaluate_inverse(inverse_run, data, arm4 / "inverse_eval")
     gamma, gamma_scores = select_gamma(inverse_run, forward, smooth_val, arm4 / "track_val")
     tracking = track_experiment(inverse_run, forward, smooth, arm4 / "track", blurs=(0.0, 1.0), gamma=gamma)

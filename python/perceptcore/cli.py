@@ -184,6 +184,9 @@ def _add_training_options(f: argparse.ArgumentParser) -> None:
     f.add_argument("--lr-schedule", choices=["cosine", "constant"], default="cosine",
                    help="cosine: decay to lr / 100 over the --epochs or --minutes budget (default)")
     f.add_argument("--weight-decay", type=float, default=1e-4, help="decoupled (AdamW), default 1e-4")
+    f.add_argument("--precision", choices=["fp32", "bf16"], default="fp32",
+                   help="bf16: mixed precision (bfloat16 convolutions and matmuls, float32 weights); more than "
+                        "twice as fast on CPUs with AMX-BF16, slower on CPUs without")  # fmt: skip
     f.add_argument("--seed", type=int, default=0)
     f.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda, cuda:1 ...")
     f.add_argument("--resume", action="store_true", help="continue the run in RUN_DIR")
@@ -347,8 +350,8 @@ def _run_train(args: argparse.Namespace) -> None:
     from .experiments.training import TrainOptions
 
     options = TrainOptions(epochs=args.epochs, minutes=args.minutes, batch_size=args.batch_size, lr=args.lr,
-                           weight_decay=args.weight_decay, lr_schedule=args.lr_schedule, seed=args.seed, device=args.device,
-                           tensorboard=args.tensorboard)  # fmt: skip
+                           weight_decay=args.weight_decay, lr_schedule=args.lr_schedule, precision=args.precision,
+                           seed=args.seed, device=args.device, tensorboard=args.tensorboard)  # fmt: skip
     if args.what == "inverse":
         from .experiments.train_inverse import train_inverse
 

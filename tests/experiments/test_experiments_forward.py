@@ -1,6 +1,7 @@
 """Training, evaluation and prediction of forward models through the CLI, on a tiny dataset."""
 
 import json
+import math
 import os
 import re
 import subprocess
@@ -74,6 +75,28 @@ def test_training_lowers_the_validation_loss(tmp_path, tiny_arm4):
     run = _train(tmp_path, tiny_arm4, "deconv", "--epochs", "8", "--lr", "3e-3")
     history = json.loads((run / "config.json").read_text())["history"]
     assert history[-1]["val_loss"] < 0.5 * history[0]["val_loss"]
+
+
+def test_bfloat16_training(tmp_path, tiny_arm4):
+    # Mixed precision: the weights stay float32, the models still learn, and the GAN's two
+    # networks train under it too.
+    deconv = _train(tmp_path, tiny_arm4, "deconv", "--epochs", "8", "--lr", "3e-3", "--precision", "bf16")
+    config = json.loads((deconv / "config.json").read_text())
+    assert config["train"]["precision"] == "bf16"
+    assert config["history"][-1]["val_loss"] < 0.5 * config["history"][0]["val_loss"]
+    assert all(w.dtype == torch.float32 for w in torch.load(deconv / "weights.pt", weights_only=True).values()
+               if w.is_floating_point())  # fmt: skip
+    for model, extra in (("knnflow", ("--k", "2")), ("gan", ())):
+        run = _train(tmp_path, tiny_arm4, model, *extra, "--precision", "bf16")
+        history = json.loads((run / "config.json").read_text())["history"]
+        assert len(history) == 1 and math.isfinite(history[0]["val_loss"])
+
+
+def test_unknown_precision_is_refused():
+    from perceptcore.experiments.training import TrainOptions
+
+    with pytest.raises(ValueError, match="--precision must be one of fp32, bf16, got 'fp16'"):
+        TrainOptions(precision="fp16").check()
 
 
 def test_eval_writes_tables_and_grid(tmp_path, runs, tiny_arm4, capsys):

@@ -69,10 +69,13 @@ def test_inverse_run_folder_and_evaluation(tmp_path, runs, tiny_arm4, capsys):
     assert "| INVERSE |" in capsys.readouterr().out and (tmp_path / "e" / "table.md").is_file()
 
 
-def test_inverse_training_lowers_the_loss(tmp_path, tiny_arm4):
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_inverse_training_lowers_the_loss(tmp_path, tiny_arm4, precision):
     run = _train(tmp_path, tiny_arm4, "inverse", "--epochs", "25", "--batch-size", "32", "--lr", "3e-3", "--dropout", "0",
-                 "--train-splits", "train", name="inv")  # fmt: skip
-    history = json.loads((run / "config.json").read_text())["history"]
+                 "--train-splits", "train", "--precision", precision, name="inv")  # fmt: skip
+    config = json.loads((run / "config.json").read_text())
+    assert config["train"]["precision"] == precision
+    history = config["history"]
     assert history[-1]["train_loss"] < 0.7 * history[0]["train_loss"]
 
 

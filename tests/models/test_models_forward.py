@@ -185,3 +185,25 @@ def test_checkpoint_round_trip_and_corrupt_files(tmp_path, refs, tiny_arm4):
     (tmp_path / "run" / "config.json").write_text("{broken")
     with pytest.raises(ValueError, match="config.json' is not valid JSON"):
         load_model(tmp_path / "run")
+
+
+def test_bfloat16_autocast_keeps_the_last_layer_float32(refs):
+    # Under autocast the trunk's convolutions run in bfloat16, its head (flow, confidence, RGB)
+    # in float32: outputs are float32 and near the float32 model's.
+    torch.manual_seed(0)
+    deconv = Deconv(4, trunk_preset("small", 32))
+    knn = KNNFlow(4, 2, trunk_preset("small", 32))
+    knn.set_references(refs)
+    torch.nn.init.normal_(knn.branch.head.weight, std=0.05)  # flows of a few pixels
+    x = refs.states[:3] + 0.05
+    ref_states, ref_images = refs.gather(refs.neighbours(x, 2), torch.device("cpu"))
+    for model, args in ((deconv, (x,)), (knn, (x, ref_states, ref_images))):
+        with torch.no_grad():
+            exact = model(*args)
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                mixed = model(*args)
+        assert mixed.dtype == torch.float32
+        assert 0 < float((mixed - exact).abs().max()) < 0.05
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        flow, confidence = knn.flow_and_confidence(x, ref_states)
+    assert flow.dtype == confidence.dtype == torch.float32

@@ -96,3 +96,21 @@ def test_the_keypoint_head_learns_a_joint_from_where_a_blob_is():
         loss.backward()
         optimiser.step()
     assert loss.item() < 0.1 * first
+
+
+def test_bfloat16_autocast_keeps_the_head_float32():
+    # The convolutions run in bfloat16; the keypoints and the FC layers in float32.
+    torch.manual_seed(0)
+    net = InverseCNN(4, inverse_preset("small", 32)).eval()
+    images = torch.rand(4, 3, 32, 32)
+    dtypes = {}
+    for name, module in [("conv", net.features[0]), *((f"fc{i}", m) for i, m in enumerate(net.head))]:
+        module.register_forward_hook(lambda m, args, out, name=name: dtypes.__setitem__(name, out.dtype))
+    with torch.no_grad():
+        exact = net(images)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            mixed = net(images)
+    assert dtypes.pop("conv") == torch.bfloat16
+    assert set(dtypes.values()) == {torch.float32}
+    assert mixed.dtype == torch.float32
+    assert 0 < float((mixed - exact).abs().max()) < 0.05

@@ -26,8 +26,8 @@ from ..data import open as open_dataset
 from ..models.checkpoint import CONV_LAYOUT, FORWARD_MODELS, build_forward, model_name, save_run
 from ..models.forward import CGAN, KNNFlow, NearestNeighbor, ReferenceSet
 from ..models.presets import TrunkConfig, trunk_preset
-from .training import (Budget, Split, TrainOptions, distributed, fit, prepare_run, resolve_device,
-                       seed_everything)
+from .training import (Budget, Split, TrainOptions, autocast, distributed, fit, prepare_run,
+                       resolve_device, seed_everything)
 
 CANDIDATES = 10  # references a training sample draws from
 
@@ -116,7 +116,8 @@ def train_forward(run_dir: str | os.PathLike, *, data: str | os.PathLike, model:
         generator = torch.Generator().manual_seed(opts.seed * 1000 + dd.rank)
 
         def step(rows: torch.Tensor) -> float:
-            return _step(net, ddp, optimizers, train, rows, refs, candidates, generator, device)
+            return _step(net, ddp, optimizers, train, rows, refs, candidates, generator, device,
+                         lambda: autocast(opts, device))  # fmt: skip
 
         return fit(run, net, optimizers, config, opts, budget, dd, len(train), step,
                    lambda: {"val_loss": _validate(net, val, device)})  # fmt: skip
@@ -138,18 +139,20 @@ def _optimizers(net, opts: TrainOptions) -> dict[str, torch.optim.Optimizer]:
             for name, m in _trainable(net).items()}  # fmt: skip
 
 
-def _step(net, ddp, optimizers, train: Split, rows, refs, candidates, generator, device) -> float:
+def _step(net, ddp, optimizers, train: Split, rows, refs, candidates, generator, device, cast) -> float:
+    """One optimiser step; ``cast()`` is the forward passes' precision context."""
     x = train.states[rows].to(device)
     target = train.targets(rows, device)
     if isinstance(net, CGAN):
-        return _gan_step(net, ddp, optimizers, x, target, generator)
+        return _gan_step(net, ddp, optimizers, x, target, generator, cast)
     opt = optimizers["model"]
     module = ddp.get("model", net)
-    if isinstance(net, KNNFlow):
-        ref_states, ref_images = refs.gather(_draw(candidates[rows], net.k, generator), device)
-        out = module(x, ref_states, ref_images)
-    else:
-        out = module(x)
+    with cast():
+        if isinstance(net, KNNFlow):
+            ref_states, ref_images = refs.gather(_draw(candidates[rows], net.k, generator), device)
+            out = module(x, ref_states, ref_images)
+        else:
+            out = module(x)
     loss = F.mse_loss(out, target)
     opt.zero_grad(set_to_none=True)
     loss.backward()
@@ -157,15 +160,16 @@ def _step(net, ddp, optimizers, train: Split, rows, refs, candidates, generator,
     return float(loss.detach())
 
 
-def _gan_step(net: CGAN, ddp, optimizers, x, target, generator) -> float:
+def _gan_step(net: CGAN, ddp, optimizers, x, target, generator, cast) -> float:
     G = ddp.get("generator", net.generator)
     D = ddp.get("discriminator", net.discriminator)
     xn = net.normalizer(x)
     noisy = xn + net.condition_noise * torch.randn(xn.shape, generator=generator).to(x.device)
     z = torch.randn(len(x), net.latent, generator=generator).to(x.device)
-    fake = torch.sigmoid(G(torch.cat([noisy, z], dim=1)))
-    # Discriminator: real (with a noisy condition) against fake, in one pass (DDP counts passes).
-    d_real, d_fake = D(torch.cat([target, fake.detach()]), torch.cat([noisy, noisy])).chunk(2)
+    with cast():
+        fake = torch.sigmoid(G(torch.cat([noisy, z], dim=1)))
+        # Discriminator: real (with a noisy condition) against fake, in one pass (DDP counts passes).
+        d_real, d_fake = D(torch.cat([target, fake.detach()]), torch.cat([noisy, noisy])).float().chunk(2)
     d_loss = F.binary_cross_entropy_with_logits(d_real, torch.ones_like(d_real)) + \
         F.binary_cross_entropy_with_logits(d_fake, torch.zeros_like(d_fake))  # fmt: skip
     optimizers["discriminator"].zero_grad(set_to_none=True)
@@ -176,7 +180,8 @@ def _gan_step(net: CGAN, ddp, optimizers, x, target, generator) -> float:
     # a hair as for a link painted in the wrong place (1500 steps on arm4: val MSE 0.0140 against
     # 0.0120). The loss's overall scale matters under Adam only through its epsilon, but there it
     # does: L2 weighted x100 rather than x1 learnt slower (0.0119 against 0.0087 after 1000 steps).
-    g_out = D(fake, noisy)
+    with cast():
+        g_out = D(fake, noisy).float()
     g_loss = (F.binary_cross_entropy_with_logits(g_out, torch.ones_like(g_out)) +
               net.l2 * F.mse_loss(fake, target)) / (1 + net.l2)  # fmt: skip
     optimizers["generator"].zero_grad(set_to_none=True)

@@ -20,8 +20,8 @@ from torch.nn.parallel import DistributedDataParallel
 from .._io import write_results
 from ..models.checkpoint import CONV_LAYOUT, build_inverse, load_model
 from ..models.inverse import InverseCNN, InverseConfig, inverse_preset
-from .training import (Budget, Split, TrainOptions, distributed, fit, prepare_run, resolve_device,
-                       seed_everything)  # fmt: skip
+from .training import (Budget, Split, TrainOptions, autocast, distributed, fit, prepare_run,
+                       resolve_device, seed_everything)  # fmt: skip
 
 
 def inverse_section(preset: str, dof: int, image_size: int, dropout: float | None = None,
@@ -66,7 +66,9 @@ def train_inverse(run_dir: str | os.PathLike, *, data: str | os.PathLike, preset
         def step(rows: torch.Tensor) -> float:
             images = train.targets(rows, device).contiguous(memory_format=CONV_LAYOUT)
             target = net.normalizer(train.states[rows].to(device))
-            loss = F.mse_loss(net.normalizer(module(images)), target)
+            with autocast(opts, device):
+                estimate = module(images)
+            loss = F.mse_loss(net.normalizer(estimate), target)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

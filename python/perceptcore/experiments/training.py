@@ -24,6 +24,9 @@ from ..data import open as open_dataset
 from ..models.checkpoint import load_weights, read_config, save_run
 
 
+PRECISIONS = ("fp32", "bf16")
+
+
 @dataclasses.dataclass
 class TrainOptions:
     epochs: int | None = None
@@ -32,6 +35,7 @@ class TrainOptions:
     lr: float = 1e-3
     weight_decay: float = 1e-4
     lr_schedule: str = "cosine"  # or "constant"
+    precision: str = "fp32"  # or "bf16": autocast of the networks' convolutions and matmuls
     seed: int = 0
     device: str = "auto"
     max_val: int = 512  # validation frames used each epoch
@@ -41,6 +45,8 @@ class TrainOptions:
     def check(self) -> None:
         if self.lr_schedule not in ("cosine", "constant"):
             raise ValueError(f"--lr-schedule must be cosine or constant, got {self.lr_schedule!r}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"--precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
         if self.batch_size < 1:
             raise ValueError(f"--batch-size must be >= 1, got {self.batch_size}")
         if self.tensorboard:
@@ -86,6 +92,13 @@ def resolve_device(name: str) -> torch.device:
     if device.type == "cuda" and not torch.cuda.is_available():
         raise ValueError(f"--device {name}: this torch has no CUDA device (use --device auto or cpu)")
     return device
+
+
+def autocast(opts: TrainOptions, device: torch.device):
+    """The training forward pass's precision: with ``bf16``, convolutions and matmuls run in
+    bfloat16 (weights, gradients and optimiser state stay float32). On CPUs with AMX-BF16 this
+    more than doubles the small presets' samples/s; elsewhere bfloat16 is emulated and slower."""
+    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=opts.precision == "bf16")
 
 
 def seed_everything(seed: int) -> None:

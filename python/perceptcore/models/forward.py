@@ -15,6 +15,7 @@ Every model has ``predict(states [T, n]) -> images [T, 3, H, W]`` in [0, 1].
 from __future__ import annotations
 
 from collections.abc import Callable
+from contextlib import nullcontext
 
 import numpy as np
 import torch
@@ -22,6 +23,15 @@ from torch import Tensor, nn
 
 from ..ops import NeighborIndex, warp
 from .presets import TrunkConfig
+
+
+def float32_region(like: Tensor):
+    """Autocast switched off on ``like``'s device while it is on (a no-op otherwise): for the
+    layers whose outputs bfloat16 would round coarser than the errors that matter."""
+    device = like.device.type
+    if device in ("cpu", "cuda") and torch.is_autocast_enabled(device):
+        return torch.autocast(device, enabled=False)
+    return nullcontext()
 
 
 class StateNormalizer(nn.Module):
@@ -67,8 +77,11 @@ class Trunk(nn.Module):
         self.head = nn.Conv2d(channels, out_channels, 3, padding=1)
 
     def forward(self, v: Tensor) -> Tensor:
-        h = self.fc(v).view(len(v), self.bottleneck, 8, 8)
-        return self.head(self.up(h))
+        h = self.up(self.fc(v).view(len(v), self.bottleneck, 8, 8))
+        # The last convolution stays float32 under a bfloat16 autocast: bfloat16 would round a
+        # flow of 8 px to 1/16 px and a pixel near 1 to 1/256.
+        with float32_region(h):
+            return self.head(h.to(v.dtype))
 
 
 class ReferenceSet:

@@ -14,7 +14,8 @@ map that move smoothly with the link a map locks onto. The small preset uses it:
 minutes on arm4 (dropout 0.2, batch 64), its test RMSE per joint was 2.2, 1.5, 3.8, 3.7 degrees
 against 4.2, 2.5, 5.1, 4.8 with ``flatten``. The small preset has no dropout: a regression to a
 fraction of a degree has no use for noise on its features: 30 minutes at batch 32 reached 1.15,
-0.77, 2.55, 2.19 degrees without it and 2.35, 1.58, 3.73, 3.55 with 0.2.
+0.77, 2.55, 2.19 degrees without it and 2.35, 1.58, 3.73, 3.55 with 0.2; with mixed precision
+(``--precision bf16``) on 90k frames, 0.70, 0.57, 1.98, 1.56.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from .forward import StateNormalizer
+from .forward import StateNormalizer, float32_region
 
 
 @dataclass(frozen=True)
@@ -118,8 +119,12 @@ class InverseCNN(nn.Module):
 
     def forward(self, image: Tensor) -> Tensor:
         maps = self.features(image * 2 - 1)
-        features = spatial_soft_argmax(maps) if self.config.head == "keypoints" else maps.flatten(1)
-        return self.normalizer.mean + self.normalizer.scale * self.head(features)
+        # The head stays float32 under a bfloat16 autocast: bfloat16's 8-bit mantissa would round
+        # the keypoint positions and the joints (about 0.4 degrees a step) coarser than the errors.
+        with float32_region(maps):
+            maps = maps.to(image.dtype)
+            features = spatial_soft_argmax(maps) if self.config.head == "keypoints" else maps.flatten(1)
+            return self.normalizer.mean + self.normalizer.scale * self.head(features)
 
     @torch.no_grad()
     def predict(self, images: Tensor | np.ndarray, batch_size: int = 128) -> Tensor:
