@@ -32,7 +32,8 @@ def add_data_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--val", type=int, default=500)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--precision", choices=["fp32", "bf16"], default="bf16",
-                   help="training precision (default bf16: this machine has AMX-BF16; use fp32 on CPUs without)")
+                   help="training precision (default bf16: this machine has AMX-BF16, which doubles the inverse "
+                        "CNN's samples/s; use fp32 on CPUs without)")  # fmt: skip
 
 
 def uniform_data(folder: Path, scene: str, args: argparse.Namespace, occluder: bool = False) -> Path:

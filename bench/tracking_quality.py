@@ -3,11 +3,12 @@
 arm4 at 64x64 with the small presets, each model trained for at most --minutes on this machine:
 the inverse CNN on --inverse-frames uniform frames of its own, 2-NN-FLOW and DECONV on arm4
 uniform (the data and forward runs of forward_quality.py, shared when both write to the same -o),
-a 1-NN-FLOW on arm4 uniform with the occluder. Then the process noise gamma is chosen on three smooth val trajectories (rendered
-with another seed), and with it the tracking experiment runs on three 450-frame smooth test
-trajectories (EKFs from 10 and 20 degree prior offsets, on sharp and 1 px blurred images, and
-the hybrids); last, the occlusion experiment on 200 test pairs. Prints the inverse model's test RMSE, the tracking
-table, the occlusion scores and each target with whether it is met:
+a 1-NN-FLOW on arm4 uniform with the occluder. Then the process noise gamma is chosen on three
+smooth val trajectories (rendered with another seed), and with it the tracking experiment runs
+on three 450-frame smooth test trajectories (EKFs from 10 and 20 degree prior offsets, on sharp
+and 1 px blurred images, and the hybrids); last, the occlusion experiment on 200 test pairs.
+Prints the inverse model's test RMSE, the tracking table, the occlusion scores and each target
+with whether it is met:
 
 - inverse RMSE <= 2 degrees on every joint (test split);
 - an EKF from a 10 degree offset converges: second-half RMSE below 2 degrees on every joint;

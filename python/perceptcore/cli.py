@@ -185,8 +185,8 @@ def _add_training_options(f: argparse.ArgumentParser) -> None:
                    help="cosine: decay to lr / 100 over the --epochs or --minutes budget (default)")
     f.add_argument("--weight-decay", type=float, default=1e-4, help="decoupled (AdamW), default 1e-4")
     f.add_argument("--precision", choices=["fp32", "bf16"], default="fp32",
-                   help="bf16: mixed precision (bfloat16 convolutions and matmuls, float32 weights); more than "
-                        "twice as fast on CPUs with AMX-BF16, slower on CPUs without")  # fmt: skip
+                   help="bf16: mixed precision (bfloat16 convolutions and matmuls, float32 weights); twice the "
+                        "small inverse CNN's samples/s on CPUs with AMX-BF16, slower on CPUs without them")  # fmt: skip
     f.add_argument("--seed", type=int, default=0)
     f.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda, cuda:1 ...")
     f.add_argument("--resume", action="store_true", help="continue the run in RUN_DIR")

@@ -97,7 +97,8 @@ def resolve_device(name: str) -> torch.device:
 def autocast(opts: TrainOptions, device: torch.device):
     """The training forward pass's precision: with ``bf16``, convolutions and matmuls run in
     bfloat16 (weights, gradients and optimiser state stay float32). On CPUs with AMX-BF16 this
-    more than doubles the small presets' samples/s; elsewhere bfloat16 is emulated and slower."""
+    more than doubles the small inverse CNN's samples/s (the small forward models gain little);
+    elsewhere bfloat16 is emulated and slower."""
     return torch.autocast(device.type, dtype=torch.bfloat16, enabled=opts.precision == "bf16")
 
 
