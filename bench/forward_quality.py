@@ -17,6 +17,7 @@ from pathlib import Path
 from perceptcore.data import info, sim
 from perceptcore.experiments.eval_forward import evaluate_forward, table_markdown
 from perceptcore.experiments.train_forward import TrainOptions, train_forward
+from perceptcore.experiments.training import PRECISIONS
 from perceptcore.models.checkpoint import read_config
 
 MODELS = [("knnflow", 1), ("knnflow", 2), ("knnflow", 5), ("deconv", 1), ("gan", 1), ("nn", 1)]
@@ -31,7 +32,7 @@ def add_data_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--test", type=int, default=1000)
     p.add_argument("--val", type=int, default=500)
     p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--precision", choices=["fp32", "bf16"], default="bf16",
+    p.add_argument("--precision", choices=PRECISIONS, default="bf16",
                    help="training precision (default bf16: this machine has AMX-BF16, which doubles the inverse "
                         "CNN's samples/s; use fp32 on CPUs without)")  # fmt: skip
 
