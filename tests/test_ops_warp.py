@@ -26,6 +26,7 @@ def sample_inputs(dtype=torch.float64, requires_grad=False):
         (3, 1, 17, 16, 0.3),
         (1, 3, 33, 70, 2.0),  # W not a multiple of the 16-lane vector width
         (2, 4, 16, 16, 40.0),  # most samples far outside the image
+        (1, 6, 12, 20, 4.0),  # channels in a group of four and a part group
     ]:
         image = torch.rand(B, C, H, W, dtype=dtype)
         flow = torch.randn(B, 2, H, W, dtype=dtype) * scale

@@ -179,22 +179,27 @@ void warp_bilinear(const T* image, const T* flow, T* out, std::int64_t B, std::i
                    std::int64_t H, std::int64_t W, Padding padding, int num_threads) {
   check_plane(H, W);
   const std::int64_t plane = H * W;
-  bool avx512 = false;
-  if constexpr (std::is_same_v<T, float>) avx512 = detail::warp_avx512_available();
+  if constexpr (std::is_same_v<T, float>) {
+    if (detail::warp_avx512_available() && detail::warp_avx512_fits(C, H, W)) {
+      parallel_for(B * H, num_threads, 8, [&](std::int64_t begin, std::int64_t end) {
+        // The chunk's rows, one batch item at a time.
+        for (std::int64_t row = begin; row < end;) {
+          const std::int64_t b = row / H, y_end = std::min(end - b * H, H);
+          detail::warp_forward_rows_avx512(image + b * C * plane, flow + b * 2 * plane,
+                                           out + b * C * plane, row - b * H, y_end, C, H, W,
+                                           padding == Padding::Border);
+          row = b * H + y_end;
+        }
+      });
+      return;
+    }
+  }
   parallel_for(B * H, num_threads, 8, [&](std::int64_t begin, std::int64_t end) {
-    RowPlan<T> plan(avx512 ? 0 : W);
+    RowPlan<T> plan(W);
     for (std::int64_t row = begin; row < end; ++row) {
       const std::int64_t b = row / H, y = row % H;
       const T* image_b = image + b * C * plane;
       T* out_row = out + b * C * plane + y * W;
-      if constexpr (std::is_same_v<T, float>) {
-        if (avx512) {
-          const T* flow_b = flow + b * 2 * plane;
-          detail::warp_forward_row_avx512(image_b, flow_b + y * W, flow_b + plane + y * W, out_row,
-                                          y, C, H, W, padding == Padding::Border);
-          continue;
-        }
-      }
       plan_row<T, false>(flow + b * 2 * plane, y, H, W, padding, NonFinite::NaNWeights, plan);
       for (std::int64_t ch = 0; ch < C; ++ch) {
         gather_row(image_b + ch * plane, plan, W, out_row + ch * plane);
@@ -210,7 +215,9 @@ void warp_bilinear_backward(const T* grad_out, const T* image, const T* flow, T*
   check_plane(H, W);
   const std::int64_t plane = H * W;
   bool avx512 = false;
-  if constexpr (std::is_same_v<T, float>) avx512 = detail::warp_avx512_available();
+  if constexpr (std::is_same_v<T, float>) {
+    avx512 = detail::warp_avx512_available() && detail::warp_avx512_fits(C, H, W);
+  }
   // One batch item a task: the scatter into grad_image then needs no synchronisation.
   parallel_for(B, num_threads, 1, [&](std::int64_t begin, std::int64_t end) {
     RowPlan<T> plan(avx512 ? 0 : W);
@@ -219,18 +226,18 @@ void warp_bilinear_backward(const T* grad_out, const T* image, const T* flow, T*
       const T* grad_b = grad_out + b * C * plane;
       const T* flow_b = flow + b * 2 * plane;
       T* grad_image_b = grad_image + b * C * plane;
+      if constexpr (std::is_same_v<T, float>) {
+        if (avx512) {
+          detail::warp_backward_item_avx512(grad_b, image_b, flow_b, grad_image_b,
+                                            grad_flow + b * 2 * plane, C, H, W,
+                                            padding == Padding::Border);
+          continue;
+        }
+      }
       std::fill(grad_image_b, grad_image_b + C * plane, T(0));
       for (std::int64_t y = 0; y < H; ++y) {
         T* gfx = grad_flow + b * 2 * plane + y * W;
         T* gfy = gfx + plane;
-        if constexpr (std::is_same_v<T, float>) {
-          if (avx512) {
-            detail::warp_backward_row_avx512(grad_b + y * W, image_b, flow_b + y * W,
-                                             flow_b + plane + y * W, grad_image_b, gfx, gfy, y, C,
-                                             H, W, padding == Padding::Border);
-            continue;
-          }
-        }
         plan_row<T, true>(flow_b, y, H, W, padding, NonFinite::ZeroWeights, plan);
         for (std::int64_t x = 0; x < W; ++x) {
           const std::int32_t base = plan.offset[x];

@@ -1,32 +1,42 @@
 // The float32 warp and its backward with AVX-512 intrinsics, for CPUs that have it (checked at
-// run time). Sixteen pixels at a time: positions, weights and the 2x2 neighbourhood's base
-// offset are computed in registers exactly as in warp.cpp's plan; then each channel needs 32
-// scalar 64-bit loads, each fetching a pixel's two horizontally adjacent corners at once (half
-// the loads of a corner-by-corner kernel such as grid_sample's). Scalar loads, not gather
-// instructions: with the microcode mitigation of Gather Data Sampling ("Downfall") that cloud
-// CPUs carry, a 16-pixel block's gathers took 1.5x as long as these loads (7.0 ms against
-// 4.6 ms for the benchmark's forward warp, one thread).
+// run time). The image is first copied, a row at a time as the kernel's reads reach it, into a
+// per-thread buffer laid out [H, W, 4]: a pixel's four channels side by side (channels past C are
+// zero, more than four channels take several such groups). A corner of a sample's neighbourhood
+// is then one 16-byte load for all channels, and four lanes' corners fill one vector. With planar
+// images, the previous kernel needed a 64-bit load per corner pair, lane and channel, and the
+// shuffles that put sixteen lanes' loads into vectors; it took 1.4x this one's time for the
+// benchmark's forward warp and 1.8x for its backward, one thread. Gather instructions are no way
+// out: with the microcode mitigation of Gather Data Sampling ("Downfall") that cloud CPUs carry,
+// they were slower still. Positions, weights and base offsets are computed sixteen pixels at a
+// time in registers, as in warp.cpp's plan; results go back to planes by in-register transposes.
 #include "warp_avx512.hpp"
 
 #if defined(__x86_64__) && defined(__GNUC__)
 #include <immintrin.h>
 
+#include <algorithm>
 #include <cstdlib>
 #include <cstring>
 #include <limits>
+#include <vector>
 
 // GCC 12's own intrinsics headers trip this warning (their `__Y = __Y` placeholders).
 #pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
 
-#define PERCEPTCORE_AVX512 __attribute__((target("avx512f")))
+#define PERCEPTCORE_AVX512 __attribute__((target("avx512f,fma")))
 
 namespace perceptcore::detail {
 
 // PERCEPTCORE_DISABLE_AVX512 (any value) forces the portable kernels, e.g. to test them here.
 bool warp_avx512_available() {
   static const bool available =
-      __builtin_cpu_supports("avx512f") && std::getenv("PERCEPTCORE_DISABLE_AVX512") == nullptr;
+      __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("fma") &&
+      std::getenv("PERCEPTCORE_DISABLE_AVX512") == nullptr;
   return available;
+}
+
+bool warp_avx512_fits(std::int64_t C, std::int64_t H, std::int64_t W) {
+  return (C + 3) / 4 * H * W * 4 * sizeof(float) <= kInterleavedBytesMax;
 }
 
 namespace {
@@ -59,7 +69,8 @@ struct Block {
   __mmask16 live;   // valid lanes with a finite sample position
   __m512 px0, px1, py0, py1;  // axis weights of the neighbourhood's pixels
   __m512 dx0, dx1, dy0, dy1;  // their derivatives along the sample's x and y (with clamp gradient)
-  alignas(64) std::int32_t base[16];  // neighbourhood base offsets
+  std::int64_t row_begin, row_end;  // the image rows the sixteen neighbourhoods touch
+  alignas(64) std::int32_t base[16];  // neighbourhood base offsets, in pixels
 };
 
 PERCEPTCORE_AVX512 inline Block make_block(const float* flow_x, const float* flow_y,
@@ -124,127 +135,257 @@ PERCEPTCORE_AVX512 inline Block make_block(const float* flow_x, const float* flo
     k.dy0 = _mm512_maskz_mov_ps(k.live, k.dy0);
     k.dy1 = _mm512_maskz_mov_ps(k.live, k.dy1);
   }
-  // Lanes past the row's end or with a non-finite position read pixel 0.
-  const __m512i base = _mm512_maskz_mov_epi32(
-      k.live, _mm512_add_epi32(_mm512_mullo_epi32(by, _mm512_set1_epi32(static_cast<int>(W))), bx));
+  // Lanes past the row's end or with a non-finite position read the start of their own row,
+  // which keeps the rows the block touches together.
+  bx = _mm512_maskz_mov_epi32(k.live, bx);
+  by = _mm512_mask_mov_epi32(Hm2, k.live, by);
+  by = _mm512_mask_min_epi32(by, static_cast<__mmask16>(~k.live), by,
+                             _mm512_set1_epi32(static_cast<int>(y)));
+  k.row_begin = _mm512_reduce_min_epi32(by);
+  k.row_end = _mm512_reduce_max_epi32(by) + 2;
+  const __m512i base = _mm512_add_epi32(_mm512_mullo_epi32(by, _mm512_set1_epi32(static_cast<int>(W))), bx);
   _mm512_store_si512(k.base, base);
   return k;
 }
 
-// A block's neighbourhood values v00, v10, v01, v11 in one plane.
-struct Values {
-  __m512 v00, v10, v01, v11;
-};
-
-// Eight lanes' 64-bit pairs (two adjacent floats) at plane + row + b[i], as one vector.
-PERCEPTCORE_AVX512 inline long long pair_at(const float* p) {
-  std::uint64_t v;
-  std::memcpy(&v, p, 8);
-  return static_cast<long long>(v);
+// Four channel vectors of sixteen pixels <-> four vectors of four pixels' four channels each.
+PERCEPTCORE_AVX512 inline void interleave(const __m512 (&c)[4], __m512 (&p)[4]) {
+  const __m512i lo = _mm512_setr_epi32(0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22, 7, 23);
+  const __m512i hi = _mm512_setr_epi32(8, 24, 9, 25, 10, 26, 11, 27, 12, 28, 13, 29, 14, 30, 15, 31);
+  const __m512i first = _mm512_setr_epi32(0, 1, 16, 17, 2, 3, 18, 19, 4, 5, 20, 21, 6, 7, 22, 23);
+  const __m512i second = _mm512_setr_epi32(8, 9, 24, 25, 10, 11, 26, 27, 12, 13, 28, 29, 14, 15, 30, 31);
+  const __m512 c01_lo = _mm512_permutex2var_ps(c[0], lo, c[1]), c01_hi = _mm512_permutex2var_ps(c[0], hi, c[1]);
+  const __m512 c23_lo = _mm512_permutex2var_ps(c[2], lo, c[3]), c23_hi = _mm512_permutex2var_ps(c[2], hi, c[3]);
+  p[0] = _mm512_permutex2var_ps(c01_lo, first, c23_lo);
+  p[1] = _mm512_permutex2var_ps(c01_lo, second, c23_lo);
+  p[2] = _mm512_permutex2var_ps(c01_hi, first, c23_hi);
+  p[3] = _mm512_permutex2var_ps(c01_hi, second, c23_hi);
 }
 
-PERCEPTCORE_AVX512 inline __m512 eight_pairs(const float* plane, const std::int32_t* b,
-                                             std::int64_t row) {
-  const float* p = plane + row;
-  return _mm512_castsi512_ps(_mm512_set_epi64(pair_at(p + b[7]), pair_at(p + b[6]),
-                                              pair_at(p + b[5]), pair_at(p + b[4]),
-                                              pair_at(p + b[3]), pair_at(p + b[2]),
-                                              pair_at(p + b[1]), pair_at(p + b[0])));
-}
-
-// Loads a block's Values in one plane from its sixteen base offsets.
-PERCEPTCORE_AVX512 inline Values load_values(const float* plane, const std::int32_t* base,
-                                             std::int64_t W) {
+PERCEPTCORE_AVX512 inline void deinterleave(const __m512 (&p)[4], __m512 (&c)[4]) {
+  const __m512i pair01 = _mm512_setr_epi32(0, 1, 4, 5, 8, 9, 12, 13, 16, 17, 20, 21, 24, 25, 28, 29);
+  const __m512i pair23 = _mm512_setr_epi32(2, 3, 6, 7, 10, 11, 14, 15, 18, 19, 22, 23, 26, 27, 30, 31);
   const __m512i even = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
   const __m512i odd = _mm512_setr_epi32(1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31);
-  const __m512 top_lo = eight_pairs(plane, base, 0), top_hi = eight_pairs(plane, base + 8, 0);
-  const __m512 bot_lo = eight_pairs(plane, base, W), bot_hi = eight_pairs(plane, base + 8, W);
-  return {_mm512_permutex2var_ps(top_lo, even, top_hi), _mm512_permutex2var_ps(top_lo, odd, top_hi),
-          _mm512_permutex2var_ps(bot_lo, even, bot_hi), _mm512_permutex2var_ps(bot_lo, odd, bot_hi)};
+  const __m512 c01_lo = _mm512_permutex2var_ps(p[0], pair01, p[1]), c01_hi = _mm512_permutex2var_ps(p[2], pair01, p[3]);
+  const __m512 c23_lo = _mm512_permutex2var_ps(p[0], pair23, p[1]), c23_hi = _mm512_permutex2var_ps(p[2], pair23, p[3]);
+  c[0] = _mm512_permutex2var_ps(c01_lo, even, c01_hi);
+  c[1] = _mm512_permutex2var_ps(c01_lo, odd, c01_hi);
+  c[2] = _mm512_permutex2var_ps(c23_lo, even, c23_hi);
+  c[3] = _mm512_permutex2var_ps(c23_lo, odd, c23_hi);
 }
 
-}  // namespace
+// Mask of the floats of pixel vector j (pixels 4j .. 4j + 3) among the first `pixels` pixels.
+inline __mmask16 pixel_vector_mask(std::int64_t pixels, int j) {
+  const std::int64_t n = std::clamp<std::int64_t>(pixels - 4 * j, 0, 4);
+  return static_cast<__mmask16>((1u << (4 * n)) - 1);
+}
 
-PERCEPTCORE_AVX512 void warp_forward_row_avx512(const float* image_b, const float* flow_x,
-                                                const float* flow_y, float* out_row,
-                                                std::int64_t y, std::int64_t C, std::int64_t H,
-                                                std::int64_t W, bool border) {
-  const std::int64_t plane = H * W;
-  const __m512 nan = _mm512_set1_ps(std::numeric_limits<float>::quiet_NaN());
-  for (std::int64_t x = 0; x < W; x += 16) {
-    const Block k = make_block(flow_x, flow_y, x, y, H, W, border);
-    const __mmask16 bad = static_cast<__mmask16>(~k.live & k.valid);  // non-finite: NaN
-    const __m512 w00 = _mm512_mask_mov_ps(_mm512_mul_ps(k.px0, k.py0), bad, nan);
-    const __m512 w10 = _mm512_mask_mov_ps(_mm512_mul_ps(k.px1, k.py0), bad, nan);
-    const __m512 w01 = _mm512_mask_mov_ps(_mm512_mul_ps(k.px0, k.py1), bad, nan);
-    const __m512 w11 = _mm512_mask_mov_ps(_mm512_mul_ps(k.px1, k.py1), bad, nan);
-    for (std::int64_t c = 0; c < C; ++c) {
-      const Values v = load_values(image_b + c * plane, k.base, W);
-      __m512 out = _mm512_mul_ps(w00, v.v00);
-      out = _mm512_fmadd_ps(w10, v.v10, out);
-      out = _mm512_fmadd_ps(w01, v.v01, out);
-      out = _mm512_fmadd_ps(w11, v.v11, out);
-      _mm512_mask_storeu_ps(out_row + c * plane + x, k.valid, out);
+// A per-thread buffer, kept across calls (the OpenMP workers live on) so that it is not paged in
+// afresh each time. slot tells apart the buffers one kernel needs at once.
+float* scratch(int slot, std::size_t floats) {
+  thread_local std::vector<float> buffers[2];
+  std::vector<float>& buffer = buffers[slot];
+  if (buffer.size() < floats) buffer.resize(floats);
+  return buffer.data();
+}
+
+// Image channels in groups of four, [groups, H, W, 4], filled a row at a time on demand.
+class Interleaved {
+ public:
+  Interleaved(const float* image, std::int64_t C, std::int64_t H, std::int64_t W, float* data)
+      : image_(image), C_(C), H_(H), W_(W), data_(data) {}
+
+  std::int64_t groups() const { return (C_ + 3) / 4; }
+  const float* group(std::int64_t g) const { return data_ + g * H_ * W_ * 4; }
+
+  // Makes rows [begin, end) available; the filled rows stay one contiguous range.
+  PERCEPTCORE_AVX512 void cover(std::int64_t begin, std::int64_t end) {
+    if (begin_ == end_) {
+      fill(begin, end);
+      begin_ = begin;
+      end_ = end;
+      return;
+    }
+    if (begin < begin_) {
+      fill(begin, begin_);
+      begin_ = begin;
+    }
+    if (end > end_) {
+      fill(end_, end);
+      end_ = end;
     }
   }
-}
 
-PERCEPTCORE_AVX512 void warp_backward_row_avx512(const float* grad_row, const float* image_b,
-                                                 const float* flow_x, const float* flow_y,
-                                                 float* grad_image_b, float* grad_flow_x,
-                                                 float* grad_flow_y, std::int64_t y,
-                                                 std::int64_t C, std::int64_t H, std::int64_t W,
-                                                 bool border) {
-  const std::int64_t plane = H * W;
-  // Each lane's contributions as (left, right) pairs, for the neighbourhood's top and bottom rows.
-  alignas(64) float pairs[2][32];
-  const __m512i pair_lo = _mm512_setr_epi32(0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22, 7, 23);
-  const __m512i pair_hi = _mm512_setr_epi32(8, 24, 9, 25, 10, 26, 11, 27, 12, 28, 13, 29, 14, 30, 15, 31);
-  for (std::int64_t x = 0; x < W; x += 16) {
-    const Block k = make_block(flow_x, flow_y, x, y, H, W, border);
-    // Non-finite positions have zero weights and zero derivatives.
-    const __m512 w00 = _mm512_maskz_mul_ps(k.live, k.px0, k.py0);
-    const __m512 w10 = _mm512_maskz_mul_ps(k.live, k.px1, k.py0);
-    const __m512 w01 = _mm512_maskz_mul_ps(k.live, k.px0, k.py1);
-    const __m512 w11 = _mm512_maskz_mul_ps(k.live, k.px1, k.py1);
-    const int lanes = static_cast<int>(W - x < 16 ? W - x : 16);
-    __m512 sum_x = _mm512_setzero_ps(), sum_y = _mm512_setzero_ps();
-    for (std::int64_t c = 0; c < C; ++c) {
-      const __m512 g = _mm512_maskz_loadu_ps(k.valid, grad_row + c * plane + x);
-      const Values v = load_values(image_b + c * plane, k.base, W);
-      // d out / d sx = dx0 (py0 v00 + py1 v01) + dx1 (py0 v10 + py1 v11), likewise for y.
-      const __m512 left = _mm512_fmadd_ps(k.py1, v.v01, _mm512_mul_ps(k.py0, v.v00));
-      const __m512 right = _mm512_fmadd_ps(k.py1, v.v11, _mm512_mul_ps(k.py0, v.v10));
-      const __m512 upper = _mm512_fmadd_ps(k.px1, v.v10, _mm512_mul_ps(k.px0, v.v00));
-      const __m512 lower = _mm512_fmadd_ps(k.px1, v.v11, _mm512_mul_ps(k.px0, v.v01));
-      sum_x = _mm512_fmadd_ps(g, _mm512_fmadd_ps(k.dx1, right, _mm512_mul_ps(k.dx0, left)), sum_x);
-      sum_y = _mm512_fmadd_ps(g, _mm512_fmadd_ps(k.dy1, lower, _mm512_mul_ps(k.dy0, upper)), sum_y);
-      const __m512 c00 = _mm512_mul_ps(w00, g), c10 = _mm512_mul_ps(w10, g);
-      const __m512 c01 = _mm512_mul_ps(w01, g), c11 = _mm512_mul_ps(w11, g);
-      _mm512_store_ps(pairs[0], _mm512_permutex2var_ps(c00, pair_lo, c10));
-      _mm512_store_ps(pairs[0] + 16, _mm512_permutex2var_ps(c00, pair_hi, c10));
-      _mm512_store_ps(pairs[1], _mm512_permutex2var_ps(c01, pair_lo, c11));
-      _mm512_store_ps(pairs[1] + 16, _mm512_permutex2var_ps(c01, pair_hi, c11));
-      // The scatter can hit one pixel from several lanes, so it is scalar and in order, two
-      // adjacent floats (one 64-bit load, add, store) at a time. Neighbouring lanes' pairs often
-      // overlap by one float; even lanes go before odd ones so that no add waits on a store
-      // it half overlaps, which the CPU cannot forward.
-      float* gi = grad_image_b + c * plane;
-      for (int row = 0; row < 2; ++row) {
-        float* at = gi + row * W;
-        for (int parity = 0; parity < 2; ++parity) {
-          for (int i = parity; i < lanes; i += 2) {
-            // __m64 may alias float, so these 64-bit accesses are well defined.
-            auto* p = reinterpret_cast<__m64*>(at + k.base[i]);
-            const auto* add = reinterpret_cast<const __m64*>(pairs[row] + 2 * i);
-            const __m128 zero = _mm_setzero_ps();
-            _mm_storel_pi(p, _mm_add_ps(_mm_loadl_pi(zero, p), _mm_loadl_pi(zero, add)));
+ private:
+  PERCEPTCORE_AVX512 void fill(std::int64_t begin, std::int64_t end) {
+    const std::int64_t plane = H_ * W_;
+    for (std::int64_t g = 0; g < groups(); ++g) {
+      for (std::int64_t r = begin; r < end; ++r) {
+        float* to = data_ + (g * plane + r * W_) * 4;
+        for (std::int64_t x = 0; x < W_; x += 16) {
+          const std::int64_t pixels = std::min<std::int64_t>(W_ - x, 16);
+          const __mmask16 valid = static_cast<__mmask16>((1u << pixels) - 1);
+          __m512 c[4], p[4];
+          for (int i = 0; i < 4; ++i) {
+            const std::int64_t ch = 4 * g + i;
+            c[i] = ch < C_ ? _mm512_maskz_loadu_ps(valid, image_ + ch * plane + r * W_ + x)
+                           : _mm512_setzero_ps();
+          }
+          interleave(c, p);
+          for (int j = 0; j < 4; ++j) {
+            _mm512_mask_storeu_ps(to + 4 * x + 16 * j, pixel_vector_mask(pixels, j), p[j]);
           }
         }
       }
     }
-    _mm512_mask_storeu_ps(grad_flow_x + x, k.valid, sum_x);
-    _mm512_mask_storeu_ps(grad_flow_y + x, k.valid, sum_y);
+  }
+
+  const float* image_;
+  std::int64_t C_, H_, W_;
+  float* data_;
+  std::int64_t begin_ = 0, end_ = 0;
+};
+
+// One corner's four channels for the four lanes from base[0]: corner 0 is the neighbourhood's
+// top left, 1 top right, 2 bottom left, 3 bottom right.
+PERCEPTCORE_AVX512 inline __m512 corner_values(const float* values, const std::int32_t* base, int corner,
+                                               std::int64_t W) {
+  const std::int64_t off = (corner & 1 ? 4 : 0) + (corner & 2 ? 4 * W : 0);
+  __m512 v = _mm512_castps128_ps512(_mm_loadu_ps(values + 4 * std::int64_t{base[0]} + off));
+  v = _mm512_insertf32x4(v, _mm_loadu_ps(values + 4 * std::int64_t{base[1]} + off), 1);
+  v = _mm512_insertf32x4(v, _mm_loadu_ps(values + 4 * std::int64_t{base[2]} + off), 2);
+  return _mm512_insertf32x4(v, _mm_loadu_ps(values + 4 * std::int64_t{base[3]} + off), 3);
+}
+
+// Stores channel vectors c of group g, those below C, at x in the planes starting at row.
+PERCEPTCORE_AVX512 inline void store_channels(const __m512 (&c)[4], std::int64_t g, std::int64_t C,
+                                              std::int64_t plane, float* row, __mmask16 valid) {
+  for (int i = 0; i < 4 && 4 * g + i < C; ++i) _mm512_mask_storeu_ps(row + (4 * g + i) * plane, valid, c[i]);
+}
+
+// Lane weights for corner_values' layout: lanes i .. i + 3 of weight, each repeated four times.
+PERCEPTCORE_AVX512 inline __m512 spread(__m512 weight, int i) {
+  const __m512i quad = _mm512_setr_epi32(0, 0, 0, 0, 1, 1, 1, 1, 2, 2, 2, 2, 3, 3, 3, 3);
+  return _mm512_permutexvar_ps(_mm512_add_epi32(_mm512_set1_epi32(i), quad), weight);
+}
+
+}  // namespace
+
+PERCEPTCORE_AVX512 void warp_forward_rows_avx512(const float* image_b, const float* flow_b,
+                                                 float* out_b, std::int64_t y_begin,
+                                                 std::int64_t y_end, std::int64_t C, std::int64_t H,
+                                                 std::int64_t W, bool border) {
+  const std::int64_t plane = H * W;
+  Interleaved source(image_b, C, H, W, scratch(0, static_cast<std::size_t>((C + 3) / 4 * plane * 4)));
+  const __m512 nan = _mm512_set1_ps(std::numeric_limits<float>::quiet_NaN());
+  for (std::int64_t y = y_begin; y < y_end; ++y) {
+    for (std::int64_t x = 0; x < W; x += 16) {
+      const Block k = make_block(flow_b + y * W, flow_b + plane + y * W, x, y, H, W, border);
+      source.cover(k.row_begin, k.row_end);
+      const __mmask16 bad = static_cast<__mmask16>(~k.live & k.valid);  // non-finite: NaN
+      const __m512 w[4] = {_mm512_mask_mov_ps(_mm512_mul_ps(k.px0, k.py0), bad, nan),
+                           _mm512_mask_mov_ps(_mm512_mul_ps(k.px1, k.py0), bad, nan),
+                           _mm512_mask_mov_ps(_mm512_mul_ps(k.px0, k.py1), bad, nan),
+                           _mm512_mask_mov_ps(_mm512_mul_ps(k.px1, k.py1), bad, nan)};
+      for (std::int64_t g = 0; g < source.groups(); ++g) {
+        const float* values = source.group(g);
+        __m512 p[4], c[4];
+        for (int j = 0; j < 4; ++j) {
+          p[j] = _mm512_setzero_ps();
+          for (int corner = 0; corner < 4; ++corner) {
+            p[j] = _mm512_fmadd_ps(spread(w[corner], 4 * j), corner_values(values, k.base + 4 * j, corner, W), p[j]);
+          }
+        }
+        deinterleave(p, c);
+        store_channels(c, g, C, plane, out_b + y * W + x, k.valid);
+      }
+    }
+  }
+}
+
+PERCEPTCORE_AVX512 void warp_backward_item_avx512(const float* grad_b, const float* image_b,
+                                                  const float* flow_b, float* grad_image_b,
+                                                  float* grad_flow_b, std::int64_t C,
+                                                  std::int64_t H, std::int64_t W, bool border) {
+  const std::int64_t plane = H * W;
+  const auto floats = static_cast<std::size_t>((C + 3) / 4 * plane * 4);
+  Interleaved source(image_b, C, H, W, scratch(0, floats));
+  // grad_image accumulates interleaved too, so that each corner's update is one 16-byte add.
+  float* accumulated = scratch(1, floats);
+  std::fill(accumulated, accumulated + floats, 0.0f);
+  // Per lane: the corner weights, and the lanes' grad_out interleaved, for the scatter.
+  alignas(64) float w[4][16], grad_pixels[64];
+  for (std::int64_t y = 0; y < H; ++y) {
+    for (std::int64_t x = 0; x < W; x += 16) {
+      const Block k = make_block(flow_b + y * W, flow_b + plane + y * W, x, y, H, W, border);
+      source.cover(k.row_begin, k.row_end);
+      // Non-finite positions have zero weights and zero derivatives.
+      _mm512_store_ps(w[0], _mm512_maskz_mul_ps(k.live, k.px0, k.py0));
+      _mm512_store_ps(w[1], _mm512_maskz_mul_ps(k.live, k.px1, k.py0));
+      _mm512_store_ps(w[2], _mm512_maskz_mul_ps(k.live, k.px0, k.py1));
+      _mm512_store_ps(w[3], _mm512_maskz_mul_ps(k.live, k.px1, k.py1));
+      // The derivatives of the sample along x (ax) and y (ay) with respect to each corner's
+      // value: d out / d sx = sum over corners of ax[corner] * value.
+      const __m512 ax[4] = {_mm512_mul_ps(k.dx0, k.py0), _mm512_mul_ps(k.dx1, k.py0),
+                            _mm512_mul_ps(k.dx0, k.py1), _mm512_mul_ps(k.dx1, k.py1)};
+      const __m512 ay[4] = {_mm512_mul_ps(k.px0, k.dy0), _mm512_mul_ps(k.px1, k.dy0),
+                            _mm512_mul_ps(k.px0, k.dy1), _mm512_mul_ps(k.px1, k.dy1)};
+      __m512 sum_x = _mm512_setzero_ps(), sum_y = _mm512_setzero_ps();
+      for (std::int64_t g = 0; g < source.groups(); ++g) {
+        const float* values = source.group(g);
+        float* grads = accumulated + g * plane * 4;
+        __m512 c[4], p[4];
+        for (int i = 0; i < 4; ++i) {
+          const std::int64_t ch = 4 * g + i;
+          c[i] = ch < C ? _mm512_maskz_loadu_ps(k.valid, grad_b + ch * plane + y * W + x) : _mm512_setzero_ps();
+        }
+        interleave(c, p);
+        for (int j = 0; j < 4; ++j) _mm512_store_ps(grad_pixels + 16 * j, p[j]);
+        // d out / d sx and d sy, channel by channel, for four lanes at a time.
+        __m512 qx[4], qy[4];
+        for (int j = 0; j < 4; ++j) {
+          __m512 tx = _mm512_setzero_ps(), ty = _mm512_setzero_ps();
+          for (int corner = 0; corner < 4; ++corner) {
+            const __m512 v = corner_values(values, k.base + 4 * j, corner, W);
+            tx = _mm512_fmadd_ps(spread(ax[corner], 4 * j), v, tx);
+            ty = _mm512_fmadd_ps(spread(ay[corner], 4 * j), v, ty);
+          }
+          qx[j] = _mm512_mul_ps(tx, p[j]);
+          qy[j] = _mm512_mul_ps(ty, p[j]);
+        }
+        deinterleave(qx, c);
+        sum_x = _mm512_add_ps(sum_x, _mm512_add_ps(_mm512_add_ps(c[0], c[1]), _mm512_add_ps(c[2], c[3])));
+        deinterleave(qy, c);
+        sum_y = _mm512_add_ps(sum_y, _mm512_add_ps(_mm512_add_ps(c[0], c[1]), _mm512_add_ps(c[2], c[3])));
+        // The scatter can hit one pixel from several lanes, so it is in order. Neighbouring
+        // lanes often share a corner pixel; even lanes go before odd ones so that an add does
+        // not wait on the store just before it.
+        for (int parity = 0; parity < 2; ++parity) {
+          for (int i = parity; i < 16; i += 2) {
+            const __m128 g4 = _mm_load_ps(grad_pixels + 4 * i);
+            float* q = grads + 4 * std::int64_t{k.base[i]};
+            _mm_storeu_ps(q, _mm_fmadd_ps(_mm_broadcast_ss(&w[0][i]), g4, _mm_loadu_ps(q)));
+            _mm_storeu_ps(q + 4, _mm_fmadd_ps(_mm_broadcast_ss(&w[1][i]), g4, _mm_loadu_ps(q + 4)));
+            _mm_storeu_ps(q + 4 * W, _mm_fmadd_ps(_mm_broadcast_ss(&w[2][i]), g4, _mm_loadu_ps(q + 4 * W)));
+            _mm_storeu_ps(q + 4 * W + 4, _mm_fmadd_ps(_mm_broadcast_ss(&w[3][i]), g4, _mm_loadu_ps(q + 4 * W + 4)));
+          }
+        }
+      }
+      _mm512_mask_storeu_ps(grad_flow_b + y * W + x, k.valid, sum_x);
+      _mm512_mask_storeu_ps(grad_flow_b + plane + y * W + x, k.valid, sum_y);
+    }
+  }
+  // Back to planes.
+  for (std::int64_t g = 0; g < (C + 3) / 4; ++g) {
+    const float* from = accumulated + g * plane * 4;
+    for (std::int64_t at = 0; at < plane; at += 16) {
+      const std::int64_t pixels = std::min<std::int64_t>(plane - at, 16);
+      __m512 p[4], c[4];
+      for (int j = 0; j < 4; ++j) p[j] = _mm512_maskz_loadu_ps(pixel_vector_mask(pixels, j), from + 4 * at + 16 * j);
+      deinterleave(p, c);
+      store_channels(c, g, C, plane, grad_image_b + at, static_cast<__mmask16>((1u << pixels) - 1));
+    }
   }
 }
 
@@ -254,11 +395,11 @@ PERCEPTCORE_AVX512 void warp_backward_row_avx512(const float* grad_row, const fl
 
 namespace perceptcore::detail {
 bool warp_avx512_available() { return false; }
-void warp_forward_row_avx512(const float*, const float*, const float*, float*, std::int64_t,
-                             std::int64_t, std::int64_t, std::int64_t, bool) {}
-void warp_backward_row_avx512(const float*, const float*, const float*, const float*, float*,
-                              float*, float*, std::int64_t, std::int64_t, std::int64_t,
-                              std::int64_t, bool) {}
+bool warp_avx512_fits(std::int64_t, std::int64_t, std::int64_t) { return false; }
+void warp_forward_rows_avx512(const float*, const float*, float*, std::int64_t, std::int64_t,
+                              std::int64_t, std::int64_t, std::int64_t, bool) {}
+void warp_backward_item_avx512(const float*, const float*, const float*, float*, float*,
+                               std::int64_t, std::int64_t, std::int64_t, bool) {}
 }  // namespace perceptcore::detail
 
 #endif

@@ -1,23 +1,28 @@
-// Private to warp.cpp: the AVX-512 float32 row kernels and their run-time availability.
+// Private to warp.cpp: the AVX-512 float32 kernels and their run-time availability.
 #pragma once
 
+#include <cstddef>
 #include <cstdint>
 
 namespace perceptcore::detail {
 
 bool warp_avx512_available();
 
-// Output row y of one batch item: image_b [C, H, W]; flow_x, flow_y point at the row in the
-// flow's two planes; out_row at the row in channel 0 of the output.
-void warp_forward_row_avx512(const float* image_b, const float* flow_x, const float* flow_y,
-                             float* out_row, std::int64_t y, std::int64_t C, std::int64_t H,
-                             std::int64_t W, bool border);
+// The kernels keep a copy of the image, interleaved, per thread (the backward a second one for
+// its gradient); images whose copy would be larger than this take the portable kernels.
+inline constexpr std::size_t kInterleavedBytesMax = std::size_t{64} << 20;
+bool warp_avx512_fits(std::int64_t C, std::int64_t H, std::int64_t W);
 
-// Row y's share of the backward: grad_row points at the row in channel 0 of grad_out;
-// grad_image_b [C, H, W] is accumulated into; grad_flow_x/_y (the row) are overwritten.
-void warp_backward_row_avx512(const float* grad_row, const float* image_b, const float* flow_x,
-                              const float* flow_y, float* grad_image_b, float* grad_flow_x,
-                              float* grad_flow_y, std::int64_t y, std::int64_t C, std::int64_t H,
-                              std::int64_t W, bool border);
+// Output rows [y_begin, y_end) of one batch item: image_b [C, H, W], flow_b [2, H, W],
+// out_b [C, H, W].
+void warp_forward_rows_avx512(const float* image_b, const float* flow_b, float* out_b,
+                              std::int64_t y_begin, std::int64_t y_end, std::int64_t C,
+                              std::int64_t H, std::int64_t W, bool border);
+
+// The backward of one batch item: grad_image_b [C, H, W] and grad_flow_b [2, H, W] are
+// overwritten.
+void warp_backward_item_avx512(const float* grad_b, const float* image_b, const float* flow_b,
+                               float* grad_image_b, float* grad_flow_b, std::int64_t C,
+                               std::int64_t H, std::int64_t W, bool border);
 
 }  // namespace perceptcore::detail
