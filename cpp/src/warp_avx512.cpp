@@ -8,7 +8,8 @@
 // benchmark's forward warp and 1.8x for its backward, one thread. Gather instructions are no way
 // out: with the microcode mitigation of Gather Data Sampling ("Downfall") that cloud CPUs carry,
 // they were slower still. Positions, weights and base offsets are computed sixteen pixels at a
-// time in registers, as in warp.cpp's plan; results go back to planes by in-register transposes.
+// time in registers, as in warp.cpp's plan, for a whole output row before any sample is read
+// (plan_row); results go back to planes by in-register transposes.
 #include "warp_avx512.hpp"
 
 #if defined(__x86_64__) && defined(__GNUC__)
@@ -16,8 +17,8 @@
 
 #include <algorithm>
 #include <cstdlib>
-#include <cstring>
 #include <limits>
+#include <utility>
 #include <vector>
 
 // GCC 12's own intrinsics headers trip this warning (their `__Y = __Y` placeholders).
@@ -69,7 +70,7 @@ struct Block {
   __mmask16 live;   // valid lanes with a finite sample position
   __m512 px0, px1, py0, py1;  // axis weights of the neighbourhood's pixels
   __m512 dx0, dx1, dy0, dy1;  // their derivatives along the sample's x and y (with clamp gradient)
-  std::int64_t row_begin, row_end;  // the image rows the sixteen neighbourhoods touch
+  __m512i rows;  // the neighbourhoods' top rows
   alignas(64) std::int32_t base[16];  // neighbourhood base offsets, in pixels
 };
 
@@ -141,8 +142,7 @@ PERCEPTCORE_AVX512 inline Block make_block(const float* flow_x, const float* flo
   by = _mm512_mask_mov_epi32(Hm2, k.live, by);
   by = _mm512_mask_min_epi32(by, static_cast<__mmask16>(~k.live), by,
                              _mm512_set1_epi32(static_cast<int>(y)));
-  k.row_begin = _mm512_reduce_min_epi32(by);
-  k.row_end = _mm512_reduce_max_epi32(by) + 2;
+  k.rows = by;
   const __m512i base = _mm512_add_epi32(_mm512_mullo_epi32(by, _mm512_set1_epi32(static_cast<int>(W))), bx);
   _mm512_store_si512(k.base, base);
   return k;
@@ -270,6 +270,58 @@ PERCEPTCORE_AVX512 inline __m512 spread(__m512 weight, int i) {
   return _mm512_permutexvar_ps(_mm512_add_epi32(_mm512_set1_epi32(i), quad), weight);
 }
 
+// Pass one over an output row: what each block of sixteen pixels needs, computed in registers and
+// kept for pass two, which samples. Apart, each pass has short dependency chains and the CPU
+// overlaps many blocks; per block, the chain from flow to output was as long as the block's work.
+struct alignas(64) BlockPlan {
+  std::int32_t base[16];
+  float w[4][16];           // corner weights; NaN (forward) or 0 (backward) for non-finite samples
+  float ax[4][16], ay[4][16];  // backward: d sample / d sx and d sy per unit of each corner's value
+  __mmask16 valid;
+};
+
+// Plans row y into plans[0 .. ceil(W / 16)); returns the first image row the samples touch and
+// one past the last.
+template <bool kBackward>
+PERCEPTCORE_AVX512 std::pair<std::int64_t, std::int64_t> plan_row(const float* flow_b, std::int64_t y,
+                                                                   std::int64_t H, std::int64_t W, bool border,
+                                                                   BlockPlan* plans) {
+  const std::int64_t plane = H * W;
+  const __m512 nan = _mm512_set1_ps(std::numeric_limits<float>::quiet_NaN());
+  __m512i low = _mm512_set1_epi32(static_cast<int>(H)), high = _mm512_setzero_si512();
+  for (std::int64_t x = 0; x < W; x += 16) {
+    const Block k = make_block(flow_b + y * W, flow_b + plane + y * W, x, y, H, W, border);
+    low = _mm512_min_epi32(low, k.rows);
+    high = _mm512_max_epi32(high, k.rows);
+    BlockPlan& plan = plans[x / 16];
+    plan.valid = k.valid;
+    _mm512_store_si512(plan.base, _mm512_load_si512(k.base));
+    const __m512 w[4] = {_mm512_mul_ps(k.px0, k.py0), _mm512_mul_ps(k.px1, k.py0), _mm512_mul_ps(k.px0, k.py1),
+                         _mm512_mul_ps(k.px1, k.py1)};
+    if (kBackward) {
+      for (int corner = 0; corner < 4; ++corner) _mm512_store_ps(plan.w[corner], _mm512_maskz_mov_ps(k.live, w[corner]));
+      _mm512_store_ps(plan.ax[0], _mm512_mul_ps(k.dx0, k.py0));
+      _mm512_store_ps(plan.ax[1], _mm512_mul_ps(k.dx1, k.py0));
+      _mm512_store_ps(plan.ax[2], _mm512_mul_ps(k.dx0, k.py1));
+      _mm512_store_ps(plan.ax[3], _mm512_mul_ps(k.dx1, k.py1));
+      _mm512_store_ps(plan.ay[0], _mm512_mul_ps(k.px0, k.dy0));
+      _mm512_store_ps(plan.ay[1], _mm512_mul_ps(k.px1, k.dy0));
+      _mm512_store_ps(plan.ay[2], _mm512_mul_ps(k.px0, k.dy1));
+      _mm512_store_ps(plan.ay[3], _mm512_mul_ps(k.px1, k.dy1));
+    } else {
+      const __mmask16 bad = static_cast<__mmask16>(~k.live & k.valid);
+      for (int corner = 0; corner < 4; ++corner) _mm512_store_ps(plan.w[corner], _mm512_mask_mov_ps(w[corner], bad, nan));
+    }
+  }
+  return {_mm512_reduce_min_epi32(low), _mm512_reduce_max_epi32(high) + 2};
+}
+
+std::vector<BlockPlan>& row_plans(std::int64_t W) {
+  thread_local std::vector<BlockPlan> plans;
+  plans.resize(static_cast<std::size_t>((W + 15) / 16));
+  return plans;
+}
+
 }  // namespace
 
 PERCEPTCORE_AVX512 void warp_forward_rows_avx512(const float* image_b, const float* flow_b,
@@ -278,27 +330,24 @@ PERCEPTCORE_AVX512 void warp_forward_rows_avx512(const float* image_b, const flo
                                                  std::int64_t W, bool border) {
   const std::int64_t plane = H * W;
   Interleaved source(image_b, C, H, W, scratch(0, static_cast<std::size_t>((C + 3) / 4 * plane * 4)));
-  const __m512 nan = _mm512_set1_ps(std::numeric_limits<float>::quiet_NaN());
+  std::vector<BlockPlan>& plans = row_plans(W);
   for (std::int64_t y = y_begin; y < y_end; ++y) {
+    const auto [first, last] = plan_row<false>(flow_b, y, H, W, border, plans.data());
+    source.cover(first, last);
     for (std::int64_t x = 0; x < W; x += 16) {
-      const Block k = make_block(flow_b + y * W, flow_b + plane + y * W, x, y, H, W, border);
-      source.cover(k.row_begin, k.row_end);
-      const __mmask16 bad = static_cast<__mmask16>(~k.live & k.valid);  // non-finite: NaN
-      const __m512 w[4] = {_mm512_mask_mov_ps(_mm512_mul_ps(k.px0, k.py0), bad, nan),
-                           _mm512_mask_mov_ps(_mm512_mul_ps(k.px1, k.py0), bad, nan),
-                           _mm512_mask_mov_ps(_mm512_mul_ps(k.px0, k.py1), bad, nan),
-                           _mm512_mask_mov_ps(_mm512_mul_ps(k.px1, k.py1), bad, nan)};
+      const BlockPlan& plan = plans[static_cast<std::size_t>(x / 16)];
       for (std::int64_t g = 0; g < source.groups(); ++g) {
         const float* values = source.group(g);
         __m512 p[4], c[4];
         for (int j = 0; j < 4; ++j) {
           p[j] = _mm512_setzero_ps();
           for (int corner = 0; corner < 4; ++corner) {
-            p[j] = _mm512_fmadd_ps(spread(w[corner], 4 * j), corner_values(values, k.base + 4 * j, corner, W), p[j]);
+            p[j] = _mm512_fmadd_ps(spread(_mm512_load_ps(plan.w[corner]), 4 * j),
+                                   corner_values(values, plan.base + 4 * j, corner, W), p[j]);
           }
         }
         deinterleave(p, c);
-        store_channels(c, g, C, plane, out_b + y * W + x, k.valid);
+        store_channels(c, g, C, plane, out_b + y * W + x, plan.valid);
       }
     }
   }
@@ -314,23 +363,13 @@ PERCEPTCORE_AVX512 void warp_backward_item_avx512(const float* grad_b, const flo
   // grad_image accumulates interleaved too, so that each corner's update is one 16-byte add.
   float* accumulated = scratch(1, floats);
   std::fill(accumulated, accumulated + floats, 0.0f);
-  // Per lane: the corner weights, and the lanes' grad_out interleaved, for the scatter.
-  alignas(64) float w[4][16], grad_pixels[64];
+  std::vector<BlockPlan>& plans = row_plans(W);
+  alignas(64) float grad_pixels[64];  // the block's grad_out, interleaved, for the scatter
   for (std::int64_t y = 0; y < H; ++y) {
+    const auto [first, last] = plan_row<true>(flow_b, y, H, W, border, plans.data());
+    source.cover(first, last);
     for (std::int64_t x = 0; x < W; x += 16) {
-      const Block k = make_block(flow_b + y * W, flow_b + plane + y * W, x, y, H, W, border);
-      source.cover(k.row_begin, k.row_end);
-      // Non-finite positions have zero weights and zero derivatives.
-      _mm512_store_ps(w[0], _mm512_maskz_mul_ps(k.live, k.px0, k.py0));
-      _mm512_store_ps(w[1], _mm512_maskz_mul_ps(k.live, k.px1, k.py0));
-      _mm512_store_ps(w[2], _mm512_maskz_mul_ps(k.live, k.px0, k.py1));
-      _mm512_store_ps(w[3], _mm512_maskz_mul_ps(k.live, k.px1, k.py1));
-      // The derivatives of the sample along x (ax) and y (ay) with respect to each corner's
-      // value: d out / d sx = sum over corners of ax[corner] * value.
-      const __m512 ax[4] = {_mm512_mul_ps(k.dx0, k.py0), _mm512_mul_ps(k.dx1, k.py0),
-                            _mm512_mul_ps(k.dx0, k.py1), _mm512_mul_ps(k.dx1, k.py1)};
-      const __m512 ay[4] = {_mm512_mul_ps(k.px0, k.dy0), _mm512_mul_ps(k.px1, k.dy0),
-                            _mm512_mul_ps(k.px0, k.dy1), _mm512_mul_ps(k.px1, k.dy1)};
+      const BlockPlan& plan = plans[static_cast<std::size_t>(x / 16)];
       __m512 sum_x = _mm512_setzero_ps(), sum_y = _mm512_setzero_ps();
       for (std::int64_t g = 0; g < source.groups(); ++g) {
         const float* values = source.group(g);
@@ -338,7 +377,7 @@ PERCEPTCORE_AVX512 void warp_backward_item_avx512(const float* grad_b, const flo
         __m512 c[4], p[4];
         for (int i = 0; i < 4; ++i) {
           const std::int64_t ch = 4 * g + i;
-          c[i] = ch < C ? _mm512_maskz_loadu_ps(k.valid, grad_b + ch * plane + y * W + x) : _mm512_setzero_ps();
+          c[i] = ch < C ? _mm512_maskz_loadu_ps(plan.valid, grad_b + ch * plane + y * W + x) : _mm512_setzero_ps();
         }
         interleave(c, p);
         for (int j = 0; j < 4; ++j) _mm512_store_ps(grad_pixels + 16 * j, p[j]);
@@ -347,9 +386,9 @@ PERCEPTCORE_AVX512 void warp_backward_item_avx512(const float* grad_b, const flo
         for (int j = 0; j < 4; ++j) {
           __m512 tx = _mm512_setzero_ps(), ty = _mm512_setzero_ps();
           for (int corner = 0; corner < 4; ++corner) {
-            const __m512 v = corner_values(values, k.base + 4 * j, corner, W);
-            tx = _mm512_fmadd_ps(spread(ax[corner], 4 * j), v, tx);
-            ty = _mm512_fmadd_ps(spread(ay[corner], 4 * j), v, ty);
+            const __m512 v = corner_values(values, plan.base + 4 * j, corner, W);
+            tx = _mm512_fmadd_ps(spread(_mm512_load_ps(plan.ax[corner]), 4 * j), v, tx);
+            ty = _mm512_fmadd_ps(spread(_mm512_load_ps(plan.ay[corner]), 4 * j), v, ty);
           }
           qx[j] = _mm512_mul_ps(tx, p[j]);
           qy[j] = _mm512_mul_ps(ty, p[j]);
@@ -364,16 +403,17 @@ PERCEPTCORE_AVX512 void warp_backward_item_avx512(const float* grad_b, const flo
         for (int parity = 0; parity < 2; ++parity) {
           for (int i = parity; i < 16; i += 2) {
             const __m128 g4 = _mm_load_ps(grad_pixels + 4 * i);
-            float* q = grads + 4 * std::int64_t{k.base[i]};
-            _mm_storeu_ps(q, _mm_fmadd_ps(_mm_broadcast_ss(&w[0][i]), g4, _mm_loadu_ps(q)));
-            _mm_storeu_ps(q + 4, _mm_fmadd_ps(_mm_broadcast_ss(&w[1][i]), g4, _mm_loadu_ps(q + 4)));
-            _mm_storeu_ps(q + 4 * W, _mm_fmadd_ps(_mm_broadcast_ss(&w[2][i]), g4, _mm_loadu_ps(q + 4 * W)));
-            _mm_storeu_ps(q + 4 * W + 4, _mm_fmadd_ps(_mm_broadcast_ss(&w[3][i]), g4, _mm_loadu_ps(q + 4 * W + 4)));
+            float* q = grads + 4 * std::int64_t{plan.base[i]};
+            _mm_storeu_ps(q, _mm_fmadd_ps(_mm_broadcast_ss(&plan.w[0][i]), g4, _mm_loadu_ps(q)));
+            _mm_storeu_ps(q + 4, _mm_fmadd_ps(_mm_broadcast_ss(&plan.w[1][i]), g4, _mm_loadu_ps(q + 4)));
+            _mm_storeu_ps(q + 4 * W, _mm_fmadd_ps(_mm_broadcast_ss(&plan.w[2][i]), g4, _mm_loadu_ps(q + 4 * W)));
+            _mm_storeu_ps(q + 4 * W + 4,
+                          _mm_fmadd_ps(_mm_broadcast_ss(&plan.w[3][i]), g4, _mm_loadu_ps(q + 4 * W + 4)));
           }
         }
       }
-      _mm512_mask_storeu_ps(grad_flow_b + y * W + x, k.valid, sum_x);
-      _mm512_mask_storeu_ps(grad_flow_b + plane + y * W + x, k.valid, sum_y);
+      _mm512_mask_storeu_ps(grad_flow_b + y * W + x, plan.valid, sum_x);
+      _mm512_mask_storeu_ps(grad_flow_b + plane + y * W + x, plan.valid, sum_y);
     }
   }
   // Back to planes.
