@@ -1,15 +1,14 @@
 // The float32 warp and its backward with AVX-512 intrinsics, for CPUs that have it (checked at
 // run time). The image is first copied, a row at a time as the kernel's reads reach it, into a
 // per-thread buffer laid out [H, W, 4]: a pixel's four channels side by side (channels past C are
-// zero, more than four channels take several such groups). A corner of a sample's neighbourhood
-// is then one 16-byte load for all channels, and four lanes' corners fill one vector. With planar
-// images, the previous kernel needed a 64-bit load per corner pair, lane and channel, and the
-// shuffles that put sixteen lanes' loads into vectors; it took 1.4x this one's time for the
-// benchmark's forward warp and 1.8x for its backward, one thread. Gather instructions are no way
-// out: with the microcode mitigation of Gather Data Sampling ("Downfall") that cloud CPUs carry,
-// they were slower still. Positions, weights and base offsets are computed sixteen pixels at a
-// time in registers, as in warp.cpp's plan, for a whole output row before any sample is read
-// (plan_row); results go back to planes by in-register transposes.
+// zero, more than four channels take several such groups). One row of a sample's neighbourhood,
+// its left and right corner in all channels, is then one 32-byte load, and two lanes' rows fill
+// a vector. With planar images, the previous kernel needed a 64-bit load per corner pair, lane
+// and channel, and the shuffles that put sixteen lanes' loads into vectors. Gather instructions
+// are no way out: with the microcode mitigation of Gather Data Sampling ("Downfall") that cloud
+// CPUs carry, they were slower still. Positions, weights and base offsets are computed sixteen
+// pixels at a time in registers, as in warp.cpp's plan, for a whole output row before any sample
+// is read (plan_row); results go back to planes by in-register transposes.
 #include "warp_avx512.hpp"
 
 #if defined(__x86_64__) && defined(__GNUC__)
@@ -17,8 +16,8 @@
 
 #include <algorithm>
 #include <cstdlib>
+#include <cstring>
 #include <limits>
-#include <utility>
 #include <vector>
 
 // GCC 12's own intrinsics headers trip this warning (their `__Y = __Y` placeholders).
@@ -247,28 +246,45 @@ class Interleaved {
   std::int64_t begin_ = 0, end_ = 0;
 };
 
-// One corner's four channels for the four lanes from base[0]: corner 0 is the neighbourhood's
-// top left, 1 top right, 2 bottom left, 3 bottom right.
-PERCEPTCORE_AVX512 inline __m512 corner_values(const float* values, const std::int32_t* base, int corner,
-                                               std::int64_t W) {
-  const std::int64_t off = (corner & 1 ? 4 : 0) + (corner & 2 ? 4 * W : 0);
-  __m512 v = _mm512_castps128_ps512(_mm_loadu_ps(values + 4 * std::int64_t{base[0]} + off));
-  v = _mm512_insertf32x4(v, _mm_loadu_ps(values + 4 * std::int64_t{base[1]} + off), 1);
-  v = _mm512_insertf32x4(v, _mm_loadu_ps(values + 4 * std::int64_t{base[2]} + off), 2);
-  return _mm512_insertf32x4(v, _mm_loadu_ps(values + 4 * std::int64_t{base[3]} + off), 3);
-}
-
 // Stores channel vectors c of group g, those below C, at x in the planes starting at row.
 PERCEPTCORE_AVX512 inline void store_channels(const __m512 (&c)[4], std::int64_t g, std::int64_t C,
                                               std::int64_t plane, float* row, __mmask16 valid) {
   for (int i = 0; i < 4 && 4 * g + i < C; ++i) _mm512_mask_storeu_ps(row + (4 * g + i) * plane, valid, c[i]);
 }
 
-// Lane weights for corner_values' layout: lanes i .. i + 3 of weight, each repeated four times.
-PERCEPTCORE_AVX512 inline __m512 spread(__m512 weight, int i) {
-  const __m512i quad = _mm512_setr_epi32(0, 0, 0, 0, 1, 1, 1, 1, 2, 2, 2, 2, 3, 3, 3, 3);
-  return _mm512_permutexvar_ps(_mm512_add_epi32(_mm512_set1_epi32(i), quad), weight);
+// Two lanes' neighbourhoods, one row of them (left and right corner, four channels each) from a
+// lane's base pixel at a and the other's at b: a load of 32 bytes each.
+PERCEPTCORE_AVX512 inline __m512 two_lanes(const float* a, const float* b) {
+  const __m512d low = _mm512_castpd256_pd512(_mm256_castps_pd(_mm256_loadu_ps(a)));
+  return _mm512_castpd_ps(_mm512_insertf64x4(low, _mm256_castps_pd(_mm256_loadu_ps(b)), 1));
 }
+
+// Sum over the four corners of weight[corner] times the corner's values, for lanes i and i + 1,
+// with top and bottom from two_lanes; the left and right corners' shares are still apart (fold).
+PERCEPTCORE_AVX512 inline __m512 combine_two_lanes(__m512 top, __m512 bottom, const __m512 (&weight)[4], int i) {
+  // Lane i's left weight four times, its right weight four times, then lane i + 1's.
+  const __m512i pattern = _mm512_setr_epi32(0, 0, 0, 0, 16, 16, 16, 16, 1, 1, 1, 1, 17, 17, 17, 17);
+  const __m512i at = _mm512_add_epi32(_mm512_set1_epi32(i), pattern);
+  return _mm512_fmadd_ps(_mm512_permutex2var_ps(weight[0], at, weight[1]), top,
+                         _mm512_mul_ps(_mm512_permutex2var_ps(weight[2], at, weight[3]), bottom));
+}
+
+// Four lanes' combine_two_lanes results (lanes i, i + 1 and i + 2, i + 3) folded into the layout
+// of interleave: a vector of four pixels' four channels.
+PERCEPTCORE_AVX512 inline __m512 fold(__m512 first, __m512 second) {
+  return _mm512_add_ps(_mm512_shuffle_f32x4(first, second, 0x88), _mm512_shuffle_f32x4(first, second, 0xDD));
+}
+
+// Lanes i and i + 1's neighbourhood rows: top (the base row) and bottom.
+struct TwoLanes {
+  __m512 top, bottom;
+  PERCEPTCORE_AVX512 TwoLanes(const float* values, const std::int32_t* base, int i, std::int64_t W) {
+    const float* a = values + 4 * std::int64_t{base[i]};
+    const float* b = values + 4 * std::int64_t{base[i + 1]};
+    top = two_lanes(a, b);
+    bottom = two_lanes(a + 4 * W, b + 4 * W);
+  }
+};
 
 // Pass one over an output row: what each block of sixteen pixels needs, computed in registers and
 // kept for pass two, which samples. Apart, each pass has short dependency chains and the CPU
@@ -336,15 +352,15 @@ PERCEPTCORE_AVX512 void warp_forward_rows_avx512(const float* image_b, const flo
     source.cover(first, last);
     for (std::int64_t x = 0; x < W; x += 16) {
       const BlockPlan& plan = plans[static_cast<std::size_t>(x / 16)];
+      const __m512 w[4] = {_mm512_load_ps(plan.w[0]), _mm512_load_ps(plan.w[1]), _mm512_load_ps(plan.w[2]),
+                           _mm512_load_ps(plan.w[3])};
       for (std::int64_t g = 0; g < source.groups(); ++g) {
         const float* values = source.group(g);
         __m512 p[4], c[4];
         for (int j = 0; j < 4; ++j) {
-          p[j] = _mm512_setzero_ps();
-          for (int corner = 0; corner < 4; ++corner) {
-            p[j] = _mm512_fmadd_ps(spread(_mm512_load_ps(plan.w[corner]), 4 * j),
-                                   corner_values(values, plan.base + 4 * j, corner, W), p[j]);
-          }
+          const TwoLanes first(values, plan.base, 4 * j, W), second(values, plan.base, 4 * j + 2, W);
+          p[j] = fold(combine_two_lanes(first.top, first.bottom, w, 4 * j),
+                      combine_two_lanes(second.top, second.bottom, w, 4 * j + 2));
         }
         deinterleave(p, c);
         store_channels(c, g, C, plane, out_b + y * W + x, plan.valid);
@@ -370,6 +386,10 @@ PERCEPTCORE_AVX512 void warp_backward_item_avx512(const float* grad_b, const flo
     source.cover(first, last);
     for (std::int64_t x = 0; x < W; x += 16) {
       const BlockPlan& plan = plans[static_cast<std::size_t>(x / 16)];
+      const __m512 ax[4] = {_mm512_load_ps(plan.ax[0]), _mm512_load_ps(plan.ax[1]), _mm512_load_ps(plan.ax[2]),
+                            _mm512_load_ps(plan.ax[3])};
+      const __m512 ay[4] = {_mm512_load_ps(plan.ay[0]), _mm512_load_ps(plan.ay[1]), _mm512_load_ps(plan.ay[2]),
+                            _mm512_load_ps(plan.ay[3])};
       __m512 sum_x = _mm512_setzero_ps(), sum_y = _mm512_setzero_ps();
       for (std::int64_t g = 0; g < source.groups(); ++g) {
         const float* values = source.group(g);
@@ -384,14 +404,11 @@ PERCEPTCORE_AVX512 void warp_backward_item_avx512(const float* grad_b, const flo
         // d out / d sx and d sy, channel by channel, for four lanes at a time.
         __m512 qx[4], qy[4];
         for (int j = 0; j < 4; ++j) {
-          __m512 tx = _mm512_setzero_ps(), ty = _mm512_setzero_ps();
-          for (int corner = 0; corner < 4; ++corner) {
-            const __m512 v = corner_values(values, plan.base + 4 * j, corner, W);
-            tx = _mm512_fmadd_ps(spread(_mm512_load_ps(plan.ax[corner]), 4 * j), v, tx);
-            ty = _mm512_fmadd_ps(spread(_mm512_load_ps(plan.ay[corner]), 4 * j), v, ty);
-          }
-          qx[j] = _mm512_mul_ps(tx, p[j]);
-          qy[j] = _mm512_mul_ps(ty, p[j]);
+          const TwoLanes first(values, plan.base, 4 * j, W), second(values, plan.base, 4 * j + 2, W);
+          qx[j] = _mm512_mul_ps(fold(combine_two_lanes(first.top, first.bottom, ax, 4 * j),
+                                     combine_two_lanes(second.top, second.bottom, ax, 4 * j + 2)), p[j]);
+          qy[j] = _mm512_mul_ps(fold(combine_two_lanes(first.top, first.bottom, ay, 4 * j),
+                                     combine_two_lanes(second.top, second.bottom, ay, 4 * j + 2)), p[j]);
         }
         deinterleave(qx, c);
         sum_x = _mm512_add_ps(sum_x, _mm512_add_ps(_mm512_add_ps(c[0], c[1]), _mm512_add_ps(c[2], c[3])));
