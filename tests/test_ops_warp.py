@@ -109,10 +109,43 @@ def test_pure_torch_path_matches_cpp(padding):
             torch.testing.assert_close(a, b, atol=1e-10, rtol=0)
 
 
+def test_samples_on_the_border_edge_have_no_clamp_gradient_on_either_path():
+    # Sample positions exactly on the image's edge: with border padding the clamp's gradient is
+    # zero there, as in grid_sample, on the C++ kernels and on the pure-torch (CUDA) path alike.
+    H, W = 5, 6
+    image = torch.rand(1, 2, H, W, dtype=torch.float64)
+    ys, xs = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij")
+    flow = torch.stack([torch.where(xs < 3, -xs, W - 1 - xs), torch.where(ys < 2, -ys, H - 1 - ys)])[None]
+    grads = []
+    for warp in (perceptcore.warp, _pure_torch.warp_bilinear):
+        f = flow.clone().requires_grad_()
+        grads.append(torch.autograd.grad(warp(image, f, "border").sum(), f)[0])
+    assert torch.equal(grads[0], torch.zeros_like(flow))
+    torch.testing.assert_close(grads[1], grads[0], atol=0, rtol=0)
+
+
 def test_one_pixel_wide_image_takes_torch_path():
     image = torch.rand(1, 2, 1, 5, dtype=torch.float64)
     flow = torch.randn(1, 2, 1, 5, dtype=torch.float64)
     np.testing.assert_allclose(perceptcore.warp(image, flow).numpy(), reference_warp(image, flow, "border"), atol=1e-12)
+
+
+def test_image_too_large_for_the_interleaved_copy_matches_pure_torch():
+    # The AVX-512 kernels copy the image interleaved, up to 64 MiB a thread; a larger image
+    # (here 2 groups of four channels x 1100 x 1100 pixels x 16 bytes = 77 MB) takes the
+    # portable kernels, on every CPU. Compared in float32 with the pure-torch path, which rounds
+    # the sample positions alike (far from the origin, float32 and float64 floor a few of them
+    # differently, and the flow's gradient jumps there).
+    torch.manual_seed(0)
+    image = torch.rand(1, 5, 1100, 1100)
+    flow = torch.randn(1, 2, 1100, 1100) * 3
+    results = []
+    for warp in (perceptcore.warp, _pure_torch.warp_bilinear):
+        i, f = image.clone().requires_grad_(), flow.clone().requires_grad_()
+        out = warp(i, f, "border")
+        results.append((out, *torch.autograd.grad(out, (i, f), torch.ones_like(out))))
+    for a, b in zip(*results):
+        torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-5)
 
 
 def test_zero_flow_is_identity():

@@ -22,8 +22,10 @@ def warp_bilinear(image: Tensor, flow: Tensor, padding: str) -> Tensor:
     sx = torch.where(finite, sx, torch.zeros_like(sx))
     sy = torch.where(finite, sy, torch.zeros_like(sy))
     if padding == "border":
-        sx = sx.clamp(0, W - 1)
-        sy = sy.clamp(0, H - 1)
+        # As the C++ core and grid_sample: the clamp's gradient is zero on the edge as beyond it
+        # (autograd's clamp passes it on the edge).
+        sx = torch.where((sx > 0) & (sx < W - 1), sx, sx.detach().clamp(0, W - 1))
+        sy = torch.where((sy > 0) & (sy < H - 1), sy, sy.detach().clamp(0, H - 1))
     else:
         sx = sx.clamp(-2, W + 1)
         sy = sy.clamp(-2, H + 1)
