@@ -124,6 +124,20 @@ def test_samples_on_the_border_edge_have_no_clamp_gradient_on_either_path():
     torch.testing.assert_close(grads[1], grads[0], atol=0, rtol=0)
 
 
+@pytest.mark.parametrize("padding", PADDINGS)
+def test_samples_a_hair_outside_the_image_have_the_outer_cells_gradient(padding):
+    # x + flow = -1e-8 rounds to an integer when 2 is added in float32 (the kernels' floor
+    # without libm); the kernels must still take floor = -1, as float64 does.
+    image = torch.rand(1, 2, 4, 5, dtype=torch.float64)
+    flow = torch.zeros(1, 2, 4, 5, dtype=torch.float64)
+    flow[:, 0, :, 0] = flow[:, 1, 0, :] = -1e-8
+    grads = []
+    for dtype in (torch.float32, torch.float64):
+        f = flow.to(dtype).requires_grad_()
+        grads.append(torch.autograd.grad(perceptcore.warp(image.to(dtype), f, padding).sum(), f)[0])
+    torch.testing.assert_close(grads[0].double(), grads[1], atol=1e-5, rtol=0)
+
+
 def test_one_pixel_wide_image_takes_torch_path():
     image = torch.rand(1, 2, 1, 5, dtype=torch.float64)
     flow = torch.randn(1, 2, 1, 5, dtype=torch.float64)
@@ -132,13 +146,13 @@ def test_one_pixel_wide_image_takes_torch_path():
 
 def test_image_too_large_for_the_interleaved_copy_matches_pure_torch():
     # The AVX-512 kernels copy the image interleaved, up to 64 MiB a thread; a larger image
-    # (here 2 groups of four channels x 1100 x 1100 pixels x 16 bytes = 77 MB) takes the
+    # (here 2 groups of four channels x 1500 x 1500 pixels x 16 bytes = 72 MB) takes the
     # portable kernels, on every CPU. Compared in float32 with the pure-torch path, which rounds
     # the sample positions alike (far from the origin, float32 and float64 floor a few of them
     # differently, and the flow's gradient jumps there).
     torch.manual_seed(0)
-    image = torch.rand(1, 5, 1100, 1100)
-    flow = torch.randn(1, 2, 1100, 1100) * 3
+    image = torch.rand(1, 5, 1500, 1500)
+    flow = torch.randn(1, 2, 1500, 1500) * 3
     results = []
     for warp in (perceptcore.warp, _pure_torch.warp_bilinear):
         i, f = image.clone().requires_grad_(), flow.clone().requires_grad_()
@@ -249,10 +263,13 @@ import torch, perceptcore
 torch.manual_seed(0)
 worst = 0.0
 for padding in ("border", "zeros"):
-    for shape in ((2, 3, 9, 11), (1, 2, 33, 70)):
+    for shape in ((2, 3, 9, 11), (1, 2, 33, 70), (1, 2, 4, 5)):
         image = torch.rand(*shape, dtype=torch.float64)
         flow = torch.randn(shape[0], 2, *shape[2:], dtype=torch.float64) * 3
         flow[0, 0, 0, 0] = float("nan")
+        if shape[-1] == 5:  # samples a hair left of column 0 and above row 0
+            flow = torch.zeros_like(flow)
+            flow[:, 0, :, 0] = flow[:, 1, 0, :] = -1e-8
         grad = torch.randn_like(image)
         results = []
         for dtype in (torch.float32, torch.float64):

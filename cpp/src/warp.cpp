@@ -79,9 +79,12 @@ PERCEPTCORE_CLONES [[gnu::noinline]] void plan_row_for(
       sx = clamp(sx, T(-2), xmax + 2);
       sy = clamp(sy, T(-2), ymax + 2);
     }
-    // Positions are now >= -2, where truncation of (s + 2) is floor: no libm call.
-    const std::int32_t x0 = static_cast<std::int32_t>(sx + 2) - 2;
-    const std::int32_t y0 = static_cast<std::int32_t>(sy + 2) - 2;
+    // Positions are now >= -2, where truncation of (s + 2) is floor but for the rounding of
+    // s + 2 up to the next integer just below one, which the last term takes back: no libm call.
+    std::int32_t x0 = static_cast<std::int32_t>(sx + 2) - 2;
+    std::int32_t y0 = static_cast<std::int32_t>(sy + 2) - 2;
+    x0 -= static_cast<std::int32_t>(static_cast<T>(x0) > sx);
+    y0 -= static_cast<std::int32_t>(static_cast<T>(y0) > sy);
     const T tx = sx - static_cast<T>(x0), ty = sy - static_cast<T>(y0);
     // Corner weights along each axis, zero for corners outside the image. With border padding
     // the only such corner is x0 + 1 = W (or y0 + 1 = H), whose weight tx (ty) is then 0.

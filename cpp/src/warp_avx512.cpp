@@ -63,6 +63,13 @@ PERCEPTCORE_AVX512 inline void zeros_axis(__m512i c0, __m512 t, __m512i base, __
   *d1 = _mm512_sub_ps(_mm512_maskz_mov_ps(e11, m1), _mm512_maskz_mov_ps(e01, m0));
 }
 
+// floor(s) for s >= -2: truncation of s + 2, less one where s + 2 rounded up to an integer.
+PERCEPTCORE_AVX512 inline __m512i floor_from_minus_two(__m512 s, __m512 two, __m512i two_i) {
+  const __m512i f = _mm512_sub_epi32(_mm512_cvttps_epi32(_mm512_add_ps(s, two)), two_i);
+  const __mmask16 above = _mm512_cmp_ps_mask(_mm512_cvtepi32_ps(f), s, _CMP_GT_OQ);
+  return _mm512_mask_sub_epi32(f, above, f, _mm512_set1_epi32(1));
+}
+
 // Everything sixteen output pixels x .. x + 15 of row y need, in registers.
 struct Block {
   __mmask16 valid;  // lanes inside the row
@@ -116,14 +123,13 @@ PERCEPTCORE_AVX512 inline Block make_block(const float* flow_x, const float* flo
     k.dy1 = gy;
     k.dy0 = _mm512_sub_ps(zero, gy);
   } else {
-    // More than one pixel outside, every corner is outside; clamping keeps the int in range,
-    // and truncation of s + 2 >= 0 is floor.
+    // More than one pixel outside, every corner is outside; clamping keeps the int in range.
     const __m512 two = _mm512_set1_ps(2.0f);
     const __m512i two_i = _mm512_set1_epi32(2), zero_i = _mm512_setzero_si512();
     sx = _mm512_min_ps(_mm512_max_ps(sx, _mm512_set1_ps(-2.0f)), _mm512_add_ps(xmax, two));
     sy = _mm512_min_ps(_mm512_max_ps(sy, _mm512_set1_ps(-2.0f)), _mm512_add_ps(ymax, two));
-    const __m512i x0 = _mm512_sub_epi32(_mm512_cvttps_epi32(_mm512_add_ps(sx, two)), two_i);
-    const __m512i y0 = _mm512_sub_epi32(_mm512_cvttps_epi32(_mm512_add_ps(sy, two)), two_i);
+    const __m512i x0 = floor_from_minus_two(sx, two, two_i);
+    const __m512i y0 = floor_from_minus_two(sy, two, two_i);
     bx = _mm512_min_epi32(_mm512_max_epi32(x0, zero_i), Wm2);
     by = _mm512_min_epi32(_mm512_max_epi32(y0, zero_i), Hm2);
     zeros_axis(x0, _mm512_sub_ps(sx, _mm512_cvtepi32_ps(x0)), bx,
