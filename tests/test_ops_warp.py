@@ -144,15 +144,17 @@ def test_one_pixel_wide_image_takes_torch_path():
     np.testing.assert_allclose(perceptcore.warp(image, flow).numpy(), reference_warp(image, flow, "border"), atol=1e-12)
 
 
-def test_image_too_large_for_the_interleaved_copy_matches_pure_torch():
-    # The AVX-512 kernels copy the image interleaved, up to 64 MiB a thread; a larger image
-    # (here 2 groups of four channels x 1500 x 1500 pixels x 16 bytes = 72 MB) takes the
-    # portable kernels, on every CPU. Compared in float32 with the pure-torch path, which rounds
-    # the sample positions alike (far from the origin, float32 and float64 floor a few of them
-    # differently, and the flow's gradient jumps there).
+@pytest.mark.parametrize("channels, size", [(3, 800), (5, 1500)])
+def test_large_images_match_pure_torch(channels, size):
+    # The AVX-512 kernels copy the image interleaved, four channels to 16 bytes a pixel: per
+    # thread for the call only above 8 MiB (3 x 800 x 800: 10 MB), and not at all above 64 MiB
+    # (5 x 1500 x 1500, two groups of four: 72 MB), where the portable kernels take over.
+    # Compared in float32 with the pure-torch path, which rounds the sample positions alike (far
+    # from the origin, float32 and float64 floor a few of them differently, and the flow's
+    # gradient jumps there).
     torch.manual_seed(0)
-    image = torch.rand(1, 5, 1500, 1500)
-    flow = torch.randn(1, 2, 1500, 1500) * 3
+    image = torch.rand(1, channels, size, size)
+    flow = torch.randn(1, 2, size, size) * 3
     results = []
     for warp in (perceptcore.warp, _pure_torch.warp_bilinear):
         i, f = image.clone().requires_grad_(), flow.clone().requires_grad_()

@@ -16,8 +16,9 @@
 
 #include <algorithm>
 #include <cstdlib>
-#include <cstring>
 #include <limits>
+#include <memory>
+#include <utility>
 #include <vector>
 
 // GCC 12's own intrinsics headers trip this warning (their `__Y = __Y` placeholders).
@@ -186,14 +187,31 @@ inline __mmask16 pixel_vector_mask(std::int64_t pixels, int j) {
   return static_cast<__mmask16>((1u << (4 * n)) - 1);
 }
 
-// A per-thread buffer, kept across calls (the OpenMP workers live on) so that it is not paged in
-// afresh each time. slot tells apart the buffers one kernel needs at once.
-float* scratch(int slot, std::size_t floats) {
-  thread_local std::vector<float> buffers[2];
-  std::vector<float>& buffer = buffers[slot];
-  if (buffer.size() < floats) buffer.resize(floats);
-  return buffer.data();
-}
+// A kernel's working buffer. Up to kKeptBytes it is the thread's own, kept across calls (the
+// OpenMP workers live on) so that it is not paged in afresh each time; a larger one, for a large
+// image, lives for the call only, so that no thread holds on to it. slot tells apart the
+// buffers one kernel needs at once.
+class Scratch {
+ public:
+  static constexpr std::size_t kKeptBytes = std::size_t{8} << 20;
+
+  Scratch(int slot, std::size_t floats) {
+    if (floats * sizeof(float) > kKeptBytes) {
+      own_.reset(new float[floats]);  // uninitialised: only the rows the call fills are touched
+      data_ = own_.get();
+      return;
+    }
+    thread_local std::vector<float> kept[2];
+    std::vector<float>& buffer = kept[slot];
+    if (buffer.size() < floats) buffer.resize(floats);
+    data_ = buffer.data();
+  }
+  float* data() const { return data_; }
+
+ private:
+  std::unique_ptr<float[]> own_;
+  float* data_;
+};
 
 // Image channels in groups of four, [groups, H, W, 4], filled a row at a time on demand.
 class Interleaved {
@@ -351,7 +369,8 @@ PERCEPTCORE_AVX512 void warp_forward_rows_avx512(const float* image_b, const flo
                                                  std::int64_t y_end, std::int64_t C, std::int64_t H,
                                                  std::int64_t W, bool border) {
   const std::int64_t plane = H * W;
-  Interleaved source(image_b, C, H, W, scratch(0, static_cast<std::size_t>((C + 3) / 4 * plane * 4)));
+  const Scratch copy(0, static_cast<std::size_t>((C + 3) / 4 * plane * 4));
+  Interleaved source(image_b, C, H, W, copy.data());
   std::vector<BlockPlan>& plans = row_plans(W);
   for (std::int64_t y = y_begin; y < y_end; ++y) {
     const auto [first, last] = plan_row<false>(flow_b, y, H, W, border, plans.data());
@@ -381,9 +400,10 @@ PERCEPTCORE_AVX512 void warp_backward_item_avx512(const float* grad_b, const flo
                                                   std::int64_t H, std::int64_t W, bool border) {
   const std::int64_t plane = H * W;
   const auto floats = static_cast<std::size_t>((C + 3) / 4 * plane * 4);
-  Interleaved source(image_b, C, H, W, scratch(0, floats));
+  const Scratch copy(0, floats), gradient(1, floats);
+  Interleaved source(image_b, C, H, W, copy.data());
   // grad_image accumulates interleaved too, so that each corner's update is one 16-byte add.
-  float* accumulated = scratch(1, floats);
+  float* accumulated = gradient.data();
   std::fill(accumulated, accumulated + floats, 0.0f);
   std::vector<BlockPlan>& plans = row_plans(W);
   alignas(64) float grad_pixels[64];  // the block's grad_out, interleaved, for the scatter
