@@ -75,6 +75,17 @@ def test_matches_grid_sample(padding, dtype):
 
 
 @pytest.mark.parametrize("padding", PADDINGS)
+def test_gradients_match_grid_sample(padding):
+    for image, flow in sample_inputs(torch.float64, requires_grad=True):
+        grad_out = torch.randn_like(image)
+        ours = torch.autograd.grad(perceptcore.warp(image, flow, padding), (image, flow), grad_out)
+        out = F.grid_sample(image, flow_to_grid(flow), align_corners=True, padding_mode=padding)
+        theirs = torch.autograd.grad(out, (image, flow), grad_out)
+        for a, b in zip(ours, theirs):
+            torch.testing.assert_close(a, b, atol=1e-9, rtol=0)
+
+
+@pytest.mark.parametrize("padding", PADDINGS)
 def test_matches_numpy_reference_including_non_finite_flow(padding):
     for image, flow in sample_inputs(torch.float32)[:4]:
         flow[0, 0, 0, 0] = float("nan")
