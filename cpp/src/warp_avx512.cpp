@@ -197,7 +197,7 @@ class Scratch {
 
   Scratch(int slot, std::size_t floats) {
     if (floats * sizeof(float) > kKeptBytes) {
-      own_.reset(new float[floats]);  // uninitialised: only the rows the call fills are touched
+      own_.reset(new float[floats]);  // uninitialised: a forward call touches only the rows it samples
       data_ = own_.get();
       return;
     }
