@@ -202,6 +202,21 @@ def test_jacfwd_agrees_with_jacrev(padding):
         torch.testing.assert_close(a, b, atol=1e-12, rtol=0)
 
 
+@pytest.mark.parametrize("padding", PADDINGS)
+def test_float32_flow_tangents_match_float64(padding):
+    # jacfwd along the flow alone (the EKF's case) takes the float32 kernel for flow tangents.
+    for image, flow in sample_inputs(torch.float64):
+        flow[0, 0, 0, 0] = float("nan")
+        tangents = torch.randn(5, *flow.shape, dtype=torch.float64)
+        results = []
+        for dtype in (torch.float32, torch.float64):
+            i, f = image.to(dtype), flow.to(dtype)
+            jvp = torch.func.vmap(lambda t, i=i, f=f: torch.func.jvp(lambda v: perceptcore.warp(i, v, padding), (f,), (t,))[1])
+            results.append(jvp(tangents.to(dtype)))
+        assert torch.equal(results[0].isnan(), results[1].isnan())
+        torch.testing.assert_close(results[0].double().nan_to_num(), results[1].nan_to_num(), atol=5e-4, rtol=1e-4)
+
+
 def test_vmap_over_batched_primals_and_of_jacfwd():
     image, flow = sample_inputs(torch.float64)[1]
     images = torch.stack([image, image.flip(-1)])

@@ -274,6 +274,22 @@ void warp_bilinear_jvp(const T* image, const T* flow, const T* image_tangent,
   check_plane(H, W);
   const std::int64_t plane = H * W;
   const std::int64_t image_size = B * C * plane, flow_size = B * 2 * plane;
+  if constexpr (std::is_same_v<T, float>) {
+    if (image_tangent == nullptr && flow_tangent != nullptr && detail::warp_avx512_available() &&
+        detail::warp_avx512_fits(C, H, W)) {
+      parallel_for(B * H, num_threads, 8, [&](std::int64_t begin, std::int64_t end) {
+        for (std::int64_t row = begin; row < end;) {
+          const std::int64_t b = row / H, y_end = std::min(end - b * H, H);
+          detail::warp_flow_jvp_rows_avx512(image + b * C * plane, flow + b * 2 * plane,
+                                            flow_tangent + b * 2 * plane, flow_size, out + b * C * plane,
+                                            image_size, V, row - b * H, y_end, C, H, W,
+                                            padding == Padding::Border);
+          row = b * H + y_end;
+        }
+      });
+      return;
+    }
+  }
   parallel_for(B * H, num_threads, 8, [&](std::int64_t begin, std::int64_t end) {
     RowPlan<T> plan(W);
     for (std::int64_t row = begin; row < end; ++row) {

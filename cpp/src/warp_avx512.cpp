@@ -21,8 +21,9 @@
 #include <utility>
 #include <vector>
 
-// GCC 12's own intrinsics headers trip this warning (their `__Y = __Y` placeholders).
+// GCC 12's own intrinsics headers trip these warnings (their `__Y = __Y` placeholders).
 #pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
+#pragma GCC diagnostic ignored "-Wuninitialized"
 
 #define PERCEPTCORE_AVX512 __attribute__((target("avx512f,fma")))
 
@@ -283,14 +284,22 @@ PERCEPTCORE_AVX512 inline __m512 two_lanes(const float* a, const float* b) {
   return _mm512_castpd_ps(_mm512_insertf64x4(low, _mm256_castps_pd(_mm256_loadu_ps(b)), 1));
 }
 
+// One kind of a block's corner vectors (weights or derivatives: a plan's w, ax or ay) in registers.
+struct Corners {
+  __m512 v[4];
+  PERCEPTCORE_AVX512 explicit Corners(const float (&corners)[4][16]) {
+    for (int c = 0; c < 4; ++c) v[c] = _mm512_load_ps(corners[c]);
+  }
+};
+
 // Sum over the four corners of weight[corner] times the corner's values, for lanes i and i + 1,
 // with top and bottom from two_lanes; the left and right corners' shares are still apart (fold).
-PERCEPTCORE_AVX512 inline __m512 combine_two_lanes(__m512 top, __m512 bottom, const __m512 (&weight)[4], int i) {
+PERCEPTCORE_AVX512 inline __m512 combine_two_lanes(__m512 top, __m512 bottom, const Corners& weight, int i) {
   // Lane i's left weight four times, its right weight four times, then lane i + 1's.
   const __m512i pattern = _mm512_setr_epi32(0, 0, 0, 0, 16, 16, 16, 16, 1, 1, 1, 1, 17, 17, 17, 17);
   const __m512i at = _mm512_add_epi32(_mm512_set1_epi32(i), pattern);
-  return _mm512_fmadd_ps(_mm512_permutex2var_ps(weight[0], at, weight[1]), top,
-                         _mm512_mul_ps(_mm512_permutex2var_ps(weight[2], at, weight[3]), bottom));
+  return _mm512_fmadd_ps(_mm512_permutex2var_ps(weight.v[0], at, weight.v[1]), top,
+                         _mm512_mul_ps(_mm512_permutex2var_ps(weight.v[2], at, weight.v[3]), bottom));
 }
 
 // Four lanes' combine_two_lanes results (lanes i, i + 1 and i + 2, i + 3) folded into the layout
@@ -309,6 +318,30 @@ struct TwoLanes {
     bottom = two_lanes(a + 4 * W, b + 4 * W);
   }
 };
+
+// A block's sixteen samples, the sum over corners of weight times value, in interleave's layout:
+// p[j] holds lanes 4j .. 4j + 3, four channels each.
+PERCEPTCORE_AVX512 inline void sample_block(const float* values, const std::int32_t* base, const Corners& weight,
+                                            std::int64_t W, __m512 (&p)[4]) {
+  for (int j = 0; j < 4; ++j) {
+    const TwoLanes first(values, base, 4 * j, W), second(values, base, 4 * j + 2, W);
+    p[j] = fold(combine_two_lanes(first.top, first.bottom, weight, 4 * j),
+                combine_two_lanes(second.top, second.bottom, weight, 4 * j + 2));
+  }
+}
+
+// The samples' derivatives along x (from ax) and y (from ay), from one set of loads.
+PERCEPTCORE_AVX512 inline void sample_block_derivatives(const float* values, const std::int32_t* base,
+                                                        const Corners& ax, const Corners& ay, std::int64_t W,
+                                                        __m512 (&qx)[4], __m512 (&qy)[4]) {
+  for (int j = 0; j < 4; ++j) {
+    const TwoLanes first(values, base, 4 * j, W), second(values, base, 4 * j + 2, W);
+    qx[j] = fold(combine_two_lanes(first.top, first.bottom, ax, 4 * j),
+                 combine_two_lanes(second.top, second.bottom, ax, 4 * j + 2));
+    qy[j] = fold(combine_two_lanes(first.top, first.bottom, ay, 4 * j),
+                 combine_two_lanes(second.top, second.bottom, ay, 4 * j + 2));
+  }
+}
 
 // Pass one over an output row: what each block of sixteen pixels needs, computed in registers and
 // kept for pass two, which samples. Apart, each pass has short dependency chains and the CPU
@@ -377,16 +410,10 @@ PERCEPTCORE_AVX512 void warp_forward_rows_avx512(const float* image_b, const flo
     source.cover(first, last);
     for (std::int64_t x = 0; x < W; x += 16) {
       const BlockPlan& plan = plans[static_cast<std::size_t>(x / 16)];
-      const __m512 w[4] = {_mm512_load_ps(plan.w[0]), _mm512_load_ps(plan.w[1]), _mm512_load_ps(plan.w[2]),
-                           _mm512_load_ps(plan.w[3])};
+      const Corners w(plan.w);
       for (std::int64_t g = 0; g < source.groups(); ++g) {
-        const float* values = source.group(g);
         __m512 p[4], c[4];
-        for (int j = 0; j < 4; ++j) {
-          const TwoLanes first(values, plan.base, 4 * j, W), second(values, plan.base, 4 * j + 2, W);
-          p[j] = fold(combine_two_lanes(first.top, first.bottom, w, 4 * j),
-                      combine_two_lanes(second.top, second.bottom, w, 4 * j + 2));
-        }
+        sample_block(source.group(g), plan.base, w, W, p);
         deinterleave(p, c);
         store_channels(c, g, C, plane, out_b + y * W + x, plan.valid);
       }
@@ -412,10 +439,7 @@ PERCEPTCORE_AVX512 void warp_backward_item_avx512(const float* grad_b, const flo
     source.cover(first, last);
     for (std::int64_t x = 0; x < W; x += 16) {
       const BlockPlan& plan = plans[static_cast<std::size_t>(x / 16)];
-      const __m512 ax[4] = {_mm512_load_ps(plan.ax[0]), _mm512_load_ps(plan.ax[1]), _mm512_load_ps(plan.ax[2]),
-                            _mm512_load_ps(plan.ax[3])};
-      const __m512 ay[4] = {_mm512_load_ps(plan.ay[0]), _mm512_load_ps(plan.ay[1]), _mm512_load_ps(plan.ay[2]),
-                            _mm512_load_ps(plan.ay[3])};
+      const Corners ax(plan.ax), ay(plan.ay);
       __m512 sum_x = _mm512_setzero_ps(), sum_y = _mm512_setzero_ps();
       for (std::int64_t g = 0; g < source.groups(); ++g) {
         const float* values = source.group(g);
@@ -429,12 +453,10 @@ PERCEPTCORE_AVX512 void warp_backward_item_avx512(const float* grad_b, const flo
         for (int j = 0; j < 4; ++j) _mm512_store_ps(grad_pixels + 16 * j, p[j]);
         // d out / d sx and d sy, channel by channel, for four lanes at a time.
         __m512 qx[4], qy[4];
+        sample_block_derivatives(values, plan.base, ax, ay, W, qx, qy);
         for (int j = 0; j < 4; ++j) {
-          const TwoLanes first(values, plan.base, 4 * j, W), second(values, plan.base, 4 * j + 2, W);
-          qx[j] = _mm512_mul_ps(fold(combine_two_lanes(first.top, first.bottom, ax, 4 * j),
-                                     combine_two_lanes(second.top, second.bottom, ax, 4 * j + 2)), p[j]);
-          qy[j] = _mm512_mul_ps(fold(combine_two_lanes(first.top, first.bottom, ay, 4 * j),
-                                     combine_two_lanes(second.top, second.bottom, ay, 4 * j + 2)), p[j]);
+          qx[j] = _mm512_mul_ps(qx[j], p[j]);
+          qy[j] = _mm512_mul_ps(qy[j], p[j]);
         }
         deinterleave(qx, c);
         sum_x = _mm512_add_ps(sum_x, _mm512_add_ps(_mm512_add_ps(c[0], c[1]), _mm512_add_ps(c[2], c[3])));
@@ -472,6 +494,40 @@ PERCEPTCORE_AVX512 void warp_backward_item_avx512(const float* grad_b, const flo
   }
 }
 
+PERCEPTCORE_AVX512 void warp_flow_jvp_rows_avx512(const float* image_b, const float* flow_b,
+                                                  const float* flow_tangent_b, std::int64_t flow_stride,
+                                                  float* out_b, std::int64_t out_stride, std::int64_t V,
+                                                  std::int64_t y_begin, std::int64_t y_end, std::int64_t C,
+                                                  std::int64_t H, std::int64_t W, bool border) {
+  const std::int64_t plane = H * W;
+  const Scratch copy(0, static_cast<std::size_t>((C + 3) / 4 * plane * 4));
+  Interleaved source(image_b, C, H, W, copy.data());
+  std::vector<BlockPlan>& plans = row_plans(W);
+  for (std::int64_t y = y_begin; y < y_end; ++y) {
+    const auto [first, last] = plan_row<true>(flow_b, y, H, W, border, plans.data());
+    source.cover(first, last);
+    for (std::int64_t x = 0; x < W; x += 16) {
+      const BlockPlan& plan = plans[static_cast<std::size_t>(x / 16)];
+      const Corners ax(plan.ax), ay(plan.ay);
+      for (std::int64_t g = 0; g < source.groups(); ++g) {
+        // d out / d sx and d sy per channel, sixteen lanes a vector.
+        __m512 qx[4], qy[4], dx[4], dy[4];
+        sample_block_derivatives(source.group(g), plan.base, ax, ay, W, qx, qy);
+        deinterleave(qx, dx);
+        deinterleave(qy, dy);
+        for (std::int64_t v = 0; v < V; ++v) {
+          const float* tangent = flow_tangent_b + v * flow_stride + y * W + x;
+          const __m512 tx = _mm512_maskz_loadu_ps(plan.valid, tangent);
+          const __m512 ty = _mm512_maskz_loadu_ps(plan.valid, tangent + plane);
+          __m512 c[4];
+          for (int i = 0; i < 4; ++i) c[i] = _mm512_fmadd_ps(dx[i], tx, _mm512_mul_ps(dy[i], ty));
+          store_channels(c, g, C, plane, out_b + v * out_stride + y * W + x, plan.valid);
+        }
+      }
+    }
+  }
+}
+
 }  // namespace perceptcore::detail
 
 #else
@@ -483,6 +539,9 @@ void warp_forward_rows_avx512(const float*, const float*, float*, std::int64_t, 
                               std::int64_t, std::int64_t, std::int64_t, bool) {}
 void warp_backward_item_avx512(const float*, const float*, const float*, float*, float*,
                                std::int64_t, std::int64_t, std::int64_t, bool) {}
+void warp_flow_jvp_rows_avx512(const float*, const float*, const float*, std::int64_t, float*, std::int64_t,
+                               std::int64_t, std::int64_t, std::int64_t, std::int64_t, std::int64_t,
+                               std::int64_t, bool) {}
 }  // namespace perceptcore::detail
 
 #endif

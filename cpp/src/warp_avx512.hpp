@@ -25,4 +25,13 @@ void warp_backward_item_avx512(const float* grad_b, const float* image_b, const 
                                float* grad_image_b, float* grad_flow_b, std::int64_t C,
                                std::int64_t H, std::int64_t W, bool border);
 
+// The forward-mode derivative along V flow tangents (no image tangent) of output rows
+// [y_begin, y_end) of one batch item: out_v = d out / d flow . flow_tangent_v, with
+// flow_tangent_b + v * flow_stride the item's tangent v [2, H, W] and out_b + v * out_stride its
+// output [C, H, W].
+void warp_flow_jvp_rows_avx512(const float* image_b, const float* flow_b, const float* flow_tangent_b,
+                               std::int64_t flow_stride, float* out_b, std::int64_t out_stride,
+                               std::int64_t V, std::int64_t y_begin, std::int64_t y_end, std::int64_t C,
+                               std::int64_t H, std::int64_t W, bool border);
+
 }  // namespace perceptcore::detail

@@ -210,9 +210,14 @@ class _Warp(torch.autograd.Function):
         ctx.save_for_backward(image, flow)
         ctx.save_for_forward(image, flow)
         ctx.padding = padding
+        # A tangent of an input that has none stays None, not zeros: the kernels then skip it
+        # (jacfwd through a k-NN model differentiates the flow only, never the reference images).
+        ctx.set_materialize_grads(False)
 
     @staticmethod
     def backward(ctx, grad_out):
+        if grad_out is None:  # not materialised (see setup_context): nothing flows back
+            return None, None, None
         return _warp_backward(ctx, grad_out)
 
     @staticmethod
