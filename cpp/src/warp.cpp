@@ -170,6 +170,17 @@ void gather_row(const T* plane, const RowPlan<T>& plan, std::int64_t W, T* out) 
                     plan.weight[2].data(), plan.weight[3].data(), W, out);
 }
 
+// Calls fn(b, y_begin, y_end) for each batch item's share [y_begin, y_end) of the rows
+// [begin, end) of a B * H row range.
+template <class Fn>
+void for_each_item_rows(std::int64_t begin, std::int64_t end, std::int64_t H, Fn&& fn) {
+  for (std::int64_t row = begin; row < end;) {
+    const std::int64_t b = row / H, y_end = std::min(end - b * H, H);
+    fn(b, row - b * H, y_end);
+    row = b * H + y_end;
+  }
+}
+
 void check_plane(std::int64_t H, std::int64_t W) {
   if (H < 2 || W < 2) throw std::invalid_argument("warp: image height and width must be >= 2");
   if (H * W >= (std::int64_t{1} << 31)) throw std::invalid_argument("warp: H * W must be < 2^31");
@@ -185,14 +196,11 @@ void warp_bilinear(const T* image, const T* flow, T* out, std::int64_t B, std::i
   if constexpr (std::is_same_v<T, float>) {
     if (detail::warp_avx512_available() && detail::warp_avx512_fits(C, H, W)) {
       parallel_for(B * H, num_threads, 8, [&](std::int64_t begin, std::int64_t end) {
-        // The chunk's rows, one batch item at a time.
-        for (std::int64_t row = begin; row < end;) {
-          const std::int64_t b = row / H, y_end = std::min(end - b * H, H);
+        for_each_item_rows(begin, end, H, [&](std::int64_t b, std::int64_t y_begin, std::int64_t y_end) {
           detail::warp_forward_rows_avx512(image + b * C * plane, flow + b * 2 * plane,
-                                           out + b * C * plane, row - b * H, y_end, C, H, W,
+                                           out + b * C * plane, y_begin, y_end, C, H, W,
                                            padding == Padding::Border);
-          row = b * H + y_end;
-        }
+        });
       });
       return;
     }
@@ -278,14 +286,12 @@ void warp_bilinear_jvp(const T* image, const T* flow, const T* image_tangent,
     if (image_tangent == nullptr && flow_tangent != nullptr && detail::warp_avx512_available() &&
         detail::warp_avx512_fits(C, H, W)) {
       parallel_for(B * H, num_threads, 8, [&](std::int64_t begin, std::int64_t end) {
-        for (std::int64_t row = begin; row < end;) {
-          const std::int64_t b = row / H, y_end = std::min(end - b * H, H);
+        for_each_item_rows(begin, end, H, [&](std::int64_t b, std::int64_t y_begin, std::int64_t y_end) {
           detail::warp_flow_jvp_rows_avx512(image + b * C * plane, flow + b * 2 * plane,
                                             flow_tangent + b * 2 * plane, flow_size, out + b * C * plane,
-                                            image_size, V, row - b * H, y_end, C, H, W,
+                                            image_size, V, y_begin, y_end, C, H, W,
                                             padding == Padding::Border);
-          row = b * H + y_end;
-        }
+        });
       });
       return;
     }

@@ -37,8 +37,17 @@ bool warp_avx512_available() {
   return available;
 }
 
+namespace {
+
+// Floats of the interleaved copy of a [C, H, W] image: groups of four channels, 16 bytes a pixel.
+std::size_t interleaved_floats(std::int64_t C, std::int64_t H, std::int64_t W) {
+  return static_cast<std::size_t>((C + 3) / 4 * H * W * 4);
+}
+
+}  // namespace
+
 bool warp_avx512_fits(std::int64_t C, std::int64_t H, std::int64_t W) {
-  return (C + 3) / 4 * H * W * 4 * sizeof(float) <= kInterleavedBytesMax;
+  return interleaved_floats(C, H, W) * sizeof(float) <= kInterleavedBytesMax;
 }
 
 namespace {
@@ -79,7 +88,7 @@ struct Block {
   __m512 px0, px1, py0, py1;  // axis weights of the neighbourhood's pixels
   __m512 dx0, dx1, dy0, dy1;  // their derivatives along the sample's x and y (with clamp gradient)
   __m512i rows;  // the neighbourhoods' top rows
-  alignas(64) std::int32_t base[16];  // neighbourhood base offsets, in pixels
+  __m512i base;  // neighbourhood base offsets, in pixels
 };
 
 PERCEPTCORE_AVX512 inline Block make_block(const float* flow_x, const float* flow_y,
@@ -150,8 +159,7 @@ PERCEPTCORE_AVX512 inline Block make_block(const float* flow_x, const float* flo
   by = _mm512_mask_min_epi32(by, static_cast<__mmask16>(~k.live), by,
                              _mm512_set1_epi32(static_cast<int>(y)));
   k.rows = by;
-  const __m512i base = _mm512_add_epi32(_mm512_mullo_epi32(by, _mm512_set1_epi32(static_cast<int>(W))), bx);
-  _mm512_store_si512(k.base, base);
+  k.base = _mm512_add_epi32(_mm512_mullo_epi32(by, _mm512_set1_epi32(static_cast<int>(W))), bx);
   return k;
 }
 
@@ -368,7 +376,7 @@ PERCEPTCORE_AVX512 std::pair<std::int64_t, std::int64_t> plan_row(const float* f
     high = _mm512_max_epi32(high, k.rows);
     BlockPlan& plan = plans[x / 16];
     plan.valid = k.valid;
-    _mm512_store_si512(plan.base, _mm512_load_si512(k.base));
+    _mm512_store_si512(plan.base, k.base);
     const __m512 w[4] = {_mm512_mul_ps(k.px0, k.py0), _mm512_mul_ps(k.px1, k.py0), _mm512_mul_ps(k.px0, k.py1),
                          _mm512_mul_ps(k.px1, k.py1)};
     if (kBackward) {
@@ -395,6 +403,20 @@ std::vector<BlockPlan>& row_plans(std::int64_t W) {
   return plans;
 }
 
+// For output rows [y_begin, y_end): plans each row, makes the rows its samples touch available in
+// source, then calls block(plan, x, y) for each block of sixteen pixels.
+template <bool kBackward, class Block>
+PERCEPTCORE_AVX512 inline void for_each_planned_block(Interleaved& source, const float* flow_b, std::int64_t y_begin,
+                                                      std::int64_t y_end, std::int64_t H, std::int64_t W,
+                                                      bool border, Block&& block) {
+  std::vector<BlockPlan>& plans = row_plans(W);
+  for (std::int64_t y = y_begin; y < y_end; ++y) {
+    const auto [first, last] = plan_row<kBackward>(flow_b, y, H, W, border, plans.data());
+    source.cover(first, last);
+    for (std::int64_t x = 0; x < W; x += 16) block(plans[static_cast<std::size_t>(x / 16)], x, y);
+  }
+}
+
 }  // namespace
 
 PERCEPTCORE_AVX512 void warp_forward_rows_avx512(const float* image_b, const float* flow_b,
@@ -402,23 +424,19 @@ PERCEPTCORE_AVX512 void warp_forward_rows_avx512(const float* image_b, const flo
                                                  std::int64_t y_end, std::int64_t C, std::int64_t H,
                                                  std::int64_t W, bool border) {
   const std::int64_t plane = H * W;
-  const Scratch copy(0, static_cast<std::size_t>((C + 3) / 4 * plane * 4));
+  const Scratch copy(0, interleaved_floats(C, H, W));
   Interleaved source(image_b, C, H, W, copy.data());
-  std::vector<BlockPlan>& plans = row_plans(W);
-  for (std::int64_t y = y_begin; y < y_end; ++y) {
-    const auto [first, last] = plan_row<false>(flow_b, y, H, W, border, plans.data());
-    source.cover(first, last);
-    for (std::int64_t x = 0; x < W; x += 16) {
-      const BlockPlan& plan = plans[static_cast<std::size_t>(x / 16)];
-      const Corners w(plan.w);
-      for (std::int64_t g = 0; g < source.groups(); ++g) {
-        __m512 p[4], c[4];
-        sample_block(source.group(g), plan.base, w, W, p);
-        deinterleave(p, c);
-        store_channels(c, g, C, plane, out_b + y * W + x, plan.valid);
-      }
-    }
-  }
+  for_each_planned_block<false>(
+      source, flow_b, y_begin, y_end, H, W, border,
+      [&](const BlockPlan& plan, std::int64_t x, std::int64_t y) PERCEPTCORE_AVX512 {
+        const Corners w(plan.w);
+        for (std::int64_t g = 0; g < source.groups(); ++g) {
+          __m512 p[4], c[4];
+          sample_block(source.group(g), plan.base, w, W, p);
+          deinterleave(p, c);
+          store_channels(c, g, C, plane, out_b + y * W + x, plan.valid);
+        }
+      });
 }
 
 PERCEPTCORE_AVX512 void warp_backward_item_avx512(const float* grad_b, const float* image_b,
@@ -426,61 +444,57 @@ PERCEPTCORE_AVX512 void warp_backward_item_avx512(const float* grad_b, const flo
                                                   float* grad_flow_b, std::int64_t C,
                                                   std::int64_t H, std::int64_t W, bool border) {
   const std::int64_t plane = H * W;
-  const auto floats = static_cast<std::size_t>((C + 3) / 4 * plane * 4);
+  const std::size_t floats = interleaved_floats(C, H, W);
   const Scratch copy(0, floats), gradient(1, floats);
   Interleaved source(image_b, C, H, W, copy.data());
   // grad_image accumulates interleaved too, so that each corner's update is one 16-byte add.
   float* accumulated = gradient.data();
   std::fill(accumulated, accumulated + floats, 0.0f);
-  std::vector<BlockPlan>& plans = row_plans(W);
   alignas(64) float grad_pixels[64];  // the block's grad_out, interleaved, for the scatter
-  for (std::int64_t y = 0; y < H; ++y) {
-    const auto [first, last] = plan_row<true>(flow_b, y, H, W, border, plans.data());
-    source.cover(first, last);
-    for (std::int64_t x = 0; x < W; x += 16) {
-      const BlockPlan& plan = plans[static_cast<std::size_t>(x / 16)];
-      const Corners ax(plan.ax), ay(plan.ay);
-      __m512 sum_x = _mm512_setzero_ps(), sum_y = _mm512_setzero_ps();
-      for (std::int64_t g = 0; g < source.groups(); ++g) {
-        const float* values = source.group(g);
-        float* grads = accumulated + g * plane * 4;
-        __m512 c[4], p[4];
-        for (int i = 0; i < 4; ++i) {
-          const std::int64_t ch = 4 * g + i;
-          c[i] = ch < C ? _mm512_maskz_loadu_ps(plan.valid, grad_b + ch * plane + y * W + x) : _mm512_setzero_ps();
-        }
-        interleave(c, p);
-        for (int j = 0; j < 4; ++j) _mm512_store_ps(grad_pixels + 16 * j, p[j]);
-        // d out / d sx and d sy, channel by channel, for four lanes at a time.
-        __m512 qx[4], qy[4];
-        sample_block_derivatives(values, plan.base, ax, ay, W, qx, qy);
-        for (int j = 0; j < 4; ++j) {
-          qx[j] = _mm512_mul_ps(qx[j], p[j]);
-          qy[j] = _mm512_mul_ps(qy[j], p[j]);
-        }
-        deinterleave(qx, c);
-        sum_x = _mm512_add_ps(sum_x, _mm512_add_ps(_mm512_add_ps(c[0], c[1]), _mm512_add_ps(c[2], c[3])));
-        deinterleave(qy, c);
-        sum_y = _mm512_add_ps(sum_y, _mm512_add_ps(_mm512_add_ps(c[0], c[1]), _mm512_add_ps(c[2], c[3])));
-        // The scatter can hit one pixel from several lanes, so it is in order. Neighbouring
-        // lanes often share a corner pixel; even lanes go before odd ones so that an add does
-        // not wait on the store just before it.
-        for (int parity = 0; parity < 2; ++parity) {
-          for (int i = parity; i < 16; i += 2) {
-            const __m128 g4 = _mm_load_ps(grad_pixels + 4 * i);
-            float* q = grads + 4 * std::int64_t{plan.base[i]};
-            _mm_storeu_ps(q, _mm_fmadd_ps(_mm_broadcast_ss(&plan.w[0][i]), g4, _mm_loadu_ps(q)));
-            _mm_storeu_ps(q + 4, _mm_fmadd_ps(_mm_broadcast_ss(&plan.w[1][i]), g4, _mm_loadu_ps(q + 4)));
-            _mm_storeu_ps(q + 4 * W, _mm_fmadd_ps(_mm_broadcast_ss(&plan.w[2][i]), g4, _mm_loadu_ps(q + 4 * W)));
-            _mm_storeu_ps(q + 4 * W + 4,
-                          _mm_fmadd_ps(_mm_broadcast_ss(&plan.w[3][i]), g4, _mm_loadu_ps(q + 4 * W + 4)));
+  for_each_planned_block<true>(
+      source, flow_b, 0, H, H, W, border,
+      [&](const BlockPlan& plan, std::int64_t x, std::int64_t y) PERCEPTCORE_AVX512 {
+        const Corners ax(plan.ax), ay(plan.ay);
+        __m512 sum_x = _mm512_setzero_ps(), sum_y = _mm512_setzero_ps();
+        for (std::int64_t g = 0; g < source.groups(); ++g) {
+          const float* values = source.group(g);
+          float* grads = accumulated + g * plane * 4;
+          __m512 c[4], p[4];
+          for (int i = 0; i < 4; ++i) {
+            const std::int64_t ch = 4 * g + i;
+            c[i] = ch < C ? _mm512_maskz_loadu_ps(plan.valid, grad_b + ch * plane + y * W + x) : _mm512_setzero_ps();
+          }
+          interleave(c, p);
+          for (int j = 0; j < 4; ++j) _mm512_store_ps(grad_pixels + 16 * j, p[j]);
+          // d out / d sx and d sy, channel by channel, for four lanes at a time.
+          __m512 qx[4], qy[4];
+          sample_block_derivatives(values, plan.base, ax, ay, W, qx, qy);
+          for (int j = 0; j < 4; ++j) {
+            qx[j] = _mm512_mul_ps(qx[j], p[j]);
+            qy[j] = _mm512_mul_ps(qy[j], p[j]);
+          }
+          deinterleave(qx, c);
+          sum_x = _mm512_add_ps(sum_x, _mm512_add_ps(_mm512_add_ps(c[0], c[1]), _mm512_add_ps(c[2], c[3])));
+          deinterleave(qy, c);
+          sum_y = _mm512_add_ps(sum_y, _mm512_add_ps(_mm512_add_ps(c[0], c[1]), _mm512_add_ps(c[2], c[3])));
+          // The scatter can hit one pixel from several lanes, so it is in order. Neighbouring
+          // lanes often share a corner pixel; even lanes go before odd ones so that an add does
+          // not wait on the store just before it.
+          for (int parity = 0; parity < 2; ++parity) {
+            for (int i = parity; i < 16; i += 2) {
+              const __m128 g4 = _mm_load_ps(grad_pixels + 4 * i);
+              float* q = grads + 4 * std::int64_t{plan.base[i]};
+              _mm_storeu_ps(q, _mm_fmadd_ps(_mm_broadcast_ss(&plan.w[0][i]), g4, _mm_loadu_ps(q)));
+              _mm_storeu_ps(q + 4, _mm_fmadd_ps(_mm_broadcast_ss(&plan.w[1][i]), g4, _mm_loadu_ps(q + 4)));
+              _mm_storeu_ps(q + 4 * W, _mm_fmadd_ps(_mm_broadcast_ss(&plan.w[2][i]), g4, _mm_loadu_ps(q + 4 * W)));
+              _mm_storeu_ps(q + 4 * W + 4,
+                            _mm_fmadd_ps(_mm_broadcast_ss(&plan.w[3][i]), g4, _mm_loadu_ps(q + 4 * W + 4)));
+            }
           }
         }
-      }
-      _mm512_mask_storeu_ps(grad_flow_b + y * W + x, plan.valid, sum_x);
-      _mm512_mask_storeu_ps(grad_flow_b + plane + y * W + x, plan.valid, sum_y);
-    }
-  }
+        _mm512_mask_storeu_ps(grad_flow_b + y * W + x, plan.valid, sum_x);
+        _mm512_mask_storeu_ps(grad_flow_b + plane + y * W + x, plan.valid, sum_y);
+      });
   // Back to planes.
   for (std::int64_t g = 0; g < (C + 3) / 4; ++g) {
     const float* from = accumulated + g * plane * 4;
@@ -500,32 +514,28 @@ PERCEPTCORE_AVX512 void warp_flow_jvp_rows_avx512(const float* image_b, const fl
                                                   std::int64_t y_begin, std::int64_t y_end, std::int64_t C,
                                                   std::int64_t H, std::int64_t W, bool border) {
   const std::int64_t plane = H * W;
-  const Scratch copy(0, static_cast<std::size_t>((C + 3) / 4 * plane * 4));
+  const Scratch copy(0, interleaved_floats(C, H, W));
   Interleaved source(image_b, C, H, W, copy.data());
-  std::vector<BlockPlan>& plans = row_plans(W);
-  for (std::int64_t y = y_begin; y < y_end; ++y) {
-    const auto [first, last] = plan_row<true>(flow_b, y, H, W, border, plans.data());
-    source.cover(first, last);
-    for (std::int64_t x = 0; x < W; x += 16) {
-      const BlockPlan& plan = plans[static_cast<std::size_t>(x / 16)];
-      const Corners ax(plan.ax), ay(plan.ay);
-      for (std::int64_t g = 0; g < source.groups(); ++g) {
-        // d out / d sx and d sy per channel, sixteen lanes a vector.
-        __m512 qx[4], qy[4], dx[4], dy[4];
-        sample_block_derivatives(source.group(g), plan.base, ax, ay, W, qx, qy);
-        deinterleave(qx, dx);
-        deinterleave(qy, dy);
-        for (std::int64_t v = 0; v < V; ++v) {
-          const float* tangent = flow_tangent_b + v * flow_stride + y * W + x;
-          const __m512 tx = _mm512_maskz_loadu_ps(plan.valid, tangent);
-          const __m512 ty = _mm512_maskz_loadu_ps(plan.valid, tangent + plane);
-          __m512 c[4];
-          for (int i = 0; i < 4; ++i) c[i] = _mm512_fmadd_ps(dx[i], tx, _mm512_mul_ps(dy[i], ty));
-          store_channels(c, g, C, plane, out_b + v * out_stride + y * W + x, plan.valid);
+  for_each_planned_block<true>(
+      source, flow_b, y_begin, y_end, H, W, border,
+      [&](const BlockPlan& plan, std::int64_t x, std::int64_t y) PERCEPTCORE_AVX512 {
+        const Corners ax(plan.ax), ay(plan.ay);
+        for (std::int64_t g = 0; g < source.groups(); ++g) {
+          // d out / d sx and d sy per channel, sixteen lanes a vector.
+          __m512 qx[4], qy[4], dx[4], dy[4];
+          sample_block_derivatives(source.group(g), plan.base, ax, ay, W, qx, qy);
+          deinterleave(qx, dx);
+          deinterleave(qy, dy);
+          for (std::int64_t v = 0; v < V; ++v) {
+            const float* tangent = flow_tangent_b + v * flow_stride + y * W + x;
+            const __m512 tx = _mm512_maskz_loadu_ps(plan.valid, tangent);
+            const __m512 ty = _mm512_maskz_loadu_ps(plan.valid, tangent + plane);
+            __m512 c[4];
+            for (int i = 0; i < 4; ++i) c[i] = _mm512_fmadd_ps(dx[i], tx, _mm512_mul_ps(dy[i], ty));
+            store_channels(c, g, C, plane, out_b + v * out_stride + y * W + x, plan.valid);
+          }
         }
-      }
-    }
-  }
+      });
 }
 
 }  // namespace perceptcore::detail
