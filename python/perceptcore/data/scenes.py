@@ -258,3 +258,14 @@ class Renderer:
 
     def close(self) -> None:
         self.p.disconnect()
+
+
+def renderer_for(attrs: dict, size: int | None = None) -> Renderer | None:
+    """The simulator that rendered a store with these attributes (``PerceptDataset.attrs``), at
+    its size or at ``size``; None for recorded data."""
+    source = attrs.get("source", {})
+    if source.get("generator") != "perceptcore data generate":
+        return None
+    spec = make_scene(source["scene"], occluder=bool(source.get("occluder")), urdf=source.get("urdf"),
+                      joints=source.get("joints"))  # fmt: skip
+    return Renderer(spec, int(size if size is not None else source["size"]))

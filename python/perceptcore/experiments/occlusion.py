@@ -24,6 +24,7 @@ from tqdm import tqdm
 
 from .._io import write_png, write_results
 from ..data import open as open_dataset
+from ..data.scenes import renderer_for
 from ..models.checkpoint import load_model
 from ..models.forward import KNNFlow
 from ..occlusion import flow_between, round_trip_errors, symmetry_errors
@@ -34,18 +35,6 @@ from .training import resolve_device
 THRESHOLDS = (0.25, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0)
 SLACKS = (0, 1)
 MOVING = 0.5  # flow length (pixels) that marks a robot pixel where the store has no masks
-
-
-def _renderer(store):
-    """The simulator that rendered a store, or None for recorded data."""
-    source = store.attrs.get("source", {})
-    if source.get("generator") != "perceptcore data generate":
-        return None
-    from ..data.scenes import Renderer, make_scene
-
-    spec = make_scene(source["scene"], occluder=bool(source.get("occluder")), urdf=source.get("urdf"),
-                      joints=source.get("joints"))  # fmt: skip
-    return Renderer(spec, int(source["size"]))
 
 
 def _pairs(store, split: str, count: int, rng: np.random.Generator) -> list[tuple[int, int]]:
@@ -132,7 +121,7 @@ def occlusion_experiment(forward_run: str | os.PathLike, data: str | os.PathLike
     if store.states.shape[1] != model.dof or store.image_size[0] != model.image_size:
         raise ValueError(f"{str(data)!r} has {store.states.shape[1]} joints and {store.image_size[0]}px images; the "
                          f"model takes {model.dof} joints and {model.image_size}px")  # fmt: skip
-    renderer = _renderer(store)
+    renderer = renderer_for(store.attrs)
     rng = np.random.default_rng(seed)
     tune = renderer is not None and (threshold is None or slack is None)
     chosen = SLACKS if tune and slack is None else (0 if slack is None else int(slack),)
