@@ -32,6 +32,8 @@ def add_data_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--test", type=int, default=1000)
     p.add_argument("--val", type=int, default=500)
     p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--supersample", type=int, default=1,
+                   help="colour samples per pixel side when rendering (default 1; 4 is what a camera's pixel area gives)")
     p.add_argument("--precision", choices=PRECISIONS, default="bf16",
                    help="training precision (default bf16: this machine has AMX-BF16, which doubles the inverse "
                         "CNN's samples/s; use fp32 on CPUs without)")  # fmt: skip
@@ -43,10 +45,11 @@ def uniform_data(folder: Path, scene: str, args: argparse.Namespace, occluder: b
     folder.mkdir(parents=True, exist_ok=True)
     data = folder / "data.h5"
     total = args.train + args.reference + args.test + args.val
-    if not data.is_file() or info(data)["frames"] != total:
+    if not data.is_file() or info(data)["frames"] != total or \
+            info(data)["source"].get("supersample", 1) != args.supersample:  # fmt: skip
         splits = f"reference={args.reference},train={args.train},val={args.val},test={args.test}"
         sim.generate(data, scene=scene, mode="uniform", n=total, size=64, seed=4 if occluder else 0, occluder=occluder,
-                     workers=args.workers, splits=splits)  # fmt: skip
+                     workers=args.workers, splits=splits, supersample=args.supersample)  # fmt: skip
     return data
 
 

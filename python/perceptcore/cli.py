@@ -56,6 +56,8 @@ def _add_data(commands: argparse._SubParsersAction) -> None:
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--workers", type=int, default=1, help="rendering processes")
     g.add_argument("--depth", action="store_true", help="also store depth in metres")
+    g.add_argument("--supersample", type=int, default=1, metavar="F",
+                   help="average F x F colour samples per pixel, as a camera does (default 1: one sample)")
     g.add_argument("--splits", default=DEFAULT_SPLITS, help=f"name=size,... (default {DEFAULT_SPLITS})")
     g.add_argument("-o", "--output", required=True, metavar="OUT.h5")
 
@@ -121,7 +123,8 @@ def _run_data(args: argparse.Namespace) -> None:
         path = sim.generate(args.output, scene=args.scene, mode=args.mode, n=args.n, trajectories=args.trajectories,
                             frames=args.frames, size=args.size, seed=args.seed, workers=args.workers,
                             occluder=args.occluder, urdf=args.urdf, joints=args.joints, splits=args.splits,
-                            max_speed_deg=args.max_speed, fps=args.fps, depth=args.depth)  # fmt: skip
+                            max_speed_deg=args.max_speed, fps=args.fps, depth=args.depth,
+                            supersample=args.supersample)  # fmt: skip
         frames = data.info(path)["frames"]
         seconds = time.perf_counter() - start
         print(f"wrote {path}: {frames} frames in {seconds:.1f} s ({frames / seconds:.1f} frames/s)")

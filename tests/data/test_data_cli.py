@@ -46,3 +46,9 @@ def test_preview_of_a_corrupt_file(tmp_path, capsys, leftovers):
     assert main(["data", "preview", str(tmp_path / "bad.h5"), "-o", str(tmp_path / "p.png")]) == 1
     assert "not a readable HDF5 file" in capsys.readouterr().err
     assert leftovers(tmp_path) == ["bad.h5"]
+
+
+def test_generate_rejects_a_supersample_out_of_range(tmp_path, error_line, leftovers):
+    assert main(["data", "generate", "--n", "2", "--size", "16", "--supersample", "9", "-o", str(tmp_path / "d.h5")]) == 1
+    assert "--supersample must be in [1, 8], got 9" in error_line()
+    assert leftovers(tmp_path) == []

@@ -4,6 +4,7 @@ import pytest
 
 import perceptcore.data as data
 from perceptcore.data import sim
+from perceptcore.data.scenes import Renderer, make_scene, renderer_for
 
 
 @pytest.mark.parametrize("scene, occluder, dof", [("arm4", False, 4), ("arm4", True, 4), ("dual6", False, 6)])
@@ -27,6 +28,33 @@ def test_robot_changes_the_image(arm4_uniform):
     a, b = ds[0], ds[1]
     assert not np.array_equal(a["state"], b["state"])
     assert (a["mask"] != b["mask"]).sum() > 10
+
+
+def test_supersampled_colours_are_the_mean_of_a_finer_render():
+    spec = make_scene("arm4")
+    state = np.array([-0.8, 0.5, 0.0, -0.8])
+    renderers = [Renderer(spec, 16, supersample=2), Renderer(spec, 16), Renderer(spec, 32)]
+    try:
+        (rgb, mask, depth), (point_rgb, point_mask, point_depth), (fine, _, _) = (r.render(state) for r in renderers)
+    finally:
+        for r in renderers:
+            r.close()
+    mean = np.rint(fine.reshape(16, 2, 16, 2, 3).astype(np.float32).mean(axis=(1, 3))).astype(np.uint8)
+    assert np.array_equal(rgb, mean) and not np.array_equal(rgb, point_rgb)
+    assert np.array_equal(mask, point_mask) and np.array_equal(depth, point_depth), "mask and depth: pixel centres"
+
+
+def test_a_supersampled_store_is_rendered_again_alike(tmp_path):
+    kw = dict(scene="arm4", n=3, size=16, seed=5, progress=False)
+    store = data.open(sim.generate(tmp_path / "aa.h5", supersample=2, **kw))
+    plain = data.open(sim.generate(tmp_path / "plain.h5", **kw))
+    assert store.attrs["source"]["supersample"] == 2 and plain.attrs["source"]["supersample"] == 1
+    assert np.array_equal(store.states, plain.states) and not np.array_equal(store.images([0]), plain.images([0]))
+    renderer = renderer_for(store.attrs)
+    try:
+        assert np.array_equal(renderer.render(store.states[0].double().numpy())[0], store.images([0])[0].numpy())
+    finally:
+        renderer.close()
 
 
 def test_same_seed_same_bytes_with_any_workers(tmp_path):
@@ -77,6 +105,7 @@ def test_user_urdf(tmp_path):
         (dict(scene="urdf", urdf=f"{pybullet_data.getDataPath()}/kuka_iiwa/model.urdf", joints=["elbow"]),
          "joint 'elbow' is not in .*; it has lbr_iiwa_joint_1"),
         (dict(splits="train=2.5"), "--splits"),
+        (dict(supersample=0), "--supersample must be in"),
     ],
 )  # fmt: skip
 def test_generate_rejects(tmp_path, kw, message, leftovers):

@@ -101,14 +101,16 @@ def _quiet_native_output() -> Iterator[None]:
 class Renderer:
     """One PyBullet DIRECT client holding a scene; renders RGB, masks and depth for joint states."""
 
-    def __init__(self, spec: SceneSpec, size: int) -> None:
+    def __init__(self, spec: SceneSpec, size: int, supersample: int = 1) -> None:
+        if not 1 <= supersample <= 8:
+            raise ValueError(f"supersample must be in [1, 8], got {supersample}")
         with _quiet_native_output():
             import pybullet
             import pybullet_data
             from pybullet_utils.bullet_client import BulletClient
 
             self.p = p = BulletClient(connection_mode=pybullet.DIRECT)
-        self.spec, self.size = spec, size
+        self.spec, self.size, self.supersample = spec, size, supersample
         p.setAdditionalSearchPath(pybullet_data.getDataPath())
         p.loadURDF("plane.urdf")
         self.obstacles = []
@@ -195,22 +197,34 @@ class Renderer:
 
     def render(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """rgb uint8 [S, S, 3], mask uint8 [S, S] (0 background, 1 robot, 2 occluder) and depth
-        float32 [S, S] in metres for one joint state."""
-        import pybullet
-
+        float32 [S, S] in metres for one joint state. With ``supersample`` f > 1 the colours are
+        the mean of f x f samples per pixel, as a camera integrates over its pixel's area (the
+        renderer alone samples one point, so an edge pixel is wholly one surface or the other);
+        mask and depth stay those of the pixel's centre."""
         self.set_state(state)
         S = self.size
-        _, _, rgba, zbuffer, seg = self.p.getCameraImage(S, S, self.view, self.projection, shadow=0,
-                                                         lightDirection=[1, 1, 2], renderer=pybullet.ER_TINY_RENDERER)  # fmt: skip
-        rgb = np.asarray(rgba, np.uint8).reshape(S, S, 4)[:, :, :3].copy()
-        seg = np.asarray(seg).reshape(S, S)
+        rgba, zbuffer, seg = self._camera(S)
+        rgb = rgba[:, :, :3].copy()
+        if self.supersample > 1:
+            f = self.supersample
+            fine = self._camera(S * f)[0][:, :, :3].reshape(S, f, S, f, 3).astype(np.float32)
+            rgb = np.rint(fine.mean(axis=(1, 3))).astype(np.uint8)
         mask = np.zeros((S, S), np.uint8)
         mask[np.isin(seg, self.robots)] = MASK_ROBOT
         if self.occluder is not None:
             mask[seg == self.occluder] = MASK_OCCLUDER
-        z = np.asarray(zbuffer, np.float64).reshape(S, S)
-        depth = (NEAR * FAR / (FAR - (FAR - NEAR) * z)).astype(np.float32)
+        depth = (NEAR * FAR / (FAR - (FAR - NEAR) * zbuffer)).astype(np.float32)
         return rgb, mask, depth
+
+    def _camera(self, size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(rgba uint8 [size, size, 4], z-buffer [size, size], segmentation [size, size]) of the
+        current state, the whole view at size x size."""
+        import pybullet
+
+        _, _, rgba, zbuffer, seg = self.p.getCameraImage(size, size, self.view, self.projection, shadow=0,
+                                                         lightDirection=[1, 1, 2], renderer=pybullet.ER_TINY_RENDERER)  # fmt: skip
+        return (np.asarray(rgba, np.uint8).reshape(size, size, 4), np.asarray(zbuffer, np.float64).reshape(size, size),
+                np.asarray(seg).reshape(size, size))  # fmt: skip
 
     def surface(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """What each pixel sees in this state: body id int [S, S] (-1 for nothing), link index
@@ -268,4 +282,4 @@ def renderer_for(attrs: dict, size: int | None = None) -> Renderer | None:
         return None
     spec = make_scene(source["scene"], occluder=bool(source.get("occluder")), urdf=source.get("urdf"),
                       joints=source.get("joints"))  # fmt: skip
-    return Renderer(spec, int(size if size is not None else source["size"]))
+    return Renderer(spec, int(size if size is not None else source["size"]), int(source.get("supersample", 1)))

@@ -102,9 +102,9 @@ def _render_all(renderer: Renderer, states: np.ndarray) -> tuple[np.ndarray, np.
 _worker_renderer: Renderer | None = None
 
 
-def _init_worker(spec: SceneSpec, size: int) -> None:
+def _init_worker(spec: SceneSpec, size: int, supersample: int) -> None:
     global _worker_renderer
-    _worker_renderer = Renderer(spec, size)
+    _worker_renderer = Renderer(spec, size, supersample)
 
 
 def _render_chunk(states: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -130,12 +130,14 @@ def generate(
     max_speed_deg: float = 10.0,
     fps: float = 30.0,
     depth: bool = False,
+    supersample: int = 1,
     progress: bool = True,
 ) -> Path:
     """Renders a simulated dataset into the store at ``out`` and returns its path.
 
     ``n`` frames for ``uniform``; ``trajectories`` x ``frames`` at ``fps`` for ``linear`` and
-    ``smooth``. Masks are always stored, depth with ``depth=True``. See the module docstring.
+    ``smooth``. Masks are always stored, depth with ``depth=True``. ``supersample`` f > 1
+    averages f x f colour samples per pixel (see :meth:`Renderer.render`). See the module docstring.
     """
     if mode not in MODES:
         raise ValueError(f"unknown mode {mode!r}; choose one of {', '.join(MODES)}")
@@ -144,11 +146,13 @@ def generate(
             raise ValueError(f"--{name} must be >= 1, got {value}")
     if not 8 <= size <= 1024:
         raise ValueError(f"--size must be in [8, 1024], got {size}")
+    if not 1 <= supersample <= 8:
+        raise ValueError(f"--supersample must be in [1, 8], got {supersample}")
     if not (max_speed_deg > 0 and fps > 0):
         raise ValueError(f"--max-speed and --fps must be > 0, got {max_speed_deg} and {fps}")
     split_sizes = parse_splits(splits)
     spec = make_scene(scene, occluder=occluder, urdf=urdf, joints=joints)
-    renderer = Renderer(spec, size)
+    renderer = Renderer(spec, size, supersample)
     try:
         rng = np.random.default_rng(seed)
         states, trajectory, time = sample_states(renderer, mode, rng, n=n, trajectories=trajectories, frames=frames,
@@ -158,7 +162,7 @@ def generate(
             "perceptcore": version("perceptcore"),
             "pybullet": version("pybullet"),
             "scene": scene, "mode": mode, "occluder": occluder, "size": size, "seed": seed,
-            "splits": splits, "depth": depth, "urdf": urdf, "joints": joints,
+            "splits": splits, "depth": depth, "urdf": urdf, "joints": joints, "supersample": supersample,
             **({"n": n} if mode == "uniform" else {"trajectories": trajectories, "frames": frames,
                                                     "fps": fps, "max_speed_deg": max_speed_deg}),
         }  # fmt: skip
@@ -171,7 +175,7 @@ def generate(
             # Forked before any file or progress-bar thread exists; each worker opens its own
             # PyBullet client. Fork starts in milliseconds where spawn re-imports torch.
             method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
-            pool = multiprocessing.get_context(method).Pool(workers, _init_worker, (spec, size))
+            pool = multiprocessing.get_context(method).Pool(workers, _init_worker, (spec, size, supersample))
         try:
             results = pool.imap(_render_chunk, chunks) if pool else (_render_all(renderer, c) for c in chunks)
             with (
