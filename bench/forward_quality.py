@@ -41,7 +41,7 @@ def add_data_arguments(p: argparse.ArgumentParser) -> None:
 
 def uniform_data(folder: Path, scene: str, args: argparse.Namespace, occluder: bool = False) -> Path:
     """``folder/data.h5``: the scene's uniform states at 64x64 in the protocol's splits, rendered
-    unless a file with that many frames is there."""
+    unless a file with that many frames and that --supersample is there."""
     folder.mkdir(parents=True, exist_ok=True)
     data = folder / "data.h5"
     total = args.train + args.reference + args.test + args.val
