@@ -42,6 +42,8 @@ def metrics(predicted: torch.Tensor, truth: torch.Tensor) -> dict:
 def floor_at(store, size: int, states: np.ndarray, references: np.ndarray) -> tuple[dict, dict]:
     """(1-NN, exact-flow floor) metrics at ``size`` px over the given state pairs."""
     renderer = renderer_for(store.attrs, size)
+    if renderer is None:
+        raise SystemExit(f"error: {str(store.path)!r} was not rendered by the simulator; the floor needs it")
     truth, nearest, warped = [], [], []
     try:
         for x, xr in tqdm(list(zip(states, references)), desc=f"{size} px", unit="frame"):
@@ -69,10 +71,6 @@ def main() -> None:
     if not args.data.is_file():
         raise SystemExit(f"error: --data {str(args.data)!r} does not exist (bench/forward_quality.py renders it)")
     test = open_dataset(args.data, split="test")
-    probe = renderer_for(test.attrs)
-    if probe is None:
-        raise SystemExit(f"error: {str(args.data)!r} was not rendered by the simulator; the floor needs it")
-    probe.close()
     reference = open_dataset(args.data, split="reference")
     index = perceptcore.NeighborIndex(reference.states.float(), reference.trajectory)
     rows = np.unique(np.linspace(0, len(test) - 1, min(args.frames, len(test))).round().astype(np.int64))

@@ -45,8 +45,8 @@ def uniform_data(folder: Path, scene: str, args: argparse.Namespace, occluder: b
     folder.mkdir(parents=True, exist_ok=True)
     data = folder / "data.h5"
     total = args.train + args.reference + args.test + args.val
-    if not data.is_file() or info(data)["frames"] != total or \
-            info(data)["source"].get("supersample", 1) != args.supersample:  # fmt: skip
+    found = info(data) if data.is_file() else None
+    if found is None or found["frames"] != total or found["source"].get("supersample", 1) != args.supersample:
         splits = f"reference={args.reference},train={args.train},val={args.val},test={args.test}"
         sim.generate(data, scene=scene, mode="uniform", n=total, size=64, seed=4 if occluder else 0, occluder=occluder,
                      workers=args.workers, splits=splits, supersample=args.supersample)  # fmt: skip

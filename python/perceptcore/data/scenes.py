@@ -204,11 +204,12 @@ class Renderer:
         self.set_state(state)
         S = self.size
         rgba, zbuffer, seg = self._camera(S)
-        rgb = rgba[:, :, :3].copy()
-        if self.supersample > 1:
-            f = self.supersample
+        f = self.supersample
+        if f > 1:
             fine = self._camera(S * f)[0][:, :, :3].reshape(S, f, S, f, 3).astype(np.float32)
             rgb = np.rint(fine.mean(axis=(1, 3))).astype(np.uint8)
+        else:
+            rgb = rgba[:, :, :3].copy()
         mask = np.zeros((S, S), np.uint8)
         mask[np.isin(seg, self.robots)] = MASK_ROBOT
         if self.occluder is not None:
