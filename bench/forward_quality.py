@@ -17,7 +17,7 @@ from pathlib import Path
 from perceptcore.data import info, sim
 from perceptcore.experiments.eval_forward import evaluate_forward, table_markdown
 from perceptcore.experiments.train_forward import TrainOptions, train_forward
-from perceptcore.experiments.training import PRECISIONS
+from perceptcore.experiments.training import PRECISIONS, native_bf16
 from perceptcore.models.checkpoint import read_config
 
 MODELS = [("knnflow", 1), ("knnflow", 2), ("knnflow", 5), ("deconv", 1), ("gan", 1), ("nn", 1)]
@@ -34,9 +34,16 @@ def add_data_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--supersample", type=int, default=1,
                    help="colour samples per pixel side when rendering (default 1; 4 is what a camera's pixel area gives)")
-    p.add_argument("--precision", choices=PRECISIONS, default="bf16",
-                   help="training precision (default bf16: this machine has AMX-BF16, which doubles the inverse "
-                        "CNN's samples/s; use fp32 on CPUs without)")  # fmt: skip
+    p.add_argument("--precision", choices=(*PRECISIONS, "auto"), default="auto",
+                   help="training precision (default auto: bf16 where the CPU has bfloat16 instructions, where it "
+                        "doubled the inverse CNN's samples/s, else fp32)")  # fmt: skip
+
+
+def precision(args: argparse.Namespace) -> str:
+    """--precision, with auto resolved for this machine."""
+    if args.precision != "auto":
+        return args.precision
+    return "bf16" if native_bf16() else "fp32"
 
 
 def uniform_data(folder: Path, scene: str, args: argparse.Namespace, occluder: bool = False) -> Path:
@@ -58,7 +65,7 @@ def forward_run(folder: Path, data: Path, model: str, k: int, args: argparse.Nam
     already done."""
     run = folder / f"{model}{k}"
     if not (run / "config.json").is_file():
-        options = TrainOptions(minutes=args.minutes, precision=args.precision)
+        options = TrainOptions(minutes=args.minutes, precision=precision(args))
         train_forward(run, data=data, model=model, k=k, preset="small", options=options)
     return run
 

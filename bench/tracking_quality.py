@@ -26,7 +26,7 @@ import json
 from pathlib import Path
 from statistics import mean
 
-from forward_quality import add_data_arguments, forward_run, uniform_data
+from forward_quality import add_data_arguments, forward_run, precision, uniform_data
 
 from perceptcore.data import info, sim
 from perceptcore.experiments.occlusion import occlusion_experiment, results_markdown
@@ -36,15 +36,22 @@ from perceptcore.experiments.train_inverse import evaluate_inverse, inverse_tabl
 from perceptcore.experiments.training import TrainOptions
 
 SMOOTH = {"trajectories": 3, "frames": 450}
+FORWARD_MODELS = {"knnflow2": ("knnflow", 2), "deconv": ("deconv", 1)}  # name: (model, k)
 GAMMAS = (1e-8, 1e-7, 1e-6, 1e-5)  # process noise candidates, rad^2 per frame
 
 
-def smooth_data(folder: Path, workers: int, name: str = "smooth", seed: int = 3) -> Path:
+def rendered(data: Path, frames: int, supersample: int) -> bool:
+    """Whether ``data`` holds ``frames`` frames rendered with ``supersample``."""
+    found = info(data) if data.is_file() else None
+    return found is not None and found["frames"] == frames and found["source"].get("supersample", 1) == supersample
+
+
+def smooth_data(folder: Path, args: argparse.Namespace, name: str = "smooth", seed: int = 3) -> Path:
     """``folder/NAME.h5``: smooth trajectories for tracking, rendered unless there."""
     data = folder / f"{name}.h5"
-    if not data.is_file() or info(data)["frames"] != SMOOTH["trajectories"] * SMOOTH["frames"]:
-        sim.generate(data, scene="arm4", mode="smooth", size=64, seed=seed, workers=workers, splits="test=1.0",
-                     **SMOOTH)  # fmt: skip
+    if not rendered(data, SMOOTH["trajectories"] * SMOOTH["frames"], args.supersample):
+        sim.generate(data, scene="arm4", mode="smooth", size=64, seed=seed, workers=args.workers, splits="test=1.0",
+                     supersample=args.supersample, **SMOOTH)  # fmt: skip
     return data
 
 
@@ -55,9 +62,9 @@ def inverse_data(folder: Path, args: argparse.Namespace) -> Path:
     inverse CNN's test RMSE was 1.5 to 1.9 times its training RMSE."""
     data = folder / "inverse_data.h5"
     total = args.inverse_frames + args.val
-    if not data.is_file() or info(data)["frames"] != total:
+    if not rendered(data, total, args.supersample):
         sim.generate(data, scene="arm4", mode="uniform", n=total, size=64, seed=5, workers=args.workers,
-                     splits=f"train={args.inverse_frames},val={args.val}")  # fmt: skip
+                     splits=f"train={args.inverse_frames},val={args.val}", supersample=args.supersample)  # fmt: skip
     return data
 
 
@@ -72,7 +79,7 @@ def select_gamma(inverse_run: Path, forward: list[Path], val: Path, folder: Path
     return min(scores, key=lambda s: s["worst_joint_deg"])["gamma"], scores
 
 
-def targets(inverse: dict, tracking: dict, occlusion: dict) -> list[tuple[str, str, bool]]:
+def targets(inverse: dict, tracking: dict, occlusion: dict | None) -> list[tuple[str, str, bool]]:
     """(target, what was measured, met) for each of the issue's bars."""
     rows = [("inverse RMSE <= 2 deg, every joint", ", ".join(f"{v:.2f}" for v in inverse["rmse_deg"]),
              max(inverse["rmse_deg"]) <= 2.0)]  # fmt: skip
@@ -89,8 +96,9 @@ def targets(inverse: dict, tracking: dict, occlusion: dict) -> list[tuple[str, s
             rows.append((f"{label}: RMSE <= inverse, every joint", "difference " + ", ".join(f"{v:+.2f}" for v in worse),
                          max(worse) <= 0.0))  # fmt: skip
     rows.append(("inverse tracker >= 100 frames/s", f"{reference['fps']:.0f}", reference["fps"] >= 100))
-    test = occlusion["test"]
-    rows.append(("occlusion IoU >= 0.5", f"{test['iou']:.3f}", test["iou"] >= 0.5))
+    if occlusion is not None:
+        test = occlusion["test"]
+        rows.append(("occlusion IoU >= 0.5", f"{test['iou']:.3f}", test["iou"] >= 0.5))
     return rows
 
 
@@ -100,38 +108,43 @@ def main() -> None:
     p.add_argument("--inverse-frames", type=int, default=90000,
                    help="uniform arm4 frames rendered for the inverse CNN alone (default 90000; 0: it learns from "
                         "the forward models' 20k train and 10k reference frames)")  # fmt: skip
+    p.add_argument("--forward", nargs="+", choices=FORWARD_MODELS, default=list(FORWARD_MODELS),
+                   help="the forward models whose EKFs and hybrids run (default both)")
+    p.add_argument("--no-occlusion", action="store_true", help="skip the occluder data, its model and the experiment")
     p.add_argument("-o", "--output", type=Path, default=Path("results/forward_quality"))
     args = p.parse_args()
     arm4 = args.output / "arm4"
     data = uniform_data(arm4, "arm4", args)
-    smooth = smooth_data(arm4, args.workers)
-    smooth_val = smooth_data(arm4, args.workers, "smooth_val", seed=4)
-    occluder_folder = args.output / "arm4_occluder"
-    occluder = uniform_data(occluder_folder, "arm4", args, occluder=True)
+    smooth = smooth_data(arm4, args)
+    smooth_val = smooth_data(arm4, args, "smooth_val", seed=4)
     inverse_run = arm4 / "inverse"
     if not (inverse_run / "config.json").is_file():
         own = args.inverse_frames > 0
         frames, splits = (inverse_data(arm4, args), "train") if own else (data, "train,reference")
         train_inverse(inverse_run, data=frames, preset="small", train_splits=splits,
-                      options=TrainOptions(minutes=args.minutes, precision=args.precision))  # fmt: skip
-    forward = [forward_run(arm4, data, "knnflow", 2, args), forward_run(arm4, data, "deconv", 1, args)]
-    occlusion_run = forward_run(occluder_folder, occluder, "knnflow", 1, args)
+                      options=TrainOptions(minutes=args.minutes, precision=precision(args)))  # fmt: skip
+    forward = [forward_run(arm4, data, *FORWARD_MODELS[name], args) for name in args.forward]
     inverse = evaluate_inverse(inverse_run, data, arm4 / "inverse_eval")
     gamma, gamma_scores = select_gamma(inverse_run, forward, smooth_val, arm4 / "track_val")
     tracking = track_experiment(inverse_run, forward, smooth, arm4 / "track", blurs=(0.0, 1.0), gamma=gamma)
-    occlusion = occlusion_experiment(occlusion_run, occluder, occluder_folder / "occlusion")
+    occlusion = None
+    if not args.no_occlusion:
+        occluder_folder = args.output / "arm4_occluder"
+        occluder = uniform_data(occluder_folder, "arm4", args, occluder=True)
+        occlusion_run = forward_run(occluder_folder, occluder, "knnflow", 1, args)
+        occlusion = occlusion_experiment(occlusion_run, occluder, occluder_folder / "occlusion")
     print("\n" + inverse_table_markdown(inverse))
     print("Process noise on the smooth val trajectories (mean over the EKFs from 10 deg and the hybrids of the worst "
           "joint's 2nd-half RMSE, deg):\n\n| gamma | worst joint |\n|---:|---:|")  # fmt: skip
     for score in gamma_scores:
         print(f"| {score['gamma']:g}{' (chosen)' if score['gamma'] == gamma else ''} | {score['worst_joint_deg']:.2f} |")
-    print("\n" + track_markdown(tracking) + "\n" + results_markdown(occlusion))
+    print("\n" + track_markdown(tracking) + ("\n" + results_markdown(occlusion) if occlusion else ""))
     rows = targets(inverse, tracking, occlusion)
     print("| target | measured | met |\n|---|---|---|")
     for target, measured, met in rows:
         print(f"| {target} | {measured} | {'yes' if met else 'NO'} |")
     summary = {"inverse": inverse, "gamma": gamma, "gamma_scores": gamma_scores, "tracking": tracking["summary"],
-               "occlusion": occlusion["test"],
+               "occlusion": occlusion["test"] if occlusion else None,
                "targets": [{"target": t, "measured": m, "met": ok} for t, m, ok in rows]}  # fmt: skip
     (args.output / "tracking_quality.json").write_text(json.dumps(summary, indent=2))
 

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from perceptcore.models import Deconv, KNNFlow, trunk_preset
-from perceptcore.occlusion import detect_occlusion, flow_between, symmetry_error
+from perceptcore.occlusion import detect_occlusion, flow_between, round_trip_errors, symmetry_error
 
 
 def _constant_flow_model(dx: float) -> KNNFlow:
@@ -37,6 +37,23 @@ def test_slack_lets_the_round_trip_start_near_the_landing_point():
     assert not detect_occlusion(model, x1, x2, threshold=1.5, robot=robot, slack=2).any()
     with pytest.raises(ValueError, match="slack must be a whole number"):
         symmetry_error(model, x1, x2, slack=-1)
+
+
+def test_nearest_sampling_reads_the_back_flow_of_the_pixel_landed_nearest():
+    f12 = torch.zeros(2, 4, 16)
+    f12[0] = 0.4
+    f21 = torch.zeros(2, 4, 16)
+    f21[0, :, :8] = -0.4  # comes back on the left half; the right half does not move
+    bilinear = round_trip_errors(f12, f21, (0,))[0]
+    nearest = round_trip_errors(f12, f21, (0,), "nearest")[0]
+    # Column 7 lands at 7.4: bilinear mixes in column 8's flow, the nearest pixel is column 7's.
+    assert torch.allclose(bilinear[:, 7], torch.full((4,), 0.16)) and torch.allclose(nearest[:, 7], torch.zeros(4))
+    assert torch.allclose(nearest[:, :8], torch.zeros(4, 8)) and torch.allclose(nearest[:, 8:], torch.full((4, 8), 0.4))
+    # At whole-pixel flows the two read the same pixels.
+    whole = f12.round() + 1
+    assert torch.equal(round_trip_errors(whole, f21, (0, 1))[1], round_trip_errors(whole, f21, (0, 1), "nearest")[1])
+    with pytest.raises(ValueError, match="sampling must be one of bilinear, nearest, got 'cubic'"):
+        round_trip_errors(f12, f21, (0,), "cubic")
 
 
 def test_detection_keeps_to_the_robot_and_the_threshold():

@@ -275,6 +275,8 @@ def _add_occlusion(commands: argparse._SubParsersAction) -> None:
     o.add_argument("--threshold", type=float, default=None, help="symmetry threshold in pixels (default: tuned on val)")
     o.add_argument("--slack", type=int, default=None,
                    help="pixels of slack in the flow round trip, 0 for the paper's exact check (default: 0 or 1, tuned on val)")
+    o.add_argument("--sampling", choices=["bilinear", "nearest"], default=None,
+                   help="how the back flow is read where a pixel lands (default: either, tuned on val)")
     o.add_argument("--seed", type=int, default=0)
     o.add_argument("--device", default="cpu")
     o.add_argument("-o", "--output", required=True, metavar="OUT_DIR")
@@ -333,7 +335,7 @@ def _run_occlusion(args: argparse.Namespace) -> None:
     from .experiments.occlusion import occlusion_experiment, results_markdown
 
     results = occlusion_experiment(args.forward, args.data, args.output, pairs=args.pairs, threshold=args.threshold,
-                                   slack=args.slack, seed=args.seed, device=args.device)  # fmt: skip
+                                   slack=args.slack, sampling=args.sampling, seed=args.seed, device=args.device)  # fmt: skip
     print(results_markdown(results))
     print(f"wrote {args.output}/results.md, results.json, occlusion.png")
 

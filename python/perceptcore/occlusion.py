@@ -15,6 +15,8 @@ from torch import Tensor
 from .models.forward import KNNFlow
 from .ops import warp
 
+SAMPLINGS = ("bilinear", "nearest")
+
 
 def flow_between(model: KNNFlow, x1: Tensor, x2: Tensor) -> Tensor:
     """Flow [2, S, S] in pixels on o1's grid: where each pixel of o1 is in o2."""
@@ -32,39 +34,46 @@ def flow_between(model: KNNFlow, x1: Tensor, x2: Tensor) -> Tensor:
     return flow[0, 0].cpu()
 
 
-def symmetry_error(model: KNNFlow, x1: Tensor, x2: Tensor, slack: int = 0) -> Tensor:
+def symmetry_error(model: KNNFlow, x1: Tensor, x2: Tensor, slack: int = 0, sampling: str = "bilinear") -> Tensor:
     """|f12(p) + f21(p + f12(p))| [S, S] in pixels, for every pixel p of o1.
 
     ``slack`` > 0 lets the round trip start from any pixel within ``slack`` pixels (the L-inf
     ball) of where p lands, and keeps the smallest error: a flow a pixel off at the silhouette
     lands on the background, whose flow means nothing, while a hidden pixel lands on a surface
-    whose flow points elsewhere all around."""
-    return symmetry_errors(model, x1, x2, (slack,))[slack]
+    whose flow points elsewhere all around. ``sampling`` is how f21 is read where p lands:
+    ``bilinear``, or ``nearest`` (the nearest pixel's flow). A flow that jumps at a silhouette,
+    as the true flow does, is mixed across it by bilinear reading, so that visible pixels at the
+    edge seem not to come back."""
+    return symmetry_errors(model, x1, x2, (slack,), sampling)[slack]
 
 
-def symmetry_errors(model: KNNFlow, x1: Tensor, x2: Tensor, slacks: tuple[int, ...]) -> dict[int, Tensor]:
+def symmetry_errors(model: KNNFlow, x1: Tensor, x2: Tensor, slacks: tuple[int, ...],
+                    sampling: str = "bilinear") -> dict[int, Tensor]:  # fmt: skip
     """:func:`symmetry_error` for each slack in ``slacks``, from one pair of flows and one
     batched warp over the shifts of the largest slack."""
-    return round_trip_errors(flow_between(model, x1, x2), flow_between(model, x2, x1), slacks)
+    return round_trip_errors(flow_between(model, x1, x2), flow_between(model, x2, x1), slacks, sampling)
 
 
-def round_trip_errors(f12: Tensor, f21: Tensor, slacks: tuple[int, ...]) -> dict[int, Tensor]:
+def round_trip_errors(f12: Tensor, f21: Tensor, slacks: tuple[int, ...], sampling: str = "bilinear") -> dict[int, Tensor]:
     """:func:`symmetry_errors` from the two flows [2, S, S] (any flows: a model's or the truth's)."""
     for slack in slacks:
         if slack < 0 or slack != int(slack):
             raise ValueError(f"slack must be a whole number of pixels >= 0, got {slack}")
+    if sampling not in SAMPLINGS:
+        raise ValueError(f"sampling must be one of {', '.join(SAMPLINGS)}, got {sampling!r}")
     reach = int(max(slacks))
     offsets = torch.arange(-reach, reach + 1, dtype=f12.dtype)
     shifts = torch.cartesian_prod(offsets, offsets).flip(1)  # (dx, dy) pairs, [(2 reach + 1)^2, 2]
     landing = f12 + shifts[:, :, None, None]  # each shifted landing point, [shifts, 2, S, S]
-    back = warp(f21.expand(len(shifts), -1, -1, -1).contiguous(), landing)  # f21 sampled there
+    # f21 read there; at whole-pixel displacements the bilinear warp reads single pixels
+    back = warp(f21.expand(len(shifts), -1, -1, -1).contiguous(), landing.round() if sampling == "nearest" else landing)
     errors = (landing + back).norm(dim=1)
     spread = shifts.abs().amax(dim=1)
     return {s: errors[spread <= s].amin(dim=0) for s in slacks}
 
 
 def detect_occlusion(model: KNNFlow, x1: Tensor, x2: Tensor, threshold: float = 1.0, robot: Tensor | None = None,
-                     moving: float = 0.5, slack: int = 0) -> Tensor:  # fmt: skip
+                     moving: float = 0.5, slack: int = 0, sampling: str = "bilinear") -> Tensor:  # fmt: skip
     """Robot pixels of o1 predicted hidden at x2: bool [S, S].
 
     Args:
@@ -74,9 +83,10 @@ def detect_occlusion(model: KNNFlow, x1: Tensor, x2: Tensor, threshold: float = 
         robot: bool [S, S], the robot's pixels in o1 (a store's mask); None: the pixels whose
             flow to x2 is longer than ``moving`` pixels.
         slack: pixels of slack in the round trip (see :func:`symmetry_error`).
+        sampling: how the back flow is read, ``bilinear`` or ``nearest`` (see :func:`symmetry_error`).
     """
     f12 = flow_between(model, x1, x2)
-    error = round_trip_errors(f12, flow_between(model, x2, x1), (slack,))[slack]
+    error = round_trip_errors(f12, flow_between(model, x2, x1), (slack,), sampling)[slack]
     if robot is None:
         robot = f12.norm(dim=0) > moving
     robot = torch.as_tensor(robot, dtype=torch.bool)

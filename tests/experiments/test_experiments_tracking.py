@@ -110,9 +110,10 @@ def test_occlusion_experiment_scores_against_the_simulator(tmp_path, occluder, c
     out = tmp_path / "occ"
     assert main(["occlusion", "--forward", str(run), "--data", str(occluder), "--pairs", "6", "-o", str(out)]) == 0
     results = json.loads((out / "results.json").read_text())
-    assert results["pairs"] == 6 and len(results["tuning_on_val"]) == 20  # 10 thresholds x slack 0 and 1
+    assert results["pairs"] == 6 and len(results["tuning_on_val"]) == 40  # 10 thresholds x slack 0, 1 x 2 samplings
     best = max(results["tuning_on_val"], key=lambda s: s["iou"])
-    assert (results["threshold_px"], results["slack_px"]) == (best["threshold_px"], best["slack_px"])
+    chosen = ("threshold_px", "slack_px", "sampling")
+    assert [results[k] for k in chosen] == [best[k] for k in chosen]
     test = results["test"]
     assert all(0 <= test[k] <= 1 for k in ("precision", "recall", "iou"))
     assert test["true_occluded_pixels"] > 0, "some robot pixels of these pairs are hidden at x2"

@@ -3,13 +3,14 @@ did not have.
 
 Pairs (x1, x2): x1 a frame of the split, x2 one of its 10 nearest states in the data's
 reference split (another trajectory), drawn at random: the moves the forward model learnt
-flows for. The symmetry threshold and the round trip's slack (0 or 1 pixel, see
-:func:`perceptcore.occlusion.symmetry_error`) are tuned on val pairs (the best IoU on a grid)
-and applied to test pairs. Where the data came from ``perceptcore data generate``, the simulator gives ground
-truth (:mod:`perceptcore.data.visibility`) and the experiment reports precision, recall and IoU
-of the occluded robot pixels, pooled over the test pairs. It also runs the same detector on the
-simulator's true flows (:func:`perceptcore.data.visibility.true_flow`), its threshold and slack
-tuned alike: what a perfect flow network would score, which tells the detector's own limit from
+flows for. The symmetry threshold, the round trip's slack (0 or 1 pixel) and how the back flow
+is read (bilinear or at the nearest pixel, see :func:`perceptcore.occlusion.symmetry_error`)
+are tuned on val pairs (the best IoU on a grid) and applied to test pairs. Where the data came
+from ``perceptcore data generate``, the simulator gives ground truth
+(:mod:`perceptcore.data.visibility`) and the experiment reports precision, recall and IoU of
+the occluded robot pixels, pooled over the test pairs. It also runs the same detector on the
+simulator's true flows (:func:`perceptcore.data.visibility.true_flow`), its settings tuned
+alike: what a perfect flow network would score, which tells the detector's own limit from
 the forward model's.
 """
 
@@ -27,7 +28,7 @@ from ..data import open as open_dataset
 from ..data.scenes import renderer_for
 from ..models.checkpoint import load_model
 from ..models.forward import KNNFlow
-from ..occlusion import flow_between, round_trip_errors, symmetry_errors
+from ..occlusion import SAMPLINGS, flow_between, round_trip_errors
 from ..ops import NeighborIndex
 from .figures import labelled_grid
 from .training import resolve_device
@@ -37,15 +38,17 @@ SLACKS = (0, 1)
 MOVING = 0.5  # flow length (pixels) that marks a robot pixel where the store has no masks
 
 
-def _pairs(store, split: str, count: int, rng: np.random.Generator) -> list[tuple[int, int]]:
-    """(frame of ``split``, frame of the reference split) index pairs into the file."""
+def state_pairs(store, split: str, count: int, rng: np.random.Generator, neighbours: int = 10) -> list[tuple[int, int]]:
+    """(frame of ``split``, frame of the reference split) index pairs into the file: ``count``
+    frames evenly spaced over the split, each with one of its ``neighbours`` nearest reference
+    states (another trajectory) drawn at random."""
     frames = open_dataset(store.path, split=split)
     if len(frames) == 0:
         raise ValueError(f"split {split!r} of {str(store.path)!r} is empty")
     pool = open_dataset(store.path, split="reference") if "reference" in store.splits else frames
     index = NeighborIndex(pool.states.float(), pool.trajectory)
     chosen = np.unique(np.linspace(0, len(frames) - 1, min(count, len(frames))).round().astype(np.int64))
-    near, _ = index.query(frames.states[chosen].float(), 10, exclude=frames.trajectory[chosen])
+    near, _ = index.query(frames.states[chosen].float(), neighbours, exclude=frames.trajectory[chosen])
     pairs = []
     for row, candidates in zip(chosen, near.numpy()):
         candidates = candidates[candidates >= 0]
@@ -54,24 +57,35 @@ def _pairs(store, split: str, count: int, rng: np.random.Generator) -> list[tupl
     return pairs
 
 
-def _evaluate_pairs(model: KNNFlow, store, renderer, pairs, slacks: tuple[int, ...], desc: str,
+def round_trip_table(f12: torch.Tensor, f21: torch.Tensor,
+                     settings: list[tuple[str, int]]) -> dict[tuple[str, int], np.ndarray]:  # fmt: skip
+    """Symmetry error [S, S] for each (sampling, slack) of ``settings``."""
+    out = {}
+    for sampling in sorted({m for m, _ in settings}):
+        slacks = tuple(s for m, s in settings if m == sampling)
+        out.update({(sampling, s): e.numpy() for s, e in round_trip_errors(f12, f21, slacks, sampling).items()})
+    return out
+
+
+def _evaluate_pairs(model: KNNFlow, store, renderer, pairs, settings: list[tuple[str, int]], desc: str,
                     progress: bool) -> list[dict]:  # fmt: skip
-    """Symmetry error (for each slack), robot pixels and (with a simulator) true occlusion and
-    the symmetry error of the true flows, of each pair (``store`` holds the whole file, so a
-    frame's index in the file is its item)."""
+    """Symmetry error (for each (sampling, slack) of ``settings``), robot pixels and (with a
+    simulator) true occlusion and the symmetry error of the true flows, of each pair (``store``
+    holds the whole file, so a frame's index in the file is its item)."""
     states = store.states
     out = []
     for i1, i2 in tqdm(pairs, desc=desc, unit="pair", disable=not progress):
         x1, x2 = states[i1].numpy(), states[i2].numpy()
-        errors = symmetry_errors(model, torch.from_numpy(x1), torch.from_numpy(x2), slacks)
-        item = {"i1": i1, "i2": i2, "error": {s: e.numpy() for s, e in errors.items()}}
+        t1, t2 = torch.from_numpy(x1), torch.from_numpy(x2)
+        flows = flow_between(model, t1, t2), flow_between(model, t2, t1)
+        item = {"i1": i1, "i2": i2, "error": round_trip_table(*flows, settings)}
         if renderer is not None:
             from ..data.visibility import carry, true_flow
 
             x1, x2 = x1.astype(np.float64), x2.astype(np.float64)
             item["robot"], item["truth"], f12 = carry(renderer, x1, x2)
-            oracle = round_trip_errors(torch.from_numpy(f12), torch.from_numpy(true_flow(renderer, x2, x1)), slacks)
-            item["oracle_error"] = {s: e.numpy() for s, e in oracle.items()}
+            f21 = true_flow(renderer, x2, x1)
+            item["oracle_error"] = round_trip_table(torch.from_numpy(f12), torch.from_numpy(f21), settings)
         elif store.has_masks:
             item["robot"] = store[i1]["mask"].numpy() == 1
         else:
@@ -80,18 +94,19 @@ def _evaluate_pairs(model: KNNFlow, store, renderer, pairs, slacks: tuple[int, .
     return out
 
 
-def scores(items: list[dict], threshold: float, slack: int = 0, error: str = "error") -> dict:
+def scores(items: list[dict], threshold: float, slack: int = 0, error: str = "error", sampling: str = "bilinear") -> dict:
     """Precision, recall and IoU of predicted against true occluded robot pixels, pooled;
     ``error`` "oracle_error" scores the detector on the true flows."""
     tp = fp = fn = 0
     for item in items:
-        predicted = item["robot"] & (item[error][slack] > threshold)
+        predicted = item["robot"] & (item[error][sampling, slack] > threshold)
         truth = item["truth"]
         tp += int((predicted & truth).sum())
         fp += int((predicted & ~truth).sum())
         fn += int((~predicted & truth).sum())
-    return {"threshold_px": threshold, "slack_px": slack, "precision": tp / max(tp + fp, 1), "recall": tp / max(tp + fn, 1),
-            "iou": tp / max(tp + fp + fn, 1), "true_occluded_pixels": tp + fn, "predicted_occluded_pixels": tp + fp}  # fmt: skip
+    return {"threshold_px": threshold, "slack_px": slack, "sampling": sampling, "precision": tp / max(tp + fp, 1),
+            "recall": tp / max(tp + fn, 1), "iou": tp / max(tp + fp + fn, 1), "true_occluded_pixels": tp + fn,
+            "predicted_occluded_pixels": tp + fp}  # fmt: skip
 
 
 def overlay(image: np.ndarray, robot: np.ndarray, occluded: np.ndarray) -> np.ndarray:
@@ -106,14 +121,17 @@ def overlay(image: np.ndarray, robot: np.ndarray, occluded: np.ndarray) -> np.nd
 
 def occlusion_experiment(forward_run: str | os.PathLike, data: str | os.PathLike, output: str | os.PathLike, *,
                          pairs: int = 200, threshold: float | None = None, slack: int | None = None,
-                         figure_rows: int = 6, seed: int = 0, device: str = "cpu", progress: bool = True) -> dict:  # fmt: skip
-    """Tunes the threshold and slack on val pairs (each unless given), scores test pairs, writes
-    ``results.md``, ``results.json`` and ``occlusion.png`` (rows: o1, o2, prediction on o1,
-    truth on o1)."""
+                         sampling: str | None = None, figure_rows: int = 6, seed: int = 0, device: str = "cpu",
+                         progress: bool = True) -> dict:  # fmt: skip
+    """Tunes the threshold, slack and sampling on val pairs (each unless given), scores test
+    pairs, writes ``results.md``, ``results.json`` and ``occlusion.png`` (rows: o1, o2,
+    prediction on o1, truth on o1)."""
     if pairs < 1:
         raise ValueError(f"--pairs must be >= 1, got {pairs}")
     if slack is not None and (slack < 0 or slack != int(slack)):
         raise ValueError(f"--slack must be a whole number of pixels >= 0, got {slack}")
+    if sampling is not None and sampling not in SAMPLINGS:
+        raise ValueError(f"--sampling must be one of {', '.join(SAMPLINGS)}, got {sampling!r}")
     model, config = load_model(forward_run, device=resolve_device(device))
     if not isinstance(model, KNNFlow):
         raise ValueError(f"run {str(forward_run)!r} is {config['name']}: occlusion detection needs a k-NN-FLOW model")
@@ -123,35 +141,45 @@ def occlusion_experiment(forward_run: str | os.PathLike, data: str | os.PathLike
                          f"model takes {model.dof} joints and {model.image_size}px")  # fmt: skip
     renderer = renderer_for(store.attrs)
     rng = np.random.default_rng(seed)
-    tune = renderer is not None and (threshold is None or slack is None)
-    chosen = SLACKS if tune and slack is None else (0 if slack is None else int(slack),)
-    slacks = tuple(sorted(set(chosen) | set(SLACKS))) if renderer is not None else chosen  # the true flows' tuning
+    truth = renderer is not None
+    samplings = SAMPLINGS if truth and sampling is None else (sampling or "bilinear",)
+    slacks = SLACKS if truth and slack is None else (0 if slack is None else int(slack),)
+    chosen = [(m, s) for m in samplings for s in slacks]
+    grid = [(m, s) for m in SAMPLINGS for s in SLACKS]  # the true flows are tuned over all of it
+    settings = sorted(set(chosen) | set(grid)) if truth else chosen
+    tune = truth and (threshold is None or len(chosen) > 1)
     try:
-        test = _evaluate_pairs(model, store, renderer, _pairs(store, "test", pairs, rng), slacks, "test pairs", progress)
+        test_pairs = state_pairs(store, "test", pairs, rng)
+        test = _evaluate_pairs(model, store, renderer, test_pairs, settings, "test pairs", progress)
         tuning, oracle = [], None
-        if renderer is not None:
-            val = _evaluate_pairs(model, store, renderer, _pairs(store, "val", pairs, rng), slacks, "val pairs", progress)
-            grid = [(t, s) for s in SLACKS for t in THRESHOLDS]
-            best = max((scores(val, t, s, "oracle_error") for t, s in grid), key=lambda r: r["iou"])
-            oracle = scores(test, best["threshold_px"], best["slack_px"], "oracle_error")
+        if truth:
+            val_pairs = state_pairs(store, "val", pairs, rng)
+            val = _evaluate_pairs(model, store, renderer, val_pairs, settings, "val pairs", progress)
+            best = max((scores(val, t, s, "oracle_error", m) for m, s in grid for t in THRESHOLDS), key=lambda r: r["iou"])
+            oracle = scores(test, best["threshold_px"], best["slack_px"], "oracle_error", best["sampling"])
         if tune:
-            tuning = [scores(val, t, s) for s in chosen for t in (THRESHOLDS if threshold is None else (threshold,))]
-            best = max(tuning, key=lambda s: s["iou"])
-            threshold, slack = best["threshold_px"], best["slack_px"]
+            tried = THRESHOLDS if threshold is None else (threshold,)
+            tuning = [scores(val, t, s, sampling=m) for m, s in chosen for t in tried]
+            best = max(tuning, key=lambda r: r["iou"])
+            threshold, (sampling, slack) = best["threshold_px"], (best["sampling"], best["slack_px"])
     finally:
         if renderer is not None:
             renderer.close()
     threshold = 1.0 if threshold is None else float(threshold)
-    slack = chosen[0] if slack is None else int(slack)
+    sampling, slack = chosen[0] if not tune else (sampling, slack)
     results = {"forward": str(forward_run), "model": config["name"], "data": str(data), "pairs": len(test),
-               "threshold_px": threshold, "slack_px": slack, "tuning_on_val": tuning,
-               "test": scores(test, threshold, slack) if renderer is not None else None,
+               "threshold_px": threshold, "slack_px": slack, "sampling": sampling, "tuning_on_val": tuning,
+               "test": scores(test, threshold, slack, sampling=sampling) if truth else None,
                "true_flow_test": oracle}  # fmt: skip
     out = Path(output)
     out.mkdir(parents=True, exist_ok=True)
+
+    def predicted(it: dict) -> np.ndarray:
+        return it["robot"] & (it["error"][sampling, slack] > threshold)
+
     def shown_first(it: dict) -> int:
         """The figure shows the test pairs with the most occluded robot pixels (truth where known)."""
-        return int(it["truth"].sum()) if renderer is not None else int((it["robot"] & (it["error"][slack] > threshold)).sum())
+        return int(it["truth"].sum()) if truth else int(predicted(it).sum())
 
     shown = sorted(test, key=shown_first, reverse=True)[:figure_rows]
     columns = {"o1": [], "o2": [], "predicted": [], "truth": []}
@@ -159,8 +187,8 @@ def occlusion_experiment(forward_run: str | os.PathLike, data: str | os.PathLike
         o1, o2 = store.images([it["i1"], it["i2"]]).numpy()
         columns["o1"].append(o1)
         columns["o2"].append(o2)
-        columns["predicted"].append(overlay(o1, it["robot"], it["error"][slack] > threshold))
-        if renderer is not None:
+        columns["predicted"].append(overlay(o1, it["robot"], predicted(it)))
+        if truth:
             columns["truth"].append(overlay(o1, it["robot"], it["truth"]))
     rows = [(name, np.stack(v)) for name, v in columns.items() if v]
     write_png(out / "occlusion.png", labelled_grid(rows, scale=max(1, 128 // model.image_size)))
@@ -170,7 +198,8 @@ def occlusion_experiment(forward_run: str | os.PathLike, data: str | os.PathLike
 
 def results_markdown(results: dict) -> str:
     lines = [f"Occlusion detection with {results['model']} on {Path(results['data']).name}: {results['pairs']} test "
-             f"pairs, symmetry threshold {results['threshold_px']:g} px, slack {results['slack_px']} px", ""]  # fmt: skip
+             f"pairs, symmetry threshold {results['threshold_px']:g} px, slack {results['slack_px']} px, "
+             f"{results['sampling']} sampling of the back flow", ""]  # fmt: skip
     if results["test"] is None:
         lines.append("No ground truth: the data was not rendered by the simulator.")
         return "\n".join(lines) + "\n"
@@ -181,11 +210,12 @@ def results_markdown(results: dict) -> str:
     o = results.get("true_flow_test")
     if o is not None:
         lines += ["", f"The same detector on the simulator's true flows (threshold {o['threshold_px']:g} px, slack "
-                  f"{o['slack_px']} px, tuned on val): precision {o['precision']:.3f}, recall {o['recall']:.3f}, "
+                  f"{o['slack_px']} px, {o['sampling']} sampling, tuned on val): precision {o['precision']:.3f}, "
+                  f"recall {o['recall']:.3f}, "
                   f"IoU {o['iou']:.3f}, {o['predicted_occluded_pixels']} predicted occluded px."]  # fmt: skip
     if results["tuning_on_val"]:
-        lines += ["", "Tuning on val pairs:", "", "| threshold (px) | slack (px) | precision | recall | IoU |",
-                  "|---:|---:|---:|---:|---:|"]  # fmt: skip
-        lines += [f"| {s['threshold_px']:g} | {s['slack_px']} | {s['precision']:.3f} | {s['recall']:.3f} | {s['iou']:.3f} |"
-                  for s in results["tuning_on_val"]]  # fmt: skip
+        lines += ["", "Tuning on val pairs:", "", "| sampling | slack (px) | threshold (px) | precision | recall | IoU |",
+                  "|---|---:|---:|---:|---:|---:|"]  # fmt: skip
+        lines += [f"| {s['sampling']} | {s['slack_px']} | {s['threshold_px']:g} | {s['precision']:.3f} | {s['recall']:.3f} | "
+                  f"{s['iou']:.3f} |" for s in results["tuning_on_val"]]  # fmt: skip
     return "\n".join(lines) + "\n"

@@ -320,8 +320,9 @@ def write_report(out: Path, preset: str, tables: dict, strip: dict, tracking: di
     r.heading("Occlusion detection (Fig. 6 analogue)")
     if occluded["test"] is not None:
         t = occluded["test"]
-        r.table(["pairs", "threshold (px)", "slack (px)", "precision", "recall", "IoU"],
+        r.table(["pairs", "threshold (px)", "slack (px)", "sampling", "precision", "recall", "IoU"],
                 [[str(occluded["pairs"]), f"{occluded['threshold_px']:g}", str(occluded["slack_px"]),
+                  occluded.get("sampling", "bilinear"),
                   f"{t['precision']:.3f}", f"{t['recall']:.3f}", f"{t['iou']:.3f}"]])  # fmt: skip
     r.image(Path(occluded["folder"]) / "occlusion.png", "rows: o1, o2, predicted (red: occluded at x2), ground truth")
     r.heading("Time per stage")

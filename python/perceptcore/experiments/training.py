@@ -94,11 +94,22 @@ def resolve_device(name: str) -> torch.device:
     return device
 
 
+def native_bf16() -> bool:
+    """Whether this CPU has bfloat16 instructions (AMX-BF16 or AVX512-BF16); elsewhere bfloat16
+    is emulated: on an AVX2-only AMD EPYC here the small inverse CNN trained at 9 samples/s in
+    ``bf16`` and 103 in ``fp32``. Read from /proc/cpuinfo; False where it cannot be read."""
+    try:
+        flags = Path("/proc/cpuinfo").read_text().split()
+    except OSError:
+        return False
+    return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
 def autocast(opts: TrainOptions, device: torch.device):
     """The training forward pass's precision: with ``bf16``, convolutions and matmuls run in
     bfloat16 (weights, gradients and optimiser state stay float32). On CPUs with AMX-BF16 this
     more than doubles the small inverse CNN's samples/s (the small forward models gain little);
-    elsewhere bfloat16 is emulated and slower."""
+    elsewhere bfloat16 is emulated and far slower (:func:`native_bf16`)."""
     return torch.autocast(device.type, dtype=torch.bfloat16, enabled=opts.precision == "bf16")
 
 
