@@ -46,14 +46,19 @@ def precision(args: argparse.Namespace) -> str:
     return "bf16" if native_bf16() else "fp32"
 
 
+def rendered(data: Path, frames: int, supersample: int) -> bool:
+    """Whether ``data`` holds ``frames`` frames rendered with ``supersample``."""
+    found = info(data) if data.is_file() else None
+    return found is not None and found["frames"] == frames and found["source"].get("supersample", 1) == supersample
+
+
 def uniform_data(folder: Path, scene: str, args: argparse.Namespace, occluder: bool = False) -> Path:
     """``folder/data.h5``: the scene's uniform states at 64x64 in the protocol's splits, rendered
     unless a file with that many frames and that --supersample is there."""
     folder.mkdir(parents=True, exist_ok=True)
     data = folder / "data.h5"
     total = args.train + args.reference + args.test + args.val
-    found = info(data) if data.is_file() else None
-    if found is None or found["frames"] != total or found["source"].get("supersample", 1) != args.supersample:
+    if not rendered(data, total, args.supersample):
         splits = f"reference={args.reference},train={args.train},val={args.val},test={args.test}"
         sim.generate(data, scene=scene, mode="uniform", n=total, size=64, seed=4 if occluder else 0, occluder=occluder,
                      workers=args.workers, splits=splits, supersample=args.supersample)  # fmt: skip

@@ -26,9 +26,9 @@ import json
 from pathlib import Path
 from statistics import mean
 
-from forward_quality import add_data_arguments, forward_run, precision, uniform_data
+from forward_quality import add_data_arguments, forward_run, precision, rendered, uniform_data
 
-from perceptcore.data import info, sim
+from perceptcore.data import sim
 from perceptcore.experiments.occlusion import occlusion_experiment, results_markdown
 from perceptcore.experiments.track import results_markdown as track_markdown
 from perceptcore.experiments.track import track_experiment
@@ -38,12 +38,6 @@ from perceptcore.experiments.training import TrainOptions
 SMOOTH = {"trajectories": 3, "frames": 450}
 FORWARD_MODELS = {"knnflow2": ("knnflow", 2), "deconv": ("deconv", 1)}  # name: (model, k)
 GAMMAS = (1e-8, 1e-7, 1e-6, 1e-5)  # process noise candidates, rad^2 per frame
-
-
-def rendered(data: Path, frames: int, supersample: int) -> bool:
-    """Whether ``data`` holds ``frames`` frames rendered with ``supersample``."""
-    found = info(data) if data.is_file() else None
-    return found is not None and found["frames"] == frames and found["source"].get("supersample", 1) == supersample
 
 
 def smooth_data(folder: Path, args: argparse.Namespace, name: str = "smooth", seed: int = 3) -> Path:

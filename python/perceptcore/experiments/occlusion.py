@@ -145,6 +145,7 @@ def occlusion_experiment(forward_run: str | os.PathLike, data: str | os.PathLike
     samplings = SAMPLINGS if truth and sampling is None else (sampling or "bilinear",)
     slacks = SLACKS if truth and slack is None else (0 if slack is None else int(slack),)
     chosen = [(m, s) for m in samplings for s in slacks]
+    sampling, slack = chosen[0]  # unless tuned below
     grid = [(m, s) for m in SAMPLINGS for s in SLACKS]  # the true flows are tuned over all of it
     settings = sorted(set(chosen) | set(grid)) if truth else chosen
     tune = truth and (threshold is None or len(chosen) > 1)
@@ -166,7 +167,6 @@ def occlusion_experiment(forward_run: str | os.PathLike, data: str | os.PathLike
         if renderer is not None:
             renderer.close()
     threshold = 1.0 if threshold is None else float(threshold)
-    sampling, slack = chosen[0] if not tune else (sampling, slack)
     results = {"forward": str(forward_run), "model": config["name"], "data": str(data), "pairs": len(test),
                "threshold_px": threshold, "slack_px": slack, "sampling": sampling, "tuning_on_val": tuning,
                "test": scores(test, threshold, slack, sampling=sampling) if truth else None,
