@@ -3,6 +3,7 @@
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -157,7 +158,7 @@ def test_one_pixel_wide_image_takes_torch_path():
 
 @pytest.mark.parametrize("channels, size", [(3, 800), (5, 1500)])
 def test_large_images_match_pure_torch(channels, size):
-    # The AVX-512 kernels copy the image interleaved, four channels to 16 bytes a pixel: per
+    # The intrinsics kernels copy the image interleaved, four channels to 16 bytes a pixel: per
     # thread for the call only above 8 MiB (3 x 800 x 800: 10 MB), and not at all above 64 MiB
     # (5 x 1500 x 1500, two groups of four: 72 MB), where the portable kernels take over.
     # Compared in float32 with the pure-torch path, which rounds the sample positions alike (far
@@ -283,32 +284,58 @@ def test_ops_called_directly_reject_bad_arguments():
         torch.ops.perceptcore.warp_bilinear(image, flow.double(), "border")
 
 
-def test_portable_float32_kernels_match_float64():
-    # On CPUs with AVX-512 the float32 forward and backward use intrinsics kernels; the portable
-    # ones, which other CPUs run, are checked here in a process that switches the former off.
+def cpu_runs(kernel: str) -> bool:
+    cpuinfo = Path("/proc/cpuinfo")
+    flags = set(cpuinfo.read_text().split()) if cpuinfo.exists() else set()
+    return {"portable": True, "avx2": {"avx2", "fma"} <= flags, "avx512": {"avx512f", "fma"} <= flags}[kernel]
+
+
+@pytest.mark.parametrize("kernel", ["portable", "avx2", "avx512"])
+def test_each_float32_kernel_set_matches_float64(kernel):
+    # The float32 forward, backward and flow jvp have intrinsics kernels for AVX-512 and AVX2 beside
+    # the portable ones; PERCEPTCORE_WARP_KERNEL caps the choice, so that each set a CPU can run is
+    # checked, in a process of its own, against the float64 (portable) kernels.
+    if not cpu_runs(kernel):
+        pytest.skip(f"this CPU cannot run the {kernel} kernels")
     code = """
 import torch, perceptcore
+from perceptcore import _core
 torch.manual_seed(0)
 worst = 0.0
 for padding in ("border", "zeros"):
-    for shape in ((2, 3, 9, 11), (1, 2, 33, 70), (1, 2, 4, 5)):
+    for shape in ((2, 3, 9, 11), (1, 2, 33, 70), (1, 2, 4, 5), (1, 6, 13, 21)):
         image = torch.rand(*shape, dtype=torch.float64)
         flow = torch.randn(shape[0], 2, *shape[2:], dtype=torch.float64) * 3
         flow[0, 0, 0, 0] = float("nan")
+        flow[-1, 1, -1, -1] = float("inf")
         if shape[-1] == 5:  # samples a hair left of column 0 and above row 0
             flow = torch.zeros_like(flow)
             flow[:, 0, :, 0] = flow[:, 1, 0, :] = -1e-8
         grad = torch.randn_like(image)
+        tangents = torch.randn(3, *flow.shape, dtype=torch.float64)
         results = []
         for dtype in (torch.float32, torch.float64):
             i, f = image.to(dtype).requires_grad_(), flow.to(dtype).requires_grad_()
             out = perceptcore.warp(i, f, padding)
-            results.append([out, *torch.autograd.grad(out, (i, f), grad.to(dtype))])
+            jvp = torch.func.vmap(
+                lambda t: torch.func.jvp(lambda g: perceptcore.warp(image.to(dtype), g, padding), (flow.to(dtype),), (t,))[1]
+            )(tangents.to(dtype))
+            results.append([out, *torch.autograd.grad(out, (i, f), grad.to(dtype)), jvp])
         for a, b in zip(*results):
             assert torch.equal(a.isnan(), b.isnan())
             worst = max(worst, (a.double() - b).nan_to_num().abs().max().item())
-print(worst)
+print(_core.warp_kernel(), worst)
 """
-    env = {**os.environ, "PERCEPTCORE_DISABLE_AVX512": "1"}
+    env = {**os.environ, "PERCEPTCORE_WARP_KERNEL": kernel}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
-    assert float(out.stdout) < 1e-4
+    used, worst = out.stdout.split()
+    assert used == kernel
+    assert float(worst) < 1e-4
+
+
+def test_unknown_kernel_name_is_a_value_error():
+    code = "import torch, perceptcore; perceptcore.warp(torch.rand(1, 1, 4, 4), torch.zeros(1, 2, 4, 4))"
+    env = {**os.environ, "PERCEPTCORE_WARP_KERNEL": "sse9"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert out.returncode != 0
+    assert "ValueError: PERCEPTCORE_WARP_KERNEL must be avx512, avx2 or portable, got 'sse9'" in out.stderr

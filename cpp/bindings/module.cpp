@@ -198,6 +198,8 @@ void bind_warp(py::module_& m) {
       },
       py::arg("image"), py::arg("flow"), py::arg("image_tangent"), py::arg("flow_tangent"),
       py::arg("out"), py::arg("padding"), py::arg("num_threads"));
+  m.def("warp_kernel", &perceptcore::warp_kernel,
+        "The float32 warp kernels this process uses: 'avx512', 'avx2' or 'portable'.");
 }
 
 template <class T>

@@ -1,23 +1,51 @@
 #include "perceptcore/warp.hpp"
 
 #include <algorithm>
+#include <cstdlib>
 #include <limits>
 #include <stdexcept>
+#include <string>
 #include <type_traits>
 #include <vector>
 
 #include "perceptcore/parallel.hpp"
 #include "target_clones.hpp"
-#include "warp_avx512.hpp"
+#include "warp_simd.hpp"
 
 // Each kernel works a row of W output pixels at a time in two passes. A branch-free "plan" pass
-// over the row's flow, which the compiler vectorises, gives every pixel one base offset whose
-// 2x2 neighbourhood (base, base + 1, base + W, base + W + 1) always lies inside the image, and
-// four weights with padding, clamping and out-of-image corners folded in. A second pass then
-// reads those four pixels in each channel: adjacent loads, no gathers, no bounds checks.
-// The plan is compiled per ISA (target_clones.hpp); on CPUs with AVX-512 the float32 forward and
-// backward use the intrinsics kernels of warp_avx512.cpp instead.
+// over the row's flow gives every pixel one base offset whose 2x2 neighbourhood (base, base + 1,
+// base + W, base + W + 1) always lies inside the image, and four weights with padding, clamping
+// and out-of-image corners folded in. A second pass then reads those four pixels in each
+// channel: adjacent loads, no gathers, no bounds checks. Both are compiled per ISA
+// (target_clones.hpp), but GCC vectorises the plan only for AVX-512, whose masks it needs: on
+// CPUs with AVX-512 or AVX2 the float32 kernels are the intrinsics ones of warp_avx512.cpp and
+// warp_avx2.cpp.
 namespace perceptcore {
+
+namespace detail {
+
+const SimdWarp* simd_warp() {
+  static const SimdWarp* const chosen = [] {
+    const char* variable = std::getenv("PERCEPTCORE_WARP_KERNEL");
+    const std::string cap = variable == nullptr ? "avx512" : variable;
+    if (cap != "avx512" && cap != "avx2" && cap != "portable") {
+      throw std::invalid_argument("PERCEPTCORE_WARP_KERNEL must be avx512, avx2 or portable, got '" + cap + "'");
+    }
+    const SimdWarp* kernels = nullptr;
+    if (cap == "avx512") kernels = avx512_warp();
+    if (kernels == nullptr && cap != "portable") kernels = avx2_warp();
+    return kernels;
+  }();
+  return chosen;
+}
+
+}  // namespace detail
+
+const char* warp_kernel() {
+  const detail::SimdWarp* kernels = detail::simd_warp();
+  return kernels == nullptr ? "portable" : kernels->name;
+}
+
 namespace {
 
 // std::min/max are not inlined into target_clones functions (target mismatch), which blocks
@@ -181,6 +209,12 @@ void for_each_item_rows(std::int64_t begin, std::int64_t end, std::int64_t H, Fn
   }
 }
 
+// The intrinsics kernels for float32 images whose interleaved copy fits, on a CPU that has them.
+const detail::SimdWarp* simd_kernels(std::int64_t C, std::int64_t H, std::int64_t W) {
+  if (detail::interleaved_floats(C, H, W) * sizeof(float) > detail::kInterleavedBytesMax) return nullptr;
+  return detail::simd_warp();
+}
+
 void check_plane(std::int64_t H, std::int64_t W) {
   if (H < 2 || W < 2) throw std::invalid_argument("warp: image height and width must be >= 2");
   if (H * W >= (std::int64_t{1} << 31)) throw std::invalid_argument("warp: H * W must be < 2^31");
@@ -194,12 +228,11 @@ void warp_bilinear(const T* image, const T* flow, T* out, std::int64_t B, std::i
   check_plane(H, W);
   const std::int64_t plane = H * W;
   if constexpr (std::is_same_v<T, float>) {
-    if (detail::warp_avx512_available() && detail::warp_avx512_fits(C, H, W)) {
+    if (const detail::SimdWarp* kernels = simd_kernels(C, H, W)) {
       parallel_for(B * H, num_threads, 8, [&](std::int64_t begin, std::int64_t end) {
         for_each_item_rows(begin, end, H, [&](std::int64_t b, std::int64_t y_begin, std::int64_t y_end) {
-          detail::warp_forward_rows_avx512(image + b * C * plane, flow + b * 2 * plane,
-                                           out + b * C * plane, y_begin, y_end, C, H, W,
-                                           padding == Padding::Border);
+          kernels->forward_rows(image + b * C * plane, flow + b * 2 * plane, out + b * C * plane, y_begin,
+                                y_end, C, H, W, padding == Padding::Border);
         });
       });
       return;
@@ -225,23 +258,19 @@ void warp_bilinear_backward(const T* grad_out, const T* image, const T* flow, T*
                             std::int64_t W, Padding padding, int num_threads) {
   check_plane(H, W);
   const std::int64_t plane = H * W;
-  bool avx512 = false;
-  if constexpr (std::is_same_v<T, float>) {
-    avx512 = detail::warp_avx512_available() && detail::warp_avx512_fits(C, H, W);
-  }
+  const detail::SimdWarp* kernels = std::is_same_v<T, float> ? simd_kernels(C, H, W) : nullptr;
   // One batch item a task: the scatter into grad_image then needs no synchronisation.
   parallel_for(B, num_threads, 1, [&](std::int64_t begin, std::int64_t end) {
-    RowPlan<T> plan(avx512 ? 0 : W);
+    RowPlan<T> plan(kernels != nullptr ? 0 : W);
     for (std::int64_t b = begin; b < end; ++b) {
       const T* image_b = image + b * C * plane;
       const T* grad_b = grad_out + b * C * plane;
       const T* flow_b = flow + b * 2 * plane;
       T* grad_image_b = grad_image + b * C * plane;
       if constexpr (std::is_same_v<T, float>) {
-        if (avx512) {
-          detail::warp_backward_item_avx512(grad_b, image_b, flow_b, grad_image_b,
-                                            grad_flow + b * 2 * plane, C, H, W,
-                                            padding == Padding::Border);
+        if (kernels != nullptr) {
+          kernels->backward_item(grad_b, image_b, flow_b, grad_image_b, grad_flow + b * 2 * plane, C, H, W,
+                                 padding == Padding::Border);
           continue;
         }
       }
@@ -283,14 +312,13 @@ void warp_bilinear_jvp(const T* image, const T* flow, const T* image_tangent,
   const std::int64_t plane = H * W;
   const std::int64_t image_size = B * C * plane, flow_size = B * 2 * plane;
   if constexpr (std::is_same_v<T, float>) {
-    if (image_tangent == nullptr && flow_tangent != nullptr && detail::warp_avx512_available() &&
-        detail::warp_avx512_fits(C, H, W)) {
+    const detail::SimdWarp* kernels = simd_kernels(C, H, W);
+    if (kernels != nullptr && image_tangent == nullptr && flow_tangent != nullptr) {
       parallel_for(B * H, num_threads, 8, [&](std::int64_t begin, std::int64_t end) {
         for_each_item_rows(begin, end, H, [&](std::int64_t b, std::int64_t y_begin, std::int64_t y_end) {
-          detail::warp_flow_jvp_rows_avx512(image + b * C * plane, flow + b * 2 * plane,
-                                            flow_tangent + b * 2 * plane, flow_size, out + b * C * plane,
-                                            image_size, V, y_begin, y_end, C, H, W,
-                                            padding == Padding::Border);
+          kernels->flow_jvp_rows(image + b * C * plane, flow + b * 2 * plane, flow_tangent + b * 2 * plane,
+                                 flow_size, out + b * C * plane, image_size, V, y_begin, y_end, C, H, W,
+                                 padding == Padding::Border);
         });
       });
       return;

@@ -1,25 +1,26 @@
-// The float32 warp and its backward with AVX-512 intrinsics, for CPUs that have it (checked at
-// run time). The image is first copied, a row at a time as the kernel's reads reach it, into a
-// per-thread buffer laid out [H, W, 4]: a pixel's four channels side by side (channels past C are
-// zero, more than four channels take several such groups). One row of a sample's neighbourhood,
-// its left and right corner in all channels, is then one 32-byte load, and two lanes' rows fill
-// a vector. With planar images, the previous kernel needed a 64-bit load per corner pair, lane
-// and channel, and the shuffles that put sixteen lanes' loads into vectors. Gather instructions
-// are no way out: with the microcode mitigation of Gather Data Sampling ("Downfall") that cloud
-// CPUs carry, they were slower still. Positions, weights and base offsets are computed sixteen
-// pixels at a time in registers, as in warp.cpp's plan, for a whole output row before any sample
-// is read (plan_row); results go back to planes by in-register transposes.
-#include "warp_avx512.hpp"
+// The float32 warp, its backward and its forward-mode derivative along flow tangents with AVX-512
+// intrinsics, for CPUs that have it (checked at run time; warp_avx2.cpp has the AVX2 set). The
+// image is first copied, a row at a time as the kernel's reads reach it, into a per-thread buffer
+// laid out [H, W, 4]: a pixel's four channels side by side (channels past C are zero, more than
+// four channels take several such groups). One row of a sample's neighbourhood, its left and
+// right corner in all channels, is then one 32-byte load, and two lanes' rows fill a vector. With
+// planar images, the previous kernel needed a 64-bit load per corner pair, lane and channel, and
+// the shuffles that put sixteen lanes' loads into vectors. Gather instructions are no way out:
+// with the microcode mitigation of Gather Data Sampling ("Downfall") that cloud CPUs carry, they
+// were slower still. Positions, weights and base offsets are computed sixteen pixels at a time in
+// registers, as in warp.cpp's plan, for a whole output row before any sample is read (plan_row);
+// results go back to planes by in-register transposes.
+#include "warp_simd.hpp"
 
 #if defined(__x86_64__) && defined(__GNUC__)
 #include <immintrin.h>
 
 #include <algorithm>
-#include <cstdlib>
 #include <limits>
-#include <memory>
 #include <utility>
 #include <vector>
+
+#include "warp_interleaved.hpp"
 
 // GCC 12's own intrinsics headers trip these warnings (their `__Y = __Y` placeholders).
 #pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
@@ -28,27 +29,6 @@
 #define PERCEPTCORE_AVX512 __attribute__((target("avx512f,fma")))
 
 namespace perceptcore::detail {
-
-// PERCEPTCORE_DISABLE_AVX512 (any value) forces the portable kernels, e.g. to test them here.
-bool warp_avx512_available() {
-  static const bool available =
-      __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("fma") &&
-      std::getenv("PERCEPTCORE_DISABLE_AVX512") == nullptr;
-  return available;
-}
-
-namespace {
-
-// Floats of the interleaved copy of a [C, H, W] image: groups of four channels, 16 bytes a pixel.
-std::size_t interleaved_floats(std::int64_t C, std::int64_t H, std::int64_t W) {
-  return static_cast<std::size_t>((C + 3) / 4 * H * W * 4);
-}
-
-}  // namespace
-
-bool warp_avx512_fits(std::int64_t C, std::int64_t H, std::int64_t W) {
-  return interleaved_floats(C, H, W) * sizeof(float) <= kInterleavedBytesMax;
-}
 
 namespace {
 
@@ -196,73 +176,21 @@ inline __mmask16 pixel_vector_mask(std::int64_t pixels, int j) {
   return static_cast<__mmask16>((1u << (4 * n)) - 1);
 }
 
-// A kernel's working buffer. Up to kKeptBytes it is the thread's own, kept across calls (the
-// OpenMP workers live on) so that it is not paged in afresh each time; a larger one, for a large
-// image, lives for the call only, so that no thread holds on to it. slot tells apart the
-// buffers one kernel needs at once.
-class Scratch {
- public:
-  static constexpr std::size_t kKeptBytes = std::size_t{8} << 20;
-
-  Scratch(int slot, std::size_t floats) {
-    if (floats * sizeof(float) > kKeptBytes) {
-      own_.reset(new float[floats]);  // uninitialised: a forward call touches only the rows it samples
-      data_ = own_.get();
-      return;
-    }
-    thread_local std::vector<float> kept[2];
-    std::vector<float>& buffer = kept[slot];
-    if (buffer.size() < floats) buffer.resize(floats);
-    data_ = buffer.data();
-  }
-  float* data() const { return data_; }
-
- private:
-  std::unique_ptr<float[]> own_;
-  float* data_;
-};
-
-// Image channels in groups of four, [groups, H, W, 4], filled a row at a time on demand.
-class Interleaved {
- public:
-  Interleaved(const float* image, std::int64_t C, std::int64_t H, std::int64_t W, float* data)
-      : image_(image), C_(C), H_(H), W_(W), data_(data) {}
-
-  std::int64_t groups() const { return (C_ + 3) / 4; }
-  const float* group(std::int64_t g) const { return data_ + g * H_ * W_ * 4; }
-
-  // Makes rows [begin, end) available; the filled rows stay one contiguous range.
-  PERCEPTCORE_AVX512 void cover(std::int64_t begin, std::int64_t end) {
-    if (begin_ == end_) {
-      fill(begin, end);
-      begin_ = begin;
-      end_ = end;
-      return;
-    }
-    if (begin < begin_) {
-      fill(begin, begin_);
-      begin_ = begin;
-    }
-    if (end > end_) {
-      fill(end_, end);
-      end_ = end;
-    }
-  }
-
- private:
-  PERCEPTCORE_AVX512 void fill(std::int64_t begin, std::int64_t end) {
-    const std::int64_t plane = H_ * W_;
-    for (std::int64_t g = 0; g < groups(); ++g) {
+// Interleaved's fill: rows [begin, end) of every group, sixteen pixels at a time.
+struct Fill {
+  PERCEPTCORE_AVX512 static void rows(const float* image, std::int64_t C, std::int64_t H, std::int64_t W,
+                                      float* data, std::int64_t begin, std::int64_t end) {
+    const std::int64_t plane = H * W;
+    for (std::int64_t g = 0; g < (C + 3) / 4; ++g) {
       for (std::int64_t r = begin; r < end; ++r) {
-        float* to = data_ + (g * plane + r * W_) * 4;
-        for (std::int64_t x = 0; x < W_; x += 16) {
-          const std::int64_t pixels = std::min<std::int64_t>(W_ - x, 16);
+        float* to = data + (g * plane + r * W) * 4;
+        for (std::int64_t x = 0; x < W; x += 16) {
+          const std::int64_t pixels = std::min<std::int64_t>(W - x, 16);
           const __mmask16 valid = static_cast<__mmask16>((1u << pixels) - 1);
           __m512 c[4], p[4];
           for (int i = 0; i < 4; ++i) {
             const std::int64_t ch = 4 * g + i;
-            c[i] = ch < C_ ? _mm512_maskz_loadu_ps(valid, image_ + ch * plane + r * W_ + x)
-                           : _mm512_setzero_ps();
+            c[i] = ch < C ? _mm512_maskz_loadu_ps(valid, image + ch * plane + r * W + x) : _mm512_setzero_ps();
           }
           interleave(c, p);
           for (int j = 0; j < 4; ++j) {
@@ -272,12 +200,9 @@ class Interleaved {
       }
     }
   }
-
-  const float* image_;
-  std::int64_t C_, H_, W_;
-  float* data_;
-  std::int64_t begin_ = 0, end_ = 0;
 };
+
+using Source = Interleaved<Fill>;
 
 // Stores channel vectors c of group g, those below C, at x in the planes starting at row.
 PERCEPTCORE_AVX512 inline void store_channels(const __m512 (&c)[4], std::int64_t g, std::int64_t C,
@@ -406,7 +331,7 @@ std::vector<BlockPlan>& row_plans(std::int64_t W) {
 // For output rows [y_begin, y_end): plans each row, makes the rows its samples touch available in
 // source, then calls block(plan, x, y) for each block of sixteen pixels.
 template <bool kBackward, class Block>
-PERCEPTCORE_AVX512 inline void for_each_planned_block(Interleaved& source, const float* flow_b, std::int64_t y_begin,
+PERCEPTCORE_AVX512 inline void for_each_planned_block(Source& source, const float* flow_b, std::int64_t y_begin,
                                                       std::int64_t y_end, std::int64_t H, std::int64_t W,
                                                       bool border, Block&& block) {
   std::vector<BlockPlan>& plans = row_plans(W);
@@ -417,15 +342,11 @@ PERCEPTCORE_AVX512 inline void for_each_planned_block(Interleaved& source, const
   }
 }
 
-}  // namespace
-
-PERCEPTCORE_AVX512 void warp_forward_rows_avx512(const float* image_b, const float* flow_b,
-                                                 float* out_b, std::int64_t y_begin,
-                                                 std::int64_t y_end, std::int64_t C, std::int64_t H,
-                                                 std::int64_t W, bool border) {
+PERCEPTCORE_AVX512 void forward_rows(const float* image_b, const float* flow_b, float* out_b, std::int64_t y_begin,
+                                     std::int64_t y_end, std::int64_t C, std::int64_t H, std::int64_t W, bool border) {
   const std::int64_t plane = H * W;
   const Scratch copy(0, interleaved_floats(C, H, W));
-  Interleaved source(image_b, C, H, W, copy.data());
+  Source source(image_b, C, H, W, copy.data());
   for_each_planned_block<false>(
       source, flow_b, y_begin, y_end, H, W, border,
       [&](const BlockPlan& plan, std::int64_t x, std::int64_t y) PERCEPTCORE_AVX512 {
@@ -439,14 +360,13 @@ PERCEPTCORE_AVX512 void warp_forward_rows_avx512(const float* image_b, const flo
       });
 }
 
-PERCEPTCORE_AVX512 void warp_backward_item_avx512(const float* grad_b, const float* image_b,
-                                                  const float* flow_b, float* grad_image_b,
-                                                  float* grad_flow_b, std::int64_t C,
-                                                  std::int64_t H, std::int64_t W, bool border) {
+PERCEPTCORE_AVX512 void backward_item(const float* grad_b, const float* image_b, const float* flow_b,
+                                      float* grad_image_b, float* grad_flow_b, std::int64_t C, std::int64_t H,
+                                      std::int64_t W, bool border) {
   const std::int64_t plane = H * W;
   const std::size_t floats = interleaved_floats(C, H, W);
   const Scratch copy(0, floats), gradient(1, floats);
-  Interleaved source(image_b, C, H, W, copy.data());
+  Source source(image_b, C, H, W, copy.data());
   // grad_image accumulates interleaved too, so that each corner's update is one 16-byte add.
   float* accumulated = gradient.data();
   std::fill(accumulated, accumulated + floats, 0.0f);
@@ -508,14 +428,13 @@ PERCEPTCORE_AVX512 void warp_backward_item_avx512(const float* grad_b, const flo
   }
 }
 
-PERCEPTCORE_AVX512 void warp_flow_jvp_rows_avx512(const float* image_b, const float* flow_b,
-                                                  const float* flow_tangent_b, std::int64_t flow_stride,
-                                                  float* out_b, std::int64_t out_stride, std::int64_t V,
-                                                  std::int64_t y_begin, std::int64_t y_end, std::int64_t C,
-                                                  std::int64_t H, std::int64_t W, bool border) {
+PERCEPTCORE_AVX512 void flow_jvp_rows(const float* image_b, const float* flow_b, const float* flow_tangent_b,
+                                      std::int64_t flow_stride, float* out_b, std::int64_t out_stride, std::int64_t V,
+                                      std::int64_t y_begin, std::int64_t y_end, std::int64_t C, std::int64_t H,
+                                      std::int64_t W, bool border) {
   const std::int64_t plane = H * W;
   const Scratch copy(0, interleaved_floats(C, H, W));
-  Interleaved source(image_b, C, H, W, copy.data());
+  Source source(image_b, C, H, W, copy.data());
   for_each_planned_block<true>(
       source, flow_b, y_begin, y_end, H, W, border,
       [&](const BlockPlan& plan, std::int64_t x, std::int64_t y) PERCEPTCORE_AVX512 {
@@ -538,20 +457,20 @@ PERCEPTCORE_AVX512 void warp_flow_jvp_rows_avx512(const float* image_b, const fl
       });
 }
 
+}  // namespace
+
+const SimdWarp* avx512_warp() {
+  static const SimdWarp kernels{"avx512", forward_rows, backward_item, flow_jvp_rows};
+  static const bool runs = __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("fma");
+  return runs ? &kernels : nullptr;
+}
+
 }  // namespace perceptcore::detail
 
 #else
 
 namespace perceptcore::detail {
-bool warp_avx512_available() { return false; }
-bool warp_avx512_fits(std::int64_t, std::int64_t, std::int64_t) { return false; }
-void warp_forward_rows_avx512(const float*, const float*, float*, std::int64_t, std::int64_t,
-                              std::int64_t, std::int64_t, std::int64_t, bool) {}
-void warp_backward_item_avx512(const float*, const float*, const float*, float*, float*,
-                               std::int64_t, std::int64_t, std::int64_t, bool) {}
-void warp_flow_jvp_rows_avx512(const float*, const float*, const float*, std::int64_t, float*, std::int64_t,
-                               std::int64_t, std::int64_t, std::int64_t, std::int64_t, std::int64_t,
-                               std::int64_t, bool) {}
+const SimdWarp* avx512_warp() { return nullptr; }
 }  // namespace perceptcore::detail
 
 #endif

@@ -41,6 +41,7 @@ def warp_bilinear_jvp(
     padding: int,
     num_threads: int,
 ) -> None: ...
+def warp_kernel() -> str: ...
 def kalman_update_lowrank(
     mean: np.ndarray,
     cov: np.ndarray,

@@ -15,6 +15,10 @@ enum class Padding : int {
   Zeros = 1,   // corners outside the image read as zero
 };
 
+// The float32 kernels this process uses: "avx512", "avx2" (intrinsics, by the CPU's features and
+// at most what PERCEPTCORE_WARP_KERNEL names) or "portable". float64 always takes the portable ones.
+const char* warp_kernel();
+
 template <class T>
 void warp_bilinear(const T* image, const T* flow, T* out, std::int64_t B, std::int64_t C,
                    std::int64_t H, std::int64_t W, Padding padding, int num_threads);
