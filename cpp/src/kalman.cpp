@@ -52,20 +52,60 @@ template <class T>
   }
 }
 
-// GCC's generic 64-byte vectors, lowered to each clone's ISA.
+// Adds rows [begin, end) of J^T [J | residual] into acc_j [n + 1, n]: acc_j[j][k] += a_ij J_ik.
+template <class T>
+[[gnu::always_inline]] inline void accumulate_jacobian(const T* jacobian, const T* residual, std::int64_t n,
+                                                       std::int64_t begin, std::int64_t end, T* acc_j) {
+  for (std::int64_t i = begin; i < end; ++i) {
+    for (std::int64_t j = 0; j <= n; ++j) {
+      const T a = j < n ? jacobian[i * n + j] : residual[i];
+      for (std::int64_t k = 0; k < n; ++k) acc_j[j * n + k] += a * jacobian[i * n + k];
+    }
+  }
+}
+
+// GCC's generic 32-byte vectors, lowered to each clone's ISA. Not 64: GCC lowers a 64-byte vector
+// to AVX2 through the stack (on an AVX2-only AMD EPYC the update took 2.4x the time of reading
+// its inputs, and 1.2x after the change), while 32 bytes are one AVX2 or AVX-512 register.
 template <class T>
 struct Wide;
 template <>
 struct Wide<float> {
-  typedef float type __attribute__((vector_size(64)));
+  typedef float type __attribute__((vector_size(32)));
 };
 template <>
 struct Wide<double> {
-  typedef double type __attribute__((vector_size(64)));
+  typedef double type __attribute__((vector_size(32)));
 };
 
-// The same for all of U's columns and a fixed n + 1 = N1: a tile of one 512-bit vector's width
-// of columns at a time, whose N1 accumulators stay in registers over all the rows (summing
+// accumulate_jacobian for a fixed n + 1 = N1, in registers: J's row in vectors (zero past n), times each of
+// a_ij. The compiler's own vectorisation of the loops over j and k took more time than the tiles.
+template <class T, int N1>
+[[gnu::always_inline]] inline void accumulate_jacobian_fixed(const T* __restrict jacobian,
+                                                             const T* __restrict residual, std::int64_t begin,
+                                                             std::int64_t end, T* __restrict acc_j) {
+  using Vector = typename Wide<T>::type;
+  constexpr int n = N1 - 1, kLanes = sizeof(Vector) / sizeof(T), kVectors = (n + kLanes - 1) / kLanes;
+  Vector acc[N1][kVectors] = {};
+  for (std::int64_t i = begin; i < end; ++i) {
+    T lanes[kVectors * kLanes] = {};
+    std::memcpy(lanes, jacobian + i * n, n * sizeof(T));
+    Vector row[kVectors];
+    std::memcpy(row, lanes, sizeof(row));
+    for (int j = 0; j < N1; ++j) {
+      const T a = j < n ? jacobian[i * n + j] : residual[i];
+      for (int v = 0; v < kVectors; ++v) acc[j][v] += row[v] * a;
+    }
+  }
+  for (int j = 0; j < N1; ++j) {
+    T lanes[kVectors * kLanes];
+    std::memcpy(lanes, acc[j], sizeof(lanes));
+    for (int k = 0; k < n; ++k) acc_j[j * n + k] += lanes[k];
+  }
+}
+
+// accumulate_columns for all of U's columns and a fixed n + 1 = N1: a tile of 64 bytes' width of columns
+// (two vectors) at a time, whose 2 N1 accumulators stay in registers over all the rows (summing
 // straight into acc_u would store and reload every accumulator at every row). U, the largest
 // input, is still read once.
 template <class T, int N1>
@@ -73,41 +113,55 @@ template <class T, int N1>
                                                     const T* __restrict residual,
                                                     const T* __restrict U, std::int64_t r,
                                                     std::int64_t begin, std::int64_t end,
-                                                    T* __restrict acc_u) {
-  constexpr int kWidth = 64 / sizeof(T);
+                                                    T* __restrict acc_u, T* __restrict acc_j) {
   using Vector = typename Wide<T>::type;
+  constexpr int kLanes = sizeof(Vector) / sizeof(T), kWidth = 2 * kLanes;
   constexpr int n = N1 - 1;
   std::int64_t t0 = 0;
   for (; t0 + kWidth <= r; t0 += kWidth) {
-    Vector acc[N1] = {};
+    // Two arrays of single vectors, not one of pairs, and vectors copied out only at the end:
+    // otherwise GCC keeps the accumulators in memory.
+    Vector low[N1] = {}, high[N1] = {};
     for (std::int64_t i = begin; i < end; ++i) {
-      Vector u;
-      std::memcpy(&u, U + i * r + t0, sizeof(u));
-      for (int j = 0; j < n; ++j) acc[j] += u * jacobian[i * n + j];
-      acc[n] += u * residual[i];
+      Vector u_low, u_high;
+      std::memcpy(&u_low, U + i * r + t0, sizeof(Vector));
+      std::memcpy(&u_high, U + i * r + t0 + kLanes, sizeof(Vector));
+      for (int j = 0; j <= n; ++j) {
+        const T a = j < n ? jacobian[i * n + j] : residual[i];
+        low[j] += u_low * a;
+        high[j] += u_high * a;
+      }
     }
     for (int j = 0; j < N1; ++j) {
-      for (int t = 0; t < kWidth; ++t) acc_u[j * r + t0 + t] += acc[j][t];
+      T lanes[kWidth];
+      std::memcpy(lanes, &low[j], sizeof(Vector));
+      std::memcpy(lanes + kLanes, &high[j], sizeof(Vector));
+      for (int t = 0; t < kWidth; ++t) acc_u[j * r + t0 + t] += lanes[t];
     }
   }
   if (t0 < r) accumulate_columns(jacobian, residual, U, n, r, begin, end, t0, acc_u);
+  // J and the residual are in the cache now: J's own moments cost little more.
+  accumulate_jacobian_fixed<T, N1>(jacobian, residual, begin, end, acc_j);
 }
 
-// Compiled per ISA: the tiles vectorise.
+// Compiled per ISA: the tiles vectorise. Adds rows [begin, end) of U^T [J | residual] into acc_u
+// and of J^T [J | residual] into acc_j.
 template <class T>
 PERCEPTCORE_CLONES void accumulate_rows(const T* jacobian, const T* residual, const T* U,
                                         std::int64_t n, std::int64_t r, std::int64_t begin,
-                                        std::int64_t end, T* acc_u) {
+                                        std::int64_t end, T* acc_u, T* acc_j) {
   switch (n) {
-    case 1: return accumulate_tiles<T, 2>(jacobian, residual, U, r, begin, end, acc_u);
-    case 2: return accumulate_tiles<T, 3>(jacobian, residual, U, r, begin, end, acc_u);
-    case 3: return accumulate_tiles<T, 4>(jacobian, residual, U, r, begin, end, acc_u);
-    case 4: return accumulate_tiles<T, 5>(jacobian, residual, U, r, begin, end, acc_u);
-    case 5: return accumulate_tiles<T, 6>(jacobian, residual, U, r, begin, end, acc_u);
-    case 6: return accumulate_tiles<T, 7>(jacobian, residual, U, r, begin, end, acc_u);
-    case 7: return accumulate_tiles<T, 8>(jacobian, residual, U, r, begin, end, acc_u);
-    case 8: return accumulate_tiles<T, 9>(jacobian, residual, U, r, begin, end, acc_u);
-    default: return accumulate_columns(jacobian, residual, U, n, r, begin, end, 0, acc_u);
+    case 1: return accumulate_tiles<T, 2>(jacobian, residual, U, r, begin, end, acc_u, acc_j);
+    case 2: return accumulate_tiles<T, 3>(jacobian, residual, U, r, begin, end, acc_u, acc_j);
+    case 3: return accumulate_tiles<T, 4>(jacobian, residual, U, r, begin, end, acc_u, acc_j);
+    case 4: return accumulate_tiles<T, 5>(jacobian, residual, U, r, begin, end, acc_u, acc_j);
+    case 5: return accumulate_tiles<T, 6>(jacobian, residual, U, r, begin, end, acc_u, acc_j);
+    case 6: return accumulate_tiles<T, 7>(jacobian, residual, U, r, begin, end, acc_u, acc_j);
+    case 7: return accumulate_tiles<T, 8>(jacobian, residual, U, r, begin, end, acc_u, acc_j);
+    case 8: return accumulate_tiles<T, 9>(jacobian, residual, U, r, begin, end, acc_u, acc_j);
+    default:
+      accumulate_columns(jacobian, residual, U, n, r, begin, end, 0, acc_u);
+      accumulate_jacobian(jacobian, residual, n, begin, end, acc_j);
   }
 }
 
@@ -116,24 +170,18 @@ PERCEPTCORE_CLONES void accumulate_rows(const T* jacobian, const T* residual, co
 template <class T>
 Moments gather_moments(const T* jacobian, const T* residual, const T* U, std::int64_t n,
                        std::int64_t r, std::int64_t begin, std::int64_t end) {
-  using RowMatrix = Eigen::Matrix<T, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
-  using Vector = Eigen::Matrix<T, Eigen::Dynamic, 1>;
   constexpr std::int64_t kBlock = 256;
   Moments total(n, r);
-  std::vector<T> acc_u((n + 1) * r);
+  std::vector<T> acc_u((n + 1) * r), acc_j((n + 1) * n);
   for (std::int64_t row = begin; row < end; row += kBlock) {
     const std::int64_t rows = std::min(kBlock, end - row);
     std::fill(acc_u.begin(), acc_u.end(), T(0));
-    accumulate_rows<T>(jacobian, residual, U, n, r, row, row + rows, acc_u.data());
-    for (std::int64_t j = 0; j < n; ++j) {
-      for (std::int64_t t = 0; t < r; ++t) total.utj(t, j) += acc_u[j * r + t];
+    std::fill(acc_j.begin(), acc_j.end(), T(0));
+    accumulate_rows<T>(jacobian, residual, U, n, r, row, row + rows, acc_u.data(), acc_j.data());
+    for (std::int64_t j = 0; j <= n; ++j) {
+      for (std::int64_t t = 0; t < r; ++t) (j < n ? total.utj(t, j) : total.utr[t]) += acc_u[j * r + t];
+      for (std::int64_t k = 0; k < n; ++k) (j < n ? total.jtj(j, k) : total.jtr[k]) += acc_j[j * n + k];
     }
-    for (std::int64_t t = 0; t < r; ++t) total.utr[t] += acc_u[n * r + t];
-    // J is narrow (n columns): Eigen's products do its n x n moments well.
-    Eigen::Map<const RowMatrix> J(jacobian + row * n, rows, n);
-    Eigen::Map<const Vector> res(residual + row, rows);
-    total.jtj += (J.transpose() * J).template cast<double>();
-    total.jtr += (J.transpose() * res).template cast<double>();
   }
   return total;
 }
