@@ -5,6 +5,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstring>
 #include <limits>
 #include <numeric>
 #include <stdexcept>
@@ -169,22 +170,38 @@ class DistinctSearch {
     return L_.node_box.data() + static_cast<std::int64_t>(i) * 2 * dim_;
   }
 
-  // The chunks [first, first + n) of a leaf: their box distances together (the dimension-major
-  // boxes let the compiler vectorise this), then the near ones one by one.
+  // The chunks [first, first + n) of a leaf: their box distances together, four at a time in
+  // GCC's generic vectors from the dimension-major boxes, then the near ones one by one. (Left
+  // to itself, GCC kept the AVX2 clone of this loop scalar, with a branch per coordinate.)
   PERCEPTCORE_INLINE void leaf(std::int32_t first, std::int64_t n) {
+    using Lanes = double __attribute__((vector_size(32)));
+    constexpr std::int64_t kLanes = sizeof(Lanes) / sizeof(double);
     double bound[kLeafChunks];
     const auto stride = static_cast<std::int64_t>(L_.info.size());
-    for (std::int64_t i = 0; i < n; ++i) bound[i] = 0;
-    for (std::int64_t j = 0; j < dim_; ++j) {
-      const double* lo = L_.low.data() + j * stride + first;
-      const double* hi = L_.high.data() + j * stride + first;
-      const double x = query_[j];
-      for (std::int64_t i = 0; i < n; ++i) {
-        const double gap = std::max(std::max(lo[i] - x, x - hi[i]), 0.0);
+    const double* low = L_.low.data() + first;
+    const double* high = L_.high.data() + first;
+    std::int64_t i = 0;
+    for (; i + kLanes <= n; i += kLanes) {
+      Lanes sum = {};
+      for (std::int64_t j = 0; j < dim_; ++j) {
+        Lanes lo, hi;
+        std::memcpy(&lo, low + j * stride + i, sizeof(Lanes));
+        std::memcpy(&hi, high + j * stride + i, sizeof(Lanes));
+        const Lanes below = lo - query_[j], above = query_[j] - hi;
+        Lanes gap = below > above ? below : above;
+        gap = gap > 0.0 ? gap : 0.0;
+        sum += gap * gap;
+      }
+      std::memcpy(bound + i, &sum, sizeof(Lanes));
+    }
+    for (; i < n; ++i) {
+      bound[i] = 0;
+      for (std::int64_t j = 0; j < dim_; ++j) {
+        const double gap = std::max(std::max(low[j * stride + i] - query_[j], query_[j] - high[j * stride + i]), 0.0);
         bound[i] += gap * gap;
       }
     }
-    for (std::int64_t i = 0; i < n; ++i) {
+    for (i = 0; i < n; ++i) {
       if (bound[i] < worst_) chunk(first + static_cast<std::int32_t>(i), bound[i]);
     }
   }
