@@ -303,7 +303,8 @@ from perceptcore import _core
 torch.manual_seed(0)
 worst = 0.0
 for padding in ("border", "zeros"):
-    for shape in ((2, 3, 9, 11), (1, 2, 33, 70), (1, 2, 4, 5), (1, 6, 13, 21)):
+    # Rows of whole vectors (16) and with short tails (2 to 6 pixels), one group of channels and two.
+    for shape in ((2, 3, 9, 11), (1, 2, 33, 70), (1, 2, 4, 5), (1, 6, 13, 21), (2, 5, 8, 16), (1, 3, 2, 2)):
         image = torch.rand(*shape, dtype=torch.float64)
         flow = torch.randn(shape[0], 2, *shape[2:], dtype=torch.float64) * 3
         flow[0, 0, 0, 0] = float("nan")
