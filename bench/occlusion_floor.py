@@ -24,10 +24,8 @@ from tqdm import tqdm
 from perceptcore.data import open as open_dataset
 from perceptcore.data.scenes import renderer_for
 from perceptcore.data.visibility import carry, true_flow
-from perceptcore.experiments.occlusion import SLACKS, THRESHOLDS, round_trip_table, scores, state_pairs
+from perceptcore.experiments.occlusion import SETTINGS, SLACKS, THRESHOLDS, round_trip_table, scores, state_pairs
 from perceptcore.occlusion import SAMPLINGS
-
-SETTINGS = [(m, s) for m in SAMPLINGS for s in SLACKS]
 
 
 def true_items(store, size: int, pairs: list[tuple[int, int]], desc: str) -> list[dict]:

@@ -78,8 +78,9 @@ struct Wide<double> {
   typedef double type __attribute__((vector_size(32)));
 };
 
-// accumulate_jacobian for a fixed n + 1 = N1, in registers: J's row in vectors (zero past n), times each of
-// a_ij. The compiler's own vectorisation of the loops over j and k took more time than the tiles.
+// accumulate_jacobian for a fixed n + 1 = N1, in registers: J's row in vectors (zero past n),
+// times each of a_ij. The compiler's own vectorisation of the loops over j and k took more time
+// than the tiles.
 template <class T, int N1>
 [[gnu::always_inline]] inline void accumulate_jacobian_fixed(const T* __restrict jacobian,
                                                              const T* __restrict residual, std::int64_t begin,
@@ -104,10 +105,10 @@ template <class T, int N1>
   }
 }
 
-// accumulate_columns for all of U's columns and a fixed n + 1 = N1: a tile of 64 bytes' width of columns
-// (two vectors) at a time, whose 2 N1 accumulators stay in registers over all the rows (summing
-// straight into acc_u would store and reload every accumulator at every row). U, the largest
-// input, is still read once.
+// accumulate_columns for all of U's columns and a fixed n + 1 = N1: a tile of 64 bytes' width of
+// columns (two vectors) at a time, whose 2 N1 accumulators stay in registers over all the rows
+// (summing straight into acc_u would store and reload every accumulator at every row). U, the
+// largest input, is still read once.
 template <class T, int N1>
 [[gnu::always_inline]] inline void accumulate_tiles(const T* __restrict jacobian,
                                                     const T* __restrict residual,

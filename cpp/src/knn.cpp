@@ -47,7 +47,9 @@ const auto* root_of(const Tree& t) { return t.root_node_; }
 #endif
 
 constexpr std::size_t kChunk = 32;       // points a chunk holds at most
-constexpr std::size_t kLeafChunks = 64;  // chunks a tree leaf holds at most
+constexpr std::size_t kLeafChunks = 64;  // chunks a tree leaf holds at most (a multiple of kBoxPad)
+constexpr std::int64_t kBoxPad = 4;      // chunks the leaf's vector loop reads at once
+static_assert(kLeafChunks % kBoxPad == 0, "a leaf's rounded-up chunk count must fit its bounds");
 
 // nanoflann's dataset adaptor over the chunk centres.
 struct CentreCloud {
@@ -88,7 +90,8 @@ struct NeighborIndex::Layout {
   std::int64_t dim = 0;
   std::vector<ChunkInfo> info;               // chunks in the order of the tree's leaves
   std::vector<double> line;                  // [chunks, 2, dim]: centre, direction
-  std::vector<double> low, high;             // [dim, chunks]: the chunks' boxes, dimension-major
+  std::vector<double> low, high;             // [dim, chunks]: the chunks' boxes, dimension-major,
+                                             // and kBoxPad empty boxes past the end
   std::vector<double> points;                // [N, 1 + dim]: position along the line, then x
   std::vector<std::int64_t> original_index;  // the caller's index of each point
   std::vector<Node> nodes;                   // nodes[0] is the root
@@ -172,16 +175,16 @@ class DistinctSearch {
 
   // The chunks [first, first + n) of a leaf: their box distances together, four at a time in
   // GCC's generic vectors from the dimension-major boxes, then the near ones one by one. (Left
-  // to itself, GCC kept the AVX2 clone of this loop scalar, with a branch per coordinate.)
+  // to itself, GCC kept the AVX2 clone of this loop scalar, with a branch per coordinate.) The
+  // last vector may reach past the leaf, into the next chunks or the padding: read, not used.
   PERCEPTCORE_INLINE void leaf(std::int32_t first, std::int64_t n) {
-    using Lanes = double __attribute__((vector_size(32)));
-    constexpr std::int64_t kLanes = sizeof(Lanes) / sizeof(double);
+    using Lanes = double __attribute__((vector_size(kBoxPad * sizeof(double))));
     double bound[kLeafChunks];
     const auto stride = static_cast<std::int64_t>(L_.info.size());
     const double* low = L_.low.data() + first;
     const double* high = L_.high.data() + first;
     std::int64_t i = 0;
-    for (; i + kLanes <= n; i += kLanes) {
+    for (; i < n; i += kBoxPad) {
       Lanes sum = {};
       for (std::int64_t j = 0; j < dim_; ++j) {
         Lanes lo, hi;
@@ -193,13 +196,6 @@ class DistinctSearch {
         sum += gap * gap;
       }
       std::memcpy(bound + i, &sum, sizeof(Lanes));
-    }
-    for (; i < n; ++i) {
-      bound[i] = 0;
-      for (std::int64_t j = 0; j < dim_; ++j) {
-        const double gap = std::max(std::max(low[j * stride + i] - query_[j], query_[j] - high[j * stride + i]), 0.0);
-        bound[i] += gap * gap;
-      }
     }
     // The near ones listed without a branch first (5-10% faster on the AVX2-only EPYC than a
     // branch per chunk); worst_ only shrinks, so the list holds every chunk still near.
@@ -536,8 +532,8 @@ NeighborIndex::NeighborIndex(const double* states, const std::int64_t* trajector
   // sorted along its line.
   L.info.resize(num_chunks);
   L.line.resize(num_chunks * 2 * dim);
-  L.low.assign(num_chunks * dim, std::numeric_limits<double>::infinity());
-  L.high.assign(num_chunks * dim, -std::numeric_limits<double>::infinity());
+  L.low.assign(num_chunks * dim + kBoxPad, std::numeric_limits<double>::infinity());
+  L.high.assign(num_chunks * dim + kBoxPad, -std::numeric_limits<double>::infinity());
   L.points.resize(num_points * (1 + dim));
   L.original_index.resize(num_points);
   const auto& chunk_order = leaf_order(tree);

@@ -35,6 +35,7 @@ from .training import resolve_device
 
 THRESHOLDS = (0.25, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0)
 SLACKS = (0, 1)
+SETTINGS = [(m, s) for m in SAMPLINGS for s in SLACKS]  # every (back-flow sampling, slack) the tuning tries
 MOVING = 0.5  # flow length (pixels) that marks a robot pixel where the store has no masks
 
 
@@ -146,8 +147,7 @@ def occlusion_experiment(forward_run: str | os.PathLike, data: str | os.PathLike
     slacks = SLACKS if truth and slack is None else (0 if slack is None else int(slack),)
     chosen = [(m, s) for m in samplings for s in slacks]
     sampling, slack = chosen[0]  # unless tuned below
-    grid = [(m, s) for m in SAMPLINGS for s in SLACKS]  # the true flows are tuned over all of it
-    settings = sorted(set(chosen) | set(grid)) if truth else chosen
+    settings = sorted(set(chosen) | set(SETTINGS)) if truth else chosen  # the true flows are tuned over all
     tune = truth and (threshold is None or len(chosen) > 1)
     try:
         test_pairs = state_pairs(store, "test", pairs, rng)
@@ -156,7 +156,7 @@ def occlusion_experiment(forward_run: str | os.PathLike, data: str | os.PathLike
         if truth:
             val_pairs = state_pairs(store, "val", pairs, rng)
             val = _evaluate_pairs(model, store, renderer, val_pairs, settings, "val pairs", progress)
-            best = max((scores(val, t, s, "oracle_error", m) for m, s in grid for t in THRESHOLDS), key=lambda r: r["iou"])
+            best = max((scores(val, t, s, "oracle_error", m) for m, s in SETTINGS for t in THRESHOLDS), key=lambda r: r["iou"])
             oracle = scores(test, best["threshold_px"], best["slack_px"], "oracle_error", best["sampling"])
         if tune:
             tried = THRESHOLDS if threshold is None else (threshold,)
