@@ -1,9 +1,11 @@
 """Tracker speed at 64x64 (the issue's bars: EKF >= 30 updates/s, inverse tracker >= 100 frames/s).
 
 Small-preset models with random weights (speed does not depend on what they learnt), a k-NN
-model over 2,000 random reference frames, r = 16 pixel-noise directions. Ours against
+model over 2,000 random reference frames, r = 16 pixel-noise directions. Ours (the Jacobian by
+the models' ``image_jacobian``: primal and tangents in one batch) against
   * the EKF update with a central-difference Jacobian (2n renders instead of n JVPs), what a
     researcher without forward-mode AD would write;
+  * the same update with the Jacobian by ``torch.func.jacfwd`` of the measurement function;
   * for the inverse tracker, the bare CNN on one frame (what the tracker's checks and
     conversions cost on top).
 """
@@ -32,6 +34,18 @@ def central_difference_update(ekf: ForwardEKF, image: torch.Tensor, eps: float =
     kalman_update(ekf.x, ekf.P, J, image.reshape(-1).double() - z0, noise.U, noise.s, noise.sigma2)
 
 
+class WithoutImageJacobian:
+    """A forward model seen without its ``image_jacobian``: linearize falls back to jacfwd."""
+
+    def __init__(self, model) -> None:
+        self.model = model
+
+    def __getattr__(self, name: str):
+        if name == "image_jacobian":
+            raise AttributeError(name)
+        return getattr(self.model, name)
+
+
 def main() -> None:
     args = parser(__doc__).parse_args()
     threads = setup(args)
@@ -48,8 +62,11 @@ def main() -> None:
     for name, model in (("2-NN-FLOW", knn), ("DECONV", deconv)):
         model = model.to(memory_format=CONV_LAYOUT).eval()
         ekf = ForwardEKF(model, noise, torch.zeros(4), 0.01 * torch.eye(4))
-        rows.append(row(f"EKF update, {name}, jacfwd Jacobian", lambda ekf=ekf: ekf.update(image),
+        jacfwd_ekf = ForwardEKF(WithoutImageJacobian(model), noise, torch.zeros(4), 0.01 * torch.eye(4))
+        rows.append(row(f"EKF update, {name}", lambda ekf=ekf: ekf.update(image),
                         "central differences", lambda ekf=ekf: central_difference_update(ekf, image), args.repeats))  # fmt: skip
+        rows.append(row(f"EKF update, {name}", lambda ekf=ekf: ekf.update(image),
+                        "torch.func.jacfwd Jacobian", lambda e=jacfwd_ekf: e.update(image), args.repeats))  # fmt: skip
     inverse = inverse.to(memory_format=CONV_LAYOUT).eval()
     tracker = InverseTracker(inverse)
 
@@ -60,9 +77,9 @@ def main() -> None:
     rows.append(row("inverse tracker, one frame", lambda: tracker.update(image), "bare CNN forward", bare,
                     args.repeats))  # fmt: skip
     report(f"Trackers at {S}x{S} ({threads} threads)", rows, args)
-    for r in rows[:2]:
+    for r in rows[:4:2]:
         print(f"{r['name']}: {1 / r['seconds']:.1f} updates/s")
-    print(f"inverse tracker: {1 / rows[2]['seconds']:.1f} frames/s")
+    print(f"inverse tracker: {1 / rows[4]['seconds']:.1f} frames/s")
 
 
 if __name__ == "__main__":

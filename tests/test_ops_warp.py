@@ -218,6 +218,32 @@ def test_float32_flow_tangents_match_float64(padding):
         torch.testing.assert_close(results[0].double().nan_to_num(), results[1].nan_to_num(), atol=5e-4, rtol=1e-4)
 
 
+@pytest.mark.parametrize("padding", PADDINGS)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_warp_jvp_matches_vmap_of_jvp(padding, dtype):
+    for image, flow in sample_inputs(dtype) + [(torch.rand(2, 3, 1, 5, dtype=dtype), torch.randn(2, 2, 1, 5, dtype=dtype))]:
+        tangents = torch.randn(3, *flow.shape, dtype=dtype)
+        along = lambda t, i=image, f0=flow: torch.func.jvp(lambda f: perceptcore.warp(i, f, padding), (f0,), (t,))[1]  # noqa: E731
+        expected = torch.func.vmap(along)(tangents)
+        out = perceptcore.warp_jvp(image, flow, tangents, padding)
+        assert out.shape == (3, *image.shape) and out.dtype == dtype
+        assert out.abs().max() > 0
+        torch.testing.assert_close(out, expected, atol=0, rtol=0)
+
+
+@pytest.mark.parametrize(
+    ("tangents", "error", "match"),
+    [
+        (torch.zeros(2, 2, 8, 8), ValueError, r"flow_tangents must have shape \[\*, 1, 2, 8, 8\], got shape \[2, 2, 8, 8\]"),
+        (torch.zeros(2, 3, 2, 8, 8), ValueError, r"flow_tangents must have shape \[\*, 1, 2, 8, 8\]"),
+        (torch.zeros(2, 1, 2, 8, 8, dtype=torch.float64), TypeError, r"flow_tangents has dtype torch.float64 but image has torch.float32"),
+    ],
+)  # fmt: skip
+def test_warp_jvp_bad_tangents(tangents, error, match):
+    with pytest.raises(error, match=match):
+        perceptcore.warp_jvp(torch.rand(1, 3, 8, 8), torch.zeros(1, 2, 8, 8), tangents)
+
+
 def test_vmap_over_batched_primals_and_of_jacfwd():
     image, flow = sample_inputs(torch.float64)[1]
     images = torch.stack([image, image.flip(-1)])

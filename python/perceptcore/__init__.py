@@ -6,8 +6,8 @@ warp and the low-rank Kalman update; :mod:`perceptcore.ops` exposes them as torc
 
 from importlib.metadata import version as _version
 
-from .ops import NeighborIndex, kalman_update, warp
+from .ops import NeighborIndex, kalman_update, warp, warp_jvp
 
-__all__ = ["NeighborIndex", "__version__", "kalman_update", "warp"]
+__all__ = ["NeighborIndex", "__version__", "kalman_update", "warp", "warp_jvp"]
 
 __version__ = _version("perceptcore")

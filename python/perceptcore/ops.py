@@ -29,7 +29,7 @@ from ._checks import (
     describe,
 )
 
-__all__ = ["NeighborIndex", "kalman_update", "warp"]
+__all__ = ["NeighborIndex", "kalman_update", "warp", "warp_jvp"]
 
 _PADDINGS = {"border": 0, "zeros": 1}
 
@@ -262,6 +262,39 @@ def warp(image: Tensor, flow: Tensor, padding: str = "border") -> Tensor:
     if torch.compiler.is_compiling():
         return _warp_bilinear(image, flow, padding)
     return _Warp.apply(image, flow, padding)
+
+
+def warp_jvp(image: Tensor, flow: Tensor, flow_tangents: Tensor, padding: str = "border") -> Tensor:
+    r"""The warp's derivatives along V flow tangents at once, the image held fixed.
+
+    .. math:: \text{out}_v = \frac{\partial\, \text{warp}(\text{image}, \text{flow})}{\partial\, \text{flow}} \cdot \text{flow\_tangents}_v
+
+    What ``torch.func.vmap`` of ``torch.func.jvp`` of :func:`warp` along the flow gives, with the
+    sampling positions and weights computed once for all V tangents and no autograd machinery
+    (an EKF's Jacobian: one tangent per joint). Not differentiable itself.
+
+    Args:
+        image: ``[B, C, H, W]`` float32 or float64.
+        flow: ``[B, 2, H, W]`` displacement in pixels, channel 0 along x (width), 1 along y.
+        flow_tangents: ``[V, B, 2, H, W]`` directions of the flow.
+        padding: ``"border"`` or ``"zeros"``.
+
+    Returns:
+        ``[V, B, C, H, W]`` tangents of the warped images.
+    """
+    check_tensor(image, "image", (None, None, None, None))
+    B, _, H, W = image.shape
+    check_tensor(flow, "flow", (B, 2, H, W))
+    check_tensor(flow_tangents, "flow_tangents", (None, B, 2, H, W))
+    check_same("flow", flow, "image", image)
+    check_same("flow_tangents", flow_tangents, "image", image)
+    _padding_code(padding)
+    if image.device.type != "cpu" or H < 2 or W < 2:
+        def along(t: Tensor) -> Tensor:
+            return torch.func.jvp(lambda f: _pure_torch.warp_bilinear(image, f, padding), (flow,), (t,))[1]
+
+        return torch.func.vmap(along)(flow_tangents)
+    return _warp_bilinear_jvp(image, flow, None, flow_tangents, padding)
 
 
 # ----------------------------------------------------------------------------------------------

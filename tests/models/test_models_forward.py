@@ -88,6 +88,42 @@ def test_jacobian_wrt_state_by_forward_mode(refs):
         torch.testing.assert_close(J[..., 0, j], fd, atol=1e-5, rtol=1e-4)
 
 
+@pytest.mark.parametrize("kind", ["knnflow1", "knnflow2", "knnflow5", "deconv"])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_image_jacobian_matches_jacfwd(refs, kind, dtype):
+    # The hand-batched tangents of Trunk.jvp (and the blend's derivative) against torch.func
+    # forward mode through the same model, in the layout the checkpoints load in.
+    trunk = trunk_preset("small", 32)
+    if kind == "deconv":
+        model = Deconv(4, trunk)
+        model.normalizer.fit(refs.states)
+        head = model.trunk.head
+    else:
+        model = KNNFlow(4, int(kind[-1]), trunk)
+        model.set_references(refs)
+        head = model.branch.head
+    torch.nn.init.normal_(head.weight, std=0.5)  # flows of a pixel or two, confidences and colours that vary
+    model = model.to(dtype).to(memory_format=torch.channels_last).eval()
+    x = (refs.states[3] + 0.05).to(dtype)
+    image, jacobian = model.image_jacobian(x)
+    g = model.measurement_function(x)
+    with torch.no_grad():
+        expected = torch.func.jacfwd(g)(x).permute(3, 0, 1, 2)
+        expected_image = g(x)
+    assert jacobian.shape == (4, 3, 32, 32) and jacobian.dtype == dtype
+    assert expected.abs().max() > 1e-4, "a zero Jacobian would pass trivially"
+    tol = {"atol": 1e-12, "rtol": 1e-9} if dtype == torch.float64 else {"atol": 1e-6, "rtol": 1e-4}
+    torch.testing.assert_close(jacobian, expected, **tol)
+    torch.testing.assert_close(image, expected_image, **tol)
+
+
+def test_trunk_jvp_has_no_rule_for_a_foreign_layer():
+    trunk = Deconv(4, trunk_preset("small", 16)).trunk
+    trunk.fc[1] = torch.nn.Tanh()
+    with pytest.raises(TypeError, match="no rule for Tanh"):
+        trunk.jvp(torch.zeros(1, 4), torch.ones(4, 1, 4))
+
+
 def test_deconv_and_gan_predict_in_range(tiny_arm4):
     for model in (Deconv(4, trunk_preset("small", 32)), CGAN(4, trunk_preset("small", 32))):
         out = model.predict(torch.zeros(3, 4))

@@ -52,6 +52,30 @@ def test_jacobian_matches_central_differences(kind):
     assert torch.allclose(g, model.measurement_function(x)(x).reshape(-1))
 
 
+def test_blurred_linearization_by_image_jacobian_matches_jacfwd():
+    # linearize blurs g and each column of J after the model's image_jacobian; a model without
+    # one goes through torch.func.jacfwd of its blurred measurement function.
+    class WithoutImageJacobian(nn.Module):
+        def __init__(self, model):
+            super().__init__()
+            self.model, self.dof, self.image_size = model, model.dof, model.image_size
+
+        def measurement_function(self, x):
+            return self.model.measurement_function(x)
+
+    model = KNNFlow(4, 2, trunk_preset("small", 16))
+    torch.nn.init.normal_(model.branch.head.weight, std=0.05)
+    model.set_references(ReferenceSet(torch.rand(50, 4), torch.randint(0, 256, (50, 16, 16, 3), dtype=torch.uint8),
+                                      torch.arange(50)))  # fmt: skip
+    model = model.double().eval()
+    x = torch.rand(4, dtype=torch.float64)
+    g, J = linearize(model, x, blur=1.0)
+    g_ref, J_ref = linearize(WithoutImageJacobian(model), x, blur=1.0)
+    assert J.is_contiguous() and J.shape == J_ref.shape
+    torch.testing.assert_close(J, J_ref, atol=1e-12, rtol=1e-9)
+    torch.testing.assert_close(g, g_ref, atol=1e-12, rtol=1e-9)
+
+
 def test_nearest_neighbour_has_no_jacobian():
     from perceptcore.models import NearestNeighbor
 

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from ..ops import NeighborIndex, warp
+from ..ops import NeighborIndex, warp, warp_jvp
 from .presets import TrunkConfig
 
 
@@ -83,6 +83,46 @@ class Trunk(nn.Module):
         with float32_region(h):
             return self.head(h.to(v.dtype))
 
+    @torch.no_grad()
+    def jvp(self, v: Tensor, tangents: Tensor) -> tuple[Tensor, Tensor]:
+        """(out [B, C, S, S], out_tangents [V, B, C, S, S]) for inputs v [B, d] and V input
+        tangents [V, B, d]: forward-mode AD by hand. The trunk is piecewise linear (linear layers,
+        convolutions, leaky ReLUs), so a tangent takes each layer's linear part, without its bias,
+        and the slopes of the primal's activations. Primal and tangents run as one batch, a layer
+        call each: a third of the time of ``vmap`` over ``torch.func.jvp``, whose convolutions also
+        run against zero weight tangents."""
+        B = len(v)
+        y = torch.cat([v.unsqueeze(0), tangents]).flatten(0, 1)
+        for layer in self.fc:
+            y = _layer_jvp(layer, y, B)
+        y = y.view(len(y), self.bottleneck, 8, 8)
+        for layer in self.up:
+            y = _layer_jvp(layer, y, B)
+        y = _layer_jvp(self.head, y, B).unflatten(0, (-1, B))
+        return y[0], y[1:]
+
+
+def _layer_jvp(layer: nn.Module, y: Tensor, B: int) -> Tensor:
+    """One layer of :meth:`Trunk.jvp` on y [(1 + V) B, ...], the primal in its first B rows."""
+    if isinstance(layer, nn.LeakyReLU):
+        groups = y.unflatten(0, (-1, B))
+        slope = torch.full_like(groups[0], layer.negative_slope).masked_fill_(groups[0] > 0, 1.0)
+        return (groups * slope).flatten(0, 1)
+    if isinstance(layer, nn.Linear):
+        y = nn.functional.linear(y, layer.weight)
+        bias = layer.bias
+    elif isinstance(layer, nn.Conv2d):
+        y = layer._conv_forward(y, layer.weight, None)
+        bias = layer.bias.view(-1, 1, 1)
+    elif isinstance(layer, nn.ConvTranspose2d):
+        y = nn.functional.conv_transpose2d(y, layer.weight, None, layer.stride, layer.padding,
+                                           layer.output_padding, layer.groups, layer.dilation)  # fmt: skip
+        bias = layer.bias.view(-1, 1, 1)
+    else:
+        raise TypeError(f"Trunk.jvp has no rule for {type(layer).__name__}")
+    y[:B] += bias
+    return y
+
 
 class ReferenceSet:
     """The reference (state, image) pairs a k-NN model draws from, with their NeighborIndex.
@@ -133,7 +173,9 @@ class ForwardModel(nn.Module):
 
     def measurement_function(self, x: Tensor) -> Callable[[Tensor], Tensor]:
         """g(v) -> image [3, S, S] for one state v [n], differentiable in v (for the EKF's
-        Jacobian), with anything that is not (a k-NN model's choice of references) fixed at x."""
+        Jacobian), with anything that is not (a k-NN model's choice of references) fixed at x.
+        A model may also have ``image_jacobian(x) -> (g(x) [3, S, S], dg/dx [n, 3, S, S])``, the
+        same derivatives faster than ``torch.func.jacfwd`` of g, which the EKF then uses."""
         return lambda v: self.render(v.unsqueeze(0))[0]
 
     @torch.no_grad()
@@ -224,6 +266,33 @@ class KNNFlow(ForwardModel):
         ref_states, ref_images = refs.gather(refs.neighbours(x.unsqueeze(0), self.k), x.device, x.dtype)
         return lambda v: self.blend(v.unsqueeze(0), ref_states, ref_images)[0]
 
+    @torch.no_grad()
+    def image_jacobian(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """(image [3, S, S], d image / d x [n, 3, S, S]) at one state x [n], the references
+        fixed at x's: the branch by :meth:`Trunk.jvp`, the warp by :func:`~perceptcore.warp_jvp`,
+        the softmax blend by its derivative."""
+        refs = self._refs()
+        ref_states, ref_images = refs.gather(refs.neighbours(x.unsqueeze(0), self.k), x.device, x.dtype)
+        ref_states, ref_images = ref_states[0], ref_images[0]  # [k, n], [k, 3, S, S]
+        k, n = ref_states.shape
+        xn = self.normalizer(x).expand(k, n)
+        rn = self.normalizer(ref_states)
+        # The branch input (xn, rn, xn - rn) moves along joint j by (e_j, 0, e_j) / scale_j.
+        step = torch.diag(1 / self.normalizer.scale).to(x.dtype).unsqueeze(1).expand(n, k, n)
+        out, tangents = self.branch.jvp(torch.cat([xn, rn, xn - rn], dim=-1),
+                                        torch.cat([step, torch.zeros_like(step), step], dim=-1))  # fmt: skip
+        flow, flow_tangents = out[:, :2] * self.flow_scale, tangents[:, :, :2] * self.flow_scale
+        warped = warp(ref_images, flow)  # [k, 3, S, S]
+        warped_tangents = warp_jvp(ref_images, flow, flow_tangents)  # [n, k, 3, S, S]
+        if self.k == 1:
+            return warped[0], warped_tangents[:, 0]
+        weights = torch.softmax(out[:, 2], dim=0)  # [k, S, S]
+        logit_tangents = tangents[:, :, 2]  # [n, k, S, S]
+        weight_tangents = weights * (logit_tangents - (weights * logit_tangents).sum(1, keepdim=True))
+        image = (weights.unsqueeze(1) * warped).sum(0)
+        jacobian = (weight_tangents.unsqueeze(2) * warped + weights.unsqueeze(1) * warped_tangents).sum(1)
+        return image, jacobian
+
 
 class Deconv(ForwardModel):
     """State -> RGB with the same trunk (a sigmoid keeps pixels in [0, 1])."""
@@ -236,6 +305,14 @@ class Deconv(ForwardModel):
 
     def render(self, x: Tensor) -> Tensor:
         return torch.sigmoid(self.trunk(self.normalizer(x)))
+
+    @torch.no_grad()
+    def image_jacobian(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """(image [3, S, S], d image / d x [n, 3, S, S]) at one state x [n], by :meth:`Trunk.jvp`."""
+        step = torch.diag(1 / self.normalizer.scale).to(x.dtype).unsqueeze(1)  # [n, 1, n]
+        out, tangents = self.trunk.jvp(self.normalizer(x).unsqueeze(0), step)
+        image = torch.sigmoid(out[0])
+        return image, image * (1 - image) * tangents[:, 0]
 
 
 class Discriminator(nn.Module):

@@ -80,10 +80,16 @@ def gaussian_blur(images: Tensor, sigma: float) -> Tensor:
 
 def linearize(model, x: Tensor, blur: float = 0.0) -> tuple[Tensor, Tensor]:
     """(g(x) [m], J [m, n]) of a forward model at state x [n], its image blurred by ``blur``
-    pixels: J by ``torch.func.jacfwd``, one JVP per joint through the network and the warp, with
-    a k-NN model's references fixed at x."""
+    pixels: J exact, by forward mode, one JVP per joint through the network and the warp, with
+    a k-NN model's references fixed at x. The model's ``image_jacobian`` where it has one, else
+    ``torch.func.jacfwd`` of its measurement function."""
     reference = next(iter(model.buffers()))  # the model's device and dtype
     x = x.to(reference.device, reference.dtype)
+    if hasattr(model, "image_jacobian"):
+        image, jacobian = model.image_jacobian(x)
+        # The blur is linear: blurring each column of J is the Jacobian of the blurred image.
+        blurred = gaussian_blur(torch.cat([image.unsqueeze(0), jacobian]), blur).flatten(1)
+        return blurred[0].cpu(), blurred[1:].T.contiguous().cpu()
     g = model.measurement_function(x)
 
     def flat(v: Tensor) -> tuple[Tensor, Tensor]:
