@@ -183,9 +183,11 @@ def test_zero_flow_is_identity():
 
 @pytest.mark.parametrize("padding", PADDINGS)
 def test_gradcheck_reverse_and_forward_mode(padding):
-    for image, flow in sample_inputs(torch.float64, requires_grad=True)[:4]:
+    # The whole Jacobian on the three smallest cases; on the fourth (2448 inputs, 20 s of the
+    # whole check) a random projection of it (gradcheck's fast mode).
+    for case, (image, flow) in enumerate(sample_inputs(torch.float64, requires_grad=True)[:4]):
         assert torch.autograd.gradcheck(
-            lambda i, f: perceptcore.warp(i, f, padding), (image, flow), check_forward_ad=True
+            lambda i, f: perceptcore.warp(i, f, padding), (image, flow), check_forward_ad=True, fast_mode=case == 3
         )
 
 

@@ -69,10 +69,12 @@ def test_inverse_run_folder_and_evaluation(tmp_path, runs, tiny_arm4, capsys):
     assert "| INVERSE |" in capsys.readouterr().out and (tmp_path / "e" / "table.md").is_file()
 
 
-@pytest.mark.parametrize("precision", ["fp32", "bf16"])
-def test_inverse_training_lowers_the_loss(tmp_path, tiny_arm4, precision):
-    run = _train(tmp_path, tiny_arm4, "inverse", "--epochs", "25", "--batch-size", "32", "--lr", "3e-3", "--dropout", "0",
-                 "--train-splits", "train", "--precision", precision, name="inv")  # fmt: skip
+@pytest.mark.parametrize(("precision", "epochs"), [("fp32", 25), ("bf16", 14)])
+def test_inverse_training_lowers_the_loss(tmp_path, tiny_arm4, precision, epochs):
+    # bf16 gets fewer epochs: a CPU without bfloat16 instructions emulates it at a fifth of the
+    # speed. Both reach 0.7 of the first epoch's loss by epoch 9 to 12 (0.55 at epoch 14).
+    run = _train(tmp_path, tiny_arm4, "inverse", "--epochs", str(epochs), "--batch-size", "32", "--lr", "3e-3",
+                 "--dropout", "0", "--train-splits", "train", "--precision", precision, name="inv")  # fmt: skip
     config = json.loads((run / "config.json").read_text())
     assert config["train"]["precision"] == precision
     history = config["history"]
