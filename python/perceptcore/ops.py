@@ -469,7 +469,9 @@ def kalman_update(
         cov: ``[n, n]`` prior state covariance.
         jacobian: ``[m, n]`` measurement Jacobian at ``mean``.
         residual: ``[m]`` measurement minus predicted measurement.
-        U: ``[m, r]`` orthonormal noise directions (r may be 0).
+        U: ``[m, r]`` orthonormal noise directions (r may be 0). Row-major (C-contiguous) or
+            copied to it on every call: ``torch.linalg.qr`` and ``Vh.T`` give column-major ones,
+            and at m = 196,608, r = 32 that copy takes three to four times the update.
         s: ``[r]`` noise variances along ``U``, >= 0.
         sigma2: isotropic pixel-noise variance, > 0.
 
