@@ -88,16 +88,16 @@ def test_jacobian_wrt_state_by_forward_mode(refs):
         torch.testing.assert_close(J[..., 0, j], fd, atol=1e-5, rtol=1e-4)
 
 
-@pytest.mark.parametrize("kind", ["knnflow1", "knnflow2", "knnflow5", "deconv"])
+@pytest.mark.parametrize("kind", ["knnflow1", "knnflow2", "knnflow5", "deconv", "gan"])
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 def test_image_jacobian_matches_jacfwd(refs, kind, dtype):
     # The hand-batched tangents of Trunk.jvp (and the blend's derivative) against torch.func
     # forward mode through the same model, in the layout the checkpoints load in.
     trunk = trunk_preset("small", 32)
-    if kind == "deconv":
-        model = Deconv(4, trunk)
+    if kind in ("deconv", "gan"):
+        model = Deconv(4, trunk) if kind == "deconv" else CGAN(4, trunk, latent=3)
         model.normalizer.fit(refs.states)
-        head = model.trunk.head
+        head = (model.trunk if kind == "deconv" else model.generator).head
     else:
         model = KNNFlow(4, int(kind[-1]), trunk)
         model.set_references(refs)

@@ -306,11 +306,18 @@ class Deconv(ForwardModel):
     def render(self, x: Tensor) -> Tensor:
         return torch.sigmoid(self.trunk(self.normalizer(x)))
 
-    @torch.no_grad()
     def image_jacobian(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """(image [3, S, S], d image / d x [n, 3, S, S]) at one state x [n], by :meth:`Trunk.jvp`."""
-        step = torch.diag(1 / self.normalizer.scale).to(x.dtype).unsqueeze(1)  # [n, 1, n]
-        out, tangents = self.trunk.jvp(self.normalizer(x).unsqueeze(0), step)
+        return _sigmoid_trunk_jacobian(self.trunk, self.normalizer(x), self.normalizer.scale)
+
+
+def _sigmoid_trunk_jacobian(trunk: Trunk, xn: Tensor, scale: Tensor, extra: int = 0) -> tuple[Tensor, Tensor]:
+    """(image, d image / d x) of sigmoid(trunk([xn, 0 ... 0])) at one normalised state xn [n]
+    followed by ``extra`` zero inputs; xn = (x - mean) / scale moves along joint j by 1 / scale_j."""
+    with torch.no_grad():
+        step = torch.diag(1 / scale).to(xn.dtype)
+        v = torch.cat([xn, xn.new_zeros(extra)]).unsqueeze(0)
+        out, tangents = trunk.jvp(v, torch.cat([step, step.new_zeros(len(step), extra)], dim=1).unsqueeze(1))
         image = torch.sigmoid(out[0])
         return image, image * (1 - image) * tangents[:, 0]
 
@@ -368,6 +375,10 @@ class CGAN(ForwardModel):
 
     def render(self, x: Tensor) -> Tensor:
         return self.generate(self.normalizer(x))
+
+    def image_jacobian(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """(image [3, S, S], d image / d x [n, 3, S, S]) at one state x [n], the latent at its mode."""
+        return _sigmoid_trunk_jacobian(self.generator, self.normalizer(x), self.normalizer.scale, self.latent)
 
 
 class NearestNeighbor(ForwardModel):
