@@ -89,8 +89,8 @@ class Trunk(nn.Module):
         tangents [V, B, d]: forward-mode AD by hand. The trunk is piecewise linear (linear layers,
         convolutions, leaky ReLUs), so a tangent takes each layer's linear part, without its bias,
         and the slopes of the primal's activations. Primal and tangents run as one batch, a layer
-        call each: a third of the time of ``vmap`` over ``torch.func.jvp``, whose convolutions also
-        run against zero weight tangents."""
+        call each: about half the time of ``vmap`` over ``torch.func.jvp``, whose convolutions also
+        run against zero weight tangents. In the trunk's dtype: for the EKF, not under autocast."""
         B = len(v)
         y = torch.cat([v.unsqueeze(0), tangents]).flatten(0, 1)
         for layer in self.fc:
