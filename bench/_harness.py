@@ -13,6 +13,7 @@ from pathlib import Path
 import torch
 
 SETTLE_SECONDS = 0.15
+POOLS_IDLE_SECONDS = 0.3  # longer than any pool's busy-wait
 _settle = SETTLE_SECONDS
 
 
@@ -55,7 +56,11 @@ def compare(ours: Callable[[], object], anchor: Callable[[], object], repeats: i
 
 
 def row(name: str, ours: Callable[[], object], anchor_name: str, anchor: Callable[[], object], repeats: int) -> dict:
-    """One table row: ours against its anchor, timed by compare()."""
+    """One table row: ours against its anchor, timed by compare(), after the previous row's
+    thread pools have gone idle (with --settle 0, NumPy's OpenBLAS workers, still spinning after
+    a row whose anchor used them, took a core from the next row's first calls of ours: 8 ms
+    instead of 1.7 for the Kalman update)."""
+    time.sleep(POOLS_IDLE_SECONDS)
     seconds, anchor_seconds = compare(ours, anchor, repeats)
     return {"name": name, "seconds": seconds, "anchor": anchor_name, "anchor_seconds": anchor_seconds}
 

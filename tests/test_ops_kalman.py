@@ -43,9 +43,10 @@ def test_matches_dense_textbook_update(m, n, r, sigma2):
     assert torch.equal(cov, cov.T)
 
 
-@pytest.mark.parametrize(("n", "r"), [(4, 32), (3, 20), (9, 5)])
+@pytest.mark.parametrize(("n", "r"), [(4, 32), (3, 20), (9, 5), (1, 3), (6, 32), (8, 7)])
 def test_float32_close_to_float64(n, r):
-    problem = make_problem(196_608 // 16, n, r)
+    # An odd row count: J's last rows take another path than the rest (see kalman.cpp).
+    problem = make_problem(196_608 // 16 + 3, n, r)
     mean64, cov64 = perceptcore.kalman_update(*problem, 0.05)
     mean32, cov32 = perceptcore.kalman_update(*(t.float() for t in problem), 0.05)
     assert mean32.dtype == torch.float32 and cov32.dtype == torch.float32

@@ -64,35 +64,43 @@ template <class T>
   }
 }
 
-// GCC's generic 32-byte vectors, lowered to each clone's ISA. Not 64: GCC lowers a 64-byte vector
-// to AVX2 through the stack (on an AVX2-only AMD EPYC the update took 2.4x the time of reading
-// its inputs, and 1.2x after the change), while 32 bytes are one AVX2 or AVX-512 register.
-template <class T>
-struct Wide;
-template <>
-struct Wide<float> {
-  typedef float type __attribute__((vector_size(32)));
-};
-template <>
-struct Wide<double> {
-  typedef double type __attribute__((vector_size(32)));
+// GCC's generic vectors of Bytes bytes, lowered to each clone's ISA. At most 32: GCC lowers a
+// 64-byte vector to AVX2 through the stack (on an AVX2-only AMD EPYC the update took 2.4x the
+// time of reading its inputs, and 1.2x after the change), while 32 bytes are one AVX2 or AVX-512
+// register.
+template <class T, int Bytes = 32>
+struct Wide {
+  typedef T type __attribute__((vector_size(Bytes)));
 };
 
-// accumulate_jacobian for a fixed n + 1 = N1, in registers: J's row in vectors (zero past n),
-// times each of a_ij. The compiler's own vectorisation of the loops over j and k took more time
-// than the tiles.
+// accumulate_jacobian for a fixed n + 1 = N1, in registers: J's row in the fewest vectors of 16
+// or 32 bytes that hold it, times each of a_ij. The compiler's own vectorisation of the loops
+// over j and k took more time than the tiles. A row is loaded straight from J, with the next
+// row's first values in the lanes past n (their products are never read), except in J's last
+// rows, which are copied into zeroed lanes so as not to read past its end. That copy goes
+// through the stack, where a vector load of two stores' bytes waits for both to be written (no
+// store forwarding): done for every row, it took half of the update's time.
 template <class T, int N1>
 [[gnu::always_inline]] inline void accumulate_jacobian_fixed(const T* __restrict jacobian,
-                                                             const T* __restrict residual, std::int64_t begin,
-                                                             std::int64_t end, T* __restrict acc_j) {
-  using Vector = typename Wide<T>::type;
-  constexpr int n = N1 - 1, kLanes = sizeof(Vector) / sizeof(T), kVectors = (n + kLanes - 1) / kLanes;
+                                                             const T* __restrict residual, std::int64_t rows,
+                                                             std::int64_t begin, std::int64_t end,
+                                                             T* __restrict acc_j) {
+  constexpr int n = N1 - 1;
+  using Vector = typename Wide<T, n * sizeof(T) <= 16 ? 16 : 32>::type;
+  constexpr int kLanes = sizeof(Vector) / sizeof(T), kVectors = (n + kLanes - 1) / kLanes;
+  // Rows before `direct` can be read kVectors * kLanes values wide without leaving J.
+  constexpr std::int64_t kPast = kVectors * kLanes - n, kLastRows = (kPast + n - 1) / n;
+  const std::int64_t direct = std::max(begin, std::min(end, rows - kLastRows));
   Vector acc[N1][kVectors] = {};
   for (std::int64_t i = begin; i < end; ++i) {
-    T lanes[kVectors * kLanes] = {};
-    std::memcpy(lanes, jacobian + i * n, n * sizeof(T));
     Vector row[kVectors];
-    std::memcpy(row, lanes, sizeof(row));
+    if (i < direct) {
+      for (int v = 0; v < kVectors; ++v) std::memcpy(&row[v], jacobian + i * n + v * kLanes, sizeof(Vector));
+    } else {
+      T lanes[kVectors * kLanes] = {};
+      std::memcpy(lanes, jacobian + i * n, n * sizeof(T));
+      std::memcpy(row, lanes, sizeof(row));
+    }
     for (int j = 0; j < N1; ++j) {
       const T a = j < n ? jacobian[i * n + j] : residual[i];
       for (int v = 0; v < kVectors; ++v) acc[j][v] += row[v] * a;
@@ -112,7 +120,7 @@ template <class T, int N1>
 template <class T, int N1>
 [[gnu::always_inline]] inline void accumulate_tiles(const T* __restrict jacobian,
                                                     const T* __restrict residual,
-                                                    const T* __restrict U, std::int64_t r,
+                                                    const T* __restrict U, std::int64_t r, std::int64_t rows,
                                                     std::int64_t begin, std::int64_t end,
                                                     T* __restrict acc_u, T* __restrict acc_j) {
   using Vector = typename Wide<T>::type;
@@ -142,24 +150,24 @@ template <class T, int N1>
   }
   if (t0 < r) accumulate_columns(jacobian, residual, U, n, r, begin, end, t0, acc_u);
   // J and the residual are in the cache now: J's own moments cost little more.
-  accumulate_jacobian_fixed<T, N1>(jacobian, residual, begin, end, acc_j);
+  accumulate_jacobian_fixed<T, N1>(jacobian, residual, rows, begin, end, acc_j);
 }
 
 // Compiled per ISA: the tiles vectorise. Adds rows [begin, end) of U^T [J | residual] into acc_u
 // and of J^T [J | residual] into acc_j.
 template <class T>
 PERCEPTCORE_CLONES void accumulate_rows(const T* jacobian, const T* residual, const T* U,
-                                        std::int64_t n, std::int64_t r, std::int64_t begin,
-                                        std::int64_t end, T* acc_u, T* acc_j) {
+                                        std::int64_t n, std::int64_t r, std::int64_t rows,
+                                        std::int64_t begin, std::int64_t end, T* acc_u, T* acc_j) {
   switch (n) {
-    case 1: return accumulate_tiles<T, 2>(jacobian, residual, U, r, begin, end, acc_u, acc_j);
-    case 2: return accumulate_tiles<T, 3>(jacobian, residual, U, r, begin, end, acc_u, acc_j);
-    case 3: return accumulate_tiles<T, 4>(jacobian, residual, U, r, begin, end, acc_u, acc_j);
-    case 4: return accumulate_tiles<T, 5>(jacobian, residual, U, r, begin, end, acc_u, acc_j);
-    case 5: return accumulate_tiles<T, 6>(jacobian, residual, U, r, begin, end, acc_u, acc_j);
-    case 6: return accumulate_tiles<T, 7>(jacobian, residual, U, r, begin, end, acc_u, acc_j);
-    case 7: return accumulate_tiles<T, 8>(jacobian, residual, U, r, begin, end, acc_u, acc_j);
-    case 8: return accumulate_tiles<T, 9>(jacobian, residual, U, r, begin, end, acc_u, acc_j);
+    case 1: return accumulate_tiles<T, 2>(jacobian, residual, U, r, rows, begin, end, acc_u, acc_j);
+    case 2: return accumulate_tiles<T, 3>(jacobian, residual, U, r, rows, begin, end, acc_u, acc_j);
+    case 3: return accumulate_tiles<T, 4>(jacobian, residual, U, r, rows, begin, end, acc_u, acc_j);
+    case 4: return accumulate_tiles<T, 5>(jacobian, residual, U, r, rows, begin, end, acc_u, acc_j);
+    case 5: return accumulate_tiles<T, 6>(jacobian, residual, U, r, rows, begin, end, acc_u, acc_j);
+    case 6: return accumulate_tiles<T, 7>(jacobian, residual, U, r, rows, begin, end, acc_u, acc_j);
+    case 7: return accumulate_tiles<T, 8>(jacobian, residual, U, r, rows, begin, end, acc_u, acc_j);
+    case 8: return accumulate_tiles<T, 9>(jacobian, residual, U, r, rows, begin, end, acc_u, acc_j);
     default:
       accumulate_columns(jacobian, residual, U, n, r, begin, end, 0, acc_u);
       accumulate_jacobian(jacobian, residual, n, begin, end, acc_j);
@@ -170,15 +178,15 @@ PERCEPTCORE_CLONES void accumulate_rows(const T* jacobian, const T* residual, co
 // accumulators, so float32 inputs do not lose precision over m ~ 2e5 rows.
 template <class T>
 Moments gather_moments(const T* jacobian, const T* residual, const T* U, std::int64_t n,
-                       std::int64_t r, std::int64_t begin, std::int64_t end) {
+                       std::int64_t r, std::int64_t rows, std::int64_t begin, std::int64_t end) {
   constexpr std::int64_t kBlock = 256;
   Moments total(n, r);
   std::vector<T> acc_u((n + 1) * r), acc_j((n + 1) * n);
   for (std::int64_t row = begin; row < end; row += kBlock) {
-    const std::int64_t rows = std::min(kBlock, end - row);
+    const std::int64_t block = std::min(kBlock, end - row);
     std::fill(acc_u.begin(), acc_u.end(), T(0));
     std::fill(acc_j.begin(), acc_j.end(), T(0));
-    accumulate_rows<T>(jacobian, residual, U, n, r, row, row + rows, acc_u.data(), acc_j.data());
+    accumulate_rows<T>(jacobian, residual, U, n, r, rows, row, row + block, acc_u.data(), acc_j.data());
     for (std::int64_t j = 0; j <= n; ++j) {
       for (std::int64_t t = 0; t < r; ++t) (j < n ? total.utj(t, j) : total.utr[t]) += acc_u[j * r + t];
       for (std::int64_t k = 0; k < n; ++k) (j < n ? total.jtj(j, k) : total.jtr[k]) += acc_j[j * n + k];
@@ -200,7 +208,7 @@ void kalman_update_lowrank(const T* mean, const T* cov, const T* jacobian, const
   std::vector<Moments> partial(static_cast<std::size_t>(chunks), Moments(n, r));
   parallel_for(chunks, num_threads, 1, [&](std::int64_t c0, std::int64_t c1) {
     for (std::int64_t c = c0; c < c1; ++c) {
-      partial[c] = gather_moments(jacobian, residual, U, n, r, m * c / chunks,
+      partial[c] = gather_moments(jacobian, residual, U, n, r, m, m * c / chunks,
                                   m * (c + 1) / chunks);
     }
   });
