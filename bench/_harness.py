@@ -14,6 +14,7 @@ import torch
 
 SETTLE_SECONDS = 0.15
 POOLS_IDLE_SECONDS = 0.3  # longer than any pool's busy-wait
+WARM_UP_SECONDS = 0.3
 _settle = SETTLE_SECONDS
 
 
@@ -56,11 +57,18 @@ def compare(ours: Callable[[], object], anchor: Callable[[], object], repeats: i
 
 
 def row(name: str, ours: Callable[[], object], anchor_name: str, anchor: Callable[[], object], repeats: int) -> dict:
-    """One table row: ours against its anchor, timed by compare(), after the previous row's
-    thread pools have gone idle (with --settle 0, NumPy's OpenBLAS workers, still spinning after
-    a row whose anchor used them, took a core from the next row's first calls of ours: 8 ms
-    instead of 1.7 for the Kalman update)."""
+    """One table row: ours against its anchor, timed by compare() once the previous row's thread
+    pools have gone idle and both sides have then run for WARM_UP_SECONDS. The pause: with
+    --settle 0, NumPy's OpenBLAS workers, still spinning after a row whose anchor used them, took
+    a core from the next row's first calls of ours (8 ms instead of 1.7 for the Kalman update).
+    The warm-up: on this shared virtual machine a core left idle for a while comes back slowly,
+    and the first two-thread calls after it take up to twice their time (the warp's first five
+    to eight calls after the 2 s import of torch._dynamo that the first custom op call makes)."""
     time.sleep(POOLS_IDLE_SECONDS)
+    start = time.perf_counter()
+    while time.perf_counter() - start < WARM_UP_SECONDS:
+        ours()
+        anchor()
     seconds, anchor_seconds = compare(ours, anchor, repeats)
     return {"name": name, "seconds": seconds, "anchor": anchor_name, "anchor_seconds": anchor_seconds}
 
