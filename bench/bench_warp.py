@@ -3,9 +3,10 @@
 The grid for grid_sample is built once, outside the timed region, so the anchor is grid_sample
 alone. Cases: forward; forward against the memory floor (one broadcast add that reads the image
 and a flow channel's worth per pixel and writes an output: the traffic both kernels cannot
-avoid); forward + backward (gradients for image and flow); and, since grid_sample has no
-forward-mode AD at all, a jacfwd-style vmap over 16 flow tangents against the same transform
-through perceptcore's pure-torch warp (the CUDA path).
+avoid); forward + backward (gradients for image and flow), against grid_sample and against its
+memory floor (the forward's, then reading grad_out, image and flow and writing both gradients);
+and, since grid_sample has no forward-mode AD at all, a jacfwd-style vmap over 16 flow tangents
+against the same transform through perceptcore's pure-torch warp (the CUDA path).
 """
 
 from __future__ import annotations
@@ -67,6 +68,14 @@ def main() -> None:
     def memory_floor():
         torch.add(image, flow[:, :1], out=sink)
 
+    # The backward must also read grad_out, the image and the flow and write both gradients.
+    grad_image_sink, grad_flow_sink = torch.empty_like(image), torch.empty_like(flow)
+
+    def backward_memory_floor():
+        memory_floor()
+        torch.add(grad_out, image, out=grad_image_sink)
+        torch.mul(flow, 2, out=grad_flow_sink)
+
     tangents = torch.randn(16, 1, 2, S, S)
     one_image, one_flow = image[:1], flow[:1]
 
@@ -80,6 +89,8 @@ def main() -> None:
         row(f"forward B={B} C={C} {S}x{S}", forward_ours, "grid_sample", forward_anchor, r),
         row(f"forward B={B} C={C} {S}x{S}", forward_ours, "memory floor (read image + flow, write out)", memory_floor, r),
         row(f"forward+backward B={B} C={C} {S}x{S}", backward_ours, "grid_sample", backward_anchor, r),
+        row(f"forward+backward B={B} C={C} {S}x{S}", backward_ours,
+            "memory floor (forward's, read grad_out + image + flow, write gradients)", backward_memory_floor, r),
         row(f"vmap(jvp) 16 flow tangents, B=1 C={C} {S}x{S}", jacfwd_like(perceptcore.warp),
             "pure-torch warp", jacfwd_like(_pure_torch.warp_bilinear), r),
     ]  # fmt: skip
