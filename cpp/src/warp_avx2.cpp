@@ -2,7 +2,7 @@
 // FMA intrinsics, for CPUs without AVX-512 (checked at run time). As in warp_avx512.cpp, samples
 // are read from a copy of the image with a pixel's four channels side by side ([groups, H, W, 4],
 // made a row at a time as the samples reach it): a corner is then one 16-byte load in all
-// channels and its weight one broadcast, where the planar layout needs a load per corner and
+// channels and its weights broadcasts, where the planar layout needs a load per corner and
 // channel. Vectors of samples are 128 bits, one pixel's channels: a 256-bit vector of two
 // pixels' corners would need shuffles to place two pixels' weights, and on CPUs whose AVX2 units
 // are 128 bits wide (AMD Zen 1) it is two operations anyway. A row is planned first, eight pixels
@@ -121,17 +121,20 @@ PERCEPTCORE_AVX2 inline void zeros_axis(__m256i c0, __m256 t, __m256i base, __m2
 }
 
 // What eight output pixels x .. x + 7 of a row need: base offsets (pixels) of their
-// neighbourhoods; corner weights, NaN (forward) or 0 (derivatives) for a non-finite sample
-// position; and, for the derivatives, d sample / d sx (ax) and d sy (ay) per unit of each
-// corner's value. Lanes past the row read their own row's start, with zero weights in the
-// derivatives' plan. Corners 00, 10, 01, 11 are rows of eight lanes (corner-major): the forward
-// broadcasts a lane's weight from there, the backward reads ax and ay four lanes at a time. The
-// backward's scatter reads its weights lane-major (w_by_lane, a lane's four corners side by
-// side): one load and four in-register broadcasts. Each was the faster where it is used on Zen 1,
-// whose sampling waits on the shuffle units and whose scatter on loads and stores.
+// neighbourhoods; for the forward, the weights of each axis's two pixels (x0, x1, y0, y1, a
+// corner's weight being the product of its two), NaN for a non-finite sample position; for the
+// derivatives, corner weights, 0 for a non-finite position, and d sample / d sx (ax) and d sy
+// (ay) per unit of each corner's value. Lanes past the row read their own row's start, with zero
+// weights in the derivatives' plan. Corners 00, 10, 01, 11 are rows of eight lanes
+// (corner-major), as are the axis weights (x1 and y1 alone with border padding, whose x0 and y0
+// are their complements): the forward broadcasts a lane's weight from there, the backward reads
+// ax and ay four lanes at a time. The backward's scatter reads its weights lane-major
+// (w_by_lane, a lane's four corners side by side): one load and four in-register broadcasts.
+// Each was the faster where it is used on Zen 1, whose sampling waits on the shuffle units and
+// its two load ports, and whose scatter on loads and stores.
 struct alignas(32) BlockPlan {
   std::int32_t base[8];
-  float w[4][8];          // forward
+  float axis[4][8];       // forward
   float w_by_lane[8][4];  // derivatives
   float ax[4][8], ay[4][8];
 };
@@ -226,9 +229,9 @@ PERCEPTCORE_AVX2 std::pair<std::int64_t, std::int64_t> plan_row(const float* flo
     BlockPlan& plan = plans[x / 8];
     _mm256_store_si256(reinterpret_cast<__m256i*>(plan.base),
                        _mm256_add_epi32(_mm256_mullo_epi32(by, _mm256_set1_epi32(static_cast<int>(W))), bx));
-    const __m256 w[4] = {_mm256_mul_ps(px0, py0), _mm256_mul_ps(px1, py0), _mm256_mul_ps(px0, py1),
-                         _mm256_mul_ps(px1, py1)};
     if (kDerivatives) {
+      const __m256 w[4] = {_mm256_mul_ps(px0, py0), _mm256_mul_ps(px1, py0), _mm256_mul_ps(px0, py1),
+                           _mm256_mul_ps(px1, py1)};
       store_by_lane(_mm256_and_ps(live, w[0]), _mm256_and_ps(live, w[1]), _mm256_and_ps(live, w[2]),
                     _mm256_and_ps(live, w[3]), plan.w_by_lane);
       _mm256_store_ps(plan.ax[0], _mm256_mul_ps(dx0, py0));
@@ -242,10 +245,16 @@ PERCEPTCORE_AVX2 std::pair<std::int64_t, std::int64_t> plan_row(const float* flo
     } else {
       const __m256 bad = _mm256_andnot_ps(finite, mask_ps(inside));
       const __m256 nan = _mm256_set1_ps(std::numeric_limits<float>::quiet_NaN());
-      if (_mm256_movemask_ps(bad) == 0) {
-        for (int corner = 0; corner < 4; ++corner) _mm256_store_ps(plan.w[corner], w[corner]);
-      } else {
-        for (int corner = 0; corner < 4; ++corner) _mm256_store_ps(plan.w[corner], _mm256_blendv_ps(w[corner], nan, bad));
+      // With border padding the sampling needs x1 and y1 alone.
+      __m256 axis[4] = {px0, px1, py0, py1};
+      if (_mm256_movemask_ps(bad) != 0) {
+        for (__m256& a : axis) a = _mm256_blendv_ps(a, nan, bad);
+      }
+      _mm256_store_ps(plan.axis[1], axis[1]);
+      _mm256_store_ps(plan.axis[3], axis[3]);
+      if (!border) {
+        _mm256_store_ps(plan.axis[0], axis[0]);
+        _mm256_store_ps(plan.axis[2], axis[2]);
       }
     }
   }
@@ -273,7 +282,7 @@ struct Corners {
   }
 };
 
-// The four corners' weights of a lane, each broadcast: from a plan's corner-major w, ax or ay, or
+// The four corners' weights of a lane, each broadcast: from a plan's corner-major ax or ay, or
 // from its lane-major w_by_lane.
 struct Weights {
   __m128 w00, w10, w01, w11;
@@ -290,6 +299,20 @@ struct Weights {
     w11 = _mm_permute_ps(q, 0xFF);
   }
 };
+
+// The forward's sample of a lane: the x weights blend each row's two corners, the y weights the
+// two rows. With border padding the weights of an axis sum to one, so two broadcasts give all
+// four: the sampling is bound by its loads on Zen 1 (four corners, the weights, the base).
+template <bool kBorder>
+PERCEPTCORE_AVX2 inline __m128 sample(const Corners& n, const BlockPlan& plan, int lane) {
+  const __m128 x1 = _mm_broadcast_ss(&plan.axis[1][lane]), y1 = _mm_broadcast_ss(&plan.axis[3][lane]);
+  const __m128 ones = _mm_set1_ps(1.0f);
+  const __m128 x0 = kBorder ? _mm_sub_ps(ones, x1) : _mm_broadcast_ss(&plan.axis[0][lane]);
+  const __m128 y0 = kBorder ? _mm_sub_ps(ones, y1) : _mm_broadcast_ss(&plan.axis[2][lane]);
+  const __m128 top = _mm_fmadd_ps(x1, n.v10, _mm_mul_ps(x0, n.v00));
+  const __m128 bottom = _mm_fmadd_ps(x1, n.v11, _mm_mul_ps(x0, n.v01));
+  return _mm_fmadd_ps(y1, bottom, _mm_mul_ps(y0, top));
+}
 
 // Sum over the four corners of the weight times the corner's values.
 PERCEPTCORE_AVX2 inline __m128 weighted(const Corners& n, const Weights& w) {
@@ -329,21 +352,32 @@ PERCEPTCORE_AVX2 inline void for_each_planned_block(Source& source, const float*
   }
 }
 
-PERCEPTCORE_AVX2 void forward_rows(const float* image_b, const float* flow_b, float* out_b, std::int64_t y_begin,
-                                   std::int64_t y_end, std::int64_t C, std::int64_t H, std::int64_t W, bool border) {
+template <bool kBorder>
+PERCEPTCORE_AVX2 void forward_rows_padded(const float* image_b, const float* flow_b, float* out_b,
+                                          std::int64_t y_begin, std::int64_t y_end, std::int64_t C, std::int64_t H,
+                                          std::int64_t W) {
   const std::int64_t plane = H * W;
   const Scratch copy(0, interleaved_floats(C, H, W));
   Source source(image_b, C, H, W, copy.data());
   for_each_planned_block<false>(
-      source, flow_b, y_begin, y_end, H, W, border,
+      source, flow_b, y_begin, y_end, H, W, kBorder,
       [&](const BlockPlan& plan, auto lane, std::int64_t x, std::int64_t y, std::int64_t n,
           std::int64_t g) PERCEPTCORE_AVX2 {
         const float* values = source.group(g);
         __m128 p[4];
-        for (int j = 0; j < 4; ++j) p[j] = weighted(Corners(values, plan, lane + j, W), Weights(plan.w, lane + j));
+        for (int j = 0; j < 4; ++j) p[j] = sample<kBorder>(Corners(values, plan, lane + j, W), plan, lane + j);
         transpose(p);
         store_channels(p, g, C, plane, out_b + y * W + x, n);
       });
+}
+
+PERCEPTCORE_AVX2 void forward_rows(const float* image_b, const float* flow_b, float* out_b, std::int64_t y_begin,
+                                   std::int64_t y_end, std::int64_t C, std::int64_t H, std::int64_t W, bool border) {
+  if (border) {
+    forward_rows_padded<true>(image_b, flow_b, out_b, y_begin, y_end, C, H, W);
+  } else {
+    forward_rows_padded<false>(image_b, flow_b, out_b, y_begin, y_end, C, H, W);
+  }
 }
 
 PERCEPTCORE_AVX2 void backward_item(const float* grad_b, const float* image_b, const float* flow_b,
