@@ -52,8 +52,9 @@ def smooth_data(folder: Path, args: argparse.Namespace, name: str = "smooth", se
 def inverse_data(folder: Path, args: argparse.Namespace) -> Path:
     """``folder/inverse_data.h5``: --inverse-frames uniform arm4 frames at 64x64 (and --val for
     validation) with a seed of their own, rendered unless there. In simulation frames are cheap
-    (90k render in about 4 minutes here), and with the 30k frames of the forward models the
-    inverse CNN's test RMSE was 1.5 to 1.9 times its training RMSE."""
+    (90k render in about 4 minutes on 2 cores, 20 to 25 with --supersample 4), and with the 30k
+    frames of the forward models the inverse CNN's test RMSE was 1.5 to 1.9 times its training
+    RMSE."""
     data = folder / "inverse_data.h5"
     total = args.inverse_frames + args.val
     if not rendered(data, total, args.supersample):
