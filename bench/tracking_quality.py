@@ -30,8 +30,8 @@ from forward_quality import add_data_arguments, forward_run, precision, rendered
 
 from perceptcore.data import sim
 from perceptcore.experiments.occlusion import occlusion_experiment, results_markdown
-from perceptcore.experiments.track import results_markdown as track_markdown
-from perceptcore.experiments.track import track_experiment
+from perceptcore.experiments.eval_tracking import results_markdown as track_markdown
+from perceptcore.experiments.eval_tracking import track_experiment
 from perceptcore.experiments.train_inverse import evaluate_inverse, inverse_table_markdown, train_inverse
 from perceptcore.experiments.training import TrainOptions
 

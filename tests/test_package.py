@@ -9,7 +9,8 @@ from perceptcore import _core
 
 
 def test_public_api():
-    assert set(perceptcore.__all__) == {"NeighborIndex", "kalman_update", "warp", "warp_jvp", "__version__"}
+    assert set(perceptcore.__all__) == {"Estimate", "NeighborIndex", "PerceptModel", "Tracker", "kalman_update", "load",
+                                        "warp", "warp_jvp", "__version__"}  # fmt: skip
     assert perceptcore.__version__ == "0.1.0"
     for name in perceptcore.__all__:
         assert getattr(perceptcore, name) is not None

@@ -214,6 +214,7 @@ def _add_eval_predict(commands: argparse._SubParsersAction) -> None:
     i.add_argument("--split", default="test")
     i.add_argument("--device", default="auto")
     i.add_argument("-o", "--output", required=True, metavar="OUT_DIR")
+    _add_eval_tracking(sub)
 
     p = commands.add_parser("predict", help="the predicted video of a trajectory (MP4 and GIF)")
     p.add_argument("run", metavar="RUN_DIR")
@@ -242,8 +243,9 @@ def _numbers(unit: str):
     return parse
 
 
-def _add_track(commands: argparse._SubParsersAction) -> None:
-    t = commands.add_parser("track", help="track test trajectories: inverse model, forward-model EKFs, hybrid")
+def _add_eval_tracking(sub: argparse._SubParsersAction) -> None:
+    t = sub.add_parser("tracking", help="the paper's tracking protocol on a store's test trajectories: inverse model, "
+                       "forward-model EKFs from offset priors, hybrid")  # fmt: skip
     t.add_argument("--inverse", required=True, metavar="RUN", help="an inverse-model run")
     t.add_argument("--forward", required=True, action="append", metavar="RUN",
                    help="a forward-model run (k-NN-FLOW, DECONV or GAN); repeat for several")  # fmt: skip
@@ -265,6 +267,97 @@ def _add_track(commands: argparse._SubParsersAction) -> None:
                         "(default; --no-calibrate: the residual fit as is)")  # fmt: skip
     t.add_argument("--device", default="cpu")
     t.add_argument("-o", "--output", required=True, metavar="OUT_DIR")
+
+
+def _add_export_track(commands: argparse._SubParsersAction) -> None:
+    e = commands.add_parser("export", help="run folders into one portable model file, with noise models calibrated "
+                            "on the val split")  # fmt: skip
+    e.add_argument("--forward", metavar="RUN", help="a forward-model run (k-NN-FLOW, DECONV or GAN)")
+    e.add_argument("--inverse", metavar="RUN", help="an inverse-model run")
+    e.add_argument("--data", metavar="STORE.h5", help="the store to take references and calibration from "
+                   "(default: the one each run was trained on)")  # fmt: skip
+    e.add_argument("--rank", type=int, default=16, help="rank of the pixel noise (default 16)")
+    e.add_argument("--gamma", type=float, default=None,
+                   help="process noise per frame (default: from the val trajectories, at least 1e-6)")
+    e.add_argument("--device", default="cpu")
+    e.add_argument("-o", "--output", required=True, metavar="MODEL.pcm")
+
+    t = commands.add_parser("track", help="joint estimates with uncertainty for a video, image folder, ROS bag, "
+                            "store or live camera")  # fmt: skip
+    t.add_argument("model", metavar="MODEL", help="a model file (perceptcore export)")
+    t.add_argument("source", metavar="SOURCE", nargs="?",
+                   help="a video file, a folder of PNG/JPEG images, a ROS 1 or 2 bag, or a perceptcore store")
+    t.add_argument("--camera", type=int, default=None, metavar="N", help="track live camera N (OpenCV index) "
+                   "until Ctrl-C instead of a SOURCE")  # fmt: skip
+    t.add_argument("--method", choices=["hybrid", "inverse", "ekf"], default="hybrid",
+                   help="hybrid: the EKF with the inverse model as a second measurement (default); inverse: the "
+                        "inverse CNN per frame; ekf: the forward-model EKF started by the inverse model")  # fmt: skip
+    t.add_argument("--crop", type=_crop, default=None, metavar="X,Y,W,H",
+                   help="the part of each frame the model sees (default: the centred square)")
+    t.add_argument("--image-topic", default=None, metavar="TOPIC", help="the image topic of a bag")
+    t.add_argument("--split", default=None, help="a store's split (default: all frames)")
+    t.add_argument("--trajectory", type=int, default=None, metavar="ID", help="one trajectory of a store")
+    t.add_argument("--fps", type=_finite_positive, default=30.0, help="frame rate of an image folder (default 30)")
+    t.add_argument("--truth", default=None, metavar="CSV",
+                   help="true joint states: a 'frame' or 'time' column and a column per joint (radians)")
+    t.add_argument("--gamma", type=_finite_positive, default=None,
+                   help="process noise per frame, radians² (default: the model file's)")
+    t.add_argument("--max-frames", type=int, default=None, metavar="N", help="stop after N frames")
+    t.add_argument("--no-video", action="store_true", help="skip overlay.mp4")
+    t.add_argument("--device", default="cpu")
+    t.add_argument("-o", "--output", required=True, metavar="OUT_DIR")
+
+
+def _crop(text: str) -> tuple[int, int, int, int]:
+    from .data.framing import parse_crop
+
+    try:
+        return parse_crop(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
+def _finite_positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number > 0")
+    return value
+
+
+def _run_export(args: argparse.Namespace) -> None:
+    from .experiments.export import export_model
+
+    model = export_model(args.output, forward_run=args.forward, inverse_run=args.inverse, data=args.data,
+                         rank=args.rank, gamma=args.gamma, device=args.device)  # fmt: skip
+    calibration = model.info["calibration"]
+    print(f"wrote {args.output}: {model.describe()}")
+    if "pixel_noise" in calibration:
+        c = calibration["pixel_noise"]
+        print(f"  pixel noise: rank {c['rank']}, scaled by {c['alpha']:.1f} on held-out val frames; image-only step "
+              f"from the truth {_deg(c['truth_step_rms_deg'])} RMS")  # fmt: skip
+    if "inverse_val_rmse_deg" in calibration:
+        print(f"  inverse model on val: RMSE {_deg(calibration['inverse_val_rmse_deg'])}")
+    print(f"  process noise gamma {model.gamma:.3g}: {calibration['gamma_source']}")
+
+
+def _run_track(args: argparse.Namespace) -> None:
+    from .experiments.track import track
+
+    summary = track(args.model, args.source, args.output, camera=args.camera, image_topic=args.image_topic,
+                    split=args.split, trajectory=args.trajectory, fps=args.fps, method=args.method, crop=args.crop,
+                    gamma=args.gamma,
+                    video=not args.no_video, truth_csv=args.truth, max_frames=args.max_frames,
+                    device=args.device)  # fmt: skip
+    line = (f"tracked {summary['frames']} frames ({summary['method']}) at {summary['fps']:.1f} frames/s, "
+            f"{summary['reinitialisations']['count']} re-initialisations")  # fmt: skip
+    if summary["rmse_deg"] is not None:
+        line += f"; RMSE {_deg(list(summary['rmse_deg'].values()))}, mean {summary['rmse_mean_deg']:.2f}°"
+    print(line)
+    print(f"wrote {args.output}/estimates.csv, summary.json, tracking.png"
+          f"{', overlay.mp4' if summary['overlay'] == 'overlay.mp4' else ''}")  # fmt: skip
 
 
 def _add_occlusion(commands: argparse._SubParsersAction) -> None:
@@ -322,9 +415,12 @@ def _run_demo(args: argparse.Namespace) -> None:
     print(f"\ninverse model: the true state {_deg(loop['true_state_deg'])} was estimated as {_deg(loop['estimate_deg'])}")
     print(f"predicted {loop['path_frames']} frames along the planned path: mean L1 {loop['prediction_mean_l1']:.4f} "
           f"against the simulator")  # fmt: skip
+    tracking = results["tracking"]
+    print(f"tracked {tracking['frames']} frames of an unseen video ({tracking['method']}): RMSE "
+          f"{_deg(list(tracking['rmse_deg'].values()))}, {tracking['fps']:.0f} frames/s")  # fmt: skip
     out = args.output
-    print(f"wrote {out}/report.md, {out}/demo_prediction.mp4 (and .gif, _strip.png), {out}/demo_tracking.png "
-          f"in {time.monotonic() - started:.0f} s")  # fmt: skip
+    print(f"wrote {out}/report.md, {out}/demo_robot.pcm, {out}/demo_prediction.mp4 (and .gif, _strip.png), "
+          f"{out}/demo_track/ in {time.monotonic() - started:.0f} s")  # fmt: skip
 
 
 def _deg(values: list[float]) -> str:
@@ -340,8 +436,8 @@ def _run_occlusion(args: argparse.Namespace) -> None:
     print(f"wrote {args.output}/results.md, results.json, occlusion.png")
 
 
-def _run_track(args: argparse.Namespace) -> None:
-    from .experiments.track import results_markdown, track_experiment
+def _run_eval_tracking(args: argparse.Namespace) -> None:
+    from .experiments.eval_tracking import results_markdown, track_experiment
 
     results = track_experiment(args.inverse, args.forward, args.data, args.output, trajectories=args.trajectory,
                                offsets=tuple(args.offsets), rank=args.rank, gamma=args.gamma, dt=args.dt,
@@ -376,6 +472,9 @@ def _run_train(args: argparse.Namespace) -> None:
 
 
 def _run_eval(args: argparse.Namespace) -> None:
+    if args.what == "tracking":
+        _run_eval_tracking(args)
+        return
     if args.what == "inverse":
         from .experiments.train_inverse import evaluate_inverse, inverse_table_markdown
 
@@ -407,7 +506,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_data(commands)
     _add_train(commands)
     _add_eval_predict(commands)
-    _add_track(commands)
+    _add_export_track(commands)
     _add_occlusion(commands)
     _add_demo(commands)
     _add_reproduce(commands)
@@ -417,9 +516,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        commands = {"data": _run_data, "train": _run_train, "eval": _run_eval, "predict": _run_predict, "track": _run_track,
-                    "occlusion": _run_occlusion, "demo": _run_demo,
-                    "reproduce": _run_reproduce}
+        commands = {"data": _run_data, "train": _run_train, "eval": _run_eval, "predict": _run_predict,
+                    "export": _run_export, "track": _run_track, "occlusion": _run_occlusion, "demo": _run_demo,
+                    "reproduce": _run_reproduce}  # fmt: skip
         commands[args.command](args)
     except USER_ERRORS as err:
         print(f"perceptcore: error: {err}", file=sys.stderr)

@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
 
-from perceptcore.data.pairing import pair_with_joints, square_resize
+from perceptcore.data.framing import square_resize
+from perceptcore.data.pairing import pair_with_joints
 
 
 def test_interpolates_at_image_stamps():

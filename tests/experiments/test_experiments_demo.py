@@ -1,5 +1,6 @@
 """``perceptcore demo`` with a tiny override: everything it names exists, and it starts over."""
 
+import json
 import re
 
 import cv2
@@ -21,8 +22,12 @@ def test_demo_writes_its_report_and_figures(tmp_path, capsys):
     assert len(linked) >= 5
     for name in linked:
         assert (out / name).is_file(), name
-    for png in ("demo_prediction_strip.png", "demo_tracking.png", "demo_eval/grid.png"):
+    for png in ("demo_prediction_strip.png", "demo_track/tracking.png", "demo_eval/grid.png"):
         assert cv2.imread(str(out / png)) is not None
+    summary = json.loads((out / "demo_track" / "summary.json").read_text())
+    assert summary["method"] == "hybrid" and summary["frames"] == 12 and summary["source"]["width"] == 128
+    assert summary["model"] == str((out / "demo_robot.pcm").resolve()) and len(summary["rmse_deg"]) == 4
+    assert "± " in report, "the estimates are shown with their sigma"
     video = cv2.VideoCapture(str(out / "demo_prediction.mp4"))
     ok, frame = video.read()
     assert ok and frame.shape == (32, 64, 3), "simulator and prediction side by side"

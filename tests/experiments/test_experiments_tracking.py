@@ -83,7 +83,7 @@ def test_inverse_training_lowers_the_loss(tmp_path, tiny_arm4, precision, epochs
 
 def test_track_writes_tables_and_plots(tmp_path, runs, smooth, capsys):
     out = tmp_path / "track"
-    assert main(["track", "--inverse", str(runs["inverse"]), "--forward", str(runs["knn2"]), "--forward",
+    assert main(["eval", "tracking", "--inverse", str(runs["inverse"]), "--forward", str(runs["knn2"]), "--forward",
                  str(runs["deconv"]), "--data", str(smooth), "--trajectory", "1", "--offsets", "10", "--rank", "4",
                  "--blur", "0,1", "-o", str(out)]) == 0  # fmt: skip
     results = json.loads((out / "results.json").read_text())
@@ -130,13 +130,13 @@ def test_occlusion_experiment_scores_against_the_simulator(tmp_path, occluder, c
 @pytest.mark.parametrize(
     "args, message",
     [
-        (["track", "--inverse", "{inverse}", "--forward", "{nn}", "--data", "{smooth}", "-o", "{tmp}/t"], "piecewise constant"),
-        (["track", "--inverse", "{inverse}", "--forward", "{knn2}", "--data", "{smooth}", "--trajectory", "9",
+        (["eval", "tracking", "--inverse", "{inverse}", "--forward", "{nn}", "--data", "{smooth}", "-o", "{tmp}/t"], "piecewise constant"),
+        (["eval", "tracking", "--inverse", "{inverse}", "--forward", "{knn2}", "--data", "{smooth}", "--trajectory", "9",
           "-o", "{tmp}/t"], "has no trajectory 9"),
-        (["track", "--inverse", "{knn2}", "--forward", "{knn2}", "--data", "{smooth}", "-o", "{tmp}/t"], "not an inverse model"),
-        (["track", "--inverse", "{inverse}", "--forward", "{knn2}", "--data", "{smooth}", "--iterations", "0",
+        (["eval", "tracking", "--inverse", "{knn2}", "--forward", "{knn2}", "--data", "{smooth}", "-o", "{tmp}/t"], "not an inverse model"),
+        (["eval", "tracking", "--inverse", "{inverse}", "--forward", "{knn2}", "--data", "{smooth}", "--iterations", "0",
           "-o", "{tmp}/t"], "iterations must be >= 1"),
-        (["track", "--inverse", "{inverse}", "--forward", "{knn2}", "--data", "{smooth}", "--blur", "1,-1",
+        (["eval", "tracking", "--inverse", "{inverse}", "--forward", "{knn2}", "--data", "{smooth}", "--blur", "1,-1",
           "-o", "{tmp}/t"], "blur must be >= 0"),
         (["eval", "inverse", "{knn2}", "--data", "{smooth}", "--split", "test", "-o", "{tmp}/e"], "not an inverse model"),
         (["occlusion", "--forward", "{deconv}", "--data", "{smooth}", "-o", "{tmp}/o"], "needs a k-NN-FLOW"),
@@ -157,7 +157,7 @@ def test_models_and_data_of_other_robots_are_rejected(tmp_path, runs, capsys):
 
     dual = sim.generate(tmp_path / "dual6.h5", scene="dual6", mode="smooth", trajectories=1, frames=4, size=32,
                         progress=False)  # fmt: skip
-    assert main(["track", "--inverse", str(runs["inverse"]), "--forward", str(runs["knn2"]), "--data", str(dual),
+    assert main(["eval", "tracking", "--inverse", str(runs["inverse"]), "--forward", str(runs["knn2"]), "--data", str(dual),
                  "-o", str(tmp_path / "t")]) == 1  # fmt: skip
     assert "has 6 joints and 32px images; the models take 4 joints" in capsys.readouterr().err
     assert main(["eval", "inverse", str(runs["inverse"]), "--data", str(dual), "--split", "train",

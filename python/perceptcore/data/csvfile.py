@@ -16,7 +16,15 @@ def read_columns(path: str | os.PathLike, columns: list[str], what: str = "CSV")
     name = str(path)
     if not Path(path).is_file():
         raise FileNotFoundError(f"{what} {name!r} does not exist")
-    with open(path, newline="") as f:
+    try:
+        return _read(path, columns, what)
+    except UnicodeDecodeError:
+        raise ValueError(f"{what} {name!r} is not UTF-8 text") from None
+
+
+def _read(path: str | os.PathLike, columns: list[str], what: str) -> np.ndarray:
+    name = str(path)
+    with open(path, newline="", encoding="utf-8-sig") as f:  # -sig: a byte-order mark is not part of the header
         reader = csv.reader(f)
         header = next(reader, None)
         if header is None:

@@ -13,7 +13,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from .splits import assign_splits, parse_splits
@@ -61,16 +60,6 @@ def pair_with_joints(image_times: np.ndarray, joint_times: np.ndarray, joint_pos
         lo, hi = ri[a], ri[b] if exact[b] else li[b]
         new[i] = gaps[lo:hi].max(initial=0.0) > max_gap
     return Pairing(keep, states, new)
-
-
-def square_resize(image: np.ndarray, size: int) -> np.ndarray:
-    """Centre-crops an [H, W, 3] image to a square and resizes it to [size, size, 3]."""
-    H, W = image.shape[:2]
-    side = min(H, W)
-    y0, x0 = (H - side) // 2, (W - side) // 2
-    crop = image[y0 : y0 + side, x0 : x0 + side]
-    interpolation = cv2.INTER_AREA if side > size else cv2.INTER_LINEAR
-    return np.ascontiguousarray(cv2.resize(crop, (size, size), interpolation=interpolation))
 
 
 @dataclass

@@ -18,7 +18,8 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from .pairing import Recording, pair_with_joints, square_resize, store_recordings
+from .framing import square_resize
+from .pairing import Recording, pair_with_joints, store_recordings
 from .splits import DEFAULT_SPLITS
 
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")

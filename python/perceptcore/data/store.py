@@ -120,14 +120,7 @@ class StoreWriter:
                 raise ValueError("states contain NaN or infinite values")
             ds.resize(self._n + b, axis=0)
             if ds.compression == "lzf":
-                for i, frame in enumerate(value.astype(ds.dtype, copy=False)):
-                    # Our deterministic LZF instead of the filter's (see perceptcore/lzf.hpp).
-                    packed = lzf_compress(frame)
-                    offset = (self._n + i,) + (0,) * (ds.ndim - 1)
-                    if packed is None:  # stored raw, with the filter marked as skipped
-                        ds.id.write_direct_chunk(offset, np.ascontiguousarray(frame).tobytes(), filter_mask=1)
-                    else:
-                        ds.id.write_direct_chunk(offset, packed)
+                write_lzf_frames(ds, self._n, value)
             else:
                 ds[self._n :] = value
         self._n += b
@@ -142,6 +135,18 @@ class StoreWriter:
         self._file.close()
         os.replace(self._tmp, self.path)
         return self.path
+
+
+def write_lzf_frames(ds: h5py.Dataset, start: int, frames: np.ndarray) -> None:
+    """Writes frames into rows ``start...`` of an lzf dataset chunked one frame per chunk, with
+    perceptcore's deterministic LZF instead of the filter's (see perceptcore/lzf.hpp)."""
+    for i, frame in enumerate(np.asarray(frames).astype(ds.dtype, copy=False)):
+        packed = lzf_compress(frame)
+        offset = (start + i,) + (0,) * (ds.ndim - 1)
+        if packed is None:  # stored raw, with the filter marked as skipped
+            ds.id.write_direct_chunk(offset, np.ascontiguousarray(frame).tobytes(), filter_mask=1)
+        else:
+            ds.id.write_direct_chunk(offset, packed)
 
 
 def _open_h5(path: str | os.PathLike) -> h5py.File:

@@ -17,7 +17,8 @@ import numpy as np
 from tqdm import tqdm
 
 from .csvfile import read_columns
-from .pairing import Recording, pair_with_joints, square_resize, store_recordings
+from .framing import square_resize
+from .pairing import Recording, pair_with_joints, store_recordings
 from .splits import DEFAULT_SPLITS
 
 

@@ -1,10 +1,12 @@
 """``perceptcore demo``: the paper's Fig. 1 loop on a laptop, from nothing, in minutes.
 
-It renders a small arm4 dataset, trains a 1-NN-FLOW forward model and an inverse CNN briefly,
-then: takes a camera image of the arm in a state it has never seen, estimates that state with
-the inverse model, plans a joint-space path from the estimate to a goal, and predicts the video
-the camera will see along the path, beside what the simulator renders there; it tracks an
-unseen trajectory with the inverse model; and it writes a short report.
+It renders a small arm4 dataset (camera-like: 4 x 4 samples per pixel), trains a 1-NN-FLOW
+forward model and an inverse CNN briefly and exports both into one model file, then, with that
+file alone: takes a camera image of the arm in a state it has never seen, estimates that state
+with the inverse model, plans a joint-space path from the estimate to a goal, and predicts the
+video the camera will see along the path, beside what the simulator renders there; it renders
+a video of an unseen trajectory at four times the model's size and tracks it with
+``perceptcore track`` (hybrid), with the uncertainty of each joint; and it writes a short report.
 
 The demo owns its outputs in the output folder (``data/demo_*.h5``, ``runs/demo_*``, ``demo_*``
 files and ``report.md``) and replaces them when run again.
@@ -26,9 +28,11 @@ from .._io import atomic_output, write_png
 from ..data import open as open_dataset
 from ..data import sim
 from ..data.scenes import Renderer, make_scene
-from ..models.checkpoint import load_model
+from ..modelfile import load
 from .eval_forward import evaluate_forward, image_errors
-from .figures import labelled_grid, plot_tracking, to_uint8, write_gif, write_mp4
+from .export import export_model
+from .figures import labelled_grid, to_uint8, write_gif, write_mp4
+from .track import track
 from .train_forward import train_forward
 from .train_inverse import evaluate_inverse, train_inverse
 from .training import TrainOptions
@@ -38,6 +42,7 @@ from .training import TrainOptions
 class DemoOptions:
     frames: int = 6000  # rendered for training: 40% reference, 50% train, 5% val, 5% test
     size: int = 64
+    supersample: int = 4  # colour samples per pixel side, as a camera's pixels average the scene
     forward_minutes: float = 2.5
     inverse_minutes: float = 2.5
     track_frames: int = 150
@@ -81,12 +86,13 @@ def run_demo(output: str | os.PathLike, options: DemoOptions | None = None) -> d
 
     t = time.monotonic()
     data = sim.generate(out / "data" / "demo_arm4.h5", scene="arm4", mode="uniform", n=opts.frames, size=opts.size,
-                        seed=opts.seed, workers=opts.workers, progress=opts.progress,
+                        seed=opts.seed, workers=opts.workers, progress=opts.progress, supersample=opts.supersample,
                         splits="reference=0.4,train=0.5,val=0.05,test=0.05")  # fmt: skip
     unseen = sim.generate(out / "data" / "demo_unseen.h5", scene="arm4", mode="smooth", trajectories=1,
-                          frames=opts.track_frames, size=opts.size, seed=opts.seed + 1, workers=1,
+                          frames=opts.track_frames, size=4 * opts.size, seed=opts.seed + 1, workers=opts.workers,
                           progress=opts.progress, splits="test=1.0", max_speed_deg=opts.max_speed_deg,
                           fps=opts.fps)  # fmt: skip
+    video, truth_csv = _unseen_video(out, unseen, opts.fps)
     stage("render datasets", t)
 
     t = time.monotonic()
@@ -107,30 +113,47 @@ def run_demo(output: str | os.PathLike, options: DemoOptions | None = None) -> d
     stage("evaluate", t)
 
     t = time.monotonic()
-    forward, _ = load_model(forward_run)
-    inverse, config = load_model(inverse_run, kind="inverse")
-    loop = _figure1_loop(out, forward, inverse, opts)
+    export_model(out / "demo_robot.pcm", forward_run=forward_run, inverse_run=inverse_run)
+    stage("export the model file", t)
+
+    t = time.monotonic()
+    model = load(out / "demo_robot.pcm")
+    loop = _figure1_loop(out, model.forward, model.inverse, opts)
     stage("Fig. 1 loop: estimate, plan, predict", t)
 
     t = time.monotonic()
-    track = open_dataset(unseen)
-    truth = track.states.double().numpy()
-    estimates = inverse.predict(track.images(range(len(track)))).double().numpy()
-    rmse = [math.degrees(v) for v in np.sqrt(((estimates - truth) ** 2).mean(0))]
-    plot_tracking(out / "demo_tracking.png", truth, estimates, config["joint_names"],
-                  "inverse model on an unseen trajectory", rmse)  # fmt: skip
-    stage("track an unseen trajectory", t)
+    tracking = track(out / "demo_robot.pcm", video, out / "demo_track", truth_csv=truth_csv, progress=opts.progress)
+    stage("track an unseen video (hybrid)", t)
 
     results = {"seconds": seconds, "forward": forward_table["rows"][0], "inverse_rmse_deg": inverse_table["rmse_deg"],
-               "joint_names": config["joint_names"], "loop": loop, "tracking_rmse_deg": rmse, "output": str(out)}  # fmt: skip
+               "joint_names": model.joint_names, "image_size": model.image_size, "loop": loop, "tracking": tracking,
+               "estimates": _estimate_rows(out / "demo_track" / "estimates.csv"), "output": str(out)}  # fmt: skip
     with atomic_output(out / "report.md") as tmp:
         tmp.write_text(report_markdown(results))
     return results
 
 
+def _unseen_video(out: Path, unseen: Path, fps: float) -> tuple[Path, Path]:
+    """The unseen trajectory as an H.264 video and its true states as a CSV (frame, joints)."""
+    store = open_dataset(unseen)
+    write_mp4(out / "demo_unseen.mp4", store.images(range(len(store))).numpy(), fps)
+    truth = out / "demo_unseen_truth.csv"
+    with atomic_output(truth) as tmp:
+        lines = [",".join(["frame", *store.joint_names])]
+        lines += [",".join([str(i), *map(repr, state)]) for i, state in enumerate(store.states.double().tolist())]
+        tmp.write_text("\n".join(lines) + "\n")
+    return out / "demo_unseen.mp4", truth
+
+
+def _estimate_rows(path: Path, count: int = 5) -> list[list[float]]:
+    """``count`` evenly spaced rows of an estimates CSV (frame, time, means, stds)."""
+    rows = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+    return rows[np.unique(np.linspace(0, len(rows) - 1, count).round().astype(int))].tolist()
+
+
 def _figure1_loop(out: Path, forward, inverse, opts: DemoOptions) -> dict:
     """Estimate the state from one camera image, plan to a goal from there, predict the video."""
-    renderer = Renderer(make_scene("arm4"), opts.size)
+    renderer = Renderer(make_scene("arm4"), opts.size, opts.supersample)
     try:
         rng = np.random.default_rng(opts.seed + 2)
         current = sim.free_state(renderer, rng)
@@ -163,7 +186,7 @@ def _figure1_loop(out: Path, forward, inverse, opts: DemoOptions) -> dict:
 
 
 def report_markdown(r: dict) -> str:
-    names, loop = r["joint_names"], r["loop"]
+    names, loop, tr = r["joint_names"], r["loop"], r["tracking"]
 
     def degrees(values):
         return ", ".join(f"{v:.1f}°" for v in values)
@@ -186,11 +209,22 @@ def report_markdown(r: dict) -> str:
         "![forward model](demo_eval/grid.png)", "",
         "| inverse RMSE | " + " | ".join(names) + " |", "|---|" + "---:|" * len(names),
         "| degrees | " + " | ".join(f"{v:.2f}" for v in r["inverse_rmse_deg"]) + " |", "",
-        "## Tracking an unseen trajectory with the inverse model", "",
-        "![tracking](demo_tracking.png)", "",
-        f"RMSE per joint: {degrees(r['tracking_rmse_deg'])}.", "",
-        "## Time per stage", "", "| stage | seconds |", "|---|---:|",
+        "## Tracking an unseen video", "",
+        f"`perceptcore track demo_robot.pcm demo_unseen.mp4 --truth demo_unseen_truth.csv -o demo_track`: the "
+        f"hybrid tracker on a {tr['frames']}-frame video rendered at {4 * r['image_size']} px, each frame cropped "
+        f"and resized to the model's {r['image_size']} px. Shaded: ±2σ of the posterior; red: the truth.", "",
+        "![tracking](demo_track/tracking.png)", "",
+        f"RMSE per joint: {degrees(tr['rmse_deg'].values())} (mean {tr['rmse_mean_deg']:.2f}°), "
+        f"{tr['fps']:.0f} frames/s, {tr['reinitialisations']['count']} re-initialisations. "
+        "Video: [demo_track/overlay.mp4](demo_track/overlay.mp4) (frame, the forward model's image at the "
+        "estimate, the residual).", "",
+        "| frame | time (s) | " + " | ".join(names) + " |", "|---:|---:|" + "---:|" * len(names),
     ]  # fmt: skip
+    n = len(names)
+    for row in r["estimates"]:
+        cells = [f"{math.degrees(m):.1f}° ± {math.degrees(s):.1f}°" for m, s in zip(row[2 : 2 + n], row[2 + n :])]
+        lines.append(f"| {int(row[0])} | {row[1]:.2f} | " + " | ".join(cells) + " |")
+    lines += ["", "## Time per stage", "", "| stage | seconds |", "|---|---:|"]
     lines += [f"| {name} | {s:.0f} |" for name, s in r["seconds"].items()]
     lines.append(f"| total | {sum(r['seconds'].values()):.0f} |")
     lines += ["", "These models trained for minutes on a laptop-sized budget; `bench/forward_quality.py` and the "

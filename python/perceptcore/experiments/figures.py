@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import math
 import os
+from fractions import Fraction
 from pathlib import Path
 
 import cv2
@@ -29,18 +31,55 @@ def labelled_grid(rows: list[tuple[str, np.ndarray]], scale: int = 1, label_widt
     return np.concatenate(tiles, axis=0)
 
 
+class H264Writer:
+    """An H.264 MP4 (yuv420p, which browsers play), written frame by frame through PyAV: RGB
+    uint8 [H, W, 3] frames of one size (odd sides are padded by a pixel of black)."""
+
+    def __init__(self, path: str | os.PathLike, fps: float, crf: int = 18) -> None:
+        import av
+
+        if not (math.isfinite(fps) and fps > 0):
+            raise ValueError(f"video frame rate must be finite and > 0, got {fps}")
+        self.path = Path(path)
+        self._container = av.open(str(path), "w", format="mp4")
+        self._stream = self._container.add_stream("libx264", rate=Fraction(fps).limit_denominator(1001))
+        self._stream.pix_fmt = "yuv420p"
+        self._stream.options = {"crf": str(crf), "preset": "veryfast"}
+        self._shape: tuple[int, int] | None = None
+        self.frames = 0
+
+    def write(self, frame: np.ndarray) -> None:
+        import av
+
+        H, W = frame.shape[:2]
+        if self._shape is None:
+            self._shape = (H, W)
+            self._stream.height, self._stream.width = H + H % 2, W + W % 2
+        elif (H, W) != self._shape:
+            raise ValueError(f"video frames must all be {self._shape[1]}x{self._shape[0]}, got {W}x{H}")
+        frame = np.pad(frame, ((0, H % 2), (0, W % 2), (0, 0)))
+        for packet in self._stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format="rgb24")):
+            self._container.mux(packet)
+        self.frames += 1
+
+    def close(self) -> None:
+        if self._shape is not None:
+            for packet in self._stream.encode():
+                self._container.mux(packet)
+        self._container.close()
+
+    def __enter__(self) -> H264Writer:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
 def write_mp4(path: str | os.PathLike, frames: np.ndarray, fps: float) -> Path:
-    """frames [T, H, W, 3] RGB uint8 as an MPEG-4 (mp4v) video."""
-    T, H, W, _ = frames.shape
-    with atomic_output(path) as tmp:
-        writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (W, H))
-        try:
-            if not writer.isOpened():
-                raise RuntimeError(f"OpenCV cannot write an MP4 video to {str(path)!r}")
-            for frame in frames:
-                writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
-        finally:
-            writer.release()
+    """frames [T, H, W, 3] RGB uint8 as an H.264 MP4, atomically."""
+    with atomic_output(path) as tmp, H264Writer(tmp, fps) as writer:
+        for frame in frames:
+            writer.write(frame)
     return Path(path)
 
 
@@ -54,27 +93,38 @@ def write_gif(path: str | os.PathLike, frames: np.ndarray, fps: float) -> Path:
     return Path(path)
 
 
-def plot_tracking(path: str | os.PathLike, truth: np.ndarray, estimates: np.ndarray, joint_names: list[str],
-                  title: str, rmse_deg: list[float]) -> Path:  # fmt: skip
-    """The paper's Fig. 7: a row per joint, truth (red) and estimate (black) in degrees over the
-    frames, the joint's RMSE in its title."""
+def plot_tracking(path: str | os.PathLike, estimates: np.ndarray, joint_names: list[str], title: str, *,
+                  truth: np.ndarray | None = None, rmse_deg: list[float] | None = None, std: np.ndarray | None = None,
+                  times: np.ndarray | None = None, marks: list[float] = ()) -> Path:  # fmt: skip
+    """The paper's Fig. 7: a row per joint, the estimate (black) in degrees over the frames (or
+    ``times`` in seconds), the truth (red) where given, a +-2 sigma band where ``std`` is given,
+    dashed lines at ``marks`` (re-initialisations), and the joint's RMSE in its title."""
     import matplotlib
 
     matplotlib.use("Agg")
     from matplotlib import pyplot as plt
 
-    n = truth.shape[1]
+    n = estimates.shape[1]
     fig, axes = plt.subplots(n, 1, figsize=(7, 1.6 * n + 0.6), sharex=True, squeeze=False)
-    frames = np.arange(len(truth))
+    x = np.arange(len(estimates)) if times is None else np.asarray(times)
     for j, ax in enumerate(axes[:, 0]):
-        ax.plot(frames, np.degrees(truth[:, j]), color="tab:red", lw=1.5, label="ground truth")
-        ax.plot(frames, np.degrees(estimates[:, j]), color="black", lw=1.0, label="estimate")
-        rmse = "diverged" if not np.isfinite(rmse_deg[j]) else f"RMSE {rmse_deg[j]:.2f}°"
-        ax.set_title(f"{joint_names[j]}: {rmse}", fontsize=9)
+        mean = np.degrees(estimates[:, j])
+        if std is not None:
+            band = 2 * np.degrees(std[:, j])
+            ax.fill_between(x, mean - band, mean + band, color="tab:blue", alpha=0.25, lw=0, label="±2σ")
+        if truth is not None:
+            ax.plot(x, np.degrees(truth[:, j]), color="tab:red", lw=1.5, label="ground truth")
+        ax.plot(x, mean, color="black", lw=1.0, label="estimate")
+        for mark in marks:
+            ax.axvline(mark, color="tab:orange", lw=0.8, ls="--")
+        heading = joint_names[j]
+        if rmse_deg is not None:
+            heading += ": diverged" if not np.isfinite(rmse_deg[j]) else f": RMSE {rmse_deg[j]:.2f}°"
+        ax.set_title(heading, fontsize=9)
         ax.set_ylabel("degrees", fontsize=8)
         ax.tick_params(labelsize=7)
     axes[0, 0].legend(fontsize=7, loc="upper right")
-    axes[-1, 0].set_xlabel("frame", fontsize=8)
+    axes[-1, 0].set_xlabel("frame" if times is None else "seconds", fontsize=8)
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     with atomic_output(path) as tmp:

@@ -40,7 +40,7 @@ from .eval_forward import evaluate_forward
 from .figures import labelled_grid, to_uint8
 from .occlusion import occlusion_experiment
 from .report import Report
-from .track import track_experiment
+from .eval_tracking import track_experiment
 from .train_forward import train_forward
 from .train_inverse import evaluate_inverse, train_inverse
 from .training import TrainOptions

@@ -1,23 +1,28 @@
-"""The tracking experiment (``perceptcore track``), the paper's Fig. 7 protocol and more.
+"""``perceptcore track MODEL SOURCE -o OUT``: joint estimates with their uncertainty for any
+footage (:mod:`perceptcore.data.footage`), from a model file alone.
 
-For each trajectory of the test data it runs the inverse tracker, a forward-model EKF per
-forward model and prior offset, and a hybrid per forward model; it reports the RMSE of each
-joint in degrees (over all frames, and over the second half, where a filter that converges has
-converged), the frames per second of each tracker, and plots each estimate against the truth.
+OUT is written as a temporary folder beside it and renamed into place at the end, so a failed
+or interrupted run leaves no OUT (a live camera's Ctrl-C is its normal end: its outputs are
+finished and put in place). It holds:
 
-Decisions where the paper is silent: an EKF's prior mean is the true first state plus the
-offset on every joint, its prior covariance (offset)² I (the prior is honest about its error);
-the pixel noise of a forward model and the error covariance of the inverse model are fitted on
-the val split of the data each was trained on (every fourth val frame left out, to measure the
-pixel noise's consistency and the image-only step from the truth with
-:func:`perceptcore.tracking.image_steps`; ``calibrate``, the default, scales R by what it finds:
-the residual fit alone is hundreds of times too sure of each image); a filter whose state stops being finite is
-recorded as diverged and stopped. EKF estimates are kept within the joint range of the forward
-model's training split (``bounded``), where its images mean something.
+- ``estimates.csv``: ``frame,time,<joint>...,<joint>_std...``, a row per frame, radians; std
+  is the square root of the posterior variance;
+- ``summary.json``: model, source, method, frames, crop, frames per second and where the time
+  went, re-initialisations, and where the truth is known the RMSE per joint and the share of
+  frames whose error is within 2 std (about 0.95 where the std is honest);
+- ``overlay.mp4`` (H.264): each frame as the model sees it, the forward model's image at the
+  estimate, and the residual (grey where they agree);
+- ``tracking.png``: each joint over time with a +-2 sigma band, the truth where known.
+
+The truth is known for a store, or given by ``truth_csv``: a CSV with a ``frame`` column (the
+frame index) or a ``time`` column (seconds, on the frames' clock; interpolated to each frame
+within ``TRUTH_MAX_GAP``), and a column per joint, radians.
 """
 
 from __future__ import annotations
 
+import csv
+import json
 import math
 import os
 import time
@@ -27,178 +32,216 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .._io import write_results
-from ..data import open as open_dataset
-from ..models.checkpoint import load_model
-from ..tracking import (ForwardEKF, HybridTracker, InverseTracker, PixelNoise, fit_pixel_noise, fit_state_noise,
-                        gaussian_blur, image_steps, linearize)  # fmt: skip
-from .figures import plot_tracking
-from .train_inverse import joint_errors
-from .training import Split, resolve_device
+from .._io import atomic_folder
+from ..data.csvfile import read_columns
+from ..data.footage import Footage, open_footage
+from ..data.pairing import pair_with_joints
+from ..modelfile import load
+from ..tracking.tracker import Tracker
+from .figures import H264Writer, plot_tracking, to_uint8
 
-NOISE_FRAMES = 512  # val frames the noise models are fitted on
-CALIBRATION_EVERY = 4  # every fourth of them calibrates the pixel noise's scale instead
-
-
-def forward_residuals(model, split: Split, batch_size: int = 64) -> torch.Tensor:
-    """Observed minus predicted images [N, 3, H, W] over a split."""
-    out = []
-    for rows in torch.arange(len(split)).split(batch_size):
-        out.append(split.targets(rows, torch.device("cpu")) - model.predict(split.states[rows]))
-    return torch.cat(out)
+TRUTH_MAX_GAP = 0.1  # seconds between a frame and the truth samples it is interpolated from
+OUTPUTS = ("estimates.csv", "summary.json", "overlay.mp4", "tracking.png")
+OVERLAY_BATCH = 32  # frames rendered by the forward model at once for the overlay
+OVERLAY_TILE = 192  # the overlay's tiles are at least this many pixels wide
 
 
-def calibrate_pixel_noise(model, noise: PixelNoise, split: Split, rows: torch.Tensor, blur: float) -> dict:
-    """The scale ``alpha`` that makes ``noise`` consistent on ``rows`` of a split (see
-    :func:`perceptcore.tracking.image_steps`) and the image-only steps' RMS per joint, degrees."""
-    observed = gaussian_blur(split.targets(rows, torch.device("cpu")), blur).flatten(1)
-    linear = [linearize(model, split.states[i].double(), blur) for i in rows.tolist()]
-    steps, sizes = image_steps([J for _, J in linear], [z - g for z, (g, _) in zip(observed, linear)], noise)
-    return {"alpha": float(sizes.mean()) / model.dof, "truth_step_rms_deg": rmse_deg(steps.numpy(), 0.0)}
+def read_truth(path: str | os.PathLike, joint_names: list[str]) -> tuple[str, np.ndarray, np.ndarray]:
+    """(key column, keys [r], states [r, n]) of a truth CSV (see the module docstring)."""
+    name = str(path)
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"truth CSV {name!r} does not exist")
+    try:
+        with open(path, newline="", encoding="utf-8-sig") as f:
+            header = [h.strip() for h in next(csv.reader(f), [])]
+    except UnicodeDecodeError:
+        raise ValueError(f"truth CSV {name!r} is not UTF-8 text") from None
+    key = "frame" if "frame" in header else "time" if "time" in header else None
+    if key is None:
+        raise ValueError(f"truth CSV {name!r} needs a 'frame' or a 'time' column; its columns: {', '.join(header)}")
+    table = read_columns(path, [key, *joint_names], "truth CSV")
+    return key, table[:, 0], table[:, 1:]
 
 
-def run_tracker(tracker, images: torch.Tensor, dof: int, desc: str, progress: bool) -> tuple[np.ndarray, float, bool]:
-    """Runs a tracker over frames uint8 [T, S, S, 3]: (estimates [T, n], NaN from a divergence
-    on, frames per second, whether it diverged)."""
-    estimates, diverged = [], False
-    start = time.perf_counter()
-    for t, frame in enumerate(tqdm(images, desc=desc, unit="frame", leave=False, disable=not progress)):
-        if t:
-            tracker.predict()
-        tracker.update(frame)
-        if not bool(torch.isfinite(tracker.x).all()):
-            diverged = True
-            break
-        estimates.append(tracker.x.numpy().copy())
-    seconds = time.perf_counter() - start
-    out = np.full((len(images), dof), np.nan)
-    if estimates:
-        out[: len(estimates)] = np.stack(estimates)
-    return out, len(estimates) / max(seconds, 1e-9), diverged
+def truth_at(key: str, keys: np.ndarray, states: np.ndarray, times: np.ndarray) -> np.ndarray:
+    """The truth [T, n] at each frame (NaN where there is none)."""
+    out = np.full((len(times), states.shape[1]), np.nan)
+    if key == "frame":
+        frames = keys.round().astype(np.int64)
+        inside = (frames >= 0) & (frames < len(times))
+        out[frames[inside]] = states[inside]
+        return out
+    if len(times) and np.all(np.diff(times) >= 0):
+        pairing = pair_with_joints(times, keys, states, TRUTH_MAX_GAP)
+        out[pairing.keep] = pairing.states
+    return out
 
 
-def rmse_deg(estimates: np.ndarray, truth: np.ndarray) -> list[float]:
-    return [math.degrees(v) for v in np.sqrt(np.mean((estimates - truth) ** 2, axis=0))]
+def _check_output(output: Path) -> bool:
+    """Whether OUT exists and may be replaced: only a folder an earlier ``track`` wrote (its
+    files alone) or an empty one."""
+    if not output.exists():
+        return False
+    if not output.is_dir():
+        raise FileExistsError(f"output {str(output)!r} exists and is not a folder")
+    names = {p.name for p in output.iterdir()}
+    if names and not (names <= set(OUTPUTS) and "summary.json" in names):
+        raise FileExistsError(f"output {str(output)!r} exists and holds files that perceptcore track did not write; "
+                              "choose another -o")  # fmt: skip
+    return True
 
 
-def track_experiment(inverse_run: str | os.PathLike, forward_runs: list[str | os.PathLike], data: str | os.PathLike,
-                     output: str | os.PathLike, *, trajectories: list[int] | None = None,
-                     offsets: tuple[float, ...] = (10.0, 20.0), rank: int = 16, gamma: float = 1e-6, dt: float = 1.0,
-                     iterations: int = 1, blurs: tuple[float, ...] = (0.0,), bounded: bool = True,
-                     calibrate: bool = True, device: str = "cpu", progress: bool = True) -> dict:  # fmt: skip
-    """Runs every tracker on every chosen trajectory of ``data``; writes ``results.md``,
-    ``results.json`` and one Fig. 7-style PNG per trajectory, tracker and offset to ``output``.
-    Each forward model's EKFs and hybrid run once per image blur in ``blurs`` (pixels; 0: none);
-    ``calibrate`` scales each pixel noise to its held-out frames (False: the residual fit as is)."""
-    if iterations < 1:
-        raise ValueError(f"iterations must be >= 1, got {iterations}")
-    if not blurs or not all(b >= 0 for b in blurs):
-        raise ValueError(f"blur must be >= 0 pixels, got {list(blurs)}")
-    dev = resolve_device(device)
-    inverse, inv_config = load_model(inverse_run, kind="inverse", device=dev)
-    inverse_val = Split(inv_config["data"], "val", NOISE_FRAMES)
-    inverse_noise = fit_state_noise(joint_errors(inverse, inverse_val, dev))
-    forwards, calibration = [], []
-    for run in forward_runs:
-        model, config = load_model(run, device=dev)
-        if model.dof != inverse.dof or model.image_size != inverse.image_size:
-            raise ValueError(f"forward run {str(run)!r} ({model.dof} joints, {model.image_size}px) does not match the "
-                             f"inverse model ({inverse.dof} joints, {inverse.image_size}px)")  # fmt: skip
-        model.measurement_function(torch.zeros(model.dof, device=dev))  # 1-NN fails here, before any work
-        val = Split(config["data"], "val", NOISE_FRAMES)
-        held_out = torch.arange(len(val)) % CALIBRATION_EVERY == CALIBRATION_EVERY - 1
-        residuals = forward_residuals(model, val)[~held_out]
-        seen = open_dataset(config["data"], split="train").states.double()
-        bounds = (seen.min(0).values, seen.max(0).values) if bounded else None
-        for blur in blurs:
-            name = config["name"] + (f", blur {blur:g}px" if blur else "")
-            noise = fit_pixel_noise(gaussian_blur(residuals, blur).flatten(1), rank)
-            fit = calibrate_pixel_noise(model, noise, val, torch.nonzero(held_out).flatten(), blur)
-            calibration.append({"forward": name, "calibrated": calibrate, **fit})
-            if calibrate:
-                noise = noise.scaled(fit["alpha"])
-            forwards.append((name, model, noise, blur, bounds))
-    store = open_dataset(data)
-    if store.states.shape[1] != inverse.dof or store.image_size[0] != inverse.image_size:
-        raise ValueError(f"{str(data)!r} has {store.states.shape[1]} joints and {store.image_size[0]}px images; the "
-                         f"models take {inverse.dof} joints and {inverse.image_size}px")  # fmt: skip
-    available = sorted(set(store.trajectory.tolist()))
-    chosen = trajectories if trajectories else available
-    missing = sorted(set(chosen) - set(available))
-    if missing:
-        raise ValueError(f"{str(data)!r} has no trajectory {missing[0]}; it has {available[0]}..{available[-1]}")
+class Overlay:
+    """``overlay.mp4``: [observed | predicted at the estimate | residual] per frame, rendered in
+    batches by the forward model; the frame rate is set from the first batch's times."""
+
+    def __init__(self, path: Path, model) -> None:
+        self.path, self.model = path, model
+        self.scale = max(1, math.ceil(OVERLAY_TILE / model.image_size))
+        self.images: list[np.ndarray] = []
+        self.states: list[np.ndarray] = []
+        self.times: list[float] = []
+        self.writer: H264Writer | None = None
+
+    def add(self, image: np.ndarray, state: np.ndarray, t: float) -> None:
+        self.images.append(image)
+        self.states.append(state)
+        self.times.append(t)
+        if len(self.images) == OVERLAY_BATCH:
+            self.flush()
+
+    def flush(self) -> None:
+        if not self.images:
+            return
+        if self.writer is None:
+            steps = np.diff(self.times)
+            steps = steps[steps > 0]
+            fps = float(1 / np.median(steps)) if len(steps) else 30.0
+            self.writer = H264Writer(self.path, min(max(fps, 1.0), 240.0))
+        observed = np.stack(self.images)
+        predicted = to_uint8(self.model.predict(torch.from_numpy(np.stack(self.states)).float()))
+        residual = np.clip(128 + (observed.astype(np.int16) - predicted) // 2, 0, 255).astype(np.uint8)
+        tiles = np.concatenate([observed, predicted, residual], axis=2)
+        for tile in tiles.repeat(self.scale, axis=1).repeat(self.scale, axis=2):
+            self.writer.write(tile)
+        self.images, self.states, self.times = [], [], []
+
+    def close(self) -> None:
+        self.flush()
+        if self.writer is not None:
+            self.writer.close()
+
+
+def track_footage(model_path: str | os.PathLike, footage: Footage, output: str | os.PathLike, *,
+                  method: str = "hybrid", crop: tuple[int, int, int, int] | None = None, gamma: float | None = None,
+                  video: bool = True,
+                  truth_csv: str | os.PathLike | None = None, max_frames: int | None = None,
+                  device: str = "cpu", progress: bool = True) -> dict:  # fmt: skip
+    """Tracks ``footage`` with the model file ``model_path`` into the folder ``output``;
+    returns the summary (see the module docstring)."""
     out = Path(output)
-    out.mkdir(parents=True, exist_ok=True)
-    names = store.joint_names
-    filter_name = "EKF" if iterations == 1 else f"IEKF{iterations}"
-    runs: list[dict] = []
-    for traj in chosen:
-        rows = torch.nonzero(store.trajectory == traj).flatten()
-        rows = rows[torch.argsort(store.time[rows])]
-        truth = store.states[rows].double().numpy()
-        images = store.images(rows)
-        trackers = [("INVERSE", None, InverseTracker(inverse, inverse_noise))]
-        for name, model, noise, blur, bounds in forwards:
-            for offset in offsets:
-                x0 = torch.as_tensor(truth[0]) + math.radians(offset)
-                P0 = math.radians(offset) ** 2 * torch.eye(len(x0), dtype=torch.float64)
-                ekf = ForwardEKF(model, noise, x0, P0, dt=dt, gamma=gamma, iterations=iterations, blur=blur,
-                                 bounds=bounds)  # fmt: skip
-                trackers.append((f"{filter_name}({name})", offset, ekf))
-            hybrid = HybridTracker(inverse, model, noise, inverse_noise, dt=dt, gamma=gamma, iterations=iterations,
-                                   blur=blur, bounds=bounds)  # fmt: skip
-            trackers.append((f"HYBRID{'' if iterations == 1 else iterations}({name})", None, hybrid))
-        for name, offset, tracker in trackers:
-            label = name + (f" +{offset:g}°" if offset is not None else "")
-            estimates, fps, diverged = run_tracker(tracker, images, len(names), f"trajectory {traj} {label}", progress)
-            half = len(truth) // 2
-            result = {"trajectory": int(traj), "tracker": name, "offset_deg": offset, "label": label,
-                      "frames": len(truth), "fps": fps, "diverged": diverged,
-                      "rmse_deg": rmse_deg(estimates, truth), "second_half_rmse_deg": rmse_deg(estimates[half:], truth[half:])}  # fmt: skip
-            slug = label.replace(", blur ", "_blur").replace("(", "_").replace(")", "").replace(" +", "_")
-            slug = slug.replace("°", "deg").replace("-", "")
-            plot_tracking(out / f"trajectory{traj}_{slug.lower()}.png", truth, estimates, names,
-                          f"{label}, trajectory {traj}", result["rmse_deg"])  # fmt: skip
-            runs.append(result)
-    results = {"data": str(data), "inverse": str(inverse_run), "forward": [str(r) for r in forward_runs],
-               "offsets_deg": list(offsets), "noise_rank": rank, "gamma": gamma, "dt": dt, "iterations": iterations,
-               "blur_px": list(blurs), "bounded": bounded, "noise_calibration": calibration,
-               "joint_names": names,
-               "runs": runs, "summary": summarize(runs)}  # fmt: skip
-    write_results(out, "results", results, results_markdown(results))
-    return results
-
-
-def summarize(runs: list[dict]) -> list[dict]:
-    """Per tracker label, over trajectories: mean RMSE per joint, mean second-half RMSE, mean fps."""
-    summary = []
-    for label in dict.fromkeys(r["label"] for r in runs):
-        mine = [r for r in runs if r["label"] == label]
-        summary.append({"label": label, "trajectories": len(mine), "diverged": sum(r["diverged"] for r in mine),
-                        "rmse_deg": np.mean([r["rmse_deg"] for r in mine], axis=0).tolist(),
-                        "second_half_rmse_deg": np.mean([r["second_half_rmse_deg"] for r in mine], axis=0).tolist(),
-                        "fps": float(np.mean([r["fps"] for r in mine]))})  # fmt: skip
+    replace = _check_output(out)
+    if max_frames is not None and max_frames < 1:
+        raise ValueError(f"--max-frames must be >= 1, got {max_frames}")
+    model = load(model_path, device=device)
+    tracker = Tracker(model, method, crop=crop, gamma=gamma, device=device)
+    names = model.joint_names
+    if footage.joint_names is not None and footage.joint_names != names:
+        raise ValueError(f"{footage.name!r} records joints {', '.join(footage.joint_names)}; the model tracks "
+                         f"{', '.join(names)}")  # fmt: skip
+    truth_table = read_truth(truth_csv, names) if truth_csv is not None else None
+    overlay_note = None if video else "not written (--no-video)"
+    if video and model.forward is None:
+        overlay_note = "not written: the model file has no forward model to render the estimate"
+    live = footage.kind == "camera"
+    started = time.perf_counter()
+    with atomic_folder(out, replace=replace) as tmp:
+        overlay = Overlay(tmp / "overlay.mp4", model.forward) if overlay_note is None else None
+        times, means, stds, truths, decode = [], [], [], [], 0.0
+        box, frame_size = None, None
+        total = footage.count if max_frames is None else min(footage.count or max_frames, max_frames)
+        with open(tmp / "estimates.csv", "w", newline="") as f, \
+                tqdm(total=total, unit="frame", desc="track", disable=not progress) as bar:  # fmt: skip
+            rows = csv.writer(f)
+            rows.writerow(["frame", "time", *names, *(f"{n}_std" for n in names)])
+            frames = iter(footage)
+            stopped = False
+            try:
+                while max_frames is None or len(times) < max_frames:
+                    t0 = time.perf_counter()
+                    frame = next(frames, None)
+                    decode += time.perf_counter() - t0
+                    if frame is None:
+                        break
+                    if box is None:
+                        box, frame_size = tracker.box(frame.image), frame.image.shape[1::-1]
+                    if frame.new_track:
+                        tracker.reset()
+                    estimate = tracker.update(frame.image, frame.time)
+                    rows.writerow([len(times), repr(estimate.time), *map(repr, estimate.x.tolist()),
+                                   *map(repr, estimate.std.tolist())])  # fmt: skip
+                    if live:
+                        f.flush()
+                    times.append(estimate.time)
+                    means.append(estimate.x)
+                    stds.append(estimate.std)
+                    truths.append(frame.truth)
+                    if overlay is not None:
+                        overlay.add(tracker.image, estimate.x, estimate.time)
+                    bar.update()
+            except KeyboardInterrupt:
+                if not live or not times:
+                    raise
+                stopped = True
+        if not times:
+            raise ValueError(f"{footage.name!r} gave no frame")
+        tracked = time.perf_counter() - started
+        t_out = time.perf_counter()
+        if overlay is not None:
+            overlay.close()
+        times_a, means_a, stds_a = np.array(times), np.stack(means), np.stack(stds)
+        truth = None
+        if truth_table is not None:
+            truth = truth_at(*truth_table, times_a)
+        elif truths[0] is not None:
+            truth = np.stack(truths)
+        rmse = coverage = None
+        if truth is not None:
+            known = np.isfinite(truth).all(1)
+            if known.any():
+                errors = means_a[known] - truth[known]
+                rmse = np.degrees(np.sqrt(np.mean(errors**2, axis=0))).tolist()
+                coverage = (np.abs(errors) <= 2 * stds_a[known]).mean(0).tolist()
+        marks = [times[i] for i in tracker.reinitialisations]
+        title = f"{method} tracking of {Path(footage.name).name}"
+        plot_tracking(tmp / "tracking.png", means_a, names, title, truth=truth, rmse_deg=rmse, std=stds_a,
+                      times=times_a, marks=marks)  # fmt: skip
+        x, y, w, h = box
+        summary = {
+            "command": "perceptcore track", "model": str(Path(model_path).resolve()), "model_description": model.describe(),
+            "source": footage.describe(), "method": method, "gamma": tracker.gamma, "frames": len(times),
+            "joint_names": names,
+            "crop": {"x": x, "y": y, "w": w, "h": h, "frame_width": int(frame_size[0]),
+                     "frame_height": int(frame_size[1]), "given": crop is not None, "model_size": model.image_size},
+            "fps": len(times) / tracked,
+            "seconds": {"decode": decode, **tracker.seconds, "total": tracked, "outputs": time.perf_counter() - t_out},
+            "reinitialisations": {"count": len(tracker.reinitialisations), "frames": tracker.reinitialisations},
+            "gate": {"nis_bound": tracker.gate_bound, "frames": tracker.gate_frames},
+            "truth": None if truth is None else ("store" if truth_table is None else str(truth_csv)),
+            "truth_frames": None if truth is None else int(np.isfinite(truth).all(1).sum()),
+            "rmse_deg": None if rmse is None else dict(zip(names, rmse)),
+            "rmse_mean_deg": None if rmse is None else float(np.mean(rmse)),
+            "within_2_std": None if coverage is None else dict(zip(names, coverage)),
+            "overlay": "overlay.mp4" if overlay_note is None else overlay_note,
+            "stopped_by_ctrl_c": stopped,
+        }  # fmt: skip
+        (tmp / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
 
 
-def results_markdown(results: dict) -> str:
-    names = results["joint_names"]
-    n = len(names)
-
-    def fmt(values):
-        return " | ".join("diverged" if not np.isfinite(v) else f"{v:.2f}" for v in values)
-
-    lines = [f"Tracking RMSE per joint (degrees) on {Path(results['data']).name}, mean over "
-             f"{results['summary'][0]['trajectories']} trajectories: all frames, then the second half", "",
-             "| Tracker | " + " | ".join(names) + " | " + " | ".join(f"{j} (2nd half)" for j in names) + " | frames/s |",
-             "|---|" + "---:|" * (2 * n + 1)]  # fmt: skip
-    for s in results["summary"]:
-        lines.append(f"| {s['label']} | {fmt(s['rmse_deg'])} | {fmt(s['second_half_rmse_deg'])} | {s['fps']:.1f} |")
-    lines += ["", "Pixel noise on held-out val frames at their true states: alpha, the factor the residual fit "
-              "under-states R by (applied where calibrated), and the RMS of the image-only Gauss-Newton step from "
-              "the truth per joint (degrees): how far one image alone moves an estimate that starts at the truth", "",
-              "| Forward model | alpha | calibrated | " + " | ".join(names) + " |", "|---|---:|---|" + "---:|" * n]  # fmt: skip
-    for c in results["noise_calibration"]:
-        lines.append(f"| {c['forward']} | {c['alpha']:.1f} | {'yes' if c['calibrated'] else 'no'} | "
-                     f"{fmt(c['truth_step_rms_deg'])} |")  # fmt: skip
-    return "\n".join(lines) + "\n"
+def track(model_path: str | os.PathLike, source: str | os.PathLike | None, output: str | os.PathLike, *,
+          camera: int | None = None, image_topic: str | None = None, split: str | None = None,
+          trajectory: int | None = None, fps: float = 30.0, **options) -> dict:  # fmt: skip
+    """:func:`track_footage` of the footage at ``source`` (or camera ``camera``)."""
+    footage = open_footage(source, camera=camera, image_topic=image_topic, split=split, trajectory=trajectory, fps=fps)
+    return track_footage(model_path, footage, output, **options)

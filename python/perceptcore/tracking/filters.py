@@ -25,6 +25,7 @@ noise it turns each image's correction into velocity and runs away.
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 import torch
@@ -150,6 +151,21 @@ class _Dynamics:
         self.x_prev, self.P_prev = self.x, self.P
         self.x, self.P, self.C = x, 0.5 * (P + P.T), C
 
+    def state_nis(self, z: Tensor, R: Tensor) -> float:
+        """The normalised innovation squared of a direct measurement z [n] of the state with noise
+        covariance R: (z - x)^T (P + R)^-1 (z - x), chi-square with n degrees of freedom where
+        the filter and R are right."""
+        innovation = z.double() - self.x
+        return float(innovation @ torch.linalg.solve(self.P + R, innovation))
+
+    def measure_state(self, z: Tensor, R: Tensor) -> None:
+        """The linear Kalman update by a direct measurement z [n] of the state, noise R [n, n]."""
+        z = z.double()
+        K = torch.linalg.solve(self.P + R, self.P).T  # P (P + R)^-1 (both symmetric)
+        I_K = torch.eye(len(z), dtype=torch.float64) - K
+        # Joseph form: stays symmetric PSD
+        self.condition(self.x + K @ (z - self.x), I_K @ self.P @ I_K.T + K @ R @ K.T)
+
     def condition(self, x: Tensor, P: Tensor) -> None:
         """Takes (x, P), a measurement update of the current state, and carries it to the previous
         state by their cross-covariance (the measurement does not see x_{t-1} directly)."""
@@ -193,6 +209,7 @@ class ForwardEKF(_Dynamics):
         if noise.U.shape[0] != m:
             raise ValueError(f"the pixel noise is for {noise.U.shape[0]} values, the model's images have {m}")
         self.model, self.noise = model, noise.to(torch.float64)
+        self.linearize_seconds = 0.0  # time in the forward model and its Jacobian, for profiles
         self.bounds = None
         if bounds is not None:
             low, high = (torch.as_tensor(b, dtype=torch.float64).flatten() for b in bounds)
@@ -206,7 +223,9 @@ class ForwardEKF(_Dynamics):
         prior, P = self.x, self.P
         estimate, posterior = prior, P
         for i in range(self.iterations):
+            started = time.perf_counter()
             g, J = linearize(self.model, estimate, self.blur)
+            self.linearize_seconds += time.perf_counter() - started
             g, J = g.double(), J.double()
             if i == 0:
                 self.y = z - g
@@ -265,9 +284,5 @@ class HybridTracker(ForwardEKF):
             self.restart(z, self.R_inverse)
             self.started = True
         else:
-            S = self.P + self.R_inverse
-            K = torch.linalg.solve(S, self.P).T  # P S^-1 (both symmetric)
-            I_K = torch.eye(len(z), dtype=torch.float64) - K
-            # Joseph form: stays symmetric PSD
-            self.condition(self.x + K @ (z - self.x), I_K @ self.P @ I_K.T + K @ self.R_inverse @ K.T)
+            self.measure_state(z, self.R_inverse)
         super().update(frame)

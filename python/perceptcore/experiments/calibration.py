@@ -1,0 +1,67 @@
+"""The noise models a tracker needs, fitted on a store's val split: a forward model's pixel noise
+R (low rank plus isotropic, scaled to be consistent on held-out val frames) and an inverse
+model's error covariance. ``eval tracking`` and ``export`` share them.
+
+Every fourth of the ``NOISE_FRAMES`` val frames is left out of the residual fit and calibrates
+R's scale by :func:`perceptcore.tracking.image_steps`: the residual fit alone is hundreds of
+times too sure of each image.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from ..tracking import PixelNoise, fit_pixel_noise, fit_state_noise, gaussian_blur, image_steps, linearize
+from .train_inverse import joint_errors
+from .training import Split
+
+NOISE_FRAMES = 512  # val frames the noise models are fitted on
+CALIBRATION_EVERY = 4  # every fourth of them calibrates the pixel noise's scale instead
+
+
+def rmse_deg(estimates: np.ndarray, truth: np.ndarray) -> list[float]:
+    return [math.degrees(v) for v in np.sqrt(np.mean((estimates - truth) ** 2, axis=0))]
+
+
+def forward_residuals(model, split: Split, batch_size: int = 64) -> torch.Tensor:
+    """Observed minus predicted images [N, 3, H, W] over a split."""
+    out = []
+    for rows in torch.arange(len(split)).split(batch_size):
+        out.append(split.targets(rows, torch.device("cpu")) - model.predict(split.states[rows]))
+    return torch.cat(out)
+
+
+def calibrate_pixel_noise(model, noise: PixelNoise, split: Split, rows: torch.Tensor, blur: float) -> dict:
+    """The scale ``alpha`` that makes ``noise`` consistent on ``rows`` of a split (see
+    :func:`perceptcore.tracking.image_steps`) and the image-only steps' RMS per joint, degrees."""
+    observed = gaussian_blur(split.targets(rows, torch.device("cpu")), blur).flatten(1)
+    linear = [linearize(model, split.states[i].double(), blur) for i in rows.tolist()]
+    steps, sizes = image_steps([J for _, J in linear], [z - g for z, (g, _) in zip(observed, linear)], noise)
+    return {"alpha": float(sizes.mean()) / model.dof, "truth_step_rms_deg": rmse_deg(steps.numpy(), 0.0)}
+
+
+def held_out(val: Split) -> torch.Tensor:
+    """The val rows that calibrate the pixel noise's scale (bool [N])."""
+    return torch.arange(len(val)) % CALIBRATION_EVERY == CALIBRATION_EVERY - 1
+
+
+def pixel_noise(model, val: Split, rank: int, blurs: tuple[float, ...] = (0.0,),
+                calibrate: bool = True) -> list[tuple[PixelNoise, dict]]:  # fmt: skip
+    """For each blur (pixels), the pixel noise fitted on val residuals (scaled by its ``alpha``
+    where ``calibrate``) and the calibration's figures."""
+    calibration_rows = held_out(val)
+    residuals = forward_residuals(model, val)[~calibration_rows]
+    out = []
+    for blur in blurs:
+        noise = fit_pixel_noise(gaussian_blur(residuals, blur).flatten(1), rank)
+        fit = calibrate_pixel_noise(model, noise, val, torch.nonzero(calibration_rows).flatten(), blur)
+        out.append((noise.scaled(fit["alpha"]) if calibrate else noise, fit))
+    return out
+
+
+def inverse_covariance(inverse, val: Split, device: torch.device) -> torch.Tensor:
+    """The inverse model's error second moment [n, n] on val, its measurement noise."""
+    return fit_state_noise(joint_errors(inverse, val, device))

@@ -1,0 +1,173 @@
+"""The tracking experiment (``perceptcore eval tracking``), the paper's Fig. 7 protocol and more.
+
+For each trajectory of the test data it runs the inverse tracker, a forward-model EKF per
+forward model and prior offset, and a hybrid per forward model; it reports the RMSE of each
+joint in degrees (over all frames, and over the second half, where a filter that converges has
+converged), the frames per second of each tracker, and plots each estimate against the truth.
+
+Decisions where the paper is silent: an EKF's prior mean is the true first state plus the
+offset on every joint, its prior covariance (offset)² I (the prior is honest about its error);
+the pixel noise of a forward model and the error covariance of the inverse model are fitted on
+the val split of the data each was trained on (every fourth val frame left out, to measure the
+pixel noise's consistency and the image-only step from the truth with
+:func:`perceptcore.tracking.image_steps`; ``calibrate``, the default, scales R by what it finds:
+the residual fit alone is hundreds of times too sure of each image); a filter whose state stops being finite is
+recorded as diverged and stopped. EKF estimates are kept within the joint range of the forward
+model's training split (``bounded``), where its images mean something.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .._io import write_results
+from ..data import open as open_dataset
+from ..models.checkpoint import load_model
+from ..tracking import ForwardEKF, HybridTracker, InverseTracker
+from .calibration import NOISE_FRAMES, inverse_covariance, pixel_noise, rmse_deg
+from .figures import plot_tracking
+from .training import Split, resolve_device
+
+
+def run_tracker(tracker, images: torch.Tensor, dof: int, desc: str, progress: bool) -> tuple[np.ndarray, float, bool]:
+    """Runs a tracker over frames uint8 [T, S, S, 3]: (estimates [T, n], NaN from a divergence
+    on, frames per second, whether it diverged)."""
+    estimates, diverged = [], False
+    start = time.perf_counter()
+    for t, frame in enumerate(tqdm(images, desc=desc, unit="frame", leave=False, disable=not progress)):
+        if t:
+            tracker.predict()
+        tracker.update(frame)
+        if not bool(torch.isfinite(tracker.x).all()):
+            diverged = True
+            break
+        estimates.append(tracker.x.numpy().copy())
+    seconds = time.perf_counter() - start
+    out = np.full((len(images), dof), np.nan)
+    if estimates:
+        out[: len(estimates)] = np.stack(estimates)
+    return out, len(estimates) / max(seconds, 1e-9), diverged
+
+
+def track_experiment(inverse_run: str | os.PathLike, forward_runs: list[str | os.PathLike], data: str | os.PathLike,
+                     output: str | os.PathLike, *, trajectories: list[int] | None = None,
+                     offsets: tuple[float, ...] = (10.0, 20.0), rank: int = 16, gamma: float = 1e-6, dt: float = 1.0,
+                     iterations: int = 1, blurs: tuple[float, ...] = (0.0,), bounded: bool = True,
+                     calibrate: bool = True, device: str = "cpu", progress: bool = True) -> dict:  # fmt: skip
+    """Runs every tracker on every chosen trajectory of ``data``; writes ``results.md``,
+    ``results.json`` and one Fig. 7-style PNG per trajectory, tracker and offset to ``output``.
+    Each forward model's EKFs and hybrid run once per image blur in ``blurs`` (pixels; 0: none);
+    ``calibrate`` scales each pixel noise to its held-out frames (False: the residual fit as is)."""
+    if iterations < 1:
+        raise ValueError(f"iterations must be >= 1, got {iterations}")
+    if not blurs or not all(b >= 0 for b in blurs):
+        raise ValueError(f"blur must be >= 0 pixels, got {list(blurs)}")
+    dev = resolve_device(device)
+    inverse, inv_config = load_model(inverse_run, kind="inverse", device=dev)
+    inverse_val = Split(inv_config["data"], "val", NOISE_FRAMES)
+    inverse_noise = inverse_covariance(inverse, inverse_val, dev)
+    forwards, calibration = [], []
+    for run in forward_runs:
+        model, config = load_model(run, device=dev)
+        if model.dof != inverse.dof or model.image_size != inverse.image_size:
+            raise ValueError(f"forward run {str(run)!r} ({model.dof} joints, {model.image_size}px) does not match the "
+                             f"inverse model ({inverse.dof} joints, {inverse.image_size}px)")  # fmt: skip
+        model.measurement_function(torch.zeros(model.dof, device=dev))  # 1-NN fails here, before any work
+        val = Split(config["data"], "val", NOISE_FRAMES)
+        seen = open_dataset(config["data"], split="train").states.double()
+        bounds = (seen.min(0).values, seen.max(0).values) if bounded else None
+        for blur, (noise, fit) in zip(blurs, pixel_noise(model, val, rank, blurs, calibrate)):
+            name = config["name"] + (f", blur {blur:g}px" if blur else "")
+            calibration.append({"forward": name, "calibrated": calibrate, **fit})
+            forwards.append((name, model, noise, blur, bounds))
+    store = open_dataset(data)
+    if store.states.shape[1] != inverse.dof or store.image_size[0] != inverse.image_size:
+        raise ValueError(f"{str(data)!r} has {store.states.shape[1]} joints and {store.image_size[0]}px images; the "
+                         f"models take {inverse.dof} joints and {inverse.image_size}px")  # fmt: skip
+    available = sorted(set(store.trajectory.tolist()))
+    chosen = trajectories if trajectories else available
+    missing = sorted(set(chosen) - set(available))
+    if missing:
+        raise ValueError(f"{str(data)!r} has no trajectory {missing[0]}; it has {available[0]}..{available[-1]}")
+    out = Path(output)
+    out.mkdir(parents=True, exist_ok=True)
+    names = store.joint_names
+    filter_name = "EKF" if iterations == 1 else f"IEKF{iterations}"
+    runs: list[dict] = []
+    for traj in chosen:
+        rows = torch.nonzero(store.trajectory == traj).flatten()
+        rows = rows[torch.argsort(store.time[rows])]
+        truth = store.states[rows].double().numpy()
+        images = store.images(rows)
+        trackers = [("INVERSE", None, InverseTracker(inverse, inverse_noise))]
+        for name, model, noise, blur, bounds in forwards:
+            for offset in offsets:
+                x0 = torch.as_tensor(truth[0]) + math.radians(offset)
+                P0 = math.radians(offset) ** 2 * torch.eye(len(x0), dtype=torch.float64)
+                ekf = ForwardEKF(model, noise, x0, P0, dt=dt, gamma=gamma, iterations=iterations, blur=blur,
+                                 bounds=bounds)  # fmt: skip
+                trackers.append((f"{filter_name}({name})", offset, ekf))
+            hybrid = HybridTracker(inverse, model, noise, inverse_noise, dt=dt, gamma=gamma, iterations=iterations,
+                                   blur=blur, bounds=bounds)  # fmt: skip
+            trackers.append((f"HYBRID{'' if iterations == 1 else iterations}({name})", None, hybrid))
+        for name, offset, tracker in trackers:
+            label = name + (f" +{offset:g}°" if offset is not None else "")
+            estimates, fps, diverged = run_tracker(tracker, images, len(names), f"trajectory {traj} {label}", progress)
+            half = len(truth) // 2
+            result = {"trajectory": int(traj), "tracker": name, "offset_deg": offset, "label": label,
+                      "frames": len(truth), "fps": fps, "diverged": diverged,
+                      "rmse_deg": rmse_deg(estimates, truth), "second_half_rmse_deg": rmse_deg(estimates[half:], truth[half:])}  # fmt: skip
+            slug = label.replace(", blur ", "_blur").replace("(", "_").replace(")", "").replace(" +", "_")
+            slug = slug.replace("°", "deg").replace("-", "")
+            plot_tracking(out / f"trajectory{traj}_{slug.lower()}.png", estimates, names, f"{label}, trajectory {traj}",
+                          truth=truth, rmse_deg=result["rmse_deg"])  # fmt: skip
+            runs.append(result)
+    results = {"data": str(data), "inverse": str(inverse_run), "forward": [str(r) for r in forward_runs],
+               "offsets_deg": list(offsets), "noise_rank": rank, "gamma": gamma, "dt": dt, "iterations": iterations,
+               "blur_px": list(blurs), "bounded": bounded, "noise_calibration": calibration,
+               "joint_names": names,
+               "runs": runs, "summary": summarize(runs)}  # fmt: skip
+    write_results(out, "results", results, results_markdown(results))
+    return results
+
+
+def summarize(runs: list[dict]) -> list[dict]:
+    """Per tracker label, over trajectories: mean RMSE per joint, mean second-half RMSE, mean fps."""
+    summary = []
+    for label in dict.fromkeys(r["label"] for r in runs):
+        mine = [r for r in runs if r["label"] == label]
+        summary.append({"label": label, "trajectories": len(mine), "diverged": sum(r["diverged"] for r in mine),
+                        "rmse_deg": np.mean([r["rmse_deg"] for r in mine], axis=0).tolist(),
+                        "second_half_rmse_deg": np.mean([r["second_half_rmse_deg"] for r in mine], axis=0).tolist(),
+                        "fps": float(np.mean([r["fps"] for r in mine]))})  # fmt: skip
+    return summary
+
+
+def results_markdown(results: dict) -> str:
+    names = results["joint_names"]
+    n = len(names)
+
+    def fmt(values):
+        return " | ".join("diverged" if not np.isfinite(v) else f"{v:.2f}" for v in values)
+
+    lines = [f"Tracking RMSE per joint (degrees) on {Path(results['data']).name}, mean over "
+             f"{results['summary'][0]['trajectories']} trajectories: all frames, then the second half", "",
+             "| Tracker | " + " | ".join(names) + " | " + " | ".join(f"{j} (2nd half)" for j in names) + " | frames/s |",
+             "|---|" + "---:|" * (2 * n + 1)]  # fmt: skip
+    for s in results["summary"]:
+        lines.append(f"| {s['label']} | {fmt(s['rmse_deg'])} | {fmt(s['second_half_rmse_deg'])} | {s['fps']:.1f} |")
+    lines += ["", "Pixel noise on held-out val frames at their true states: alpha, the factor the residual fit "
+              "under-states R by (applied where calibrated), and the RMS of the image-only Gauss-Newton step from "
+              "the truth per joint (degrees): how far one image alone moves an estimate that starts at the truth", "",
+              "| Forward model | alpha | calibrated | " + " | ".join(names) + " |", "|---|---:|---|" + "---:|" * n]  # fmt: skip
+    for c in results["noise_calibration"]:
+        lines.append(f"| {c['forward']} | {c['alpha']:.1f} | {'yes' if c['calibrated'] else 'no'} | "
+                     f"{fmt(c['truth_step_rms_deg'])} |")  # fmt: skip
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,222 @@
+"""The portable model file (``.pcm``): a forward model, an inverse model or both, with all that
+tracking needs, in one HDF5 file that loads without running code (no pickle: arrays, and JSON
+in attributes).
+
+Layout (format version 1)::
+
+    attrs   format "perceptcore-model", format_version, perceptcore (the version that wrote it),
+            metadata: JSON {robot, joint_names, image_size, joint_low, joint_high, gamma,
+                            calibration, provenance}
+    forward/                      where there is a forward model
+        attrs  config: JSON of the run config's model section, name
+        weights/<parameter>       the state dict, one dataset per tensor
+        references/states         float32 [N, n]   k-NN models: the reference set
+        references/images         uint8 [N, S, S, 3], one frame per lzf chunk
+        references/trajectory     int64 [N]
+        noise/U [m, r], noise/s [r], attrs sigma2: the calibrated pixel noise R
+    inverse/                      where there is an inverse model
+        attrs  config, name
+        weights/<parameter>
+        covariance                float64 [n, n]: its error covariance on the val split
+
+``gamma`` is the process noise Q = gamma I per frame; ``joint_low`` and ``joint_high`` bound
+the estimates (the joint range of the training data). The KD-tree of a reference set is rebuilt
+on load.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from importlib.metadata import version
+from pathlib import Path
+
+import h5py
+import numpy as np
+import torch
+
+from ._io import temporary_beside
+from .data.store import write_lzf_frames
+from .models.checkpoint import CONV_LAYOUT, build_forward, build_inverse, model_name
+from .models.forward import ForwardModel, KNNFlow, NearestNeighbor, ReferenceSet
+from .models.inverse import InverseCNN
+from .tracking.noise import PixelNoise
+
+FORMAT = "perceptcore-model"
+FORMAT_VERSION = 1
+
+
+@dataclass
+class PerceptModel:
+    """What a model file holds. ``forward`` and ``inverse`` are eval-mode networks (either may
+    be None), each with its run config's model section (``forward_config``, ``inverse_config``,
+    what :func:`perceptcore.models.build_forward` takes); ``pixel_noise`` goes with ``forward``,
+    ``inverse_covariance`` [n, n] with ``inverse``; ``joint_low``/``joint_high`` [n] bound the
+    estimates; ``gamma`` is the per-frame process noise; ``info`` holds the calibration figures
+    and where the models came from."""
+
+    joint_names: list[str]
+    image_size: int
+    joint_low: np.ndarray
+    joint_high: np.ndarray
+    forward: ForwardModel | None = None
+    forward_config: dict | None = None
+    inverse: InverseCNN | None = None
+    inverse_config: dict | None = None
+    pixel_noise: PixelNoise | None = None
+    inverse_covariance: torch.Tensor | None = None
+    gamma: float = 1e-6
+    robot: str = "unknown"
+    info: dict = field(default_factory=dict)
+    format_version: int = FORMAT_VERSION
+
+    def __post_init__(self) -> None:
+        n = len(self.joint_names)
+        if self.forward is None and self.inverse is None:
+            raise ValueError("a model file needs a forward model, an inverse model or both")
+        for net in (self.forward, self.inverse):
+            if net is not None and (net.dof != n or net.image_size != self.image_size):
+                raise ValueError(f"a {net.dof}-joint {net.image_size}px network does not fit a model of {n} joints "
+                                 f"and {self.image_size}px images")  # fmt: skip
+        if (self.forward is None) != (self.forward_config is None) or (self.inverse is None) != (self.inverse_config is None):
+            raise ValueError("each network needs its config section")
+        if (self.forward is None) != (self.pixel_noise is None):
+            raise ValueError("a forward model needs its pixel noise, and pixel noise a forward model")
+        if (self.inverse is None) != (self.inverse_covariance is None):
+            raise ValueError("an inverse model needs its error covariance, and the covariance an inverse model")
+        self.joint_low = np.asarray(self.joint_low, np.float64).reshape(-1)
+        self.joint_high = np.asarray(self.joint_high, np.float64).reshape(-1)
+        if len(self.joint_low) != n or len(self.joint_high) != n or not (self.joint_low <= self.joint_high).all():
+            raise ValueError(f"joint_low and joint_high must be {n} values each with low <= high")
+
+    @property
+    def dof(self) -> int:
+        return len(self.joint_names)
+
+    @property
+    def bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
+        return torch.from_numpy(self.joint_low), torch.from_numpy(self.joint_high)
+
+    def describe(self) -> str:
+        parts = [f"{self.robot}: {self.dof} joints ({', '.join(self.joint_names)}), {self.image_size}px"]
+        if self.forward is not None:
+            parts.append(f"forward model {model_name(self.forward_config)}")
+        if self.inverse is not None:
+            parts.append("inverse CNN")
+        return ", ".join(parts)
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Writes the file atomically (a temporary beside ``path``, renamed at the end)."""
+        path = Path(path)
+        tmp = temporary_beside(path)
+        try:
+            with h5py.File(tmp, "w", track_order=True) as f:
+                metadata = {"robot": self.robot, "joint_names": self.joint_names, "image_size": self.image_size,
+                            "joint_low": self.joint_low.tolist(), "joint_high": self.joint_high.tolist(),
+                            "gamma": self.gamma, **self.info}  # fmt: skip
+                f.attrs.update({"format": FORMAT, "format_version": FORMAT_VERSION,
+                                "perceptcore": version("perceptcore"), "metadata": json.dumps(metadata)})  # fmt: skip
+                if self.forward is not None:
+                    g = _write_network(f, "forward", self.forward, self.forward_config)
+                    refs = getattr(self.forward, "references", None)
+                    if refs is not None:
+                        r = g.create_group("references")
+                        r.create_dataset("states", data=refs.states.numpy().astype(np.float32))
+                        r.create_dataset("trajectory", data=refs.trajectory.numpy().astype(np.int64))
+                        images = np.asarray(refs.images)
+                        ds = r.create_dataset("images", images.shape, np.uint8, chunks=(1, *images.shape[1:]),
+                                              compression="lzf")  # fmt: skip
+                        write_lzf_frames(ds, 0, images)
+                    noise = g.create_group("noise")
+                    noise.create_dataset("U", data=self.pixel_noise.U.numpy().astype(np.float32))
+                    noise.create_dataset("s", data=self.pixel_noise.s.numpy().astype(np.float64))
+                    noise.attrs["sigma2"] = float(self.pixel_noise.sigma2)
+                if self.inverse is not None:
+                    g = _write_network(f, "inverse", self.inverse, self.inverse_config)
+                    g.create_dataset("covariance", data=self.inverse_covariance.numpy().astype(np.float64))
+            os.replace(tmp, path)
+        finally:
+            tmp.unlink(missing_ok=True)
+        return path
+
+
+def _write_network(f: h5py.File, name: str, net: torch.nn.Module, config: dict) -> h5py.Group:
+    g = f.create_group(name)
+    g.attrs["config"] = json.dumps(config)
+    weights = g.create_group("weights", track_order=True)
+    for key, tensor in net.state_dict().items():
+        weights.create_dataset(key, data=tensor.detach().cpu().contiguous().numpy())
+    return g
+
+
+def _read_network(f: h5py.File, name: str, where: str) -> tuple[dict, dict[str, torch.Tensor]]:
+    g = f[name]
+    config = json.loads(g.attrs["config"])
+    weights = {key: torch.as_tensor(np.asarray(ds[()])) for key, ds in g["weights"].items()}
+    if not weights:
+        raise ValueError(f"{where}: the {name} model has no weights")
+    return config, weights
+
+
+def _check_format(f: h5py.File, where: str) -> int:
+    if f.attrs.get("format") != FORMAT:
+        raise ValueError(f"{where} is not a perceptcore model file (no format attribute {FORMAT!r})")
+    file_version = f.attrs.get("format_version")
+    if not isinstance(file_version, int | np.integer) or file_version < 1:
+        raise ValueError(f"{where} has an unknown format version {file_version!r}")
+    if file_version > FORMAT_VERSION:
+        raise ValueError(f"{where} has format version {int(file_version)}, newer than this perceptcore "
+                         f"({version('perceptcore')}) reads (up to {FORMAT_VERSION}); upgrade perceptcore")  # fmt: skip
+    return int(file_version)
+
+
+def _read(f: h5py.File, where: str, device: str | torch.device) -> PerceptModel:
+    meta = json.loads(f.attrs["metadata"])
+    parts: dict = {}
+    if "forward" in f:
+        config, weights = _read_network(f, "forward", where)
+        forward = build_forward(config)
+        if isinstance(forward, KNNFlow | NearestNeighbor):
+            r = f["forward/references"]
+            forward.set_references(ReferenceSet(torch.from_numpy(r["states"][()]), torch.from_numpy(r["images"][()]),
+                                                torch.from_numpy(r["trajectory"][()])))  # fmt: skip
+        forward.load_state_dict(weights)
+        n = f["forward/noise"]
+        parts.update(forward=forward.to(device, memory_format=CONV_LAYOUT).eval(), forward_config=config,
+                     pixel_noise=PixelNoise(torch.from_numpy(n["U"][()]).double(),
+                                            torch.from_numpy(n["s"][()]).double(), float(n.attrs["sigma2"])))  # fmt: skip
+    if "inverse" in f:
+        config, weights = _read_network(f, "inverse", where)
+        inverse = build_inverse(config)
+        inverse.load_state_dict(weights)
+        parts.update(inverse=inverse.to(device, memory_format=CONV_LAYOUT).eval(), inverse_config=config,
+                     inverse_covariance=torch.from_numpy(f["inverse/covariance"][()]).double())  # fmt: skip
+    info = {k: v for k, v in meta.items() if k not in _FIELDS}
+    return PerceptModel(list(meta["joint_names"]), int(meta["image_size"]), np.asarray(meta["joint_low"]),
+                        np.asarray(meta["joint_high"]), gamma=float(meta["gamma"]),
+                        robot=str(meta.get("robot", "unknown")), info=info, **parts)  # fmt: skip
+
+
+_FIELDS = ("robot", "joint_names", "image_size", "joint_low", "joint_high", "gamma")
+
+
+def load(path: str | os.PathLike, device: str | torch.device = "cpu") -> PerceptModel:
+    """Reads a model file (see the module docstring); errors name the file and what is wrong."""
+    path = Path(path)
+    where = f"model file {str(path)!r}"
+    if not path.is_file():
+        raise FileNotFoundError(f"{where} does not exist")
+    if not h5py.is_hdf5(path):
+        raise ValueError(f"{where} is not a perceptcore model file (not HDF5)")
+    try:
+        with h5py.File(path, "r") as f:
+            file_version = _check_format(f, where)
+            try:
+                model = _read(f, where, device)
+            except (KeyError, ValueError, RuntimeError, TypeError) as err:  # json errors are ValueErrors
+                raise ValueError(f"{where} is damaged or incomplete ({type(err).__name__}: {err})") from None
+    except OSError as err:
+        raise ValueError(f"{where} cannot be read ({err})") from None
+    model.format_version = file_version
+    return model

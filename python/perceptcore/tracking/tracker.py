@@ -1,0 +1,187 @@
+"""The streaming tracker: camera frames of any size in, joint estimates with their uncertainty
+out, from a model file alone (no true state, no dataset).
+
+``Tracker(model, method)`` with ``update(frame, time)`` per frame:
+
+- ``inverse``: the inverse CNN's estimate of each frame; its covariance is the model's error
+  covariance on its val split.
+- ``ekf``: the forward-model EKF (:class:`~perceptcore.tracking.ForwardEKF`), started from the
+  inverse model's estimate of the first frame with that covariance.
+- ``hybrid`` (the default): the same EKF, with the inverse model's estimate also a direct
+  measurement of the state in every frame.
+
+Losing the robot: each frame, the inverse model's estimate is tested against the filter's
+prediction, by its normalised innovation squared (NIS) under P + R_inverse, which is chi-square
+with n degrees of freedom while both are right. Above the bound of ``gate_probability`` for
+``gate_frames`` frames in a row (or a state that is no longer finite), the filter restarts from
+the inverse model's estimate; :attr:`Tracker.reinitialisations` lists where.
+
+Time: the transition extrapolates the last step's velocity over the next interval, so with
+frame times the step is scaled by the ratio of the two intervals (1 for even spacing, or when
+times are not given); the process noise is per frame.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time as _time
+from dataclasses import dataclass
+from statistics import NormalDist
+
+import numpy as np
+import torch
+
+from ..data.framing import crop_box, crop_resize
+from .filters import ForwardEKF
+
+METHODS = ("hybrid", "inverse", "ekf")
+MAX_STEP_RATIO = 4.0  # the transition's interval ratio is clamped to [0, this] (a dropped burst of frames)
+
+
+def chi2_quantile(dof: int, probability: float) -> float:
+    """The chi-square quantile by Wilson and Hilferty's cube-root normal approximation (within
+    1% of the exact value for 2 or more degrees of freedom at 0.99 to 0.9999)."""
+    z = NormalDist().inv_cdf(probability)
+    c = 2.0 / (9.0 * dof)
+    return dof * (1.0 - c + z * math.sqrt(c)) ** 3
+
+
+@dataclass
+class Estimate:
+    """One frame's joint estimate: mean ``x`` [n] and ``std`` [n] in radians, covariance ``P``
+    [n, n]; ``reinitialised`` where the filter restarted from the inverse model at this frame."""
+
+    frame: int
+    time: float
+    x: np.ndarray
+    std: np.ndarray
+    P: np.ndarray
+    reinitialised: bool = False
+
+
+class Tracker:
+    """Tracks a robot through camera frames with a :class:`perceptcore.modelfile.PerceptModel`
+    (or the path of a model file). Frames are RGB uint8 [H, W, 3] of any size: ``crop``
+    (x, y, w, h) is cut out (default: the centred square) and resized to the model's size.
+    ``gamma`` overrides the model file's process noise. ``x`` and ``P`` read like filterpy's
+    (the last estimate, float64 arrays)."""
+
+    def __init__(self, model, method: str = "hybrid", *, crop: tuple[int, int, int, int] | None = None,
+                 gamma: float | None = None, gate_probability: float = 0.999, gate_frames: int = 5,
+                 iterations: int = 1, device: str | torch.device = "cpu") -> None:  # fmt: skip
+        from ..modelfile import PerceptModel, load
+
+        if isinstance(model, str | os.PathLike):
+            model = load(model, device=device)
+        if not isinstance(model, PerceptModel):
+            raise TypeError(f"model must be a PerceptModel or a model file path, got {type(model).__name__}")
+        if method not in METHODS:
+            raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+        if model.inverse is None:
+            raise ValueError(f"method {method!r} needs an inverse model to start from; this model file has only a "
+                             "forward model (export it with --inverse RUN)")  # fmt: skip
+        if method != "inverse" and model.forward is None:
+            raise ValueError(f"method {method!r} needs a forward model; this model file has only an inverse model "
+                             "(use --method inverse, or export it with --forward RUN)")  # fmt: skip
+        if not 0.5 < gate_probability < 1:
+            raise ValueError(f"gate_probability must be in (0.5, 1), got {gate_probability}")
+        self.gamma = model.gamma if gamma is None else float(gamma)
+        if not (math.isfinite(self.gamma) and self.gamma > 0):
+            raise ValueError(f"gamma (process noise) must be a finite number > 0, got {gamma}")
+        if gate_frames < 1 or iterations < 1:
+            raise ValueError(f"gate_frames and iterations must be >= 1, got {gate_frames} and {iterations}")
+        self.model, self.method, self.crop = model, method, crop
+        self.gate_frames, self.iterations = gate_frames, iterations
+        self.gate_bound = chi2_quantile(model.dof, gate_probability)
+        self.R_inverse = model.inverse_covariance.double()
+        self.seconds = {"inverse": 0.0, "forward": 0.0, "filter": 0.0}
+        self.reinitialisations: list[int] = []
+        self.reset()
+
+    def reset(self) -> None:
+        """Forgets the track: the next frame starts it afresh from the inverse model."""
+        self.filter: ForwardEKF | None = None
+        self.frames = 0
+        self._times: list[float] = []
+        self._misses = 0
+        self.x: np.ndarray | None = None
+        self.P: np.ndarray | None = None
+        self.nis: float | None = None
+        self.image: np.ndarray | None = None  # the last frame as the model saw it, uint8 [S, S, 3]
+
+    def box(self, frame: np.ndarray) -> tuple[int, int, int, int]:
+        """The crop box (x, y, w, h) of a frame."""
+        return crop_box(frame.shape[0], frame.shape[1], self.crop)
+
+    def prepare(self, frame: np.ndarray) -> np.ndarray:
+        """A camera frame as the model's input: uint8 [S, S, 3]."""
+        frame = np.asarray(frame)
+        if frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[2] != 3:
+            raise ValueError(f"a frame must be RGB uint8 [H, W, 3], got shape {list(frame.shape)} and dtype {frame.dtype}")
+        S = self.model.image_size
+        return frame if frame.shape[:2] == (S, S) and self.crop is None else crop_resize(frame, self.box(frame), S)
+
+    def _start(self, z: torch.Tensor) -> None:
+        if self.filter is None:
+            self.filter = ForwardEKF(self.model.forward, self.model.pixel_noise, z, self.R_inverse,
+                                     gamma=self.gamma, iterations=self.iterations,
+                                     bounds=self.model.bounds)  # fmt: skip
+        else:
+            self.filter.restart(z.double(), self.R_inverse)
+        self._misses = 0
+
+    def _step_ratio(self, t: float) -> float:
+        if len(self._times) < 2:
+            return 1.0
+        before, last = self._times[-2], self._times[-1]
+        if not (last > before and t >= last):
+            return 1.0
+        return min((t - last) / (last - before), MAX_STEP_RATIO)
+
+    def update(self, frame: np.ndarray, time: float | None = None) -> Estimate:
+        """Takes the next frame (RGB uint8 [H, W, 3]) and its time in seconds (None: the frame
+        count); returns the estimate after it."""
+        image = self.image = self.prepare(frame)
+        t = float(self.frames if time is None else time)
+        if not math.isfinite(t):
+            raise ValueError(f"frame time must be finite, got {time}")
+        started = _time.perf_counter()
+        z = self.model.inverse.predict(torch.from_numpy(image).unsqueeze(0))[0].double()
+        self.seconds["inverse"] += _time.perf_counter() - started
+        started = _time.perf_counter()
+        forward_seconds = 0.0
+        reinitialised = False
+        if self.method == "inverse":
+            x, P = z, self.R_inverse
+        else:
+            ekf = self.filter
+            if ekf is None or self.frames == 0:
+                self._start(z)
+            else:
+                ekf.dt = self._step_ratio(t)
+                ekf.predict()
+                self.nis = ekf.state_nis(z, self.R_inverse) if bool(torch.isfinite(ekf.x).all()) else math.inf
+                self._misses = self._misses + 1 if not self.nis <= self.gate_bound else 0
+                if self._misses >= self.gate_frames:
+                    self._start(z)
+                    reinitialised = True
+                elif self.method == "hybrid":
+                    ekf.measure_state(z, self.R_inverse)
+            ekf = self.filter
+            linearized = ekf.linearize_seconds
+            ekf.update(image)
+            forward_seconds = ekf.linearize_seconds - linearized
+            if not bool(torch.isfinite(ekf.x).all() and torch.isfinite(ekf.P).all()):
+                self._start(z)
+                reinitialised = True
+            x, P = ekf.x, ekf.P
+        self.seconds["forward"] += forward_seconds
+        self.seconds["filter"] += _time.perf_counter() - started - forward_seconds
+        if reinitialised:
+            self.reinitialisations.append(self.frames)
+        self.x, self.P = x.numpy().copy(), P.numpy().copy()
+        self._times = [*self._times[-1:], t]
+        estimate = Estimate(self.frames, t, self.x, np.sqrt(np.clip(np.diag(self.P), 0.0, None)), self.P, reinitialised)
+        self.frames += 1
+        return estimate

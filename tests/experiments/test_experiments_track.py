@@ -1,0 +1,312 @@
+"""The model file and ``perceptcore track`` as a new user runs them: train tiny models, export one
+file, delete the store and the runs, move the file, and track an unseen trajectory from a
+letterboxed 640x480 MP4, a PNG folder and an image-only ROS 2 bag (MCAP), all written here."""
+
+import csv
+import json
+import re
+import shutil
+
+import cv2
+import h5py
+import numpy as np
+import pytest
+import torch
+from rosbags.rosbag2 import StoragePlugin
+from rosbags.rosbag2 import Writer as Writer2
+from rosbags.typesys import Stores, get_typestore
+
+import perceptcore
+from perceptcore.cli import main
+from perceptcore.data.footage import Camera, natural_key
+from perceptcore.experiments.figures import H264Writer
+from perceptcore.experiments.track import track_footage
+
+FRAMES = 12
+BAG_START = 100.0  # header stamp of the bag's first image, seconds
+BAG_FPS = 15.0
+
+
+@pytest.fixture(scope="module")
+def model_file(tmp_path_factory, tiny_arm4):
+    """A model file exported from runs whose store and folders are then deleted."""
+    work = tmp_path_factory.mktemp("training")
+    store = work / "arm4.h5"
+    shutil.copy(tiny_arm4, store)
+    common = ["--data", str(store), "--device", "cpu", "--batch-size", "16"]
+    assert main(["train", "forward", "--model", "knnflow", "--k", "2", "--epochs", "1", *common, "-o", str(work / "fw")]) == 0
+    assert main(["train", "inverse", "--epochs", "3", *common, "-o", str(work / "inv")]) == 0
+    assert main(["export", "--forward", str(work / "fw"), "--inverse", str(work / "inv"), "-o", str(work / "r.pcm")]) == 0
+    assert main(["export", "--inverse", str(work / "inv"), "-o", str(work / "inverse_only.pcm")]) == 0
+    models = tmp_path_factory.mktemp("models")
+    for name in ("r.pcm", "inverse_only.pcm"):
+        shutil.move(work / name, models / name)
+    shutil.rmtree(work)
+    return models / "r.pcm"
+
+
+@pytest.fixture(scope="module")
+def unseen(tmp_path_factory):
+    """An unseen smooth trajectory rendered at 128 px, letterboxed into 640x480 frames, and its
+    true states."""
+    from perceptcore.data import open as open_store
+    from perceptcore.data import sim
+
+    folder = tmp_path_factory.mktemp("unseen")
+    path = sim.generate(folder / "smooth.h5", scene="arm4", mode="smooth", trajectories=1, frames=FRAMES, size=128,
+                        seed=11, progress=False, splits="test=1.0", max_speed_deg=60)  # fmt: skip
+    store = open_store(path)
+    frames = np.zeros((FRAMES, 480, 640, 3), np.uint8)
+    for canvas, image in zip(frames, store.images(range(FRAMES)).numpy()):
+        canvas[:, 80:560] = cv2.resize(image, (480, 480), interpolation=cv2.INTER_LINEAR)
+    return {"frames": frames, "truth": store.states.double().numpy(), "names": store.joint_names, "store": path}
+
+
+def write_truth(path, key, values, truth, names):
+    with open(path, "w", newline="") as f:
+        rows = csv.writer(f)
+        rows.writerow([key, *names])
+        for value, state in zip(values, truth):
+            rows.writerow([value, *state])
+    return path
+
+
+def write_image_bag(path, frames, topic="/camera/color"):
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    T = ts.types
+    writer = Writer2(path, version=9, storage_plugin=StoragePlugin.MCAP)
+    stamps = BAG_START + np.arange(len(frames)) / BAG_FPS
+    with writer:
+        connection = writer.add_connection(topic, "sensor_msgs/msg/Image", typestore=ts)
+        for t, rgb in zip(stamps, frames):
+            sec = int(t)
+            header = T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=sec, nanosec=int(round((t - sec) * 1e9))),
+                                               frame_id="cam")  # fmt: skip
+            H, W = rgb.shape[:2]
+            msg = T["sensor_msgs/msg/Image"](header=header, height=H, width=W, encoding="rgb8", is_bigendian=0,
+                                             step=3 * W, data=np.ascontiguousarray(rgb).ravel())  # fmt: skip
+            writer.write(connection, int(t * 1e9) + 5_000_000, ts.serialize_cdr(msg, msg.__msgtype__))  # received later
+    return stamps
+
+
+def read_estimates(out, names):
+    with open(out / "estimates.csv", newline="") as f:
+        rows = list(csv.reader(f))
+    assert rows[0] == ["frame", "time", *names, *(f"{n}_std" for n in names)]
+    table = np.array(rows[1:], np.float64)
+    return table
+
+
+def check_outputs(out, names, frames):
+    table = read_estimates(out, names)
+    n = len(names)
+    assert len(table) == frames and table[:, 0].tolist() == list(range(frames))
+    std = table[:, 2 + n :]
+    assert np.isfinite(table).all() and (std > 0).all()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames"] == frames and summary["fps"] > 0
+    plot = cv2.imread(str(out / "tracking.png"))
+    assert plot is not None and plot.shape[0] > 300 and plot.std() > 10
+    return table, summary
+
+
+def test_model_file_round_trip(model_file):
+    model = perceptcore.load(model_file)
+    assert isinstance(model, perceptcore.PerceptModel) and model.format_version == 1
+    assert model.dof == 4 and model.image_size == 32 and len(model.joint_names) == 4
+    assert model.forward.k == 2 and len(model.forward.references) == 64  # the reference split travels in the file
+    assert model.pixel_noise.rank > 0 and model.pixel_noise.sigma2 > 0 and model.gamma > 0
+    assert model.inverse_covariance.shape == (4, 4) and bool((torch.linalg.eigvalsh(model.inverse_covariance) > 0).all())
+    assert (model.joint_low < model.joint_high).all()
+    states = torch.from_numpy(np.stack([model.joint_low, model.joint_high])).float() * 0.5
+    again = perceptcore.load(model_file)
+    assert torch.equal(model.forward.predict(states), again.forward.predict(states))
+    with h5py.File(model_file) as f:  # arrays and JSON only
+        assert f.attrs["format"] == "perceptcore-model"
+        assert json.loads(f["forward"].attrs["config"])["model"] == "knnflow"
+        kinds = set()
+        f.visititems(lambda name, obj: kinds.add(obj.dtype.kind) if isinstance(obj, h5py.Dataset) else None)
+        assert kinds <= {"f", "i", "u"}
+
+
+def test_track_video_folder_and_bag_without_the_store(tmp_path, model_file, unseen, capsys):
+    names, truth = unseen["names"], unseen["truth"]
+    video = tmp_path / "unseen.mp4"
+    with H264Writer(video, 30.0) as writer:
+        for frame in unseen["frames"]:
+            writer.write(frame)
+    frames_truth = write_truth(tmp_path / "truth_frames.csv", "frame", range(FRAMES), truth, names)
+    assert main(["track", str(model_file), str(video), "--truth", str(frames_truth), "-o", str(tmp_path / "v")]) == 0
+    table, summary = check_outputs(tmp_path / "v", names, FRAMES)
+    np.testing.assert_allclose(table[:, 1], np.arange(FRAMES) / 30.0, atol=1e-6)  # the container's time stamps
+    assert summary["method"] == "hybrid" and summary["source"]["kind"] == "video"
+    assert summary["crop"] == {"x": 80, "y": 0, "w": 480, "h": 480, "frame_width": 640, "frame_height": 480,
+                               "given": False, "model_size": 32}  # fmt: skip
+    assert summary["truth_frames"] == FRAMES and np.isfinite(summary["rmse_mean_deg"])
+    assert "RMSE" in capsys.readouterr().out
+    overlay = cv2.VideoCapture(str(tmp_path / "v" / "overlay.mp4"))
+    ok, first = overlay.read()
+    assert ok and first.shape == (6 * 32, 3 * 6 * 32, 3), "observed | predicted | residual, scaled to 192 px"
+    assert int(overlay.get(cv2.CAP_PROP_FRAME_COUNT)) == FRAMES
+
+    folder = tmp_path / "pngs"
+    folder.mkdir()
+    for k, frame in enumerate(unseen["frames"]):  # named so that only a natural sort orders them
+        cv2.imwrite(str(folder / f"frame{k}.png"), cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+    assert main(["track", str(model_file), str(folder), "--fps", "10", "--method", "inverse", "--truth", str(frames_truth),
+                 "--no-video", "-o", str(tmp_path / "f")]) == 0  # fmt: skip
+    table, summary = check_outputs(tmp_path / "f", names, FRAMES)
+    np.testing.assert_allclose(table[:, 1], np.arange(FRAMES) / 10.0)
+    assert summary["overlay"].startswith("not written") and not (tmp_path / "f" / "overlay.mp4").exists()
+    inverse = perceptcore.load(model_file).inverse
+    crops = np.stack([cv2.resize(f[:, 80:560], (32, 32), interpolation=cv2.INTER_AREA) for f in unseen["frames"]])
+    np.testing.assert_allclose(table[:, 2:6], inverse.predict(torch.from_numpy(crops)).double().numpy(), atol=1e-5)
+
+    bag = tmp_path / "unseen_bag"
+    stamps = write_image_bag(bag, unseen["frames"])
+    time_truth = write_truth(tmp_path / "truth_times.csv", "time", stamps, truth, names)
+    assert main(["track", str(model_file), str(bag), "--image-topic", "/camera/color", "--method", "ekf",
+                 "--truth", str(time_truth), "-o", str(tmp_path / "b")]) == 0  # fmt: skip
+    table, summary = check_outputs(tmp_path / "b", names, FRAMES)
+    np.testing.assert_allclose(table[:, 1], stamps, atol=1e-6)
+    assert summary["source"] == {"kind": "rosbag", "path": str(bag), "image_topic": "/camera/color"}
+    assert summary["truth_frames"] == FRAMES and len(summary["rmse_deg"]) == 4
+
+    mcap = next(bag.glob("*.mcap"))  # the storage file alone is a bag too
+    assert main(["track", str(model_file), str(mcap), "--image-topic", "/camera/color", "--no-video",
+                 "-o", str(tmp_path / "m")]) == 0  # fmt: skip
+    np.testing.assert_allclose(read_estimates(tmp_path / "m", names)[:, 1], stamps, atol=1e-6)
+
+
+def test_track_a_store_reports_the_truth_and_restarts_per_trajectory(tmp_path, model_file):
+    from perceptcore.data import sim
+
+    store = sim.generate(tmp_path / "two.h5", scene="arm4", mode="smooth", trajectories=2, frames=5, size=32, seed=3,
+                         progress=False, splits="test=1.0")  # fmt: skip
+    out = tmp_path / "s"
+    assert main(["track", str(model_file), str(store), "--split", "test", "--no-video", "-o", str(out)]) == 0
+    names = perceptcore.load(model_file).joint_names
+    table, summary = check_outputs(out, names, 10)
+    assert summary["truth"] == "store" and summary["truth_frames"] == 10
+    assert table[5, 6] == pytest.approx(table[0, 6], rel=0.5), "the second trajectory starts with the inverse model's std"
+    assert main(["track", str(model_file), str(store), "--trajectory", "1", "--no-video", "-o", str(out)]) == 0, \
+        "an earlier track output is replaced"  # fmt: skip
+    assert len(read_estimates(out, names)) == 5
+
+
+def test_tracker_streams_and_restarts_when_it_loses_the_robot(model_file, unseen):
+    model = perceptcore.load(model_file)
+    model.inverse_covariance = torch.eye(4, dtype=torch.float64) * np.radians(0.5) ** 2  # a confident inverse model
+    tracker = perceptcore.Tracker(model, method="ekf", gate_frames=2)
+    first, last = unseen["frames"][0], unseen["frames"][-1]
+    estimates = [tracker.update(first, time=k / 30) for k in range(4)]
+    assert all(e.std.shape == (4,) and (e.std > 0).all() and e.P.shape == (4, 4) for e in estimates)
+    assert tracker.x.shape == (4,) and tracker.P.shape == (4, 4) and tracker.reinitialisations == []
+    jumped = [tracker.update(last) for _ in range(4)]
+    z = model.inverse.predict(torch.from_numpy(tracker.image).unsqueeze(0))[0].double().numpy()
+    if np.abs(z - estimates[-1].x).max() > np.radians(5):  # the two frames look different to the inverse model
+        assert tracker.reinitialisations and any(e.reinitialised for e in jumped)
+    tracker.reset()
+    assert tracker.x is None and tracker.update(first).frame == 0
+
+
+def test_inverse_only_model_file(tmp_path, model_file, unseen, error_line):
+    inverse_only = model_file.with_name("inverse_only.pcm")
+    model = perceptcore.load(inverse_only)
+    assert model.forward is None and model.inverse is not None
+    with pytest.raises(ValueError, match="needs a forward model"):
+        perceptcore.Tracker(model)
+    estimate = perceptcore.Tracker(model, method="inverse").update(unseen["frames"][0])
+    np.testing.assert_allclose(estimate.P, model.inverse_covariance.numpy())
+    assert main(["track", str(inverse_only), str(unseen["store"]), "-o", str(tmp_path / "o")]) == 1
+    assert "use --method inverse" in error_line()
+
+
+def test_live_camera_writes_as_it_goes(tmp_path, model_file, unseen):
+    class FileCamera(Camera):  # the OpenCV capture API on a file: no camera device here
+        def __init__(self, path):
+            self.name, self.index, self.capture = "camera 0", 0, cv2.VideoCapture(str(path))
+
+    video = tmp_path / "cam.mp4"
+    with H264Writer(video, 30.0) as writer:
+        for frame in unseen["frames"]:
+            writer.write(frame)
+    summary = track_footage(model_file, FileCamera(video), tmp_path / "live", max_frames=5, progress=False)
+    assert summary["source"] == {"kind": "camera", "device": 0} and summary["frames"] == 5
+    table = read_estimates(tmp_path / "live", perceptcore.load(model_file).joint_names)
+    assert table[:, 0].tolist() == [0, 1, 2, 3, 4] and (np.diff(table[:, 1]) >= 0).all()
+
+
+def test_natural_sort():
+    assert sorted(["f10.png", "f2.png", "F1.png"], key=natural_key) == ["F1.png", "f2.png", "f10.png"]
+
+
+@pytest.fixture
+def bad_inputs(tmp_path, model_file, unseen):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    not_model = tmp_path / "not_model.pcm"
+    not_model.write_bytes(b"\x00" * 100)
+    newer = tmp_path / "newer.pcm"
+    shutil.copy(model_file, newer)
+    with h5py.File(newer, "a") as f:
+        f.attrs["format_version"] = 99
+    video = tmp_path / "v.mp4"
+    with H264Writer(video, 30.0) as writer:
+        for frame in unseen["frames"][:2]:
+            writer.write(frame)
+    bag = tmp_path / "bag"
+    write_image_bag(bag, unseen["frames"][:2])
+    text = tmp_path / "notes.txt"
+    text.write_text("not a video")
+    bad = tmp_path / "bad.png"
+    bad.write_bytes(b"not a png")
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    shutil.copy(bad, broken / "0.png")
+    return {"model": model_file, "empty": empty, "not_model": not_model, "newer": newer, "video": video,
+            "bag": bag, "text": text, "broken": broken, "store": unseen["store"], "tmp": tmp_path}  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["track", "{model}", "{tmp}/missing.mp4", "-o", "{tmp}/o"], "source .*missing.mp4' does not exist"),
+        (["track", "{tmp}/missing.pcm", "{video}", "-o", "{tmp}/o"], "model file .*missing.pcm' does not exist"),
+        (["track", "{not_model}", "{video}", "-o", "{tmp}/o"], "not_model.pcm' is not a perceptcore model file"),
+        (["track", "{video}", "{video}", "-o", "{tmp}/o"], "v.mp4' is not a perceptcore model file"),
+        (["track", "{newer}", "{video}", "-o", "{tmp}/o"], "has format version 99, newer than"),
+        (["track", "{model}", "{bag}", "--image-topic", "/nope", "-o", "{tmp}/o"],
+         "has no topic '/nope'; its image topics: /camera/color"),
+        (["track", "{model}", "{bag}", "-o", "{tmp}/o"], "needs --image-topic; its image topics: /camera/color"),
+        (["track", "{model}", "{video}", "--crop", "600,0,100,100", "-o", "{tmp}/o"],
+         r"crop 600,0,100,100 .* does not lie inside the 640x480 frame"),
+        (["track", "{model}", "{video}", "--crop", "1,2,3", "-o", "{tmp}/o"], "must be x,y,w,h"),
+        (["track", "{model}", "{empty}", "-o", "{tmp}/o"], "empty' has no PNG or JPEG image"),
+        (["track", "{model}", "{broken}", "-o", "{tmp}/o"], "0.png' cannot be decoded"),
+        (["track", "{model}", "{text}", "-o", "{tmp}/o"], "notes.txt' is not a video that PyAV can decode"),
+        (["track", "{model}", "{store}", "--trajectory", "7", "-o", "{tmp}/o"], "has no trajectory 7"),
+        (["track", "{model}", "{video}", "--truth", "{text}", "-o", "{tmp}/o"], "needs a 'frame' or a 'time' column"),
+        (["track", "{model}", "{video}", "--truth", "{video}", "-o", "{tmp}/o"], "v.mp4' is not UTF-8 text"),
+        (["track", "{model}", "{video}", "--fps", "nan", "-o", "{tmp}/o"], "not a finite number"),
+        (["track", "{model}", "-o", "{tmp}/o"], "give a SOURCE"),
+        (["track", "{model}", "--camera", "97", "-o", "{tmp}/o"], "camera 97 cannot be opened"),
+        (["track", "{model}", "{video}", "-o", "{empty}/../notes.txt"], "exists and is not a folder"),
+        (["export", "-o", "{tmp}/x.pcm"], "give --forward RUN, --inverse RUN or both"),
+        (["export", "--inverse", "{tmp}/nothing", "-o", "{tmp}/x.pcm"], "is not a run folder"),
+    ],
+)  # fmt: skip
+def test_bad_input(bad_inputs, error_line, capsys, args, message):
+    tmp = bad_inputs["tmp"]
+    before = sorted(p.name for p in tmp.iterdir())
+    filled = [a.format(**bad_inputs) for a in args]
+    try:
+        code = main(filled)
+    except SystemExit as exit:  # argparse's own errors
+        code = exit.code
+        err = capsys.readouterr().err
+        assert "Traceback" not in err and re.search(message, err), err
+    else:
+        assert re.search(message, error_line())
+    assert code in (1, 2)
+    assert sorted(p.name for p in tmp.iterdir()) == before, "nothing is left behind"
