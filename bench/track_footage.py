@@ -6,7 +6,9 @@ track an unseen smooth trajectory, rendered at 256 px and letterboxed into 640x4
   (a) an H.264 MP4, (b) a folder of PNGs, (c) an image-only ROS 2 bag (MCAP),
 
 each with ``perceptcore track`` (hybrid; the MP4 also with ekf and inverse) and ``--truth``. The
-table: RMSE per joint and averaged over joints (degrees), frames/s, re-initialisations.
+table: RMSE per joint and averaged over joints (degrees), the share of frames whose error is within
+2 std (averaged over joints), frames/s (with the overlay video), re-initialisations, and whether
+the CSV's times are the container's time stamps or the bag's header stamps.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Writer2
 from rosbags.typesys import Stores, get_typestore
 
+import perceptcore
 from perceptcore.cli import main as cli
 from perceptcore.data import open as open_store
 from perceptcore.data import sim
@@ -71,6 +74,26 @@ def write_truth(path: Path, key: str, keys, states: np.ndarray, names: list[str]
     return path
 
 
+def make_model(args: argparse.Namespace, train_dir: Path, models: Path) -> tuple[str, dict]:
+    """Store, training and export as a user runs them; the store and the runs are then deleted
+    and the model file moved. Returns its path and the training's epochs and seconds."""
+    store = str(train_dir / "arm4.h5")
+    run("data", "generate", "--scene", "arm4", "--n", str(args.frames), "--size", str(args.size), "--supersample",
+        str(args.supersample), "--workers", "2", "--seed", str(args.seed), "-o", store)  # fmt: skip
+    common = ["--data", store, "--device", "cpu", "--seed", str(args.seed)]
+    run("train", "forward", "--model", "knnflow", "--k", "2", "--minutes", str(args.forward_minutes), *common,
+        "-o", str(train_dir / "knn2"))  # fmt: skip
+    run("train", "inverse", "--minutes", str(args.inverse_minutes), "--batch-size", "64", *common,
+        "-o", str(train_dir / "inverse"))  # fmt: skip
+    configs = {name: json.loads((train_dir / run_name / "config.json").read_text())
+               for name, run_name in (("forward", "knn2"), ("inverse", "inverse"))}  # fmt: skip
+    run("export", "--forward", str(train_dir / "knn2"), "--inverse", str(train_dir / "inverse"), "-o",
+        str(train_dir / "robot.pcm"))  # fmt: skip
+    shutil.move(train_dir / "robot.pcm", models / "robot.pcm")
+    shutil.rmtree(train_dir)
+    return str(models / "robot.pcm"), {k: {"epochs": c["epoch"], "seconds": c["seconds"]} for k, c in configs.items()}
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--frames", type=int, default=8000, help="frames of the training store (default 8000)")
@@ -81,29 +104,26 @@ def main() -> None:
     p.add_argument("--track-frames", type=int, default=300, help="frames of the unseen trajectory (default 300)")
     p.add_argument("--max-speed", type=float, default=10.0, help="of the unseen trajectory, deg/s (default 10)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--model", type=Path, default=None,
+                   help="track with this model file instead of making one (no store, no training)")
     p.add_argument("--workdir", type=Path, default=None, help="keep everything here (default: a temporary folder)")
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args()
     work = args.workdir or Path(tempfile.mkdtemp(prefix="track_footage_"))
     work.mkdir(parents=True, exist_ok=True)
     train_dir, models, footage = work / "training", work / "models", work / "footage"
+    shutil.rmtree(footage, ignore_errors=True)
     for folder in (train_dir, models, footage):
         folder.mkdir(exist_ok=True)
     started = time.monotonic()
-    store = str(train_dir / "arm4.h5")
-    run("data", "generate", "--scene", "arm4", "--n", str(args.frames), "--size", str(args.size), "--supersample",
-        str(args.supersample), "--workers", "2", "--seed", str(args.seed), "-o", store)  # fmt: skip
-    common = ["--data", store, "--device", "cpu", "--seed", str(args.seed)]
-    run("train", "forward", "--model", "knnflow", "--k", "2", "--minutes", str(args.forward_minutes), *common,
-        "-o", str(train_dir / "knn2"))  # fmt: skip
-    run("train", "inverse", "--minutes", str(args.inverse_minutes), "--batch-size", "64", *common,
-        "-o", str(train_dir / "inverse"))  # fmt: skip
-    configs = {name: json.loads((train_dir / name / "config.json").read_text()) for name in ("knn2", "inverse")}
-    run("export", "--forward", str(train_dir / "knn2"), "--inverse", str(train_dir / "inverse"), "-o",
-        str(train_dir / "robot.pcm"))  # fmt: skip
-    shutil.move(train_dir / "robot.pcm", models / "robot.pcm")
-    shutil.rmtree(train_dir)
-    model = str(models / "robot.pcm")
+    if args.model is None:
+        model, training = make_model(args, train_dir, models)
+    else:
+        model = str(args.model)
+        provenance = perceptcore.load(model).info["provenance"]
+        training = {k: {"epochs": provenance[k]["epochs"], "seconds": provenance[k]["seconds"]}
+                    for k in ("forward", "inverse")}  # fmt: skip
+
 
     unseen = sim.generate(footage / "unseen.h5", scene="arm4", mode="smooth", trajectories=1, frames=args.track_frames,
                           size=256, seed=args.seed + 1000, splits="test=1.0", max_speed_deg=args.max_speed,
@@ -139,23 +159,24 @@ def main() -> None:
         rows.append({"source": source, "method": method, "frames": summary["frames"], "fps": summary["fps"],
                      "rmse_deg": list(summary["rmse_deg"].values()), "rmse_mean_deg": summary["rmse_mean_deg"],
                      "reinitialisations": summary["reinitialisations"]["count"],
+                     "within_2_std": float(np.mean(list(summary["within_2_std"].values()))),
                      "times_match": bool(np.allclose(times, expected, atol=1e-6))})  # fmt: skip
+    made = "" if args.model else f" from {args.frames} frames at {args.size} px, supersample {args.supersample}"
     print(f"\n## Tracking unseen footage ({args.track_frames} frames at 256 px, letterboxed 640x480) with a model "
-          f"file from {args.frames} frames at {args.size} px, supersample {args.supersample}: 2-NN-FLOW "
-          f"{configs['knn2']['epoch']} epochs in {configs['knn2']['seconds'] / 60:.1f} min, inverse CNN "
-          f"{configs['inverse']['epoch']} epochs in {configs['inverse']['seconds'] / 60:.1f} min; "
+          f"file{made}: 2-NN-FLOW {training['forward']['epochs']} epochs in {training['forward']['seconds'] / 60:.1f} "
+          f"min, inverse CNN {training['inverse']['epochs']} epochs in {training['inverse']['seconds'] / 60:.1f} min; "
           f"{(time.monotonic() - started) / 60:.0f} min in all\n")  # fmt: skip
-    print("| source | method | frames | " + " | ".join(names) + " | mean | frames/s | re-inits | times |")
-    print("|---|---|---:|" + "---:|" * len(names) + "---:|---:|---:|---|")
+    print("| source | method | frames | " + " | ".join(names) + " | mean | within 2σ | frames/s | re-inits | times |")
+    print("|---|---|---:|" + "---:|" * len(names) + "---:|---:|---:|---:|---|")
     for r in rows:
         print(f"| {r['source']} | {r['method']} | {r['frames']} | " + " | ".join(f"{v:.2f}" for v in r["rmse_deg"])
-              + f" | {r['rmse_mean_deg']:.2f} | {r['fps']:.1f} | {r['reinitialisations']} | "
+              + f" | {r['rmse_mean_deg']:.2f} | {r['within_2_std']:.2f} | {r['fps']:.1f} | {r['reinitialisations']} | "
               f"{'as stamped' if r['times_match'] else 'differ'} |")  # fmt: skip
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"settings": vars(args) | {"workdir": str(work), "json": str(args.json)},
-                                         "training": {k: {"epochs": c["epoch"], "seconds": c["seconds"]}
-                                                      for k, c in configs.items()}, "rows": rows}, indent=2))  # fmt: skip
+        settings = {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()} | {"workdir": str(work)}
+        args.json.write_text(json.dumps({"settings": settings,
+                                         "training": training, "rows": rows}, indent=2))  # fmt: skip
     if args.workdir is None:
         shutil.rmtree(work)
 

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import tempfile
 import time
 from pathlib import Path
@@ -31,6 +30,7 @@ from perceptcore.data.footage import VideoFile
 from perceptcore.data.framing import square_resize
 from perceptcore.experiments.figures import H264Writer
 from perceptcore.experiments.track import track_footage
+from perceptcore.experiments.training import cpu_name
 from perceptcore.modelfile import PerceptModel
 from perceptcore.models import InverseCNN, KNNFlow, ReferenceSet, inverse_preset, trunk_preset
 from perceptcore.models.checkpoint import model_name
@@ -106,7 +106,7 @@ def main() -> None:
                              / summary["frames"],
                              "reinitialisations": summary["reinitialisations"]["count"]})  # fmt: skip
     print(f"\n## perceptcore track, 640x480 H.264 video -> CSV ({args.frames} frames, {torch.get_num_threads()} threads, "
-          f"{platform.processor() or platform.machine()})\n")  # fmt: skip
+          f"{cpu_name()})\n")  # fmt: skip
     print("| model | method | frames/s | decode (ms) | inverse CNN (ms) | forward model (ms) | filter (ms) | "
           "rest (ms) | decode alone (frames/s) | share of decode alone |")  # fmt: skip
     print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
@@ -116,7 +116,8 @@ def main() -> None:
               f"{r['fps'] / r['decode_fps']:.2f} |")  # fmt: skip
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"frames": args.frames, "threads": torch.get_num_threads(), "rows": rows}, indent=2))
+        args.json.write_text(json.dumps({"frames": args.frames, "threads": torch.get_num_threads(), "cpu": cpu_name(),
+                                         "rows": rows}, indent=2))  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -301,7 +301,7 @@ def _add_export_track(commands: argparse._SubParsersAction) -> None:
     t.add_argument("--truth", default=None, metavar="CSV",
                    help="true joint states: a 'frame' or 'time' column and a column per joint (radians)")
     t.add_argument("--gamma", type=_finite_positive, default=None,
-                   help="process noise per frame, radians² (default: the model file's)")
+                   help="process noise per frame, radians² (default: the model file's; at least 1e-3 for hybrid)")
     t.add_argument("--max-frames", type=int, default=None, metavar="N", help="stop after N frames")
     t.add_argument("--no-video", action="store_true", help="skip overlay.mp4")
     t.add_argument("--device", default="cpu")

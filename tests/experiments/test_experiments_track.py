@@ -207,7 +207,12 @@ def test_tracker_streams_and_restarts_when_it_loses_the_robot(model_file, unseen
     if np.abs(z - estimates[-1].x).max() > np.radians(5):  # the two frames look different to the inverse model
         assert tracker.reinitialisations and any(e.reinitialised for e in jumped)
     tracker.reset()
-    assert tracker.x is None and tracker.update(first).frame == 0
+    assert tracker.x is None
+    restarted = tracker.update(first)
+    assert restarted.frame == 8 and not restarted.reinitialised
+    fresh = perceptcore.Tracker(model, method="ekf").update(first)
+    np.testing.assert_allclose(restarted.x, fresh.x)  # nothing of the old track is left
+    np.testing.assert_allclose(restarted.P, fresh.P)
 
 
 def test_inverse_only_model_file(tmp_path, model_file, unseen, error_line):

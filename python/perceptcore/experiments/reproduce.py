@@ -43,7 +43,7 @@ from .report import Report
 from .eval_tracking import track_experiment
 from .train_forward import train_forward
 from .train_inverse import evaluate_inverse, train_inverse
-from .training import TrainOptions
+from .training import TrainOptions, cpu_name
 
 FORWARD = (("knnflow", 5), ("knnflow", 2), ("knnflow", 1), ("deconv", 1), ("gan", 1), ("nn", 1))  # the paper's order
 NAMES = {("knnflow", 5): "5-NN-FLOW", ("knnflow", 2): "2-NN-FLOW", ("knnflow", 1): "1-NN-FLOW", ("deconv", 1): "DECONV",
@@ -268,13 +268,7 @@ def video_strip(folder: Path, data: str, runs: list[str], device: str) -> dict:
 
 
 def _machine() -> list[list[str]]:
-    cpu = platform.processor() or platform.machine()
-    try:
-        names = [line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                 if line.startswith("model name")]  # fmt: skip
-        cpu = names[0] if names else cpu
-    except OSError:
-        pass
+    cpu = cpu_name()
     gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "none"
     rows = [["CPU", f"{cpu} ({os.cpu_count()} cores, torch {torch.get_num_threads()} threads)"], ["GPU", gpu],
             ["Python", platform.python_version()], ["platform", platform.platform()]]  # fmt: skip

@@ -105,6 +105,19 @@ def native_bf16() -> bool:
     return "amx_bf16" in flags or "avx512_bf16" in flags
 
 
+def cpu_name() -> str:
+    """The processor's model name from /proc/cpuinfo, else what ``platform`` knows."""
+    import platform
+
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def autocast(opts: TrainOptions, device: torch.device):
     """The training forward pass's precision: with ``bf16``, convolutions and matmuls run in
     bfloat16 (weights, gradients and optimiser state stay float32). On CPUs with AMX-BF16 this

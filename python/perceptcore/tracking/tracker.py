@@ -37,6 +37,13 @@ from .filters import ForwardEKF
 
 METHODS = ("hybrid", "inverse", "ekf")
 MAX_STEP_RATIO = 4.0  # the transition's interval ratio is clamped to [0, this] (a dropped burst of frames)
+# The hybrid's least process noise per frame (radians²). Its two measurements, the inverse
+# model's estimate and the image, repeat their errors from frame to frame, and a filter that takes
+# them as independent grows too sure; more process noise lets it forget them. Chosen on
+# validation footage (docs/tracking.md): with 1e-3 the errors were within 2 std on 93-100% of
+# frames, against 35-89% with 1e-6, at the same or a lower RMSE. The EKF alone did best with the
+# least process noise, and keeps the model file's.
+HYBRID_GAMMA = 1e-3
 
 
 def chi2_quantile(dof: int, probability: float) -> float:
@@ -64,8 +71,9 @@ class Tracker:
     """Tracks a robot through camera frames with a :class:`perceptcore.modelfile.PerceptModel`
     (or the path of a model file). Frames are RGB uint8 [H, W, 3] of any size: ``crop``
     (x, y, w, h) is cut out (default: the centred square) and resized to the model's size.
-    ``gamma`` overrides the model file's process noise. ``x`` and ``P`` read like filterpy's
-    (the last estimate, float64 arrays)."""
+    ``gamma`` is the process noise per frame (default: the model file's, at least
+    ``HYBRID_GAMMA`` for the hybrid). ``x`` and ``P`` read like filterpy's (the last estimate,
+    float64 arrays)."""
 
     def __init__(self, model, method: str = "hybrid", *, crop: tuple[int, int, int, int] | None = None,
                  gamma: float | None = None, gate_probability: float = 0.999, gate_frames: int = 5,
@@ -86,7 +94,9 @@ class Tracker:
                              "(use --method inverse, or export it with --forward RUN)")  # fmt: skip
         if not 0.5 < gate_probability < 1:
             raise ValueError(f"gate_probability must be in (0.5, 1), got {gate_probability}")
-        self.gamma = model.gamma if gamma is None else float(gamma)
+        if gamma is None:
+            gamma = max(model.gamma, HYBRID_GAMMA) if method == "hybrid" else model.gamma
+        self.gamma = float(gamma)
         if not (math.isfinite(self.gamma) and self.gamma > 0):
             raise ValueError(f"gamma (process noise) must be a finite number > 0, got {gamma}")
         if gate_frames < 1 or iterations < 1:
@@ -96,13 +106,14 @@ class Tracker:
         self.gate_bound = chi2_quantile(model.dof, gate_probability)
         self.R_inverse = model.inverse_covariance.double()
         self.seconds = {"inverse": 0.0, "forward": 0.0, "filter": 0.0}
-        self.reinitialisations: list[int] = []
+        self.reinitialisations: list[int] = []  # frame numbers
+        self.frames = 0  # frames taken, over resets
+        self.filter: ForwardEKF | None = None
         self.reset()
 
     def reset(self) -> None:
         """Forgets the track: the next frame starts it afresh from the inverse model."""
-        self.filter: ForwardEKF | None = None
-        self.frames = 0
+        self._started = False
         self._times: list[float] = []
         self._misses = 0
         self.x: np.ndarray | None = None
@@ -143,7 +154,7 @@ class Tracker:
         """Takes the next frame (RGB uint8 [H, W, 3]) and its time in seconds (None: the frame
         count); returns the estimate after it."""
         image = self.image = self.prepare(frame)
-        t = float(self.frames if time is None else time)
+        t = float(self.frames if time is None else time)  # without times, the frame count
         if not math.isfinite(t):
             raise ValueError(f"frame time must be finite, got {time}")
         started = _time.perf_counter()
@@ -156,8 +167,9 @@ class Tracker:
             x, P = z, self.R_inverse
         else:
             ekf = self.filter
-            if ekf is None or self.frames == 0:
+            if not self._started:
                 self._start(z)
+                self._started = True
             else:
                 ekf.dt = self._step_ratio(t)
                 ekf.predict()
