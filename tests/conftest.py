@@ -2,6 +2,9 @@ import numpy as np
 import pytest
 import torch
 
+IMAGE_BAG_START = 100.0  # header stamp of an image bag's first image, seconds
+IMAGE_BAG_FPS = 15.0
+
 
 @pytest.fixture(autouse=True)
 def _seed():
@@ -38,3 +41,30 @@ def error_line(capsys):
         return line
 
     return read
+
+
+@pytest.fixture(scope="session")
+def write_image_bag():
+    """Writes an image-only ROS 2 bag (MCAP) of RGB frames [T, H, W, 3] with rosbags; the
+    header stamps start at IMAGE_BAG_START and the log times lag them by 5 ms. Returns the
+    stamps."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    def write(path, frames, topic="/camera/color"):
+        ts = get_typestore(Stores.ROS2_HUMBLE)
+        T = ts.types
+        stamps = IMAGE_BAG_START + np.arange(len(frames)) / IMAGE_BAG_FPS
+        with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+            connection = writer.add_connection(topic, "sensor_msgs/msg/Image", typestore=ts)
+            for t, rgb in zip(stamps, frames):
+                sec = int(t)
+                stamp = T["builtin_interfaces/msg/Time"](sec=sec, nanosec=int(round((t - sec) * 1e9)))
+                H, W = rgb.shape[:2]
+                msg = T["sensor_msgs/msg/Image"](header=T["std_msgs/msg/Header"](stamp=stamp, frame_id="cam"), height=H,
+                                                 width=W, encoding="rgb8", is_bigendian=0, step=3 * W,
+                                                 data=np.ascontiguousarray(rgb).ravel())  # fmt: skip
+                writer.write(connection, int(t * 1e9) + 5_000_000, ts.serialize_cdr(msg, msg.__msgtype__))
+        return stamps
+
+    return write

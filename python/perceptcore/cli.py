@@ -1,8 +1,10 @@
 """The ``perceptcore`` command line. Each subcommand is a thin layer over the Python API.
 
 User errors (a bad argument, a missing file, topic or column, a corrupt input) print one line
-``perceptcore: error: ...`` and exit with status 1, without a traceback; outputs are written to
-a temporary file and renamed at the end, so a failed command leaves nothing behind.
+``perceptcore: error: ...`` and exit with status 1, without a traceback, and so does any other
+exception (``--debug`` or PERCEPTCORE_DEBUG=1 shows its traceback instead); Ctrl-C exits with
+130, a closed output pipe quietly. Outputs are written to a temporary file and renamed at the
+end, so a failed command leaves nothing behind.
 """
 
 from __future__ import annotations
@@ -11,13 +13,16 @@ import argparse
 import json
 import math
 import os
+import signal
 import sys
+import threading
 import time
 from collections.abc import Sequence
 
 from .data.splits import DEFAULT_SPLITS
 
 USER_ERRORS = (ValueError, TypeError, OSError)
+DEBUG_VARIABLE = "PERCEPTCORE_DEBUG"
 
 
 def _names(text: str) -> list[str]:
@@ -382,13 +387,15 @@ def _add_reproduce(commands: argparse._SubParsersAction) -> None:
     r.add_argument("--stages", type=_names, default=None,
                    help="only these stages or groups (data, train, eval, video, track, occlusion, report)")  # fmt: skip
     r.add_argument("--device", default="auto")
+    r.add_argument("--force", action="store_true",
+                   help="write into a folder that holds other files (reproduce's own files only)")
     r.add_argument("-o", "--output", required=True, metavar="DIR")
 
 
 def _run_reproduce(args: argparse.Namespace) -> None:
     from .experiments.reproduce import reproduce
 
-    done = reproduce(args.output, args.preset, args.stages, device=args.device)
+    done = reproduce(args.output, args.preset, args.stages, device=args.device, force=args.force)
     ran = [name for name, d in done.items() if not d["cached"]]
     print(f"wrote {args.output}/report.md and report.html ({len(ran)} stages run, {len(done) - len(ran)} cached)")
 
@@ -402,6 +409,8 @@ def _add_demo(commands: argparse._SubParsersAction) -> None:
     d.add_argument("--track-frames", type=int, default=150, help="frames of the unseen trajectory (default 150)")
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--workers", type=int, default=2, help="rendering processes (default 2)")
+    d.add_argument("--force", action="store_true",
+                   help="write into a folder that holds other files (the demo's own files only)")
 
 
 def _run_demo(args: argparse.Namespace) -> None:
@@ -410,7 +419,7 @@ def _run_demo(args: argparse.Namespace) -> None:
     started = time.monotonic()
     options = DemoOptions(frames=args.frames, size=args.size, forward_minutes=args.minutes, inverse_minutes=args.minutes,
                           track_frames=args.track_frames, seed=args.seed, workers=args.workers)  # fmt: skip
-    results = run_demo(args.output, options)
+    results = run_demo(args.output, options, force=args.force)
     loop = results["loop"]
     print(f"\ninverse model: the true state {_deg(loop['true_state_deg'])} was estimated as {_deg(loop['estimate_deg'])}")
     print(f"predicted {loop['path_frames']} frames along the planned path: mean L1 {loop['prediction_mean_l1']:.4f} "
@@ -502,6 +511,8 @@ def _run_predict(args: argparse.Namespace) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="perceptcore", description=__doc__.splitlines()[0])
+    parser.add_argument("--debug", action="store_true",
+                        help=f"show the traceback of an error (also with {DEBUG_VARIABLE}=1)")  # fmt: skip
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _add_data(commands)
     _add_train(commands)
@@ -513,19 +524,60 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _quiet_stdout() -> int:
+    """After a closed pipe (``perceptcore data info X | head -n 1``): the rest of the output goes
+    nowhere, as a Unix tool's would, and the exit status is SIGPIPE's."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
+    return 128 + 13
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where the program is so that it cleans up as after Ctrl-C."""
+
+
+def _terminate(signum, frame) -> None:
+    raise Terminated
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    debug = args.debug or os.environ.get(DEBUG_VARIABLE, "") not in ("", "0")
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _terminate) if main_thread else None
+    commands = {"data": _run_data, "train": _run_train, "eval": _run_eval, "predict": _run_predict,
+                "export": _run_export, "track": _run_track, "occlusion": _run_occlusion, "demo": _run_demo,
+                "reproduce": _run_reproduce}  # fmt: skip
     try:
-        commands = {"data": _run_data, "train": _run_train, "eval": _run_eval, "predict": _run_predict,
-                    "export": _run_export, "track": _run_track, "occlusion": _run_occlusion, "demo": _run_demo,
-                    "reproduce": _run_reproduce}  # fmt: skip
-        commands[args.command](args)
+        return _dispatch(commands[args.command], args, debug)
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _dispatch(command, args: argparse.Namespace, debug: bool) -> int:
+    """Runs a command; what escapes it becomes one line on stderr and an exit status."""
+    try:
+        command(args)
+        sys.stdout.flush()
+    except BrokenPipeError:
+        return _quiet_stdout()
+    except KeyboardInterrupt as stop:
+        if debug:
+            raise
+        terminated = isinstance(stop, Terminated)
+        print(f"perceptcore: {'terminated' if terminated else 'interrupted'}", file=sys.stderr)
+        return 128 + (signal.SIGTERM if terminated else signal.SIGINT)
     except USER_ERRORS as err:
+        if debug:
+            raise
         print(f"perceptcore: error: {err}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
-        print("perceptcore: interrupted", file=sys.stderr)
-        return 130
+    except Exception as err:  # the last resort: one line, not a traceback
+        if debug:
+            raise
+        print(f"perceptcore: error: {type(err).__name__}: {err} (--debug shows the traceback)", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -12,9 +12,6 @@ import h5py
 import numpy as np
 import pytest
 import torch
-from rosbags.rosbag2 import StoragePlugin
-from rosbags.rosbag2 import Writer as Writer2
-from rosbags.typesys import Stores, get_typestore
 
 import perceptcore
 from perceptcore.cli import main
@@ -23,8 +20,6 @@ from perceptcore.experiments.figures import H264Writer
 from perceptcore.experiments.track import track_footage
 
 FRAMES = 12
-BAG_START = 100.0  # header stamp of the bag's first image, seconds
-BAG_FPS = 15.0
 
 
 @pytest.fixture(scope="module")
@@ -71,24 +66,6 @@ def write_truth(path, key, values, truth, names):
     return path
 
 
-def write_image_bag(path, frames, topic="/camera/color"):
-    ts = get_typestore(Stores.ROS2_HUMBLE)
-    T = ts.types
-    writer = Writer2(path, version=9, storage_plugin=StoragePlugin.MCAP)
-    stamps = BAG_START + np.arange(len(frames)) / BAG_FPS
-    with writer:
-        connection = writer.add_connection(topic, "sensor_msgs/msg/Image", typestore=ts)
-        for t, rgb in zip(stamps, frames):
-            sec = int(t)
-            header = T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=sec, nanosec=int(round((t - sec) * 1e9))),
-                                               frame_id="cam")  # fmt: skip
-            H, W = rgb.shape[:2]
-            msg = T["sensor_msgs/msg/Image"](header=header, height=H, width=W, encoding="rgb8", is_bigendian=0,
-                                             step=3 * W, data=np.ascontiguousarray(rgb).ravel())  # fmt: skip
-            writer.write(connection, int(t * 1e9) + 5_000_000, ts.serialize_cdr(msg, msg.__msgtype__))  # received later
-    return stamps
-
-
 def read_estimates(out, names):
     with open(out / "estimates.csv", newline="") as f:
         rows = list(csv.reader(f))
@@ -129,7 +106,7 @@ def test_model_file_round_trip(model_file):
         assert kinds <= {"f", "i", "u"}
 
 
-def test_track_video_folder_and_bag_without_the_store(tmp_path, model_file, unseen, capsys):
+def test_track_video_folder_and_bag_without_the_store(tmp_path, model_file, unseen, write_image_bag, capsys):
     names, truth = unseen["names"], unseen["truth"]
     video = tmp_path / "unseen.mp4"
     with H264Writer(video, 30.0) as writer:
@@ -247,7 +224,7 @@ def test_natural_sort():
 
 
 @pytest.fixture
-def bad_inputs(tmp_path, model_file, unseen):
+def bad_inputs(tmp_path, model_file, unseen, write_image_bag):
     empty = tmp_path / "empty"
     empty.mkdir()
     not_model = tmp_path / "not_model.pcm"

@@ -10,9 +10,12 @@ is deterministic, so the same arguments give the same bytes with any number of w
 
 from __future__ import annotations
 
+import contextlib
 import math
 import multiprocessing
 import os
+import signal
+import threading
 from importlib.metadata import version
 from pathlib import Path
 
@@ -107,6 +110,25 @@ def _init_worker(spec: SceneSpec, size: int, supersample: int) -> None:
     _worker_renderer = Renderer(spec, size, supersample)
 
 
+@contextlib.contextmanager
+def _worker_signals():
+    """The signal dispositions workers are forked with. Ctrl-C reaches the whole process group:
+    the parent stops the workers (terminate), and a worker that raised KeyboardInterrupt itself
+    would print a traceback and could leave the pool waiting for its result; so workers ignore
+    SIGINT from their first instruction on, and die of SIGTERM (the parent's SIGTERM handler
+    cleans up the parent's files, not theirs)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    interrupt = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    terminate = signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, interrupt)
+        signal.signal(signal.SIGTERM, terminate)
+
+
 def _render_chunk(states: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     assert _worker_renderer is not None, "_init_worker has not run in this process"
     return _render_all(_worker_renderer, states)
@@ -175,7 +197,8 @@ def generate(
             # Forked before any file or progress-bar thread exists; each worker opens its own
             # PyBullet client. Fork starts in milliseconds where spawn re-imports torch.
             method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
-            pool = multiprocessing.get_context(method).Pool(workers, _init_worker, (spec, size, supersample))
+            with _worker_signals():
+                pool = multiprocessing.get_context(method).Pool(workers, _init_worker, (spec, size, supersample))
         try:
             results = pool.imap(_render_chunk, chunks) if pool else (_render_all(renderer, c) for c in chunks)
             with (
@@ -198,5 +221,6 @@ def generate(
         finally:
             if pool is not None:
                 pool.terminate()
+                pool.join()
     finally:
         renderer.close()

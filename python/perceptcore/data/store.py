@@ -167,7 +167,48 @@ def _open_h5(path: str | os.PathLike) -> h5py.File:
     if int(version) > SCHEMA_VERSION:
         f.close()
         raise ValueError(f"dataset {str(path)!r} has schema version {int(version)}; this perceptcore reads up to {SCHEMA_VERSION}")
+    problem = _layout_problem(f)
+    if problem:
+        f.close()
+        raise ValueError(f"dataset {str(path)!r} is not a valid perceptcore store: {problem}")
     return f
+
+
+ATTRIBUTES = ("robot", "joint_names", "image_size", "fps", "source")
+
+
+def _layout_problem(f: h5py.File) -> str | None:
+    """What is wrong with an open store's attributes and datasets (None: nothing), checked before
+    any command uses them, so that a file from elsewhere fails with a message, not mid-work."""
+    missing = [name for name in ATTRIBUTES if name not in f.attrs]
+    if missing:
+        return f"it lacks the attribute {', '.join(map(repr, missing))}"
+    try:
+        names = [str(v) for v in np.atleast_1d(f.attrs["joint_names"])]
+        size = [int(v) for v in np.atleast_1d(f.attrs["image_size"])]
+        float(f.attrs["fps"])
+        json.loads(f.attrs["source"])
+    except (TypeError, ValueError) as err:
+        return f"an attribute has the wrong type ({err})"
+    if not names or len(size) != 2 or min(size) < 1:
+        return f"joint_names must name at least one joint and image_size be [H, W], got {names} and {size}"
+    images, states, trajectory, times = (f[name] for name in REQUIRED)
+    N = len(states)
+    expected = {"images": (images, "u", (N, *size, 3)), "states": (states, "f", (N, len(names))),
+                "trajectory": (trajectory, "iu", (N,)), "time": (times, "f", (N,))}  # fmt: skip
+    for name, (ds, kinds, shape) in expected.items():
+        if not isinstance(ds, h5py.Dataset) or ds.dtype.kind not in kinds or ds.shape != shape:
+            got = f"{ds.dtype} {list(ds.shape)}" if isinstance(ds, h5py.Dataset) else "a group"
+            return f"{name} must be {'uint8' if name == 'images' else 'float' if 'f' in kinds else 'integer'} {list(shape)}, got {got}"  # fmt: skip
+    if images.dtype != np.uint8:
+        return f"images must be uint8, got {images.dtype}"
+    if N == 0:
+        return "it has no frames"
+    for name, ds in (f["splits"].items() if "splits" in f else []):
+        rows = ds[()] if isinstance(ds, h5py.Dataset) else None
+        if rows is None or rows.ndim != 1 or rows.dtype.kind not in "iu" or (len(rows) and (rows.min() < 0 or rows.max() >= N)):
+            return f"split {name!r} must hold frame indices in [0, {N})"
+    return None
 
 
 def _attrs(f: h5py.File) -> dict:

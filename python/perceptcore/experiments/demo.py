@@ -8,15 +8,15 @@ video the camera will see along the path, beside what the simulator renders ther
 a video of an unseen trajectory at four times the model's size and tracks it with
 ``perceptcore track`` (hybrid), with the uncertainty of each joint; and it writes a short report.
 
-The demo owns its outputs in the output folder (``data/demo_*.h5``, ``runs/demo_*``, ``demo_*``
-files and ``report.md``) and replaces them when run again.
+The demo owns its outputs in the output folder (``OUTPUTS``, listed in the folder's
+``.perceptcore.json``) and replaces them when run again; it leaves everything else alone, and
+refuses a folder with other files in it unless ``force``.
 """
 
 from __future__ import annotations
 
 import math
 import os
-import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .._io import atomic_output, write_png
+from .._io import OwnedFolder, atomic_output, write_png
 from ..data import open as open_dataset
 from ..data import sim
 from ..data.scenes import Renderer, make_scene
@@ -52,6 +52,20 @@ class DemoOptions:
     workers: int = 2
     progress: bool = True
 
+    def check(self) -> None:
+        """Every option in range, before the demo touches its folder."""
+        if not (isinstance(self.size, int) and self.size >= 16 and self.size & (self.size - 1) == 0):
+            raise ValueError(f"--size must be a power of two >= 16, got {self.size}")
+        if self.frames < 100:
+            raise ValueError(f"--frames must be >= 100 (the splits need frames of each kind), got {self.frames}")
+        if self.track_frames < 2:
+            raise ValueError(f"--track-frames must be >= 2, got {self.track_frames}")
+        for name, minutes in (("--minutes", self.forward_minutes), ("--minutes", self.inverse_minutes)):
+            if not (math.isfinite(minutes) and minutes > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {minutes}")
+        if self.workers < 1 or not 1 <= self.supersample <= 8:
+            raise ValueError(f"--workers must be >= 1 and supersample in [1, 8], got {self.workers}, {self.supersample}")
+
 
 def plan_path(renderer: Renderer, start: np.ndarray, goal: np.ndarray, fps: float, max_speed: float) -> np.ndarray:
     """A straight joint-space path [T, n] from start to goal, no joint faster than ``max_speed``
@@ -62,21 +76,18 @@ def plan_path(renderer: Renderer, start: np.ndarray, goal: np.ndarray, fps: floa
     return None if any(renderer.in_collision(state) for state in path) else path
 
 
-def _clear(out: Path) -> None:
-    """Removes what an earlier demo wrote into ``out`` (only the demo's own names)."""
-    for path in [*out.glob("data/demo_*.h5"), *out.glob("runs/demo_*"), *out.glob("demo_*"), out / "report.md"]:
-        if path.is_dir():
-            shutil.rmtree(path)
-        elif path.exists():
-            path.unlink()
+OUTPUTS = ["data/demo_arm4.h5", "data/demo_unseen.h5", "runs/demo_1nnflow", "runs/demo_inverse", "demo_eval",
+           "demo_eval_inverse", "demo_robot.pcm", "demo_unseen.mp4", "demo_unseen_truth.csv", "demo_track",
+           "demo_prediction.mp4", "demo_prediction.gif", "demo_prediction_strip.png", "demo_camera_image.png",
+           "report.md"]  # fmt: skip
 
 
-def run_demo(output: str | os.PathLike, options: DemoOptions | None = None) -> dict:
+def run_demo(output: str | os.PathLike, options: DemoOptions | None = None, force: bool = False) -> dict:
     """Runs the demo into ``output``; returns what it measured and where it wrote it."""
     opts = options or DemoOptions()
+    opts.check()
     out = Path(output)
-    out.mkdir(parents=True, exist_ok=True)
-    _clear(out)
+    OwnedFolder(out, "demo", OUTPUTS, force).clear()
     (out / "data").mkdir(exist_ok=True)
     (out / "runs").mkdir(exist_ok=True)
     seconds: dict[str, float] = {}

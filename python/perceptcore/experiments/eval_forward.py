@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .._io import write_png, write_results
+from .._io import results_folder, write_png, write_results
 from ..data import open as open_dataset
 from ..models.checkpoint import load_model
 from .figures import labelled_grid, to_uint8
@@ -61,10 +61,10 @@ def evaluate_forward(runs: list[str | os.PathLike], data: str | os.PathLike, out
         rows.append({"model": config["name"], "run": str(run), "mean_l1": float(l1.mean()), "rms": float(rms.mean()),
                      "frames": len(test), "epochs": config.get("epoch", 0)})  # fmt: skip
         grid_rows.append((config["name"], to_uint8(model.predict(test.states[shown]))))
-    out.mkdir(parents=True, exist_ok=True)
     table = {"data": str(data), "split": split, "metrics": __doc__.split("Metrics, ")[1].strip(), "rows": rows}
-    write_results(out, "table", table, table_markdown(table))
-    write_png(out / "grid.png", labelled_grid(grid_rows, scale=max(1, 128 // test.image_size[0])))
+    with results_folder(out) as folder:
+        write_results(folder, "table", table, table_markdown(table))
+        write_png(folder / "grid.png", labelled_grid(grid_rows, scale=max(1, 128 // test.image_size[0])))
     return table
 
 

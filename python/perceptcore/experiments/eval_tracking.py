@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import time
 from pathlib import Path
 
@@ -27,7 +28,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .._io import write_results
+from .._io import results_folder, write_results
 from ..data import open as open_dataset
 from ..models.checkpoint import load_model
 from ..tracking import ForwardEKF, HybridTracker, InverseTracker
@@ -96,45 +97,46 @@ def track_experiment(inverse_run: str | os.PathLike, forward_runs: list[str | os
     missing = sorted(set(chosen) - set(available))
     if missing:
         raise ValueError(f"{str(data)!r} has no trajectory {missing[0]}; it has {available[0]}..{available[-1]}")
-    out = Path(output)
-    out.mkdir(parents=True, exist_ok=True)
-    names = store.joint_names
-    filter_name = "EKF" if iterations == 1 else f"IEKF{iterations}"
-    runs: list[dict] = []
-    for traj in chosen:
-        rows = torch.nonzero(store.trajectory == traj).flatten()
-        rows = rows[torch.argsort(store.time[rows])]
-        truth = store.states[rows].double().numpy()
-        images = store.images(rows)
-        trackers = [("INVERSE", None, InverseTracker(inverse, inverse_noise))]
-        for name, model, noise, blur, bounds in forwards:
-            for offset in offsets:
-                x0 = torch.as_tensor(truth[0]) + math.radians(offset)
-                P0 = math.radians(offset) ** 2 * torch.eye(len(x0), dtype=torch.float64)
-                ekf = ForwardEKF(model, noise, x0, P0, dt=dt, gamma=gamma, iterations=iterations, blur=blur,
-                                 bounds=bounds)  # fmt: skip
-                trackers.append((f"{filter_name}({name})", offset, ekf))
-            hybrid = HybridTracker(inverse, model, noise, inverse_noise, dt=dt, gamma=gamma, iterations=iterations,
-                                   blur=blur, bounds=bounds)  # fmt: skip
-            trackers.append((f"HYBRID{'' if iterations == 1 else iterations}({name})", None, hybrid))
-        for name, offset, tracker in trackers:
-            label = name + (f" +{offset:g}°" if offset is not None else "")
-            estimates, fps, diverged = run_tracker(tracker, images, len(names), f"trajectory {traj} {label}", progress)
-            half = len(truth) // 2
-            result = {"trajectory": int(traj), "tracker": name, "offset_deg": offset, "label": label,
-                      "frames": len(truth), "fps": fps, "diverged": diverged,
-                      "rmse_deg": rmse_deg(estimates, truth), "second_half_rmse_deg": rmse_deg(estimates[half:], truth[half:])}  # fmt: skip
-            slug = label.replace(", blur ", "_blur").replace("(", "_").replace(")", "").replace(" +", "_")
-            slug = slug.replace("°", "deg").replace("-", "")
-            plot_tracking(out / f"trajectory{traj}_{slug.lower()}.png", estimates, names, f"{label}, trajectory {traj}",
-                          truth=truth, rmse_deg=result["rmse_deg"])  # fmt: skip
-            runs.append(result)
-    results = {"data": str(data), "inverse": str(inverse_run), "forward": [str(r) for r in forward_runs],
-               "offsets_deg": list(offsets), "noise_rank": rank, "gamma": gamma, "dt": dt, "iterations": iterations,
-               "blur_px": list(blurs), "bounded": bounded, "noise_calibration": calibration,
-               "joint_names": names,
-               "runs": runs, "summary": summarize(runs)}  # fmt: skip
-    write_results(out, "results", results, results_markdown(results))
+    with results_folder(output) as out:
+        names = store.joint_names
+        filter_name = "EKF" if iterations == 1 else f"IEKF{iterations}"
+        runs: list[dict] = []
+        for traj in chosen:
+            rows = torch.nonzero(store.trajectory == traj).flatten()
+            rows = rows[torch.argsort(store.time[rows])]
+            truth = store.states[rows].double().numpy()
+            images = store.images(rows)
+            trackers = [("INVERSE", None, InverseTracker(inverse, inverse_noise))]
+            for name, model, noise, blur, bounds in forwards:
+                for offset in offsets:
+                    x0 = torch.as_tensor(truth[0]) + math.radians(offset)
+                    P0 = math.radians(offset) ** 2 * torch.eye(len(x0), dtype=torch.float64)
+                    ekf = ForwardEKF(model, noise, x0, P0, dt=dt, gamma=gamma, iterations=iterations, blur=blur,
+                                     bounds=bounds)  # fmt: skip
+                    trackers.append((f"{filter_name}({name})", offset, ekf))
+                hybrid = HybridTracker(inverse, model, noise, inverse_noise, dt=dt, gamma=gamma, iterations=iterations,
+                                       blur=blur, bounds=bounds)  # fmt: skip
+                trackers.append((f"HYBRID{'' if iterations == 1 else iterations}({name})", None, hybrid))
+            for name, offset, tracker in trackers:
+                label = name + (f" +{offset:g}°" if offset is not None else "")
+                estimates, fps, diverged = run_tracker(tracker, images, len(names), f"trajectory {traj} {label}",
+                                                       progress)  # fmt: skip
+                half = len(truth) // 2
+                result = {"trajectory": int(traj), "tracker": name, "offset_deg": offset, "label": label,
+                          "frames": len(truth), "fps": fps, "diverged": diverged,
+                          "rmse_deg": rmse_deg(estimates, truth), "second_half_rmse_deg": rmse_deg(estimates[half:], truth[half:])}  # fmt: skip
+                slug = label.replace(", blur ", "_blur").replace("(", "_").replace(")", "").replace(" +", "_")
+                # The label holds a run config's model name: only these characters may reach a file name.
+                slug = re.sub(r"[^a-z0-9_.]+", "", slug.replace("°", "deg").lower())
+                plot_tracking(out / f"trajectory{traj}_{slug}.png", estimates, names, f"{label}, trajectory {traj}",
+                              truth=truth, rmse_deg=result["rmse_deg"])  # fmt: skip
+                runs.append(result)
+        results = {"data": str(data), "inverse": str(inverse_run), "forward": [str(r) for r in forward_runs],
+                   "offsets_deg": list(offsets), "noise_rank": rank, "gamma": gamma, "dt": dt, "iterations": iterations,
+                   "blur_px": list(blurs), "bounded": bounded, "noise_calibration": calibration,
+                   "joint_names": names,
+                   "runs": runs, "summary": summarize(runs)}  # fmt: skip
+        write_results(out, "results", results, results_markdown(results))
     return results
 
 

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .._io import write_png, write_results
+from .._io import results_folder, write_png, write_results
 from ..data import open as open_dataset
 from ..data.scenes import renderer_for
 from ..models.checkpoint import load_model
@@ -171,8 +171,6 @@ def occlusion_experiment(forward_run: str | os.PathLike, data: str | os.PathLike
                "threshold_px": threshold, "slack_px": slack, "sampling": sampling, "tuning_on_val": tuning,
                "test": scores(test, threshold, slack, sampling=sampling) if truth else None,
                "true_flow_test": oracle}  # fmt: skip
-    out = Path(output)
-    out.mkdir(parents=True, exist_ok=True)
 
     def predicted(it: dict) -> np.ndarray:
         return it["robot"] & (it["error"][sampling, slack] > threshold)
@@ -181,18 +179,19 @@ def occlusion_experiment(forward_run: str | os.PathLike, data: str | os.PathLike
         """The figure shows the test pairs with the most occluded robot pixels (truth where known)."""
         return int(it["truth"].sum()) if truth else int(predicted(it).sum())
 
-    shown = sorted(test, key=shown_first, reverse=True)[:figure_rows]
-    columns = {"o1": [], "o2": [], "predicted": [], "truth": []}
-    for it in shown:
-        o1, o2 = store.images([it["i1"], it["i2"]]).numpy()
-        columns["o1"].append(o1)
-        columns["o2"].append(o2)
-        columns["predicted"].append(overlay(o1, it["robot"], predicted(it)))
-        if truth:
-            columns["truth"].append(overlay(o1, it["robot"], it["truth"]))
-    rows = [(name, np.stack(v)) for name, v in columns.items() if v]
-    write_png(out / "occlusion.png", labelled_grid(rows, scale=max(1, 128 // model.image_size)))
-    write_results(out, "results", results, results_markdown(results))
+    with results_folder(output) as out:
+        shown = sorted(test, key=shown_first, reverse=True)[:figure_rows]
+        columns = {"o1": [], "o2": [], "predicted": [], "truth": []}
+        for it in shown:
+            o1, o2 = store.images([it["i1"], it["i2"]]).numpy()
+            columns["o1"].append(o1)
+            columns["o2"].append(o2)
+            columns["predicted"].append(overlay(o1, it["robot"], predicted(it)))
+            if truth:
+                columns["truth"].append(overlay(o1, it["robot"], it["truth"]))
+        rows = [(name, np.stack(v)) for name, v in columns.items() if v]
+        write_png(out / "occlusion.png", labelled_grid(rows, scale=max(1, 128 // model.image_size)))
+        write_results(out, "results", results, results_markdown(results))
     return results
 
 

@@ -7,6 +7,7 @@ shown beside the prediction.
 
 from __future__ import annotations
 
+import math
 import os
 import time
 from pathlib import Path
@@ -14,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .._io import temporary_beside
 from ..data import open as open_dataset
 from ..data.csvfile import read_columns
 from ..models.checkpoint import load_model
@@ -31,6 +33,9 @@ def predict_video(run: str | os.PathLike, out: str | os.PathLike, *, states_csv:
     out = Path(out)
     if out.suffix.lower() != ".mp4":
         raise ValueError(f"-o {str(out)!r}: the video is written as MP4; name it .mp4")
+    if fps is not None and not (math.isfinite(fps) and fps > 0):
+        raise ValueError(f"--fps must be a finite number > 0, got {fps}")
+    temporary_beside(out)  # the video can be written there, before any work
     model, config = load_model(run, data=references, device=resolve_device(device))
     truth = None
     if states_csv is not None:

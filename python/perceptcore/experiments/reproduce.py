@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .._io import atomic_output, write_png
+from .._io import OwnedFolder, atomic_output, write_png
 from ..data import open as open_dataset
 from ..data import sim
 from ..models.checkpoint import load_model
@@ -130,8 +130,10 @@ class Pipeline:
 
 
 def reproduce(output: str | os.PathLike, preset: str = "small", stages: list[str] | None = None,
-              device: str = "auto", progress: bool = True) -> dict:  # fmt: skip
-    """Runs (or resumes) the whole reproduction into ``output``; returns the stage records."""
+              device: str = "auto", progress: bool = True, force: bool = False) -> dict:  # fmt: skip
+    """Runs (or resumes) the whole reproduction into ``output``; returns the stage records. The
+    folder is reproduce's own (:class:`perceptcore._io.OwnedFolder`): one with other files in it
+    is refused unless ``force``."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
     for s in stages or []:
@@ -141,7 +143,7 @@ def reproduce(output: str | os.PathLike, preset: str = "small", stages: list[str
     if preset == "paper" and not torch.cuda.is_available():
         print("[reproduce] the paper preset trains 256 px models for hours each: it is meant for a GPU")
     out = Path(output)
-    out.mkdir(parents=True, exist_ok=True)
+    OwnedFolder(out, "reproduce", ["stages", "report.md", "report.html"], force)
     pipe = Pipeline(out, stages, progress)
     base = {"preset": dataclasses.asdict(p), "perceptcore": version("perceptcore")}
 

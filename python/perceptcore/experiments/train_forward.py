@@ -15,6 +15,7 @@ The splits are read into memory as uint8 (a 64 px split of 20k frames is 245 MB)
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 from pathlib import Path
 
@@ -27,7 +28,7 @@ from ..models.checkpoint import CONV_LAYOUT, FORWARD_MODELS, build_forward, mode
 from ..models.forward import CGAN, KNNFlow, NearestNeighbor, ReferenceSet
 from ..models.presets import TrunkConfig, trunk_preset
 from .training import (Budget, Split, TrainOptions, autocast, distributed, fit, prepare_run,
-                       resolve_device, seed_everything)
+                       resolve_device, run_lock, seed_everything)
 
 CANDIDATES = 10  # references a training sample draws from
 
@@ -44,8 +45,12 @@ def model_section(model: str, k: int, preset: str, dof: int, image_size: int, re
         if unknown:
             raise ValueError(f"unknown width {', '.join(sorted(unknown))}; widths are fc, bottleneck and channels")
         trunk.update({key: value for key, value in (widths or {}).items() if value is not None})
+        if int(trunk["bottleneck"]) < 1:
+            raise ValueError(f"--bottleneck must be >= 1, got {trunk['bottleneck']}")
         section["trunk"] = TrunkConfig.from_dict(trunk).to_dict()
     if model == "knnflow":
+        if flow_scale is not None and not (math.isfinite(flow_scale) and flow_scale > 0):
+            raise ValueError(f"--flow-scale must be a finite number > 0, got {flow_scale}")
         section["flow_scale"] = flow_scale if flow_scale is not None else image_size / 8
     if model == "gan":
         if not gan_l2 >= 0:
@@ -87,7 +92,7 @@ def train_forward(run_dir: str | os.PathLike, *, data: str | os.PathLike, model:
     data = str(Path(data).resolve())
     budget = Budget(opts.epochs, opts.minutes)
     device = resolve_device(opts.device)
-    with distributed(device) as (dd, device):
+    with distributed(device) as (dd, device), run_lock(run, dd):
         seed_everything(opts.seed)
         train = Split(data, "train")
         val = Split(data, "val", opts.max_val)

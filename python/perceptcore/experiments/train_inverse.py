@@ -17,11 +17,11 @@ import torch
 import torch.nn.functional as F
 from torch.nn.parallel import DistributedDataParallel
 
-from .._io import write_results
+from .._io import results_folder, write_results
 from ..models.checkpoint import CONV_LAYOUT, build_inverse, load_model
 from ..models.inverse import InverseCNN, InverseConfig, inverse_preset
 from .training import (Budget, Split, TrainOptions, autocast, distributed, fit, prepare_run,
-                       resolve_device, seed_everything)  # fmt: skip
+                       resolve_device, run_lock, seed_everything)  # fmt: skip
 
 
 def inverse_section(preset: str, dof: int, image_size: int, dropout: float | None = None,
@@ -46,7 +46,7 @@ def train_inverse(run_dir: str | os.PathLike, *, data: str | os.PathLike, preset
     data = str(Path(data).resolve())
     budget = Budget(opts.epochs, opts.minutes)
     device = resolve_device(opts.device)
-    with distributed(device) as (dd, device):
+    with distributed(device) as (dd, device), run_lock(run, dd):
         seed_everything(opts.seed)
         train = Split(data, train_splits)
         val = Split(data, "val", opts.max_val)
@@ -109,9 +109,8 @@ def evaluate_inverse(run_dir: str | os.PathLike, data: str | os.PathLike, output
     names = config["joint_names"]
     table = {"run": str(run_dir), "data": str(data), "split": split, "frames": len(frames),
              "joint_names": names, "rmse_deg": rmse}  # fmt: skip
-    out = Path(output)
-    out.mkdir(parents=True, exist_ok=True)
-    write_results(out, "table", table, inverse_table_markdown(table))
+    with results_folder(output) as folder:
+        write_results(folder, "table", table, inverse_table_markdown(table))
     return table
 
 

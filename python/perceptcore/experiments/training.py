@@ -11,7 +11,7 @@ import os
 import random
 import time
 from collections.abc import Callable
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,8 +20,9 @@ import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
+from .._io import folder_lock
 from ..data import open as open_dataset
-from ..models.checkpoint import load_weights, read_config, save_run
+from ..models.checkpoint import CHECKPOINT, read_checkpoint, save_run
 
 
 PRECISIONS = ("fp32", "bf16")
@@ -49,6 +50,13 @@ class TrainOptions:
             raise ValueError(f"--precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
         if self.batch_size < 1:
             raise ValueError(f"--batch-size must be >= 1, got {self.batch_size}")
+        if not (math.isfinite(self.lr) and self.lr > 0):
+            raise ValueError(f"--lr must be a finite number > 0, got {self.lr}")
+        if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
+            raise ValueError(f"--weight-decay must be a finite number >= 0, got {self.weight_decay}")
+        if self.minutes is not None and not (math.isfinite(self.minutes) and self.minutes > 0):
+            raise ValueError(f"--minutes must be a finite number > 0, got {self.minutes}")
+        resolve_device(self.device)
         if self.tensorboard:
             TensorBoard.check_available()
 
@@ -88,7 +96,12 @@ def resolve_device(name: str) -> torch.device:
     """``auto``: CUDA when present, else CPU; ``cuda`` without CUDA is an error."""
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    device = torch.device(name)
+    try:
+        device = torch.device(name)
+    except RuntimeError:
+        raise ValueError(f"--device {name!r} is not a device; use auto, cpu, cuda or cuda:N") from None
+    if device.type not in ("cpu", "cuda"):
+        raise ValueError(f"--device {name!r}: perceptcore runs on cpu or cuda")
     if device.type == "cuda" and not torch.cuda.is_available():
         raise ValueError(f"--device {name}: this torch has no CUDA device (use --device auto or cpu)")
     return device
@@ -247,6 +260,12 @@ class TensorBoard:
             self.writer.close()
 
 
+def run_lock(run: Path, dd: Distributed):
+    """The run folder's lock (:func:`perceptcore._io.folder_lock`), held by the process that
+    writes the run (rank 0 under torchrun): a second command that would write it fails at once."""
+    return folder_lock(run) if dd.main else nullcontext()
+
+
 def prepare_run(run: Path, config: dict, net: torch.nn.Module, optimizers: dict, resume: bool) -> dict:
     """The config to train on: the fresh one, or (``resume``) the stored run's, after checking
     that it is the same model on the same data and loading its weights and optimiser states.
@@ -254,21 +273,23 @@ def prepare_run(run: Path, config: dict, net: torch.nn.Module, optimizers: dict,
     for opt in optimizers.values():
         for group in opt.param_groups:
             group["initial_lr"] = group["lr"]
-    if resume and (run / "config.json").is_file():
-        stored = read_config(run)
+    for stale in run.glob(".*.tmp*"):  # a killed writer's temporaries (the caller holds the run's lock)
+        stale.unlink()
+    if resume and (run / CHECKPOINT).is_file():
+        checkpoint = read_checkpoint(run)
+        stored = checkpoint["config"]
         for key in ("model", "data"):
             if stored.get(key) != json.loads(json.dumps(config[key])):  # as stored: tuples become lists
                 raise ValueError(f"--resume: the run in {str(run)!r} has a different {key} ({stored.get(key)!r})")
-        net.load_state_dict(load_weights(run))
-        if optimizers:
-            states = load_weights(run, "optimizer.pt")
-            for name, opt in optimizers.items():
-                opt.load_state_dict(states[name])
+        net.load_state_dict(checkpoint["weights"])
+        for name, opt in optimizers.items():
+            opt.load_state_dict(checkpoint["optimizers"][name])
         stored["train"] = config["train"]
         return stored
     if resume:
-        raise FileNotFoundError(f"--resume: {str(run)!r} has no run to resume")
-    if (run / "config.json").is_file():
+        old = " (a run written by an older perceptcore, without one)" if (run / "config.json").is_file() else ""
+        raise FileNotFoundError(f"--resume: {str(run)!r} has no {CHECKPOINT} to resume{old}")
+    if (run / "config.json").is_file() or (run / CHECKPOINT).is_file():
         raise FileExistsError(f"{str(run)!r} already holds a run; pass --resume to continue it or pick a new folder")
     return config
 

@@ -1,6 +1,8 @@
-"""Run folders: a model's weights (``weights.pt``, tensors only, loadable with
-``weights_only=True``), the optimiser state for resuming (``optimizer.pt``) and ``config.json``
-(what the model is, which data it learned from, how it was trained, how far it got).
+"""Run folders: ``checkpoint.pt``, one file with the weights, the optimiser states and the config
+(what ``--resume`` reads: it is replaced atomically, so a kill at any moment leaves the previous
+checkpoint or the new one, never a mix), and two exports of it written after it: ``weights.pt``
+(tensors only) and ``config.json`` (what the model is, which data it learned from, how it was
+trained, how far it got). Every file loads with ``torch.load(weights_only=True)`` or as JSON.
 
 A k-NN model's reference images are not copied into the run: ``config.json`` names the dataset
 and split they come from, and :func:`load_model` reopens them (``data=`` points elsewhere when the
@@ -21,6 +23,7 @@ from .inverse import InverseCNN, InverseConfig
 from .presets import TrunkConfig
 
 FORWARD_MODELS = ("knnflow", "deconv", "gan", "nn")
+CHECKPOINT = "checkpoint.pt"
 # Convolution weights in channels-last layout: 1.4-1.7x the training samples/s of the default
 # layout for the small preset on this 2-core CPU, with the same outputs (to float rounding).
 CONV_LAYOUT = torch.channels_last
@@ -61,15 +64,25 @@ def _write_json(path: Path, payload: dict) -> None:
 
 def save_run(run_dir: str | os.PathLike, model: torch.nn.Module, config: dict,
              optimizers: dict[str, torch.optim.Optimizer] | None = None) -> None:  # fmt: skip
-    """Writes weights, optimiser states and config (each file replaced atomically)."""
+    """Writes the checkpoint, then its exports (each file replaced atomically)."""
     run = Path(run_dir)
     run.mkdir(parents=True, exist_ok=True)
+    weights = model.state_dict()
+    plain = json.loads(json.dumps(config))  # tuples as lists, as config.json has them
+    with atomic_output(run / CHECKPOINT) as tmp:
+        torch.save({"weights": weights, "optimizers": {name: opt.state_dict() for name, opt in (optimizers or {}).items()},
+                    "config": plain}, tmp)  # fmt: skip
     with atomic_output(run / "weights.pt") as tmp:
-        torch.save(model.state_dict(), tmp)
-    if optimizers:
-        with atomic_output(run / "optimizer.pt") as tmp:
-            torch.save({name: opt.state_dict() for name, opt in optimizers.items()}, tmp)
-    _write_json(run / "config.json", config)
+        torch.save(weights, tmp)
+    _write_json(run / "config.json", plain)
+
+
+def read_checkpoint(run_dir: str | os.PathLike) -> dict:
+    """The run's checkpoint: {"weights", "optimizers", "config"}."""
+    checkpoint = load_weights(run_dir, CHECKPOINT)
+    if not isinstance(checkpoint, dict) or set(checkpoint) != {"weights", "optimizers", "config"}:
+        raise ValueError(f"{str(Path(run_dir) / CHECKPOINT)!r} is not a perceptcore checkpoint")
+    return checkpoint
 
 
 def read_config(run_dir: str | os.PathLike) -> dict:
