@@ -104,5 +104,10 @@ def test_track_stops(tmp_path, runs_and_footage, signum):
 def test_export_stops(tmp_path, runs_and_footage, signum):
     d = runs_and_footage
     args = ["export", "--forward", str(d / "knn"), "--inverse", str(d / "inv"), "-o", str(tmp_path / "m.pcm")]
-    code, err = interrupt(args, tmp_path, signum, random.Random(signum).uniform(2.0, 4.0), "")
+    code, err = interrupt(args, tmp_path, signum, random.Random(signum).uniform(0.0, 0.5), "calibrate pixel noise")
+    if (tmp_path / "m.pcm").exists():  # the signal came after the file was in place: it is whole
+        import perceptcore
+
+        assert perceptcore.load(tmp_path / "m.pcm").forward is not None
+        return
     check(code, err, signum, tmp_path)

@@ -124,7 +124,7 @@ def run_demo(output: str | os.PathLike, options: DemoOptions | None = None, forc
     stage("evaluate", t)
 
     t = time.monotonic()
-    export_model(out / "demo_robot.pcm", forward_run=forward_run, inverse_run=inverse_run)
+    export_model(out / "demo_robot.pcm", forward_run=forward_run, inverse_run=inverse_run, progress=opts.progress)
     stage("export the model file", t)
 
     t = time.monotonic()

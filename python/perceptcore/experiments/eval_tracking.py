@@ -84,7 +84,7 @@ def track_experiment(inverse_run: str | os.PathLike, forward_runs: list[str | os
         val = Split(config["data"], "val", NOISE_FRAMES)
         seen = open_dataset(config["data"], split="train").states.double()
         bounds = (seen.min(0).values, seen.max(0).values) if bounded else None
-        for blur, (noise, fit) in zip(blurs, pixel_noise(model, val, rank, blurs, calibrate)):
+        for blur, (noise, fit) in zip(blurs, pixel_noise(model, val, rank, blurs, calibrate, progress)):
             name = config["name"] + (f", blur {blur:g}px" if blur else "")
             calibration.append({"forward": name, "calibrated": calibrate, **fit})
             forwards.append((name, model, noise, blur, bounds))

@@ -57,7 +57,8 @@ def _training_range(data: str, splits: tuple[str, ...]) -> tuple[np.ndarray, np.
 
 def export_model(output: str | os.PathLike, *, forward_run: str | os.PathLike | None = None,
                  inverse_run: str | os.PathLike | None = None, data: str | os.PathLike | None = None,
-                 rank: int = 16, gamma: float | None = None, device: str = "cpu") -> PerceptModel:  # fmt: skip
+                 rank: int = 16, gamma: float | None = None, device: str = "cpu",
+                 progress: bool = True) -> PerceptModel:  # fmt: skip
     """Writes the model file ``output`` from a forward run, an inverse run or both; returns it."""
     if forward_run is None and inverse_run is None:
         raise ValueError("give --forward RUN, --inverse RUN or both")
@@ -76,7 +77,7 @@ def export_model(output: str | os.PathLike, *, forward_run: str | os.PathLike | 
             raise ValueError(f"forward run {str(forward_run)!r} is 1-NN, which is piecewise constant in the state: "
                              "a tracker cannot use it; export a k-NN-FLOW, DECONV or GAN run")  # fmt: skip
         store = str(data or config["data"])
-        noise, fit = pixel_noise(forward, Split(store, "val", NOISE_FRAMES), rank)[0]
+        noise, fit = pixel_noise(forward, Split(store, "val", NOISE_FRAMES), rank, progress=progress)[0]
         parts.update(forward=forward, forward_config=config["model"], pixel_noise=noise)
         info["provenance"]["forward"] = {"run": str(Path(forward_run).resolve()), "name": config["name"],
                                          "data": store, "epochs": config["epoch"], "seconds": config["seconds"]}  # fmt: skip
