@@ -33,7 +33,6 @@ from perceptcore.experiments.track import track_footage
 from perceptcore.experiments.training import cpu_name
 from perceptcore.modelfile import PerceptModel
 from perceptcore.models import InverseCNN, KNNFlow, ReferenceSet, inverse_preset, trunk_preset
-from perceptcore.models.checkpoint import model_name
 from perceptcore.models.inverse import InverseConfig
 from perceptcore.tracking import fit_pixel_noise
 
@@ -58,7 +57,6 @@ def model_file(path: Path, size: int, references: int) -> Path:
                  forward_config=forward_config, inverse=inverse.eval(), inverse_config=inverse_config,
                  pixel_noise=noise, inverse_covariance=torch.eye(n, dtype=torch.float64) * np.radians(3) ** 2,
                  robot="random weights").save(path)  # fmt: skip
-    assert model_name(forward_config) == "2-NN-FLOW"
     return path
 
 

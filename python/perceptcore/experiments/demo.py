@@ -60,9 +60,9 @@ class DemoOptions:
             raise ValueError(f"--frames must be >= 100 (the splits need frames of each kind), got {self.frames}")
         if self.track_frames < 2:
             raise ValueError(f"--track-frames must be >= 2, got {self.track_frames}")
-        for name, minutes in (("--minutes", self.forward_minutes), ("--minutes", self.inverse_minutes)):
+        for minutes in (self.forward_minutes, self.inverse_minutes):
             if not (math.isfinite(minutes) and minutes > 0):
-                raise ValueError(f"{name} must be a finite number > 0, got {minutes}")
+                raise ValueError(f"--minutes must be a finite number > 0, got {minutes}")
         if self.workers < 1 or not 1 <= self.supersample <= 8:
             raise ValueError(f"--workers must be >= 1 and supersample in [1, 8], got {self.workers}, {self.supersample}")
 
