@@ -71,7 +71,7 @@ def forward_run(folder: Path, data: Path, model: str, k: int, args: argparse.Nam
     run = folder / f"{model}{k}"
     if not (run / "config.json").is_file():
         options = TrainOptions(minutes=args.minutes, precision=precision(args))
-        train_forward(run, data=data, model=model, k=k, preset="small", options=options)
+        train_forward(run, data=data, model=model, k=k, preset="small", paint=False, options=options)
     return run
 
 

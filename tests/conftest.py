@@ -43,6 +43,24 @@ def error_line(capsys):
     return read
 
 
+@pytest.fixture
+def failing_cli(capsys, error_line):
+    """Runs the CLI on arguments it must refuse: returns its exit status (1 for perceptcore's
+    own errors, 2 for argparse's) and the error text, checked to carry no traceback."""
+    from perceptcore.cli import main
+
+    def run(args) -> tuple[int, str]:
+        try:
+            code = main(args)
+        except SystemExit as exit:  # argparse's own errors
+            err = capsys.readouterr().err
+            assert "Traceback" not in err, err
+            return exit.code, err
+        return code, error_line()
+
+    return run
+
+
 @pytest.fixture(scope="session")
 def write_image_bag():
     """Writes an image-only ROS 2 bag (MCAP) of RGB frames [T, H, W, 3] with rosbags; the
@@ -68,3 +86,38 @@ def write_image_bag():
         return stamps
 
     return write
+
+
+_BOX_ARM = """<?xml version="1.0"?>
+<robot name="box_arm">
+  <material name="orange"><color rgba="0.9 0.5 0.1 1"/></material>
+  <material name="grey"><color rgba="0.3 0.3 0.35 1"/></material>
+  <link name="base"><inertial><mass value="1"/><inertia ixx="1" ixy="0" ixz="0" iyy="1" iyz="0" izz="1"/></inertial>
+    <visual><geometry><box size="0.2 0.2 0.1"/></geometry><material name="grey"/></visual>
+    <collision><geometry><box size="0.2 0.2 0.1"/></geometry></collision></link>
+  <link name="upper"><inertial><mass value="1"/><inertia ixx="1" ixy="0" ixz="0" iyy="1" iyz="0" izz="1"/></inertial>
+    <visual><origin xyz="0 0 0.2"/><geometry><box size="0.05 0.05 0.4"/></geometry>
+    <material name="orange"/></visual></link>
+  <link name="fore"><inertial><mass value="1"/><inertia ixx="1" ixy="0" ixz="0" iyy="1" iyz="0" izz="1"/></inertial>
+    <visual><origin xyz="0 0 0.16"/><geometry><box size="0.04 0.04 0.32"/></geometry>
+    <material name="grey"/></visual></link>
+  <link name="hand"><inertial><mass value="1"/><inertia ixx="1" ixy="0" ixz="0" iyy="1" iyz="0" izz="1"/></inertial>
+    <visual><origin xyz="0.05 0 0.03"/><geometry><box size="0.12 0.03 0.06"/></geometry>
+    <material name="orange"/></visual></link>
+  <joint name="yaw" type="revolute"><parent link="base"/><child link="upper"/><origin xyz="0 0 0.05"/>
+    <axis xyz="0 0 1"/><limit lower="-2.5" upper="2.5" effort="1" velocity="1"/></joint>
+  <joint name="elbow" type="revolute"><parent link="upper"/><child link="fore"/><origin xyz="0 0 0.4"/>
+    <axis xyz="0 1 0"/><limit lower="-1.5" upper="1.5" effort="1" velocity="1"/></joint>
+  <joint name="wrist" type="continuous"><parent link="fore"/><child link="hand"/><origin xyz="0 0 0.32"/>
+    <axis xyz="0 0 1"/></joint>
+</robot>
+"""
+
+
+@pytest.fixture(scope="session")
+def box_arm(tmp_path_factory):
+    """A URDF of a three-joint arm made of boxes (yaw and elbow revolute, a continuous wrist):
+    a robot that is none of the project's scenes, and quick to render."""
+    path = tmp_path_factory.mktemp("urdf") / "box_arm.urdf"
+    path.write_text(_BOX_ARM)
+    return path

@@ -19,6 +19,7 @@ import threading
 import time
 from collections.abc import Sequence
 
+from .data.camera import DEFAULT_FOV, camera_view
 from .data.splits import DEFAULT_SPLITS
 
 USER_ERRORS = (ValueError, TypeError, OSError)
@@ -42,6 +43,28 @@ def _ints(text: str) -> list[int]:
     return values
 
 
+def _point(text: str) -> tuple[float, float, float]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 3 or not all(math.isfinite(v) for v in values):
+        raise argparse.ArgumentTypeError(f"{text!r} is not three finite numbers x,y,z")
+    return values
+
+
+def _joint_range(text: str) -> tuple[str, tuple[float, float]]:
+    name, _, bounds = text.partition("=")
+    lo, _, hi = bounds.partition(":")
+    try:
+        low, high = float(lo), float(hi)
+    except ValueError:
+        low = high = math.nan
+    if not (name.strip() and math.isfinite(low) and math.isfinite(high) and low < high):
+        raise argparse.ArgumentTypeError(f"{text!r} is not NAME=LO:HI with finite LO < HI")
+    return name.strip(), (low, high)
+
+
 def _add_data(commands: argparse._SubParsersAction) -> None:
     data = commands.add_parser("data", help="make, import and inspect datasets (HDF5 stores)")
     sub = data.add_subparsers(dest="action", required=True, metavar="ACTION")
@@ -51,6 +74,14 @@ def _add_data(commands: argparse._SubParsersAction) -> None:
     g.add_argument("--occluder", action="store_true", help="add a static box that hides part of the arm")
     g.add_argument("--urdf", help="your robot's URDF (implies --scene urdf)")
     g.add_argument("--joints", type=_names, help="driven joints of --urdf, comma separated")
+    g.add_argument("--joint-range", action="append", type=_joint_range, default=[], metavar="NAME=LO:HI",
+                   help="sample joint NAME of --urdf in [LO, HI] (radians or metres) instead of its URDF limits; "
+                        "repeatable")  # fmt: skip
+    g.add_argument("--camera-eye", type=_point, metavar="X,Y,Z", help="camera position for --urdf, in metres")
+    g.add_argument("--camera-target", type=_point, metavar="X,Y,Z", help="the point the camera looks at")
+    g.add_argument("--fov", type=float, metavar="DEG", help=f"field of view for --urdf (default {DEFAULT_FOV:g})")
+    g.add_argument("--camera", metavar="FILE", help='a JSON file {"eye": [x, y, z], "target": [x, y, z], "fov": deg}; '
+                   "without any camera option the camera frames the robot over its joint ranges")  # fmt: skip
     g.add_argument("--mode", choices=["uniform", "linear", "smooth"], default="uniform")
     g.add_argument("--n", type=int, default=1000, help="frames, for uniform (default 1000)")
     g.add_argument("--trajectories", type=int, default=10, help="for linear and smooth (default 10)")
@@ -111,8 +142,19 @@ def _print_info(summary: dict) -> None:
         print(f"  also: {', '.join(summary['optional'])}")
     for name, split in summary["splits"].items():
         print(f"  split {name:<9} {split['frames']:>8} frames {split['trajectories']:>7} trajectories")
+    unlimited = summary["source"].get("unlimited_joints", [])
     for name, r in summary["joints"].items():
-        print(f"  joint {name:<24} [{math.degrees(r['min']):8.2f}, {math.degrees(r['max']):8.2f}] deg")
+        note = "  (no URDF limits: sampled over +-180 deg)" if name in unlimited else ""
+        print(f"  joint {name:<24} [{math.degrees(r['min']):8.2f}, {math.degrees(r['max']):8.2f}] deg{note}")
+    extent = summary["robot_extent"]
+    if extent is not None:
+        print(f"  robot: {100 * extent['mean_share']:.1f}% of the pixels on average; its extent spans "
+              f"{100 * extent['span']:.0f}% of the frame; it touches the border in "
+              f"{100 * extent['frames_touching_border']:.1f}% of the frames")  # fmt: skip
+    camera = summary["source"].get("camera")
+    if camera:
+        eye, target = (",".join(f"{v:.3f}" for v in camera[key]) for key in ("eye", "target"))
+        print(f"  camera: eye {eye}, target {target}, fov {camera['fov']:g} deg ({camera.get('placed', 'given')})")
     print(f"  source: {json.dumps(summary['source'], sort_keys=True)}")
 
 
@@ -125,11 +167,15 @@ def _run_data(args: argparse.Namespace) -> None:
 
         if args.urdf and args.scene != "urdf":
             args.scene = "urdf"
+        ranges = dict(args.joint_range)
+        if len(ranges) < len(args.joint_range):
+            raise ValueError("--joint-range gives some joint twice")
         path = sim.generate(args.output, scene=args.scene, mode=args.mode, n=args.n, trajectories=args.trajectories,
                             frames=args.frames, size=args.size, seed=args.seed, workers=args.workers,
                             occluder=args.occluder, urdf=args.urdf, joints=args.joints, splits=args.splits,
-                            max_speed_deg=args.max_speed, fps=args.fps, depth=args.depth,
-                            supersample=args.supersample)  # fmt: skip
+                            max_speed_deg=args.max_speed, fps=args.fps, depth=args.depth, supersample=args.supersample,
+                            view=camera_view(args.camera_eye, args.camera_target, args.fov, args.camera),
+                            fov=args.fov, joint_ranges=ranges)  # fmt: skip
         frames = data.info(path)["frames"]
         seconds = time.perf_counter() - start
         print(f"wrote {path}: {frames} frames in {seconds:.1f} s ({frames / seconds:.1f} frames/s)")
@@ -168,6 +214,9 @@ def _add_train(commands: argparse._SubParsersAction) -> None:
     f.add_argument("--fc", type=_ints, default=None, help="override the preset's FC widths, e.g. 64,128,256,256,512")
     f.add_argument("--bottleneck", type=int, default=None, help="override the channels at 8x8")
     f.add_argument("--channels", type=_ints, default=None, help="override the up-sampling widths, e.g. 32,16,8")
+    f.add_argument("--paint", action=argparse.BooleanOptionalAction, default=True,
+                   help="k-NN-FLOW blends a painted image (a learnt background and what the network paints on it) "
+                        "in with the warped references (default; --no-paint: the paper's model)")  # fmt: skip
     f.add_argument("--gan-l2", type=float, default=1e5,
                    help="weight of the GAN generator's pixel L2 term, relative to its adversarial term (0: pure cGAN)")
     _add_training_options(f)
@@ -472,8 +521,8 @@ def _run_train(args: argparse.Namespace) -> None:
 
         widths = {"fc": args.fc, "bottleneck": args.bottleneck, "channels": args.channels}
         config = train_forward(args.output, data=args.data, model=args.model, k=args.k, preset=args.preset,
-                               flow_scale=args.flow_scale, widths=widths, gan_l2=args.gan_l2, options=options,
-                               resume=args.resume)  # fmt: skip
+                               flow_scale=args.flow_scale, widths=widths, gan_l2=args.gan_l2,
+                               paint=args.paint, options=options, resume=args.resume)  # fmt: skip
     if int(os.environ.get("RANK", "0")) == 0:
         last = config["history"][-1] if config["history"] else {}
         print(f"wrote {args.output}: {config['name']}, {config['epoch']} epochs, {config['seconds']:.0f} s, "

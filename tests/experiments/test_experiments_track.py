@@ -278,17 +278,10 @@ def bad_inputs(tmp_path, model_file, unseen, write_image_bag):
         (["export", "--inverse", "{tmp}/nothing", "-o", "{tmp}/x.pcm"], "is not a run folder"),
     ],
 )  # fmt: skip
-def test_bad_input(bad_inputs, error_line, capsys, args, message):
+def test_bad_input(bad_inputs, failing_cli, args, message):
     tmp = bad_inputs["tmp"]
     before = sorted(p.name for p in tmp.iterdir())
-    filled = [a.format(**bad_inputs) for a in args]
-    try:
-        code = main(filled)
-    except SystemExit as exit:  # argparse's own errors
-        code = exit.code
-        err = capsys.readouterr().err
-        assert "Traceback" not in err and re.search(message, err), err
-    else:
-        assert re.search(message, error_line())
+    code, err = failing_cli([a.format(**bad_inputs) for a in args])
+    assert re.search(message, err), err
     assert code in (1, 2)
     assert sorted(p.name for p in tmp.iterdir()) == before, "nothing is left behind"

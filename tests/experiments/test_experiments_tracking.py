@@ -90,11 +90,11 @@ def test_track_writes_tables_and_plots(tmp_path, runs, smooth, capsys):
     assert results["blur_px"] == [0, 1]
     assert results["bounded"] is True
     calibration = results["noise_calibration"]
-    assert [c["forward"] for c in calibration] == ["2-NN-FLOW", "2-NN-FLOW, blur 1px", "DECONV", "DECONV, blur 1px"]
+    assert [c["forward"] for c in calibration] == ["2-NN-FLOW+paint", "2-NN-FLOW+paint, blur 1px", "DECONV", "DECONV, blur 1px"]
     assert all(c["calibrated"] and c["alpha"] > 0 and len(c["truth_step_rms_deg"]) == 4 for c in calibration)
     labels = [r["label"] for r in results["runs"]]
-    assert labels == ["INVERSE", "EKF(2-NN-FLOW) +10°", "HYBRID(2-NN-FLOW)", "EKF(2-NN-FLOW, blur 1px) +10°",
-                      "HYBRID(2-NN-FLOW, blur 1px)", "EKF(DECONV) +10°", "HYBRID(DECONV)", "EKF(DECONV, blur 1px) +10°",
+    assert labels == ["INVERSE", "EKF(2-NN-FLOW+paint) +10°", "HYBRID(2-NN-FLOW+paint)", "EKF(2-NN-FLOW+paint, blur 1px) +10°",
+                      "HYBRID(2-NN-FLOW+paint, blur 1px)", "EKF(DECONV) +10°", "HYBRID(DECONV)", "EKF(DECONV, blur 1px) +10°",
                       "HYBRID(DECONV, blur 1px)"]  # fmt: skip
     for r in results["runs"]:
         assert r["trajectory"] == 1 and r["frames"] == 8 and r["fps"] > 0 and len(r["rmse_deg"]) == 4
@@ -102,7 +102,7 @@ def test_track_writes_tables_and_plots(tmp_path, runs, smooth, capsys):
     printed = capsys.readouterr().out
     assert "| EKF(DECONV) +10° |" in printed and (out / "results.md").read_text() in printed
     plots = sorted(p.name for p in out.glob("*.png"))
-    assert len(plots) == 9 and {"trajectory1_ekf_2nnflow_10deg.png", "trajectory1_ekf_deconv_blur1px_10deg.png"} <= set(plots)
+    assert len(plots) == 9 and {"trajectory1_ekf_2nnflowpaint_10deg.png", "trajectory1_ekf_deconv_blur1px_10deg.png"} <= set(plots)
     image = cv2.imread(str(out / plots[0]))
     assert image is not None and image.shape[0] > 300 and image.std() > 10
 

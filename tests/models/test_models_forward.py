@@ -88,7 +88,7 @@ def test_jacobian_wrt_state_by_forward_mode(refs):
         torch.testing.assert_close(J[..., 0, j], fd, atol=1e-5, rtol=1e-4)
 
 
-@pytest.mark.parametrize("kind", ["knnflow1", "knnflow2", "knnflow5", "deconv", "gan"])
+@pytest.mark.parametrize("kind", ["knnflow1", "knnflow2", "knnflow5", "knnflow1+paint", "knnflow2+paint", "deconv", "gan"])
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 def test_image_jacobian_matches_jacfwd(refs, kind, dtype):
     # The hand-batched tangents of Trunk.jvp (and the blend's derivative) against torch.func
@@ -97,12 +97,17 @@ def test_image_jacobian_matches_jacfwd(refs, kind, dtype):
     if kind in ("deconv", "gan"):
         model = Deconv(4, trunk) if kind == "deconv" else CGAN(4, trunk, latent=3)
         model.normalizer.fit(refs.states)
-        head = (model.trunk if kind == "deconv" else model.generator).head
+        painter = model.painter if kind == "deconv" else model.generator
+        torch.nn.init.normal_(painter.background)
+        head = painter.trunk.head
     else:
-        model = KNNFlow(4, int(kind[-1]), trunk)
+        model = KNNFlow(4, int(kind[7]), trunk, paint=kind.endswith("+paint"))
         model.set_references(refs)
+        model.start_background(refs)
+        if model.background is not None:
+            torch.nn.init.normal_(model.background)
         head = model.branch.head
-    torch.nn.init.normal_(head.weight, std=0.5)  # flows of a pixel or two, confidences and colours that vary
+    torch.nn.init.normal_(head.weight, std=0.01)  # flows of a pixel or two, confidences and colours that vary
     model = model.to(dtype).to(memory_format=torch.channels_last).eval()
     x = (refs.states[3] + 0.05).to(dtype)
     image, jacobian = model.image_jacobian(x)
@@ -118,7 +123,7 @@ def test_image_jacobian_matches_jacfwd(refs, kind, dtype):
 
 
 def test_trunk_jvp_has_no_rule_for_a_foreign_layer():
-    trunk = Deconv(4, trunk_preset("small", 16)).trunk
+    trunk = Deconv(4, trunk_preset("small", 16)).painter.trunk
     trunk.fc[1] = torch.nn.Tanh()
     with pytest.raises(TypeError, match="no rule for Tanh"):
         trunk.jvp(torch.zeros(1, 4), torch.ones(4, 1, 4))
@@ -243,3 +248,38 @@ def test_bfloat16_autocast_keeps_the_last_layer_float32(refs):
     with torch.autocast("cpu", dtype=torch.bfloat16):
         flow, confidence = knn.flow_and_confidence(x, ref_states)
     assert flow.dtype == confidence.dtype == torch.float32
+
+
+@pytest.mark.parametrize("kind", ["deconv", "gan"])
+def test_runs_saved_before_the_painter_had_a_background_load_unchanged(kind):
+    # Such runs stored the trunk's weights at trunk.* (DECONV) or generator.* (GAN) and painted
+    # sigmoid(trunk(x)): the same as a painter with a zero background.
+    config = trunk_preset("small", 16)
+    source = Deconv(4, config) if kind == "deconv" else CGAN(4, config)
+    old_prefix, new_prefix = ("trunk.", "painter.trunk.") if kind == "deconv" else ("generator.", "generator.trunk.")
+    old = {key.replace(new_prefix, old_prefix): value for key, value in source.state_dict().items()
+           if not key.endswith("background")}  # fmt: skip
+    assert any(key.startswith(f"{old_prefix}fc.") for key in old)
+    loaded = Deconv(4, config) if kind == "deconv" else CGAN(4, config)
+    torch.nn.init.normal_((loaded.painter if kind == "deconv" else loaded.generator).background)
+    loaded.load_state_dict(old)
+    x = torch.randn(3, 4)
+    torch.testing.assert_close(loaded.predict(x), source.predict(x), rtol=0, atol=0)
+
+
+def test_painting_knnflow_starts_with_the_reference_median_and_can_take_over(refs):
+    model = KNNFlow(4, 2, trunk_preset("small", 32), paint=True)
+    model.set_references(refs)
+    model.start_background(refs)
+    median = refs.images.float().median(dim=0).values.permute(2, 0, 1) / 255
+    torch.testing.assert_close(torch.sigmoid(model.background.detach()), median.clamp(0.01, 0.99))
+    x = refs.states[:3] + 0.05
+    torch.nn.init.zeros_(model.branch.head.weight)  # untrained, without the head's symmetry-breaking noise
+    ref_states, ref_images = refs.gather(refs.neighbours(x, 2), torch.device("cpu"))
+    # The two nearest references and the background, weighed evenly.
+    torch.testing.assert_close(model.predict(x), (ref_images.sum(1) + median.clamp(0.01, 0.99)) / 3)
+    with torch.no_grad():
+        model.branch.head.bias[3] = 30.0  # the painted image's logit
+        model.branch.head.bias[4] = 2.0  # and more red
+    painted = torch.sigmoid(model.background + torch.tensor([2.0, 0.0, 0.0]).view(3, 1, 1)).detach()
+    torch.testing.assert_close(model.predict(x), painted.expand(3, -1, -1, -1), atol=1e-3, rtol=0)

@@ -4,7 +4,8 @@
 joints driven, the paper's 4-dof WAM analogue. ``dual6``: two such arms side by side, the first
 three joints of each, the 6-dof PR2 analogue. ``occluder=True`` adds a static box that hides part
 of the arm in some poses. ``scene="urdf"`` loads a user's robot, drives the named joints and
-places the camera to see its whole workspace.
+places the camera where the user says or, by default, where it frames the robot's pixels over
+the joint ranges (:mod:`perceptcore.data.camera`).
 
 Joints are sampled within scene ranges (inside the joint limits) chosen so that the arm stays in
 view and above the table; poses in which a robot touches the table, the occluder or the other
@@ -24,6 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .camera import DEFAULT_FOV, View, check_fov, frame_robot
+
 KUKA = "kuka_iiwa/model.urdf"
 SCENES = ("arm4", "dual6", "urdf")
 NEAR, FAR = 0.05, 10.0
@@ -39,6 +42,7 @@ class RobotSpec:
     high: tuple[float, ...] | None = None
     prefix: str = ""  # prepended to joint names in the store (two arms of one model)
     base_yaw: float = 0.0
+    ranges: tuple[tuple[str, float, float], ...] = ()  # (joint, low, high) in place of its URDF limits
 
 
 @dataclass(frozen=True)
@@ -58,8 +62,14 @@ TABLE_TOP = 0.626  # height of pybullet_data's table/table.urdf
 _KUKA_JOINTS = tuple(f"lbr_iiwa_joint_{i}" for i in range(1, 8))
 
 
-def make_scene(name: str, *, occluder: bool = False, urdf: str | None = None, joints: list[str] | None = None) -> SceneSpec:
-    """The scene called ``name`` (arm4, dual6, or urdf with ``urdf`` and ``joints``)."""
+def make_scene(name: str, *, occluder: bool = False, urdf: str | None = None, joints: list[str] | None = None,
+               view: View | None = None, fov: float | None = None,
+               joint_ranges: dict[str, tuple[float, float]] | None = None) -> SceneSpec:  # fmt: skip
+    """The scene called ``name`` (arm4, dual6, or urdf with ``urdf`` and ``joints``). For urdf,
+    ``view`` places the camera (else it frames the robot, at ``fov`` degrees) and
+    ``joint_ranges`` (name -> (low, high)) replaces joints' URDF limits."""
+    if name != "urdf" and (view is not None or fov is not None or joint_ranges):
+        raise ValueError(f"the camera and joint-range options are for --urdf robots; scene {name!r} has its own")
     if name == "arm4":
         arm = RobotSpec(KUKA, (0.0, 0.0, TABLE_TOP), _KUKA_JOINTS[:4], (-1.5, -1.0, -1.5, -1.8), (1.5, 1.0, 1.5, 1.8))
         return SceneSpec("arm4", (arm,), True, occluder, (1.8, 0.4, 1.5), (0.0, 0.0, 1.28))
@@ -74,8 +84,18 @@ def make_scene(name: str, *, occluder: bool = False, urdf: str | None = None, jo
             raise ValueError("scene 'urdf' needs --urdf FILE and --joints a,b,c")
         if not Path(urdf).is_file():
             raise FileNotFoundError(f"--urdf {urdf!r} does not exist")
-        return SceneSpec("urdf", (RobotSpec(str(Path(urdf).resolve()), (0.0, 0.0, 0.0), tuple(joints)),), False,
-                         occluder, None, None, fov=50.0)  # fmt: skip
+        ranges = tuple((joint, float(lo), float(hi)) for joint, (lo, hi) in (joint_ranges or {}).items())
+        for joint, lo, hi in ranges:
+            if joint not in joints:
+                raise ValueError(f"--joint-range {joint}: not one of the driven --joints ({', '.join(joints)})")
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+                raise ValueError(f"--joint-range {joint}={lo:g}:{hi:g}: needs finite LO < HI")
+        robot = RobotSpec(str(Path(urdf).resolve()), (0.0, 0.0, 0.0), tuple(joints), ranges=ranges)
+        if view is None:
+            fov = DEFAULT_FOV if fov is None else fov
+            check_fov(fov)
+            return SceneSpec("urdf", (robot,), False, occluder, None, None, fov=fov)
+        return SceneSpec("urdf", (robot,), False, occluder, view.eye, view.target, fov=view.fov)
     raise ValueError(f"unknown scene {name!r}; choose one of {', '.join(SCENES)}")
 
 
@@ -117,6 +137,7 @@ class Renderer:
         if spec.table:
             self.obstacles.append(p.loadURDF("table/table.urdf", [0, 0, 0], useFixedBase=True))
         self.robots, self.joint_ids, names, low, high = [], [], [], [], []
+        self.unlimited: list[str] = []  # joints without URDF limits, sampled over [-pi, pi]
         for robot in spec.robots:
             try:
                 body = p.loadURDF(robot.urdf, robot.base, p.getQuaternionFromEuler([0, 0, robot.base_yaw]),
@@ -133,8 +154,12 @@ class Renderer:
                 self.joint_ids.append((body, by_name[joint]))
                 names.append(robot.prefix + joint)
                 lo, hi = info[8], info[9]
-                if not lo < hi:  # a continuous joint has no limits
+                given = {name: (a, b) for name, a, b in robot.ranges}
+                if joint in given:
+                    lo, hi = given[joint]
+                elif not lo < hi:  # a continuous joint has no limits
                     lo, hi = -math.pi, math.pi
+                    self.unlimited.append(robot.prefix + joint)
                 low.append(lo)
                 high.append(hi)
             if robot.low is not None:
@@ -143,37 +168,31 @@ class Renderer:
             self.robots.append(body)
         self.joint_names = names
         self.low, self.high = np.array(low, np.float64), np.array(high, np.float64)
-        if spec.eye is None:
-            self.eye, self.target = self._place_camera()
-        else:
-            self.eye, self.target = np.array(spec.eye), np.array(spec.target)
+        if spec.name == "urdf":
+            self._stand_on_floor()
+        self.view_spec = View(spec.eye, spec.target, spec.fov) if spec.eye is not None else frame_robot(self, spec.fov)
+        self.eye, self.target = np.array(self.view_spec.eye), np.array(self.view_spec.target)
         self.occluder = None
         if spec.occluder:
             shape = p.createVisualShape(p.GEOM_BOX, halfExtents=spec.occluder_half, rgbaColor=[0.35, 0.55, 0.3, 1])
             collision = p.createCollisionShape(p.GEOM_BOX, halfExtents=spec.occluder_half)
-            pose = spec.occluder_pose if spec.eye is not None else tuple(0.55 * self.eye + 0.45 * self.target)
+            pose = spec.occluder_pose if spec.name != "urdf" else tuple(0.55 * self.eye + 0.45 * self.target)
             self.occluder = p.createMultiBody(0, collision, shape, pose)
             self.obstacles.append(self.occluder)
         self.view = p.computeViewMatrix(self.eye.tolist(), self.target.tolist(), [0, 0, 1])
         self.projection = p.computeProjectionMatrixFOV(spec.fov, 1.0, NEAR, FAR)
 
-    def _place_camera(self) -> tuple[np.ndarray, np.ndarray]:
-        """Looks at the workspace's bounding sphere (from poses spread over the ranges) from the
-        front, a little from the side and above, at a distance where the sphere fills the view."""
-        rng = np.random.default_rng(0)
-        points = []
-        for state in rng.uniform(self.low, self.high, (64, len(self.low))):
-            self.set_state(state)
-            for body in self.robots:
-                for link in range(-1, self.p.getNumJoints(body)):
-                    lo, hi = self.p.getAABB(body, link)
-                    points += [lo, hi]
-        points = np.array(points)
-        centre = (points.min(0) + points.max(0)) / 2
-        radius = float(np.linalg.norm(points - centre, axis=1).max())
-        direction = np.array([1.0, 0.25, 0.35]) / np.linalg.norm([1.0, 0.25, 0.35])
-        distance = radius / math.sin(math.radians(self.spec.fov) / 2)
-        return centre + distance * direction, centre
+    def _stand_on_floor(self) -> None:
+        """Lifts a user's robot whose lowest point in its mid-range pose is under the floor (a
+        quadruped whose base frame is in its trunk) so that it stands on the floor there; an
+        arm whose base is on the floor stays where it is."""
+        self.set_state((self.low + self.high) / 2)
+        for body in self.robots:
+            lowest = min(self.p.getAABB(body, link)[0][2] for link in range(-1, self.p.getNumJoints(body)))
+            if lowest < 0:
+                position, orientation = self.p.getBasePositionAndOrientation(body)
+                self.p.resetBasePositionAndOrientation(body, [position[0], position[1], position[2] - lowest],
+                                                       orientation)  # fmt: skip
 
     @property
     def dof(self) -> int:
@@ -281,6 +300,12 @@ def renderer_for(attrs: dict, size: int | None = None) -> Renderer | None:
     source = attrs.get("source", {})
     if source.get("generator") != "perceptcore data generate":
         return None
+    user = {}
+    if source["scene"] == "urdf" and "camera" in source:
+        camera = {key: source["camera"][key] for key in ("eye", "target", "fov")}
+        user = {"view": View.from_dict(camera), "joint_ranges": source["joint_ranges"]}
+    elif source["scene"] == "urdf":  # written before the camera was recorded: its matrices say where it was
+        user = {"view": View.from_matrices(np.asarray(attrs["camera_intrinsics"]), np.asarray(attrs["camera_extrinsics"]))}
     spec = make_scene(source["scene"], occluder=bool(source.get("occluder")), urdf=source.get("urdf"),
-                      joints=source.get("joints"))  # fmt: skip
+                      joints=source.get("joints"), **user)  # fmt: skip
     return Renderer(spec, int(size if size is not None else source["size"]), int(source.get("supersample", 1)))

@@ -11,10 +11,12 @@ is deterministic, so the same arguments give the same bytes with any number of w
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 import multiprocessing
 import os
 import signal
+import sys
 import threading
 from importlib.metadata import version
 from pathlib import Path
@@ -22,6 +24,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from .camera import RobotExtent, View
 from .scenes import Renderer, SceneSpec, make_scene
 from .splits import DEFAULT_SPLITS, assign_splits, parse_splits
 from .store import StoreWriter
@@ -29,6 +32,7 @@ from .store import StoreWriter
 MODES = ("uniform", "linear", "smooth")
 CHUNK = 16  # frames per rendering task
 MAX_TRIES = 1000
+SMALL_ROBOT = 0.03  # mean share of robot pixels below which data generate warns
 
 
 def free_state(renderer: Renderer, rng: np.random.Generator) -> np.ndarray:
@@ -129,6 +133,14 @@ def _worker_signals():
         signal.signal(signal.SIGTERM, terminate)
 
 
+def _warn_if_small(extent: dict) -> None:
+    if extent["mean_share"] < SMALL_ROBOT:
+        print(f"warning: the robot covers {100 * extent['mean_share']:.1f}% of the pixels on average (its extent "
+              f"spans {100 * extent['span']:.0f}% of the frame); models learn a small robot poorly: narrow the "
+              f"sampled motion with --joint-range NAME=LO:HI or frame it closer with --camera-eye, --camera-target "
+              f"and --fov", file=sys.stderr)  # fmt: skip
+
+
 def _render_chunk(states: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     assert _worker_renderer is not None, "_init_worker has not run in this process"
     return _render_all(_worker_renderer, states)
@@ -153,13 +165,19 @@ def generate(
     fps: float = 30.0,
     depth: bool = False,
     supersample: int = 1,
+    view: View | None = None,
+    fov: float | None = None,
+    joint_ranges: dict[str, tuple[float, float]] | None = None,
     progress: bool = True,
 ) -> Path:
     """Renders a simulated dataset into the store at ``out`` and returns its path.
 
     ``n`` frames for ``uniform``; ``trajectories`` x ``frames`` at ``fps`` for ``linear`` and
     ``smooth``. Masks are always stored, depth with ``depth=True``. ``supersample`` f > 1
-    averages f x f colour samples per pixel (see :meth:`Renderer.render`). See the module docstring.
+    averages f x f colour samples per pixel (see :meth:`Renderer.render`). For a URDF robot,
+    ``view`` places the camera (default: it frames the robot, at ``fov`` degrees) and
+    ``joint_ranges`` replaces joints' URDF limits. A robot covering less than ``SMALL_ROBOT`` of
+    the pixels on average draws a warning on stderr. See the module docstring.
     """
     if mode not in MODES:
         raise ValueError(f"unknown mode {mode!r}; choose one of {', '.join(MODES)}")
@@ -173,8 +191,10 @@ def generate(
     if not (max_speed_deg > 0 and fps > 0):
         raise ValueError(f"--max-speed and --fps must be > 0, got {max_speed_deg} and {fps}")
     split_sizes = parse_splits(splits)
-    spec = make_scene(scene, occluder=occluder, urdf=urdf, joints=joints)
+    spec = make_scene(scene, occluder=occluder, urdf=urdf, joints=joints, view=view, fov=fov, joint_ranges=joint_ranges)
     renderer = Renderer(spec, size, supersample)
+    placed = renderer.view_spec
+    spec = dataclasses.replace(spec, eye=placed.eye, target=placed.target, fov=placed.fov)  # workers skip the placing
     try:
         rng = np.random.default_rng(seed)
         states, trajectory, time = sample_states(renderer, mode, rng, n=n, trajectories=trajectories, frames=frames,
@@ -185,6 +205,10 @@ def generate(
             "pybullet": version("pybullet"),
             "scene": scene, "mode": mode, "occluder": occluder, "size": size, "seed": seed,
             "splits": splits, "depth": depth, "urdf": urdf, "joints": joints, "supersample": supersample,
+            "camera": {**placed.to_dict(), "placed": "scene" if scene != "urdf" else "given" if view else "framed"},
+            "joint_ranges": {name: [float(lo), float(hi)] for name, lo, hi in zip(renderer.joint_names, renderer.low,
+                                                                                 renderer.high)},
+            "unlimited_joints": renderer.unlimited,
             **({"n": n} if mode == "uniform" else {"trajectories": trajectories, "frames": frames,
                                                     "fps": fps, "max_speed_deg": max_speed_deg}),
         }  # fmt: skip
@@ -208,7 +232,9 @@ def generate(
                 tqdm(total=len(states), unit="frame", desc=f"render {scene} {mode}", disable=not progress) as bar,
             ):  # fmt: skip
                 start = 0
+                extent = RobotExtent()
                 for chunk, (rgb, masks, dep) in zip(chunks, results):
+                    extent.add(masks)
                     stop = start + len(chunk)
                     batch = {"images": rgb, "states": chunk.astype(np.float32), "trajectory": trajectory[start:stop],
                              "time": time[start:stop], "masks": masks}  # fmt: skip
@@ -217,7 +243,9 @@ def generate(
                     writer.append(**batch)
                     bar.update(len(chunk))
                     start = stop
-                return writer.close(assign_splits(trajectory, split_sizes, seed))
+                path = writer.close(assign_splits(trajectory, split_sizes, seed))
+            _warn_if_small(extent.summary())
+            return path
         finally:
             if pool is not None:
                 pool.terminate()

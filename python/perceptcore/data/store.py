@@ -330,7 +330,10 @@ def open(path: str | os.PathLike, split: str | None = None) -> PerceptDataset:  
 
 
 def info(path: str | os.PathLike) -> dict:
-    """A summary of a store: frames, trajectories, splits, joint ranges, image size, attributes."""
+    """A summary of a store: frames, trajectories, splits, joint ranges, image size, attributes,
+    and, where it has masks, how it frames the robot (:class:`~perceptcore.data.camera.RobotExtent`)."""
+    from .camera import RobotExtent
+
     with _open_h5(path) as f:
         attrs = _attrs(f)
         states = f["states"][()]
@@ -339,6 +342,12 @@ def info(path: str | os.PathLike) -> dict:
         for name in f["splits"] if "splits" in f else []:
             rows = f["splits"][name][()]
             splits[name] = {"frames": len(rows), "trajectories": len(np.unique(trajectory[rows]))}
+        extent = None
+        if "masks" in f:
+            accumulate = RobotExtent()
+            for start in range(0, len(f["masks"]), 1024):
+                accumulate.add(f["masks"][start : start + 1024])
+            extent = accumulate.summary()
         return {
             "path": str(path),
             "frames": len(states),
@@ -352,6 +361,7 @@ def info(path: str | os.PathLike) -> dict:
             },
             "splits": splits,
             "optional": [name for name in ("masks", "depth") if name in f],
+            "robot_extent": extent,
             "schema_version": int(attrs["schema_version"]),
             "source": attrs["source"],
         }

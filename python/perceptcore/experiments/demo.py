@@ -109,7 +109,7 @@ def run_demo(output: str | os.PathLike, options: DemoOptions | None = None, forc
     t = time.monotonic()
     train = TrainOptions(minutes=opts.forward_minutes, seed=opts.seed, device="cpu", progress=opts.progress)
     forward_run = out / "runs" / "demo_1nnflow"
-    train_forward(forward_run, data=data, model="knnflow", k=1, options=train)
+    train_forward(forward_run, data=data, model="knnflow", k=1, paint=False, options=train)
     stage("train 1-NN-FLOW", t)
     t = time.monotonic()
     inverse_run = out / "runs" / "demo_inverse"

@@ -178,7 +178,7 @@ def reproduce(output: str | os.PathLike, preset: str = "small", stages: list[str
 
             def fit(folder: Path, set_name=set_name, model=model, k=k) -> dict:
                 train_forward(folder / "run", data=data[set_name]["path"], model=model, k=k, preset=p.model_preset,
-                              options=options(p.forward_minutes))  # fmt: skip
+                              paint=False, options=options(p.forward_minutes))  # fmt: skip
                 return {"run": str(folder / "run")}
 
             config = {**base, "data": data[set_name]["key"], "model": model, "k": k, "device": device}
@@ -195,7 +195,7 @@ def reproduce(output: str | os.PathLike, preset: str = "small", stages: list[str
 
     def fit_occluder(folder: Path) -> dict:
         train_forward(folder / "run", data=data["arm4_occluder"]["path"], model="knnflow", k=1, preset=p.model_preset,
-                      options=options(p.forward_minutes))  # fmt: skip
+                      paint=False, options=options(p.forward_minutes))  # fmt: skip
         return {"run": str(folder / "run")}
 
     runs[("arm4_occluder", "knnflow1")] = pipe.run("train/arm4_occluder/knnflow1",

@@ -25,18 +25,20 @@ from torch.nn.parallel import DistributedDataParallel
 
 from ..data import open as open_dataset
 from ..models.checkpoint import CONV_LAYOUT, FORWARD_MODELS, build_forward, model_name, save_run
-from ..models.forward import CGAN, KNNFlow, NearestNeighbor, ReferenceSet
+from ..models.forward import CGAN, Deconv, KNNFlow, NearestNeighbor, ReferenceSet
 from ..models.presets import TrunkConfig, trunk_preset
-from .training import (Budget, Split, TrainOptions, autocast, distributed, fit, prepare_run,
+from .training import (Baseline, Budget, Split, TrainOptions, autocast, distributed, fit, prepare_run,
                        resolve_device, run_lock, seed_everything)
 
 CANDIDATES = 10  # references a training sample draws from
 
 
 def model_section(model: str, k: int, preset: str, dof: int, image_size: int, reference_split: str,
-                  flow_scale: float | None, widths: dict | None = None, gan_l2: float = 1e5) -> dict:  # fmt: skip
+                  flow_scale: float | None, widths: dict | None = None, gan_l2: float = 1e5,
+                  paint: bool = True) -> dict:  # fmt: skip
     """The run config's ``model`` section; ``widths`` (fc, bottleneck, channels) override the
-    preset's; ``gan_l2`` weighs the GAN generator's L2 term."""
+    preset's; ``gan_l2`` weighs the GAN generator's L2 term; ``paint``: k-NN-FLOW blends a
+    painted image in."""
     section = {"model": model, "k": k if model == "knnflow" else 1, "dof": dof, "image_size": image_size,
                "preset": preset, "reference_split": reference_split}  # fmt: skip
     if model != "nn":
@@ -52,6 +54,7 @@ def model_section(model: str, k: int, preset: str, dof: int, image_size: int, re
         if flow_scale is not None and not (math.isfinite(flow_scale) and flow_scale > 0):
             raise ValueError(f"--flow-scale must be a finite number > 0, got {flow_scale}")
         section["flow_scale"] = flow_scale if flow_scale is not None else image_size / 8
+        section["paint"] = bool(paint)
     if model == "gan":
         if not gan_l2 >= 0:
             raise ValueError(f"--gan-l2 must be >= 0, got {gan_l2}")
@@ -79,7 +82,7 @@ def _draw(candidates: torch.Tensor, k: int, generator: torch.Generator) -> torch
 
 def train_forward(run_dir: str | os.PathLike, *, data: str | os.PathLike, model: str, k: int = 1,
                   preset: str = "small", flow_scale: float | None = None, widths: dict | None = None,
-                  gan_l2: float = 1e5, options: TrainOptions | None = None,
+                  gan_l2: float = 1e5, paint: bool = True, options: TrainOptions | None = None,
                   resume: bool = False) -> dict:  # fmt: skip
     """Trains (or resumes) a forward model into ``run_dir``; returns the run config."""
     opts = options or TrainOptions()
@@ -98,15 +101,21 @@ def train_forward(run_dir: str | os.PathLike, *, data: str | os.PathLike, model:
         val = Split(data, "val", opts.max_val)
         refs = ReferenceSet.from_dataset(open_dataset(data, split="reference"))
         dof, image_size = train.states.shape[1], train.images.shape[1]
-        section = model_section(model, k, preset, dof, image_size, "reference", flow_scale, widths, gan_l2)
+        section = model_section(model, k, preset, dof, image_size, "reference", flow_scale, widths, gan_l2, paint)
         config = {"kind": "forward", "name": model_name(section), "model": section, "data": data,
                   "joint_names": train.dataset.joint_names, "train": dataclasses.asdict(opts),
                   "epoch": 0, "step": 0, "history": [], "seconds": 0.0}  # fmt: skip
         net = build_forward(section)
+        baseline = None
         if isinstance(net, KNNFlow | NearestNeighbor):
             net.set_references(refs)
+            if isinstance(net, KNNFlow):
+                net.start_background(refs)
         else:
             net.normalizer.fit(refs.states)
+            mean = train.mean_image()
+            (net.painter if isinstance(net, Deconv) else net.generator).start_at(mean)
+            baseline = Baseline(_validate_constant(mean, val), "the mean training image")
         net.to(device, memory_format=CONV_LAYOUT)
         optimizers = _optimizers(net, opts)
         config = prepare_run(run, config, net, optimizers, resume)
@@ -125,7 +134,7 @@ def train_forward(run_dir: str | os.PathLike, *, data: str | os.PathLike, model:
                          lambda: autocast(opts, device))  # fmt: skip
 
         return fit(run, net, optimizers, config, opts, budget, dd, len(train), step,
-                   lambda: {"val_loss": _validate(net, val, device)})  # fmt: skip
+                   lambda: {"val_loss": _validate(net, val, device)}, baseline)  # fmt: skip
 
 
 def _trainable(net) -> dict[str, torch.nn.Module]:
@@ -172,7 +181,7 @@ def _gan_step(net: CGAN, ddp, optimizers, x, target, generator, cast) -> float:
     noisy = xn + net.condition_noise * torch.randn(xn.shape, generator=generator).to(x.device)
     z = torch.randn(len(x), net.latent, generator=generator).to(x.device)
     with cast():
-        fake = torch.sigmoid(G(torch.cat([noisy, z], dim=1)))
+        fake = G(torch.cat([noisy, z], dim=1))
         # Discriminator: real (with a noisy condition) against fake, in one pass (DDP counts passes).
         d_real, d_fake = D(torch.cat([target, fake.detach()]), torch.cat([noisy, noisy])).float().chunk(2)
     d_loss = F.binary_cross_entropy_with_logits(d_real, torch.ones_like(d_real)) + \
@@ -193,6 +202,14 @@ def _gan_step(net: CGAN, ddp, optimizers, x, target, generator, cast) -> float:
     g_loss.backward()
     optimizers["generator"].step()
     return float(F.mse_loss(fake.detach(), target))
+
+
+def _validate_constant(image: torch.Tensor, val: Split, batch_size: int = 256) -> float:
+    """Mean pixel L2 on the validation frames of always answering ``image`` [3, H, W]."""
+    total = 0.0
+    for rows in torch.arange(len(val)).split(batch_size):
+        total += float((val.targets(rows, torch.device("cpu")) - image).pow(2).sum())
+    return total / (len(val) * image.numel())
 
 
 @torch.no_grad()

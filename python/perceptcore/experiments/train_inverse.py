@@ -20,7 +20,7 @@ from torch.nn.parallel import DistributedDataParallel
 from .._io import results_folder, write_results
 from ..models.checkpoint import CONV_LAYOUT, build_inverse, load_model
 from ..models.inverse import InverseCNN, InverseConfig, inverse_preset
-from .training import (Budget, Split, TrainOptions, autocast, distributed, fit, prepare_run,
+from .training import (Baseline, Budget, Split, TrainOptions, autocast, distributed, fit, prepare_run,
                        resolve_device, run_lock, seed_everything)  # fmt: skip
 
 
@@ -79,7 +79,9 @@ def train_inverse(run_dir: str | os.PathLike, *, data: str | os.PathLike, preset
             return {"val_loss": float((errors / net.normalizer.scale.cpu()).pow(2).mean()),
                     "val_rmse_deg": rmse_degrees(errors)}  # fmt: skip
 
-        return fit(run, net, optimizers, config, opts, budget, dd, len(train), step, validate)
+        constant = ((val.states - net.normalizer.mean.cpu()) / net.normalizer.scale.cpu()).pow(2).mean()
+        baseline = Baseline(float(constant), "the mean training state")
+        return fit(run, net, optimizers, config, opts, budget, dd, len(train), step, validate, baseline)
 
 
 @torch.no_grad()

@@ -91,6 +91,13 @@ class Split:
         """Images of ``rows`` as float [b, 3, H, W] in [0, 1] on ``device``."""
         return self.images[rows].to(device).permute(0, 3, 1, 2).float().div_(255)
 
+    def mean_image(self) -> torch.Tensor:
+        """The per-pixel mean of the split's images, float [3, H, W] in [0, 1]."""
+        total = torch.zeros(self.images.shape[1:], dtype=torch.float64)
+        for chunk in self.images.split(1024):
+            total += chunk.sum(0, dtype=torch.float64)
+        return (total / (255 * len(self))).permute(2, 0, 1).float()
+
 
 def resolve_device(name: str) -> torch.device:
     """``auto``: CUDA when present, else CPU; ``cuda`` without CUDA is an error."""
@@ -228,6 +235,24 @@ class Budget:
         return min(max(shares), 1.0)
 
 
+STALL_STEPS = 500  # optimiser steps after which a model still at its constant-output loss is stopped
+STALL_RATIO = 0.98
+
+
+class TrainingStalled(ValueError):
+    """The validation loss stayed at the level of a constant output: the model is not learning."""
+
+
+@dataclass(frozen=True)
+class Baseline:
+    """The validation loss of a constant output (``what``: e.g. the mean training image). A
+    model whose validation loss is not below ``STALL_RATIO`` times it after ``STALL_STEPS``
+    steps has learnt nothing a constant does not give, and :func:`fit` stops it."""
+
+    val_loss: float
+    what: str
+
+
 def cosine_lr(base: float, progress: float) -> float:
     """Cosine decay from ``base`` to base / 100 over the budget."""
     return base * (0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * progress)))
@@ -296,11 +321,16 @@ def prepare_run(run: Path, config: dict, net: torch.nn.Module, optimizers: dict,
 
 def fit(run: Path, net: torch.nn.Module, optimizers: dict[str, torch.optim.Optimizer], config: dict,
         opts: TrainOptions, budget: Budget, dd: Distributed, n_train: int,
-        step: Callable[[torch.Tensor], float], validate: Callable[[], dict]) -> dict:  # fmt: skip
+        step: Callable[[torch.Tensor], float], validate: Callable[[], dict],
+        baseline: Baseline | None = None) -> dict:  # fmt: skip
     """The epoch loop: shuffled (and, under torchrun, sharded) batches of row indices into
     ``step`` (which returns the batch loss), the learning-rate schedule, a progress bar with loss
     and samples/s, ``validate`` (a dict with at least ``val_loss``) after each epoch, the history
-    in ``config`` and a checkpoint after each epoch. Returns the final config."""
+    in ``config`` and a checkpoint after each epoch. With a ``baseline``, an epoch that ends at
+    its level after ``STALL_STEPS`` steps raises :class:`TrainingStalled` (the epochs saved
+    before stay). Returns the final config."""
+    if baseline is not None:
+        config["baseline"] = dataclasses.asdict(baseline)
     board = TensorBoard(run, opts.tensorboard and dd.main)
     started = time.monotonic() - config["seconds"]
     try:
@@ -338,6 +368,12 @@ def fit(run: Path, net: torch.nn.Module, optimizers: dict[str, torch.optim.Optim
             config["history"].append({"epoch": epoch + 1, "train_loss": train_loss, **metrics,
                                       "samples_per_s": seen * dd.world / max(time.monotonic() - t0, 1e-9)})  # fmt: skip
             board.scalar("val/loss", metrics["val_loss"], config["step"])
+            if (baseline is not None and config["step"] >= STALL_STEPS
+                    and metrics["val_loss"] >= STALL_RATIO * baseline.val_loss):  # fmt: skip
+                raise TrainingStalled(
+                    f"{config['name']} is not learning: after {config['step']} steps its validation loss "
+                    f"{metrics['val_loss']:.5f} is still that of {baseline.what} ({baseline.val_loss:.5f}); "
+                    f"try a lower --lr (now {opts.lr:g})")  # fmt: skip
             config["seconds"] = time.monotonic() - started
             if dd.main:
                 tqdm.write(f"{config['name']} epoch {epoch + 1}: train {train_loss:.5f}  val {metrics['val_loss']:.5f}")

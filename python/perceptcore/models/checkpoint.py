@@ -36,7 +36,7 @@ def build_forward(config: dict) -> ForwardModel:
         return NearestNeighbor(dof, int(config["image_size"]))
     trunk = TrunkConfig.from_dict(config["trunk"])
     if kind == "knnflow":
-        return KNNFlow(dof, int(config["k"]), trunk, config.get("flow_scale"))
+        return KNNFlow(dof, int(config["k"]), trunk, config.get("flow_scale"), bool(config.get("paint", False)))
     if kind == "deconv":
         return Deconv(dof, trunk)
     if kind == "gan":
@@ -51,10 +51,13 @@ def build_inverse(config: dict) -> InverseCNN:
 
 
 def model_name(config: dict) -> str:
-    """The paper's name for a model: 2-NN-FLOW, DECONV, GAN, 1-NN, INVERSE."""
+    """The paper's name for a model: 2-NN-FLOW, DECONV, GAN, 1-NN, INVERSE; a k-NN-FLOW that
+    paints is 2-NN-FLOW+paint."""
     kind = config["model"]
     names = {"deconv": "DECONV", "gan": "GAN", "nn": "1-NN", "inverse": "INVERSE"}
-    return f"{config.get('k', 1)}-NN-FLOW" if kind == "knnflow" else names[kind]
+    if kind == "knnflow":
+        return f"{config.get('k', 1)}-NN-FLOW" + ("+paint" if config.get("paint") else "")
+    return names[kind]
 
 
 def _write_json(path: Path, payload: dict) -> None:

@@ -14,6 +14,7 @@ Every model has ``predict(states [T, n]) -> images [T, 3, H, W]`` in [0, 1].
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from contextlib import nullcontext
 
@@ -75,6 +76,8 @@ class Trunk(nn.Module):
             channels = out
         self.up = nn.Sequential(*stages)
         self.head = nn.Conv2d(channels, out_channels, 3, padding=1)
+        for layer in [*self.fc, *self.up, self.head]:
+            _he_init(layer)
 
     def forward(self, v: Tensor) -> Tensor:
         h = self.up(self.fc(v).view(len(v), self.bottleneck, 8, 8))
@@ -100,6 +103,24 @@ class Trunk(nn.Module):
             y = _layer_jvp(layer, y, B)
         y = _layer_jvp(self.head, y, B).unflatten(0, (-1, B))
         return y[0], y[1:]
+
+
+def _he_init(layer: nn.Module, slope: float = 0.2) -> None:
+    """He initialisation for the leaky ReLUs that follow, zero biases: every layer keeps the
+    variance of its input. PyTorch's default (uniform with a third of that variance) halves the
+    signal's spread at each of a trunk's 13 layers: at 64 px, the small preset's untrained
+    output varied across states by 1e-5 of its value, so a model first learnt a constant image
+    and, where the robot covers little of the frame, never got past it."""
+    if isinstance(layer, nn.ConvTranspose2d):
+        # Each output pixel sums in_channels x (kernel / stride)^2 inputs.
+        k, stride = layer.kernel_size[0], layer.stride[0]
+        fan_in = layer.in_channels * (k // stride) ** 2
+        nn.init.normal_(layer.weight, std=math.sqrt(2 / (1 + slope**2) / fan_in))
+    elif isinstance(layer, nn.Linear | nn.Conv2d):
+        nn.init.kaiming_normal_(layer.weight, a=slope, nonlinearity="leaky_relu")
+    else:
+        return
+    nn.init.zeros_(layer.bias)
 
 
 def _layer_jvp(layer: nn.Module, y: Tensor, B: int) -> Tensor:
@@ -200,23 +221,38 @@ class KNNFlow(ForwardModel):
     """k-NN-FLOW. ``render(x)`` picks the k nearest references itself; ``blend(x, ref_states,
     ref_images)`` is the differentiable part, for training and for Jacobians in the EKF.
 
+    With ``paint``, a painted image joins the k warped references in the per-pixel softmax
+    blend: sigmoid(background + the mean over the k branches of three more output channels),
+    its logit the mean of a fourth; ``background`` is a learnt per-pixel logit started at the
+    per-pixel median of the reference images (where the robot rarely is). Where a link stood in
+    the reference and has left in the target, the model can show the scene behind it, where a
+    flow would have to fetch similar-looking background from elsewhere; where the nearest
+    references are too far for a flow to carry a thin link over, it can paint the link, as
+    DECONV does.
+
     Args:
         dof: number of joints n.
         k: references blended per image.
         config: trunk sizes.
         flow_scale: the branch's raw output times this is the flow in pixels; with the head
-            initialised near zero the untrained model starts as plain k-NN.
+            initialised near zero the untrained model starts as plain k-NN (blended evenly with
+            the background where it paints).
+        paint: blend a painted image in as well.
     """
 
-    def __init__(self, dof: int, k: int, config: TrunkConfig, flow_scale: float | None = None) -> None:
+    def __init__(self, dof: int, k: int, config: TrunkConfig, flow_scale: float | None = None,
+                 paint: bool = False) -> None:  # fmt: skip
         super().__init__()
         self.dof, self.k, self.config = dof, k, config
-        self.image_size = config.image_size
+        self.image_size = S = config.image_size
         self.flow_scale = float(flow_scale if flow_scale is not None else config.image_size / 8)
         self.normalizer = StateNormalizer(dof)
-        self.branch = Trunk(3 * dof, 3 if k > 1 else 2, config)
-        nn.init.normal_(self.branch.head.weight, std=1e-3)
+        # Channels: flow x, y; the reference's logit (k > 1 or paint); the painted image's logit
+        # and its RGB (paint).
+        self.branch = Trunk(3 * dof, 2 + (k > 1 or paint) + 4 * paint, config)
+        nn.init.normal_(self.branch.head.weight, std=1e-4)
         nn.init.zeros_(self.branch.head.bias)
+        self.background = nn.Parameter(torch.zeros(3, S, S)) if paint else None
         self.references: ReferenceSet | None = None
 
     def set_references(self, references: ReferenceSet) -> None:
@@ -226,26 +262,44 @@ class KNNFlow(ForwardModel):
         self.references = references
         self.normalizer.fit(references.states)
 
-    def flow_and_confidence(self, x: Tensor, ref_states: Tensor) -> tuple[Tensor, Tensor | None]:
-        """Flow [B, k, 2, S, S] in pixels and confidence logits [B, k, S, S] (None for k = 1)."""
+    @torch.no_grad()
+    def start_background(self, references: ReferenceSet, count: int = 1024) -> None:
+        """The painted image's background at the per-pixel median of (up to ``count``, evenly
+        spaced) reference images, clipped to [0.01, 0.99] where the sigmoid still learns."""
+        if self.background is not None:
+            rows = torch.linspace(0, len(references) - 1, min(count, len(references))).round().long()
+            median = references.images[rows].float().median(dim=0).values / 255
+            self.background.copy_(torch.logit(median.permute(2, 0, 1).clamp(0.01, 0.99)))
+
+    def _branch(self, x: Tensor, ref_states: Tensor) -> Tensor:
+        """The branch's raw output [B, k, C, S, S] for states x [B, n] and ref_states [B, k, n]."""
         B, k, n = ref_states.shape
         xn = self.normalizer(x).unsqueeze(1).expand(B, k, n)
         rn = self.normalizer(ref_states)
         out = self.branch(torch.cat([xn, rn, xn - rn], dim=-1).reshape(B * k, 3 * n))
-        S = self.image_size
-        flow = (out[:, :2] * self.flow_scale).view(B, k, 2, S, S)
-        confidence = out[:, 2].view(B, k, S, S) if out.shape[1] > 2 else None
-        return flow, confidence
+        return out.view(B, k, *out.shape[1:])
+
+    def flow_and_confidence(self, x: Tensor, ref_states: Tensor) -> tuple[Tensor, Tensor | None]:
+        """Flow [B, k, 2, S, S] in pixels and the references' confidence logits [B, k, S, S]
+        (None for k = 1 without painting)."""
+        out = self._branch(x, ref_states)
+        return out[:, :, :2] * self.flow_scale, out[:, :, 2] if out.shape[2] > 2 else None
 
     def blend(self, x: Tensor, ref_states: Tensor, ref_images: Tensor) -> Tensor:
         """Images [B, 3, S, S] for states x [B, n] from references ([B, k, n], [B, k, 3, S, S])."""
-        flow, confidence = self.flow_and_confidence(x, ref_states)
+        out = self._branch(x, ref_states)
         B, k = ref_states.shape[:2]
         S = self.image_size
-        warped = warp(ref_images.reshape(B * k, 3, S, S), flow.reshape(B * k, 2, S, S)).view(B, k, 3, S, S)
-        if confidence is None:
+        flow = (out[:, :, :2] * self.flow_scale).reshape(B * k, 2, S, S)
+        warped = warp(ref_images.reshape(B * k, 3, S, S), flow).view(B, k, 3, S, S)
+        if out.shape[2] == 2:
             return warped[:, 0]
-        return (torch.softmax(confidence, dim=1).unsqueeze(2) * warped).sum(1)
+        logits, candidates = out[:, :, 2], warped
+        if self.background is not None:
+            painted = torch.sigmoid(self.background + out[:, :, 4:7].mean(1))
+            logits = torch.cat([logits, out[:, :, 3].mean(1, keepdim=True)], dim=1)
+            candidates = torch.cat([warped, painted.to(warped.dtype).unsqueeze(1)], dim=1)
+        return (torch.softmax(logits, dim=1).unsqueeze(2) * candidates).sum(1)
 
     def forward(self, x: Tensor, ref_states: Tensor | None = None, ref_images: Tensor | None = None) -> Tensor:
         """:meth:`blend` with the given references, else :meth:`render`."""
@@ -284,42 +338,87 @@ class KNNFlow(ForwardModel):
         flow, flow_tangents = out[:, :2] * self.flow_scale, tangents[:, :, :2] * self.flow_scale
         warped = warp(ref_images, flow)  # [k, 3, S, S]
         warped_tangents = warp_jvp(ref_images, flow, flow_tangents)  # [n, k, 3, S, S]
-        if self.k == 1:
+        if out.shape[1] == 2:
             return warped[0], warped_tangents[:, 0]
-        weights = torch.softmax(out[:, 2], dim=0)  # [k, S, S]
-        logit_tangents = tangents[:, :, 2]  # [n, k, S, S]
+        logits, logit_tangents = out[:, 2], tangents[:, :, 2]  # [k, S, S], [n, k, S, S]
+        if self.background is not None:
+            painted = torch.sigmoid(self.background.to(out.dtype) + out[:, 4:7].mean(0))  # [3, S, S]
+            painted_tangents = painted * (1 - painted) * tangents[:, :, 4:7].mean(1)  # [n, 3, S, S]
+            logits = torch.cat([logits, out[:, 3].mean(0, keepdim=True)])
+            logit_tangents = torch.cat([logit_tangents, tangents[:, :, 3].mean(1, keepdim=True)], dim=1)
+            warped = torch.cat([warped, painted.unsqueeze(0)])
+            warped_tangents = torch.cat([warped_tangents, painted_tangents.unsqueeze(1)], dim=1)
+        weights = torch.softmax(logits, dim=0)  # [k (+ 1), S, S]
         weight_tangents = weights * (logit_tangents - (weights * logit_tangents).sum(1, keepdim=True))
         image = (weights.unsqueeze(1) * warped).sum(0)
         jacobian = (weight_tangents.unsqueeze(2) * warped + weights.unsqueeze(1) * warped_tangents).sum(1)
         return image, jacobian
 
 
+class PaintedImage(nn.Module):
+    """sigmoid(trunk(v) + background): a trunk that paints RGB in [0, 1] over a learnt per-pixel
+    logit, the background. :meth:`start_at` sets the background to the logit of the mean
+    training image and shrinks the trunk's last layer, so that an untrained painter outputs that
+    image. Started from sigmoid(trunk(v)) alone, the first Adam steps pushed every pixel towards
+    the bright background together, the logits overshot to about +70, the sigmoid saturated and
+    its gradient vanished: on a robot covering 2% of the frame the model stayed a white image
+    (loss 0.031 against 0.0012 for the mean image)."""
+
+    def __init__(self, in_features: int, config: TrunkConfig) -> None:
+        super().__init__()
+        self.trunk = Trunk(in_features, 3, config)
+        self.background = nn.Parameter(torch.zeros(3, config.image_size, config.image_size))
+
+    @torch.no_grad()
+    def start_at(self, mean_image: Tensor) -> None:
+        """mean_image [3, S, S] in [0, 1]; clipped to [0.01, 0.99], where the sigmoid still learns."""
+        self.background.copy_(torch.logit(mean_image.clamp(0.01, 0.99)))
+        nn.init.normal_(self.trunk.head.weight, std=1e-4)
+        nn.init.zeros_(self.trunk.head.bias)
+
+    def forward(self, v: Tensor) -> Tensor:
+        return torch.sigmoid(self.trunk(v) + self.background)
+
+    def jacobian(self, xn: Tensor, scale: Tensor, extra: int = 0) -> tuple[Tensor, Tensor]:
+        """(image, d image / d x) at one normalised state xn [n] followed by ``extra`` zero
+        inputs, by :meth:`Trunk.jvp`; xn = (x - mean) / scale moves along joint j by 1 / scale_j."""
+        with torch.no_grad():
+            step = torch.diag(1 / scale).to(xn.dtype)
+            v = torch.cat([xn, xn.new_zeros(extra)]).unsqueeze(0)
+            out, tangents = self.trunk.jvp(v, torch.cat([step, step.new_zeros(len(step), extra)], dim=1).unsqueeze(1))
+            image = torch.sigmoid(out[0] + self.background)
+            return image, image * (1 - image) * tangents[:, 0]
+
+
+def _upgrade_painter(state_dict: dict, old: str, new: str, size: int) -> None:
+    """Moves the trunk weights of a model saved before :class:`PaintedImage` (under ``old``) to
+    the painter under ``new`` and gives it the zero background it had, in place."""
+    moved = [key for key in state_dict if key.startswith(old) and key[len(old) :].split(".")[0] in ("fc", "up", "head")]
+    for key in moved:
+        state_dict[f"{new}trunk.{key[len(old):]}"] = state_dict.pop(key)
+    if moved and f"{new}background" not in state_dict:
+        state_dict[f"{new}background"] = torch.zeros(3, size, size)
+
+
 class Deconv(ForwardModel):
-    """State -> RGB with the same trunk (a sigmoid keeps pixels in [0, 1])."""
+    """State -> RGB with the same trunk, as a :class:`PaintedImage`."""
+
+    def _load_from_state_dict(self, state_dict, prefix, *args) -> None:
+        _upgrade_painter(state_dict, f"{prefix}trunk.", f"{prefix}painter.", self.image_size)
+        super()._load_from_state_dict(state_dict, prefix, *args)
 
     def __init__(self, dof: int, config: TrunkConfig) -> None:
         super().__init__()
         self.dof, self.config, self.image_size = dof, config, config.image_size
         self.normalizer = StateNormalizer(dof)
-        self.trunk = Trunk(dof, 3, config)
+        self.painter = PaintedImage(dof, config)
 
     def render(self, x: Tensor) -> Tensor:
-        return torch.sigmoid(self.trunk(self.normalizer(x)))
+        return self.painter(self.normalizer(x))
 
     def image_jacobian(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """(image [3, S, S], d image / d x [n, 3, S, S]) at one state x [n], by :meth:`Trunk.jvp`."""
-        return _sigmoid_trunk_jacobian(self.trunk, self.normalizer(x), self.normalizer.scale)
-
-
-def _sigmoid_trunk_jacobian(trunk: Trunk, xn: Tensor, scale: Tensor, extra: int = 0) -> tuple[Tensor, Tensor]:
-    """(image, d image / d x) of sigmoid(trunk([xn, 0 ... 0])) at one normalised state xn [n]
-    followed by ``extra`` zero inputs; xn = (x - mean) / scale moves along joint j by 1 / scale_j."""
-    with torch.no_grad():
-        step = torch.diag(1 / scale).to(xn.dtype)
-        v = torch.cat([xn, xn.new_zeros(extra)]).unsqueeze(0)
-        out, tangents = trunk.jvp(v, torch.cat([step, step.new_zeros(len(step), extra)], dim=1).unsqueeze(1))
-        image = torch.sigmoid(out[0])
-        return image, image * (1 - image) * tangents[:, 0]
+        return self.painter.jacobian(self.normalizer(x), self.normalizer.scale)
 
 
 class Discriminator(nn.Module):
@@ -365,20 +464,24 @@ class CGAN(ForwardModel):
         self.dof, self.config, self.image_size = dof, config, config.image_size
         self.latent, self.condition_noise, self.l2 = latent, condition_noise, l2
         self.normalizer = StateNormalizer(dof)
-        self.generator = Trunk(dof + latent, 3, config)
+        self.generator = PaintedImage(dof + latent, config)
         self.discriminator = Discriminator(dof, config.image_size)
+
+    def _load_from_state_dict(self, state_dict, prefix, *args) -> None:
+        _upgrade_painter(state_dict, f"{prefix}generator.", f"{prefix}generator.", self.image_size)
+        super()._load_from_state_dict(state_dict, prefix, *args)
 
     def generate(self, xn: Tensor, z: Tensor | None = None) -> Tensor:
         if z is None:
             z = torch.zeros(len(xn), self.latent, device=xn.device)  # the mode, for prediction
-        return torch.sigmoid(self.generator(torch.cat([xn, z], dim=1)))
+        return self.generator(torch.cat([xn, z], dim=1))
 
     def render(self, x: Tensor) -> Tensor:
         return self.generate(self.normalizer(x))
 
     def image_jacobian(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """(image [3, S, S], d image / d x [n, 3, S, S]) at one state x [n], the latent at its mode."""
-        return _sigmoid_trunk_jacobian(self.generator, self.normalizer(x), self.normalizer.scale, self.latent)
+        return self.generator.jacobian(self.normalizer(x), self.normalizer.scale, self.latent)
 
 
 class NearestNeighbor(ForwardModel):
