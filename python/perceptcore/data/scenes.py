@@ -145,6 +145,7 @@ class Renderer:
             except pybullet.error as err:
                 raise ValueError(f"PyBullet cannot load the URDF {robot.urdf!r} ({err})") from None
             by_name = {p.getJointInfo(body, j)[1].decode(): j for j in range(p.getNumJoints(body))}
+            given = {name: (a, b) for name, a, b in robot.ranges}
             for joint in robot.joints:
                 if joint not in by_name:
                     raise ValueError(f"joint {joint!r} is not in {robot.urdf!r}; it has {', '.join(by_name)}")
@@ -154,7 +155,6 @@ class Renderer:
                 self.joint_ids.append((body, by_name[joint]))
                 names.append(robot.prefix + joint)
                 lo, hi = info[8], info[9]
-                given = {name: (a, b) for name, a, b in robot.ranges}
                 if joint in given:
                     lo, hi = given[joint]
                 elif not lo < hi:  # a continuous joint has no limits
