@@ -176,7 +176,7 @@ def _run_data(args: argparse.Namespace) -> None:
                             max_speed_deg=args.max_speed, fps=args.fps, depth=args.depth, supersample=args.supersample,
                             view=camera_view(args.camera_eye, args.camera_target, args.fov, args.camera),
                             fov=args.fov, joint_ranges=ranges)  # fmt: skip
-        frames = data.info(path)["frames"]
+        frames = len(data.open(path))  # info would read every mask again
         seconds = time.perf_counter() - start
         print(f"wrote {path}: {frames} frames in {seconds:.1f} s ({frames / seconds:.1f} frames/s)")
     elif args.action == "import-rosbag":
