@@ -9,7 +9,9 @@ perfect flow and a perfect background would give: the floor of warping by the tr
 is left is resampling (a pixel on a link's edge is part link, part background), shading that
 changes with the pose, and parts hidden in the reference. Rows: plain 1-NN and that floor, per
 size, with mean L1 and RMS as in ``perceptcore eval forward``; trained forward runs (--runs) at
-the store's own size on the same test frames, for comparison.
+the store's own size on the same test frames, for comparison. For a k-NN-FLOW run it also
+measures how far its flow from each test state to that same nearest reference is from the exact
+flow, on the robot's pixels, next to the exact flow's own length (the error of no flow at all).
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from perceptcore.data.scenes import Renderer, renderer_for
 from perceptcore.data.visibility import carry
 from perceptcore.experiments.eval_forward import image_errors
 from perceptcore.models.checkpoint import load_model, read_config
+from perceptcore.models.forward import KNNFlow
 
 
 def rendered(renderer: Renderer, state: np.ndarray) -> torch.Tensor:
@@ -39,24 +42,40 @@ def metrics(predicted: torch.Tensor, truth: torch.Tensor) -> dict:
     return {"mean_l1": float(l1.mean()), "rms": float(rms.mean())}
 
 
-def floor_at(store, size: int, states: np.ndarray, references: np.ndarray) -> tuple[dict, dict]:
-    """(1-NN, exact-flow floor) metrics at ``size`` px over the given state pairs."""
+def floor_at(store, size: int, states: np.ndarray, references: np.ndarray) -> tuple[dict, dict, tuple]:
+    """(1-NN, exact-flow floor) metrics at ``size`` px over the given state pairs, and (exact
+    flows [P, 2, S, S], robot masks [P, S, S]) of the pairs."""
     renderer = renderer_for(store.attrs, size)
     if renderer is None:
         raise SystemExit(f"error: {str(store.path)!r} was not rendered by the simulator; the floor needs it")
-    truth, nearest, warped = [], [], []
+    truth, nearest, warped, flows, robots = [], [], [], [], []
     try:
         for x, xr in tqdm(list(zip(states, references)), desc=f"{size} px", unit="frame"):
             target, reference = rendered(renderer, x), rendered(renderer, xr)
-            robot, _, flow = carry(renderer, x, xr)
-            moved = perceptcore.warp(reference[None], torch.from_numpy(flow)[None])[0]
+            robot, _, flow = (torch.from_numpy(a) for a in carry(renderer, x, xr))
+            moved = perceptcore.warp(reference[None], flow[None])[0]
             truth.append(target)
             nearest.append(reference)
-            warped.append(torch.where(torch.from_numpy(robot), moved, target))
+            warped.append(torch.where(robot, moved, target))
+            flows.append(flow)
+            robots.append(robot)
     finally:
         renderer.close()
     truth_t = torch.stack(truth)
-    return metrics(torch.stack(nearest), truth_t), metrics(torch.stack(warped), truth_t)
+    return metrics(torch.stack(nearest), truth_t), metrics(torch.stack(warped), truth_t), (torch.stack(flows),
+                                                                                          torch.stack(robots))  # fmt: skip
+
+
+def flow_errors(model: KNNFlow, states: torch.Tensor, references: torch.Tensor, exact: torch.Tensor,
+                robot: torch.Tensor) -> dict:  # fmt: skip
+    """Mean end-point error (px) of the model's flow from states [P, n] to references [P, n]
+    against the exact flows [P, 2, S, S] on the robot pixels [P, S, S], and the exact flow's
+    mean length there."""
+    with torch.no_grad():
+        flow = torch.cat([model.flow_and_confidence(x, r[:, None])[0][:, 0]
+                          for x, r in zip(states.split(64), references.split(64))])  # fmt: skip
+    return {"flow_error_px": float((flow - exact).norm(dim=1)[robot].mean()),
+            "exact_flow_px": float(exact.norm(dim=1)[robot].mean())}  # fmt: skip
 
 
 def main() -> None:
@@ -79,8 +98,11 @@ def main() -> None:
     pairs = (states.double().numpy(), reference.states[nearest[:, 0]].double().numpy())
 
     results = []
+    own_size = test.image_size[0]
+    exact = None
     for size in (int(s) for s in args.sizes.split(",")):
-        one_nn, floor = floor_at(test, size, *pairs)
+        one_nn, floor, flows = floor_at(test, size, *pairs)
+        exact = flows if size == own_size else exact
         results += [{"model": "1-NN", "size": size, **one_nn},
                     {"model": "exact flow, true background", "size": size, **floor}]  # fmt: skip
     truth = test.images(rows).permute(0, 3, 1, 2).float() / 255
@@ -88,12 +110,17 @@ def main() -> None:
         model, _ = load_model(run, data=args.data)
         with torch.no_grad():
             out = torch.cat([model.render(chunk) for chunk in states.split(64)])
-        results.append({"model": read_config(run)["name"], "size": truth.shape[-1], **metrics(out, truth)})
+        row = {"model": read_config(run)["name"], "size": own_size, **metrics(out, truth)}
+        if isinstance(model, KNNFlow) and exact is not None:
+            row.update(flow_errors(model, states, reference.states[nearest[:, 0]].float(), *exact))
+        results.append(row)
 
-    print(f"\n{len(rows)} test frames of {args.data}, pixels in [0, 1]\n")
-    print("| model | size | mean L1 | RMS |\n|---|---:|---:|---:|")
+    print(f"\n{len(rows)} test frames of {args.data}, pixels in [0, 1]; flows to the nearest reference, "
+          f"end-point error on the robot's pixels\n")
+    print("| model | size | mean L1 | RMS | flow error (px) | exact flow (px) |\n|---|---:|---:|---:|---:|---:|")
     for r in results:
-        print(f"| {r['model']} | {r['size']} | {r['mean_l1']:.5f} | {r['rms']:.4f} |")
+        flow = (f"{r['flow_error_px']:.2f} | {r['exact_flow_px']:.2f}" if "flow_error_px" in r else " | ")
+        print(f"| {r['model']} | {r['size']} | {r['mean_l1']:.5f} | {r['rms']:.4f} | {flow} |")
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps({"data": str(args.data), "frames": len(rows), "rows": results}, indent=2))
