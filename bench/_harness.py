@@ -61,7 +61,7 @@ def row(name: str, ours: Callable[[], object], anchor_name: str, anchor: Callabl
     pools have gone idle and both sides have then run for WARM_UP_SECONDS. The pause: with
     --settle 0, NumPy's OpenBLAS workers, still spinning after a row whose anchor used them, took
     a core from the next row's first calls of ours (8 ms instead of 1.7 for the Kalman update).
-    The warm-up: on this shared virtual machine a core left idle for a while comes back slowly,
+    The warm-up: on a shared virtual machine a core left idle for a while can come back slowly,
     and the first two-thread calls after it take up to twice their time (the warp's first five
     to eight calls after the 2 s import of torch._dynamo that the first custom op call makes)."""
     time.sleep(POOLS_IDLE_SECONDS)

@@ -1,4 +1,4 @@
-"""Tracker speed at 64x64 (the issue's bars: EKF >= 30 updates/s, inverse tracker >= 100 frames/s).
+"""Tracker speed at 64x64: EKF updates and inverse-tracker frames per second against their anchors.
 
 Small-preset models with random weights (speed does not depend on what they learnt), a k-NN
 model over 2,000 random reference frames, r = 16 pixel-noise directions. Ours (the Jacobian by

@@ -1,4 +1,4 @@
-"""Forward-model quality, the paper's Table I protocol on this machine (a benchmark, not a test).
+"""Forward-model quality, the paper's Table I protocol on 2 CPU cores (a benchmark, not a test).
 
 Renders arm4 (and with --scene dual6, dual6) uniform at 64x64: 20k train, 10k reference, 1k test
 frames (plus a small validation split), trains 1-, 2-, 5-NN-FLOW, DECONV and the GAN for at most
@@ -25,7 +25,7 @@ PAPER_MARGINS = {("DECONV", "mean_l1"): 0.25, ("1-NN", "mean_l1"): 0.22, ("DECON
 
 
 def add_data_arguments(p: argparse.ArgumentParser) -> None:
-    """The split sizes and budget of the issues' protocol (also used by tracking_quality.py)."""
+    """The protocol's split sizes and budget (also used by tracking_quality.py)."""
     p.add_argument("--minutes", type=float, default=30.0, help="training budget per model (default 30)")
     p.add_argument("--train", type=int, default=20000)
     p.add_argument("--reference", type=int, default=10000)
@@ -40,7 +40,7 @@ def add_data_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def precision(args: argparse.Namespace) -> str:
-    """--precision, with auto resolved for this machine."""
+    """--precision, with auto resolved for the CPU it runs on."""
     if args.precision != "auto":
         return args.precision
     return "bf16" if native_bf16() else "fp32"
@@ -100,12 +100,12 @@ def main() -> None:
                 if flow in rows and other in rows:
                     checks.append({"model": flow, "vs": other, "metric": metric,
                                    "ratio": rows[flow][metric] / rows[other][metric]})  # fmt: skip
-    print("\n| check | ratio | bar | met |\n|---|---:|---:|---|")
+    print("\n| check | ratio | paper's margin | met |\n|---|---:|---:|---|")
     for c in checks:
-        bar = PAPER_MARGINS.get((c["vs"], c["metric"])) if c["model"] == "1-NN-FLOW" else None
-        bar = bar if bar is not None else 1.0
-        c["bar"], c["met"] = bar, c["ratio"] < bar
-        print(f"| {c['model']} {c['metric']} / {c['vs']} | {c['ratio']:.3f} | < {bar:g} | {'yes' if c['met'] else 'NO'} |")
+        margin = PAPER_MARGINS.get((c["vs"], c["metric"])) if c["model"] == "1-NN-FLOW" else None
+        margin = margin if margin is not None else 1.0
+        c["margin"], c["met"] = margin, c["ratio"] < margin
+        print(f"| {c['model']} {c['metric']} / {c['vs']} | {c['ratio']:.3f} | < {margin:g} | {'yes' if c['met'] else 'NO'} |")
     (out / "quality.json").write_text(json.dumps({"table": table, "checks": checks}, indent=2))
 
 

@@ -1,6 +1,6 @@
-"""Inverse model, trackers and occlusion detection against issue 5's targets (a benchmark, not a test).
+"""Inverse model, trackers and occlusion detection against their targets (a benchmark, not a test).
 
-arm4 at 64x64 with the small presets, each model trained for at most --minutes on this machine:
+arm4 at 64x64 with the small presets, each model trained for at most --minutes:
 the inverse CNN on --inverse-frames uniform frames of its own, 2-NN-FLOW and DECONV on arm4
 uniform (the data and forward runs of forward_quality.py, shared when both write to the same -o),
 a 1-NN-FLOW on arm4 uniform with the occluder. Then the process noise gamma is chosen on three
@@ -75,7 +75,7 @@ def select_gamma(inverse_run: Path, forward: list[Path], val: Path, folder: Path
 
 
 def targets(inverse: dict, tracking: dict, occlusion: dict | None) -> list[tuple[str, str, bool]]:
-    """(target, what was measured, met) for each of the issue's bars."""
+    """(target, what was measured, met) for each target of the module docstring."""
     rows = [("inverse RMSE <= 2 deg, every joint", ", ".join(f"{v:.2f}" for v in inverse["rmse_deg"]),
              max(inverse["rmse_deg"]) <= 2.0)]  # fmt: skip
     summary = {s["label"]: s for s in tracking["summary"]}

@@ -86,3 +86,10 @@ def test_a_run_folder_has_one_writer(tmp_path, tiny_arm4, error_line):
         holder.stdout.close()
     with folder_lock(run_dir):
         assert (run_dir / ".lock").read_text() == str(os.getpid())
+
+
+def test_version():
+    import perceptcore
+
+    done = run("--version")
+    assert done.returncode == 0 and done.stdout.strip() == f"perceptcore {perceptcore.__version__}"

@@ -65,9 +65,8 @@ template <class T>
 }
 
 // GCC's generic vectors of Bytes bytes, lowered to each clone's ISA. At most 32: GCC lowers a
-// 64-byte vector to AVX2 through the stack (on an AVX2-only AMD EPYC the update took 2.4x the
-// time of reading its inputs, and 1.2x after the change), while 32 bytes are one AVX2 or AVX-512
-// register.
+// 64-byte vector to AVX2 through the stack, which more than doubled the update's time on an
+// AVX2-only CPU, while 32 bytes are one AVX2 or AVX-512 register.
 template <class T, int Bytes = 32>
 struct Wide {
   typedef T type __attribute__((vector_size(Bytes)));

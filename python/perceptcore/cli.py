@@ -18,6 +18,7 @@ import sys
 import threading
 import time
 from collections.abc import Sequence
+from importlib.metadata import version
 
 from .data.camera import DEFAULT_FOV, camera_view
 from .data.splits import DEFAULT_SPLITS
@@ -562,6 +563,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="perceptcore", description=__doc__.splitlines()[0])
     parser.add_argument("--debug", action="store_true",
                         help=f"show the traceback of an error (also with {DEBUG_VARIABLE}=1)")  # fmt: skip
+    parser.add_argument("--version", action="version", version=f"perceptcore {version('perceptcore')}")
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _add_data(commands)
     _add_train(commands)

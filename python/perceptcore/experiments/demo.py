@@ -238,6 +238,6 @@ def report_markdown(r: dict) -> str:
     lines += ["", "## Time per stage", "", "| stage | seconds |", "|---|---:|"]
     lines += [f"| {name} | {s:.0f} |" for name, s in r["seconds"].items()]
     lines.append(f"| total | {sum(r['seconds'].values()):.0f} |")
-    lines += ["", "These models trained for minutes on a laptop-sized budget; `bench/forward_quality.py` and the "
-              "issues' benchmarks train them properly."]  # fmt: skip
+    lines += ["", "These models trained for minutes; `bench/forward_quality.py` trains each for 30 minutes "
+              "(docs/results.md)."]  # fmt: skip
     return "\n".join(lines) + "\n"

@@ -1,7 +1,7 @@
 """Training forward models (``perceptcore train forward``).
 
 L2 loss on pixels plus weight decay, Adam (AdamW: decoupled weight decay; the paper's coupled
-L2 term, Adam's ``weight_decay``, at 1e-5 kept the flow from learning at all here). A k-NN-FLOW
+L2 term, Adam's ``weight_decay``, kept the flow from learning: docs/design.md). A k-NN-FLOW
 training sample draws its k references at random from its 10 nearest reference states (distinct
 trajectories, never its own trajectory), as the paper does against over-fitting; validation
 uses the k nearest. The GAN trains adversarially with a pixel L2 term in the generator's loss
@@ -191,9 +191,9 @@ def _gan_step(net: CGAN, ddp, optimizers, x, target, generator, cast) -> float:
     optimizers["discriminator"].step()
     # Generator: the non-saturating loss and the pixel L2 term, their weights scaled to sum to 1.
     # An L1 term (pix2pix's) learnt slower: its gradient is as large for a background pixel off by
-    # a hair as for a link painted in the wrong place (1500 steps on arm4: val MSE 0.0140 against
-    # 0.0120). The loss's overall scale matters under Adam only through its epsilon, but there it
-    # does: L2 weighted x100 rather than x1 learnt slower (0.0119 against 0.0087 after 1000 steps).
+    # a hair as for a link painted in the wrong place. The loss's overall scale matters under Adam
+    # only through its epsilon, but there it does: L2 weighted x100 rather than x1 learnt slower
+    # (docs/design.md).
     with cast():
         g_out = D(fake, noisy).float()
     g_loss = (F.binary_cross_entropy_with_logits(g_out, torch.ones_like(g_out)) +

@@ -116,8 +116,8 @@ def resolve_device(name: str) -> torch.device:
 
 def native_bf16() -> bool:
     """Whether this CPU has bfloat16 instructions (AMX-BF16 or AVX512-BF16); elsewhere bfloat16
-    is emulated: on an AVX2-only AMD EPYC here the small inverse CNN trained at 9 samples/s in
-    ``bf16`` and 103 in ``fp32``. Read from /proc/cpuinfo; False where it cannot be read."""
+    is emulated and far slower than float32 (docs/design.md). Read from /proc/cpuinfo; False
+    where it cannot be read."""
     try:
         flags = Path("/proc/cpuinfo").read_text().split()
     except OSError:

@@ -24,8 +24,8 @@ from .presets import TrunkConfig
 
 FORWARD_MODELS = ("knnflow", "deconv", "gan", "nn")
 CHECKPOINT = "checkpoint.pt"
-# Convolution weights in channels-last layout: 1.4-1.7x the training samples/s of the default
-# layout for the small preset on this 2-core CPU, with the same outputs (to float rounding).
+# Convolution weights in channels-last layout: the small preset trains faster on CPU in it than in
+# the default layout, with the same outputs to float rounding (docs/design.md).
 CONV_LAYOUT = torch.channels_last
 
 

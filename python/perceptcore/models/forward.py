@@ -108,9 +108,9 @@ class Trunk(nn.Module):
 def _he_init(layer: nn.Module, slope: float = 0.2) -> None:
     """He initialisation for the leaky ReLUs that follow, zero biases: every layer keeps the
     variance of its input. PyTorch's default (uniform with a third of that variance) halves the
-    signal's spread at each of a trunk's 13 layers: at 64 px, the small preset's untrained
-    output varied across states by 1e-5 of its value, so a model first learnt a constant image
-    and, where the robot covers little of the frame, never got past it."""
+    signal's spread at each of a trunk's 13 layers, so an untrained trunk's output hardly varies
+    with the state: a model first learnt a constant image and, where the robot covers little of
+    the frame, never got past it (docs/design.md)."""
     if isinstance(layer, nn.ConvTranspose2d):
         # Each output pixel sums in_channels x (kernel / stride)^2 inputs.
         k, stride = layer.kernel_size[0], layer.stride[0]
@@ -450,13 +450,12 @@ class CGAN(ForwardModel):
     """Joint-conditioned GAN. The generator is the trunk (state [+ latent noise] -> RGB); during
     training Gaussian noise of std ``condition_noise`` (in normalised units) on the condition
     stabilises the adversarial game, as the paper describes. No latent noise by default
-    (``latent`` 0): the image is a function of the state, and a generator fed 8 noise inputs next
-    to the 4 joints learnt slower (L2 alone, 1000 steps on arm4: val MSE 0.0121 against 0.0087).
-    ``l2`` is how many times the adversarial term the generator's pixel L2 term weighs (0: the
-    pure adversarial loss, which on 2 CPU cores still gave noise after 7 minutes). The default, 1e5, is what it takes: a batch's mean squared error
-    hands each image a gradient some thousand times smaller than the discriminator's can be, and
-    with 1e3 the generator's error rose epoch after epoch (4.5 minutes on arm4: RMS 0.124 against
-    0.089 with 1e5)."""
+    (``latent`` 0): the image is a function of the state, and latent inputs beside the joints
+    made the generator learn slower. ``l2`` is how many times the adversarial term the
+    generator's pixel L2 term weighs (0: the pure adversarial loss). The default, 1e5, is what
+    it takes: a batch's mean squared error hands each image a gradient some thousand times
+    smaller than the discriminator's can be, and with less the generator drifted away from the
+    images (docs/design.md)."""
 
     def __init__(self, dof: int, config: TrunkConfig, latent: int = 0, condition_noise: float = 0.05,
                  l2: float = 1e5) -> None:  # fmt: skip

@@ -40,9 +40,8 @@ MAX_STEP_RATIO = 4.0  # the transition's interval ratio is clamped to [0, this] 
 # The hybrid's least process noise per frame (radians²). Its two measurements, the inverse
 # model's estimate and the image, repeat their errors from frame to frame, and a filter that takes
 # them as independent grows too sure; more process noise lets it forget them. Chosen on
-# validation footage (docs/tracking.md): with 1e-3 the errors were within 2 std on 93-100% of
-# frames, against 35-89% with 1e-6, at the same or a lower RMSE. The EKF alone did best with the
-# least process noise, and keeps the model file's.
+# validation footage (docs/results.md, the hybrid's process noise); the EKF alone did best with
+# the least process noise, and keeps the model file's.
 HYBRID_GAMMA = 1e-3
 
 
