@@ -23,7 +23,7 @@ find_package(pybind11 CONFIG REQUIRED)
 
 # The core is plain C++17 with Eigen and nanoflann: no Python, no torch.
 add_library(perceptcore_core STATIC cpp/src/knn.cpp cpp/src/warp.cpp cpp/src/warp_avx512.cpp
-            cpp/src/warp_avx2.cpp cpp/src/kalman.cpp cpp/src/lzf.cpp)
+            cpp/src/warp_avx2.cpp cpp/src/kalman.cpp)
 target_include_directories(perceptcore_core PUBLIC cpp/include)
 target_link_libraries(perceptcore_core PUBLIC Eigen3::Eigen nanoflann::nanoflann Threads::Threads ${CMAKE_DL_LIBS})
 target_compile_options(perceptcore_core PRIVATE -O3 -Wall -Wextra)

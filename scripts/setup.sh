@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Prepares a checkout on a fresh Debian machine, doing only what is missing: the Debian packages
 # the C++ core builds against, a virtual environment in .venv, torch (CPU build 2.13.0 unless a
-# torch >= 2.13 is already there, e.g. a CUDA build you installed), and perceptcore itself.
+# torch >= 2.13 is already there, e.g. a CUDA build you installed), and perceptcore itself; with
+# --tests also Chromium and its WebDriver, which the tests of web pages and videos drive.
 # Run by scripts/main.sh and scripts/test.sh; safe to run again.
 set -euo pipefail
 repo="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -9,8 +10,10 @@ cd "$repo"
 
 say() { echo "[setup] $*"; }
 
+packages=(g++ libeigen3-dev libnanoflann-dev)
+[ "${1:-}" = "--tests" ] && packages+=(chromium chromium-driver)
 missing=()
-for pkg in g++ libeigen3-dev libnanoflann-dev; do
+for pkg in "${packages[@]}"; do
   dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "install ok installed" || missing+=("$pkg")
 done
 if ((${#missing[@]})); then

@@ -121,3 +121,27 @@ def box_arm(tmp_path_factory):
     path = tmp_path_factory.mktemp("urdf") / "box_arm.urdf"
     path.write_text(_BOX_ARM)
     return path
+
+
+@pytest.fixture(scope="session")
+def chromium():
+    """A headless Chromium driven by Selenium (Debian's chromium and chromium-driver, which
+    scripts/test.sh installs); file:// pages may load the files beside them."""
+    import shutil
+
+    from selenium import webdriver
+    from selenium.webdriver.chrome.options import Options
+    from selenium.webdriver.chrome.service import Service
+
+    browser, driver = shutil.which("chromium"), shutil.which("chromedriver")
+    assert browser and driver, "Chromium and its driver are missing: scripts/setup.sh --tests installs them"
+    options = Options()
+    options.binary_location = browser
+    for flag in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
+                 "--allow-file-access-from-files", "--autoplay-policy=no-user-gesture-required"):  # fmt: skip
+        options.add_argument(flag)
+    session = webdriver.Chrome(service=Service(driver), options=options)
+    try:
+        yield session
+    finally:
+        session.quit()

@@ -13,7 +13,6 @@
 
 #include "perceptcore/kalman.hpp"
 #include "perceptcore/knn.hpp"
-#include "perceptcore/lzf.hpp"
 #include "perceptcore/warp.hpp"
 
 namespace py = pybind11;
@@ -245,34 +244,11 @@ void bind_kalman(py::module_& m) {
       py::arg("num_threads"));
 }
 
-void bind_lzf(py::module_& m) {
-  m.def(
-      "lzf_compress",
-      [](const py::array& data) -> py::object {
-        if (!data.dtype().is(py::dtype::of<std::uint8_t>()) || !(data.flags() & py::array::c_style)) {
-          throw py::type_error("data: must be a C-contiguous uint8 array");
-        }
-        const auto n = static_cast<std::size_t>(data.nbytes());
-        if (n < 2) return py::none();
-        std::string out(n - 1, '\0');  // worth storing only if smaller than the input
-        std::size_t size;
-        {
-          py::gil_scoped_release release;
-          size = perceptcore::lzf_compress(cdata<std::uint8_t>(data), n,
-                                           reinterpret_cast<std::uint8_t*>(out.data()), n - 1);
-        }
-        if (size == 0) return py::none();
-        return py::bytes(out.data(), size);
-      },
-      py::arg("data"));
-}
-
 }  // namespace
 
 PYBIND11_MODULE(_core, m) {
-  m.doc() = "perceptcore's C++ core: trajectory-distinct kNN, bilinear warp, low-rank Kalman update, LZF";
+  m.doc() = "perceptcore's C++ core: trajectory-distinct kNN, bilinear warp, low-rank Kalman update";
   bind_knn(m);
   bind_warp(m);
   bind_kalman(m);
-  bind_lzf(m);
 }

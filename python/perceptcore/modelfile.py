@@ -11,7 +11,7 @@ Layout (format version 1)::
         attrs  config: JSON of the run config's model section, name
         weights/<parameter>       the state dict, one dataset per tensor
         references/states         float32 [N, n]   k-NN models: the reference set
-        references/images         uint8 [N, S, S, 3], one frame per lzf chunk
+        references/images         uint8 [N, S, S, 3], one frame per gzip chunk
         references/trajectory     int64 [N]
         noise/U [m, r], noise/s [r], attrs sigma2: the calibrated pixel noise R
     inverse/                      where there is an inverse model
@@ -37,7 +37,7 @@ import numpy as np
 import torch
 
 from ._io import temporary_beside
-from .data.store import write_lzf_frames
+from .data.store import FRAMES
 from .models.checkpoint import CONV_LAYOUT, build_forward, build_inverse, model_name
 from .models.forward import ForwardModel, KNNFlow, NearestNeighbor, ReferenceSet
 from .models.inverse import InverseCNN
@@ -125,9 +125,7 @@ class PerceptModel:
                         r.create_dataset("states", data=refs.states.numpy().astype(np.float32))
                         r.create_dataset("trajectory", data=refs.trajectory.numpy().astype(np.int64))
                         images = np.asarray(refs.images)
-                        ds = r.create_dataset("images", images.shape, np.uint8, chunks=(1, *images.shape[1:]),
-                                              compression="lzf")  # fmt: skip
-                        write_lzf_frames(ds, 0, images)
+                        r.create_dataset("images", data=images, chunks=(1, *images.shape[1:]), **FRAMES)
                     noise = g.create_group("noise")
                     noise.create_dataset("U", data=self.pixel_noise.U.numpy().astype(np.float32))
                     noise.create_dataset("s", data=self.pixel_noise.s.numpy().astype(np.float64))

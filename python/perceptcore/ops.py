@@ -497,9 +497,3 @@ def kalman_update(
     if mean.device.type != "cpu":
         return _pure_torch.kalman_update_lowrank(mean, cov, jacobian, residual, U, s, sigma2)
     return _kalman_update_lowrank(mean, cov, jacobian, residual, U, s, sigma2)
-
-
-def lzf_compress(data: np.ndarray) -> bytes | None:
-    """Deterministic LZF compression of a C-contiguous uint8 array (the store's chunks, which
-    HDF5's lzf filter decompresses); None where compression would not make it smaller."""
-    return _core.lzf_compress(np.ascontiguousarray(data).view(np.uint8).reshape(-1))

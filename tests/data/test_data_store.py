@@ -20,7 +20,7 @@ def _write(path, frames=6, n=2, size=8, **kw):
 def test_layout_and_attributes(arm4_linear):
     with h5py.File(arm4_linear) as f:
         assert f["images"].dtype == np.uint8 and f["images"].shape == (48, 32, 32, 3)
-        assert f["images"].chunks == (1, 32, 32, 3) and f["images"].compression == "lzf"
+        assert f["images"].chunks == (1, 32, 32, 3) and f["images"].compression == "gzip"
         assert f["states"].dtype == np.float32 and f["states"].shape == (48, 4)
         assert f["trajectory"].dtype == np.int64 and f["time"].dtype == np.float64
         assert f["masks"].shape == (48, 32, 32) and f["depth"].dtype == np.float32
@@ -109,3 +109,14 @@ def test_open_errors(tmp_path, arm4_uniform):
         data.open(tmp_path / "other.h5")
     with pytest.raises(ValueError, match="has no split 'training'; it has"):
         data.open(arm4_uniform, split="training")
+
+
+def test_a_store_written_with_the_lzf_filter_opens(tmp_path, arm4_linear):
+    copy = tmp_path / "lzf.h5"
+    copy.write_bytes(arm4_linear.read_bytes())
+    with h5py.File(copy, "a") as f:
+        images = f["images"][()]
+        del f["images"]
+        f.create_dataset("images", data=images, chunks=(1, *images.shape[1:]), compression="lzf")
+    ds = data.open(copy, split="train")
+    assert torch.equal(ds.images(range(len(ds))), data.open(arm4_linear, split="train").images(range(len(ds))))

@@ -2,7 +2,7 @@
 
 Layout (schema version 1)::
 
-    images      uint8   [N, H, W, 3]  RGB, chunked one frame per chunk, lzf
+    images      uint8   [N, H, W, 3]  RGB, chunked one frame per chunk, gzip (level 4)
     states      float32 [N, n]        joint positions, radians
     trajectory  int64   [N]           recording id; frames of one id are in time order
     time        float64 [N]           seconds
@@ -15,9 +15,9 @@ File attributes: ``schema_version``, ``robot``, ``joint_names``, ``image_size`` 
 ``camera_extrinsics`` 4x4 world-to-camera (OpenCV axes: x right, y down, z forward) where known,
 and ``source``: JSON of the command or generator config that made the file.
 
-Frames are compressed by perceptcore's own LZF writer (HDF5's lzf filter reads them): the
-filter's compressor starts from uninitialised memory, so it would make the same data into
-different files from run to run.
+Frames, masks and depth are gzip-compressed, which every HDF5 tool reads (h5py, h5dump,
+HDFView) and which writes the same data into the same bytes; stores written with h5py's lzf
+filter open as well.
 """
 
 from __future__ import annotations
@@ -31,9 +31,9 @@ import numpy as np
 import torch
 
 from .._io import temporary_beside
-from ..ops import lzf_compress
 
 SCHEMA_VERSION = 1
+FRAMES = {"compression": "gzip", "compression_opts": 4}  # per-frame chunks: docs/benchmarks.md
 REQUIRED = ("images", "states", "trajectory", "time")
 
 
@@ -76,17 +76,17 @@ class StoreWriter:
         opts = {"track_times": False}
         self._data = {
             "images": f.create_dataset("images", (0, S, S, 3), np.uint8, maxshape=(None, S, S, 3),
-                                       chunks=(1, S, S, 3), compression="lzf", **opts),
+                                       chunks=(1, S, S, 3), **FRAMES, **opts),
             "states": f.create_dataset("states", (0, n), np.float32, maxshape=(None, n), chunks=(4096, n), **opts),
             "trajectory": f.create_dataset("trajectory", (0,), np.int64, maxshape=(None,), chunks=(4096,), **opts),
             "time": f.create_dataset("time", (0,), np.float64, maxshape=(None,), chunks=(4096,), **opts),
         }  # fmt: skip
         if masks:
             self._data["masks"] = f.create_dataset("masks", (0, S, S), np.uint8, maxshape=(None, S, S),
-                                                   chunks=(1, S, S), compression="lzf", **opts)  # fmt: skip
+                                                   chunks=(1, S, S), **FRAMES, **opts)  # fmt: skip
         if depth:
             self._data["depth"] = f.create_dataset("depth", (0, S, S), np.float32, maxshape=(None, S, S),
-                                                   chunks=(1, S, S), compression="lzf", **opts)  # fmt: skip
+                                                   chunks=(1, S, S), **FRAMES, **opts)  # fmt: skip
         self._opts = opts
         self._n = 0
 
@@ -119,10 +119,7 @@ class StoreWriter:
             if name == "states" and not np.isfinite(value).all():
                 raise ValueError("states contain NaN or infinite values")
             ds.resize(self._n + b, axis=0)
-            if ds.compression == "lzf":
-                write_lzf_frames(ds, self._n, value)
-            else:
-                ds[self._n :] = value
+            ds[self._n :] = value
         self._n += b
 
     def close(self, splits: dict[str, np.ndarray]) -> Path:
@@ -135,18 +132,6 @@ class StoreWriter:
         self._file.close()
         os.replace(self._tmp, self.path)
         return self.path
-
-
-def write_lzf_frames(ds: h5py.Dataset, start: int, frames: np.ndarray) -> None:
-    """Writes frames into rows ``start...`` of an lzf dataset chunked one frame per chunk, with
-    perceptcore's deterministic LZF instead of the filter's (see perceptcore/lzf.hpp)."""
-    for i, frame in enumerate(np.asarray(frames).astype(ds.dtype, copy=False)):
-        packed = lzf_compress(frame)
-        offset = (start + i,) + (0,) * (ds.ndim - 1)
-        if packed is None:  # stored raw, with the filter marked as skipped
-            ds.id.write_direct_chunk(offset, np.ascontiguousarray(frame).tobytes(), filter_mask=1)
-        else:
-            ds.id.write_direct_chunk(offset, packed)
 
 
 def _open_h5(path: str | os.PathLike) -> h5py.File:

@@ -32,8 +32,10 @@ def labelled_grid(rows: list[tuple[str, np.ndarray]], scale: int = 1, label_widt
 
 
 class H264Writer:
-    """An H.264 MP4 (yuv420p, which browsers play), written frame by frame through PyAV: RGB
-    uint8 [H, W, 3] frames of one size (odd sides are padded by a pixel of black)."""
+    """An H.264 MP4 (yuv420p, which browsers and phones play), written frame by frame through
+    PyAV: RGB uint8 [H, W, 3] frames of one size (odd sides are padded by a pixel of black),
+    frame i at i / fps, the index (moov) ahead of the frames so that a browser can start playing
+    before it has the whole file."""
 
     def __init__(self, path: str | os.PathLike, fps: float, crf: int = 18) -> None:
         import av
@@ -41,7 +43,7 @@ class H264Writer:
         if not (math.isfinite(fps) and fps > 0):
             raise ValueError(f"video frame rate must be finite and > 0, got {fps}")
         self.path = Path(path)
-        self._container = av.open(str(path), "w", format="mp4")
+        self._container = av.open(str(path), "w", format="mp4", options={"movflags": "+faststart"})
         self._stream = self._container.add_stream("libx264", rate=Fraction(fps).limit_denominator(1001))
         self._stream.pix_fmt = "yuv420p"
         self._stream.options = {"crf": str(crf), "preset": "veryfast"}
