@@ -23,8 +23,9 @@ def parser(description: str) -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=int, default=7, help="timed repeats per case (median reported)")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     p.add_argument("--json", type=Path, default=None, help="write the results here as JSON")
-    p.add_argument("--settle", type=float, default=SETTLE_SECONDS,
-                   help="seconds of idle before each side's turn (0: back to back)")  # fmt: skip
+    p.add_argument(
+        "--settle", type=float, default=SETTLE_SECONDS, help="seconds of idle before each side's turn (0: back to back)"
+    )
     return p
 
 

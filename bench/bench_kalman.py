@@ -66,15 +66,34 @@ def main() -> None:
 
     r = args.repeats
     rows = [
-        row(f"m={args.m} n={args.n} r={args.r} float32", lambda: perceptcore.kalman_update(*tensors, sigma2),
-            "NumPy Woodbury", lambda: numpy_woodbury(*arrays, sigma2), r),
-        row(f"m={args.m} n={args.n} r={args.r} float32", lambda: perceptcore.kalman_update(*tensors, sigma2),
-            "read J, U, residual once (sums)", lambda: (J.sum(), U.sum(), res.sum()), r),
-        row(f"m={3 * 32 * 32} n={args.n} r={args.r} float64", lambda: perceptcore.kalman_update(*small_t, sigma2),
-            "dense textbook (m x m solve)", lambda: dense_textbook(*small, sigma2), r),
-    ]  # fmt: skip
-    report(f"Kalman update, low-rank + isotropic noise ({threads} threads)", rows, args,
-           {"max_abs_mean_diff_vs_float64_numpy": agreement})  # fmt: skip
+        row(
+            f"m={args.m} n={args.n} r={args.r} float32",
+            lambda: perceptcore.kalman_update(*tensors, sigma2),
+            "NumPy Woodbury",
+            lambda: numpy_woodbury(*arrays, sigma2),
+            r,
+        ),
+        row(
+            f"m={args.m} n={args.n} r={args.r} float32",
+            lambda: perceptcore.kalman_update(*tensors, sigma2),
+            "read J, U, residual once (sums)",
+            lambda: (J.sum(), U.sum(), res.sum()),
+            r,
+        ),
+        row(
+            f"m={3 * 32 * 32} n={args.n} r={args.r} float64",
+            lambda: perceptcore.kalman_update(*small_t, sigma2),
+            "dense textbook (m x m solve)",
+            lambda: dense_textbook(*small, sigma2),
+            r,
+        ),
+    ]
+    report(
+        f"Kalman update, low-rank + isotropic noise ({threads} threads)",
+        rows,
+        args,
+        {"max_abs_mean_diff_vs_float64_numpy": agreement},
+    )
     print(f"\nmax |mean - float64 NumPy| = {agreement:.2e}")
 
 

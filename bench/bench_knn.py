@@ -22,7 +22,9 @@ import perceptcore
 from _harness import parser, report, row, setup
 
 
-def linear_trajectories(rng: np.random.Generator, trajectories: int, frames: int, dim: int) -> tuple[np.ndarray, np.ndarray]:
+def linear_trajectories(
+    rng: np.random.Generator, trajectories: int, frames: int, dim: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Joint states along straight lines between random start and end poses in [-pi, pi]."""
     start = rng.uniform(-np.pi, np.pi, (trajectories, 1, dim))
     end = rng.uniform(-np.pi, np.pi, (trajectories, 1, dim))
@@ -31,7 +33,9 @@ def linear_trajectories(rng: np.random.Generator, trajectories: int, frames: int
     return states, np.repeat(np.arange(trajectories), frames)
 
 
-def grown_k_filter(tree: cKDTree, trajectory: np.ndarray, queries: np.ndarray, k: int, exclude: np.ndarray, workers: int) -> np.ndarray:
+def grown_k_filter(
+    tree: cKDTree, trajectory: np.ndarray, queries: np.ndarray, k: int, exclude: np.ndarray, workers: int
+) -> np.ndarray:
     """The usual workaround: over-query, filter to distinct trajectories, grow k where short."""
     result = np.full((len(queries), k), -1, dtype=np.int64)
     todo = np.arange(len(queries))
@@ -90,23 +94,46 @@ def main() -> None:
     r = args.repeats
     n = len(states)
     rows = [
-        row(f"distinct k={args.k} + exclusion, N={n}, M={args.queries}", lambda: index.query(queries, args.k, exclude=exclude),
-            "cKDTree grown-k filter", lambda: grown_k_filter(tree, trajectory, queries, args.k, exclude, threads), r),
-        row(f"distinct k={args.k} + exclusion, N={n}, M={args.queries}", lambda: index.query(queries, args.k, exclude=exclude),
-            f"cKDTree plain k={args.k} (no constraint)", lambda: tree.query(queries, k=args.k, workers=threads), r),
-        row(f"distinct k={args.k} + exclusion, N={n}, M={args.queries}", lambda: index.query(queries, args.k, exclude=exclude),
-            "cKDTree ball query at the answer's radius", lambda: tree.query_ball_point(queries, radius, workers=threads), r),
-    ]  # fmt: skip
+        row(
+            f"distinct k={args.k} + exclusion, N={n}, M={args.queries}",
+            lambda: index.query(queries, args.k, exclude=exclude),
+            "cKDTree grown-k filter",
+            lambda: grown_k_filter(tree, trajectory, queries, args.k, exclude, threads),
+            r,
+        ),
+        row(
+            f"distinct k={args.k} + exclusion, N={n}, M={args.queries}",
+            lambda: index.query(queries, args.k, exclude=exclude),
+            f"cKDTree plain k={args.k} (no constraint)",
+            lambda: tree.query(queries, k=args.k, workers=threads),
+            r,
+        ),
+        row(
+            f"distinct k={args.k} + exclusion, N={n}, M={args.queries}",
+            lambda: index.query(queries, args.k, exclude=exclude),
+            "cKDTree ball query at the answer's radius",
+            lambda: tree.query_ball_point(queries, radius, workers=threads),
+            r,
+        ),
+    ]
     for entry in rows:
         entry["us_per_query"] = entry["seconds"] / args.queries * 1e6
         entry["anchor_us_per_query"] = entry["anchor_seconds"] / args.queries * 1e6
     title = f"kNN ({n} references from {args.trajectories} linear trajectories x {args.frames} frames, {args.dim}-D, {threads} threads)"
-    report(title, rows, args,
-           {"results_agree_with_grown_k": agree, "median_points_inside_answer": float(np.median(inside))})  # fmt: skip
-    print(f"\nper query: ours {rows[0]['us_per_query']:.2f} us, grown-k {rows[0]['anchor_us_per_query']:.2f} us, "
-          f"plain cKDTree {rows[1]['anchor_us_per_query']:.2f} us; distances agree with grown-k: {agree}")  # fmt: skip
-    print(f"reference points within the answer's radius: median {np.median(inside):.0f} "
-          f"(the plain query's ball holds {args.k})")
+    report(
+        title,
+        rows,
+        args,
+        {"results_agree_with_grown_k": agree, "median_points_inside_answer": float(np.median(inside))},
+    )
+    print(
+        f"\nper query: ours {rows[0]['us_per_query']:.2f} us, grown-k {rows[0]['anchor_us_per_query']:.2f} us, "
+        f"plain cKDTree {rows[1]['anchor_us_per_query']:.2f} us; distances agree with grown-k: {agree}"
+    )
+    print(
+        f"reference points within the answer's radius: median {np.median(inside):.0f} "
+        f"(the plain query's ball holds {args.k})"
+    )
 
 
 if __name__ == "__main__":

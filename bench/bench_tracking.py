@@ -50,8 +50,9 @@ def main() -> None:
     args = parser(__doc__).parse_args()
     threads = setup(args)
     torch.manual_seed(0)
-    refs = ReferenceSet(torch.rand(N_REFS, 4) * 2 - 1, torch.randint(0, 256, (N_REFS, S, S, 3), dtype=torch.uint8),
-                        torch.arange(N_REFS))  # fmt: skip
+    refs = ReferenceSet(
+        torch.rand(N_REFS, 4) * 2 - 1, torch.randint(0, 256, (N_REFS, S, S, 3), dtype=torch.uint8), torch.arange(N_REFS)
+    )
     knn = KNNFlow(4, 2, trunk_preset("small", S))
     knn.set_references(refs)
     deconv = Deconv(4, trunk_preset("small", S))
@@ -63,10 +64,24 @@ def main() -> None:
         model = model.to(memory_format=CONV_LAYOUT).eval()
         ekf = ForwardEKF(model, noise, torch.zeros(4), 0.01 * torch.eye(4))
         jacfwd_ekf = ForwardEKF(WithoutImageJacobian(model), noise, torch.zeros(4), 0.01 * torch.eye(4))
-        rows.append(row(f"EKF update, {name}", lambda ekf=ekf: ekf.update(image),
-                        "central differences", lambda ekf=ekf: central_difference_update(ekf, image), args.repeats))  # fmt: skip
-        rows.append(row(f"EKF update, {name}", lambda ekf=ekf: ekf.update(image),
-                        "torch.func.jacfwd Jacobian", lambda e=jacfwd_ekf: e.update(image), args.repeats))  # fmt: skip
+        rows.append(
+            row(
+                f"EKF update, {name}",
+                lambda ekf=ekf: ekf.update(image),
+                "central differences",
+                lambda ekf=ekf: central_difference_update(ekf, image),
+                args.repeats,
+            )
+        )
+        rows.append(
+            row(
+                f"EKF update, {name}",
+                lambda ekf=ekf: ekf.update(image),
+                "torch.func.jacfwd Jacobian",
+                lambda e=jacfwd_ekf: e.update(image),
+                args.repeats,
+            )
+        )
     inverse = inverse.to(memory_format=CONV_LAYOUT).eval()
     tracker = InverseTracker(inverse)
 
@@ -74,8 +89,9 @@ def main() -> None:
         with torch.no_grad():
             return inverse(image.unsqueeze(0))
 
-    rows.append(row("inverse tracker, one frame", lambda: tracker.update(image), "bare CNN forward", bare,
-                    args.repeats))  # fmt: skip
+    rows.append(
+        row("inverse tracker, one frame", lambda: tracker.update(image), "bare CNN forward", bare, args.repeats)
+    )
     report(f"Trackers at {S}x{S} ({threads} threads)", rows, args)
     for r in rows[:4:2]:
         print(f"{r['name']}: {1 / r['seconds']:.1f} updates/s")

@@ -21,9 +21,7 @@ from perceptcore import _pure_torch
 
 def flow_to_grid(flow: torch.Tensor) -> torch.Tensor:
     _, _, H, W = flow.shape
-    ys, xs = torch.meshgrid(
-        torch.arange(H, dtype=flow.dtype), torch.arange(W, dtype=flow.dtype), indexing="ij"
-    )
+    ys, xs = torch.meshgrid(torch.arange(H, dtype=flow.dtype), torch.arange(W, dtype=flow.dtype), indexing="ij")
     return torch.stack([(xs + flow[:, 0]) * (2 / (W - 1)) - 1, (ys + flow[:, 1]) * (2 / (H - 1)) - 1], -1)
 
 
@@ -39,7 +37,12 @@ def main() -> None:
     image = torch.rand(B, C, S, S)
     flow = torch.randn(B, 2, S, S) * 3
     grid = flow_to_grid(flow)
-    max_diff = (perceptcore.warp(image, flow) - F.grid_sample(image, grid, align_corners=True, padding_mode="border")).abs().max().item()
+    max_diff = (
+        (perceptcore.warp(image, flow) - F.grid_sample(image, grid, align_corners=True, padding_mode="border"))
+        .abs()
+        .max()
+        .item()
+    )
 
     def forward_ours():
         with torch.no_grad():
@@ -81,19 +84,34 @@ def main() -> None:
 
     def jacfwd_like(warp_fn):
         def run():
-            torch.func.vmap(lambda t: torch.func.jvp(lambda f: warp_fn(one_image, f, "border"), (one_flow,), (t,))[1])(tangents)
+            torch.func.vmap(lambda t: torch.func.jvp(lambda f: warp_fn(one_image, f, "border"), (one_flow,), (t,))[1])(
+                tangents
+            )
+
         return run
 
     r = args.repeats
     rows = [
         row(f"forward B={B} C={C} {S}x{S}", forward_ours, "grid_sample", forward_anchor, r),
-        row(f"forward B={B} C={C} {S}x{S}", forward_ours, "memory floor (read image + flow, write out)", memory_floor, r),
+        row(
+            f"forward B={B} C={C} {S}x{S}", forward_ours, "memory floor (read image + flow, write out)", memory_floor, r
+        ),
         row(f"forward+backward B={B} C={C} {S}x{S}", backward_ours, "grid_sample", backward_anchor, r),
-        row(f"forward+backward B={B} C={C} {S}x{S}", backward_ours,
-            "memory floor (forward's, read grad_out + image + flow, write gradients)", backward_memory_floor, r),
-        row(f"vmap(jvp) 16 flow tangents, B=1 C={C} {S}x{S}", jacfwd_like(perceptcore.warp),
-            "pure-torch warp", jacfwd_like(_pure_torch.warp_bilinear), r),
-    ]  # fmt: skip
+        row(
+            f"forward+backward B={B} C={C} {S}x{S}",
+            backward_ours,
+            "memory floor (forward's, read grad_out + image + flow, write gradients)",
+            backward_memory_floor,
+            r,
+        ),
+        row(
+            f"vmap(jvp) 16 flow tangents, B=1 C={C} {S}x{S}",
+            jacfwd_like(perceptcore.warp),
+            "pure-torch warp",
+            jacfwd_like(_pure_torch.warp_bilinear),
+            r,
+        ),
+    ]
     report(f"warp (border padding, float32, {threads} threads)", rows, args, {"max_abs_diff_vs_grid_sample": max_diff})
     print(f"\nmax |ours - grid_sample| = {max_diff:.2e} (grid_sample rounds through normalised coordinates)")
 

@@ -62,29 +62,42 @@ def floor_at(store, size: int, states: np.ndarray, references: np.ndarray) -> tu
     finally:
         renderer.close()
     truth_t = torch.stack(truth)
-    return metrics(torch.stack(nearest), truth_t), metrics(torch.stack(warped), truth_t), (torch.stack(flows),
-                                                                                          torch.stack(robots))  # fmt: skip
+    return (
+        metrics(torch.stack(nearest), truth_t),
+        metrics(torch.stack(warped), truth_t),
+        (torch.stack(flows), torch.stack(robots)),
+    )
 
 
-def flow_errors(model: KNNFlow, states: torch.Tensor, references: torch.Tensor, exact: torch.Tensor,
-                robot: torch.Tensor) -> dict:  # fmt: skip
+def flow_errors(
+    model: KNNFlow, states: torch.Tensor, references: torch.Tensor, exact: torch.Tensor, robot: torch.Tensor
+) -> dict:
     """Mean end-point error (px) of the model's flow from states [P, n] to references [P, n]
     against the exact flows [P, 2, S, S] on the robot pixels [P, S, S], and the exact flow's
     mean length there."""
     with torch.no_grad():
-        flow = torch.cat([model.flow_and_confidence(x, r[:, None])[0][:, 0]
-                          for x, r in zip(states.split(64), references.split(64))])  # fmt: skip
-    return {"flow_error_px": float((flow - exact).norm(dim=1)[robot].mean()),
-            "exact_flow_px": float(exact.norm(dim=1)[robot].mean())}  # fmt: skip
+        flow = torch.cat(
+            [model.flow_and_confidence(x, r[:, None])[0][:, 0] for x, r in zip(states.split(64), references.split(64))]
+        )
+    return {
+        "flow_error_px": float((flow - exact).norm(dim=1)[robot].mean()),
+        "exact_flow_px": float(exact.norm(dim=1)[robot].mean()),
+    }
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--data", type=Path, default=Path("results/forward_quality/arm4/data.h5"),
-                   help="a simulated store with reference and test splits (forward_quality.py renders this one)")
+    p.add_argument(
+        "--data",
+        type=Path,
+        default=Path("results/forward_quality/arm4/data.h5"),
+        help="a simulated store with reference and test splits (forward_quality.py renders this one)",
+    )
     p.add_argument("--frames", type=int, default=200, help="test frames, evenly spaced over the test split")
     p.add_argument("--sizes", default="64,128,256", help="image sizes to render at")
-    p.add_argument("--runs", type=Path, nargs="*", default=[], help="trained forward runs to compare, at the store's size")
+    p.add_argument(
+        "--runs", type=Path, nargs="*", default=[], help="trained forward runs to compare, at the store's size"
+    )
     p.add_argument("--json", type=Path, default=None, help="write the results here as JSON")
     args = p.parse_args()
     if not args.data.is_file():
@@ -103,8 +116,10 @@ def main() -> None:
     for size in (int(s) for s in args.sizes.split(",")):
         one_nn, floor, flows = floor_at(test, size, *pairs)
         exact = flows if size == own_size else exact
-        results += [{"model": "1-NN", "size": size, **one_nn},
-                    {"model": "exact flow, true background", "size": size, **floor}]  # fmt: skip
+        results += [
+            {"model": "1-NN", "size": size, **one_nn},
+            {"model": "exact flow, true background", "size": size, **floor},
+        ]
     truth = test.images(rows).permute(0, 3, 1, 2).float() / 255
     for run in args.runs:
         model, _ = load_model(run, data=args.data)
@@ -115,11 +130,13 @@ def main() -> None:
             row.update(flow_errors(model, states, reference.states[nearest[:, 0]].float(), *exact))
         results.append(row)
 
-    print(f"\n{len(rows)} test frames of {args.data}, pixels in [0, 1]; flows to the nearest reference, "
-          f"end-point error on the robot's pixels\n")
+    print(
+        f"\n{len(rows)} test frames of {args.data}, pixels in [0, 1]; flows to the nearest reference, "
+        f"end-point error on the robot's pixels\n"
+    )
     print("| model | size | mean L1 | RMS | flow error (px) | exact flow (px) |\n|---|---:|---:|---:|---:|---:|")
     for r in results:
-        flow = (f"{r['flow_error_px']:.2f} | {r['exact_flow_px']:.2f}" if "flow_error_px" in r else " | ")
+        flow = f"{r['flow_error_px']:.2f} | {r['exact_flow_px']:.2f}" if "flow_error_px" in r else " | "
         print(f"| {r['model']} | {r['size']} | {r['mean_l1']:.5f} | {r['rms']:.4f} | {flow} |")
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)

@@ -32,11 +32,19 @@ def add_data_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--test", type=int, default=1000)
     p.add_argument("--val", type=int, default=500)
     p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--supersample", type=int, default=1,
-                   help="colour samples per pixel side when rendering (default 1; 4 is what a camera's pixel area gives)")
-    p.add_argument("--precision", choices=(*PRECISIONS, "auto"), default="auto",
-                   help="training precision (default auto: bf16 where the CPU has bfloat16 instructions, where it "
-                        "doubled the inverse CNN's samples/s, else fp32)")  # fmt: skip
+    p.add_argument(
+        "--supersample",
+        type=int,
+        default=1,
+        help="colour samples per pixel side when rendering (default 1; 4 is what a camera's pixel area gives)",
+    )
+    p.add_argument(
+        "--precision",
+        choices=(*PRECISIONS, "auto"),
+        default="auto",
+        help="training precision (default auto: bf16 where the CPU has bfloat16 instructions, where it "
+        "doubled the inverse CNN's samples/s, else fp32)",
+    )
 
 
 def precision(args: argparse.Namespace) -> str:
@@ -60,8 +68,18 @@ def uniform_data(folder: Path, scene: str, args: argparse.Namespace, occluder: b
     total = args.train + args.reference + args.test + args.val
     if not rendered(data, total, args.supersample):
         splits = f"reference={args.reference},train={args.train},val={args.val},test={args.test}"
-        sim.generate(data, scene=scene, mode="uniform", n=total, size=64, seed=4 if occluder else 0, occluder=occluder,
-                     workers=args.workers, splits=splits, supersample=args.supersample)  # fmt: skip
+        sim.generate(
+            data,
+            scene=scene,
+            mode="uniform",
+            n=total,
+            size=64,
+            seed=4 if occluder else 0,
+            occluder=occluder,
+            workers=args.workers,
+            splits=splits,
+            supersample=args.supersample,
+        )
     return data
 
 
@@ -98,14 +116,22 @@ def main() -> None:
         for other in ("DECONV", "GAN", "1-NN"):
             for metric in ("mean_l1", "rms"):
                 if flow in rows and other in rows:
-                    checks.append({"model": flow, "vs": other, "metric": metric,
-                                   "ratio": rows[flow][metric] / rows[other][metric]})  # fmt: skip
+                    checks.append(
+                        {
+                            "model": flow,
+                            "vs": other,
+                            "metric": metric,
+                            "ratio": rows[flow][metric] / rows[other][metric],
+                        }
+                    )
     print("\n| check | ratio | paper's margin | met |\n|---|---:|---:|---|")
     for c in checks:
         margin = PAPER_MARGINS.get((c["vs"], c["metric"])) if c["model"] == "1-NN-FLOW" else None
         margin = margin if margin is not None else 1.0
         c["margin"], c["met"] = margin, c["ratio"] < margin
-        print(f"| {c['model']} {c['metric']} / {c['vs']} | {c['ratio']:.3f} | < {margin:g} | {'yes' if c['met'] else 'NO'} |")
+        print(
+            f"| {c['model']} {c['metric']} / {c['vs']} | {c['ratio']:.3f} | < {margin:g} | {'yes' if c['met'] else 'NO'} |"
+        )
     (out / "quality.json").write_text(json.dumps({"table": table, "checks": checks}, indent=2))
 
 

@@ -40,8 +40,14 @@ def true_items(store, size: int, pairs: list[tuple[int, int]], desc: str) -> lis
             robot, truth, f12 = carry(renderer, x1, x2)
             f21 = true_flow(renderer, x2, x1)
             motion = float(np.linalg.norm(f12, axis=0)[robot].mean()) if robot.any() else 0.0
-            items.append({"robot": robot, "truth": truth, "motion": motion,
-                          "error": round_trip_table(torch.from_numpy(f12), torch.from_numpy(f21), SETTINGS)})  # fmt: skip
+            items.append(
+                {
+                    "robot": robot,
+                    "truth": truth,
+                    "motion": motion,
+                    "error": round_trip_table(torch.from_numpy(f12), torch.from_numpy(f21), SETTINGS),
+                }
+            )
     finally:
         renderer.close()
     return items
@@ -49,12 +55,20 @@ def true_items(store, size: int, pairs: list[tuple[int, int]], desc: str) -> lis
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--data", type=Path, default=Path("results/forward_quality/arm4_occluder/data.h5"),
-                   help="a simulated store with an occluder and reference, val and test splits (tracking_quality.py "
-                        "renders this one)")  # fmt: skip
+    p.add_argument(
+        "--data",
+        type=Path,
+        default=Path("results/forward_quality/arm4_occluder/data.h5"),
+        help="a simulated store with an occluder and reference, val and test splits (tracking_quality.py "
+        "renders this one)",
+    )
     p.add_argument("--pairs", type=int, default=200, help="val pairs and test pairs, each (default 200)")
-    p.add_argument("--neighbours", type=int, default=10,
-                   help="x2 is one of x1's this many nearest reference states (default 10, as the experiment)")
+    p.add_argument(
+        "--neighbours",
+        type=int,
+        default=10,
+        help="x2 is one of x1's this many nearest reference states (default 10, as the experiment)",
+    )
     p.add_argument("--sizes", default="64,128,256", help="image sizes to render at")
     p.add_argument("--json", type=Path, default=None, help="write the results here as JSON")
     args = p.parse_args()
@@ -69,26 +83,40 @@ def main() -> None:
     rows = []
     for size in (int(s) for s in args.sizes.split(",")):
         scale = size / store.image_size[0]
-        val, test = (true_items(store, size, pairs, f"{size} px {name}") for name, pairs in (("val", val_pairs),
-                                                                                             ("test", test_pairs)))  # fmt: skip
+        val, test = (
+            true_items(store, size, pairs, f"{size} px {name}")
+            for name, pairs in (("val", val_pairs), ("test", test_pairs))
+        )
         motion = float(np.mean([it["motion"] for it in test]))
         hidden = sum(int(it["truth"].sum()) for it in test) / max(sum(int(it["robot"].sum()) for it in test), 1)
         for sampling in SAMPLINGS:
             grid = [scores(val, t * scale, s, sampling=sampling) for s in SLACKS for t in THRESHOLDS]
             best = max(grid, key=lambda r: r["iou"])
-            rows.append({"size": size, "motion_px": motion, "hidden": hidden,
-                         **scores(test, best["threshold_px"], best["slack_px"], sampling=sampling)})  # fmt: skip
+            rows.append(
+                {
+                    "size": size,
+                    "motion_px": motion,
+                    "hidden": hidden,
+                    **scores(test, best["threshold_px"], best["slack_px"], sampling=sampling),
+                }
+            )
 
-    print(f"\n{len(test_pairs)} test pairs of {args.data} (x2 among x1's {args.neighbours} nearest reference states); "
-          "the symmetry test on the true flows, settings tuned on as many val pairs\n")  # fmt: skip
+    print(
+        f"\n{len(test_pairs)} test pairs of {args.data} (x2 among x1's {args.neighbours} nearest reference states); "
+        "the symmetry test on the true flows, settings tuned on as many val pairs\n"
+    )
     print("| size | robot motion (px) | hidden | back flow | threshold (px) | slack (px) | precision | recall | IoU |")
     print("|---:|---:|---:|---|---:|---:|---:|---:|---:|")
     for r in rows:
-        print(f"| {r['size']} | {r['motion_px']:.2f} | {r['hidden']:.3f} | {r['sampling']} | {r['threshold_px']:g} | "
-              f"{r['slack_px']} | {r['precision']:.3f} | {r['recall']:.3f} | {r['iou']:.3f} |")
+        print(
+            f"| {r['size']} | {r['motion_px']:.2f} | {r['hidden']:.3f} | {r['sampling']} | {r['threshold_px']:g} | "
+            f"{r['slack_px']} | {r['precision']:.3f} | {r['recall']:.3f} | {r['iou']:.3f} |"
+        )
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"data": str(args.data), "neighbours": args.neighbours, "rows": rows}, indent=2))
+        args.json.write_text(
+            json.dumps({"data": str(args.data), "neighbours": args.neighbours, "rows": rows}, indent=2)
+        )
 
 
 if __name__ == "__main__":

@@ -67,18 +67,29 @@ def main() -> None:
         for codec in CODECS:
             path = Path(tmp) / "copy.h5"
             seconds = write(path, arrays, codec)
-            results.append({"codec": codec, "write_s": seconds, "size_mb": path.stat().st_size / 1e6,
-                            "read_all_s": read(path, np.arange(n)), "read_random_s": read(path, random_rows)})  # fmt: skip
+            results.append(
+                {
+                    "codec": codec,
+                    "write_s": seconds,
+                    "size_mb": path.stat().st_size / 1e6,
+                    "read_all_s": read(path, np.arange(n)),
+                    "read_random_s": read(path, random_rows),
+                }
+            )
             path.unlink()
     anchor = results[0]
     print(f"\n{n} frames of {args.data} ({', '.join(arrays)}), one frame per chunk\n")
-    print("| codec | size (MB) | size ratio | write (s) | write speed-up | read all (s) | read speed-up "
-          "| 2048 random (s) | random speed-up |")
+    print(
+        "| codec | size (MB) | size ratio | write (s) | write speed-up | read all (s) | read speed-up "
+        "| 2048 random (s) | random speed-up |"
+    )
     print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in results:
-        print(f"| {r['codec']} | {r['size_mb']:.1f} | {r['size_mb'] / anchor['size_mb']:.2f} | {r['write_s']:.2f} | "
-              f"{anchor['write_s'] / r['write_s']:.2f}x | {r['read_all_s']:.2f} | {anchor['read_all_s'] / r['read_all_s']:.2f}x | "
-              f"{r['read_random_s']:.3f} | {anchor['read_random_s'] / r['read_random_s']:.2f}x |")  # fmt: skip
+        print(
+            f"| {r['codec']} | {r['size_mb']:.1f} | {r['size_mb'] / anchor['size_mb']:.2f} | {r['write_s']:.2f} | "
+            f"{anchor['write_s'] / r['write_s']:.2f}x | {r['read_all_s']:.2f} | {anchor['read_all_s'] / r['read_all_s']:.2f}x | "
+            f"{r['read_random_s']:.3f} | {anchor['read_random_s'] / r['read_random_s']:.2f}x |"
+        )
     if args.json is not None:
         args.json.write_text(json.dumps({"data": str(args.data), "frames": n, "rows": results}, indent=2))
 

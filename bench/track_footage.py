@@ -59,9 +59,15 @@ def write_bag(path: Path, frames: np.ndarray, fps: float) -> np.ndarray:
         for t, rgb in zip(stamps, frames):
             sec = int(t)
             stamp = T["builtin_interfaces/msg/Time"](sec=sec, nanosec=int(round((t - sec) * 1e9)))
-            msg = T["sensor_msgs/msg/Image"](header=T["std_msgs/msg/Header"](stamp=stamp, frame_id="camera"),
-                                             height=480, width=640, encoding="rgb8", is_bigendian=0, step=1920,
-                                             data=np.ascontiguousarray(rgb).ravel())  # fmt: skip
+            msg = T["sensor_msgs/msg/Image"](
+                header=T["std_msgs/msg/Header"](stamp=stamp, frame_id="camera"),
+                height=480,
+                width=640,
+                encoding="rgb8",
+                is_bigendian=0,
+                step=1920,
+                data=np.ascontiguousarray(rgb).ravel(),
+            )
             writer.write(connection, int(t * 1e9), ts.serialize_cdr(msg, msg.__msgtype__))
     return stamps
 
@@ -78,17 +84,62 @@ def make_model(args: argparse.Namespace, train_dir: Path, models: Path) -> tuple
     """Store, training and export as a user runs them; the store and the runs are then deleted
     and the model file moved. Returns its path and the training's epochs and seconds."""
     store = str(train_dir / "arm4.h5")
-    run("data", "generate", "--scene", "arm4", "--n", str(args.frames), "--size", str(args.size), "--supersample",
-        str(args.supersample), "--workers", "2", "--seed", str(args.seed), "-o", store)  # fmt: skip
+    run(
+        "data",
+        "generate",
+        "--scene",
+        "arm4",
+        "--n",
+        str(args.frames),
+        "--size",
+        str(args.size),
+        "--supersample",
+        str(args.supersample),
+        "--workers",
+        "2",
+        "--seed",
+        str(args.seed),
+        "-o",
+        store,
+    )
     common = ["--data", store, "--device", "cpu", "--seed", str(args.seed)]
-    run("train", "forward", "--model", "knnflow", "--k", "2", "--minutes", str(args.forward_minutes), *common,
-        "-o", str(train_dir / "knn2"))  # fmt: skip
-    run("train", "inverse", "--minutes", str(args.inverse_minutes), "--batch-size", "64", *common,
-        "-o", str(train_dir / "inverse"))  # fmt: skip
-    configs = {name: json.loads((train_dir / run_name / "config.json").read_text())
-               for name, run_name in (("forward", "knn2"), ("inverse", "inverse"))}  # fmt: skip
-    run("export", "--forward", str(train_dir / "knn2"), "--inverse", str(train_dir / "inverse"), "-o",
-        str(train_dir / "robot.pcm"))  # fmt: skip
+    run(
+        "train",
+        "forward",
+        "--model",
+        "knnflow",
+        "--k",
+        "2",
+        "--minutes",
+        str(args.forward_minutes),
+        *common,
+        "-o",
+        str(train_dir / "knn2"),
+    )
+    run(
+        "train",
+        "inverse",
+        "--minutes",
+        str(args.inverse_minutes),
+        "--batch-size",
+        "64",
+        *common,
+        "-o",
+        str(train_dir / "inverse"),
+    )
+    configs = {
+        name: json.loads((train_dir / run_name / "config.json").read_text())
+        for name, run_name in (("forward", "knn2"), ("inverse", "inverse"))
+    }
+    run(
+        "export",
+        "--forward",
+        str(train_dir / "knn2"),
+        "--inverse",
+        str(train_dir / "inverse"),
+        "-o",
+        str(train_dir / "robot.pcm"),
+    )
     shutil.move(train_dir / "robot.pcm", models / "robot.pcm")
     shutil.rmtree(train_dir)
     return str(models / "robot.pcm"), {k: {"epochs": c["epoch"], "seconds": c["seconds"]} for k, c in configs.items()}
@@ -104,8 +155,12 @@ def main() -> None:
     p.add_argument("--track-frames", type=int, default=300, help="frames of the unseen trajectory (default 300)")
     p.add_argument("--max-speed", type=float, default=10.0, help="of the unseen trajectory, deg/s (default 10)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--model", type=Path, default=None,
-                   help="track with this model file instead of making one (no store, no training)")
+    p.add_argument(
+        "--model",
+        type=Path,
+        default=None,
+        help="track with this model file instead of making one (no store, no training)",
+    )
     p.add_argument("--workdir", type=Path, default=None, help="keep everything here (default: a temporary folder)")
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args()
@@ -121,13 +176,22 @@ def main() -> None:
     else:
         model = str(args.model)
         provenance = perceptcore.load(model).info["provenance"]
-        training = {k: {"epochs": provenance[k]["epochs"], "seconds": provenance[k]["seconds"]}
-                    for k in ("forward", "inverse")}  # fmt: skip
+        training = {
+            k: {"epochs": provenance[k]["epochs"], "seconds": provenance[k]["seconds"]} for k in ("forward", "inverse")
+        }
 
-
-    unseen = sim.generate(footage / "unseen.h5", scene="arm4", mode="smooth", trajectories=1, frames=args.track_frames,
-                          size=256, seed=args.seed + 1000, splits="test=1.0", max_speed_deg=args.max_speed,
-                          workers=2)  # fmt: skip
+    unseen = sim.generate(
+        footage / "unseen.h5",
+        scene="arm4",
+        mode="smooth",
+        trajectories=1,
+        frames=args.track_frames,
+        size=256,
+        seed=args.seed + 1000,
+        splits="test=1.0",
+        max_speed_deg=args.max_speed,
+        workers=2,
+    )
     store_unseen = open_store(unseen)
     names, truth = store_unseen.joint_names, store_unseen.states.double().numpy()
     frames = letterboxed(store_unseen.images(range(len(store_unseen))).numpy())
@@ -142,12 +206,17 @@ def main() -> None:
     by_frame = write_truth(footage / "truth_frames.csv", "frame", range(len(truth)), truth, names)
     by_time = write_truth(footage / "truth_times.csv", "time", stamps, truth, names)
 
-    cases = [("MP4", "hybrid", [str(footage / "unseen.mp4"), "--truth", str(by_frame)]),
-             ("MP4", "ekf", [str(footage / "unseen.mp4"), "--truth", str(by_frame)]),
-             ("MP4", "inverse", [str(footage / "unseen.mp4"), "--truth", str(by_frame)]),
-             ("PNG folder", "hybrid", [str(footage / "pngs"), "--truth", str(by_frame)]),
-             ("ROS 2 bag (MCAP)", "hybrid", [str(footage / "unseen_bag"), "--image-topic", "/camera/image_raw",
-                                             "--truth", str(by_time)])]  # fmt: skip
+    cases = [
+        ("MP4", "hybrid", [str(footage / "unseen.mp4"), "--truth", str(by_frame)]),
+        ("MP4", "ekf", [str(footage / "unseen.mp4"), "--truth", str(by_frame)]),
+        ("MP4", "inverse", [str(footage / "unseen.mp4"), "--truth", str(by_frame)]),
+        ("PNG folder", "hybrid", [str(footage / "pngs"), "--truth", str(by_frame)]),
+        (
+            "ROS 2 bag (MCAP)",
+            "hybrid",
+            [str(footage / "unseen_bag"), "--image-topic", "/camera/image_raw", "--truth", str(by_time)],
+        ),
+    ]
     rows = []
     for i, (source, method, extra) in enumerate(cases):
         out = work / f"track{i}"
@@ -156,27 +225,39 @@ def main() -> None:
         summary = json.loads((out / "summary.json").read_text())
         times = np.loadtxt(out / "estimates.csv", delimiter=",", skiprows=1, ndmin=2)[:, 1]
         expected = stamps if source.startswith("ROS") else np.arange(len(truth)) / 30.0
-        rows.append({"source": source, "method": method, "frames": summary["frames"], "fps": summary["fps"],
-                     "rmse_deg": list(summary["rmse_deg"].values()), "rmse_mean_deg": summary["rmse_mean_deg"],
-                     "reinitialisations": summary["reinitialisations"]["count"],
-                     "within_2_std": float(np.mean(list(summary["within_2_std"].values()))),
-                     "times_match": bool(np.allclose(times, expected, atol=1e-6))})  # fmt: skip
+        rows.append(
+            {
+                "source": source,
+                "method": method,
+                "frames": summary["frames"],
+                "fps": summary["fps"],
+                "rmse_deg": list(summary["rmse_deg"].values()),
+                "rmse_mean_deg": summary["rmse_mean_deg"],
+                "reinitialisations": summary["reinitialisations"]["count"],
+                "within_2_std": float(np.mean(list(summary["within_2_std"].values()))),
+                "times_match": bool(np.allclose(times, expected, atol=1e-6)),
+            }
+        )
     made = "" if args.model else f" from {args.frames} frames at {args.size} px, supersample {args.supersample}"
-    print(f"\n## Tracking unseen footage ({args.track_frames} frames at 256 px, letterboxed 640x480) with a model "
-          f"file{made}: 2-NN-FLOW {training['forward']['epochs']} epochs in {training['forward']['seconds'] / 60:.1f} "
-          f"min, inverse CNN {training['inverse']['epochs']} epochs in {training['inverse']['seconds'] / 60:.1f} min; "
-          f"{(time.monotonic() - started) / 60:.0f} min in all\n")  # fmt: skip
+    print(
+        f"\n## Tracking unseen footage ({args.track_frames} frames at 256 px, letterboxed 640x480) with a model "
+        f"file{made}: 2-NN-FLOW {training['forward']['epochs']} epochs in {training['forward']['seconds'] / 60:.1f} "
+        f"min, inverse CNN {training['inverse']['epochs']} epochs in {training['inverse']['seconds'] / 60:.1f} min; "
+        f"{(time.monotonic() - started) / 60:.0f} min in all\n"
+    )
     print("| source | method | frames | " + " | ".join(names) + " | mean | within 2σ | frames/s | re-inits | times |")
     print("|---|---|---:|" + "---:|" * len(names) + "---:|---:|---:|---:|---|")
     for r in rows:
-        print(f"| {r['source']} | {r['method']} | {r['frames']} | " + " | ".join(f"{v:.2f}" for v in r["rmse_deg"])
-              + f" | {r['rmse_mean_deg']:.2f} | {r['within_2_std']:.2f} | {r['fps']:.1f} | {r['reinitialisations']} | "
-              f"{'as stamped' if r['times_match'] else 'differ'} |")  # fmt: skip
+        print(
+            f"| {r['source']} | {r['method']} | {r['frames']} | "
+            + " | ".join(f"{v:.2f}" for v in r["rmse_deg"])
+            + f" | {r['rmse_mean_deg']:.2f} | {r['within_2_std']:.2f} | {r['fps']:.1f} | {r['reinitialisations']} | "
+            f"{'as stamped' if r['times_match'] else 'differ'} |"
+        )
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         settings = {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()} | {"workdir": str(work)}
-        args.json.write_text(json.dumps({"settings": settings,
-                                         "training": training, "rows": rows}, indent=2))  # fmt: skip
+        args.json.write_text(json.dumps({"settings": settings, "training": training, "rows": rows}, indent=2))
     if args.workdir is None:
         shutil.rmtree(work)
 

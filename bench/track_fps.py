@@ -44,25 +44,53 @@ def model_file(path: Path, size: int, references: int) -> Path:
     n = 4
     trunk = trunk_preset("small", size)
     forward = KNNFlow(n, 2, trunk)
-    forward.set_references(ReferenceSet(torch.rand(references, n) * 2 - 1,
-                                        torch.randint(0, 256, (references, size, size, 3), dtype=torch.uint8),
-                                        torch.arange(references)))  # fmt: skip
+    forward.set_references(
+        ReferenceSet(
+            torch.rand(references, n) * 2 - 1,
+            torch.randint(0, 256, (references, size, size, 3), dtype=torch.uint8),
+            torch.arange(references),
+        )
+    )
     cnn = inverse_preset("small", size)
     inverse = InverseCNN(n, cnn)
-    forward_config = {"model": "knnflow", "k": 2, "dof": n, "image_size": size, "trunk": trunk.to_dict(),
-                      "flow_scale": forward.flow_scale}  # fmt: skip
+    forward_config = {
+        "model": "knnflow",
+        "k": 2,
+        "dof": n,
+        "image_size": size,
+        "trunk": trunk.to_dict(),
+        "flow_scale": forward.flow_scale,
+    }
     inverse_config = {"model": "inverse", "dof": n, "image_size": size, "cnn": InverseConfig.to_dict(cnn)}
     noise = fit_pixel_noise(torch.randn(64, 3 * size * size) * 0.05, 16)
-    PerceptModel([f"joint{j}" for j in range(n)], size, -np.ones(n), np.ones(n), forward=forward.eval(),
-                 forward_config=forward_config, inverse=inverse.eval(), inverse_config=inverse_config,
-                 pixel_noise=noise, inverse_covariance=torch.eye(n, dtype=torch.float64) * np.radians(3) ** 2,
-                 robot="random weights").save(path)  # fmt: skip
+    PerceptModel(
+        [f"joint{j}" for j in range(n)],
+        size,
+        -np.ones(n),
+        np.ones(n),
+        forward=forward.eval(),
+        forward_config=forward_config,
+        inverse=inverse.eval(),
+        inverse_config=inverse_config,
+        pixel_noise=noise,
+        inverse_covariance=torch.eye(n, dtype=torch.float64) * np.radians(3) ** 2,
+        robot="random weights",
+    ).save(path)
     return path
 
 
 def footage(path: Path, frames: int) -> Path:
-    store = sim.generate(path.with_suffix(".h5"), scene="arm4", mode="smooth", trajectories=1, frames=frames, size=256,
-                         seed=1, progress=False, splits="test=1.0")  # fmt: skip
+    store = sim.generate(
+        path.with_suffix(".h5"),
+        scene="arm4",
+        mode="smooth",
+        trajectories=1,
+        frames=frames,
+        size=256,
+        seed=1,
+        progress=False,
+        splits="test=1.0",
+    )
     images = open_store(store).images(range(frames)).numpy()
     with H264Writer(path, 30.0) as writer:
         for image in images:
@@ -95,27 +123,48 @@ def main() -> None:
             decode_only(video, size)  # warm the file cache and the decoder
             anchor = decode_only(video, size)
             for method in METHODS:
-                summary = track_footage(model, VideoFile(video), tmp / f"{method}{size}", method=method, video=False,
-                                        progress=False)  # fmt: skip
+                summary = track_footage(
+                    model, VideoFile(video), tmp / f"{method}{size}", method=method, video=False, progress=False
+                )
                 s = summary["seconds"]
-                rows.append({"size": size, "method": method, "fps": summary["fps"], "decode_fps": anchor,
-                             **{f"{k}_ms": 1e3 * s[k] / summary["frames"] for k in ("decode", "inverse", "forward", "filter")},
-                             "rest_ms": 1e3 * (s["total"] - s["decode"] - s["inverse"] - s["forward"] - s["filter"])
-                             / summary["frames"],
-                             "reinitialisations": summary["reinitialisations"]["count"]})  # fmt: skip
-    print(f"\n## perceptcore track, 640x480 H.264 video -> CSV ({args.frames} frames, {torch.get_num_threads()} threads, "
-          f"{cpu_name()})\n")  # fmt: skip
-    print("| model | method | frames/s | decode (ms) | inverse CNN (ms) | forward model (ms) | filter (ms) | "
-          "rest (ms) | decode alone (frames/s) | share of decode alone |")  # fmt: skip
+                rows.append(
+                    {
+                        "size": size,
+                        "method": method,
+                        "fps": summary["fps"],
+                        "decode_fps": anchor,
+                        **{
+                            f"{k}_ms": 1e3 * s[k] / summary["frames"]
+                            for k in ("decode", "inverse", "forward", "filter")
+                        },
+                        "rest_ms": 1e3
+                        * (s["total"] - s["decode"] - s["inverse"] - s["forward"] - s["filter"])
+                        / summary["frames"],
+                        "reinitialisations": summary["reinitialisations"]["count"],
+                    }
+                )
+    print(
+        f"\n## perceptcore track, 640x480 H.264 video -> CSV ({args.frames} frames, {torch.get_num_threads()} threads, "
+        f"{cpu_name()})\n"
+    )
+    print(
+        "| model | method | frames/s | decode (ms) | inverse CNN (ms) | forward model (ms) | filter (ms) | "
+        "rest (ms) | decode alone (frames/s) | share of decode alone |"
+    )
     print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
-        print(f"| {r['size']} px | {r['method']} | {r['fps']:.1f} | {r['decode_ms']:.2f} | {r['inverse_ms']:.2f} | "
-              f"{r['forward_ms']:.2f} | {r['filter_ms']:.2f} | {r['rest_ms']:.2f} | {r['decode_fps']:.0f} | "
-              f"{r['fps'] / r['decode_fps']:.2f} |")  # fmt: skip
+        print(
+            f"| {r['size']} px | {r['method']} | {r['fps']:.1f} | {r['decode_ms']:.2f} | {r['inverse_ms']:.2f} | "
+            f"{r['forward_ms']:.2f} | {r['filter_ms']:.2f} | {r['rest_ms']:.2f} | {r['decode_fps']:.0f} | "
+            f"{r['fps'] / r['decode_fps']:.2f} |"
+        )
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"frames": args.frames, "threads": torch.get_num_threads(), "cpu": cpu_name(),
-                                         "rows": rows}, indent=2))  # fmt: skip
+        args.json.write_text(
+            json.dumps(
+                {"frames": args.frames, "threads": torch.get_num_threads(), "cpu": cpu_name(), "rows": rows}, indent=2
+            )
+        )
 
 
 if __name__ == "__main__":

@@ -27,11 +27,10 @@ from pathlib import Path
 from statistics import mean
 
 from forward_quality import add_data_arguments, forward_run, precision, rendered, uniform_data
-
 from perceptcore.data import sim
-from perceptcore.experiments.occlusion import occlusion_experiment, results_markdown
 from perceptcore.experiments.eval_tracking import results_markdown as track_markdown
 from perceptcore.experiments.eval_tracking import track_experiment
+from perceptcore.experiments.occlusion import occlusion_experiment, results_markdown
 from perceptcore.experiments.train_inverse import evaluate_inverse, inverse_table_markdown, train_inverse
 from perceptcore.experiments.training import TrainOptions
 
@@ -44,8 +43,17 @@ def smooth_data(folder: Path, args: argparse.Namespace, name: str = "smooth", se
     """``folder/NAME.h5``: smooth trajectories for tracking, rendered unless there."""
     data = folder / f"{name}.h5"
     if not rendered(data, SMOOTH["trajectories"] * SMOOTH["frames"], args.supersample):
-        sim.generate(data, scene="arm4", mode="smooth", size=64, seed=seed, workers=args.workers, splits="test=1.0",
-                     supersample=args.supersample, **SMOOTH)  # fmt: skip
+        sim.generate(
+            data,
+            scene="arm4",
+            mode="smooth",
+            size=64,
+            seed=seed,
+            workers=args.workers,
+            splits="test=1.0",
+            supersample=args.supersample,
+            **SMOOTH,
+        )
     return data
 
 
@@ -58,8 +66,17 @@ def inverse_data(folder: Path, args: argparse.Namespace) -> Path:
     data = folder / "inverse_data.h5"
     total = args.inverse_frames + args.val
     if not rendered(data, total, args.supersample):
-        sim.generate(data, scene="arm4", mode="uniform", n=total, size=64, seed=5, workers=args.workers,
-                     splits=f"train={args.inverse_frames},val={args.val}", supersample=args.supersample)  # fmt: skip
+        sim.generate(
+            data,
+            scene="arm4",
+            mode="uniform",
+            n=total,
+            size=64,
+            seed=5,
+            workers=args.workers,
+            splits=f"train={args.inverse_frames},val={args.val}",
+            supersample=args.supersample,
+        )
     return data
 
 
@@ -76,20 +93,31 @@ def select_gamma(inverse_run: Path, forward: list[Path], val: Path, folder: Path
 
 def targets(inverse: dict, tracking: dict, occlusion: dict | None) -> list[tuple[str, str, bool]]:
     """(target, what was measured, met) for each target of the module docstring."""
-    rows = [("inverse RMSE <= 2 deg, every joint", ", ".join(f"{v:.2f}" for v in inverse["rmse_deg"]),
-             max(inverse["rmse_deg"]) <= 2.0)]  # fmt: skip
+    rows = [
+        (
+            "inverse RMSE <= 2 deg, every joint",
+            ", ".join(f"{v:.2f}" for v in inverse["rmse_deg"]),
+            max(inverse["rmse_deg"]) <= 2.0,
+        )
+    ]
     summary = {s["label"]: s for s in tracking["summary"]}
     reference = summary["INVERSE"]
     for label, s in summary.items():
         if label.startswith("EKF") and label.endswith("+10°"):
             half = s["second_half_rmse_deg"]
-            rows.append((f"{label}: 2nd-half RMSE < 2 deg, every joint", ", ".join(f"{v:.2f}" for v in half),
-                         max(half) < 2.0))  # fmt: skip
+            rows.append(
+                (f"{label}: 2nd-half RMSE < 2 deg, every joint", ", ".join(f"{v:.2f}" for v in half), max(half) < 2.0)
+            )
             rows.append((f"{label}: >= 30 updates/s", f"{s['fps']:.0f}", s["fps"] >= 30))
         if label.startswith("HYBRID"):
             worse = [a - b for a, b in zip(s["rmse_deg"], reference["rmse_deg"])]
-            rows.append((f"{label}: RMSE <= inverse, every joint", "difference " + ", ".join(f"{v:+.2f}" for v in worse),
-                         max(worse) <= 0.0))  # fmt: skip
+            rows.append(
+                (
+                    f"{label}: RMSE <= inverse, every joint",
+                    "difference " + ", ".join(f"{v:+.2f}" for v in worse),
+                    max(worse) <= 0.0,
+                )
+            )
     rows.append(("inverse tracker >= 100 frames/s", f"{reference['fps']:.0f}", reference["fps"] >= 100))
     if occlusion is not None:
         test = occlusion["test"]
@@ -100,11 +128,20 @@ def targets(inverse: dict, tracking: dict, occlusion: dict | None) -> list[tuple
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_data_arguments(p)
-    p.add_argument("--inverse-frames", type=int, default=90000,
-                   help="uniform arm4 frames rendered for the inverse CNN alone (default 90000; 0: it learns from "
-                        "the forward models' 20k train and 10k reference frames)")  # fmt: skip
-    p.add_argument("--forward", nargs="+", choices=FORWARD_MODELS, default=list(FORWARD_MODELS),
-                   help="the forward models whose EKFs and hybrids run (default both)")
+    p.add_argument(
+        "--inverse-frames",
+        type=int,
+        default=90000,
+        help="uniform arm4 frames rendered for the inverse CNN alone (default 90000; 0: it learns from "
+        "the forward models' 20k train and 10k reference frames)",
+    )
+    p.add_argument(
+        "--forward",
+        nargs="+",
+        choices=FORWARD_MODELS,
+        default=list(FORWARD_MODELS),
+        help="the forward models whose EKFs and hybrids run (default both)",
+    )
     p.add_argument("--no-occlusion", action="store_true", help="skip the occluder data, its model and the experiment")
     p.add_argument("-o", "--output", type=Path, default=Path("results/forward_quality"))
     args = p.parse_args()
@@ -116,8 +153,13 @@ def main() -> None:
     if not (inverse_run / "config.json").is_file():
         own = args.inverse_frames > 0
         frames, splits = (inverse_data(arm4, args), "train") if own else (data, "train,reference")
-        train_inverse(inverse_run, data=frames, preset="small", train_splits=splits,
-                      options=TrainOptions(minutes=args.minutes, precision=precision(args)))  # fmt: skip
+        train_inverse(
+            inverse_run,
+            data=frames,
+            preset="small",
+            train_splits=splits,
+            options=TrainOptions(minutes=args.minutes, precision=precision(args)),
+        )
     forward = [forward_run(arm4, data, *FORWARD_MODELS[name], args) for name in args.forward]
     inverse = evaluate_inverse(inverse_run, data, arm4 / "inverse_eval")
     gamma, gamma_scores = select_gamma(inverse_run, forward, smooth_val, arm4 / "track_val")
@@ -129,18 +171,27 @@ def main() -> None:
         occlusion_run = forward_run(occluder_folder, occluder, "knnflow", 1, args)
         occlusion = occlusion_experiment(occlusion_run, occluder, occluder_folder / "occlusion")
     print("\n" + inverse_table_markdown(inverse))
-    print("Process noise on the smooth val trajectories (mean over the EKFs from 10 deg and the hybrids of the worst "
-          "joint's 2nd-half RMSE, deg):\n\n| gamma | worst joint |\n|---:|---:|")  # fmt: skip
+    print(
+        "Process noise on the smooth val trajectories (mean over the EKFs from 10 deg and the hybrids of the worst "
+        "joint's 2nd-half RMSE, deg):\n\n| gamma | worst joint |\n|---:|---:|"
+    )
     for score in gamma_scores:
-        print(f"| {score['gamma']:g}{' (chosen)' if score['gamma'] == gamma else ''} | {score['worst_joint_deg']:.2f} |")
+        print(
+            f"| {score['gamma']:g}{' (chosen)' if score['gamma'] == gamma else ''} | {score['worst_joint_deg']:.2f} |"
+        )
     print("\n" + track_markdown(tracking) + ("\n" + results_markdown(occlusion) if occlusion else ""))
     rows = targets(inverse, tracking, occlusion)
     print("| target | measured | met |\n|---|---|---|")
     for target, measured, met in rows:
         print(f"| {target} | {measured} | {'yes' if met else 'NO'} |")
-    summary = {"inverse": inverse, "gamma": gamma, "gamma_scores": gamma_scores, "tracking": tracking["summary"],
-               "occlusion": occlusion["test"] if occlusion else None,
-               "targets": [{"target": t, "measured": m, "met": ok} for t, m, ok in rows]}  # fmt: skip
+    summary = {
+        "inverse": inverse,
+        "gamma": gamma,
+        "gamma_scores": gamma_scores,
+        "tracking": tracking["summary"],
+        "occlusion": occlusion["test"] if occlusion else None,
+        "targets": [{"target": t, "measured": m, "met": ok} for t, m, ok in rows],
+    }
     (args.output / "tracking_quality.json").write_text(json.dumps(summary, indent=2))
 
 

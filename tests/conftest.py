@@ -18,8 +18,16 @@ def tiny_arm4(tmp_path_factory):
     from perceptcore.data import sim
 
     path = tmp_path_factory.mktemp("arm4") / "arm4.h5"
-    return sim.generate(path, scene="arm4", mode="uniform", n=160, size=32, seed=5, progress=False,
-                        splits="reference=0.4,train=0.4,val=0.1,test=0.1")  # fmt: skip
+    return sim.generate(
+        path,
+        scene="arm4",
+        mode="uniform",
+        n=160,
+        size=32,
+        seed=5,
+        progress=False,
+        splits="reference=0.4,train=0.4,val=0.1,test=0.1",
+    )
 
 
 @pytest.fixture
@@ -79,9 +87,15 @@ def write_image_bag():
                 sec = int(t)
                 stamp = T["builtin_interfaces/msg/Time"](sec=sec, nanosec=int(round((t - sec) * 1e9)))
                 H, W = rgb.shape[:2]
-                msg = T["sensor_msgs/msg/Image"](header=T["std_msgs/msg/Header"](stamp=stamp, frame_id="cam"), height=H,
-                                                 width=W, encoding="rgb8", is_bigendian=0, step=3 * W,
-                                                 data=np.ascontiguousarray(rgb).ravel())  # fmt: skip
+                msg = T["sensor_msgs/msg/Image"](
+                    header=T["std_msgs/msg/Header"](stamp=stamp, frame_id="cam"),
+                    height=H,
+                    width=W,
+                    encoding="rgb8",
+                    is_bigendian=0,
+                    step=3 * W,
+                    data=np.ascontiguousarray(rgb).ravel(),
+                )
                 writer.write(connection, int(t * 1e9) + 5_000_000, ts.serialize_cdr(msg, msg.__msgtype__))
         return stamps
 
@@ -137,8 +151,14 @@ def chromium():
     assert browser and driver, "Chromium and its driver are missing: scripts/setup.sh --tests installs them"
     options = Options()
     options.binary_location = browser
-    for flag in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
-                 "--allow-file-access-from-files", "--autoplay-policy=no-user-gesture-required"):  # fmt: skip
+    for flag in (
+        "--headless=new",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-dev-shm-usage",
+        "--allow-file-access-from-files",
+        "--autoplay-policy=no-user-gesture-required",
+    ):
         options.add_argument(flag)
     session = webdriver.Chrome(service=Service(driver), options=options)
     try:

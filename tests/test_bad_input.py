@@ -59,18 +59,35 @@ def inputs(tmp_path_factory, tiny_arm4, write_image_bag):
     }.items():
         bad[name] = corrupt_store(shutil.copy(store, d / f"{name}.h5"), edit)
     with h5py.File(d / "empty.h5", "w") as f:
-        for key, shape, dtype in (("images", (0, 32, 32, 3), np.uint8), ("states", (0, 4), np.float32),
-                                  ("trajectory", (0,), np.int64), ("time", (0,), np.float64)):  # fmt: skip
+        for key, shape, dtype in (
+            ("images", (0, 32, 32, 3), np.uint8),
+            ("states", (0, 4), np.float32),
+            ("trajectory", (0,), np.int64),
+            ("time", (0,), np.float64),
+        ):
             f[key] = np.zeros(shape, dtype)
         with h5py.File(store) as g:
             f.attrs.update(dict(g.attrs))
     csv_rows = "time,a,b\n0.0,0.1,0.2\n0.1,nan,0.2\n"
     (d / "nan.csv").write_text(csv_rows)
     (d / "states_bom.csv").write_bytes("\ufefftime,lbr_iiwa_joint_1\n0,0\n".encode())
-    (d / "states_nan.csv").write_text("lbr_iiwa_joint_1,lbr_iiwa_joint_2,lbr_iiwa_joint_3,lbr_iiwa_joint_4\n0,nan,0,0\n")
+    (d / "states_nan.csv").write_text(
+        "lbr_iiwa_joint_1,lbr_iiwa_joint_2,lbr_iiwa_joint_3,lbr_iiwa_joint_4\n0,nan,0,0\n"
+    )
     write_image_bag(d / "images_only", np.zeros((2, 8, 8, 3), np.uint8))
-    return {"store": store, "text": text, "truncated": truncated, "foreign": d / "foreign.h5", "empty": d / "empty.h5",
-            "knn": d / "knn", "nn": d / "nn", "inv": d / "inv", "bag": d / "images_only", "d": d, **bad}  # fmt: skip
+    return {
+        "store": store,
+        "text": text,
+        "truncated": truncated,
+        "foreign": d / "foreign.h5",
+        "empty": d / "empty.h5",
+        "knn": d / "knn",
+        "nn": d / "nn",
+        "inv": d / "inv",
+        "bag": d / "images_only",
+        "d": d,
+        **bad,
+    }
 
 
 CASES = [
@@ -107,57 +124,170 @@ CASES = [
     (["data", "preview", "{float_images}", "-o", "{o}/p.png"], "images must be uint8"),
     (["data", "preview", "{store}", "-o", "{o}/missing/p.png"], "output folder .*missing' does not exist"),
     # importers
-    (["data", "import-video", "{o}/none.mp4", "--csv", "{d}/nan.csv", "--joints", "a", "-o", "{o}/v.h5"], "CSV .*nan.csv', line 3: a is NaN"),
-    (["data", "import-video", "{text}", "--csv", "{d}/states_bom.csv", "--joints", "x", "-o", "{o}/v.h5"],
-     "has no column 'x'; its columns: time, lbr_iiwa_joint_1"),
-    (["data", "import-video", "{text}", "--csv", "{d}/nan.csv", "--joints", "a", "--size", "0", "-o", "{o}/v.h5"],
-     r"--size must be in \[8, 1024\]"),
-    (["data", "import-video", "{text}", "--csv", "{d}/nan.csv", "--joints", "a", "--fps", "-1", "-o", "{o}/v.h5"],
-     "--max-gap and --fps > 0"),
-    (["data", "import-rosbag", "{o}/none.bag", "--image-topic", "/c", "--joint-topic", "/j", "--joints", "a",
-      "-o", "{o}/b.h5"], "bag .*none.bag' does not exist"),
-    (["data", "import-rosbag", "{bag}", "--image-topic", "/camera/color", "--joint-topic", "/joint_states",
-      "--joints", "a", "-o", "{o}/b.h5"], "has no topic '/joint_states'; its topics: /camera/color"),
-    (["data", "import-rosbag", "{bag}", "--image-topic", "/camera/color", "--joint-topic", "/j", "--joints", "a",
-      "--max-gap", "0", "-o", "{o}/b.h5"], "--max-gap > 0"),
+    (
+        ["data", "import-video", "{o}/none.mp4", "--csv", "{d}/nan.csv", "--joints", "a", "-o", "{o}/v.h5"],
+        "CSV .*nan.csv', line 3: a is NaN",
+    ),
+    (
+        ["data", "import-video", "{text}", "--csv", "{d}/states_bom.csv", "--joints", "x", "-o", "{o}/v.h5"],
+        "has no column 'x'; its columns: time, lbr_iiwa_joint_1",
+    ),
+    (
+        ["data", "import-video", "{text}", "--csv", "{d}/nan.csv", "--joints", "a", "--size", "0", "-o", "{o}/v.h5"],
+        r"--size must be in \[8, 1024\]",
+    ),
+    (
+        ["data", "import-video", "{text}", "--csv", "{d}/nan.csv", "--joints", "a", "--fps", "-1", "-o", "{o}/v.h5"],
+        "--max-gap and --fps > 0",
+    ),
+    (
+        [
+            "data",
+            "import-rosbag",
+            "{o}/none.bag",
+            "--image-topic",
+            "/c",
+            "--joint-topic",
+            "/j",
+            "--joints",
+            "a",
+            "-o",
+            "{o}/b.h5",
+        ],
+        "bag .*none.bag' does not exist",
+    ),
+    (
+        [
+            "data",
+            "import-rosbag",
+            "{bag}",
+            "--image-topic",
+            "/camera/color",
+            "--joint-topic",
+            "/joint_states",
+            "--joints",
+            "a",
+            "-o",
+            "{o}/b.h5",
+        ],
+        "has no topic '/joint_states'; its topics: /camera/color",
+    ),
+    (
+        [
+            "data",
+            "import-rosbag",
+            "{bag}",
+            "--image-topic",
+            "/camera/color",
+            "--joint-topic",
+            "/j",
+            "--joints",
+            "a",
+            "--max-gap",
+            "0",
+            "-o",
+            "{o}/b.h5",
+        ],
+        "--max-gap > 0",
+    ),
     # train forward
-    (["train", "forward", "--model", "knnflow", "--data", "{store}", "--bottleneck", "0", "-o", "{o}/r"], "--bottleneck must be >= 1, got 0"),
-    (["train", "forward", "--model", "knnflow", "--data", "{store}", "--device", "bogus", "-o", "{o}/r"], "--device 'bogus' is not a device"),
-    (["train", "forward", "--model", "knnflow", "--data", "{store}", "--flow-scale", "nan", "-o", "{o}/r"], "--flow-scale must be a finite number > 0, got nan"),
-    (["train", "forward", "--model", "knnflow", "--data", "{store}", "--lr", "nan", "-o", "{o}/r"], "--lr must be a finite number > 0, got nan"),
-    (["train", "forward", "--model", "deconv", "--data", "{store}", "--lr", "-1", "-o", "{o}/r"], "--lr must be a finite number > 0"),
-    (["train", "forward", "--model", "deconv", "--data", "{store}", "--batch-size", "0", "-o", "{o}/r"], "--batch-size must be >= 1, got 0"),
-    (["train", "forward", "--model", "deconv", "--data", "{store}", "--epochs", "0", "-o", "{o}/r"], "--epochs must be >= 1, got 0"),
-    (["train", "forward", "--model", "deconv", "--data", "{store}", "--minutes", "inf", "-o", "{o}/r"], "--minutes must be a finite number > 0, got inf"),
-    (["train", "forward", "--model", "deconv", "--data", "{store}", "--weight-decay", "-1", "-o", "{o}/r"], "--weight-decay must be a finite number >= 0"),
-    (["train", "forward", "--model", "knnflow", "--k", "0", "--data", "{store}", "-o", "{o}/r"], r"--k must be in \[1, 10\], got 0"),
-    (["train", "forward", "--model", "knnflow", "--k", "11", "--data", "{store}", "-o", "{o}/r"], r"--k must be in \[1, 10\], got 11"),
-    (["train", "forward", "--model", "gan", "--data", "{store}", "--gan-l2", "nan", "-o", "{o}/r"], "--gan-l2 must be >= 0, got nan"),
-    (["train", "forward", "--model", "deconv", "--data", "{o}/none.h5", "-o", "{o}/r"], "dataset .*none.h5' does not exist"),
+    (
+        ["train", "forward", "--model", "knnflow", "--data", "{store}", "--bottleneck", "0", "-o", "{o}/r"],
+        "--bottleneck must be >= 1, got 0",
+    ),
+    (
+        ["train", "forward", "--model", "knnflow", "--data", "{store}", "--device", "bogus", "-o", "{o}/r"],
+        "--device 'bogus' is not a device",
+    ),
+    (
+        ["train", "forward", "--model", "knnflow", "--data", "{store}", "--flow-scale", "nan", "-o", "{o}/r"],
+        "--flow-scale must be a finite number > 0, got nan",
+    ),
+    (
+        ["train", "forward", "--model", "knnflow", "--data", "{store}", "--lr", "nan", "-o", "{o}/r"],
+        "--lr must be a finite number > 0, got nan",
+    ),
+    (
+        ["train", "forward", "--model", "deconv", "--data", "{store}", "--lr", "-1", "-o", "{o}/r"],
+        "--lr must be a finite number > 0",
+    ),
+    (
+        ["train", "forward", "--model", "deconv", "--data", "{store}", "--batch-size", "0", "-o", "{o}/r"],
+        "--batch-size must be >= 1, got 0",
+    ),
+    (
+        ["train", "forward", "--model", "deconv", "--data", "{store}", "--epochs", "0", "-o", "{o}/r"],
+        "--epochs must be >= 1, got 0",
+    ),
+    (
+        ["train", "forward", "--model", "deconv", "--data", "{store}", "--minutes", "inf", "-o", "{o}/r"],
+        "--minutes must be a finite number > 0, got inf",
+    ),
+    (
+        ["train", "forward", "--model", "deconv", "--data", "{store}", "--weight-decay", "-1", "-o", "{o}/r"],
+        "--weight-decay must be a finite number >= 0",
+    ),
+    (
+        ["train", "forward", "--model", "knnflow", "--k", "0", "--data", "{store}", "-o", "{o}/r"],
+        r"--k must be in \[1, 10\], got 0",
+    ),
+    (
+        ["train", "forward", "--model", "knnflow", "--k", "11", "--data", "{store}", "-o", "{o}/r"],
+        r"--k must be in \[1, 10\], got 11",
+    ),
+    (
+        ["train", "forward", "--model", "gan", "--data", "{store}", "--gan-l2", "nan", "-o", "{o}/r"],
+        "--gan-l2 must be >= 0, got nan",
+    ),
+    (
+        ["train", "forward", "--model", "deconv", "--data", "{o}/none.h5", "-o", "{o}/r"],
+        "dataset .*none.h5' does not exist",
+    ),
     (["train", "forward", "--model", "knnflow", "--data", "{no_reference}", "-o", "{o}/r"], "has no split 'reference'"),
     (["train", "forward", "--model", "deconv", "--data", "{wrong_shape}", "-o", "{o}/r"], "images must be uint8"),
     # train inverse
-    (["train", "inverse", "--data", "{store}", "--dropout", "1.5", "-o", "{o}/r"], r"dropout must be in \[0, 1\), got 1.5"),
+    (
+        ["train", "inverse", "--data", "{store}", "--dropout", "1.5", "-o", "{o}/r"],
+        r"dropout must be in \[0, 1\), got 1.5",
+    ),
     (["train", "inverse", "--data", "{store}", "--train-splits", "nope", "-o", "{o}/r"], "has no split 'nope'"),
     (["train", "inverse", "--data", "{store}", "--device", "cuda:7", "-o", "{o}/r"], "this torch has no CUDA device"),
     (["train", "inverse", "--data", "{store}", "--resume", "-o", "{o}/r"], "has no checkpoint.pt to resume"),
     (["train", "inverse", "--data", "{store}", "--device", "meta", "-o", "{o}/r"], "perceptcore runs on cpu or cuda"),
     # eval
-    (["eval", "forward", "{o}/none", "--data", "{store}", "-o", "{o}/e"], "none' is not a run folder: it has no config.json"),
+    (
+        ["eval", "forward", "{o}/none", "--data", "{store}", "-o", "{o}/e"],
+        "none' is not a run folder: it has no config.json",
+    ),
     (["eval", "inverse", "{knn}", "--data", "{store}", "-o", "{o}/e"], "not an inverse model"),
     (["eval", "forward", "{knn}", "--data", "{store}", "--split", "nope", "-o", "{o}/e"], "has no split 'nope'"),
     (["eval", "inverse", "{inv}", "--data", "{three_joints}", "-o", "{o}/e"], r"states must be float \[160, 4\]"),
     # predict
-    (["predict", "{knn}", "--states", "{d}/states_nan.csv", "-o", "{o}/p.mp4"], "line 2: lbr_iiwa_joint_2 is NaN or infinite"),
+    (
+        ["predict", "{knn}", "--states", "{d}/states_nan.csv", "-o", "{o}/p.mp4"],
+        "line 2: lbr_iiwa_joint_2 is NaN or infinite",
+    ),
     (["predict", "{knn}", "--states", "{d}/states_bom.csv", "-o", "{o}/p.mp4"], "has no column 'lbr_iiwa_joint_2'"),
-    (["predict", "{knn}", "--data", "{store}", "--trajectory", "0", "--fps", "nan", "-o", "{o}/p.mp4"], "--fps must be a finite number > 0, got nan"),
-    (["predict", "{knn}", "--data", "{store}", "--trajectory", "0", "--fps", "-1", "-o", "{o}/p.mp4"], "--fps must be a finite number > 0, got -1"),
+    (
+        ["predict", "{knn}", "--data", "{store}", "--trajectory", "0", "--fps", "nan", "-o", "{o}/p.mp4"],
+        "--fps must be a finite number > 0, got nan",
+    ),
+    (
+        ["predict", "{knn}", "--data", "{store}", "--trajectory", "0", "--fps", "-1", "-o", "{o}/p.mp4"],
+        "--fps must be a finite number > 0, got -1",
+    ),
     (["predict", "{knn}", "--data", "{store}", "--trajectory", "0", "-o", "{o}/p.avi"], "name it .mp4"),
     (["predict", "{knn}", "--data", "{store}", "-o", "{o}/p.mp4"], "--data needs --trajectory ID"),
-    (["predict", "{knn}", "--data", "{store}", "--trajectory", "0", "-o", "{o}/missing/p.mp4"], "output folder .*missing' does not exist"),
+    (
+        ["predict", "{knn}", "--data", "{store}", "--trajectory", "0", "-o", "{o}/missing/p.mp4"],
+        "output folder .*missing' does not exist",
+    ),
     # export
     (["export", "--forward", "{nn}", "-o", "{o}/m.pcm"], "is 1-NN, which is piecewise constant"),
-    (["export", "--inverse", "{inv}", "--gamma", "nan", "-o", "{o}/m.pcm"], "--gamma must be a finite number > 0, got nan"),
+    (
+        ["export", "--inverse", "{inv}", "--gamma", "nan", "-o", "{o}/m.pcm"],
+        "--gamma must be a finite number > 0, got nan",
+    ),
     (["export", "--inverse", "{inv}", "--rank", "-1", "-o", "{o}/m.pcm"], "--rank must be >= 0, got -1"),
     (["export", "--inverse", "{inv}", "-o", "{o}/missing/m.pcm"], "output folder .*missing' does not exist"),
     (["export", "--forward", "{inv}", "-o", "{o}/m.pcm"], "is a 'inverse' run, not a forward model"),
@@ -167,7 +297,7 @@ CASES = [
     (["demo", "--size", "20", "-o", "{o}/demo"], "--size must be a power of two >= 16, got 20"),
     (["demo", "--minutes", "nan", "-o", "{o}/demo"], "--minutes must be a finite number > 0, got nan"),
     (["demo", "--track-frames", "1", "-o", "{o}/demo"], "--track-frames must be >= 2, got 1"),
-]  # fmt: skip
+]
 
 
 def tree(folder):

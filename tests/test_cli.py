@@ -34,9 +34,11 @@ def run(*args):
 def test_a_store_without_its_attributes_is_one_line(store_without_attributes):
     done = run("data", "info", str(store_without_attributes))
     assert done.returncode == 1 and done.stdout == ""
-    assert done.stderr.strip().splitlines() == [f"perceptcore: error: dataset {str(store_without_attributes)!r} is "
-                                                "not a valid perceptcore store: it lacks the attribute 'robot', "
-                                                "'joint_names', 'image_size', 'fps', 'source'"]  # fmt: skip
+    assert done.stderr.strip().splitlines() == [
+        f"perceptcore: error: dataset {str(store_without_attributes)!r} is "
+        "not a valid perceptcore store: it lacks the attribute 'robot', "
+        "'joint_names', 'image_size', 'fps', 'source'"
+    ]
 
 
 def test_an_unexpected_error_is_one_line(monkeypatch, capsys):
@@ -58,8 +60,14 @@ def test_an_unexpected_error_is_one_line(monkeypatch, capsys):
 
 def test_a_closed_pipe_ends_quietly(tiny_arm4):
     # `true` leaves before perceptcore has imported torch: every write meets a closed pipe.
-    done = subprocess.run(f"{PERCEPTCORE} data info {tiny_arm4} | true; echo $PIPESTATUS", shell=True,
-                          capture_output=True, text=True, timeout=120, executable="/bin/bash")  # fmt: skip
+    done = subprocess.run(
+        f"{PERCEPTCORE} data info {tiny_arm4} | true; echo $PIPESTATUS",
+        shell=True,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        executable="/bin/bash",
+    )
     assert done.stderr == ""
     assert done.stdout.split() == ["141"], "SIGPIPE's status, as a Unix tool's"
 
@@ -69,9 +77,16 @@ def test_a_run_folder_has_one_writer(tmp_path, tiny_arm4, error_line):
     from perceptcore.cli import main
 
     run_dir = tmp_path / "run"
-    holder = subprocess.Popen([sys.executable, "-c", "import sys, time; from perceptcore._io import folder_lock\n"
-                               f"with folder_lock({str(run_dir)!r}):\n    print('held', flush=True); time.sleep(60)"],
-                              stdout=subprocess.PIPE, text=True)  # fmt: skip
+    holder = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import sys, time; from perceptcore._io import folder_lock\n"
+            f"with folder_lock({str(run_dir)!r}):\n    print('held', flush=True); time.sleep(60)",
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     try:
         assert holder.stdout.readline().strip() == "held"
         with pytest.raises(FolderInUse, match=f"is in use by process {holder.pid}"):

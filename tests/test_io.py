@@ -45,9 +45,14 @@ def test_a_command_runs_again_in_its_own_folder_but_not_in_anothers(tmp_path):
         OwnedFolder(folder, "demo", ["report.md"])
 
 
-@pytest.mark.parametrize(("extra", "message"), [([], "not made by perceptcore demo"),
-                                                (["--force"], "report.md' exists and was not written"),
-                                                (["--frames", "5"], "--frames must be >= 100")])  # fmt: skip
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        ([], "not made by perceptcore demo"),
+        (["--force"], "report.md' exists and was not written"),
+        (["--frames", "5"], "--frames must be >= 100"),
+    ],
+)
 def test_demo_leaves_a_users_files_alone(tmp_path, error_line, extra, message):
     folder = user_folder(tmp_path)
     assert main(["demo", "-o", str(folder), *extra]) == 1

@@ -29,7 +29,17 @@ def reference_update(mean, cov, J, residual, U, s, sigma2):
     return mean + K @ residual, (torch.eye(len(mean), dtype=torch.float64) - K @ J) @ cov
 
 
-SIZES = [(1, 1, 0), (5, 2, 1), (40, 3, 0), (120, 4, 8), (300, 6, 32), (257, 5, 13), (2000, 4, 32), (500, 8, 40), (150, 9, 20)]
+SIZES = [
+    (1, 1, 0),
+    (5, 2, 1),
+    (40, 3, 0),
+    (120, 4, 8),
+    (300, 6, 32),
+    (257, 5, 13),
+    (2000, 4, 32),
+    (500, 8, 40),
+    (150, 9, 20),
+]
 
 
 @pytest.mark.parametrize(("m", "n", "r"), SIZES)
@@ -86,11 +96,27 @@ def _bad(**changes):
 @pytest.mark.parametrize(
     ("args", "error", "match"),
     [
-        (_bad(mean=torch.zeros(3, 1, dtype=torch.float64)), ValueError, r"mean must have shape \[\*\], got shape \[3, 1\]"),
+        (
+            _bad(mean=torch.zeros(3, 1, dtype=torch.float64)),
+            ValueError,
+            r"mean must have shape \[\*\], got shape \[3, 1\]",
+        ),
         (_bad(cov=torch.eye(4, dtype=torch.float64)), ValueError, r"cov must have shape \[3, 3\], got shape \[4, 4\]"),
-        (_bad(jacobian=torch.zeros(20, 4, dtype=torch.float64)), ValueError, r"jacobian must have shape \[\*, 3\], got shape \[20, 4\]"),
-        (_bad(residual=torch.zeros(19, dtype=torch.float64)), ValueError, r"residual must have shape \[20\], got shape \[19\]"),
-        (_bad(U=torch.zeros(21, 2, dtype=torch.float64)), ValueError, r"U must have shape \[20, \*\], got shape \[21, 2\]"),
+        (
+            _bad(jacobian=torch.zeros(20, 4, dtype=torch.float64)),
+            ValueError,
+            r"jacobian must have shape \[\*, 3\], got shape \[20, 4\]",
+        ),
+        (
+            _bad(residual=torch.zeros(19, dtype=torch.float64)),
+            ValueError,
+            r"residual must have shape \[20\], got shape \[19\]",
+        ),
+        (
+            _bad(U=torch.zeros(21, 2, dtype=torch.float64)),
+            ValueError,
+            r"U must have shape \[20, \*\], got shape \[21, 2\]",
+        ),
         (_bad(s=torch.ones(3, dtype=torch.float64)), ValueError, r"s must have shape \[2\], got shape \[3\]"),
         (_bad(s=-torch.ones(2, dtype=torch.float64)), ValueError, r"s must be >= 0"),
         (_bad(sigma2=0.0), ValueError, r"sigma2 must be finite and > 0, got 0.0"),
@@ -100,10 +126,14 @@ def _bad(**changes):
         (_bad(cov=torch.eye(3)), TypeError, r"cov has dtype torch.float32 but mean has torch.float64"),
         (_bad(mean=torch.tensor([0.0, float("nan"), 0.0], dtype=torch.float64)), ValueError, r"mean contains NaN"),
         (_bad(cov=torch.full((3, 3), float("inf"), dtype=torch.float64)), ValueError, r"cov contains NaN"),
-        (_bad(jacobian=torch.full((20, 3), float("nan"), dtype=torch.float64)), ValueError, r"jacobian, residual or U contains non-finite values"),
+        (
+            _bad(jacobian=torch.full((20, 3), float("nan"), dtype=torch.float64)),
+            ValueError,
+            r"jacobian, residual or U contains non-finite values",
+        ),
         (_bad(residual=np.zeros(20)), TypeError, r"residual must be a torch.Tensor"),
     ],
-)  # fmt: skip
+)
 def test_bad_input(args, error, match):
     with pytest.raises(error, match=match):
         perceptcore.kalman_update(**args)

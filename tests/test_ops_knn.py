@@ -50,8 +50,15 @@ def sample_inputs():
     """(states, trajectory, queries, k) over sizes, dimensions and trajectory layouts."""
     rng = np.random.default_rng(0)
     cases = []
-    for n_points, dim, n_traj, k in [(1, 1, 1, 1), (50, 2, 50, 3), (300, 4, 20, 5), (2000, 3, 40, 10),
-                                     (500, 6, 7, 10), (1000, 9, 100, 4), (64, 4, 64, 64)]:  # fmt: skip
+    for n_points, dim, n_traj, k in [
+        (1, 1, 1, 1),
+        (50, 2, 50, 3),
+        (300, 4, 20, 5),
+        (2000, 3, 40, 10),
+        (500, 6, 7, 10),
+        (1000, 9, 100, 4),
+        (64, 4, 64, 64),
+    ]:
         states = rng.normal(size=(n_points, dim))
         trajectory = rng.integers(0, n_traj, n_points) * 7 - 3  # arbitrary, non-dense ids
         queries = rng.normal(size=(37, dim))
@@ -133,7 +140,9 @@ def test_index_keeps_its_own_copy():
 def test_pure_torch_path_matches_cpp():
     for states, trajectory, queries, k in sample_inputs():
         index = perceptcore.NeighborIndex(states, trajectory)
-        exclude = torch.from_numpy(trajectory[: len(queries)] if len(trajectory) >= len(queries) else np.full(len(queries), 999))
+        exclude = torch.from_numpy(
+            trajectory[: len(queries)] if len(trajectory) >= len(queries) else np.full(len(queries), 999)
+        )
         q = torch.from_numpy(queries)
         cpp = index.query(q, k, exclude=exclude)
         pure = index._query_pure_torch(q, k, exclude)
@@ -162,10 +171,19 @@ def test_opcheck():
 def test_hypothesis(data, n_points, dim, n_traj, k, duplicates, use_exclude):
     # Small integer grids make exact ties and duplicate points common.
     coords = st.integers(-3, 3) if duplicates else st.floats(-10, 10, allow_nan=False, width=32)
-    states = np.array(data.draw(st.lists(st.lists(coords, min_size=dim, max_size=dim), min_size=n_points, max_size=n_points)), dtype=np.float64)
+    states = np.array(
+        data.draw(st.lists(st.lists(coords, min_size=dim, max_size=dim), min_size=n_points, max_size=n_points)),
+        dtype=np.float64,
+    )
     trajectory = np.array(data.draw(st.lists(st.integers(0, n_traj - 1), min_size=n_points, max_size=n_points)))
-    queries = np.array(data.draw(st.lists(st.lists(coords, min_size=dim, max_size=dim), min_size=1, max_size=8)), dtype=np.float64)
-    exclude = np.array(data.draw(st.lists(st.integers(0, n_traj), min_size=len(queries), max_size=len(queries)))) if use_exclude else None
+    queries = np.array(
+        data.draw(st.lists(st.lists(coords, min_size=dim, max_size=dim), min_size=1, max_size=8)), dtype=np.float64
+    )
+    exclude = (
+        np.array(data.draw(st.lists(st.integers(0, n_traj), min_size=len(queries), max_size=len(queries))))
+        if use_exclude
+        else None
+    )
     index = perceptcore.NeighborIndex(states, trajectory)
     check_result(states, trajectory, queries, k, exclude, *index.query(queries, k, exclude=exclude))
 
@@ -181,16 +199,41 @@ def test_single_point_trajectories():
 @pytest.mark.parametrize(
     ("states", "trajectory", "error", "match"),
     [
-        (np.zeros((0, 3)), np.zeros(0, dtype=np.int64), ValueError, r"states must have shape \[N, n\] with N, n >= 1, got shape \[0, 3\]"),
+        (
+            np.zeros((0, 3)),
+            np.zeros(0, dtype=np.int64),
+            ValueError,
+            r"states must have shape \[N, n\] with N, n >= 1, got shape \[0, 3\]",
+        ),
         (np.zeros(5), np.zeros(5, dtype=np.int64), ValueError, r"states must have shape \[N, n\]"),
-        (np.zeros((5, 2)), np.zeros(4, dtype=np.int64), ValueError, r"trajectory must have shape \[5\] to match states, got shape \[4\]"),
+        (
+            np.zeros((5, 2)),
+            np.zeros(4, dtype=np.int64),
+            ValueError,
+            r"trajectory must have shape \[5\] to match states, got shape \[4\]",
+        ),
         (np.zeros((5, 2)), np.zeros(5), TypeError, r"trajectory must hold integers"),
-        (np.zeros((5, 2), dtype=np.int64), np.zeros(5, dtype=np.int64), TypeError, r"states must hold floating-point numbers"),
-        (np.array([[0.0, np.nan]] * 3), np.zeros(3, dtype=np.int64), ValueError, r"states contains NaN or infinite values"),
-        (np.array([[0.0, np.inf]] * 3), np.zeros(3, dtype=np.int64), ValueError, r"states contains NaN or infinite values"),
+        (
+            np.zeros((5, 2), dtype=np.int64),
+            np.zeros(5, dtype=np.int64),
+            TypeError,
+            r"states must hold floating-point numbers",
+        ),
+        (
+            np.array([[0.0, np.nan]] * 3),
+            np.zeros(3, dtype=np.int64),
+            ValueError,
+            r"states contains NaN or infinite values",
+        ),
+        (
+            np.array([[0.0, np.inf]] * 3),
+            np.zeros(3, dtype=np.int64),
+            ValueError,
+            r"states contains NaN or infinite values",
+        ),
         ("states", np.zeros(3, dtype=np.int64), TypeError, r"states must be a tensor or array"),
     ],
-)  # fmt: skip
+)
 def test_bad_index_input(states, trajectory, error, match):
     with pytest.raises(error, match=match):
         perceptcore.NeighborIndex(states, trajectory)
@@ -203,11 +246,17 @@ def test_bad_index_input(states, trajectory, error, match):
         (np.zeros(2), 2, None, ValueError, r"queries must have shape \[M, 2\]"),
         (np.zeros((4, 2)), 0, None, ValueError, r"k must be >= 1, got 0"),
         (np.zeros((4, 2)), 2.5, None, TypeError, r"k must be an int"),
-        (np.zeros((4, 2)), 2, np.zeros(3, dtype=np.int64), ValueError, r"exclude must have shape \[4\] to match queries, got shape \[3\]"),
+        (
+            np.zeros((4, 2)),
+            2,
+            np.zeros(3, dtype=np.int64),
+            ValueError,
+            r"exclude must have shape \[4\] to match queries, got shape \[3\]",
+        ),
         (np.zeros((4, 2)), 2, np.zeros(4), TypeError, r"exclude must hold integers"),
         (np.full((4, 2), np.nan), 2, None, ValueError, r"queries contains NaN or infinite values"),
     ],
-)  # fmt: skip
+)
 def test_bad_query_input(queries, k, exclude, error, match):
     index = perceptcore.NeighborIndex(np.random.default_rng(0).normal(size=(10, 2)), np.arange(10))
     with pytest.raises(error, match=match):

@@ -58,8 +58,12 @@ def reference_warp(image, flow, padding):
                     sx, sy = min(max(sx, 0.0), W - 1.0), min(max(sy, 0.0), H - 1.0)
                 x0, y0 = int(np.floor(sx)), int(np.floor(sy))
                 tx, ty = sx - x0, sy - y0
-                for cx, cy, w in ((x0, y0, (1 - tx) * (1 - ty)), (x0 + 1, y0, tx * (1 - ty)),
-                                  (x0, y0 + 1, (1 - tx) * ty), (x0 + 1, y0 + 1, tx * ty)):  # fmt: skip
+                for cx, cy, w in (
+                    (x0, y0, (1 - tx) * (1 - ty)),
+                    (x0 + 1, y0, tx * (1 - ty)),
+                    (x0, y0 + 1, (1 - tx) * ty),
+                    (x0 + 1, y0 + 1, tx * ty),
+                ):
                     if 0 <= cx < W and 0 <= cy < H:
                         out[b, :, y, x] += w * image[b, :, cy, cx]
     return out
@@ -117,7 +121,9 @@ def test_pure_torch_path_matches_cpp(padding):
         torch_path = _pure_torch.warp_bilinear(image, flow, padding)
         torch.testing.assert_close(ours, torch_path, atol=1e-12, rtol=0)
         grad_out = torch.randn_like(ours)
-        for a, b in zip(torch.autograd.grad(ours, (image, flow), grad_out), torch.autograd.grad(torch_path, (image, flow), grad_out)):
+        for a, b in zip(
+            torch.autograd.grad(ours, (image, flow), grad_out), torch.autograd.grad(torch_path, (image, flow), grad_out)
+        ):
             torch.testing.assert_close(a, b, atol=1e-10, rtol=0)
 
 
@@ -214,7 +220,9 @@ def test_float32_flow_tangents_match_float64(padding):
         results = []
         for dtype in (torch.float32, torch.float64):
             i, f = image.to(dtype), flow.to(dtype)
-            jvp = torch.func.vmap(lambda t, i=i, f=f: torch.func.jvp(lambda v: perceptcore.warp(i, v, padding), (f,), (t,))[1])
+            jvp = torch.func.vmap(
+                lambda t, i=i, f=f: torch.func.jvp(lambda v: perceptcore.warp(i, v, padding), (f,), (t,))[1]
+            )
             results.append(jvp(tangents.to(dtype)))
         assert torch.equal(results[0].isnan(), results[1].isnan())
         torch.testing.assert_close(results[0].double().nan_to_num(), results[1].nan_to_num(), atol=5e-4, rtol=1e-4)
@@ -223,7 +231,9 @@ def test_float32_flow_tangents_match_float64(padding):
 @pytest.mark.parametrize("padding", PADDINGS)
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_warp_jvp_matches_vmap_of_jvp(padding, dtype):
-    for image, flow in sample_inputs(dtype) + [(torch.rand(2, 3, 1, 5, dtype=dtype), torch.randn(2, 2, 1, 5, dtype=dtype))]:
+    for image, flow in sample_inputs(dtype) + [
+        (torch.rand(2, 3, 1, 5, dtype=dtype), torch.randn(2, 2, 1, 5, dtype=dtype))
+    ]:
         tangents = torch.randn(3, *flow.shape, dtype=dtype)
         along = lambda t, i=image, f0=flow: torch.func.jvp(lambda f: perceptcore.warp(i, f, padding), (f0,), (t,))[1]  # noqa: E731
         expected = torch.func.vmap(along)(tangents)
@@ -236,11 +246,19 @@ def test_warp_jvp_matches_vmap_of_jvp(padding, dtype):
 @pytest.mark.parametrize(
     ("tangents", "error", "match"),
     [
-        (torch.zeros(2, 2, 8, 8), ValueError, r"flow_tangents must have shape \[\*, 1, 2, 8, 8\], got shape \[2, 2, 8, 8\]"),
+        (
+            torch.zeros(2, 2, 8, 8),
+            ValueError,
+            r"flow_tangents must have shape \[\*, 1, 2, 8, 8\], got shape \[2, 2, 8, 8\]",
+        ),
         (torch.zeros(2, 3, 2, 8, 8), ValueError, r"flow_tangents must have shape \[\*, 1, 2, 8, 8\]"),
-        (torch.zeros(2, 1, 2, 8, 8, dtype=torch.float64), TypeError, r"flow_tangents has dtype torch.float64 but image has torch.float32"),
+        (
+            torch.zeros(2, 1, 2, 8, 8, dtype=torch.float64),
+            TypeError,
+            r"flow_tangents has dtype torch.float64 but image has torch.float32",
+        ),
     ],
-)  # fmt: skip
+)
 def test_warp_jvp_bad_tangents(tangents, error, match):
     with pytest.raises(error, match=match):
         perceptcore.warp_jvp(torch.rand(1, 3, 8, 8), torch.zeros(1, 2, 8, 8), tangents)
@@ -279,7 +297,9 @@ def test_opcheck(padding):
         torch.library.opcheck(_warp_bilinear_backward, (torch.randn_like(image), image, flow, padding))
         tangent = torch.randn(3, *flow.shape, dtype=flow.dtype)
         torch.library.opcheck(_warp_bilinear_jvp, (image, flow, None, tangent, padding))
-        torch.library.opcheck(_warp_bilinear_jvp, (image, flow, torch.randn(3, *image.shape, dtype=image.dtype), None, padding))
+        torch.library.opcheck(
+            _warp_bilinear_jvp, (image, flow, torch.randn(3, *image.shape, dtype=image.dtype), None, padding)
+        )
     image, flow = (t.requires_grad_() for t in sample_inputs(torch.float64)[1])
     torch.library.opcheck(_warp_bilinear, (image, flow, padding))
 
@@ -287,16 +307,46 @@ def test_opcheck(padding):
 @pytest.mark.parametrize(
     ("image", "flow", "padding", "error", "match"),
     [
-        (torch.rand(3, 8, 8), torch.zeros(1, 2, 8, 8), "border", ValueError, r"image must have shape \[\*, \*, \*, \*\], got shape \[3, 8, 8\]"),
-        (torch.rand(1, 3, 8, 8), torch.zeros(1, 3, 8, 8), "border", ValueError, r"flow must have shape \[1, 2, 8, 8\], got shape \[1, 3, 8, 8\]"),
+        (
+            torch.rand(3, 8, 8),
+            torch.zeros(1, 2, 8, 8),
+            "border",
+            ValueError,
+            r"image must have shape \[\*, \*, \*, \*\], got shape \[3, 8, 8\]",
+        ),
+        (
+            torch.rand(1, 3, 8, 8),
+            torch.zeros(1, 3, 8, 8),
+            "border",
+            ValueError,
+            r"flow must have shape \[1, 2, 8, 8\], got shape \[1, 3, 8, 8\]",
+        ),
         (torch.rand(2, 3, 8, 8), torch.zeros(1, 2, 8, 8), "border", ValueError, r"flow must have shape \[2, 2, 8, 8\]"),
         (torch.rand(1, 3, 8, 8), torch.zeros(1, 2, 8, 7), "border", ValueError, r"flow must have shape"),
-        (torch.rand(1, 3, 8, 8), torch.zeros(1, 2, 8, 8, dtype=torch.float64), "border", TypeError, r"flow has dtype torch.float64 but image has torch.float32"),
-        (torch.rand(1, 3, 8, 8).half(), torch.zeros(1, 2, 8, 8).half(), "border", TypeError, r"image must be float32 or float64"),
+        (
+            torch.rand(1, 3, 8, 8),
+            torch.zeros(1, 2, 8, 8, dtype=torch.float64),
+            "border",
+            TypeError,
+            r"flow has dtype torch.float64 but image has torch.float32",
+        ),
+        (
+            torch.rand(1, 3, 8, 8).half(),
+            torch.zeros(1, 2, 8, 8).half(),
+            "border",
+            TypeError,
+            r"image must be float32 or float64",
+        ),
         (np.zeros((1, 3, 8, 8)), torch.zeros(1, 2, 8, 8), "border", TypeError, r"image must be a torch.Tensor"),
-        (torch.rand(1, 3, 8, 8), torch.zeros(1, 2, 8, 8), "reflection", ValueError, r"padding must be one of \['border', 'zeros'\], got 'reflection'"),
+        (
+            torch.rand(1, 3, 8, 8),
+            torch.zeros(1, 2, 8, 8),
+            "reflection",
+            ValueError,
+            r"padding must be one of \['border', 'zeros'\], got 'reflection'",
+        ),
     ],
-)  # fmt: skip
+)
 def test_bad_input(image, flow, padding, error, match):
     with pytest.raises(error, match=match):
         perceptcore.warp(image, flow, padding)

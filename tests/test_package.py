@@ -9,8 +9,17 @@ from perceptcore import _core
 
 
 def test_public_api():
-    assert set(perceptcore.__all__) == {"Estimate", "NeighborIndex", "PerceptModel", "Tracker", "kalman_update", "load",
-                                        "warp", "warp_jvp", "__version__"}  # fmt: skip
+    assert set(perceptcore.__all__) == {
+        "Estimate",
+        "NeighborIndex",
+        "PerceptModel",
+        "Tracker",
+        "kalman_update",
+        "load",
+        "warp",
+        "warp_jvp",
+        "__version__",
+    }
     assert perceptcore.__version__ == "0.1.0"
     for name in perceptcore.__all__:
         assert getattr(perceptcore, name) is not None

@@ -19,8 +19,14 @@ EXIT_WITHIN = 20  # seconds
 def interrupt(args, folder, signum, delay, started_marker):
     """Starts the command, waits until ``started_marker`` is on its stderr, then ``delay``
     seconds, sends the signal; returns (exit status, stderr)."""
-    process = subprocess.Popen([PERCEPTCORE, *args], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                               start_new_session=True, env={**os.environ, "OMP_NUM_THREADS": "1"})  # fmt: skip
+    process = subprocess.Popen(
+        [PERCEPTCORE, *args],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )
     err = ""
     try:
         while started_marker not in err:
@@ -46,7 +52,10 @@ def check(code, err, signum, folder, allowed=()):
     if code == 0:  # the signal came after the work was done
         return
     assert code == 128 + signum, err[-2000:]
-    assert "Traceback" not in err and err.strip().splitlines()[-1] in ("perceptcore: interrupted", "perceptcore: terminated")
+    assert "Traceback" not in err and err.strip().splitlines()[-1] in (
+        "perceptcore: interrupted",
+        "perceptcore: terminated",
+    )
     assert sorted(p.name for p in folder.iterdir() if p.name not in allowed) == [], "nothing is left behind"
 
 
@@ -94,8 +103,13 @@ def runs_and_footage(tmp_path_factory, tiny_arm4):
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
 def test_track_stops(tmp_path, runs_and_footage, signum):
     d = runs_and_footage
-    code, err = interrupt(["track", str(d / "m.pcm"), str(d / "v.mp4"), "-o", str(tmp_path / "t")], tmp_path, signum,
-                          random.Random(signum).uniform(0.0, 1.0), "track:")  # fmt: skip
+    code, err = interrupt(
+        ["track", str(d / "m.pcm"), str(d / "v.mp4"), "-o", str(tmp_path / "t")],
+        tmp_path,
+        signum,
+        random.Random(signum).uniform(0.0, 1.0),
+        "track:",
+    )
     check(code, err, signum, tmp_path)
     assert code == 128 + signum, "600 frames take longer than the signal's delay"
 

@@ -12,7 +12,16 @@ from .modelfile import PerceptModel, load
 from .ops import NeighborIndex, kalman_update, warp, warp_jvp
 from .tracking.tracker import Estimate, Tracker
 
-__all__ = ["Estimate", "NeighborIndex", "PerceptModel", "Tracker", "__version__", "kalman_update", "load", "warp",
-           "warp_jvp"]  # fmt: skip
+__all__ = [
+    "Estimate",
+    "NeighborIndex",
+    "PerceptModel",
+    "Tracker",
+    "__version__",
+    "kalman_update",
+    "load",
+    "warp",
+    "warp_jvp",
+]
 
 __version__ = _version("perceptcore")

@@ -98,13 +98,17 @@ class OwnedFolder:
         if self.folder.exists() and not self.folder.is_dir():
             raise FileExistsError(f"output {str(self.folder)!r} exists and is not a folder")
         if foreign and not force:
-            raise FileExistsError(f"output folder {str(self.folder)!r} is not empty and was not made by perceptcore "
-                                  f"{command}; choose a new or empty folder, or pass --force (then only {command}'s "
-                                  "own files are written)")  # fmt: skip
+            raise FileExistsError(
+                f"output folder {str(self.folder)!r} is not empty and was not made by perceptcore "
+                f"{command}; choose a new or empty folder, or pass --force (then only {command}'s "
+                "own files are written)"
+            )
         clashes = [name for name in self.outputs if (self.folder / name).exists() and name not in owned]
         if clashes:
-            raise FileExistsError(f"{str(self.folder / clashes[0])!r} exists and was not written by perceptcore "
-                                  f"{command}; move it or choose another folder")  # fmt: skip
+            raise FileExistsError(
+                f"{str(self.folder / clashes[0])!r} exists and was not written by perceptcore "
+                f"{command}; move it or choose another folder"
+            )
         self.folder.mkdir(parents=True, exist_ok=True)
         with atomic_output(record) as tmp:
             tmp.write_text(json.dumps({"command": command, "outputs": self.outputs}, indent=2))

@@ -75,14 +75,23 @@ def _add_data(commands: argparse._SubParsersAction) -> None:
     g.add_argument("--occluder", action="store_true", help="add a static box that hides part of the arm")
     g.add_argument("--urdf", help="your robot's URDF (implies --scene urdf)")
     g.add_argument("--joints", type=_names, help="driven joints of --urdf, comma separated")
-    g.add_argument("--joint-range", action="append", type=_joint_range, default=[], metavar="NAME=LO:HI",
-                   help="sample joint NAME of --urdf in [LO, HI] (radians or metres) instead of its URDF limits; "
-                        "repeatable")  # fmt: skip
+    g.add_argument(
+        "--joint-range",
+        action="append",
+        type=_joint_range,
+        default=[],
+        metavar="NAME=LO:HI",
+        help="sample joint NAME of --urdf in [LO, HI] (radians or metres) instead of its URDF limits; repeatable",
+    )
     g.add_argument("--camera-eye", type=_point, metavar="X,Y,Z", help="camera position for --urdf, in metres")
     g.add_argument("--camera-target", type=_point, metavar="X,Y,Z", help="the point the camera looks at")
     g.add_argument("--fov", type=float, metavar="DEG", help=f"field of view for --urdf (default {DEFAULT_FOV:g})")
-    g.add_argument("--camera", metavar="FILE", help='a JSON file {"eye": [x, y, z], "target": [x, y, z], "fov": deg}; '
-                   "without any camera option the camera frames the robot over its joint ranges")  # fmt: skip
+    g.add_argument(
+        "--camera",
+        metavar="FILE",
+        help='a JSON file {"eye": [x, y, z], "target": [x, y, z], "fov": deg}; '
+        "without any camera option the camera frames the robot over its joint ranges",
+    )
     g.add_argument("--mode", choices=["uniform", "linear", "smooth"], default="uniform")
     g.add_argument("--n", type=int, default=1000, help="frames, for uniform (default 1000)")
     g.add_argument("--trajectories", type=int, default=10, help="for linear and smooth (default 10)")
@@ -93,8 +102,13 @@ def _add_data(commands: argparse._SubParsersAction) -> None:
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--workers", type=int, default=1, help="rendering processes")
     g.add_argument("--depth", action="store_true", help="also store depth in metres")
-    g.add_argument("--supersample", type=int, default=1, metavar="F",
-                   help="average F x F colour samples per pixel, as a camera does (default 1: one sample)")
+    g.add_argument(
+        "--supersample",
+        type=int,
+        default=1,
+        metavar="F",
+        help="average F x F colour samples per pixel, as a camera does (default 1: one sample)",
+    )
     g.add_argument("--splits", default=DEFAULT_SPLITS, help=f"name=size,... (default {DEFAULT_SPLITS})")
     g.add_argument("-o", "--output", required=True, metavar="OUT.h5")
 
@@ -137,8 +151,10 @@ def _add_data(commands: argparse._SubParsersAction) -> None:
 
 def _print_info(summary: dict) -> None:
     H, W = summary["image_size"]
-    print(f"{summary['path']}: {summary['frames']} frames, {summary['trajectories']} trajectories, "
-          f"{H}x{W}, robot {summary['robot']}, fps {summary['fps']:g}, schema {summary['schema_version']}")  # fmt: skip
+    print(
+        f"{summary['path']}: {summary['frames']} frames, {summary['trajectories']} trajectories, "
+        f"{H}x{W}, robot {summary['robot']}, fps {summary['fps']:g}, schema {summary['schema_version']}"
+    )
     if summary["optional"]:
         print(f"  also: {', '.join(summary['optional'])}")
     for name, split in summary["splits"].items():
@@ -149,9 +165,11 @@ def _print_info(summary: dict) -> None:
         print(f"  joint {name:<24} [{math.degrees(r['min']):8.2f}, {math.degrees(r['max']):8.2f}] deg{note}")
     extent = summary["robot_extent"]
     if extent is not None:
-        print(f"  robot: {100 * extent['mean_share']:.1f}% of the pixels on average; its extent spans "
-              f"{100 * extent['span']:.0f}% of the frame; it touches the border in "
-              f"{100 * extent['frames_touching_border']:.1f}% of the frames")  # fmt: skip
+        print(
+            f"  robot: {100 * extent['mean_share']:.1f}% of the pixels on average; its extent spans "
+            f"{100 * extent['span']:.0f}% of the frame; it touches the border in "
+            f"{100 * extent['frames_touching_border']:.1f}% of the frames"
+        )
     camera = summary["source"].get("camera")
     if camera:
         eye, target = (",".join(f"{v:.3f}" for v in camera[key]) for key in ("eye", "target"))
@@ -171,28 +189,64 @@ def _run_data(args: argparse.Namespace) -> None:
         ranges = dict(args.joint_range)
         if len(ranges) < len(args.joint_range):
             raise ValueError("--joint-range gives some joint twice")
-        path = sim.generate(args.output, scene=args.scene, mode=args.mode, n=args.n, trajectories=args.trajectories,
-                            frames=args.frames, size=args.size, seed=args.seed, workers=args.workers,
-                            occluder=args.occluder, urdf=args.urdf, joints=args.joints, splits=args.splits,
-                            max_speed_deg=args.max_speed, fps=args.fps, depth=args.depth, supersample=args.supersample,
-                            view=camera_view(args.camera_eye, args.camera_target, args.fov, args.camera),
-                            fov=args.fov, joint_ranges=ranges)  # fmt: skip
+        path = sim.generate(
+            args.output,
+            scene=args.scene,
+            mode=args.mode,
+            n=args.n,
+            trajectories=args.trajectories,
+            frames=args.frames,
+            size=args.size,
+            seed=args.seed,
+            workers=args.workers,
+            occluder=args.occluder,
+            urdf=args.urdf,
+            joints=args.joints,
+            splits=args.splits,
+            max_speed_deg=args.max_speed,
+            fps=args.fps,
+            depth=args.depth,
+            supersample=args.supersample,
+            view=camera_view(args.camera_eye, args.camera_target, args.fov, args.camera),
+            fov=args.fov,
+            joint_ranges=ranges,
+        )
         frames = len(data.open(path))  # info would read every mask again
         seconds = time.perf_counter() - start
         print(f"wrote {path}: {frames} frames in {seconds:.1f} s ({frames / seconds:.1f} frames/s)")
     elif args.action == "import-rosbag":
         from .data.rosbag import import_rosbags
 
-        path = import_rosbags(args.bags, args.output, image_topic=args.image_topic, joint_topic=args.joint_topic,
-                              joints=args.joints, size=args.size, max_gap=args.max_gap, splits=args.splits,
-                              seed=args.seed, robot=args.robot)  # fmt: skip
+        path = import_rosbags(
+            args.bags,
+            args.output,
+            image_topic=args.image_topic,
+            joint_topic=args.joint_topic,
+            joints=args.joints,
+            size=args.size,
+            max_gap=args.max_gap,
+            splits=args.splits,
+            seed=args.seed,
+            robot=args.robot,
+        )
         _print_info(data.info(path))
     elif args.action == "import-video":
         from .data.video import import_video
 
-        path = import_video(args.video, args.csv, args.output, joints=args.joints, size=args.size,
-                            time_column=args.time_column, video_start=args.video_start, fps=args.fps,
-                            max_gap=args.max_gap, splits=args.splits, seed=args.seed, robot=args.robot)  # fmt: skip
+        path = import_video(
+            args.video,
+            args.csv,
+            args.output,
+            joints=args.joints,
+            size=args.size,
+            time_column=args.time_column,
+            video_start=args.video_start,
+            fps=args.fps,
+            max_gap=args.max_gap,
+            splits=args.splits,
+            seed=args.seed,
+            robot=args.robot,
+        )
         _print_info(data.info(path))
     elif args.action == "info":
         summary = data.info(args.file)
@@ -215,21 +269,33 @@ def _add_train(commands: argparse._SubParsersAction) -> None:
     f.add_argument("--fc", type=_ints, default=None, help="override the preset's FC widths, e.g. 64,128,256,256,512")
     f.add_argument("--bottleneck", type=int, default=None, help="override the channels at 8x8")
     f.add_argument("--channels", type=_ints, default=None, help="override the up-sampling widths, e.g. 32,16,8")
-    f.add_argument("--paint", action=argparse.BooleanOptionalAction, default=True,
-                   help="k-NN-FLOW blends a painted image (a learnt background and what the network paints on it) "
-                        "in with the warped references (default; --no-paint: the paper's model)")  # fmt: skip
-    f.add_argument("--gan-l2", type=float, default=1e5,
-                   help="weight of the GAN generator's pixel L2 term, relative to its adversarial term (0: pure cGAN)")
+    f.add_argument(
+        "--paint",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="k-NN-FLOW blends a painted image (a learnt background and what the network paints on it) "
+        "in with the warped references (default; --no-paint: the paper's model)",
+    )
+    f.add_argument(
+        "--gan-l2",
+        type=float,
+        default=1e5,
+        help="weight of the GAN generator's pixel L2 term, relative to its adversarial term (0: pure cGAN)",
+    )
     _add_training_options(f)
     i = sub.add_parser("inverse", help="the inverse CNN (image -> joint state)")
     i.add_argument("--data", required=True, metavar="DATA.h5", help="a store with training splits and a val split")
     i.add_argument("--preset", choices=["small", "paper"], default="small")
     i.add_argument("--train-splits", default="train,reference", help="splits to learn from (default train,reference)")
     i.add_argument("--dropout", type=float, default=None, help="override the preset's dropout")
-    i.add_argument("--head", choices=["flatten", "keypoints"], default=None,
-                   help="override how the FC layers read the last convolution: every activation (flatten, the "
-                        "paper's and the paper preset's) or each map's soft-argmax position (keypoints, the small "
-                        "preset's)")  # fmt: skip
+    i.add_argument(
+        "--head",
+        choices=["flatten", "keypoints"],
+        default=None,
+        help="override how the FC layers read the last convolution: every activation (flatten, the "
+        "paper's and the paper preset's) or each map's soft-argmax position (keypoints, the small "
+        "preset's)",
+    )
     _add_training_options(i)
 
 
@@ -239,12 +305,20 @@ def _add_training_options(f: argparse.ArgumentParser) -> None:
     budget.add_argument("--minutes", type=float, default=None, help="a time budget instead of --epochs")
     f.add_argument("--batch-size", type=int, default=32)
     f.add_argument("--lr", type=float, default=1e-3)
-    f.add_argument("--lr-schedule", choices=["cosine", "constant"], default="cosine",
-                   help="cosine: decay to lr / 100 over the --epochs or --minutes budget (default)")
+    f.add_argument(
+        "--lr-schedule",
+        choices=["cosine", "constant"],
+        default="cosine",
+        help="cosine: decay to lr / 100 over the --epochs or --minutes budget (default)",
+    )
     f.add_argument("--weight-decay", type=float, default=1e-4, help="decoupled (AdamW), default 1e-4")
-    f.add_argument("--precision", choices=["fp32", "bf16"], default="fp32",
-                   help="bf16: mixed precision (bfloat16 convolutions and matmuls, float32 weights); twice the "
-                        "small inverse CNN's samples/s on CPUs with AMX-BF16, slower on CPUs without them")  # fmt: skip
+    f.add_argument(
+        "--precision",
+        choices=["fp32", "bf16"],
+        default="fp32",
+        help="bf16: mixed precision (bfloat16 convolutions and matmuls, float32 weights); twice the "
+        "small inverse CNN's samples/s on CPUs with AMX-BF16, slower on CPUs without them",
+    )
     f.add_argument("--seed", type=int, default=0)
     f.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda, cuda:1 ...")
     f.add_argument("--resume", action="store_true", help="continue the run in RUN_DIR")
@@ -259,8 +333,12 @@ def _add_eval_predict(commands: argparse._SubParsersAction) -> None:
     f.add_argument("runs", nargs="+", metavar="RUN_DIR")
     f.add_argument("--data", required=True, metavar="DATA.h5")
     f.add_argument("--split", default="test")
-    f.add_argument("--references", default=None, metavar="REF.h5", help="reference images for k-NN models "
-                   "(default: the data each run was trained on)")  # fmt: skip
+    f.add_argument(
+        "--references",
+        default=None,
+        metavar="REF.h5",
+        help="reference images for k-NN models (default: the data each run was trained on)",
+    )
     f.add_argument("--device", default="auto")
     f.add_argument("-o", "--output", required=True, metavar="OUT_DIR")
     i = sub.add_parser("inverse", help="RMSE per joint (degrees) of an inverse model")
@@ -299,64 +377,126 @@ def _numbers(unit: str):
 
 
 def _add_eval_tracking(sub: argparse._SubParsersAction) -> None:
-    t = sub.add_parser("tracking", help="the paper's tracking protocol on a store's test trajectories: inverse model, "
-                       "forward-model EKFs from offset priors, hybrid")  # fmt: skip
+    t = sub.add_parser(
+        "tracking",
+        help="the paper's tracking protocol on a store's test trajectories: inverse model, "
+        "forward-model EKFs from offset priors, hybrid",
+    )
     t.add_argument("--inverse", required=True, metavar="RUN", help="an inverse-model run")
-    t.add_argument("--forward", required=True, action="append", metavar="RUN",
-                   help="a forward-model run (k-NN-FLOW, DECONV or GAN); repeat for several")  # fmt: skip
+    t.add_argument(
+        "--forward",
+        required=True,
+        action="append",
+        metavar="RUN",
+        help="a forward-model run (k-NN-FLOW, DECONV or GAN); repeat for several",
+    )
     t.add_argument("--data", required=True, metavar="TEST.h5", help="a store of test trajectories")
-    t.add_argument("--trajectory", type=int, action="append", default=None, metavar="ID",
-                   help="a trajectory to track (repeat for several; default: all)")  # fmt: skip
-    t.add_argument("--offsets", type=_numbers("degrees"), default=[10.0, 20.0],
-                   help="EKF prior offsets in degrees (default 10,20)")
+    t.add_argument(
+        "--trajectory",
+        type=int,
+        action="append",
+        default=None,
+        metavar="ID",
+        help="a trajectory to track (repeat for several; default: all)",
+    )
+    t.add_argument(
+        "--offsets", type=_numbers("degrees"), default=[10.0, 20.0], help="EKF prior offsets in degrees (default 10,20)"
+    )
     t.add_argument("--rank", type=int, default=16, help="rank of the fitted pixel noise (default 16)")
     t.add_argument("--gamma", type=float, default=1e-6, help="process noise Q = gamma I (default 1e-6)")
     t.add_argument("--dt", type=float, default=1.0, help="transition time step (default 1: constant velocity)")
     t.add_argument("--iterations", type=int, default=1, help="linearisations per update (1: EKF, more: iterated EKF)")
-    t.add_argument("--blur", type=_numbers("pixels"), default=[0.0], metavar="PIXELS",
-                   help="EKFs compare images blurred by a Gaussian of this sigma; a list runs each (default 0: none)")
-    t.add_argument("--unbounded", action="store_true",
-                   help="let EKF estimates leave the joint range the forward model was trained on (the paper's EKF)")
-    t.add_argument("--calibrate", action=argparse.BooleanOptionalAction, default=True,
-                   help="scale the pixel noise fitted to val residuals until it is consistent on held-out val frames "
-                        "(default; --no-calibrate: the residual fit as is)")  # fmt: skip
+    t.add_argument(
+        "--blur",
+        type=_numbers("pixels"),
+        default=[0.0],
+        metavar="PIXELS",
+        help="EKFs compare images blurred by a Gaussian of this sigma; a list runs each (default 0: none)",
+    )
+    t.add_argument(
+        "--unbounded",
+        action="store_true",
+        help="let EKF estimates leave the joint range the forward model was trained on (the paper's EKF)",
+    )
+    t.add_argument(
+        "--calibrate",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="scale the pixel noise fitted to val residuals until it is consistent on held-out val frames "
+        "(default; --no-calibrate: the residual fit as is)",
+    )
     t.add_argument("--device", default="cpu")
     t.add_argument("-o", "--output", required=True, metavar="OUT_DIR")
 
 
 def _add_export_track(commands: argparse._SubParsersAction) -> None:
-    e = commands.add_parser("export", help="run folders into one portable model file, with noise models calibrated "
-                            "on the val split")  # fmt: skip
+    e = commands.add_parser(
+        "export", help="run folders into one portable model file, with noise models calibrated on the val split"
+    )
     e.add_argument("--forward", metavar="RUN", help="a forward-model run (k-NN-FLOW, DECONV or GAN)")
     e.add_argument("--inverse", metavar="RUN", help="an inverse-model run")
-    e.add_argument("--data", metavar="STORE.h5", help="the store to take references and calibration from "
-                   "(default: the one each run was trained on)")  # fmt: skip
+    e.add_argument(
+        "--data",
+        metavar="STORE.h5",
+        help="the store to take references and calibration from (default: the one each run was trained on)",
+    )
     e.add_argument("--rank", type=int, default=16, help="rank of the pixel noise (default 16)")
-    e.add_argument("--gamma", type=float, default=None,
-                   help="process noise per frame (default: from the val trajectories, at least 1e-6)")
+    e.add_argument(
+        "--gamma",
+        type=float,
+        default=None,
+        help="process noise per frame (default: from the val trajectories, at least 1e-6)",
+    )
     e.add_argument("--device", default="cpu")
     e.add_argument("-o", "--output", required=True, metavar="MODEL.pcm")
 
-    t = commands.add_parser("track", help="joint estimates with uncertainty for a video, image folder, ROS bag, "
-                            "store or live camera")  # fmt: skip
+    t = commands.add_parser(
+        "track", help="joint estimates with uncertainty for a video, image folder, ROS bag, store or live camera"
+    )
     t.add_argument("model", metavar="MODEL", help="a model file (perceptcore export)")
-    t.add_argument("source", metavar="SOURCE", nargs="?",
-                   help="a video file, a folder of PNG/JPEG images, a ROS 1 or 2 bag, or a perceptcore store")
-    t.add_argument("--camera", type=int, default=None, metavar="N", help="track live camera N (OpenCV index) "
-                   "until Ctrl-C instead of a SOURCE")  # fmt: skip
-    t.add_argument("--method", choices=["hybrid", "inverse", "ekf"], default="hybrid",
-                   help="hybrid: the EKF with the inverse model as a second measurement (default); inverse: the "
-                        "inverse CNN per frame; ekf: the forward-model EKF started by the inverse model")  # fmt: skip
-    t.add_argument("--crop", type=_crop, default=None, metavar="X,Y,W,H",
-                   help="the part of each frame the model sees (default: the centred square)")
+    t.add_argument(
+        "source",
+        metavar="SOURCE",
+        nargs="?",
+        help="a video file, a folder of PNG/JPEG images, a ROS 1 or 2 bag, or a perceptcore store",
+    )
+    t.add_argument(
+        "--camera",
+        type=int,
+        default=None,
+        metavar="N",
+        help="track live camera N (OpenCV index) until Ctrl-C instead of a SOURCE",
+    )
+    t.add_argument(
+        "--method",
+        choices=["hybrid", "inverse", "ekf"],
+        default="hybrid",
+        help="hybrid: the EKF with the inverse model as a second measurement (default); inverse: the "
+        "inverse CNN per frame; ekf: the forward-model EKF started by the inverse model",
+    )
+    t.add_argument(
+        "--crop",
+        type=_crop,
+        default=None,
+        metavar="X,Y,W,H",
+        help="the part of each frame the model sees (default: the centred square)",
+    )
     t.add_argument("--image-topic", default=None, metavar="TOPIC", help="the image topic of a bag")
     t.add_argument("--split", default=None, help="a store's split (default: all frames)")
     t.add_argument("--trajectory", type=int, default=None, metavar="ID", help="one trajectory of a store")
     t.add_argument("--fps", type=_finite_positive, default=30.0, help="frame rate of an image folder (default 30)")
-    t.add_argument("--truth", default=None, metavar="CSV",
-                   help="true joint states: a 'frame' or 'time' column and a column per joint (radians)")
-    t.add_argument("--gamma", type=_finite_positive, default=None,
-                   help="process noise per frame, radians² (default: the model file's; at least 1e-3 for hybrid)")
+    t.add_argument(
+        "--truth",
+        default=None,
+        metavar="CSV",
+        help="true joint states: a 'frame' or 'time' column and a column per joint (radians)",
+    )
+    t.add_argument(
+        "--gamma",
+        type=_finite_positive,
+        default=None,
+        help="process noise per frame, radians² (default: the model file's; at least 1e-3 for hybrid)",
+    )
     t.add_argument("--max-frames", type=int, default=None, metavar="N", help="stop after N frames")
     t.add_argument("--no-video", action="store_true", help="skip overlay.mp4")
     t.add_argument("--device", default="cpu")
@@ -385,14 +525,23 @@ def _finite_positive(text: str) -> float:
 def _run_export(args: argparse.Namespace) -> None:
     from .experiments.export import export_model
 
-    model = export_model(args.output, forward_run=args.forward, inverse_run=args.inverse, data=args.data,
-                         rank=args.rank, gamma=args.gamma, device=args.device)  # fmt: skip
+    model = export_model(
+        args.output,
+        forward_run=args.forward,
+        inverse_run=args.inverse,
+        data=args.data,
+        rank=args.rank,
+        gamma=args.gamma,
+        device=args.device,
+    )
     calibration = model.info["calibration"]
     print(f"wrote {args.output}: {model.describe()}")
     if "pixel_noise" in calibration:
         c = calibration["pixel_noise"]
-        print(f"  pixel noise: rank {c['rank']}, scaled by {c['alpha']:.1f} on held-out val frames; image-only step "
-              f"from the truth {_deg(c['truth_step_rms_deg'])} RMS")  # fmt: skip
+        print(
+            f"  pixel noise: rank {c['rank']}, scaled by {c['alpha']:.1f} on held-out val frames; image-only step "
+            f"from the truth {_deg(c['truth_step_rms_deg'])} RMS"
+        )
     if "inverse_val_rmse_deg" in calibration:
         print(f"  inverse model on val: RMSE {_deg(calibration['inverse_val_rmse_deg'])}")
     print(f"  process noise gamma {model.gamma:.3g}: {calibration['gamma_source']}")
@@ -401,18 +550,34 @@ def _run_export(args: argparse.Namespace) -> None:
 def _run_track(args: argparse.Namespace) -> None:
     from .experiments.track import track
 
-    summary = track(args.model, args.source, args.output, camera=args.camera, image_topic=args.image_topic,
-                    split=args.split, trajectory=args.trajectory, fps=args.fps, method=args.method, crop=args.crop,
-                    gamma=args.gamma,
-                    video=not args.no_video, truth_csv=args.truth, max_frames=args.max_frames,
-                    device=args.device)  # fmt: skip
-    line = (f"tracked {summary['frames']} frames ({summary['method']}) at {summary['fps']:.1f} frames/s, "
-            f"{summary['reinitialisations']['count']} re-initialisations")  # fmt: skip
+    summary = track(
+        args.model,
+        args.source,
+        args.output,
+        camera=args.camera,
+        image_topic=args.image_topic,
+        split=args.split,
+        trajectory=args.trajectory,
+        fps=args.fps,
+        method=args.method,
+        crop=args.crop,
+        gamma=args.gamma,
+        video=not args.no_video,
+        truth_csv=args.truth,
+        max_frames=args.max_frames,
+        device=args.device,
+    )
+    line = (
+        f"tracked {summary['frames']} frames ({summary['method']}) at {summary['fps']:.1f} frames/s, "
+        f"{summary['reinitialisations']['count']} re-initialisations"
+    )
     if summary["rmse_deg"] is not None:
         line += f"; RMSE {_deg(list(summary['rmse_deg'].values()))}, mean {summary['rmse_mean_deg']:.2f}°"
     print(line)
-    print(f"wrote {args.output}/estimates.csv, summary.json, tracking.png"
-          f"{', overlay.mp4' if summary['overlay'] == 'overlay.mp4' else ''}")  # fmt: skip
+    print(
+        f"wrote {args.output}/estimates.csv, summary.json, tracking.png"
+        f"{', overlay.mp4' if summary['overlay'] == 'overlay.mp4' else ''}"
+    )
 
 
 def _add_occlusion(commands: argparse._SubParsersAction) -> None:
@@ -421,10 +586,18 @@ def _add_occlusion(commands: argparse._SubParsersAction) -> None:
     o.add_argument("--data", required=True, metavar="DATA.h5", help="a store with val, test and reference splits")
     o.add_argument("--pairs", type=int, default=200, help="state pairs from each of val and test (default 200)")
     o.add_argument("--threshold", type=float, default=None, help="symmetry threshold in pixels (default: tuned on val)")
-    o.add_argument("--slack", type=int, default=None,
-                   help="pixels of slack in the flow round trip, 0 for the paper's exact check (default: 0 or 1, tuned on val)")
-    o.add_argument("--sampling", choices=["bilinear", "nearest"], default=None,
-                   help="how the back flow is read where a pixel lands (default: either, tuned on val)")
+    o.add_argument(
+        "--slack",
+        type=int,
+        default=None,
+        help="pixels of slack in the flow round trip, 0 for the paper's exact check (default: 0 or 1, tuned on val)",
+    )
+    o.add_argument(
+        "--sampling",
+        choices=["bilinear", "nearest"],
+        default=None,
+        help="how the back flow is read where a pixel lands (default: either, tuned on val)",
+    )
     o.add_argument("--seed", type=int, default=0)
     o.add_argument("--device", default="cpu")
     o.add_argument("-o", "--output", required=True, metavar="OUT_DIR")
@@ -432,13 +605,22 @@ def _add_occlusion(commands: argparse._SubParsersAction) -> None:
 
 def _add_reproduce(commands: argparse._SubParsersAction) -> None:
     r = commands.add_parser("reproduce", help="every experiment of the paper into DIR/report.md and report.html")
-    r.add_argument("--preset", choices=["tiny", "small", "paper"], default="small",
-                   help="small: 2 CPU cores, under two hours (default); paper: 256 px, for a GPU; tiny: minutes")  # fmt: skip
-    r.add_argument("--stages", type=_names, default=None,
-                   help="only these stages or groups (data, train, eval, video, track, occlusion, report)")  # fmt: skip
+    r.add_argument(
+        "--preset",
+        choices=["tiny", "small", "paper"],
+        default="small",
+        help="small: 2 CPU cores, under two hours (default); paper: 256 px, for a GPU; tiny: minutes",
+    )
+    r.add_argument(
+        "--stages",
+        type=_names,
+        default=None,
+        help="only these stages or groups (data, train, eval, video, track, occlusion, report)",
+    )
     r.add_argument("--device", default="auto")
-    r.add_argument("--force", action="store_true",
-                   help="write into a folder that holds other files (reproduce's own files only)")
+    r.add_argument(
+        "--force", action="store_true", help="write into a folder that holds other files (reproduce's own files only)"
+    )
     r.add_argument("-o", "--output", required=True, metavar="DIR")
 
 
@@ -459,27 +641,43 @@ def _add_demo(commands: argparse._SubParsersAction) -> None:
     d.add_argument("--track-frames", type=int, default=150, help="frames of the unseen trajectory (default 150)")
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--workers", type=int, default=2, help="rendering processes (default 2)")
-    d.add_argument("--force", action="store_true",
-                   help="write into a folder that holds other files (the demo's own files only)")
+    d.add_argument(
+        "--force", action="store_true", help="write into a folder that holds other files (the demo's own files only)"
+    )
 
 
 def _run_demo(args: argparse.Namespace) -> None:
     from .experiments.demo import DemoOptions, run_demo
 
     started = time.monotonic()
-    options = DemoOptions(frames=args.frames, size=args.size, forward_minutes=args.minutes, inverse_minutes=args.minutes,
-                          track_frames=args.track_frames, seed=args.seed, workers=args.workers)  # fmt: skip
+    options = DemoOptions(
+        frames=args.frames,
+        size=args.size,
+        forward_minutes=args.minutes,
+        inverse_minutes=args.minutes,
+        track_frames=args.track_frames,
+        seed=args.seed,
+        workers=args.workers,
+    )
     results = run_demo(args.output, options, force=args.force)
     loop = results["loop"]
-    print(f"\ninverse model: the true state {_deg(loop['true_state_deg'])} was estimated as {_deg(loop['estimate_deg'])}")
-    print(f"predicted {loop['path_frames']} frames along the planned path: mean L1 {loop['prediction_mean_l1']:.4f} "
-          f"against the simulator")  # fmt: skip
+    print(
+        f"\ninverse model: the true state {_deg(loop['true_state_deg'])} was estimated as {_deg(loop['estimate_deg'])}"
+    )
+    print(
+        f"predicted {loop['path_frames']} frames along the planned path: mean L1 {loop['prediction_mean_l1']:.4f} "
+        f"against the simulator"
+    )
     tracking = results["tracking"]
-    print(f"tracked {tracking['frames']} frames of an unseen video ({tracking['method']}): RMSE "
-          f"{_deg(list(tracking['rmse_deg'].values()))}, {tracking['fps']:.0f} frames/s")  # fmt: skip
+    print(
+        f"tracked {tracking['frames']} frames of an unseen video ({tracking['method']}): RMSE "
+        f"{_deg(list(tracking['rmse_deg'].values()))}, {tracking['fps']:.0f} frames/s"
+    )
     out = args.output
-    print(f"wrote {out}/report.md, {out}/demo_robot.pcm, {out}/demo_prediction.mp4 (and .gif, _strip.png), "
-          f"{out}/demo_track/ in {time.monotonic() - started:.0f} s")  # fmt: skip
+    print(
+        f"wrote {out}/report.md, {out}/demo_robot.pcm, {out}/demo_prediction.mp4 (and .gif, _strip.png), "
+        f"{out}/demo_track/ in {time.monotonic() - started:.0f} s"
+    )
 
 
 def _deg(values: list[float]) -> str:
@@ -489,8 +687,17 @@ def _deg(values: list[float]) -> str:
 def _run_occlusion(args: argparse.Namespace) -> None:
     from .experiments.occlusion import occlusion_experiment, results_markdown
 
-    results = occlusion_experiment(args.forward, args.data, args.output, pairs=args.pairs, threshold=args.threshold,
-                                   slack=args.slack, sampling=args.sampling, seed=args.seed, device=args.device)  # fmt: skip
+    results = occlusion_experiment(
+        args.forward,
+        args.data,
+        args.output,
+        pairs=args.pairs,
+        threshold=args.threshold,
+        slack=args.slack,
+        sampling=args.sampling,
+        seed=args.seed,
+        device=args.device,
+    )
     print(results_markdown(results))
     print(f"wrote {args.output}/results.md, results.json, occlusion.png")
 
@@ -498,10 +705,22 @@ def _run_occlusion(args: argparse.Namespace) -> None:
 def _run_eval_tracking(args: argparse.Namespace) -> None:
     from .experiments.eval_tracking import results_markdown, track_experiment
 
-    results = track_experiment(args.inverse, args.forward, args.data, args.output, trajectories=args.trajectory,
-                               offsets=tuple(args.offsets), rank=args.rank, gamma=args.gamma, dt=args.dt,
-                               iterations=args.iterations, blurs=tuple(args.blur), bounded=not args.unbounded,
-                               calibrate=args.calibrate, device=args.device)  # fmt: skip
+    results = track_experiment(
+        args.inverse,
+        args.forward,
+        args.data,
+        args.output,
+        trajectories=args.trajectory,
+        offsets=tuple(args.offsets),
+        rank=args.rank,
+        gamma=args.gamma,
+        dt=args.dt,
+        iterations=args.iterations,
+        blurs=tuple(args.blur),
+        bounded=not args.unbounded,
+        calibrate=args.calibrate,
+        device=args.device,
+    )
     print(results_markdown(results))
     print(f"wrote {args.output}/results.md, results.json and {len(results['runs'])} plots")
 
@@ -509,25 +728,54 @@ def _run_eval_tracking(args: argparse.Namespace) -> None:
 def _run_train(args: argparse.Namespace) -> None:
     from .experiments.training import TrainOptions
 
-    options = TrainOptions(epochs=args.epochs, minutes=args.minutes, batch_size=args.batch_size, lr=args.lr,
-                           weight_decay=args.weight_decay, lr_schedule=args.lr_schedule, precision=args.precision,
-                           seed=args.seed, device=args.device, tensorboard=args.tensorboard)  # fmt: skip
+    options = TrainOptions(
+        epochs=args.epochs,
+        minutes=args.minutes,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        weight_decay=args.weight_decay,
+        lr_schedule=args.lr_schedule,
+        precision=args.precision,
+        seed=args.seed,
+        device=args.device,
+        tensorboard=args.tensorboard,
+    )
     if args.what == "inverse":
         from .experiments.train_inverse import train_inverse
 
-        config = train_inverse(args.output, data=args.data, preset=args.preset, train_splits=args.train_splits,
-                               dropout=args.dropout, head=args.head, options=options, resume=args.resume)  # fmt: skip
+        config = train_inverse(
+            args.output,
+            data=args.data,
+            preset=args.preset,
+            train_splits=args.train_splits,
+            dropout=args.dropout,
+            head=args.head,
+            options=options,
+            resume=args.resume,
+        )
     else:
         from .experiments.train_forward import train_forward
 
         widths = {"fc": args.fc, "bottleneck": args.bottleneck, "channels": args.channels}
-        config = train_forward(args.output, data=args.data, model=args.model, k=args.k, preset=args.preset,
-                               flow_scale=args.flow_scale, widths=widths, gan_l2=args.gan_l2,
-                               paint=args.paint, options=options, resume=args.resume)  # fmt: skip
+        config = train_forward(
+            args.output,
+            data=args.data,
+            model=args.model,
+            k=args.k,
+            preset=args.preset,
+            flow_scale=args.flow_scale,
+            widths=widths,
+            gan_l2=args.gan_l2,
+            paint=args.paint,
+            options=options,
+            resume=args.resume,
+        )
     if int(os.environ.get("RANK", "0")) == 0:
         last = config["history"][-1] if config["history"] else {}
-        print(f"wrote {args.output}: {config['name']}, {config['epoch']} epochs, {config['seconds']:.0f} s, "
-              f"val loss {last.get('val_loss', float('nan')):.5f}")  # fmt: skip
+        print(
+            f"wrote {args.output}: {config['name']}, {config['epoch']} epochs, {config['seconds']:.0f} s, "
+            f"val loss {last.get('val_loss', float('nan')):.5f}"
+        )
 
 
 def _run_eval(args: argparse.Namespace) -> None:
@@ -537,14 +785,18 @@ def _run_eval(args: argparse.Namespace) -> None:
     if args.what == "inverse":
         from .experiments.train_inverse import evaluate_inverse, inverse_table_markdown
 
-        print(inverse_table_markdown(evaluate_inverse(args.run, args.data, args.output, split=args.split,
-                                                      device=args.device)))  # fmt: skip
+        print(
+            inverse_table_markdown(
+                evaluate_inverse(args.run, args.data, args.output, split=args.split, device=args.device)
+            )
+        )
         print(f"wrote {args.output}/table.md, table.json")
         return
     from .experiments.eval_forward import evaluate_forward, table_markdown
 
-    table = evaluate_forward(args.runs, args.data, args.output, split=args.split, references=args.references,
-                             device=args.device)  # fmt: skip
+    table = evaluate_forward(
+        args.runs, args.data, args.output, split=args.split, references=args.references, device=args.device
+    )
     print(table_markdown(table))
     print(f"wrote {args.output}/table.md, table.json, grid.png")
 
@@ -552,17 +804,28 @@ def _run_eval(args: argparse.Namespace) -> None:
 def _run_predict(args: argparse.Namespace) -> None:
     from .experiments.predict import predict_video
 
-    done = predict_video(args.run, args.output, states_csv=args.states, data=args.data, trajectory=args.trajectory,
-                         fps=args.fps, references=args.references, device=args.device)  # fmt: skip
-    print(f"wrote {done['video']} and {done['gif']}: {done['frames']} frames of {done['model']}"
-          f"{' beside the recorded images' if done['side_by_side'] else ''}; "
-          f"predicted at {done['predict_fps']:.1f} frames/s")  # fmt: skip
+    done = predict_video(
+        args.run,
+        args.output,
+        states_csv=args.states,
+        data=args.data,
+        trajectory=args.trajectory,
+        fps=args.fps,
+        references=args.references,
+        device=args.device,
+    )
+    print(
+        f"wrote {done['video']} and {done['gif']}: {done['frames']} frames of {done['model']}"
+        f"{' beside the recorded images' if done['side_by_side'] else ''}; "
+        f"predicted at {done['predict_fps']:.1f} frames/s"
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="perceptcore", description=__doc__.splitlines()[0])
-    parser.add_argument("--debug", action="store_true",
-                        help=f"show the traceback of an error (also with {DEBUG_VARIABLE}=1)")  # fmt: skip
+    parser.add_argument(
+        "--debug", action="store_true", help=f"show the traceback of an error (also with {DEBUG_VARIABLE}=1)"
+    )
     parser.add_argument("--version", action="version", version=f"perceptcore {version('perceptcore')}")
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _add_data(commands)
@@ -596,9 +859,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     debug = args.debug or os.environ.get(DEBUG_VARIABLE, "") not in ("", "0")
     main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _terminate) if main_thread else None
-    commands = {"data": _run_data, "train": _run_train, "eval": _run_eval, "predict": _run_predict,
-                "export": _run_export, "track": _run_track, "occlusion": _run_occlusion, "demo": _run_demo,
-                "reproduce": _run_reproduce}  # fmt: skip
+    commands = {
+        "data": _run_data,
+        "train": _run_train,
+        "eval": _run_eval,
+        "predict": _run_predict,
+        "export": _run_export,
+        "track": _run_track,
+        "occlusion": _run_occlusion,
+        "demo": _run_demo,
+        "reproduce": _run_reproduce,
+    }
     try:
         return _dispatch(commands[args.command], args, debug)
     finally:

@@ -77,9 +77,13 @@ class PerceptModel:
             raise ValueError("a model file needs a forward model, an inverse model or both")
         for net in (self.forward, self.inverse):
             if net is not None and (net.dof != n or net.image_size != self.image_size):
-                raise ValueError(f"a {net.dof}-joint {net.image_size}px network does not fit a model of {n} joints "
-                                 f"and {self.image_size}px images")  # fmt: skip
-        if (self.forward is None) != (self.forward_config is None) or (self.inverse is None) != (self.inverse_config is None):
+                raise ValueError(
+                    f"a {net.dof}-joint {net.image_size}px network does not fit a model of {n} joints "
+                    f"and {self.image_size}px images"
+                )
+        if (self.forward is None) != (self.forward_config is None) or (self.inverse is None) != (
+            self.inverse_config is None
+        ):
             raise ValueError("each network needs its config section")
         if (self.forward is None) != (self.pixel_noise is None):
             raise ValueError("a forward model needs its pixel noise, and pixel noise a forward model")
@@ -112,11 +116,23 @@ class PerceptModel:
         tmp = temporary_beside(path)
         try:
             with h5py.File(tmp, "w", track_order=True) as f:
-                metadata = {"robot": self.robot, "joint_names": self.joint_names, "image_size": self.image_size,
-                            "joint_low": self.joint_low.tolist(), "joint_high": self.joint_high.tolist(),
-                            "gamma": self.gamma, **self.info}  # fmt: skip
-                f.attrs.update({"format": FORMAT, "format_version": FORMAT_VERSION,
-                                "perceptcore": version("perceptcore"), "metadata": json.dumps(metadata)})  # fmt: skip
+                metadata = {
+                    "robot": self.robot,
+                    "joint_names": self.joint_names,
+                    "image_size": self.image_size,
+                    "joint_low": self.joint_low.tolist(),
+                    "joint_high": self.joint_high.tolist(),
+                    "gamma": self.gamma,
+                    **self.info,
+                }
+                f.attrs.update(
+                    {
+                        "format": FORMAT,
+                        "format_version": FORMAT_VERSION,
+                        "perceptcore": version("perceptcore"),
+                        "metadata": json.dumps(metadata),
+                    }
+                )
                 if self.forward is not None:
                     g = _write_network(f, "forward", self.forward, self.forward_config)
                     refs = getattr(self.forward, "references", None)
@@ -164,8 +180,10 @@ def _check_format(f: h5py.File, where: str) -> int:
     if not isinstance(file_version, int | np.integer) or file_version < 1:
         raise ValueError(f"{where} has an unknown format version {file_version!r}")
     if file_version > FORMAT_VERSION:
-        raise ValueError(f"{where} has format version {int(file_version)}, newer than this perceptcore "
-                         f"({version('perceptcore')}) reads (up to {FORMAT_VERSION}); upgrade perceptcore")  # fmt: skip
+        raise ValueError(
+            f"{where} has format version {int(file_version)}, newer than this perceptcore "
+            f"({version('perceptcore')}) reads (up to {FORMAT_VERSION}); upgrade perceptcore"
+        )
     return int(file_version)
 
 
@@ -177,23 +195,42 @@ def _read(f: h5py.File, where: str, device: str | torch.device) -> PerceptModel:
         forward = build_forward(config)
         if isinstance(forward, KNNFlow | NearestNeighbor):
             r = f["forward/references"]
-            forward.set_references(ReferenceSet(torch.from_numpy(r["states"][()]), torch.from_numpy(r["images"][()]),
-                                                torch.from_numpy(r["trajectory"][()])))  # fmt: skip
+            forward.set_references(
+                ReferenceSet(
+                    torch.from_numpy(r["states"][()]),
+                    torch.from_numpy(r["images"][()]),
+                    torch.from_numpy(r["trajectory"][()]),
+                )
+            )
         forward.load_state_dict(weights)
         n = f["forward/noise"]
-        parts.update(forward=forward.to(device, memory_format=CONV_LAYOUT).eval(), forward_config=config,
-                     pixel_noise=PixelNoise(torch.from_numpy(n["U"][()]).double(),
-                                            torch.from_numpy(n["s"][()]).double(), float(n.attrs["sigma2"])))  # fmt: skip
+        parts.update(
+            forward=forward.to(device, memory_format=CONV_LAYOUT).eval(),
+            forward_config=config,
+            pixel_noise=PixelNoise(
+                torch.from_numpy(n["U"][()]).double(), torch.from_numpy(n["s"][()]).double(), float(n.attrs["sigma2"])
+            ),
+        )
     if "inverse" in f:
         config, weights = _read_network(f, "inverse", where)
         inverse = build_inverse(config)
         inverse.load_state_dict(weights)
-        parts.update(inverse=inverse.to(device, memory_format=CONV_LAYOUT).eval(), inverse_config=config,
-                     inverse_covariance=torch.from_numpy(f["inverse/covariance"][()]).double())  # fmt: skip
+        parts.update(
+            inverse=inverse.to(device, memory_format=CONV_LAYOUT).eval(),
+            inverse_config=config,
+            inverse_covariance=torch.from_numpy(f["inverse/covariance"][()]).double(),
+        )
     info = {k: v for k, v in meta.items() if k not in _FIELDS}
-    return PerceptModel(list(meta["joint_names"]), int(meta["image_size"]), np.asarray(meta["joint_low"]),
-                        np.asarray(meta["joint_high"]), gamma=float(meta["gamma"]),
-                        robot=str(meta.get("robot", "unknown")), info=info, **parts)  # fmt: skip
+    return PerceptModel(
+        list(meta["joint_names"]),
+        int(meta["image_size"]),
+        np.asarray(meta["joint_low"]),
+        np.asarray(meta["joint_high"]),
+        gamma=float(meta["gamma"]),
+        robot=str(meta.get("robot", "unknown")),
+        info=info,
+        **parts,
+    )
 
 
 _FIELDS = ("robot", "joint_names", "image_size", "joint_low", "joint_high", "gamma")

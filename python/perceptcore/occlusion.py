@@ -47,14 +47,17 @@ def symmetry_error(model: KNNFlow, x1: Tensor, x2: Tensor, slack: int = 0, sampl
     return symmetry_errors(model, x1, x2, (slack,), sampling)[slack]
 
 
-def symmetry_errors(model: KNNFlow, x1: Tensor, x2: Tensor, slacks: tuple[int, ...],
-                    sampling: str = "bilinear") -> dict[int, Tensor]:  # fmt: skip
+def symmetry_errors(
+    model: KNNFlow, x1: Tensor, x2: Tensor, slacks: tuple[int, ...], sampling: str = "bilinear"
+) -> dict[int, Tensor]:
     """:func:`symmetry_error` for each slack in ``slacks``, from one pair of flows and one
     batched warp over the shifts of the largest slack."""
     return round_trip_errors(flow_between(model, x1, x2), flow_between(model, x2, x1), slacks, sampling)
 
 
-def round_trip_errors(f12: Tensor, f21: Tensor, slacks: tuple[int, ...], sampling: str = "bilinear") -> dict[int, Tensor]:
+def round_trip_errors(
+    f12: Tensor, f21: Tensor, slacks: tuple[int, ...], sampling: str = "bilinear"
+) -> dict[int, Tensor]:
     """:func:`symmetry_errors` from the two flows [2, S, S] (any flows: a model's or the truth's)."""
     for slack in slacks:
         if slack < 0 or slack != int(slack):
@@ -72,8 +75,16 @@ def round_trip_errors(f12: Tensor, f21: Tensor, slacks: tuple[int, ...], samplin
     return {s: errors[spread <= s].amin(dim=0) for s in slacks}
 
 
-def detect_occlusion(model: KNNFlow, x1: Tensor, x2: Tensor, threshold: float = 1.0, robot: Tensor | None = None,
-                     moving: float = 0.5, slack: int = 0, sampling: str = "bilinear") -> Tensor:  # fmt: skip
+def detect_occlusion(
+    model: KNNFlow,
+    x1: Tensor,
+    x2: Tensor,
+    threshold: float = 1.0,
+    robot: Tensor | None = None,
+    moving: float = 0.5,
+    slack: int = 0,
+    sampling: str = "bilinear",
+) -> Tensor:
     """Robot pixels of o1 predicted hidden at x2: bool [S, S].
 
     Args:

@@ -67,9 +67,7 @@ def _(image: Tensor, flow: Tensor, padding: str) -> Tensor:
 
 
 @torch.library.custom_op("perceptcore::warp_bilinear_backward", mutates_args=(), device_types="cpu")
-def _warp_bilinear_backward(
-    grad_out: Tensor, image: Tensor, flow: Tensor, padding: str
-) -> tuple[Tensor, Tensor]:
+def _warp_bilinear_backward(grad_out: Tensor, image: Tensor, flow: Tensor, padding: str) -> tuple[Tensor, Tensor]:
     image = image.contiguous()
     grad_image = torch.empty_like(image)
     grad_flow = torch.empty_like(flow, memory_format=torch.contiguous_format)
@@ -290,6 +288,7 @@ def warp_jvp(image: Tensor, flow: Tensor, flow_tangents: Tensor, padding: str = 
     check_same("flow_tangents", flow_tangents, "image", image)
     _padding_code(padding)
     if image.device.type != "cpu" or H < 2 or W < 2:
+
         def along(t: Tensor) -> Tensor:
             return torch.func.jvp(lambda f: _pure_torch.warp_bilinear(image, f, padding), (flow,), (t,))[1]
 
@@ -440,9 +439,17 @@ def _kalman_update_lowrank(
     mean_out = torch.empty_like(mean, memory_format=torch.contiguous_format)
     cov_out = torch.empty_like(cov, memory_format=torch.contiguous_format)
     _core.kalman_update_lowrank(
-        _np(mean), _np(cov), _np(jacobian), _np(residual), _np(U), _np(s), sigma2,
-        mean_out.numpy(), cov_out.numpy(), _num_threads(),
-    )  # fmt: skip
+        _np(mean),
+        _np(cov),
+        _np(jacobian),
+        _np(residual),
+        _np(U),
+        _np(s),
+        sigma2,
+        mean_out.numpy(),
+        cov_out.numpy(),
+        _num_threads(),
+    )
     return mean_out, cov_out
 
 

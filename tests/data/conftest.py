@@ -16,5 +16,6 @@ def arm4_uniform(tmp_path_factory):
 @pytest.fixture(scope="session")
 def arm4_linear(tmp_path_factory):
     path = tmp_path_factory.mktemp("arm4") / "linear.h5"
-    return sim.generate(path, scene="arm4", mode="linear", trajectories=8, frames=6, size=32, seed=4, depth=True,
-                        progress=False)  # fmt: skip
+    return sim.generate(
+        path, scene="arm4", mode="linear", trajectories=8, frames=6, size=32, seed=4, depth=True, progress=False
+    )

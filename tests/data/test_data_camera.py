@@ -58,9 +58,31 @@ def test_given_camera_and_joint_ranges(box_arm, tmp_path, capsys):
     camera = tmp_path / "camera.json"
     camera.write_text(json.dumps({"eye": [2.0, 0.5, 1.0], "target": [0.0, 0.0, 0.4], "fov": 40}))
     out = tmp_path / "given.h5"
-    assert main(["data", "generate", "--urdf", str(box_arm), "--joints", ",".join(JOINTS), "--n", "40", "--size", "32",
-                 "--camera", str(camera), "--joint-range", "yaw=-0.3:0.2", "--joint-range", "wrist=0:1",
-                 "-o", str(out)]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                "data",
+                "generate",
+                "--urdf",
+                str(box_arm),
+                "--joints",
+                ",".join(JOINTS),
+                "--n",
+                "40",
+                "--size",
+                "32",
+                "--camera",
+                str(camera),
+                "--joint-range",
+                "yaw=-0.3:0.2",
+                "--joint-range",
+                "wrist=0:1",
+                "-o",
+                str(out),
+            ]
+        )
+        == 0
+    )
     ds = data.open(out)
     source = ds.attrs["source"]
     assert source["camera"] == {"eye": [2.0, 0.5, 1.0], "target": [0.0, 0.0, 0.4], "fov": 40.0, "placed": "given"}
@@ -77,8 +99,16 @@ def test_given_camera_and_joint_ranges(box_arm, tmp_path, capsys):
 
 
 def test_a_small_robot_draws_a_warning(box_arm, tmp_path, capsys):
-    path = sim.generate(tmp_path / "far.h5", scene="urdf", urdf=str(box_arm), joints=JOINTS, n=16, size=32,
-                        view=View((6.0, 0.0, 2.0), (0.0, 0.0, 0.4)), progress=False)  # fmt: skip
+    path = sim.generate(
+        tmp_path / "far.h5",
+        scene="urdf",
+        urdf=str(box_arm),
+        joints=JOINTS,
+        n=16,
+        size=32,
+        view=View((6.0, 0.0, 2.0), (0.0, 0.0, 0.4)),
+        progress=False,
+    )
     err = capsys.readouterr().err
     share = data.info(path)["robot_extent"]["mean_share"]
     assert share < 0.03
@@ -107,8 +137,23 @@ def test_bad_camera_and_range_options(box_arm, tmp_path, extra, message, failing
     (tmp_path / "partial.json").write_text('{"eye": [1, 0, 1]}')
     (tmp_path / "extra.json").write_text('{"eye": [1, 0, 1], "target": [0, 0, 0], "zoom": 2}')
     extra = [e.replace("{o}", str(tmp_path)) for e in extra]
-    code, err = failing_cli(["data", "generate", "--urdf", str(box_arm), "--joints", ",".join(JOINTS), "--n", "2",
-                             "--size", "16", *extra, "-o", str(tmp_path / "a.h5")])  # fmt: skip
+    code, err = failing_cli(
+        [
+            "data",
+            "generate",
+            "--urdf",
+            str(box_arm),
+            "--joints",
+            ",".join(JOINTS),
+            "--n",
+            "2",
+            "--size",
+            "16",
+            *extra,
+            "-o",
+            str(tmp_path / "a.h5"),
+        ]
+    )
     assert re.search(message, err), err
     assert code in (1, 2)
     assert not (tmp_path / "a.h5").exists()

@@ -32,7 +32,9 @@ def test_console_script_and_exit_status(tmp_path):
     done = subprocess.run([str(script), "data", "info", str(tmp_path / "none.h5")], capture_output=True, text=True)
     assert done.returncode == 1 and done.stderr.startswith("perceptcore: error: dataset")
     assert "Traceback" not in done.stderr
-    usage = subprocess.run([str(script), "data", "generate", "--scene", "moon", "-o", "x.h5"], capture_output=True, text=True)
+    usage = subprocess.run(
+        [str(script), "data", "generate", "--scene", "moon", "-o", "x.h5"], capture_output=True, text=True
+    )
     assert usage.returncode == 2 and "invalid choice: 'moon'" in usage.stderr
 
 
@@ -49,6 +51,8 @@ def test_preview_of_a_corrupt_file(tmp_path, capsys, leftovers):
 
 
 def test_generate_rejects_a_supersample_out_of_range(tmp_path, error_line, leftovers):
-    assert main(["data", "generate", "--n", "2", "--size", "16", "--supersample", "9", "-o", str(tmp_path / "d.h5")]) == 1
+    assert (
+        main(["data", "generate", "--n", "2", "--size", "16", "--supersample", "9", "-o", str(tmp_path / "d.h5")]) == 1
+    )
     assert "--supersample must be in [1, 8], got 9" in error_line()
     assert leftovers(tmp_path) == []

@@ -27,8 +27,18 @@ def colour(k):
     return np.array([10 * k % 250, 100, 255 - 10 * k % 250], np.uint8)  # RGB
 
 
-def write_bag(path, kind, *, image_times, joint_times, encoding="rgb8", compressed=False, nan_at=None,
-              joint_msgtype="sensor_msgs/msg/JointState", shape=(24, 32)):  # fmt: skip
+def write_bag(
+    path,
+    kind,
+    *,
+    image_times,
+    joint_times,
+    encoding="rgb8",
+    compressed=False,
+    nan_at=None,
+    joint_msgtype="sensor_msgs/msg/JointState",
+    shape=(24, 32),
+):
     ts = get_typestore(Stores.ROS1_NOETIC if kind == "ros1" else Stores.ROS2_HUMBLE)
     T = ts.types
     if kind == "ros1":
@@ -50,8 +60,13 @@ def write_bag(path, kind, *, image_times, joint_times, encoding="rgb8", compress
         pos = np.append(truth(t), 0.5)
         if nan_at is not None and abs(t - nan_at) < 1e-9:
             pos[1] = np.nan
-        msg = T["sensor_msgs/msg/JointState"](header=header(t), name=[names[i] for i in order], position=pos[order],
-                                              velocity=np.zeros(0), effort=np.zeros(0))  # fmt: skip
+        msg = T["sensor_msgs/msg/JointState"](
+            header=header(t),
+            name=[names[i] for i in order],
+            position=pos[order],
+            velocity=np.zeros(0),
+            effort=np.zeros(0),
+        )
         messages.append((t, "/joint_states", msg, joint_msgtype))
     H, W = shape
     for k, t in enumerate(image_times):
@@ -61,19 +76,34 @@ def write_bag(path, kind, *, image_times, joint_times, encoding="rgb8", compress
             msg = T["sensor_msgs/msg/CompressedImage"](header=header(t), format="png", data=png.ravel())
             messages.append((t, "/camera/image", msg, "sensor_msgs/msg/CompressedImage"))
             continue
-        pixels = {"rgb8": rgb, "bgr8": rgb[..., ::-1], "rgba8": np.dstack([rgb, np.full((H, W), 255, np.uint8)]),
-                  "bgra8": np.dstack([rgb[..., ::-1], np.full((H, W), 255, np.uint8)]),
-                  "mono8": rgb[..., :1], "16UC1": np.zeros((H, W, 2), np.uint8)}[encoding]  # fmt: skip
-        msg = T["sensor_msgs/msg/Image"](header=header(t), height=H, width=W, encoding=encoding, is_bigendian=0,
-                                         step=W * pixels.shape[2], data=np.ascontiguousarray(pixels).ravel())  # fmt: skip
+        pixels = {
+            "rgb8": rgb,
+            "bgr8": rgb[..., ::-1],
+            "rgba8": np.dstack([rgb, np.full((H, W), 255, np.uint8)]),
+            "bgra8": np.dstack([rgb[..., ::-1], np.full((H, W), 255, np.uint8)]),
+            "mono8": rgb[..., :1],
+            "16UC1": np.zeros((H, W, 2), np.uint8),
+        }[encoding]
+        msg = T["sensor_msgs/msg/Image"](
+            header=header(t),
+            height=H,
+            width=W,
+            encoding=encoding,
+            is_bigendian=0,
+            step=W * pixels.shape[2],
+            data=np.ascontiguousarray(pixels).ravel(),
+        )
         messages.append((t, "/camera/image", msg, "sensor_msgs/msg/Image"))
     with writer:
         connections = {}
         for t, topic, msg, msgtype in sorted(messages, key=lambda m: m[0]):
             if topic not in connections:
                 real = msg.__msgtype__
-                connections[topic] = writer.add_connection(topic, real, typestore=ts) if msgtype == real else \
-                    writer.add_connection(topic, msgtype, typestore=ts)  # fmt: skip
+                connections[topic] = (
+                    writer.add_connection(topic, real, typestore=ts)
+                    if msgtype == real
+                    else writer.add_connection(topic, msgtype, typestore=ts)
+                )
             writer.write(connections[topic], int(t * 1e9) + 7, serialize(msg, msg.__msgtype__))
     return path
 
@@ -90,8 +120,16 @@ JOINT_TIMES = 100.0 + np.concatenate([np.arange(-0.2, 0.99, 0.02), np.arange(1.6
 @pytest.mark.parametrize("kind", ["ros1", "sqlite3", "mcap"])
 def test_import_pairs_by_header_stamp(tmp_path, kind):
     bag = write_bag(bag_name(tmp_path, kind), kind, image_times=IMAGE_TIMES, joint_times=JOINT_TIMES)
-    out = import_rosbags([str(bag)], tmp_path / "out.h5", image_topic="/camera/image", joint_topic="/joint_states",
-                         joints=JOINTS, size=16, max_gap=0.1, progress=False)  # fmt: skip
+    out = import_rosbags(
+        [str(bag)],
+        tmp_path / "out.h5",
+        image_topic="/camera/image",
+        joint_topic="/joint_states",
+        joints=JOINTS,
+        size=16,
+        max_gap=0.1,
+        progress=False,
+    )
     ds = data.open(out)
     kept = (IMAGE_TIMES < 100.98) | (IMAGE_TIMES > 101.61)
     expected_times = IMAGE_TIMES[kept]
@@ -110,8 +148,17 @@ def test_import_pairs_by_header_stamp(tmp_path, kind):
 @pytest.mark.parametrize("encoding", ["bgr8", "rgba8", "bgra8", "mono8"])
 def test_encodings(tmp_path, encoding):
     bag = write_bag(tmp_path / "e.bag", "ros1", image_times=IMAGE_TIMES[:3], joint_times=JOINT_TIMES, encoding=encoding)
-    ds = data.open(import_rosbags([str(bag)], tmp_path / "o.h5", image_topic="/camera/image", joint_topic="/joint_states",
-                                  joints=JOINTS, size=8, progress=False))  # fmt: skip
+    ds = data.open(
+        import_rosbags(
+            [str(bag)],
+            tmp_path / "o.h5",
+            image_topic="/camera/image",
+            joint_topic="/joint_states",
+            joints=JOINTS,
+            size=8,
+            progress=False,
+        )
+    )
     image = ds.images([1]).numpy()[0]
     want = np.full(3, colour(1)[0]) if encoding == "mono8" else colour(1)
     assert (image == want).all()
@@ -120,15 +167,40 @@ def test_encodings(tmp_path, encoding):
 def test_compressed_images_and_several_bags(tmp_path):
     a = write_bag(tmp_path / "a.bag", "ros1", image_times=IMAGE_TIMES[:5], joint_times=JOINT_TIMES, compressed=True)
     b = write_bag(tmp_path / "b.bag", "ros1", image_times=IMAGE_TIMES[:4], joint_times=JOINT_TIMES)
-    ds = data.open(import_rosbags([str(a), str(b)], tmp_path / "o.h5", image_topic="/camera/image",
-                                  joint_topic="/joint_states", joints=JOINTS, size=8, progress=False))  # fmt: skip
+    ds = data.open(
+        import_rosbags(
+            [str(a), str(b)],
+            tmp_path / "o.h5",
+            image_topic="/camera/image",
+            joint_topic="/joint_states",
+            joints=JOINTS,
+            size=8,
+            progress=False,
+        )
+    )
     assert len(ds) == 9 and ds.trajectory.tolist() == [0] * 5 + [1] * 4  # each bag its own trajectory
     assert (ds.images([2]).numpy()[0] == colour(2)).all()
 
 
 def _cli(tmp_path, bag, *extra):
-    return main(["data", "import-rosbag", str(bag), "--image-topic", "/camera/image", "--joint-topic", "/joint_states",
-                 "--joints", ",".join(JOINTS), "--size", "8", "-o", str(tmp_path / "out.h5"), *extra])  # fmt: skip
+    return main(
+        [
+            "data",
+            "import-rosbag",
+            str(bag),
+            "--image-topic",
+            "/camera/image",
+            "--joint-topic",
+            "/joint_states",
+            "--joints",
+            ",".join(JOINTS),
+            "--size",
+            "8",
+            "-o",
+            str(tmp_path / "out.h5"),
+            *extra,
+        ]
+    )
 
 
 def test_cli_import_and_info(tmp_path, capsys):
@@ -142,23 +214,28 @@ def test_cli_import_and_info(tmp_path, capsys):
     "make, extra, message",
     [
         (dict(), ["--image-topic", "/cam/missing"], "has no topic '/cam/missing'; its topics: /camera/image"),
-        (dict(), ["--joints", "shoulder,knee"], "joint 'knee' is not in '/joint_states' .* it has elbow, gripper, shoulder, wrist"),
+        (
+            dict(),
+            ["--joints", "shoulder,knee"],
+            "joint 'knee' is not in '/joint_states' .* it has elbow, gripper, shoulder, wrist",
+        ),
         (dict(nan_at=JOINT_TIMES[3]), [], "joint elbow is NaN"),
         (dict(encoding="16UC1"), [], "encoding '16UC1' is not supported"),
         (dict(joint_times=JOINT_TIMES + 50), [], "no image has joint samples within --max-gap"),
         (dict(image_times=[]), [], "topic '/camera/image' .* has no messages|has no topic '/camera/image'"),
         (dict(joint_msgtype="std_msgs/msg/String"), [], "is std_msgs/msg/String, not sensor_msgs/msg/JointState"),
     ],
-)  # fmt: skip
+)
 def test_bad_bags(tmp_path, error_line, make, extra, message, leftovers):
     if make.get("joint_msgtype"):
         bag = _bag_with_wrong_type(tmp_path / "in.bag")
     else:
-        bag = write_bag(tmp_path / "in.bag", "ros1", **{"image_times": IMAGE_TIMES[:5], "joint_times": JOINT_TIMES, **make})
+        bag = write_bag(
+            tmp_path / "in.bag", "ros1", **{"image_times": IMAGE_TIMES[:5], "joint_times": JOINT_TIMES, **make}
+        )
     assert _cli(tmp_path, bag, *extra) == 1
     assert re.search(message, error_line())
     assert leftovers(tmp_path) == ["in.bag"]
-
 
 
 def _bag_with_wrong_type(path):

@@ -10,8 +10,18 @@ from perceptcore.data.scenes import Renderer, make_scene, renderer_for
 @pytest.mark.parametrize("scene, occluder, dof", [("arm4", False, 4), ("arm4", True, 4), ("dual6", False, 6)])
 @pytest.mark.parametrize("mode", sim.MODES)
 def test_scene_and_mode(tmp_path, scene, occluder, dof, mode):
-    path = sim.generate(tmp_path / "d.h5", scene=scene, occluder=occluder, mode=mode, n=4, trajectories=2, frames=3,
-                        size=32, seed=1, progress=False)  # fmt: skip
+    path = sim.generate(
+        tmp_path / "d.h5",
+        scene=scene,
+        occluder=occluder,
+        mode=mode,
+        n=4,
+        trajectories=2,
+        frames=3,
+        size=32,
+        seed=1,
+        progress=False,
+    )
     ds = data.open(path)
     assert len(ds) == (4 if mode == "uniform" else 6) and ds.states.shape[1] == dof
     masks = np.stack([ds[i]["mask"].numpy() for i in range(len(ds))])
@@ -67,10 +77,30 @@ def test_same_seed_same_bytes_with_any_workers(tmp_path):
 
 
 def test_linear_speed_bound_and_smooth_curvature(tmp_path):
-    lin = data.open(sim.generate(tmp_path / "l.h5", mode="linear", trajectories=3, frames=30, size=16, seed=2,
-                                 max_speed_deg=10.0, progress=False))  # fmt: skip
-    smooth = data.open(sim.generate(tmp_path / "s.h5", mode="smooth", trajectories=3, frames=30, size=16, seed=2,
-                                    max_speed_deg=10.0, progress=False))  # fmt: skip
+    lin = data.open(
+        sim.generate(
+            tmp_path / "l.h5",
+            mode="linear",
+            trajectories=3,
+            frames=30,
+            size=16,
+            seed=2,
+            max_speed_deg=10.0,
+            progress=False,
+        )
+    )
+    smooth = data.open(
+        sim.generate(
+            tmp_path / "s.h5",
+            mode="smooth",
+            trajectories=3,
+            frames=30,
+            size=16,
+            seed=2,
+            max_speed_deg=10.0,
+            progress=False,
+        )
+    )
     for ds in (lin, smooth):
         for t in np.unique(ds.trajectory):
             states = ds.states[ds.trajectory == t].double().numpy()
@@ -86,8 +116,15 @@ def test_linear_speed_bound_and_smooth_curvature(tmp_path):
 
 def test_user_urdf(tmp_path):
     urdf = f"{pybullet_data.getDataPath()}/kuka_iiwa/model.urdf"
-    path = sim.generate(tmp_path / "u.h5", scene="urdf", urdf=urdf, joints=["lbr_iiwa_joint_2", "lbr_iiwa_joint_4"],
-                        n=3, size=32, progress=False)  # fmt: skip
+    path = sim.generate(
+        tmp_path / "u.h5",
+        scene="urdf",
+        urdf=urdf,
+        joints=["lbr_iiwa_joint_2", "lbr_iiwa_joint_4"],
+        n=3,
+        size=32,
+        progress=False,
+    )
     ds = data.open(path)
     assert ds.joint_names == ["lbr_iiwa_joint_2", "lbr_iiwa_joint_4"] and ds.attrs["robot"] == "model"
     assert all((ds[i]["mask"] == 1).any() for i in range(3))
@@ -102,12 +139,14 @@ def test_user_urdf(tmp_path):
         (dict(size=4), "--size must be in"),
         (dict(scene="urdf"), "needs --urdf FILE and --joints"),
         (dict(scene="urdf", urdf="nowhere.urdf", joints=["a"]), "--urdf 'nowhere.urdf' does not exist"),
-        (dict(scene="urdf", urdf=f"{pybullet_data.getDataPath()}/kuka_iiwa/model.urdf", joints=["elbow"]),
-         "joint 'elbow' is not in .*; it has lbr_iiwa_joint_1"),
+        (
+            dict(scene="urdf", urdf=f"{pybullet_data.getDataPath()}/kuka_iiwa/model.urdf", joints=["elbow"]),
+            "joint 'elbow' is not in .*; it has lbr_iiwa_joint_1",
+        ),
         (dict(splits="train=2.5"), "--splits"),
         (dict(supersample=0), "--supersample must be in"),
     ],
-)  # fmt: skip
+)
 def test_generate_rejects(tmp_path, kw, message, leftovers):
     with pytest.raises((ValueError, FileNotFoundError), match=message):
         sim.generate(tmp_path / "bad.h5", **{"n": 2, "size": 16, "progress": False, **kw})

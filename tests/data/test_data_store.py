@@ -8,12 +8,16 @@ from perceptcore.data import StoreWriter
 
 
 def _write(path, frames=6, n=2, size=8, **kw):
-    with StoreWriter(path, joint_names=[f"j{i}" for i in range(n)], image_size=size, robot="toy",
-                     source={"test": True}, **kw) as w:  # fmt: skip
+    with StoreWriter(
+        path, joint_names=[f"j{i}" for i in range(n)], image_size=size, robot="toy", source={"test": True}, **kw
+    ) as w:
         rng = np.random.default_rng(0)
-        w.append(images=rng.integers(0, 255, (frames, size, size, 3), dtype=np.uint8),
-                 states=rng.normal(size=(frames, n)).astype(np.float32), trajectory=np.arange(frames) // 2,
-                 time=np.arange(frames) / 30.0)  # fmt: skip
+        w.append(
+            images=rng.integers(0, 255, (frames, size, size, 3), dtype=np.uint8),
+            states=rng.normal(size=(frames, n)).astype(np.float32),
+            trajectory=np.arange(frames) // 2,
+            time=np.arange(frames) / 30.0,
+        )
         return w.close({"train": np.arange(4), "test": np.arange(4, frames)})
 
 
@@ -42,7 +46,9 @@ def test_dataset_items(arm4_linear):
         assert torch.equal(item["state"], torch.from_numpy(f["states"][row]))
         assert torch.equal(item["mask"], torch.from_numpy(f["masks"][row]))
         assert item["depth"].shape == (32, 32)
-    assert torch.equal(ds.images([0, 1]).permute(0, 3, 1, 2).float() / 255, torch.stack([ds[0]["image"], ds[1]["image"]]))
+    assert torch.equal(
+        ds.images([0, 1]).permute(0, 3, 1, 2).float() / 255, torch.stack([ds[0]["image"], ds[1]["image"]])
+    )
     assert ds.joint_names == [f"lbr_iiwa_joint_{i}" for i in range(1, 5)]
     assert len(data.open(arm4_linear)) == 48
     with pytest.raises(IndexError):
@@ -78,7 +84,10 @@ def test_writer_round_trip_and_no_leftovers(tmp_path, leftovers):
 
 
 def test_writer_left_without_close_leaves_nothing(tmp_path, leftovers):
-    with pytest.raises(RuntimeError), StoreWriter(tmp_path / "x.h5", joint_names=["a"], image_size=8, robot="toy", source={}) as w:
+    with (
+        pytest.raises(RuntimeError),
+        StoreWriter(tmp_path / "x.h5", joint_names=["a"], image_size=8, robot="toy", source={}) as w,
+    ):
         w.append(images=np.zeros((1, 8, 8, 3), np.uint8), states=np.zeros((1, 1)), trajectory=[0], time=[0.0])
         raise RuntimeError("interrupted")
     assert leftovers(tmp_path) == []

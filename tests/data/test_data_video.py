@@ -55,9 +55,22 @@ def test_import_pairs_frames_with_the_log(tmp_path):
 
 
 def _cli(tmp_path, video, csv, *extra):
-    return main(["data", "import-video", str(video), "--csv", str(csv), "--joints", "a,b", "--size", "8",
-                 "-o", str(tmp_path / "o.h5"), *extra])  # fmt: skip
-
+    return main(
+        [
+            "data",
+            "import-video",
+            str(video),
+            "--csv",
+            str(csv),
+            "--joints",
+            "a,b",
+            "--size",
+            "8",
+            "-o",
+            str(tmp_path / "o.h5"),
+            *extra,
+        ]
+    )
 
 
 @pytest.mark.parametrize(
@@ -70,7 +83,7 @@ def _cli(tmp_path, video, csv, *extra):
         (dict(times=np.arange(50.0, 51.0, 0.1)), [], "no frame of .* lies within --max-gap"),
         (dict(), ["--time-column", "a", "--joints", "b", "--max-gap", "-1"], "--max-gap"),
     ],
-)  # fmt: skip
+)
 def test_bad_csv(tmp_path, error_line, csv_kw, extra, message, leftovers):
     video = write_video(tmp_path / "v.avi")
     times = csv_kw.pop("times", np.arange(0.0, 2.0, 0.05))

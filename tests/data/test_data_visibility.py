@@ -58,14 +58,18 @@ def test_true_flows_come_back_where_the_arm_stays_in_view(renderers):
     error = round_trip_errors(torch.from_numpy(f12), torch.from_numpy(true_flow(r, nudged, ARM_LEFT)), (0,))[0].numpy()
     assert np.percentile(error[robot & ~occluded], 90) < 0.25
     robot, occluded, f12 = carry(r, ARM_LEFT, BEHIND_BOX)
-    error = round_trip_errors(torch.from_numpy(f12), torch.from_numpy(true_flow(r, BEHIND_BOX, ARM_LEFT)), (0,))[0].numpy()
+    error = round_trip_errors(torch.from_numpy(f12), torch.from_numpy(true_flow(r, BEHIND_BOX, ARM_LEFT)), (0,))[
+        0
+    ].numpy()
     assert np.median(error[occluded]) > 3 * np.median(error[robot & ~occluded]), "what the box hides does not come back"
 
 
 def test_the_exact_flow_warps_a_reference_onto_the_target(renderers):
     r = renderers[False]
     moved = ARM_LEFT + np.array([0.2, 0.1, 0.1, 0.1])  # robot pixels move about a pixel
-    target, reference = (torch.from_numpy(r.render(x)[0]).permute(2, 0, 1).float()[None] / 255 for x in (ARM_LEFT, moved))
+    target, reference = (
+        torch.from_numpy(r.render(x)[0]).permute(2, 0, 1).float()[None] / 255 for x in (ARM_LEFT, moved)
+    )
     robot, _, flow = carry(r, ARM_LEFT, moved)  # on the target's grid, pointing into the reference
     on_robot = torch.from_numpy(robot)
 
@@ -73,7 +77,9 @@ def test_the_exact_flow_warps_a_reference_onto_the_target(renderers):
         return (image - target)[0][:, on_robot].pow(2).mean()
 
     assert error(perceptcore.warp(reference, torch.from_numpy(flow)[None])) < 0.3 * error(reference)
-    assert error(perceptcore.warp(reference, -torch.from_numpy(flow)[None])) > error(reference), "the other way is worse"
+    assert error(perceptcore.warp(reference, -torch.from_numpy(flow)[None])) > error(reference), (
+        "the other way is worse"
+    )
 
 
 def test_a_store_names_the_simulator_that_rendered_it(arm4_uniform):

@@ -33,13 +33,29 @@ def test_sigkill_at_random_moments_leaves_a_checkpoint_that_resumes(tmp_path, ti
     run = tmp_path / "run"
     rng = random.Random(0)
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    train = [PERCEPTCORE, "train", "inverse", "--data", str(tiny_arm4), "--batch-size", "64", "--device", "cpu",
-             "-o", str(run)]  # fmt: skip
+    train = [
+        PERCEPTCORE,
+        "train",
+        "inverse",
+        "--data",
+        str(tiny_arm4),
+        "--batch-size",
+        "64",
+        "--device",
+        "cpu",
+        "-o",
+        str(run),
+    ]
     epoch = 0
     for _ in range(KILLS):
         resume = ["--resume"] if (run / "checkpoint.pt").exists() else []
-        process = subprocess.Popen([*train, "--epochs", "10000", *resume], stdout=subprocess.PIPE,
-                                   stderr=subprocess.DEVNULL, text=True, env=env)  # fmt: skip
+        process = subprocess.Popen(
+            [*train, "--epochs", "10000", *resume],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL,
+            text=True,
+            env=env,
+        )
         try:
             assert "epoch" in process.stdout.readline(), "an epoch ended"
             time.sleep(rng.uniform(0.0, 0.4))

@@ -10,8 +10,21 @@ from perceptcore.cli import main
 
 def test_demo_writes_its_report_and_figures(tmp_path, capsys):
     out = tmp_path / "demo"
-    args = ["demo", "-o", str(out), "--frames", "240", "--size", "32", "--minutes", "0.05", "--track-frames", "12",
-            "--workers", "1"]  # fmt: skip
+    args = [
+        "demo",
+        "-o",
+        str(out),
+        "--frames",
+        "240",
+        "--size",
+        "32",
+        "--minutes",
+        "0.05",
+        "--track-frames",
+        "12",
+        "--workers",
+        "1",
+    ]
     assert main(args) == 0
     printed = capsys.readouterr().out
     assert "was estimated as" in printed and f"wrote {out}/report.md" in printed
@@ -33,4 +46,7 @@ def test_demo_writes_its_report_and_figures(tmp_path, capsys):
     assert ok and frame.shape == (32, 64, 3), "simulator and prediction side by side"
     (out / "keep.txt").write_text("not the demo's")
     assert main(args) == 0, "a second run replaces the first"
-    assert (out / "keep.txt").is_file() and sorted(p.name for p in (out / "runs").iterdir()) == ["demo_1nnflow", "demo_inverse"]
+    assert (out / "keep.txt").is_file() and sorted(p.name for p in (out / "runs").iterdir()) == [
+        "demo_1nnflow",
+        "demo_inverse",
+    ]

@@ -18,8 +18,23 @@ from perceptcore.models import load_model
 
 def _train(tmp_path, data, model, *extra, name=None):
     run = tmp_path / (name or model)
-    args = ["train", "forward", "--model", model, "--data", str(data), "--epochs", "1", "--batch-size", "16",
-            "--device", "cpu", "-o", str(run), *extra]  # fmt: skip
+    args = [
+        "train",
+        "forward",
+        "--model",
+        model,
+        "--data",
+        str(data),
+        "--epochs",
+        "1",
+        "--batch-size",
+        "16",
+        "--device",
+        "cpu",
+        "-o",
+        str(run),
+        *extra,
+    ]
     assert main(args) == 0
     return run
 
@@ -66,8 +81,23 @@ def test_widths_override_the_preset(tmp_path, tiny_arm4):
 
 def test_refuses_to_overwrite_a_run(tmp_path, tiny_arm4, capsys):
     _train(tmp_path, tiny_arm4, "deconv")
-    assert main(["train", "forward", "--model", "deconv", "--data", str(tiny_arm4), "--epochs", "1",
-                 "-o", str(tmp_path / "deconv")]) == 1  # fmt: skip
+    assert (
+        main(
+            [
+                "train",
+                "forward",
+                "--model",
+                "deconv",
+                "--data",
+                str(tiny_arm4),
+                "--epochs",
+                "1",
+                "-o",
+                str(tmp_path / "deconv"),
+            ]
+        )
+        == 1
+    )
     assert "already holds a run; pass --resume" in capsys.readouterr().err
 
 
@@ -86,8 +116,11 @@ def test_bfloat16_training(tmp_path, tiny_arm4):
     config = json.loads((deconv / "config.json").read_text())
     assert config["train"]["precision"] == "bf16"
     assert config["history"][-1]["train_loss"] < 0.5 * config["history"][0]["train_loss"]
-    assert all(w.dtype == torch.float32 for w in torch.load(deconv / "weights.pt", weights_only=True).values()
-               if w.is_floating_point())  # fmt: skip
+    assert all(
+        w.dtype == torch.float32
+        for w in torch.load(deconv / "weights.pt", weights_only=True).values()
+        if w.is_floating_point()
+    )
     for model, extra in (("knnflow", ("--k", "2")), ("gan", ())):
         run = _train(tmp_path, tiny_arm4, model, *extra, "--precision", "bf16")
         history = json.loads((run / "config.json").read_text())["history"]
@@ -103,8 +136,10 @@ def test_unknown_precision_is_refused():
 
 def test_eval_writes_tables_and_grid(tmp_path, runs, tiny_arm4, capsys):
     out = tmp_path / "eval"
-    assert main(["eval", "forward", *map(str, runs.values()), "--data", str(tiny_arm4), "--device", "cpu",
-                 "-o", str(out)]) == 0  # fmt: skip
+    assert (
+        main(["eval", "forward", *map(str, runs.values()), "--data", str(tiny_arm4), "--device", "cpu", "-o", str(out)])
+        == 0
+    )
     table = json.loads((out / "table.json").read_text())
     assert [r["model"] for r in table["rows"]] == ["2-NN-FLOW+paint", "DECONV", "GAN", "1-NN"]
     assert all(0 < r["mean_l1"] < r["rms"] < 1 for r in table["rows"])
@@ -132,17 +167,41 @@ def test_predict_video_from_data_and_csv(tmp_path, runs, capsys):
 
     smooth = sim.generate(tmp_path / "smooth.h5", mode="smooth", trajectories=1, frames=12, size=32, progress=False)
     out = tmp_path / "pred.mp4"
-    assert main(["predict", str(runs["knn2"]), "--data", str(smooth), "--trajectory", "0", "--device", "cpu",
-                 "-o", str(out)]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                "predict",
+                str(runs["knn2"]),
+                "--data",
+                str(smooth),
+                "--trajectory",
+                "0",
+                "--device",
+                "cpu",
+                "-o",
+                str(out),
+            ]
+        )
+        == 0
+    )
     assert "12 frames of 2-NN-FLOW+paint beside the recorded images" in capsys.readouterr().out
     video = cv2.VideoCapture(str(out))
     assert int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == 12 and int(video.get(cv2.CAP_PROP_FRAME_WIDTH)) == 64
     ok, gif = cv2.imreadanimation(str(out.with_suffix(".gif")))
     assert ok and len(gif.frames) == 12
     csv = tmp_path / "states.csv"
-    csv.write_text("time,lbr_iiwa_joint_1,lbr_iiwa_joint_2,lbr_iiwa_joint_3,lbr_iiwa_joint_4\n0,0,0,0,0\n0.1,0.1,0,0,0\n")
+    csv.write_text(
+        "time,lbr_iiwa_joint_1,lbr_iiwa_joint_2,lbr_iiwa_joint_3,lbr_iiwa_joint_4\n0,0,0,0,0\n0.1,0.1,0,0,0\n"
+    )
     assert main(["predict", str(runs["deconv"]), "--states", str(csv), "-o", str(tmp_path / "p2.mp4")]) == 0
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["p2.gif", "p2.mp4", "pred.gif", "pred.mp4", "smooth.h5", "states.csv"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "p2.gif",
+        "p2.mp4",
+        "pred.gif",
+        "pred.mp4",
+        "smooth.h5",
+        "states.csv",
+    ]
 
 
 @pytest.mark.parametrize(
@@ -154,13 +213,28 @@ def test_predict_video_from_data_and_csv(tmp_path, runs, capsys):
         (["predict", "{run}", "--data", "{data}", "--trajectory", "0", "-o", "{tmp}/x.avi"], "name it .mp4"),
         (["predict", "{tmp}", "--data", "{data}", "--trajectory", "0", "-o", "{tmp}/x.mp4"], "not a run folder"),
         (["eval", "forward", "{run}", "--data", "{data}", "--split", "nope", "-o", "{tmp}/e"], "has no split 'nope'"),
-        (["train", "forward", "--model", "knnflow", "--k", "11", "--data", "{data}", "-o", "{tmp}/r"], "--k must be in"),
-        (["train", "forward", "--model", "gan", "--gan-l2", "-1", "--data", "{data}", "-o", "{tmp}/r"], "--gan-l2 must be >= 0"),
-        (["train", "forward", "--model", "deconv", "--data", "{tmp}/none.h5", "-o", "{tmp}/r"], "none.h5' does not exist"),
-        (["train", "forward", "--model", "deconv", "--data", "{data}", "--channels", "8", "-o", "{tmp}/r"], "needs 2 stage widths"),
-        (["train", "forward", "--model", "deconv", "--data", "{data}", "--device", "cuda:7", "-o", "{tmp}/r"], "CUDA|cuda"),
+        (
+            ["train", "forward", "--model", "knnflow", "--k", "11", "--data", "{data}", "-o", "{tmp}/r"],
+            "--k must be in",
+        ),
+        (
+            ["train", "forward", "--model", "gan", "--gan-l2", "-1", "--data", "{data}", "-o", "{tmp}/r"],
+            "--gan-l2 must be >= 0",
+        ),
+        (
+            ["train", "forward", "--model", "deconv", "--data", "{tmp}/none.h5", "-o", "{tmp}/r"],
+            "none.h5' does not exist",
+        ),
+        (
+            ["train", "forward", "--model", "deconv", "--data", "{data}", "--channels", "8", "-o", "{tmp}/r"],
+            "needs 2 stage widths",
+        ),
+        (
+            ["train", "forward", "--model", "deconv", "--data", "{data}", "--device", "cuda:7", "-o", "{tmp}/r"],
+            "CUDA|cuda",
+        ),
     ],
-)  # fmt: skip
+)
 def test_bad_input(tmp_path, runs, tiny_arm4, error_line, leftovers, args, message):
     if "cuda:7" in args and torch.cuda.is_available():
         pytest.skip("this machine has CUDA")
@@ -174,10 +248,34 @@ def test_ddp_with_two_cpu_processes(tmp_path, tiny_arm4):
     torchrun = Path(sys.executable).with_name("torchrun")
     run = tmp_path / "ddp"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    done = subprocess.run([str(torchrun), "--standalone", "--nproc_per_node", "2", "-m", "perceptcore.cli",
-                           "train", "forward", "--model", "knnflow", "--data", str(tiny_arm4), "--epochs", "1",
-                           "--batch-size", "8", "--device", "cpu", "-o", str(run)],
-                          capture_output=True, text=True, timeout=300, env=env)  # fmt: skip
+    done = subprocess.run(
+        [
+            str(torchrun),
+            "--standalone",
+            "--nproc_per_node",
+            "2",
+            "-m",
+            "perceptcore.cli",
+            "train",
+            "forward",
+            "--model",
+            "knnflow",
+            "--data",
+            str(tiny_arm4),
+            "--epochs",
+            "1",
+            "--batch-size",
+            "8",
+            "--device",
+            "cpu",
+            "-o",
+            str(run),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=env,
+    )
     assert done.returncode == 0, done.stderr[-3000:]
     config = json.loads((run / "config.json").read_text())
     assert config["epoch"] == 1 and config["history"][0]["samples_per_s"] > 0
@@ -188,10 +286,17 @@ def test_data_with_other_joints_is_rejected(tmp_path, runs, capsys):
     from perceptcore.data import sim
 
     dual = sim.generate(tmp_path / "dual6.h5", scene="dual6", n=10, size=32, progress=False)
-    assert main(["eval", "forward", str(runs["deconv"]), "--data", str(dual), "--split", "train",
-                 "-o", str(tmp_path / "e")]) == 1  # fmt: skip
+    assert (
+        main(
+            ["eval", "forward", str(runs["deconv"]), "--data", str(dual), "--split", "train", "-o", str(tmp_path / "e")]
+        )
+        == 1
+    )
     assert "models 4 joints at 32px" in capsys.readouterr().err
-    assert main(["predict", str(runs["deconv"]), "--data", str(dual), "--trajectory", "0", "-o", str(tmp_path / "p.mp4")]) == 1
+    assert (
+        main(["predict", str(runs["deconv"]), "--data", str(dual), "--trajectory", "0", "-o", str(tmp_path / "p.mp4")])
+        == 1
+    )
     assert "the run models 4 joints but the states have 6" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["dual6.h5"]
 
@@ -200,8 +305,22 @@ def test_tensorboard_needs_its_package(tmp_path, tiny_arm4, capsys):
     try:
         import tensorboard  # noqa: F401
     except ImportError:
-        assert main(["train", "forward", "--model", "nn", "--data", str(tiny_arm4), "--tensorboard", "-o",
-                     str(tmp_path / "r")]) == 1  # fmt: skip
+        assert (
+            main(
+                [
+                    "train",
+                    "forward",
+                    "--model",
+                    "nn",
+                    "--data",
+                    str(tiny_arm4),
+                    "--tensorboard",
+                    "-o",
+                    str(tmp_path / "r"),
+                ]
+            )
+            == 1
+        )
         assert "pip install tensorboard" in capsys.readouterr().err
     else:
         _train(tmp_path, tiny_arm4, "deconv", "--tensorboard")
@@ -213,8 +332,16 @@ def box_arm_store(tmp_path_factory, box_arm):
     from perceptcore.data import sim
 
     path = tmp_path_factory.mktemp("box_arm") / "box_arm.h5"
-    return sim.generate(path, scene="urdf", urdf=str(box_arm), joints=["yaw", "elbow", "wrist"], n=600, size=32,
-                        workers=2, progress=False)  # fmt: skip
+    return sim.generate(
+        path,
+        scene="urdf",
+        urdf=str(box_arm),
+        joints=["yaw", "elbow", "wrist"],
+        n=600,
+        size=32,
+        workers=2,
+        progress=False,
+    )
 
 
 @pytest.mark.parametrize("model", ["deconv", "gan"])
@@ -233,8 +360,24 @@ def test_painters_learn_a_robot_they_were_not_tuned_for(tmp_path, box_arm_store,
 def test_a_model_that_does_not_learn_is_stopped(tmp_path, box_arm_store, command, error_line, leftovers):
     # At a learning rate of 1e-12 nothing moves: after STALL_STEPS steps the loss is still a constant's.
     run = tmp_path / "run"
-    code = main(["train", *command, "--data", str(box_arm_store), "--lr", "1e-12", "--batch-size", "1",
-                 "--epochs", "3", "--device", "cpu", "-o", str(run)])  # fmt: skip
+    code = main(
+        [
+            "train",
+            *command,
+            "--data",
+            str(box_arm_store),
+            "--lr",
+            "1e-12",
+            "--batch-size",
+            "1",
+            "--epochs",
+            "3",
+            "--device",
+            "cpu",
+            "-o",
+            str(run),
+        ]
+    )
     assert code == 1
     line = error_line()
     what = "the mean training image" if command[0] == "forward" else "the mean training state"

@@ -18,8 +18,15 @@ def reproduced(tmp_path_factory):
 
 def test_report_has_every_table_and_image(reproduced):
     md = (reproduced / "report.md").read_text()
-    for heading in ("Table I", "Table II", "Inverse model", "Tracking", "Occlusion detection", "Time per stage",
-                    "Versions and hardware"):  # fmt: skip
+    for heading in (
+        "Table I",
+        "Table II",
+        "Inverse model",
+        "Tracking",
+        "Occlusion detection",
+        "Time per stage",
+        "Versions and hardware",
+    ):
         assert f"## {heading}" in md
     for model in ("5-NN-FLOW", "2-NN-FLOW", "1-NN-FLOW", "DECONV", "GAN", "1-NN"):
         assert md.count(f"| {model} |") == 2, "a row in each of Tables I and II"

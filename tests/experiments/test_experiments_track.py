@@ -29,9 +29,14 @@ def model_file(tmp_path_factory, tiny_arm4):
     store = work / "arm4.h5"
     shutil.copy(tiny_arm4, store)
     common = ["--data", str(store), "--device", "cpu", "--batch-size", "16"]
-    assert main(["train", "forward", "--model", "knnflow", "--k", "2", "--epochs", "1", *common, "-o", str(work / "fw")]) == 0
+    assert (
+        main(["train", "forward", "--model", "knnflow", "--k", "2", "--epochs", "1", *common, "-o", str(work / "fw")])
+        == 0
+    )
     assert main(["train", "inverse", "--epochs", "3", *common, "-o", str(work / "inv")]) == 0
-    assert main(["export", "--forward", str(work / "fw"), "--inverse", str(work / "inv"), "-o", str(work / "r.pcm")]) == 0
+    assert (
+        main(["export", "--forward", str(work / "fw"), "--inverse", str(work / "inv"), "-o", str(work / "r.pcm")]) == 0
+    )
     assert main(["export", "--inverse", str(work / "inv"), "-o", str(work / "inverse_only.pcm")]) == 0
     models = tmp_path_factory.mktemp("models")
     for name in ("r.pcm", "inverse_only.pcm"):
@@ -48,8 +53,18 @@ def unseen(tmp_path_factory):
     from perceptcore.data import sim
 
     folder = tmp_path_factory.mktemp("unseen")
-    path = sim.generate(folder / "smooth.h5", scene="arm4", mode="smooth", trajectories=1, frames=FRAMES, size=128,
-                        seed=11, progress=False, splits="test=1.0", max_speed_deg=60)  # fmt: skip
+    path = sim.generate(
+        folder / "smooth.h5",
+        scene="arm4",
+        mode="smooth",
+        trajectories=1,
+        frames=FRAMES,
+        size=128,
+        seed=11,
+        progress=False,
+        splits="test=1.0",
+        max_speed_deg=60,
+    )
     store = open_store(path)
     frames = np.zeros((FRAMES, 480, 640, 3), np.uint8)
     for canvas, image in zip(frames, store.images(range(FRAMES)).numpy()):
@@ -93,7 +108,9 @@ def test_model_file_round_trip(model_file):
     assert model.dof == 4 and model.image_size == 32 and len(model.joint_names) == 4
     assert model.forward.k == 2 and len(model.forward.references) == 64  # the reference split travels in the file
     assert model.pixel_noise.rank > 0 and model.pixel_noise.sigma2 > 0 and model.gamma > 0
-    assert model.inverse_covariance.shape == (4, 4) and bool((torch.linalg.eigvalsh(model.inverse_covariance) > 0).all())
+    assert model.inverse_covariance.shape == (4, 4) and bool(
+        (torch.linalg.eigvalsh(model.inverse_covariance) > 0).all()
+    )
     assert (model.joint_low < model.joint_high).all()
     states = torch.from_numpy(np.stack([model.joint_low, model.joint_high])).float() * 0.5
     again = perceptcore.load(model_file)
@@ -117,8 +134,16 @@ def test_track_video_folder_and_bag_without_the_store(tmp_path, model_file, unse
     table, summary = check_outputs(tmp_path / "v", names, FRAMES)
     np.testing.assert_allclose(table[:, 1], np.arange(FRAMES) / 30.0, atol=1e-6)  # the container's time stamps
     assert summary["method"] == "hybrid" and summary["source"]["kind"] == "video"
-    assert summary["crop"] == {"x": 80, "y": 0, "w": 480, "h": 480, "frame_width": 640, "frame_height": 480,
-                               "given": False, "model_size": 32}  # fmt: skip
+    assert summary["crop"] == {
+        "x": 80,
+        "y": 0,
+        "w": 480,
+        "h": 480,
+        "frame_width": 640,
+        "frame_height": 480,
+        "given": False,
+        "model_size": 32,
+    }
     assert summary["truth_frames"] == FRAMES and np.isfinite(summary["rmse_mean_deg"])
     assert "RMSE" in capsys.readouterr().out
     overlay = cv2.VideoCapture(str(tmp_path / "v" / "overlay.mp4"))
@@ -130,8 +155,25 @@ def test_track_video_folder_and_bag_without_the_store(tmp_path, model_file, unse
     folder.mkdir()
     for k, frame in enumerate(unseen["frames"]):  # named so that only a natural sort orders them
         cv2.imwrite(str(folder / f"frame{k}.png"), cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
-    assert main(["track", str(model_file), str(folder), "--fps", "10", "--method", "inverse", "--truth", str(frames_truth),
-                 "--no-video", "-o", str(tmp_path / "f")]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                "track",
+                str(model_file),
+                str(folder),
+                "--fps",
+                "10",
+                "--method",
+                "inverse",
+                "--truth",
+                str(frames_truth),
+                "--no-video",
+                "-o",
+                str(tmp_path / "f"),
+            ]
+        )
+        == 0
+    )
     table, summary = check_outputs(tmp_path / "f", names, FRAMES)
     np.testing.assert_allclose(table[:, 1], np.arange(FRAMES) / 10.0)
     assert summary["overlay"].startswith("not written") and not (tmp_path / "f" / "overlay.mp4").exists()
@@ -142,32 +184,73 @@ def test_track_video_folder_and_bag_without_the_store(tmp_path, model_file, unse
     bag = tmp_path / "unseen_bag"
     stamps = write_image_bag(bag, unseen["frames"])
     time_truth = write_truth(tmp_path / "truth_times.csv", "time", stamps, truth, names)
-    assert main(["track", str(model_file), str(bag), "--image-topic", "/camera/color", "--method", "ekf",
-                 "--truth", str(time_truth), "-o", str(tmp_path / "b")]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                "track",
+                str(model_file),
+                str(bag),
+                "--image-topic",
+                "/camera/color",
+                "--method",
+                "ekf",
+                "--truth",
+                str(time_truth),
+                "-o",
+                str(tmp_path / "b"),
+            ]
+        )
+        == 0
+    )
     table, summary = check_outputs(tmp_path / "b", names, FRAMES)
     np.testing.assert_allclose(table[:, 1], stamps, atol=1e-6)
     assert summary["source"] == {"kind": "rosbag", "path": str(bag), "image_topic": "/camera/color"}
     assert summary["truth_frames"] == FRAMES and len(summary["rmse_deg"]) == 4
 
     mcap = next(bag.glob("*.mcap"))  # the storage file alone is a bag too
-    assert main(["track", str(model_file), str(mcap), "--image-topic", "/camera/color", "--no-video",
-                 "-o", str(tmp_path / "m")]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                "track",
+                str(model_file),
+                str(mcap),
+                "--image-topic",
+                "/camera/color",
+                "--no-video",
+                "-o",
+                str(tmp_path / "m"),
+            ]
+        )
+        == 0
+    )
     np.testing.assert_allclose(read_estimates(tmp_path / "m", names)[:, 1], stamps, atol=1e-6)
 
 
 def test_track_a_store_reports_the_truth_and_restarts_per_trajectory(tmp_path, model_file):
     from perceptcore.data import sim
 
-    store = sim.generate(tmp_path / "two.h5", scene="arm4", mode="smooth", trajectories=2, frames=5, size=32, seed=3,
-                         progress=False, splits="test=1.0")  # fmt: skip
+    store = sim.generate(
+        tmp_path / "two.h5",
+        scene="arm4",
+        mode="smooth",
+        trajectories=2,
+        frames=5,
+        size=32,
+        seed=3,
+        progress=False,
+        splits="test=1.0",
+    )
     out = tmp_path / "s"
     assert main(["track", str(model_file), str(store), "--split", "test", "--no-video", "-o", str(out)]) == 0
     names = perceptcore.load(model_file).joint_names
     table, summary = check_outputs(out, names, 10)
     assert summary["truth"] == "store" and summary["truth_frames"] == 10
-    assert table[5, 6] == pytest.approx(table[0, 6], rel=0.5), "the second trajectory starts with the inverse model's std"
-    assert main(["track", str(model_file), str(store), "--trajectory", "1", "--no-video", "-o", str(out)]) == 0, \
-        "an earlier track output is replaced"  # fmt: skip
+    assert table[5, 6] == pytest.approx(table[0, 6], rel=0.5), (
+        "the second trajectory starts with the inverse model's std"
+    )
+    assert main(["track", str(model_file), str(store), "--trajectory", "1", "--no-video", "-o", str(out)]) == 0, (
+        "an earlier track output is replaced"
+    )
     assert len(read_estimates(out, names)) == 5
 
 
@@ -246,8 +329,18 @@ def bad_inputs(tmp_path, model_file, unseen, write_image_bag):
     broken = tmp_path / "broken"
     broken.mkdir()
     shutil.copy(bad, broken / "0.png")
-    return {"model": model_file, "empty": empty, "not_model": not_model, "newer": newer, "video": video,
-            "bag": bag, "text": text, "broken": broken, "store": unseen["store"], "tmp": tmp_path}  # fmt: skip
+    return {
+        "model": model_file,
+        "empty": empty,
+        "not_model": not_model,
+        "newer": newer,
+        "video": video,
+        "bag": bag,
+        "text": text,
+        "broken": broken,
+        "store": unseen["store"],
+        "tmp": tmp_path,
+    }
 
 
 @pytest.mark.parametrize(
@@ -258,11 +351,15 @@ def bad_inputs(tmp_path, model_file, unseen, write_image_bag):
         (["track", "{not_model}", "{video}", "-o", "{tmp}/o"], "not_model.pcm' is not a perceptcore model file"),
         (["track", "{video}", "{video}", "-o", "{tmp}/o"], "v.mp4' is not a perceptcore model file"),
         (["track", "{newer}", "{video}", "-o", "{tmp}/o"], "has format version 99, newer than"),
-        (["track", "{model}", "{bag}", "--image-topic", "/nope", "-o", "{tmp}/o"],
-         "has no topic '/nope'; its image topics: /camera/color"),
+        (
+            ["track", "{model}", "{bag}", "--image-topic", "/nope", "-o", "{tmp}/o"],
+            "has no topic '/nope'; its image topics: /camera/color",
+        ),
         (["track", "{model}", "{bag}", "-o", "{tmp}/o"], "needs --image-topic; its image topics: /camera/color"),
-        (["track", "{model}", "{video}", "--crop", "600,0,100,100", "-o", "{tmp}/o"],
-         r"crop 600,0,100,100 .* does not lie inside the 640x480 frame"),
+        (
+            ["track", "{model}", "{video}", "--crop", "600,0,100,100", "-o", "{tmp}/o"],
+            r"crop 600,0,100,100 .* does not lie inside the 640x480 frame",
+        ),
         (["track", "{model}", "{video}", "--crop", "1,2,3", "-o", "{tmp}/o"], "must be x,y,w,h"),
         (["track", "{model}", "{empty}", "-o", "{tmp}/o"], "empty' has no PNG or JPEG image"),
         (["track", "{model}", "{broken}", "-o", "{tmp}/o"], "0.png' cannot be decoded"),
@@ -277,7 +374,7 @@ def bad_inputs(tmp_path, model_file, unseen, write_image_bag):
         (["export", "-o", "{tmp}/x.pcm"], "give --forward RUN, --inverse RUN or both"),
         (["export", "--inverse", "{tmp}/nothing", "-o", "{tmp}/x.pcm"], "is not a run folder"),
     ],
-)  # fmt: skip
+)
 def test_bad_input(bad_inputs, failing_cli, args, message):
     tmp = bad_inputs["tmp"]
     before = sorted(p.name for p in tmp.iterdir())

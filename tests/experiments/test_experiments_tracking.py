@@ -40,8 +40,9 @@ def smooth(tmp_path_factory):
     from perceptcore.data import sim
 
     path = tmp_path_factory.mktemp("smooth") / "smooth.h5"
-    return sim.generate(path, scene="arm4", mode="smooth", trajectories=2, frames=8, size=32, seed=2, progress=False,
-                        splits="test=1.0")  # fmt: skip
+    return sim.generate(
+        path, scene="arm4", mode="smooth", trajectories=2, frames=8, size=32, seed=2, progress=False, splits="test=1.0"
+    )
 
 
 @pytest.fixture(scope="module")
@@ -49,8 +50,16 @@ def occluder(tmp_path_factory):
     from perceptcore.data import sim
 
     path = tmp_path_factory.mktemp("occluder") / "occluder.h5"
-    return sim.generate(path, scene="arm4", occluder=True, n=120, size=32, seed=4, progress=False,
-                        splits="reference=0.5,train=0.3,val=0.1,test=0.1")  # fmt: skip
+    return sim.generate(
+        path,
+        scene="arm4",
+        occluder=True,
+        n=120,
+        size=32,
+        seed=4,
+        progress=False,
+        splits="reference=0.5,train=0.3,val=0.1,test=0.1",
+    )
 
 
 def test_inverse_run_folder_and_evaluation(tmp_path, runs, tiny_arm4, capsys):
@@ -73,8 +82,24 @@ def test_inverse_run_folder_and_evaluation(tmp_path, runs, tiny_arm4, capsys):
 def test_inverse_training_lowers_the_loss(tmp_path, tiny_arm4, precision, epochs):
     # bf16 gets fewer epochs: a CPU without bfloat16 instructions emulates it at a fifth of the
     # speed. Both reach 0.7 of the first epoch's loss by epoch 9 to 12 (0.55 at epoch 14).
-    run = _train(tmp_path, tiny_arm4, "inverse", "--epochs", str(epochs), "--batch-size", "32", "--lr", "3e-3",
-                 "--dropout", "0", "--train-splits", "train", "--precision", precision, name="inv")  # fmt: skip
+    run = _train(
+        tmp_path,
+        tiny_arm4,
+        "inverse",
+        "--epochs",
+        str(epochs),
+        "--batch-size",
+        "32",
+        "--lr",
+        "3e-3",
+        "--dropout",
+        "0",
+        "--train-splits",
+        "train",
+        "--precision",
+        precision,
+        name="inv",
+    )
     config = json.loads((run / "config.json").read_text())
     assert config["train"]["precision"] == precision
     history = config["history"]
@@ -83,26 +108,66 @@ def test_inverse_training_lowers_the_loss(tmp_path, tiny_arm4, precision, epochs
 
 def test_track_writes_tables_and_plots(tmp_path, runs, smooth, capsys):
     out = tmp_path / "track"
-    assert main(["eval", "tracking", "--inverse", str(runs["inverse"]), "--forward", str(runs["knn2"]), "--forward",
-                 str(runs["deconv"]), "--data", str(smooth), "--trajectory", "1", "--offsets", "10", "--rank", "4",
-                 "--blur", "0,1", "-o", str(out)]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                "eval",
+                "tracking",
+                "--inverse",
+                str(runs["inverse"]),
+                "--forward",
+                str(runs["knn2"]),
+                "--forward",
+                str(runs["deconv"]),
+                "--data",
+                str(smooth),
+                "--trajectory",
+                "1",
+                "--offsets",
+                "10",
+                "--rank",
+                "4",
+                "--blur",
+                "0,1",
+                "-o",
+                str(out),
+            ]
+        )
+        == 0
+    )
     results = json.loads((out / "results.json").read_text())
     assert results["blur_px"] == [0, 1]
     assert results["bounded"] is True
     calibration = results["noise_calibration"]
-    assert [c["forward"] for c in calibration] == ["2-NN-FLOW+paint", "2-NN-FLOW+paint, blur 1px", "DECONV", "DECONV, blur 1px"]
+    assert [c["forward"] for c in calibration] == [
+        "2-NN-FLOW+paint",
+        "2-NN-FLOW+paint, blur 1px",
+        "DECONV",
+        "DECONV, blur 1px",
+    ]
     assert all(c["calibrated"] and c["alpha"] > 0 and len(c["truth_step_rms_deg"]) == 4 for c in calibration)
     labels = [r["label"] for r in results["runs"]]
-    assert labels == ["INVERSE", "EKF(2-NN-FLOW+paint) +10°", "HYBRID(2-NN-FLOW+paint)", "EKF(2-NN-FLOW+paint, blur 1px) +10°",
-                      "HYBRID(2-NN-FLOW+paint, blur 1px)", "EKF(DECONV) +10°", "HYBRID(DECONV)", "EKF(DECONV, blur 1px) +10°",
-                      "HYBRID(DECONV, blur 1px)"]  # fmt: skip
+    assert labels == [
+        "INVERSE",
+        "EKF(2-NN-FLOW+paint) +10°",
+        "HYBRID(2-NN-FLOW+paint)",
+        "EKF(2-NN-FLOW+paint, blur 1px) +10°",
+        "HYBRID(2-NN-FLOW+paint, blur 1px)",
+        "EKF(DECONV) +10°",
+        "HYBRID(DECONV)",
+        "EKF(DECONV, blur 1px) +10°",
+        "HYBRID(DECONV, blur 1px)",
+    ]
     for r in results["runs"]:
         assert r["trajectory"] == 1 and r["frames"] == 8 and r["fps"] > 0 and len(r["rmse_deg"]) == 4
         assert r["diverged"] or all(np.isfinite(r["rmse_deg"]))
     printed = capsys.readouterr().out
     assert "| EKF(DECONV) +10° |" in printed and (out / "results.md").read_text() in printed
     plots = sorted(p.name for p in out.glob("*.png"))
-    assert len(plots) == 9 and {"trajectory1_ekf_2nnflowpaint_10deg.png", "trajectory1_ekf_deconv_blur1px_10deg.png"} <= set(plots)
+    assert len(plots) == 9 and {
+        "trajectory1_ekf_2nnflowpaint_10deg.png",
+        "trajectory1_ekf_deconv_blur1px_10deg.png",
+    } <= set(plots)
     image = cv2.imread(str(out / plots[0]))
     assert image is not None and image.shape[0] > 300 and image.std() > 10
 
@@ -130,21 +195,81 @@ def test_occlusion_experiment_scores_against_the_simulator(tmp_path, occluder, c
 @pytest.mark.parametrize(
     "args, message",
     [
-        (["eval", "tracking", "--inverse", "{inverse}", "--forward", "{nn}", "--data", "{smooth}", "-o", "{tmp}/t"], "piecewise constant"),
-        (["eval", "tracking", "--inverse", "{inverse}", "--forward", "{knn2}", "--data", "{smooth}", "--trajectory", "9",
-          "-o", "{tmp}/t"], "has no trajectory 9"),
-        (["eval", "tracking", "--inverse", "{knn2}", "--forward", "{knn2}", "--data", "{smooth}", "-o", "{tmp}/t"], "not an inverse model"),
-        (["eval", "tracking", "--inverse", "{inverse}", "--forward", "{knn2}", "--data", "{smooth}", "--iterations", "0",
-          "-o", "{tmp}/t"], "iterations must be >= 1"),
-        (["eval", "tracking", "--inverse", "{inverse}", "--forward", "{knn2}", "--data", "{smooth}", "--blur", "1,-1",
-          "-o", "{tmp}/t"], "blur must be >= 0"),
-        (["eval", "inverse", "{knn2}", "--data", "{smooth}", "--split", "test", "-o", "{tmp}/e"], "not an inverse model"),
+        (
+            ["eval", "tracking", "--inverse", "{inverse}", "--forward", "{nn}", "--data", "{smooth}", "-o", "{tmp}/t"],
+            "piecewise constant",
+        ),
+        (
+            [
+                "eval",
+                "tracking",
+                "--inverse",
+                "{inverse}",
+                "--forward",
+                "{knn2}",
+                "--data",
+                "{smooth}",
+                "--trajectory",
+                "9",
+                "-o",
+                "{tmp}/t",
+            ],
+            "has no trajectory 9",
+        ),
+        (
+            ["eval", "tracking", "--inverse", "{knn2}", "--forward", "{knn2}", "--data", "{smooth}", "-o", "{tmp}/t"],
+            "not an inverse model",
+        ),
+        (
+            [
+                "eval",
+                "tracking",
+                "--inverse",
+                "{inverse}",
+                "--forward",
+                "{knn2}",
+                "--data",
+                "{smooth}",
+                "--iterations",
+                "0",
+                "-o",
+                "{tmp}/t",
+            ],
+            "iterations must be >= 1",
+        ),
+        (
+            [
+                "eval",
+                "tracking",
+                "--inverse",
+                "{inverse}",
+                "--forward",
+                "{knn2}",
+                "--data",
+                "{smooth}",
+                "--blur",
+                "1,-1",
+                "-o",
+                "{tmp}/t",
+            ],
+            "blur must be >= 0",
+        ),
+        (
+            ["eval", "inverse", "{knn2}", "--data", "{smooth}", "--split", "test", "-o", "{tmp}/e"],
+            "not an inverse model",
+        ),
         (["occlusion", "--forward", "{deconv}", "--data", "{smooth}", "-o", "{tmp}/o"], "needs a k-NN-FLOW"),
-        (["occlusion", "--forward", "{knn2}", "--data", "{smooth}", "--pairs", "0", "-o", "{tmp}/o"], "--pairs must be"),
-        (["occlusion", "--forward", "{knn2}", "--data", "{smooth}", "--slack", "-1", "-o", "{tmp}/o"], "--slack must be"),
+        (
+            ["occlusion", "--forward", "{knn2}", "--data", "{smooth}", "--pairs", "0", "-o", "{tmp}/o"],
+            "--pairs must be",
+        ),
+        (
+            ["occlusion", "--forward", "{knn2}", "--data", "{smooth}", "--slack", "-1", "-o", "{tmp}/o"],
+            "--slack must be",
+        ),
         (["train", "inverse", "--data", "{smooth}", "-o", "{tmp}/r"], "has no split 'train'"),
     ],
-)  # fmt: skip
+)
 def test_bad_input(tmp_path, runs, smooth, error_line, leftovers, args, message):
     filled = [a.format(tmp=tmp_path, smooth=smooth, **runs) for a in args]
     assert main(filled) == 1
@@ -155,13 +280,43 @@ def test_bad_input(tmp_path, runs, smooth, error_line, leftovers, args, message)
 def test_models_and_data_of_other_robots_are_rejected(tmp_path, runs, capsys):
     from perceptcore.data import sim
 
-    dual = sim.generate(tmp_path / "dual6.h5", scene="dual6", mode="smooth", trajectories=1, frames=4, size=32,
-                        progress=False)  # fmt: skip
-    assert main(["eval", "tracking", "--inverse", str(runs["inverse"]), "--forward", str(runs["knn2"]), "--data", str(dual),
-                 "-o", str(tmp_path / "t")]) == 1  # fmt: skip
+    dual = sim.generate(
+        tmp_path / "dual6.h5", scene="dual6", mode="smooth", trajectories=1, frames=4, size=32, progress=False
+    )
+    assert (
+        main(
+            [
+                "eval",
+                "tracking",
+                "--inverse",
+                str(runs["inverse"]),
+                "--forward",
+                str(runs["knn2"]),
+                "--data",
+                str(dual),
+                "-o",
+                str(tmp_path / "t"),
+            ]
+        )
+        == 1
+    )
     assert "has 6 joints and 32px images; the models take 4 joints" in capsys.readouterr().err
-    assert main(["eval", "inverse", str(runs["inverse"]), "--data", str(dual), "--split", "train",
-                 "-o", str(tmp_path / "e")]) == 1  # fmt: skip
+    assert (
+        main(
+            [
+                "eval",
+                "inverse",
+                str(runs["inverse"]),
+                "--data",
+                str(dual),
+                "--split",
+                "train",
+                "-o",
+                str(tmp_path / "e"),
+            ]
+        )
+        == 1
+    )
     assert "takes 32px images of 4 joints" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["dual6.h5"]
 
@@ -170,9 +325,32 @@ def test_inverse_ddp_with_two_cpu_processes(tmp_path, tiny_arm4):
     torchrun = Path(sys.executable).with_name("torchrun")
     run = tmp_path / "ddp"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    done = subprocess.run([str(torchrun), "--standalone", "--nproc_per_node", "2", "-m", "perceptcore.cli", "train",
-                           "inverse", "--data", str(tiny_arm4), "--epochs", "1", "--batch-size", "8", "--device", "cpu",
-                           "-o", str(run)], capture_output=True, text=True, timeout=300, env=env)  # fmt: skip
+    done = subprocess.run(
+        [
+            str(torchrun),
+            "--standalone",
+            "--nproc_per_node",
+            "2",
+            "-m",
+            "perceptcore.cli",
+            "train",
+            "inverse",
+            "--data",
+            str(tiny_arm4),
+            "--epochs",
+            "1",
+            "--batch-size",
+            "8",
+            "--device",
+            "cpu",
+            "-o",
+            str(run),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=env,
+    )
     assert done.returncode == 0, done.stderr[-3000:]
     config = json.loads((run / "config.json").read_text())
     assert config["kind"] == "inverse" and config["epoch"] == 1

@@ -88,7 +88,9 @@ def test_jacobian_wrt_state_by_forward_mode(refs):
         torch.testing.assert_close(J[..., 0, j], fd, atol=1e-5, rtol=1e-4)
 
 
-@pytest.mark.parametrize("kind", ["knnflow1", "knnflow2", "knnflow5", "knnflow1+paint", "knnflow2+paint", "deconv", "gan"])
+@pytest.mark.parametrize(
+    "kind", ["knnflow1", "knnflow2", "knnflow5", "knnflow1+paint", "knnflow2+paint", "deconv", "gan"]
+)
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 def test_image_jacobian_matches_jacfwd(refs, kind, dtype):
     # The hand-batched tangents of Trunk.jvp (and the blend's derivative) against torch.func
@@ -194,11 +196,20 @@ def test_blend_weights_sum_to_one(refs):
 @pytest.mark.parametrize("kind", ["knnflow", "deconv", "gan"])
 def test_paper_preset_shapes(kind):
     paper = PRESETS["paper"]
-    model = {"knnflow": lambda: KNNFlow(4, 2, paper), "deconv": lambda: Deconv(4, paper), "gan": lambda: CGAN(4, paper)}[kind]()
+    model = {
+        "knnflow": lambda: KNNFlow(4, 2, paper),
+        "deconv": lambda: Deconv(4, paper),
+        "gan": lambda: CGAN(4, paper),
+    }[kind]()
     if kind == "knnflow":
         g = torch.Generator().manual_seed(0)
-        model.set_references(ReferenceSet(torch.rand(4, 4, generator=g), torch.randint(0, 255, (4, 256, 256, 3), dtype=torch.uint8),
-                                          torch.arange(4)))  # fmt: skip
+        model.set_references(
+            ReferenceSet(
+                torch.rand(4, 4, generator=g),
+                torch.randint(0, 255, (4, 256, 256, 3), dtype=torch.uint8),
+                torch.arange(4),
+            )
+        )
     out = model.predict(torch.rand(1, 4))
     assert out.shape == (1, 3, 256, 256)
     if kind == "gan":
@@ -257,8 +268,11 @@ def test_runs_saved_before_the_painter_had_a_background_load_unchanged(kind):
     config = trunk_preset("small", 16)
     source = Deconv(4, config) if kind == "deconv" else CGAN(4, config)
     old_prefix, new_prefix = ("trunk.", "painter.trunk.") if kind == "deconv" else ("generator.", "generator.trunk.")
-    old = {key.replace(new_prefix, old_prefix): value for key, value in source.state_dict().items()
-           if not key.endswith("background")}  # fmt: skip
+    old = {
+        key.replace(new_prefix, old_prefix): value
+        for key, value in source.state_dict().items()
+        if not key.endswith("background")
+    }
     assert any(key.startswith(f"{old_prefix}fc.") for key in old)
     loaded = Deconv(4, config) if kind == "deconv" else CGAN(4, config)
     torch.nn.init.normal_((loaded.painter if kind == "deconv" else loaded.generator).background)

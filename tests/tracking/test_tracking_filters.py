@@ -8,9 +8,18 @@ import torch
 from torch import nn
 
 from perceptcore.models import Deconv, KNNFlow, ReferenceSet, trunk_preset
-from perceptcore.tracking import (ForwardEKF, HybridTracker, InverseTracker, PixelNoise, fit_pixel_noise,
-                                  fit_state_noise, gaussian_blur, image_steps, linearize,
-                                  lowrank_log_likelihood)  # fmt: skip
+from perceptcore.tracking import (
+    ForwardEKF,
+    HybridTracker,
+    InverseTracker,
+    PixelNoise,
+    fit_pixel_noise,
+    fit_state_noise,
+    gaussian_blur,
+    image_steps,
+    linearize,
+    lowrank_log_likelihood,
+)
 
 
 class LinearCamera(nn.Module):
@@ -40,8 +49,9 @@ def test_jacobian_matches_central_differences(kind):
     else:
         model = KNNFlow(4, int(kind[-1]), trunk)
         torch.nn.init.normal_(model.branch.head.weight, std=0.05)  # flows of a few pixels
-        model.set_references(ReferenceSet(torch.rand(50, 4), torch.randint(0, 256, (50, 16, 16, 3), dtype=torch.uint8),
-                                          torch.arange(50)))  # fmt: skip
+        model.set_references(
+            ReferenceSet(torch.rand(50, 4), torch.randint(0, 256, (50, 16, 16, 3), dtype=torch.uint8), torch.arange(50))
+        )
     model = model.double().eval()
     x = torch.rand(4, dtype=torch.float64)
     g, J = linearize(model, x)
@@ -65,8 +75,9 @@ def test_blurred_linearization_by_image_jacobian_matches_jacfwd():
 
     model = KNNFlow(4, 2, trunk_preset("small", 16))
     torch.nn.init.normal_(model.branch.head.weight, std=0.05)
-    model.set_references(ReferenceSet(torch.rand(50, 4), torch.randint(0, 256, (50, 16, 16, 3), dtype=torch.uint8),
-                                      torch.arange(50)))  # fmt: skip
+    model.set_references(
+        ReferenceSet(torch.rand(50, 4), torch.randint(0, 256, (50, 16, 16, 3), dtype=torch.uint8), torch.arange(50))
+    )
     model = model.double().eval()
     x = torch.rand(4, dtype=torch.float64)
     g, J = linearize(model, x, blur=1.0)
@@ -94,7 +105,9 @@ def _dense_kalman(s, S, A, b, R, Q, z, dt, first):
     innovation = H @ S @ H.T + R
     K = S @ H.T @ np.linalg.inv(innovation)
     r = z - (H @ s + b)
-    loglik = -0.5 * (r @ np.linalg.solve(innovation, r) + np.linalg.slogdet(innovation)[1] + len(r) * math.log(2 * math.pi))
+    loglik = -0.5 * (
+        r @ np.linalg.solve(innovation, r) + np.linalg.slogdet(innovation)[1] + len(r) * math.log(2 * math.pi)
+    )
     return s + K @ r, (np.eye(2 * n) - K @ H) @ S, loglik, r
 
 
@@ -327,8 +340,9 @@ def test_blurred_ekf_converges_where_a_sharp_image_is_too_far_to_linearise():
         errors.append(float((ekf.x - truth).norm()))
     assert errors[0] > 0.1 and errors[1] < 1e-3, errors
     g, J = linearize(camera, truth.double(), blur=1.0)
-    assert torch.allclose(J, gaussian_blur(linearize(camera, truth.double())[1].T.reshape(2, 3, 16, 16), 1.0)
-                          .reshape(2, -1).T, atol=1e-10), "blurring commutes with the Jacobian"  # fmt: skip
+    assert torch.allclose(
+        J, gaussian_blur(linearize(camera, truth.double())[1].T.reshape(2, 3, 16, 16), 1.0).reshape(2, -1).T, atol=1e-10
+    ), "blurring commutes with the Jacobian"
 
 
 def test_bounds_keep_the_estimate_within_the_joint_limits():

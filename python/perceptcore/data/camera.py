@@ -82,14 +82,18 @@ class View:
         if "eye" not in d or "target" not in d:
             raise ValueError(f"{where}: needs both eye and target (x,y,z lists)")
         try:
-            return View(tuple(float(v) for v in d["eye"]), tuple(float(v) for v in d["target"]),
-                        float(d.get("fov", DEFAULT_FOV)))  # fmt: skip
+            return View(
+                tuple(float(v) for v in d["eye"]),
+                tuple(float(v) for v in d["target"]),
+                float(d.get("fov", DEFAULT_FOV)),
+            )
         except TypeError:
             raise ValueError(f"{where}: eye and target must be lists of three numbers, fov a number") from None
 
 
-def camera_view(eye: tuple | None, target: tuple | None, fov: float | None,
-                file: str | os.PathLike | None) -> View | None:  # fmt: skip
+def camera_view(
+    eye: tuple | None, target: tuple | None, fov: float | None, file: str | os.PathLike | None
+) -> View | None:
     """The view the ``--camera-eye``, ``--camera-target``, ``--fov`` and ``--camera FILE``
     options ask for: None where the camera is to frame the robot itself (at ``fov`` if given,
     which :func:`frame_robot` then takes)."""
@@ -148,8 +152,9 @@ def _zoom(renderer, eye, target, fov, hull, states) -> tuple[np.ndarray, np.ndar
     extent = RobotExtent()
     for state in states:
         renderer.set_state(state)
-        seg = np.asarray(p.getCameraImage(_SIZE, _SIZE, view, projection, shadow=0,
-                                          renderer=pybullet.ER_TINY_RENDERER)[4]).reshape(1, _SIZE, _SIZE)  # fmt: skip
+        seg = np.asarray(
+            p.getCameraImage(_SIZE, _SIZE, view, projection, shadow=0, renderer=pybullet.ER_TINY_RENDERER)[4]
+        ).reshape(1, _SIZE, _SIZE)
         extent.add(np.isin(seg, renderer.robots).astype(np.uint8))
     rendered = extent.summary()["span"]
     uv, _ = _project(hull, eye, target, fov)
@@ -175,6 +180,8 @@ def _extreme_points(renderer, shape: dict, states: np.ndarray) -> np.ndarray:
         world = np.concatenate(world)
         kept = world[np.unique((directions @ world.T).argmax(1))]
     return kept
+
+
 def _spread_states(low: np.ndarray, high: np.ndarray, rng: np.random.Generator, count: int = _POSES) -> np.ndarray:
     """[count, n]: half uniform within the ranges, half at random corners of the range box."""
     n = len(low)
@@ -229,9 +236,15 @@ def _robot_points(renderer, states, centre, radius, fov) -> tuple[np.ndarray, np
             axes.append((body, joint, info[2] == p.JOINT_PRISMATIC, np.array(frame[4]), rotation @ np.array(info[13])))
         for side in sides:
             view = p.computeViewMatrix((centre + distance * side).tolist(), centre.tolist(), [0, 0, 1])
-            _, _, _, depth, seg = p.getCameraImage(_SIZE, _SIZE, view, projection, shadow=0,
-                                                   renderer=pybullet.ER_TINY_RENDERER,
-                                                   flags=pybullet.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX)  # fmt: skip
+            _, _, _, depth, seg = p.getCameraImage(
+                _SIZE,
+                _SIZE,
+                view,
+                projection,
+                shadow=0,
+                renderer=pybullet.ER_TINY_RENDERER,
+                flags=pybullet.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX,
+            )
             seg = np.asarray(seg, np.int64).reshape(_SIZE, _SIZE)
             body = np.where(seg >= 0, seg & ((1 << 24) - 1), -1)
             hit = np.isin(body, renderer.robots)
@@ -243,7 +256,7 @@ def _robot_points(renderer, states, centre, radius, fov) -> tuple[np.ndarray, np
             world = (world[:3] / world[3]).T
             link, owner = (seg[hit] >> 24) - 1, body[hit]
             velocity = np.zeros((len(world), len(joints), 3))
-            for j, (b, joint, prismatic, origin, axis) in enumerate(axes):
+            for j, (b, _joint, prismatic, origin, axis) in enumerate(axes):
                 moved = (owner == b) & downstream[j][link + 1]
                 velocity[moved, j] = axis if prismatic else np.cross(axis, world[moved] - origin)
             points.append(world)
@@ -346,5 +359,8 @@ class RobotExtent:
         span = 0.0
         if len(rows):
             span = max((rows[-1] - rows[0] + 1) / self.union.shape[0], (cols[-1] - cols[0] + 1) / self.union.shape[1])
-        return {"mean_share": self.pixels / self.frames, "span": float(span),
-                "frames_touching_border": self.touching / self.frames}  # fmt: skip
+        return {
+            "mean_share": self.pixels / self.frames,
+            "span": float(span),
+            "frames_touching_border": self.touching / self.frames,
+        }

@@ -32,7 +32,9 @@ def _read(path: str | os.PathLike, columns: list[str], what: str) -> np.ndarray:
         header = [h.strip() for h in header]
         missing = [c for c in columns if c not in header]
         if missing:
-            raise ValueError(f"{what} {name!r} has no column {', '.join(map(repr, missing))}; its columns: {', '.join(header)}")
+            raise ValueError(
+                f"{what} {name!r} has no column {', '.join(map(repr, missing))}; its columns: {', '.join(header)}"
+            )
         picked = [header.index(c) for c in columns]
         rows = []
         for line, row in enumerate(reader, start=2):

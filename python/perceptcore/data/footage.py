@@ -70,8 +70,10 @@ class ImageFolder(Footage):
 
     def __init__(self, folder: Path, fps: float) -> None:
         super().__init__(str(folder))
-        self.files = sorted((p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES),
-                            key=lambda p: natural_key(p.name))  # fmt: skip
+        self.files = sorted(
+            (p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES),
+            key=lambda p: natural_key(p.name),
+        )
         if not self.files:
             raise ValueError(f"folder {str(folder)!r} has no PNG or JPEG image")
         self.fps, self.count = fps, len(self.files)
@@ -186,8 +188,9 @@ class StoreFootage(Footage):
             rows = torch.nonzero(self.store.trajectory == trajectory).flatten()
             if not len(rows):
                 ids = torch.unique(self.store.trajectory).tolist()
-                raise ValueError(f"{str(path)!r} (split {split}) has no trajectory {trajectory}; it has "
-                                 f"{ids[0]}..{ids[-1]}")  # fmt: skip
+                raise ValueError(
+                    f"{str(path)!r} (split {split}) has no trajectory {trajectory}; it has {ids[0]}..{ids[-1]}"
+                )
         # Trajectory by trajectory, each in time order.
         order = np.lexsort((self.store.time[rows].numpy(), self.store.trajectory[rows].numpy()))
         self.rows = rows[torch.from_numpy(order)]
@@ -203,8 +206,12 @@ class StoreFootage(Footage):
             images = self.store.images(rows).numpy()
             for row, image in zip(rows.tolist(), images):
                 traj = int(self.store.trajectory[row])
-                yield Frame(image, float(self.store.time[row]), self.store.states[row].double().numpy(),
-                            new_track=previous is not None and traj != previous)  # fmt: skip
+                yield Frame(
+                    image,
+                    float(self.store.time[row]),
+                    self.store.states[row].double().numpy(),
+                    new_track=previous is not None and traj != previous,
+                )
                 previous = traj
 
     def describe(self) -> dict:
@@ -239,8 +246,15 @@ class Camera(Footage):
         return {"kind": self.kind, "device": self.index}
 
 
-def open_footage(source: str | os.PathLike | None, *, camera: int | None = None, image_topic: str | None = None,
-                 split: str | None = None, trajectory: int | None = None, fps: float = 30.0) -> Footage:  # fmt: skip
+def open_footage(
+    source: str | os.PathLike | None,
+    *,
+    camera: int | None = None,
+    image_topic: str | None = None,
+    split: str | None = None,
+    trajectory: int | None = None,
+    fps: float = 30.0,
+) -> Footage:
     """The footage at ``source`` (its kind told by what it is, see the module docstring), or
     camera ``camera``."""
     if camera is not None:

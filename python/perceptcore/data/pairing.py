@@ -26,8 +26,9 @@ class Pairing:
     new_trajectory: np.ndarray  # bool [kept]: this kept image starts a trajectory
 
 
-def pair_with_joints(image_times: np.ndarray, joint_times: np.ndarray, joint_positions: np.ndarray,
-                     max_gap: float) -> Pairing:  # fmt: skip
+def pair_with_joints(
+    image_times: np.ndarray, joint_times: np.ndarray, joint_positions: np.ndarray, max_gap: float
+) -> Pairing:
     """Pairs images (times [m], increasing) with joint samples (times [j] in any order,
     positions [j, n]); see the module docstring."""
     image_times = np.asarray(image_times, np.float64)
@@ -72,8 +73,17 @@ class Recording:
     pairing: Pairing
 
 
-def store_recordings(out, recordings: list[Recording], *, joint_names: list[str], size: int, robot: str,
-                     source: dict, splits: str, seed: int) -> Path:  # fmt: skip
+def store_recordings(
+    out,
+    recordings: list[Recording],
+    *,
+    joint_names: list[str],
+    size: int,
+    robot: str,
+    source: dict,
+    splits: str,
+    seed: int,
+) -> Path:
     """Writes the kept frames of the recordings to one store; every recording starts at least
     one trajectory. ``fps`` is taken from the median frame interval."""
     trajectory, next_id = [], 0
@@ -91,6 +101,10 @@ def store_recordings(out, recordings: list[Recording], *, joint_names: list[str]
     with StoreWriter(out, joint_names=joint_names, image_size=size, robot=robot, source=source, fps=fps) as writer:
         for rec, ids in zip(recordings, trajectory):
             keep = rec.pairing.keep
-            writer.append(images=rec.images[keep], states=rec.pairing.states.astype(np.float32),
-                          trajectory=ids.astype(np.int64), time=rec.times[keep])  # fmt: skip
+            writer.append(
+                images=rec.images[keep],
+                states=rec.pairing.states.astype(np.float32),
+                trajectory=ids.astype(np.int64),
+                time=rec.times[keep],
+            )
         return writer.close(assign_splits(all_trajectory, split_sizes, seed))

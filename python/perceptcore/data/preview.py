@@ -37,8 +37,14 @@ def contact_sheet(dataset: PerceptDataset, count: int = 16, columns: int = 4) ->
     return np.concatenate(rows, axis=0)
 
 
-def preview(path: str | os.PathLike, out: str | os.PathLike, *, split: str | None = None, count: int = 16,
-            scale: int | None = None) -> Path:  # fmt: skip
+def preview(
+    path: str | os.PathLike,
+    out: str | os.PathLike,
+    *,
+    split: str | None = None,
+    count: int = 16,
+    scale: int | None = None,
+) -> Path:
     """Writes :func:`contact_sheet` of the store at ``path`` as a PNG; small frames are enlarged
     (nearest neighbour) to about 128 pixels unless ``scale`` is given."""
     dataset = PerceptDataset(path, split)

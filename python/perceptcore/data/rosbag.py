@@ -25,7 +25,12 @@ from .splits import DEFAULT_SPLITS
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
 JOINT_TYPE = "sensor_msgs/msg/JointState"
 _CHANNELS = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1}
-_TO_RGB = {"bgr8": cv2.COLOR_BGR2RGB, "rgba8": cv2.COLOR_RGBA2RGB, "bgra8": cv2.COLOR_BGRA2RGB, "mono8": cv2.COLOR_GRAY2RGB}
+_TO_RGB = {
+    "bgr8": cv2.COLOR_BGR2RGB,
+    "rgba8": cv2.COLOR_RGBA2RGB,
+    "bgra8": cv2.COLOR_BGRA2RGB,
+    "mono8": cv2.COLOR_GRAY2RGB,
+}
 
 
 class BagError(ValueError):
@@ -54,8 +59,15 @@ def decode_image(msg, msgtype: str, where: str) -> np.ndarray:
     return cv2.cvtColor(image, _TO_RGB[msg.encoding]) if msg.encoding in _TO_RGB else image.copy()
 
 
-def read_bag(bag: str | os.PathLike, image_topic: str, joint_topic: str, joints: list[str], size: int,
-             max_gap: float, progress: bool = True) -> Recording:  # fmt: skip
+def read_bag(
+    bag: str | os.PathLike,
+    image_topic: str,
+    joint_topic: str,
+    joints: list[str],
+    size: int,
+    max_gap: float,
+    progress: bool = True,
+) -> Recording:
     """Reads one bag's images (resized) and joint samples and pairs them."""
     from rosbags.highlevel import AnyReader
     from rosbags.typesys import Stores, get_typestore
@@ -76,8 +88,13 @@ def read_bag(bag: str | os.PathLike, image_topic: str, joint_topic: str, joints:
             connections = [c for c in reader.connections if c.topic in (image_topic, joint_topic)]
             total = sum(c.msgcount for c in connections)
             image_times, images, joint_times, positions, seen = [], [], [], [], set()
-            for connection, _, raw in tqdm(reader.messages(connections=connections), total=total, unit="msg",
-                                           desc=f"read {path.name}", disable=not progress):  # fmt: skip
+            for connection, _, raw in tqdm(
+                reader.messages(connections=connections),
+                total=total,
+                unit="msg",
+                desc=f"read {path.name}",
+                disable=not progress,
+            ):
                 msg = reader.deserialize(raw, connection.msgtype)
                 t = _stamp(msg)
                 if connection.topic == image_topic:
@@ -90,11 +107,15 @@ def read_bag(bag: str | os.PathLike, image_topic: str, joint_topic: str, joints:
                 if not all(j in names for j in joints):
                     continue
                 if len(msg.position) < len(names):
-                    raise BagError(f"bag {name!r}, {joint_topic} at {t:.6f} s: {len(names)} names but {len(msg.position)} positions")
+                    raise BagError(
+                        f"bag {name!r}, {joint_topic} at {t:.6f} s: {len(names)} names but {len(msg.position)} positions"
+                    )
                 sample = np.array([msg.position[names.index(j)] for j in joints], np.float64)
                 if not np.isfinite(sample).all():
                     bad = [j for j, v in zip(joints, sample) if not np.isfinite(v)]
-                    raise BagError(f"bag {name!r}, {joint_topic} at {t:.6f} s: joint {', '.join(bad)} is NaN or infinite")
+                    raise BagError(
+                        f"bag {name!r}, {joint_topic} at {t:.6f} s: joint {', '.join(bad)} is NaN or infinite"
+                    )
                 joint_times.append(t)
                 positions.append(sample)
     except (BagError, FileNotFoundError):
@@ -103,7 +124,9 @@ def read_bag(bag: str | os.PathLike, image_topic: str, joint_topic: str, joints:
         raise BagError(f"bag {name!r} cannot be read: {type(err).__name__}: {err}") from None
     unknown = [j for j in joints if j not in seen]
     if unknown:
-        raise BagError(f"joint {', '.join(map(repr, unknown))} is not in {joint_topic!r} of bag {name!r}; it has {', '.join(sorted(seen)) or 'no joints'}")  # fmt: skip
+        raise BagError(
+            f"joint {', '.join(map(repr, unknown))} is not in {joint_topic!r} of bag {name!r}; it has {', '.join(sorted(seen)) or 'no joints'}"
+        )
     if not images:
         raise BagError(f"topic {image_topic!r} in bag {name!r} has no messages")
     if not joint_times:
@@ -111,12 +134,25 @@ def read_bag(bag: str | os.PathLike, image_topic: str, joint_topic: str, joints:
     order = np.argsort(image_times, kind="stable")
     times = np.asarray(image_times)[order]
     stacked = np.stack(images)[order]
-    return Recording(name, stacked, times, pair_with_joints(times, np.asarray(joint_times), np.stack(positions), max_gap))
+    return Recording(
+        name, stacked, times, pair_with_joints(times, np.asarray(joint_times), np.stack(positions), max_gap)
+    )
 
 
-def import_rosbags(bags: list[str], out: str | os.PathLike, *, image_topic: str, joint_topic: str, joints: list[str],
-                   size: int = 64, max_gap: float = 0.1, splits: str = DEFAULT_SPLITS, seed: int = 0,
-                   robot: str = "unknown", progress: bool = True) -> Path:  # fmt: skip
+def import_rosbags(
+    bags: list[str],
+    out: str | os.PathLike,
+    *,
+    image_topic: str,
+    joint_topic: str,
+    joints: list[str],
+    size: int = 64,
+    max_gap: float = 0.1,
+    splits: str = DEFAULT_SPLITS,
+    seed: int = 0,
+    robot: str = "unknown",
+    progress: bool = True,
+) -> Path:
     """Imports one or more bags into the store at ``out``; each bag is at least one trajectory."""
     if not bags:
         raise ValueError("give at least one bag")
@@ -126,9 +162,17 @@ def import_rosbags(bags: list[str], out: str | os.PathLike, *, image_topic: str,
         raise ValueError(f"--size must be in [8, 1024] and --max-gap > 0, got {size} and {max_gap}")
     recordings = [read_bag(bag, image_topic, joint_topic, joints, size, max_gap, progress) for bag in bags]
     source = {
-        "importer": "perceptcore data import-rosbag", "perceptcore": version("perceptcore"),
-        "bags": [str(b) for b in bags], "image_topic": image_topic, "joint_topic": joint_topic,
-        "joints": joints, "size": size, "max_gap": max_gap, "splits": splits, "seed": seed,
-    }  # fmt: skip
-    return store_recordings(out, recordings, joint_names=joints, size=size, robot=robot, source=source,
-                            splits=splits, seed=seed)  # fmt: skip
+        "importer": "perceptcore data import-rosbag",
+        "perceptcore": version("perceptcore"),
+        "bags": [str(b) for b in bags],
+        "image_topic": image_topic,
+        "joint_topic": joint_topic,
+        "joints": joints,
+        "size": size,
+        "max_gap": max_gap,
+        "splits": splits,
+        "seed": seed,
+    }
+    return store_recordings(
+        out, recordings, joint_names=joints, size=size, robot=robot, source=source, splits=splits, seed=seed
+    )

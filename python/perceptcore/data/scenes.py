@@ -62,9 +62,16 @@ TABLE_TOP = 0.626  # height of pybullet_data's table/table.urdf
 _KUKA_JOINTS = tuple(f"lbr_iiwa_joint_{i}" for i in range(1, 8))
 
 
-def make_scene(name: str, *, occluder: bool = False, urdf: str | None = None, joints: list[str] | None = None,
-               view: View | None = None, fov: float | None = None,
-               joint_ranges: dict[str, tuple[float, float]] | None = None) -> SceneSpec:  # fmt: skip
+def make_scene(
+    name: str,
+    *,
+    occluder: bool = False,
+    urdf: str | None = None,
+    joints: list[str] | None = None,
+    view: View | None = None,
+    fov: float | None = None,
+    joint_ranges: dict[str, tuple[float, float]] | None = None,
+) -> SceneSpec:
     """The scene called ``name`` (arm4, dual6, or urdf with ``urdf`` and ``joints``). For urdf,
     ``view`` places the camera (else it frames the robot, at ``fov`` degrees) and
     ``joint_ranges`` (name -> (low, high)) replaces joints' URDF limits."""
@@ -77,8 +84,16 @@ def make_scene(name: str, *, occluder: bool = False, urdf: str | None = None, jo
         low, high = (-1.2, -0.9, -1.5), (1.2, 0.9, 1.5)
         left = RobotSpec(KUKA, (0.0, 0.45, TABLE_TOP), _KUKA_JOINTS[:3], low, high, "left_")
         right = RobotSpec(KUKA, (0.0, -0.45, TABLE_TOP), _KUKA_JOINTS[:3], low, high, "right_")
-        return SceneSpec("dual6", (left, right), True, occluder, (2.3, 0.0, 1.6), (0.0, 0.0, 1.22), fov=50.0,
-                         occluder_pose=(0.9, 0.3, 1.1))  # fmt: skip
+        return SceneSpec(
+            "dual6",
+            (left, right),
+            True,
+            occluder,
+            (2.3, 0.0, 1.6),
+            (0.0, 0.0, 1.22),
+            fov=50.0,
+            occluder_pose=(0.9, 0.3, 1.1),
+        )
     if name == "urdf":
         if not urdf or not joints:
             raise ValueError("scene 'urdf' needs --urdf FILE and --joints a,b,c")
@@ -140,8 +155,9 @@ class Renderer:
         self.unlimited: list[str] = []  # joints without URDF limits, sampled over [-pi, pi]
         for robot in spec.robots:
             try:
-                body = p.loadURDF(robot.urdf, robot.base, p.getQuaternionFromEuler([0, 0, robot.base_yaw]),
-                                  useFixedBase=True)  # fmt: skip
+                body = p.loadURDF(
+                    robot.urdf, robot.base, p.getQuaternionFromEuler([0, 0, robot.base_yaw]), useFixedBase=True
+                )
             except pybullet.error as err:
                 raise ValueError(f"PyBullet cannot load the URDF {robot.urdf!r} ({err})") from None
             by_name = {p.getJointInfo(body, j)[1].decode(): j for j in range(p.getNumJoints(body))}
@@ -191,8 +207,9 @@ class Renderer:
             lowest = min(self.p.getAABB(body, link)[0][2] for link in range(-1, self.p.getNumJoints(body)))
             if lowest < 0:
                 position, orientation = self.p.getBasePositionAndOrientation(body)
-                self.p.resetBasePositionAndOrientation(body, [position[0], position[1], position[2] - lowest],
-                                                       orientation)  # fmt: skip
+                self.p.resetBasePositionAndOrientation(
+                    body, [position[0], position[1], position[2] - lowest], orientation
+                )
 
     @property
     def dof(self) -> int:
@@ -241,10 +258,20 @@ class Renderer:
         current state, the whole view at size x size."""
         import pybullet
 
-        _, _, rgba, zbuffer, seg = self.p.getCameraImage(size, size, self.view, self.projection, shadow=0,
-                                                         lightDirection=[1, 1, 2], renderer=pybullet.ER_TINY_RENDERER)  # fmt: skip
-        return (np.asarray(rgba, np.uint8).reshape(size, size, 4), np.asarray(zbuffer, np.float64).reshape(size, size),
-                np.asarray(seg).reshape(size, size))  # fmt: skip
+        _, _, rgba, zbuffer, seg = self.p.getCameraImage(
+            size,
+            size,
+            self.view,
+            self.projection,
+            shadow=0,
+            lightDirection=[1, 1, 2],
+            renderer=pybullet.ER_TINY_RENDERER,
+        )
+        return (
+            np.asarray(rgba, np.uint8).reshape(size, size, 4),
+            np.asarray(zbuffer, np.float64).reshape(size, size),
+            np.asarray(seg).reshape(size, size),
+        )
 
     def surface(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """What each pixel sees in this state: body id int [S, S] (-1 for nothing), link index
@@ -254,9 +281,14 @@ class Renderer:
         self.set_state(state)
         S = self.size
         _, _, _, zbuffer, seg = self.p.getCameraImage(
-            S, S, self.view, self.projection, shadow=0, renderer=pybullet.ER_TINY_RENDERER,
+            S,
+            S,
+            self.view,
+            self.projection,
+            shadow=0,
+            renderer=pybullet.ER_TINY_RENDERER,
             flags=pybullet.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX,
-        )  # fmt: skip
+        )
         seg = np.asarray(seg, np.int64).reshape(S, S)
         body = np.where(seg >= 0, seg & ((1 << 24) - 1), -1)
         link = np.where(seg >= 0, (seg >> 24) - 1, -1)
@@ -305,7 +337,14 @@ def renderer_for(attrs: dict, size: int | None = None) -> Renderer | None:
         camera = {key: source["camera"][key] for key in ("eye", "target", "fov")}
         user = {"view": View.from_dict(camera), "joint_ranges": source["joint_ranges"]}
     elif source["scene"] == "urdf":  # written before the camera was recorded: its matrices say where it was
-        user = {"view": View.from_matrices(np.asarray(attrs["camera_intrinsics"]), np.asarray(attrs["camera_extrinsics"]))}
-    spec = make_scene(source["scene"], occluder=bool(source.get("occluder")), urdf=source.get("urdf"),
-                      joints=source.get("joints"), **user)  # fmt: skip
+        user = {
+            "view": View.from_matrices(np.asarray(attrs["camera_intrinsics"]), np.asarray(attrs["camera_extrinsics"]))
+        }
+    spec = make_scene(
+        source["scene"],
+        occluder=bool(source.get("occluder")),
+        urdf=source.get("urdf"),
+        joints=source.get("joints"),
+        **user,
+    )
     return Renderer(spec, int(size if size is not None else source["size"]), int(source.get("supersample", 1)))

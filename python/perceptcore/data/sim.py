@@ -85,8 +85,17 @@ def smooth_path(renderer: Renderer, rng: np.random.Generator, frames: int, fps: 
     return centre + wave
 
 
-def sample_states(renderer: Renderer, mode: str, rng: np.random.Generator, *, n: int, trajectories: int,
-                  frames: int, fps: float, max_speed: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+def sample_states(
+    renderer: Renderer,
+    mode: str,
+    rng: np.random.Generator,
+    *,
+    n: int,
+    trajectories: int,
+    frames: int,
+    fps: float,
+    max_speed: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(states [N, n], trajectory [N], time [N]) for the mode."""
     if mode == "uniform":
         states = np.stack([free_state(renderer, rng) for _ in range(n)])
@@ -135,10 +144,13 @@ def _worker_signals():
 
 def _warn_if_small(extent: dict) -> None:
     if extent["mean_share"] < SMALL_ROBOT:
-        print(f"warning: the robot covers {100 * extent['mean_share']:.1f}% of the pixels on average (its extent "
-              f"spans {100 * extent['span']:.0f}% of the frame); models learn a small robot poorly: narrow the "
-              f"sampled motion with --joint-range NAME=LO:HI or frame it closer with --camera-eye, --camera-target "
-              f"and --fov", file=sys.stderr)  # fmt: skip
+        print(
+            f"warning: the robot covers {100 * extent['mean_share']:.1f}% of the pixels on average (its extent "
+            f"spans {100 * extent['span']:.0f}% of the frame); models learn a small robot poorly: narrow the "
+            f"sampled motion with --joint-range NAME=LO:HI or frame it closer with --camera-eye, --camera-target "
+            f"and --fov",
+            file=sys.stderr,
+        )
 
 
 def _render_chunk(states: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -197,21 +209,41 @@ def generate(
     spec = dataclasses.replace(spec, eye=placed.eye, target=placed.target, fov=placed.fov)  # workers skip the placing
     try:
         rng = np.random.default_rng(seed)
-        states, trajectory, time = sample_states(renderer, mode, rng, n=n, trajectories=trajectories, frames=frames,
-                                                 fps=fps, max_speed=math.radians(max_speed_deg))  # fmt: skip
+        states, trajectory, time = sample_states(
+            renderer,
+            mode,
+            rng,
+            n=n,
+            trajectories=trajectories,
+            frames=frames,
+            fps=fps,
+            max_speed=math.radians(max_speed_deg),
+        )
         source = {
             "generator": "perceptcore data generate",
             "perceptcore": version("perceptcore"),
             "pybullet": version("pybullet"),
-            "scene": scene, "mode": mode, "occluder": occluder, "size": size, "seed": seed,
-            "splits": splits, "depth": depth, "urdf": urdf, "joints": joints, "supersample": supersample,
+            "scene": scene,
+            "mode": mode,
+            "occluder": occluder,
+            "size": size,
+            "seed": seed,
+            "splits": splits,
+            "depth": depth,
+            "urdf": urdf,
+            "joints": joints,
+            "supersample": supersample,
             "camera": {**placed.to_dict(), "placed": "scene" if scene != "urdf" else "given" if view else "framed"},
-            "joint_ranges": {name: [float(lo), float(hi)] for name, lo, hi in zip(renderer.joint_names, renderer.low,
-                                                                                 renderer.high)},
+            "joint_ranges": {
+                name: [float(lo), float(hi)] for name, lo, hi in zip(renderer.joint_names, renderer.low, renderer.high)
+            },
             "unlimited_joints": renderer.unlimited,
-            **({"n": n} if mode == "uniform" else {"trajectories": trajectories, "frames": frames,
-                                                    "fps": fps, "max_speed_deg": max_speed_deg}),
-        }  # fmt: skip
+            **(
+                {"n": n}
+                if mode == "uniform"
+                else {"trajectories": trajectories, "frames": frames, "fps": fps, "max_speed_deg": max_speed_deg}
+            ),
+        }
         robot = Path(spec.robots[0].urdf).stem if scene == "urdf" else "kuka_iiwa"
         if len(spec.robots) > 1:
             robot = f"{len(spec.robots)}x {robot}"
@@ -226,18 +258,32 @@ def generate(
         try:
             results = pool.imap(_render_chunk, chunks) if pool else (_render_all(renderer, c) for c in chunks)
             with (
-                StoreWriter(out, joint_names=renderer.joint_names, image_size=size, robot=robot, source=source,
-                            fps=0.0 if mode == "uniform" else fps, masks=True, depth=depth,
-                            camera_intrinsics=renderer.intrinsics(), camera_extrinsics=renderer.extrinsics()) as writer,
+                StoreWriter(
+                    out,
+                    joint_names=renderer.joint_names,
+                    image_size=size,
+                    robot=robot,
+                    source=source,
+                    fps=0.0 if mode == "uniform" else fps,
+                    masks=True,
+                    depth=depth,
+                    camera_intrinsics=renderer.intrinsics(),
+                    camera_extrinsics=renderer.extrinsics(),
+                ) as writer,
                 tqdm(total=len(states), unit="frame", desc=f"render {scene} {mode}", disable=not progress) as bar,
-            ):  # fmt: skip
+            ):
                 start = 0
                 extent = RobotExtent()
                 for chunk, (rgb, masks, dep) in zip(chunks, results):
                     extent.add(masks)
                     stop = start + len(chunk)
-                    batch = {"images": rgb, "states": chunk.astype(np.float32), "trajectory": trajectory[start:stop],
-                             "time": time[start:stop], "masks": masks}  # fmt: skip
+                    batch = {
+                        "images": rgb,
+                        "states": chunk.astype(np.float32),
+                        "trajectory": trajectory[start:stop],
+                        "time": time[start:stop],
+                        "masks": masks,
+                    }
                     if depth:
                         batch["depth"] = dep
                     writer.append(**batch)

@@ -75,18 +75,21 @@ class StoreWriter:
         # No time stamps in the file, so that the same input gives the same bytes.
         opts = {"track_times": False}
         self._data = {
-            "images": f.create_dataset("images", (0, S, S, 3), np.uint8, maxshape=(None, S, S, 3),
-                                       chunks=(1, S, S, 3), **FRAMES, **opts),
+            "images": f.create_dataset(
+                "images", (0, S, S, 3), np.uint8, maxshape=(None, S, S, 3), chunks=(1, S, S, 3), **FRAMES, **opts
+            ),
             "states": f.create_dataset("states", (0, n), np.float32, maxshape=(None, n), chunks=(4096, n), **opts),
             "trajectory": f.create_dataset("trajectory", (0,), np.int64, maxshape=(None,), chunks=(4096,), **opts),
             "time": f.create_dataset("time", (0,), np.float64, maxshape=(None,), chunks=(4096,), **opts),
-        }  # fmt: skip
+        }
         if masks:
-            self._data["masks"] = f.create_dataset("masks", (0, S, S), np.uint8, maxshape=(None, S, S),
-                                                   chunks=(1, S, S), **FRAMES, **opts)  # fmt: skip
+            self._data["masks"] = f.create_dataset(
+                "masks", (0, S, S), np.uint8, maxshape=(None, S, S), chunks=(1, S, S), **FRAMES, **opts
+            )
         if depth:
-            self._data["depth"] = f.create_dataset("depth", (0, S, S), np.float32, maxshape=(None, S, S),
-                                                   chunks=(1, S, S), **FRAMES, **opts)  # fmt: skip
+            self._data["depth"] = f.create_dataset(
+                "depth", (0, S, S), np.float32, maxshape=(None, S, S), chunks=(1, S, S), **FRAMES, **opts
+            )
         self._opts = opts
         self._n = 0
 
@@ -151,7 +154,9 @@ def _open_h5(path: str | os.PathLike) -> h5py.File:
         raise ValueError(f"dataset {str(path)!r} is not a perceptcore store: it {what}")
     if int(version) > SCHEMA_VERSION:
         f.close()
-        raise ValueError(f"dataset {str(path)!r} has schema version {int(version)}; this perceptcore reads up to {SCHEMA_VERSION}")
+        raise ValueError(
+            f"dataset {str(path)!r} has schema version {int(version)}; this perceptcore reads up to {SCHEMA_VERSION}"
+        )
     problem = _layout_problem(f)
     if problem:
         f.close()
@@ -179,19 +184,28 @@ def _layout_problem(f: h5py.File) -> str | None:
         return f"joint_names must name at least one joint and image_size be [H, W], got {names} and {size}"
     images, states, trajectory, times = (f[name] for name in REQUIRED)
     N = len(states)
-    expected = {"images": (images, "u", (N, *size, 3)), "states": (states, "f", (N, len(names))),
-                "trajectory": (trajectory, "iu", (N,)), "time": (times, "f", (N,))}  # fmt: skip
+    expected = {
+        "images": (images, "u", (N, *size, 3)),
+        "states": (states, "f", (N, len(names))),
+        "trajectory": (trajectory, "iu", (N,)),
+        "time": (times, "f", (N,)),
+    }
     for name, (ds, kinds, shape) in expected.items():
         if not isinstance(ds, h5py.Dataset) or ds.dtype.kind not in kinds or ds.shape != shape:
             got = f"{ds.dtype} {list(ds.shape)}" if isinstance(ds, h5py.Dataset) else "a group"
-            return f"{name} must be {'uint8' if name == 'images' else 'float' if 'f' in kinds else 'integer'} {list(shape)}, got {got}"  # fmt: skip
+            return f"{name} must be {'uint8' if name == 'images' else 'float' if 'f' in kinds else 'integer'} {list(shape)}, got {got}"
     if images.dtype != np.uint8:
         return f"images must be uint8, got {images.dtype}"
     if N == 0:
         return "it has no frames"
-    for name, ds in (f["splits"].items() if "splits" in f else []):
+    for name, ds in f["splits"].items() if "splits" in f else []:
         rows = ds[()] if isinstance(ds, h5py.Dataset) else None
-        if rows is None or rows.ndim != 1 or rows.dtype.kind not in "iu" or (len(rows) and (rows.min() < 0 or rows.max() >= N)):
+        if (
+            rows is None
+            or rows.ndim != 1
+            or rows.dtype.kind not in "iu"
+            or (len(rows) and (rows.min() < 0 or rows.max() >= N))
+        ):
             return f"split {name!r} must hold frame indices in [0, {N})"
     return None
 

@@ -31,7 +31,9 @@ def read_joint_csv(path: str | os.PathLike, time_column: str, joints: list[str])
     return data[:, 0], data[:, 1:]
 
 
-def read_video(path: str | os.PathLike, size: int, fps: float | None, progress: bool = True) -> tuple[np.ndarray, float]:
+def read_video(
+    path: str | os.PathLike, size: int, fps: float | None, progress: bool = True
+) -> tuple[np.ndarray, float]:
     """All frames of a video as RGB uint8 [m, size, size, 3] (centre-cropped, resized), and its fps."""
     name = str(path)
     if not Path(path).is_file():
@@ -61,10 +63,22 @@ def read_video(path: str | os.PathLike, size: int, fps: float | None, progress: 
     return np.stack(frames), fps
 
 
-def import_video(video: str | os.PathLike, csv_path: str | os.PathLike, out: str | os.PathLike, *, joints: list[str],
-                 size: int = 64, time_column: str = "time", video_start: float = 0.0, fps: float | None = None,
-                 max_gap: float = 0.1, splits: str = DEFAULT_SPLITS, seed: int = 0, robot: str = "unknown",
-                 progress: bool = True) -> Path:  # fmt: skip
+def import_video(
+    video: str | os.PathLike,
+    csv_path: str | os.PathLike,
+    out: str | os.PathLike,
+    *,
+    joints: list[str],
+    size: int = 64,
+    time_column: str = "time",
+    video_start: float = 0.0,
+    fps: float | None = None,
+    max_gap: float = 0.1,
+    splits: str = DEFAULT_SPLITS,
+    seed: int = 0,
+    robot: str = "unknown",
+    progress: bool = True,
+) -> Path:
     """Imports a video and its joint log into the store at ``out`` (see the module docstring)."""
     if not joints:
         raise ValueError("--joints names no joint")
@@ -75,12 +89,31 @@ def import_video(video: str | os.PathLike, csv_path: str | os.PathLike, out: str
     times = video_start + np.arange(len(images)) / fps
     pairing = pair_with_joints(times, joint_times, positions, max_gap)
     if not pairing.keep.any():
-        raise ValueError(f"no frame of {str(video)!r} (times {times[0]:.3f} to {times[-1]:.3f} s) lies within "
-                         f"--max-gap of the joint log's times ({joint_times[0]:.3f} to {joint_times[-1]:.3f} s)")  # fmt: skip
+        raise ValueError(
+            f"no frame of {str(video)!r} (times {times[0]:.3f} to {times[-1]:.3f} s) lies within "
+            f"--max-gap of the joint log's times ({joint_times[0]:.3f} to {joint_times[-1]:.3f} s)"
+        )
     source = {
-        "importer": "perceptcore data import-video", "perceptcore": version("perceptcore"),
-        "video": str(video), "csv": str(csv_path), "joints": joints, "size": size, "time_column": time_column,
-        "video_start": video_start, "fps": fps, "max_gap": max_gap, "splits": splits, "seed": seed,
-    }  # fmt: skip
-    return store_recordings(out, [Recording(str(video), images, times, pairing)], joint_names=joints, size=size,
-                            robot=robot, source=source, splits=splits, seed=seed)  # fmt: skip
+        "importer": "perceptcore data import-video",
+        "perceptcore": version("perceptcore"),
+        "video": str(video),
+        "csv": str(csv_path),
+        "joints": joints,
+        "size": size,
+        "time_column": time_column,
+        "video_start": video_start,
+        "fps": fps,
+        "max_gap": max_gap,
+        "splits": splits,
+        "seed": seed,
+    }
+    return store_recordings(
+        out,
+        [Recording(str(video), images, times, pairing)],
+        joint_names=joints,
+        size=size,
+        robot=robot,
+        source=source,
+        splits=splits,
+        seed=seed,
+    )

@@ -17,8 +17,9 @@ import numpy as np
 from .scenes import Renderer
 
 
-def occlusion_truth(renderer: Renderer, x1: np.ndarray, x2: np.ndarray,
-                    tolerance: float = 0.03) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+def occlusion_truth(
+    renderer: Renderer, x1: np.ndarray, x2: np.ndarray, tolerance: float = 0.03
+) -> tuple[np.ndarray, np.ndarray]:
     """(robot bool [S, S]: the robot's pixels in o1, occluded bool [S, S]: those hidden in o2)."""
     robot, occluded, _ = carry(renderer, x1, x2, tolerance)
     return robot, occluded
@@ -30,8 +31,9 @@ def true_flow(renderer: Renderer, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
     return carry(renderer, x1, x2)[2]
 
 
-def carry(renderer: Renderer, x1: np.ndarray, x2: np.ndarray,
-          tolerance: float = 0.03) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+def carry(
+    renderer: Renderer, x1: np.ndarray, x2: np.ndarray, tolerance: float = 0.03
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(robot, occluded, flow): :func:`occlusion_truth` and :func:`true_flow` from one carrying
     of o1's robot pixels to x2."""
     body1, link1, depth1 = renderer.surface(x1)

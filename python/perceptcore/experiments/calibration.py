@@ -35,14 +35,16 @@ def forward_residuals(model, split: Split, batch_size: int = 64) -> torch.Tensor
     return torch.cat(out)
 
 
-def calibrate_pixel_noise(model, noise: PixelNoise, split: Split, rows: torch.Tensor, blur: float,
-                          progress: bool = True) -> dict:  # fmt: skip
+def calibrate_pixel_noise(
+    model, noise: PixelNoise, split: Split, rows: torch.Tensor, blur: float, progress: bool = True
+) -> dict:
     """The scale ``alpha`` that makes ``noise`` consistent on ``rows`` of a split (see
     :func:`perceptcore.tracking.image_steps`) and the image-only steps' RMS per joint, degrees."""
     observed = gaussian_blur(split.targets(rows, torch.device("cpu")), blur).flatten(1)
-    linear = [linearize(model, split.states[i].double(), blur)
-              for i in tqdm(rows.tolist(), desc="calibrate pixel noise", unit="frame", leave=False,
-                            disable=not progress)]  # fmt: skip
+    linear = [
+        linearize(model, split.states[i].double(), blur)
+        for i in tqdm(rows.tolist(), desc="calibrate pixel noise", unit="frame", leave=False, disable=not progress)
+    ]
     steps, sizes = image_steps([J for _, J in linear], [z - g for z, (g, _) in zip(observed, linear)], noise)
     return {"alpha": float(sizes.mean()) / model.dof, "truth_step_rms_deg": rmse_deg(steps.numpy(), 0.0)}
 
@@ -52,8 +54,9 @@ def held_out(val: Split) -> torch.Tensor:
     return torch.arange(len(val)) % CALIBRATION_EVERY == CALIBRATION_EVERY - 1
 
 
-def pixel_noise(model, val: Split, rank: int, blurs: tuple[float, ...] = (0.0,), calibrate: bool = True,
-                progress: bool = True) -> list[tuple[PixelNoise, dict]]:  # fmt: skip
+def pixel_noise(
+    model, val: Split, rank: int, blurs: tuple[float, ...] = (0.0,), calibrate: bool = True, progress: bool = True
+) -> list[tuple[PixelNoise, dict]]:
     """For each blur (pixels), the pixel noise fitted on val residuals (scaled by its ``alpha``
     where ``calibrate``) and the calibration's figures."""
     calibration_rows = held_out(val)

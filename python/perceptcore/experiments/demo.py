@@ -64,7 +64,9 @@ class DemoOptions:
             if not (math.isfinite(minutes) and minutes > 0):
                 raise ValueError(f"--minutes must be a finite number > 0, got {minutes}")
         if self.workers < 1 or not 1 <= self.supersample <= 8:
-            raise ValueError(f"--workers must be >= 1 and supersample in [1, 8], got {self.workers}, {self.supersample}")
+            raise ValueError(
+                f"--workers must be >= 1 and supersample in [1, 8], got {self.workers}, {self.supersample}"
+            )
 
 
 def plan_path(renderer: Renderer, start: np.ndarray, goal: np.ndarray, fps: float, max_speed: float) -> np.ndarray:
@@ -76,10 +78,23 @@ def plan_path(renderer: Renderer, start: np.ndarray, goal: np.ndarray, fps: floa
     return None if any(renderer.in_collision(state) for state in path) else path
 
 
-OUTPUTS = ["data/demo_arm4.h5", "data/demo_unseen.h5", "runs/demo_1nnflow", "runs/demo_inverse", "demo_eval",
-           "demo_eval_inverse", "demo_robot.pcm", "demo_unseen.mp4", "demo_unseen_truth.csv", "demo_track",
-           "demo_prediction.mp4", "demo_prediction.gif", "demo_prediction_strip.png", "demo_camera_image.png",
-           "report.md"]  # fmt: skip
+OUTPUTS = [
+    "data/demo_arm4.h5",
+    "data/demo_unseen.h5",
+    "runs/demo_1nnflow",
+    "runs/demo_inverse",
+    "demo_eval",
+    "demo_eval_inverse",
+    "demo_robot.pcm",
+    "demo_unseen.mp4",
+    "demo_unseen_truth.csv",
+    "demo_track",
+    "demo_prediction.mp4",
+    "demo_prediction.gif",
+    "demo_prediction_strip.png",
+    "demo_camera_image.png",
+    "report.md",
+]
 
 
 def run_demo(output: str | os.PathLike, options: DemoOptions | None = None, force: bool = False) -> dict:
@@ -96,13 +111,32 @@ def run_demo(output: str | os.PathLike, options: DemoOptions | None = None, forc
         seconds[name] = time.monotonic() - started
 
     t = time.monotonic()
-    data = sim.generate(out / "data" / "demo_arm4.h5", scene="arm4", mode="uniform", n=opts.frames, size=opts.size,
-                        seed=opts.seed, workers=opts.workers, progress=opts.progress, supersample=opts.supersample,
-                        splits="reference=0.4,train=0.5,val=0.05,test=0.05")  # fmt: skip
-    unseen = sim.generate(out / "data" / "demo_unseen.h5", scene="arm4", mode="smooth", trajectories=1,
-                          frames=opts.track_frames, size=4 * opts.size, seed=opts.seed + 1, workers=opts.workers,
-                          progress=opts.progress, splits="test=1.0", max_speed_deg=opts.max_speed_deg,
-                          fps=opts.fps)  # fmt: skip
+    data = sim.generate(
+        out / "data" / "demo_arm4.h5",
+        scene="arm4",
+        mode="uniform",
+        n=opts.frames,
+        size=opts.size,
+        seed=opts.seed,
+        workers=opts.workers,
+        progress=opts.progress,
+        supersample=opts.supersample,
+        splits="reference=0.4,train=0.5,val=0.05,test=0.05",
+    )
+    unseen = sim.generate(
+        out / "data" / "demo_unseen.h5",
+        scene="arm4",
+        mode="smooth",
+        trajectories=1,
+        frames=opts.track_frames,
+        size=4 * opts.size,
+        seed=opts.seed + 1,
+        workers=opts.workers,
+        progress=opts.progress,
+        splits="test=1.0",
+        max_speed_deg=opts.max_speed_deg,
+        fps=opts.fps,
+    )
     video, truth_csv = _unseen_video(out, unseen, opts.fps)
     stage("render datasets", t)
 
@@ -113,8 +147,9 @@ def run_demo(output: str | os.PathLike, options: DemoOptions | None = None, forc
     stage("train 1-NN-FLOW", t)
     t = time.monotonic()
     inverse_run = out / "runs" / "demo_inverse"
-    train = TrainOptions(minutes=opts.inverse_minutes, batch_size=64, seed=opts.seed, device="cpu",
-                         progress=opts.progress)  # fmt: skip
+    train = TrainOptions(
+        minutes=opts.inverse_minutes, batch_size=64, seed=opts.seed, device="cpu", progress=opts.progress
+    )
     train_inverse(inverse_run, data=data, options=train)
     stage("train inverse CNN", t)
 
@@ -136,9 +171,17 @@ def run_demo(output: str | os.PathLike, options: DemoOptions | None = None, forc
     tracking = track(out / "demo_robot.pcm", video, out / "demo_track", truth_csv=truth_csv, progress=opts.progress)
     stage("track an unseen video (hybrid)", t)
 
-    results = {"seconds": seconds, "forward": forward_table["rows"][0], "inverse_rmse_deg": inverse_table["rmse_deg"],
-               "joint_names": model.joint_names, "image_size": model.image_size, "loop": loop, "tracking": tracking,
-               "estimates": _estimate_rows(out / "demo_track" / "estimates.csv"), "output": str(out)}  # fmt: skip
+    results = {
+        "seconds": seconds,
+        "forward": forward_table["rows"][0],
+        "inverse_rmse_deg": inverse_table["rmse_deg"],
+        "joint_names": model.joint_names,
+        "image_size": model.image_size,
+        "loop": loop,
+        "tracking": tracking,
+        "estimates": _estimate_rows(out / "demo_track" / "estimates.csv"),
+        "output": str(out),
+    }
     with atomic_output(out / "report.md") as tmp:
         tmp.write_text(report_markdown(results))
     return results
@@ -173,7 +216,9 @@ def _figure1_loop(out: Path, forward, inverse, opts: DemoOptions) -> dict:
         estimate = np.clip(estimate, renderer.low, renderer.high)
         path = None
         while path is None:
-            path = plan_path(renderer, estimate, sim.free_state(renderer, rng), opts.fps, math.radians(opts.max_speed_deg))
+            path = plan_path(
+                renderer, estimate, sim.free_state(renderer, rng), opts.fps, math.radians(opts.max_speed_deg)
+            )
         truth = np.stack([renderer.render(state)[0] for state in path])
     finally:
         renderer.close()
@@ -186,14 +231,21 @@ def _figure1_loop(out: Path, forward, inverse, opts: DemoOptions) -> dict:
     write_mp4(out / "demo_prediction.mp4", frames, opts.fps)
     write_gif(out / "demo_prediction.gif", frames, opts.fps)
     shown = np.unique(np.linspace(0, len(path) - 1, 8).round().astype(np.int64))
-    strip = labelled_grid([("simulator", truth[shown]), ("1-NN-FLOW", to_uint8(predicted[shown]))],
-                          scale=max(1, 128 // opts.size))  # fmt: skip
+    strip = labelled_grid(
+        [("simulator", truth[shown]), ("1-NN-FLOW", to_uint8(predicted[shown]))], scale=max(1, 128 // opts.size)
+    )
     write_png(out / "demo_prediction_strip.png", strip)
     write_png(out / "demo_camera_image.png", image)
-    return {"true_state_deg": np.degrees(current).tolist(), "estimate_deg": np.degrees(estimate).tolist(),
-            "estimate_error_deg": np.degrees(np.abs(estimate - current)).tolist(), "path_frames": len(path),
-            "goal_deg": np.degrees(path[-1]).tolist(), "prediction_mean_l1": float(l1.mean()),
-            "prediction_rms": float(rms.mean()), "predict_fps": predict_fps}  # fmt: skip
+    return {
+        "true_state_deg": np.degrees(current).tolist(),
+        "estimate_deg": np.degrees(estimate).tolist(),
+        "estimate_error_deg": np.degrees(np.abs(estimate - current)).tolist(),
+        "path_frames": len(path),
+        "goal_deg": np.degrees(path[-1]).tolist(),
+        "prediction_mean_l1": float(l1.mean()),
+        "prediction_rms": float(rms.mean()),
+        "predict_fps": predict_fps,
+    }
 
 
 def report_markdown(r: dict) -> str:
@@ -203,34 +255,49 @@ def report_markdown(r: dict) -> str:
         return ", ".join(f"{v:.1f}°" for v in values)
 
     lines = [
-        "# perceptcore demo", "",
+        "# perceptcore demo",
+        "",
         "The paper's Fig. 1 loop: the camera image of an unseen state, the inverse model's estimate of it, a "
         "joint-space path planned from the estimate to a goal, and the video the 1-NN-FLOW forward model predicts "
-        "along it, beside what the simulator renders there (left: simulator, right: prediction).", "",
-        "![prediction](demo_prediction_strip.png)", "",
-        "Video: [demo_prediction.mp4](demo_prediction.mp4), [demo_prediction.gif](demo_prediction.gif).", "",
+        "along it, beside what the simulator renders there (left: simulator, right: prediction).",
+        "",
+        "![prediction](demo_prediction_strip.png)",
+        "",
+        "Video: [demo_prediction.mp4](demo_prediction.mp4), [demo_prediction.gif](demo_prediction.gif).",
+        "",
         f"- true state: {degrees(loop['true_state_deg'])}",
         f"- inverse-model estimate: {degrees(loop['estimate_deg'])} (error {degrees(loop['estimate_error_deg'])})",
         f"- planned path: {loop['path_frames']} frames to {degrees(loop['goal_deg'])}",
         f"- predicted video against the simulator: mean L1 {loop['prediction_mean_l1']:.4f}, RMS "
-        f"{loop['prediction_rms']:.4f} (pixels in [0, 1]); {loop['predict_fps']:.0f} frames/s", "",
-        "## Models on the test split", "",
+        f"{loop['prediction_rms']:.4f} (pixels in [0, 1]); {loop['predict_fps']:.0f} frames/s",
+        "",
+        "## Models on the test split",
+        "",
         f"1-NN-FLOW: mean L1 {r['forward']['mean_l1']:.5f}, RMS {r['forward']['rms']:.4f} "
-        f"({r['forward']['frames']} frames, {r['forward']['epochs']} epochs).", "",
-        "![forward model](demo_eval/grid.png)", "",
-        "| inverse RMSE | " + " | ".join(names) + " |", "|---|" + "---:|" * len(names),
-        "| degrees | " + " | ".join(f"{v:.2f}" for v in r["inverse_rmse_deg"]) + " |", "",
-        "## Tracking an unseen video", "",
+        f"({r['forward']['frames']} frames, {r['forward']['epochs']} epochs).",
+        "",
+        "![forward model](demo_eval/grid.png)",
+        "",
+        "| inverse RMSE | " + " | ".join(names) + " |",
+        "|---|" + "---:|" * len(names),
+        "| degrees | " + " | ".join(f"{v:.2f}" for v in r["inverse_rmse_deg"]) + " |",
+        "",
+        "## Tracking an unseen video",
+        "",
         f"`perceptcore track demo_robot.pcm demo_unseen.mp4 --truth demo_unseen_truth.csv -o demo_track`: the "
         f"hybrid tracker on a {tr['frames']}-frame video rendered at {4 * r['image_size']} px, each frame cropped "
-        f"and resized to the model's {r['image_size']} px. Shaded: ±2σ of the posterior; red: the truth.", "",
-        "![tracking](demo_track/tracking.png)", "",
+        f"and resized to the model's {r['image_size']} px. Shaded: ±2σ of the posterior; red: the truth.",
+        "",
+        "![tracking](demo_track/tracking.png)",
+        "",
         f"RMSE per joint: {degrees(tr['rmse_deg'].values())} (mean {tr['rmse_mean_deg']:.2f}°), "
         f"{tr['fps']:.0f} frames/s, {tr['reinitialisations']['count']} re-initialisations. "
         "Video: [demo_track/overlay.mp4](demo_track/overlay.mp4) (frame, the forward model's image at the "
-        "estimate, the residual).", "",
-        "| frame | time (s) | " + " | ".join(names) + " |", "|---:|---:|" + "---:|" * len(names),
-    ]  # fmt: skip
+        "estimate, the residual).",
+        "",
+        "| frame | time (s) | " + " | ".join(names) + " |",
+        "|---:|---:|" + "---:|" * len(names),
+    ]
     n = len(names)
     for row in r["estimates"]:
         cells = [f"{math.degrees(m):.1f}° ± {math.degrees(s):.1f}°" for m, s in zip(row[2 : 2 + n], row[2 + n :])]
@@ -238,6 +305,8 @@ def report_markdown(r: dict) -> str:
     lines += ["", "## Time per stage", "", "| stage | seconds |", "|---|---:|"]
     lines += [f"| {name} | {s:.0f} |" for name, s in r["seconds"].items()]
     lines.append(f"| total | {sum(r['seconds'].values()):.0f} |")
-    lines += ["", "These models trained for minutes; `bench/forward_quality.py` trains each for 30 minutes "
-              "(docs/results.md)."]  # fmt: skip
+    lines += [
+        "",
+        "These models trained for minutes; `bench/forward_quality.py` trains each for 30 minutes (docs/results.md).",
+    ]
     return "\n".join(lines) + "\n"

@@ -28,9 +28,18 @@ def image_errors(predicted: torch.Tensor, truth: torch.Tensor) -> tuple[torch.Te
     return diff.abs().mean(1), diff.pow(2).mean(1).sqrt()
 
 
-def evaluate_forward(runs: list[str | os.PathLike], data: str | os.PathLike, out_dir: str | os.PathLike, *,
-                     split: str = "test", references: str | os.PathLike | None = None, columns: int = 8,
-                     batch_size: int = 64, device: str = "auto", progress: bool = True) -> dict:  # fmt: skip
+def evaluate_forward(
+    runs: list[str | os.PathLike],
+    data: str | os.PathLike,
+    out_dir: str | os.PathLike,
+    *,
+    split: str = "test",
+    references: str | os.PathLike | None = None,
+    columns: int = 8,
+    batch_size: int = 64,
+    device: str = "auto",
+    progress: bool = True,
+) -> dict:
     """Evaluates each run on ``split`` of ``data``; writes table.md, table.json and grid.png to
     ``out_dir`` and returns the table."""
     if not runs:
@@ -47,19 +56,30 @@ def evaluate_forward(runs: list[str | os.PathLike], data: str | os.PathLike, out
     for run in runs:
         model, config = load_model(run, data=references, device=dev)
         if model.dof != test.states.shape[1] or model.image_size != test.image_size[0]:
-            raise ValueError(f"run {str(run)!r} models {model.dof} joints at {model.image_size}px; "
-                             f"{str(data)!r} has {test.states.shape[1]} joints at {test.image_size[0]}px")  # fmt: skip
+            raise ValueError(
+                f"run {str(run)!r} models {model.dof} joints at {model.image_size}px; "
+                f"{str(data)!r} has {test.states.shape[1]} joints at {test.image_size[0]}px"
+            )
         l1, rms = [], []
-        for items in tqdm(torch.arange(len(test)).split(batch_size), desc=f"eval {config['name']}", unit="batch",
-                          disable=not progress):  # fmt: skip
+        for items in tqdm(
+            torch.arange(len(test)).split(batch_size), desc=f"eval {config['name']}", unit="batch", disable=not progress
+        ):
             predicted = model.predict(test.states[items], batch_size)
             target = truth[items].permute(0, 3, 1, 2).float() / 255
             a, b = image_errors(predicted, target)
             l1.append(a)
             rms.append(b)
         l1, rms = torch.cat(l1), torch.cat(rms)
-        rows.append({"model": config["name"], "run": str(run), "mean_l1": float(l1.mean()), "rms": float(rms.mean()),
-                     "frames": len(test), "epochs": config.get("epoch", 0)})  # fmt: skip
+        rows.append(
+            {
+                "model": config["name"],
+                "run": str(run),
+                "mean_l1": float(l1.mean()),
+                "rms": float(rms.mean()),
+                "frames": len(test),
+                "epochs": config.get("epoch", 0),
+            }
+        )
         grid_rows.append((config["name"], to_uint8(model.predict(test.states[shown]))))
     table = {"data": str(data), "split": split, "metrics": __doc__.split("Metrics, ")[1].strip(), "rows": rows}
     with results_folder(out) as folder:
@@ -70,7 +90,12 @@ def evaluate_forward(runs: list[str | os.PathLike], data: str | os.PathLike, out
 
 def table_markdown(table: dict) -> str:
     name = Path(table["data"]).stem
-    lines = [f"RGB prediction error on {name} ({table['split']} split, {table['rows'][0]['frames']} frames; "
-             "pixels in [0, 1])", "", f"| Model | {name} mean L1 | {name} RMS |", "|---|---:|---:|"]  # fmt: skip
+    lines = [
+        f"RGB prediction error on {name} ({table['split']} split, {table['rows'][0]['frames']} frames; "
+        "pixels in [0, 1])",
+        "",
+        f"| Model | {name} mean L1 | {name} RMS |",
+        "|---|---:|---:|",
+    ]
     lines += [f"| {r['model']} | {r['mean_l1']:.5f} | {r['rms']:.4f} |" for r in table["rows"]]
     return "\n".join(lines) + "\n"

@@ -57,11 +57,24 @@ def run_tracker(tracker, images: torch.Tensor, dof: int, desc: str, progress: bo
     return out, len(estimates) / max(seconds, 1e-9), diverged
 
 
-def track_experiment(inverse_run: str | os.PathLike, forward_runs: list[str | os.PathLike], data: str | os.PathLike,
-                     output: str | os.PathLike, *, trajectories: list[int] | None = None,
-                     offsets: tuple[float, ...] = (10.0, 20.0), rank: int = 16, gamma: float = 1e-6, dt: float = 1.0,
-                     iterations: int = 1, blurs: tuple[float, ...] = (0.0,), bounded: bool = True,
-                     calibrate: bool = True, device: str = "cpu", progress: bool = True) -> dict:  # fmt: skip
+def track_experiment(
+    inverse_run: str | os.PathLike,
+    forward_runs: list[str | os.PathLike],
+    data: str | os.PathLike,
+    output: str | os.PathLike,
+    *,
+    trajectories: list[int] | None = None,
+    offsets: tuple[float, ...] = (10.0, 20.0),
+    rank: int = 16,
+    gamma: float = 1e-6,
+    dt: float = 1.0,
+    iterations: int = 1,
+    blurs: tuple[float, ...] = (0.0,),
+    bounded: bool = True,
+    calibrate: bool = True,
+    device: str = "cpu",
+    progress: bool = True,
+) -> dict:
     """Runs every tracker on every chosen trajectory of ``data``; writes ``results.md``,
     ``results.json`` and one Fig. 7-style PNG per trajectory, tracker and offset to ``output``.
     Each forward model's EKFs and hybrid run once per image blur in ``blurs`` (pixels; 0: none);
@@ -78,8 +91,10 @@ def track_experiment(inverse_run: str | os.PathLike, forward_runs: list[str | os
     for run in forward_runs:
         model, config = load_model(run, device=dev)
         if model.dof != inverse.dof or model.image_size != inverse.image_size:
-            raise ValueError(f"forward run {str(run)!r} ({model.dof} joints, {model.image_size}px) does not match the "
-                             f"inverse model ({inverse.dof} joints, {inverse.image_size}px)")  # fmt: skip
+            raise ValueError(
+                f"forward run {str(run)!r} ({model.dof} joints, {model.image_size}px) does not match the "
+                f"inverse model ({inverse.dof} joints, {inverse.image_size}px)"
+            )
         model.measurement_function(torch.zeros(model.dof, device=dev))  # 1-NN fails here, before any work
         val = Split(config["data"], "val", NOISE_FRAMES)
         seen = open_dataset(config["data"], split="train").states.double()
@@ -90,8 +105,10 @@ def track_experiment(inverse_run: str | os.PathLike, forward_runs: list[str | os
             forwards.append((name, model, noise, blur, bounds))
     store = open_dataset(data)
     if store.states.shape[1] != inverse.dof or store.image_size[0] != inverse.image_size:
-        raise ValueError(f"{str(data)!r} has {store.states.shape[1]} joints and {store.image_size[0]}px images; the "
-                         f"models take {inverse.dof} joints and {inverse.image_size}px")  # fmt: skip
+        raise ValueError(
+            f"{str(data)!r} has {store.states.shape[1]} joints and {store.image_size[0]}px images; the "
+            f"models take {inverse.dof} joints and {inverse.image_size}px"
+        )
     available = sorted(set(store.trajectory.tolist()))
     chosen = trajectories if trajectories else available
     missing = sorted(set(chosen) - set(available))
@@ -111,31 +128,67 @@ def track_experiment(inverse_run: str | os.PathLike, forward_runs: list[str | os
                 for offset in offsets:
                     x0 = torch.as_tensor(truth[0]) + math.radians(offset)
                     P0 = math.radians(offset) ** 2 * torch.eye(len(x0), dtype=torch.float64)
-                    ekf = ForwardEKF(model, noise, x0, P0, dt=dt, gamma=gamma, iterations=iterations, blur=blur,
-                                     bounds=bounds)  # fmt: skip
+                    ekf = ForwardEKF(
+                        model, noise, x0, P0, dt=dt, gamma=gamma, iterations=iterations, blur=blur, bounds=bounds
+                    )
                     trackers.append((f"{filter_name}({name})", offset, ekf))
-                hybrid = HybridTracker(inverse, model, noise, inverse_noise, dt=dt, gamma=gamma, iterations=iterations,
-                                       blur=blur, bounds=bounds)  # fmt: skip
+                hybrid = HybridTracker(
+                    inverse,
+                    model,
+                    noise,
+                    inverse_noise,
+                    dt=dt,
+                    gamma=gamma,
+                    iterations=iterations,
+                    blur=blur,
+                    bounds=bounds,
+                )
                 trackers.append((f"HYBRID{'' if iterations == 1 else iterations}({name})", None, hybrid))
             for name, offset, tracker in trackers:
                 label = name + (f" +{offset:g}°" if offset is not None else "")
-                estimates, fps, diverged = run_tracker(tracker, images, len(names), f"trajectory {traj} {label}",
-                                                       progress)  # fmt: skip
+                estimates, fps, diverged = run_tracker(
+                    tracker, images, len(names), f"trajectory {traj} {label}", progress
+                )
                 half = len(truth) // 2
-                result = {"trajectory": int(traj), "tracker": name, "offset_deg": offset, "label": label,
-                          "frames": len(truth), "fps": fps, "diverged": diverged,
-                          "rmse_deg": rmse_deg(estimates, truth), "second_half_rmse_deg": rmse_deg(estimates[half:], truth[half:])}  # fmt: skip
+                result = {
+                    "trajectory": int(traj),
+                    "tracker": name,
+                    "offset_deg": offset,
+                    "label": label,
+                    "frames": len(truth),
+                    "fps": fps,
+                    "diverged": diverged,
+                    "rmse_deg": rmse_deg(estimates, truth),
+                    "second_half_rmse_deg": rmse_deg(estimates[half:], truth[half:]),
+                }
                 slug = label.replace(", blur ", "_blur").replace("(", "_").replace(")", "").replace(" +", "_")
                 # The label holds a run config's model name: only these characters may reach a file name.
                 slug = re.sub(r"[^a-z0-9_.]+", "", slug.replace("°", "deg").lower())
-                plot_tracking(out / f"trajectory{traj}_{slug}.png", estimates, names, f"{label}, trajectory {traj}",
-                              truth=truth, rmse_deg=result["rmse_deg"])  # fmt: skip
+                plot_tracking(
+                    out / f"trajectory{traj}_{slug}.png",
+                    estimates,
+                    names,
+                    f"{label}, trajectory {traj}",
+                    truth=truth,
+                    rmse_deg=result["rmse_deg"],
+                )
                 runs.append(result)
-        results = {"data": str(data), "inverse": str(inverse_run), "forward": [str(r) for r in forward_runs],
-                   "offsets_deg": list(offsets), "noise_rank": rank, "gamma": gamma, "dt": dt, "iterations": iterations,
-                   "blur_px": list(blurs), "bounded": bounded, "noise_calibration": calibration,
-                   "joint_names": names,
-                   "runs": runs, "summary": summarize(runs)}  # fmt: skip
+        results = {
+            "data": str(data),
+            "inverse": str(inverse_run),
+            "forward": [str(r) for r in forward_runs],
+            "offsets_deg": list(offsets),
+            "noise_rank": rank,
+            "gamma": gamma,
+            "dt": dt,
+            "iterations": iterations,
+            "blur_px": list(blurs),
+            "bounded": bounded,
+            "noise_calibration": calibration,
+            "joint_names": names,
+            "runs": runs,
+            "summary": summarize(runs),
+        }
         write_results(out, "results", results, results_markdown(results))
     return results
 
@@ -145,10 +198,16 @@ def summarize(runs: list[dict]) -> list[dict]:
     summary = []
     for label in dict.fromkeys(r["label"] for r in runs):
         mine = [r for r in runs if r["label"] == label]
-        summary.append({"label": label, "trajectories": len(mine), "diverged": sum(r["diverged"] for r in mine),
-                        "rmse_deg": np.mean([r["rmse_deg"] for r in mine], axis=0).tolist(),
-                        "second_half_rmse_deg": np.mean([r["second_half_rmse_deg"] for r in mine], axis=0).tolist(),
-                        "fps": float(np.mean([r["fps"] for r in mine]))})  # fmt: skip
+        summary.append(
+            {
+                "label": label,
+                "trajectories": len(mine),
+                "diverged": sum(r["diverged"] for r in mine),
+                "rmse_deg": np.mean([r["rmse_deg"] for r in mine], axis=0).tolist(),
+                "second_half_rmse_deg": np.mean([r["second_half_rmse_deg"] for r in mine], axis=0).tolist(),
+                "fps": float(np.mean([r["fps"] for r in mine])),
+            }
+        )
     return summary
 
 
@@ -159,17 +218,27 @@ def results_markdown(results: dict) -> str:
     def fmt(values):
         return " | ".join("diverged" if not np.isfinite(v) else f"{v:.2f}" for v in values)
 
-    lines = [f"Tracking RMSE per joint (degrees) on {Path(results['data']).name}, mean over "
-             f"{results['summary'][0]['trajectories']} trajectories: all frames, then the second half", "",
-             "| Tracker | " + " | ".join(names) + " | " + " | ".join(f"{j} (2nd half)" for j in names) + " | frames/s |",
-             "|---|" + "---:|" * (2 * n + 1)]  # fmt: skip
+    lines = [
+        f"Tracking RMSE per joint (degrees) on {Path(results['data']).name}, mean over "
+        f"{results['summary'][0]['trajectories']} trajectories: all frames, then the second half",
+        "",
+        "| Tracker | " + " | ".join(names) + " | " + " | ".join(f"{j} (2nd half)" for j in names) + " | frames/s |",
+        "|---|" + "---:|" * (2 * n + 1),
+    ]
     for s in results["summary"]:
         lines.append(f"| {s['label']} | {fmt(s['rmse_deg'])} | {fmt(s['second_half_rmse_deg'])} | {s['fps']:.1f} |")
-    lines += ["", "Pixel noise on held-out val frames at their true states: alpha, the factor the residual fit "
-              "under-states R by (applied where calibrated), and the RMS of the image-only Gauss-Newton step from "
-              "the truth per joint (degrees): how far one image alone moves an estimate that starts at the truth", "",
-              "| Forward model | alpha | calibrated | " + " | ".join(names) + " |", "|---|---:|---|" + "---:|" * n]  # fmt: skip
+    lines += [
+        "",
+        "Pixel noise on held-out val frames at their true states: alpha, the factor the residual fit "
+        "under-states R by (applied where calibrated), and the RMS of the image-only Gauss-Newton step from "
+        "the truth per joint (degrees): how far one image alone moves an estimate that starts at the truth",
+        "",
+        "| Forward model | alpha | calibrated | " + " | ".join(names) + " |",
+        "|---|---:|---|" + "---:|" * n,
+    ]
     for c in results["noise_calibration"]:
-        lines.append(f"| {c['forward']} | {c['alpha']:.1f} | {'yes' if c['calibrated'] else 'no'} | "
-                     f"{fmt(c['truth_step_rms_deg'])} |")  # fmt: skip
+        lines.append(
+            f"| {c['forward']} | {c['alpha']:.1f} | {'yes' if c['calibrated'] else 'no'} | "
+            f"{fmt(c['truth_step_rms_deg'])} |"
+        )
     return "\n".join(lines) + "\n"

@@ -21,9 +21,9 @@ import torch
 
 from .._io import temporary_beside
 from ..data import open as open_dataset
+from ..modelfile import PerceptModel
 from ..models.checkpoint import load_model
 from ..models.forward import NearestNeighbor
-from ..modelfile import PerceptModel
 from .calibration import NOISE_FRAMES, inverse_covariance, pixel_noise, rmse_deg
 from .train_inverse import joint_errors
 from .training import Split, resolve_device
@@ -45,7 +45,10 @@ def process_noise(data: str | os.PathLike) -> tuple[float, str]:
         return MIN_GAMMA, f"the minimum {MIN_GAMMA:g}: the val split has no trajectories of 3 frames or more"
     measured = float(torch.cat(residuals).pow(2).mean())
     if measured < MIN_GAMMA:
-        return MIN_GAMMA, f"the minimum {MIN_GAMMA:g} (the val trajectories' constant-velocity residual: {measured:.3g})"
+        return (
+            MIN_GAMMA,
+            f"the minimum {MIN_GAMMA:g} (the val trajectories' constant-velocity residual: {measured:.3g})",
+        )
     return measured, f"the val trajectories' constant-velocity residual ({frames} frames)"
 
 
@@ -55,10 +58,17 @@ def _training_range(data: str, splits: tuple[str, ...]) -> tuple[np.ndarray, np.
     return states.min(0).values.numpy(), states.max(0).values.numpy()
 
 
-def export_model(output: str | os.PathLike, *, forward_run: str | os.PathLike | None = None,
-                 inverse_run: str | os.PathLike | None = None, data: str | os.PathLike | None = None,
-                 rank: int = 16, gamma: float | None = None, device: str = "cpu",
-                 progress: bool = True) -> PerceptModel:  # fmt: skip
+def export_model(
+    output: str | os.PathLike,
+    *,
+    forward_run: str | os.PathLike | None = None,
+    inverse_run: str | os.PathLike | None = None,
+    data: str | os.PathLike | None = None,
+    rank: int = 16,
+    gamma: float | None = None,
+    device: str = "cpu",
+    progress: bool = True,
+) -> PerceptModel:
     """Writes the model file ``output`` from a forward run, an inverse run or both; returns it."""
     if forward_run is None and inverse_run is None:
         raise ValueError("give --forward RUN, --inverse RUN or both")
@@ -74,28 +84,41 @@ def export_model(output: str | os.PathLike, *, forward_run: str | os.PathLike | 
     if forward_run is not None:
         forward, config = load_model(forward_run, kind="forward", data=data, device=dev)
         if isinstance(forward, NearestNeighbor):
-            raise ValueError(f"forward run {str(forward_run)!r} is 1-NN, which is piecewise constant in the state: "
-                             "a tracker cannot use it; export a k-NN-FLOW, DECONV or GAN run")  # fmt: skip
+            raise ValueError(
+                f"forward run {str(forward_run)!r} is 1-NN, which is piecewise constant in the state: "
+                "a tracker cannot use it; export a k-NN-FLOW, DECONV or GAN run"
+            )
         store = str(data or config["data"])
         noise, fit = pixel_noise(forward, Split(store, "val", NOISE_FRAMES), rank, progress=progress)[0]
         parts.update(forward=forward, forward_config=config["model"], pixel_noise=noise)
-        info["provenance"]["forward"] = {"run": str(Path(forward_run).resolve()), "name": config["name"],
-                                         "data": store, "epochs": config["epoch"], "seconds": config["seconds"]}  # fmt: skip
+        info["provenance"]["forward"] = {
+            "run": str(Path(forward_run).resolve()),
+            "name": config["name"],
+            "data": store,
+            "epochs": config["epoch"],
+            "seconds": config["seconds"],
+        }
         info["calibration"]["pixel_noise"] = {"rank": noise.rank, "sigma2": noise.sigma2, **fit}
         names, stores = config["joint_names"], [store]
         low, high = _training_range(store, ("train", "reference"))
     if inverse_run is not None:
         inverse, config = load_model(inverse_run, kind="inverse", device=dev)
         if forward_run is not None and (config["joint_names"] != names or inverse.image_size != forward.image_size):
-            raise ValueError(f"the inverse run {str(inverse_run)!r} ({', '.join(config['joint_names'])}; "
-                             f"{inverse.image_size}px) does not match the forward run ({', '.join(names)}; "
-                             f"{forward.image_size}px)")  # fmt: skip
+            raise ValueError(
+                f"the inverse run {str(inverse_run)!r} ({', '.join(config['joint_names'])}; "
+                f"{inverse.image_size}px) does not match the forward run ({', '.join(names)}; "
+                f"{forward.image_size}px)"
+            )
         store = str(data or config["data"])
         val = Split(store, "val", NOISE_FRAMES)
         covariance = inverse_covariance(inverse, val, dev)
         parts.update(inverse=inverse, inverse_config=config["model"], inverse_covariance=covariance)
-        info["provenance"]["inverse"] = {"run": str(Path(inverse_run).resolve()), "data": store,
-                                         "epochs": config["epoch"], "seconds": config["seconds"]}  # fmt: skip
+        info["provenance"]["inverse"] = {
+            "run": str(Path(inverse_run).resolve()),
+            "data": store,
+            "epochs": config["epoch"],
+            "seconds": config["seconds"],
+        }
         info["calibration"]["inverse_val_rmse_deg"] = rmse_deg(joint_errors(inverse, val, dev).numpy(), 0.0)
         if forward_run is None:
             names, stores = config["joint_names"], [store]
@@ -107,7 +130,15 @@ def export_model(output: str | os.PathLike, *, forward_run: str | os.PathLike | 
     info["calibration"]["gamma_source"] = how
     robot = open_dataset(stores[0]).attrs.get("robot", "unknown")
     image_size = (parts.get("forward") or parts.get("inverse")).image_size
-    model = PerceptModel(list(names), image_size, low, high, gamma=gamma, robot=str(robot), info=info,
-                         **{k: (v.cpu() if isinstance(v, torch.nn.Module) else v) for k, v in parts.items()})  # fmt: skip
+    model = PerceptModel(
+        list(names),
+        image_size,
+        low,
+        high,
+        gamma=gamma,
+        robot=str(robot),
+        info=info,
+        **{k: (v.cpu() if isinstance(v, torch.nn.Module) else v) for k, v in parts.items()},
+    )
     model.save(output)
     return model

@@ -26,7 +26,9 @@ def labelled_grid(rows: list[tuple[str, np.ndarray]], scale: int = 1, label_widt
         strip = np.concatenate([np.pad(im, ((1, 1), (1, 1), (0, 0)), constant_values=255) for im in images], axis=1)
         strip = cv2.resize(strip, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
         margin = np.full((strip.shape[0], label_width, 3), 255, np.uint8)
-        cv2.putText(margin, label, (4, strip.shape[0] // 2 + 5), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(
+            margin, label, (4, strip.shape[0] // 2 + 5), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA
+        )
         tiles.append(np.concatenate([margin, strip], axis=1))
     return np.concatenate(tiles, axis=0)
 
@@ -95,9 +97,18 @@ def write_gif(path: str | os.PathLike, frames: np.ndarray, fps: float) -> Path:
     return Path(path)
 
 
-def plot_tracking(path: str | os.PathLike, estimates: np.ndarray, joint_names: list[str], title: str, *,
-                  truth: np.ndarray | None = None, rmse_deg: list[float] | None = None, std: np.ndarray | None = None,
-                  times: np.ndarray | None = None, marks: list[float] = ()) -> Path:  # fmt: skip
+def plot_tracking(
+    path: str | os.PathLike,
+    estimates: np.ndarray,
+    joint_names: list[str],
+    title: str,
+    *,
+    truth: np.ndarray | None = None,
+    rmse_deg: list[float] | None = None,
+    std: np.ndarray | None = None,
+    times: np.ndarray | None = None,
+    marks: list[float] = (),
+) -> Path:
     """The paper's Fig. 7: a row per joint, the estimate (black) in degrees over the frames (or
     ``times`` in seconds), the truth (red) where given, a +-2 sigma band where ``std`` is given,
     dashed lines at ``marks`` (re-initialisations), and the joint's RMSE in its title."""

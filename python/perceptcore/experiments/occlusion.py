@@ -58,8 +58,9 @@ def state_pairs(store, split: str, count: int, rng: np.random.Generator, neighbo
     return pairs
 
 
-def round_trip_table(f12: torch.Tensor, f21: torch.Tensor,
-                     settings: list[tuple[str, int]]) -> dict[tuple[str, int], np.ndarray]:  # fmt: skip
+def round_trip_table(
+    f12: torch.Tensor, f21: torch.Tensor, settings: list[tuple[str, int]]
+) -> dict[tuple[str, int], np.ndarray]:
     """Symmetry error [S, S] for each (sampling, slack) of ``settings``."""
     out = {}
     for sampling in sorted({m for m, _ in settings}):
@@ -68,8 +69,9 @@ def round_trip_table(f12: torch.Tensor, f21: torch.Tensor,
     return out
 
 
-def _evaluate_pairs(model: KNNFlow, store, renderer, pairs, settings: list[tuple[str, int]], desc: str,
-                    progress: bool) -> list[dict]:  # fmt: skip
+def _evaluate_pairs(
+    model: KNNFlow, store, renderer, pairs, settings: list[tuple[str, int]], desc: str, progress: bool
+) -> list[dict]:
     """Symmetry error (for each (sampling, slack) of ``settings``), robot pixels and (with a
     simulator) true occlusion and the symmetry error of the true flows, of each pair (``store``
     holds the whole file, so a frame's index in the file is its item)."""
@@ -95,7 +97,9 @@ def _evaluate_pairs(model: KNNFlow, store, renderer, pairs, settings: list[tuple
     return out
 
 
-def scores(items: list[dict], threshold: float, slack: int = 0, error: str = "error", sampling: str = "bilinear") -> dict:
+def scores(
+    items: list[dict], threshold: float, slack: int = 0, error: str = "error", sampling: str = "bilinear"
+) -> dict:
     """Precision, recall and IoU of predicted against true occluded robot pixels, pooled;
     ``error`` "oracle_error" scores the detector on the true flows."""
     tp = fp = fn = 0
@@ -105,9 +109,16 @@ def scores(items: list[dict], threshold: float, slack: int = 0, error: str = "er
         tp += int((predicted & truth).sum())
         fp += int((predicted & ~truth).sum())
         fn += int((~predicted & truth).sum())
-    return {"threshold_px": threshold, "slack_px": slack, "sampling": sampling, "precision": tp / max(tp + fp, 1),
-            "recall": tp / max(tp + fn, 1), "iou": tp / max(tp + fp + fn, 1), "true_occluded_pixels": tp + fn,
-            "predicted_occluded_pixels": tp + fp}  # fmt: skip
+    return {
+        "threshold_px": threshold,
+        "slack_px": slack,
+        "sampling": sampling,
+        "precision": tp / max(tp + fp, 1),
+        "recall": tp / max(tp + fn, 1),
+        "iou": tp / max(tp + fp + fn, 1),
+        "true_occluded_pixels": tp + fn,
+        "predicted_occluded_pixels": tp + fp,
+    }
 
 
 def overlay(image: np.ndarray, robot: np.ndarray, occluded: np.ndarray) -> np.ndarray:
@@ -120,10 +131,20 @@ def overlay(image: np.ndarray, robot: np.ndarray, occluded: np.ndarray) -> np.nd
     return out.round().astype(np.uint8)
 
 
-def occlusion_experiment(forward_run: str | os.PathLike, data: str | os.PathLike, output: str | os.PathLike, *,
-                         pairs: int = 200, threshold: float | None = None, slack: int | None = None,
-                         sampling: str | None = None, figure_rows: int = 6, seed: int = 0, device: str = "cpu",
-                         progress: bool = True) -> dict:  # fmt: skip
+def occlusion_experiment(
+    forward_run: str | os.PathLike,
+    data: str | os.PathLike,
+    output: str | os.PathLike,
+    *,
+    pairs: int = 200,
+    threshold: float | None = None,
+    slack: int | None = None,
+    sampling: str | None = None,
+    figure_rows: int = 6,
+    seed: int = 0,
+    device: str = "cpu",
+    progress: bool = True,
+) -> dict:
     """Tunes the threshold, slack and sampling on val pairs (each unless given), scores test
     pairs, writes ``results.md``, ``results.json`` and ``occlusion.png`` (rows: o1, o2,
     prediction on o1, truth on o1)."""
@@ -138,8 +159,10 @@ def occlusion_experiment(forward_run: str | os.PathLike, data: str | os.PathLike
         raise ValueError(f"run {str(forward_run)!r} is {config['name']}: occlusion detection needs a k-NN-FLOW model")
     store = open_dataset(data)
     if store.states.shape[1] != model.dof or store.image_size[0] != model.image_size:
-        raise ValueError(f"{str(data)!r} has {store.states.shape[1]} joints and {store.image_size[0]}px images; the "
-                         f"model takes {model.dof} joints and {model.image_size}px")  # fmt: skip
+        raise ValueError(
+            f"{str(data)!r} has {store.states.shape[1]} joints and {store.image_size[0]}px images; the "
+            f"model takes {model.dof} joints and {model.image_size}px"
+        )
     renderer = renderer_for(store.attrs)
     rng = np.random.default_rng(seed)
     truth = renderer is not None
@@ -156,7 +179,9 @@ def occlusion_experiment(forward_run: str | os.PathLike, data: str | os.PathLike
         if truth:
             val_pairs = state_pairs(store, "val", pairs, rng)
             val = _evaluate_pairs(model, store, renderer, val_pairs, settings, "val pairs", progress)
-            best = max((scores(val, t, s, "oracle_error", m) for m, s in SETTINGS for t in THRESHOLDS), key=lambda r: r["iou"])
+            best = max(
+                (scores(val, t, s, "oracle_error", m) for m, s in SETTINGS for t in THRESHOLDS), key=lambda r: r["iou"]
+            )
             oracle = scores(test, best["threshold_px"], best["slack_px"], "oracle_error", best["sampling"])
         if tune:
             tried = THRESHOLDS if threshold is None else (threshold,)
@@ -167,10 +192,18 @@ def occlusion_experiment(forward_run: str | os.PathLike, data: str | os.PathLike
         if renderer is not None:
             renderer.close()
     threshold = 1.0 if threshold is None else float(threshold)
-    results = {"forward": str(forward_run), "model": config["name"], "data": str(data), "pairs": len(test),
-               "threshold_px": threshold, "slack_px": slack, "sampling": sampling, "tuning_on_val": tuning,
-               "test": scores(test, threshold, slack, sampling=sampling) if truth else None,
-               "true_flow_test": oracle}  # fmt: skip
+    results = {
+        "forward": str(forward_run),
+        "model": config["name"],
+        "data": str(data),
+        "pairs": len(test),
+        "threshold_px": threshold,
+        "slack_px": slack,
+        "sampling": sampling,
+        "tuning_on_val": tuning,
+        "test": scores(test, threshold, slack, sampling=sampling) if truth else None,
+        "true_flow_test": oracle,
+    }
 
     def predicted(it: dict) -> np.ndarray:
         return it["robot"] & (it["error"][sampling, slack] > threshold)
@@ -196,25 +229,42 @@ def occlusion_experiment(forward_run: str | os.PathLike, data: str | os.PathLike
 
 
 def results_markdown(results: dict) -> str:
-    lines = [f"Occlusion detection with {results['model']} on {Path(results['data']).name}: {results['pairs']} test "
-             f"pairs, symmetry threshold {results['threshold_px']:g} px, slack {results['slack_px']} px, "
-             f"{results['sampling']} sampling of the back flow", ""]  # fmt: skip
+    lines = [
+        f"Occlusion detection with {results['model']} on {Path(results['data']).name}: {results['pairs']} test "
+        f"pairs, symmetry threshold {results['threshold_px']:g} px, slack {results['slack_px']} px, "
+        f"{results['sampling']} sampling of the back flow",
+        "",
+    ]
     if results["test"] is None:
         lines.append("No ground truth: the data was not rendered by the simulator.")
         return "\n".join(lines) + "\n"
     t = results["test"]
-    lines += ["| precision | recall | IoU | true occluded px | predicted occluded px |", "|---:|---:|---:|---:|---:|",
-              f"| {t['precision']:.3f} | {t['recall']:.3f} | {t['iou']:.3f} | {t['true_occluded_pixels']} | "
-              f"{t['predicted_occluded_pixels']} |"]  # fmt: skip
+    lines += [
+        "| precision | recall | IoU | true occluded px | predicted occluded px |",
+        "|---:|---:|---:|---:|---:|",
+        f"| {t['precision']:.3f} | {t['recall']:.3f} | {t['iou']:.3f} | {t['true_occluded_pixels']} | "
+        f"{t['predicted_occluded_pixels']} |",
+    ]
     o = results.get("true_flow_test")
     if o is not None:
-        lines += ["", f"The same detector on the simulator's true flows (threshold {o['threshold_px']:g} px, slack "
-                  f"{o['slack_px']} px, {o['sampling']} sampling, tuned on val): precision {o['precision']:.3f}, "
-                  f"recall {o['recall']:.3f}, "
-                  f"IoU {o['iou']:.3f}, {o['predicted_occluded_pixels']} predicted occluded px."]  # fmt: skip
+        lines += [
+            "",
+            f"The same detector on the simulator's true flows (threshold {o['threshold_px']:g} px, slack "
+            f"{o['slack_px']} px, {o['sampling']} sampling, tuned on val): precision {o['precision']:.3f}, "
+            f"recall {o['recall']:.3f}, "
+            f"IoU {o['iou']:.3f}, {o['predicted_occluded_pixels']} predicted occluded px.",
+        ]
     if results["tuning_on_val"]:
-        lines += ["", "Tuning on val pairs:", "", "| sampling | slack (px) | threshold (px) | precision | recall | IoU |",
-                  "|---|---:|---:|---:|---:|---:|"]  # fmt: skip
-        lines += [f"| {s['sampling']} | {s['slack_px']} | {s['threshold_px']:g} | {s['precision']:.3f} | {s['recall']:.3f} | "
-                  f"{s['iou']:.3f} |" for s in results["tuning_on_val"]]  # fmt: skip
+        lines += [
+            "",
+            "Tuning on val pairs:",
+            "",
+            "| sampling | slack (px) | threshold (px) | precision | recall | IoU |",
+            "|---|---:|---:|---:|---:|---:|",
+        ]
+        lines += [
+            f"| {s['sampling']} | {s['slack_px']} | {s['threshold_px']:g} | {s['precision']:.3f} | {s['recall']:.3f} | "
+            f"{s['iou']:.3f} |"
+            for s in results["tuning_on_val"]
+        ]
     return "\n".join(lines) + "\n"

@@ -23,10 +23,18 @@ from .figures import to_uint8, write_gif, write_mp4
 from .training import resolve_device
 
 
-def predict_video(run: str | os.PathLike, out: str | os.PathLike, *, states_csv: str | os.PathLike | None = None,
-                  data: str | os.PathLike | None = None, trajectory: int | None = None, fps: float | None = None,
-                  references: str | os.PathLike | None = None, batch_size: int = 64,
-                  device: str = "auto") -> dict:  # fmt: skip
+def predict_video(
+    run: str | os.PathLike,
+    out: str | os.PathLike,
+    *,
+    states_csv: str | os.PathLike | None = None,
+    data: str | os.PathLike | None = None,
+    trajectory: int | None = None,
+    fps: float | None = None,
+    references: str | os.PathLike | None = None,
+    batch_size: int = 64,
+    device: str = "auto",
+) -> dict:
     """Writes ``out`` (MP4) and the same video as a GIF beside it; returns what it did."""
     if (states_csv is None) == (data is None):
         raise ValueError("give either --states STATES.csv or --data DATA.h5 --trajectory ID")
@@ -60,5 +68,11 @@ def predict_video(run: str | os.PathLike, out: str | os.PathLike, *, states_csv:
     frames = predicted if truth is None else np.concatenate([truth, predicted], axis=2)  # truth | prediction
     write_mp4(out, frames, rate)
     gif = write_gif(out.with_suffix(".gif"), frames, rate)
-    return {"video": str(out), "gif": str(gif), "frames": len(states), "predict_fps": len(states) / seconds,
-            "side_by_side": truth is not None, "model": config["name"]}  # fmt: skip
+    return {
+        "video": str(out),
+        "gif": str(gif),
+        "frames": len(states),
+        "predict_fps": len(states) / seconds,
+        "side_by_side": truth is not None,
+        "model": config["name"],
+    }

@@ -47,12 +47,14 @@ class Report:
         return "\n".join(lines)
 
     def html(self) -> str:
-        parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(self.title)}</title>",
-                 "<style>body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 1em}"
-                 "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:3px 8px;"
-                 "text-align:right}td:first-child,th:first-child{text-align:left}img{max-width:100%}"
-                 "figcaption{font-style:italic;color:#444}</style></head><body>",
-                 f"<h1>{html.escape(self.title)}</h1>"]  # fmt: skip
+        parts = [
+            f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(self.title)}</title>",
+            "<style>body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 1em}"
+            "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:3px 8px;"
+            "text-align:right}td:first-child,th:first-child{text-align:left}img{max-width:100%}"
+            "figcaption{font-style:italic;color:#444}</style></head><body>",
+            f"<h1>{html.escape(self.title)}</h1>",
+        ]
         for kind, value in self.blocks:
             if kind == "heading":
                 parts.append(f"<h2>{html.escape(str(value))}</h2>")
@@ -66,8 +68,10 @@ class Report:
             else:
                 path, caption = value
                 data = base64.b64encode(path.read_bytes()).decode()
-                parts.append(f"<figure><img alt='{html.escape(caption)}' src='data:image/png;base64,{data}'>"
-                             f"<figcaption>{html.escape(caption)}</figcaption></figure>")  # fmt: skip
+                parts.append(
+                    f"<figure><img alt='{html.escape(caption)}' src='data:image/png;base64,{data}'>"
+                    f"<figcaption>{html.escape(caption)}</figcaption></figure>"
+                )
         parts.append("</body></html>")
         return "\n".join(parts)
 

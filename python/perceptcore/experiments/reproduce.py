@@ -37,26 +37,50 @@ from ..data import open as open_dataset
 from ..data import sim
 from ..models.checkpoint import load_model
 from .eval_forward import evaluate_forward
+from .eval_tracking import track_experiment
 from .figures import labelled_grid, to_uint8
 from .occlusion import occlusion_experiment
 from .report import Report
-from .eval_tracking import track_experiment
 from .train_forward import train_forward
 from .train_inverse import evaluate_inverse, train_inverse
 from .training import TrainOptions, cpu_name
 
 FORWARD = (("knnflow", 5), ("knnflow", 2), ("knnflow", 1), ("deconv", 1), ("gan", 1), ("nn", 1))  # the paper's order
-NAMES = {("knnflow", 5): "5-NN-FLOW", ("knnflow", 2): "2-NN-FLOW", ("knnflow", 1): "1-NN-FLOW", ("deconv", 1): "DECONV",
-         ("gan", 1): "GAN", ("nn", 1): "1-NN"}  # fmt: skip
+NAMES = {
+    ("knnflow", 5): "5-NN-FLOW",
+    ("knnflow", 2): "2-NN-FLOW",
+    ("knnflow", 1): "1-NN-FLOW",
+    ("deconv", 1): "DECONV",
+    ("gan", 1): "GAN",
+    ("nn", 1): "1-NN",
+}
 # The paper's Tables I (simulated WAM and PR2) and II (real WAM): (mean L1, RMS).
 PAPER_TABLE1 = {
-    "arm4": {"5-NN-FLOW": (0.00255, 0.02319), "2-NN-FLOW": (0.00222, 0.02171), "1-NN-FLOW": (0.00183, 0.01905),
-             "DECONV": (0.00726, 0.02871), "GAN": (0.03552, 0.04262), "1-NN": (0.00838, 0.06471)},
-    "dual6": {"5-NN-FLOW": (0.00878, 0.04546), "2-NN-FLOW": (0.00867, 0.04843), "1-NN-FLOW": (0.00616, 0.03868),
-              "DECONV": (0.01567, 0.04566), "GAN": (0.12373, 0.08151), "1-NN": (0.02617, 0.12283)},
-}  # fmt: skip
-PAPER_TABLE2 = {"5-NN-FLOW": (0.01246, 0.02852), "2-NN-FLOW": (0.01084, 0.02269), "1-NN-FLOW": (0.01223, 0.02510),
-                "DECONV": (0.01303, 0.02832), "GAN": (0.01417, 0.03017), "1-NN": (0.01786, 0.05210)}  # fmt: skip
+    "arm4": {
+        "5-NN-FLOW": (0.00255, 0.02319),
+        "2-NN-FLOW": (0.00222, 0.02171),
+        "1-NN-FLOW": (0.00183, 0.01905),
+        "DECONV": (0.00726, 0.02871),
+        "GAN": (0.03552, 0.04262),
+        "1-NN": (0.00838, 0.06471),
+    },
+    "dual6": {
+        "5-NN-FLOW": (0.00878, 0.04546),
+        "2-NN-FLOW": (0.00867, 0.04843),
+        "1-NN-FLOW": (0.00616, 0.03868),
+        "DECONV": (0.01567, 0.04566),
+        "GAN": (0.12373, 0.08151),
+        "1-NN": (0.02617, 0.12283),
+    },
+}
+PAPER_TABLE2 = {
+    "5-NN-FLOW": (0.01246, 0.02852),
+    "2-NN-FLOW": (0.01084, 0.02269),
+    "1-NN-FLOW": (0.01223, 0.02510),
+    "DECONV": (0.01303, 0.02832),
+    "GAN": (0.01417, 0.03017),
+    "1-NN": (0.01786, 0.05210),
+}
 
 
 @dataclass(frozen=True)
@@ -79,12 +103,24 @@ PRESETS = {
     # End-to-end in minutes, for tests: tiny data, one epoch each.
     "tiny": Preset(32, {"reference": 60, "train": 60, "val": 20, "test": 20}, 30, 6, 1, 16, None, None, 1, "small", 8),
     # 2 CPU cores, within two hours.
-    "small": Preset(64, {"reference": 4000, "train": 6000, "val": 500, "test": 1000}, 100, 60, 3, 450, 4.5, 9.0,
-                    None, "small", 200),
+    "small": Preset(
+        64, {"reference": 4000, "train": 6000, "val": 500, "test": 1000}, 100, 60, 3, 450, 4.5, 9.0, None, "small", 200
+    ),
     # The paper's sizes: for a GPU.
-    "paper": Preset(256, {"reference": 10000, "train": 20000, "val": 1000, "test": 1000}, 500, 100, 5, 450, 60.0, 60.0,
-                    None, "paper", 500),
-}  # fmt: skip
+    "paper": Preset(
+        256,
+        {"reference": 10000, "train": 20000, "val": 1000, "test": 1000},
+        500,
+        100,
+        5,
+        450,
+        60.0,
+        60.0,
+        None,
+        "paper",
+        500,
+    ),
+}
 GROUPS = ("data", "train", "eval", "video", "track", "occlusion", "report")
 # The tracking stage runs each EKF on sharp images (the paper's) and blurred by 1 px (ours, wider basin),
 # its estimates kept within the training joint range.
@@ -129,8 +165,14 @@ class Pipeline:
         return result
 
 
-def reproduce(output: str | os.PathLike, preset: str = "small", stages: list[str] | None = None,
-              device: str = "auto", progress: bool = True, force: bool = False) -> dict:  # fmt: skip
+def reproduce(
+    output: str | os.PathLike,
+    preset: str = "small",
+    stages: list[str] | None = None,
+    device: str = "auto",
+    progress: bool = True,
+    force: bool = False,
+) -> dict:
     """Runs (or resumes) the whole reproduction into ``output``; returns the stage records. The
     folder is reproduce's own (:class:`perceptcore._io.OwnedFolder`): one with other files in it
     is refused unless ``force``."""
@@ -152,12 +194,24 @@ def reproduce(output: str | os.PathLike, preset: str = "small", stages: list[str
     data_specs = {
         "arm4_uniform": dict(scene="arm4", mode="uniform", n=n_uniform, splits=splits, seed=0),
         "dual6_uniform": dict(scene="dual6", mode="uniform", n=n_uniform, splits=splits, seed=1),
-        "arm4_linear": dict(scene="arm4", mode="linear", trajectories=p.linear_trajectories, frames=p.linear_frames,
-                            splits="reference=0.3,train=0.5,val=0.1,test=0.1", seed=2),
-        "arm4_smooth": dict(scene="arm4", mode="smooth", trajectories=p.smooth_trajectories, frames=p.smooth_frames,
-                            splits="test=1.0", seed=3),
+        "arm4_linear": dict(
+            scene="arm4",
+            mode="linear",
+            trajectories=p.linear_trajectories,
+            frames=p.linear_frames,
+            splits="reference=0.3,train=0.5,val=0.1,test=0.1",
+            seed=2,
+        ),
+        "arm4_smooth": dict(
+            scene="arm4",
+            mode="smooth",
+            trajectories=p.smooth_trajectories,
+            frames=p.smooth_frames,
+            splits="test=1.0",
+            seed=3,
+        ),
         "arm4_occluder": dict(scene="arm4", mode="uniform", n=n_uniform, occluder=True, splits=splits, seed=4),
-    }  # fmt: skip
+    }
     data: dict[str, dict] = {}
     for name, spec in data_specs.items():
 
@@ -165,8 +219,10 @@ def reproduce(output: str | os.PathLike, preset: str = "small", stages: list[str
             path = sim.generate(folder / f"{name}.h5", size=p.size, workers=2, progress=progress, **spec)
             return {"path": str(path)}
 
-        data[name] = {"path": pipe.run(f"data/{name}", {**base, **spec}, make)["path"],
-                      "key": pipe.done[f"data/{name}"]["key"]}  # fmt: skip
+        data[name] = {
+            "path": pipe.run(f"data/{name}", {**base, **spec}, make)["path"],
+            "key": pipe.done[f"data/{name}"]["key"],
+        }
 
     def options(minutes: float | None, batch_size: int = 32) -> TrainOptions:
         return TrainOptions(epochs=p.epochs, minutes=minutes, batch_size=batch_size, device=device, progress=progress)
@@ -177,30 +233,48 @@ def reproduce(output: str | os.PathLike, preset: str = "small", stages: list[str
             tag = f"{model}{k}"
 
             def fit(folder: Path, set_name=set_name, model=model, k=k) -> dict:
-                train_forward(folder / "run", data=data[set_name]["path"], model=model, k=k, preset=p.model_preset,
-                              paint=False, options=options(p.forward_minutes))  # fmt: skip
+                train_forward(
+                    folder / "run",
+                    data=data[set_name]["path"],
+                    model=model,
+                    k=k,
+                    preset=p.model_preset,
+                    paint=False,
+                    options=options(p.forward_minutes),
+                )
                 return {"run": str(folder / "run")}
 
             config = {**base, "data": data[set_name]["key"], "model": model, "k": k, "device": device}
             runs[(set_name, tag)] = pipe.run(f"train/{set_name}/{tag}", config, fit)["run"]
 
     def fit_inverse(folder: Path) -> dict:
-        train_inverse(folder / "run", data=data["arm4_uniform"]["path"], preset=p.model_preset,
-                      options=options(p.inverse_minutes, 64))  # fmt: skip
+        train_inverse(
+            folder / "run",
+            data=data["arm4_uniform"]["path"],
+            preset=p.model_preset,
+            options=options(p.inverse_minutes, 64),
+        )
         return {"run": str(folder / "run")}
 
-    runs[("arm4_uniform", "inverse")] = pipe.run("train/arm4_uniform/inverse",
-                                                 {**base, "data": data["arm4_uniform"]["key"], "device": device},
-                                                 fit_inverse)["run"]  # fmt: skip
+    runs[("arm4_uniform", "inverse")] = pipe.run(
+        "train/arm4_uniform/inverse", {**base, "data": data["arm4_uniform"]["key"], "device": device}, fit_inverse
+    )["run"]
 
     def fit_occluder(folder: Path) -> dict:
-        train_forward(folder / "run", data=data["arm4_occluder"]["path"], model="knnflow", k=1, preset=p.model_preset,
-                      paint=False, options=options(p.forward_minutes))  # fmt: skip
+        train_forward(
+            folder / "run",
+            data=data["arm4_occluder"]["path"],
+            model="knnflow",
+            k=1,
+            preset=p.model_preset,
+            paint=False,
+            options=options(p.forward_minutes),
+        )
         return {"run": str(folder / "run")}
 
-    runs[("arm4_occluder", "knnflow1")] = pipe.run("train/arm4_occluder/knnflow1",
-                                                   {**base, "data": data["arm4_occluder"]["key"], "device": device},
-                                                   fit_occluder)["run"]  # fmt: skip
+    runs[("arm4_occluder", "knnflow1")] = pipe.run(
+        "train/arm4_occluder/knnflow1", {**base, "data": data["arm4_occluder"]["key"], "device": device}, fit_occluder
+    )["run"]
 
     def keys(*names: str) -> dict:
         return {n: pipe.done[n]["key"] for n in names}
@@ -209,33 +283,64 @@ def reproduce(output: str | os.PathLike, preset: str = "small", stages: list[str
     for table, sets in (("table1", ("arm4_uniform", "dual6_uniform")), ("table2", ("arm4_linear",))):
 
         def evaluate(folder: Path, sets=sets) -> dict:
-            return {s: evaluate_forward([runs[(s, f"{m}{k}")] for m, k in FORWARD], data[s]["path"], folder / s,
-                                        device=device, progress=progress)["rows"] for s in sets}  # fmt: skip
+            return {
+                s: evaluate_forward(
+                    [runs[(s, f"{m}{k}")] for m, k in FORWARD],
+                    data[s]["path"],
+                    folder / s,
+                    device=device,
+                    progress=progress,
+                )["rows"]
+                for s in sets
+            }
 
         names = [f"train/{s}/{m}{k}" for s in sets for m, k in FORWARD]
         tables[table] = pipe.run(f"eval/{table}", {**base, **keys(*names)}, evaluate)
 
     def video(folder: Path) -> dict:
-        return video_strip(folder, data["arm4_linear"]["path"],
-                           [runs[("arm4_linear", t)] for t in ("knnflow1", "deconv1", "gan1")], device)  # fmt: skip
+        return video_strip(
+            folder,
+            data["arm4_linear"]["path"],
+            [runs[("arm4_linear", t)] for t in ("knnflow1", "deconv1", "gan1")],
+            device,
+        )
 
-    strip = pipe.run("video", {**base, **keys(*(f"train/arm4_linear/{t}" for t in ("knnflow1", "deconv1", "gan1")))},
-                     video)  # fmt: skip
+    strip = pipe.run(
+        "video", {**base, **keys(*(f"train/arm4_linear/{t}" for t in ("knnflow1", "deconv1", "gan1")))}, video
+    )
 
     def track(folder: Path) -> dict:
-        results = track_experiment(runs[("arm4_uniform", "inverse")],
-                                   [runs[("arm4_uniform", "knnflow2")], runs[("arm4_uniform", "deconv1")]],
-                                   data["arm4_smooth"]["path"], folder, offsets=p.offsets, blurs=TRACK_BLURS,
-                                   progress=progress)  # fmt: skip
+        results = track_experiment(
+            runs[("arm4_uniform", "inverse")],
+            [runs[("arm4_uniform", "knnflow2")], runs[("arm4_uniform", "deconv1")]],
+            data["arm4_smooth"]["path"],
+            folder,
+            offsets=p.offsets,
+            blurs=TRACK_BLURS,
+            progress=progress,
+        )
         return {"summary": results["summary"], "joint_names": results["joint_names"], "folder": str(folder)}
 
-    tracking = pipe.run("track", {**base, **keys("train/arm4_uniform/inverse", "train/arm4_uniform/knnflow2",
-                                                 "train/arm4_uniform/deconv1", "data/arm4_smooth"),
-                                  "blurs": TRACK_BLURS, "bounded": True}, track)  # fmt: skip
+    tracking = pipe.run(
+        "track",
+        {
+            **base,
+            **keys(
+                "train/arm4_uniform/inverse",
+                "train/arm4_uniform/knnflow2",
+                "train/arm4_uniform/deconv1",
+                "data/arm4_smooth",
+            ),
+            "blurs": TRACK_BLURS,
+            "bounded": True,
+        },
+        track,
+    )
 
     def occlusion(folder: Path) -> dict:
-        results = occlusion_experiment(runs[("arm4_occluder", "knnflow1")], data["arm4_occluder"]["path"], folder,
-                                       pairs=p.pairs, progress=progress)  # fmt: skip
+        results = occlusion_experiment(
+            runs[("arm4_occluder", "knnflow1")], data["arm4_occluder"]["path"], folder, pairs=p.pairs, progress=progress
+        )
         return {**results, "folder": str(folder)}
 
     occluded = pipe.run("occlusion", {**base, **keys("train/arm4_occluder/knnflow1")}, occlusion)
@@ -272,58 +377,122 @@ def video_strip(folder: Path, data: str, runs: list[str], device: str) -> dict:
 def _machine() -> list[list[str]]:
     cpu = cpu_name()
     gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "none"
-    rows = [["CPU", f"{cpu} ({os.cpu_count()} cores, torch {torch.get_num_threads()} threads)"], ["GPU", gpu],
-            ["Python", platform.python_version()], ["platform", platform.platform()]]  # fmt: skip
+    rows = [
+        ["CPU", f"{cpu} ({os.cpu_count()} cores, torch {torch.get_num_threads()} threads)"],
+        ["GPU", gpu],
+        ["Python", platform.python_version()],
+        ["platform", platform.platform()],
+    ]
     rows += [[pkg, version(pkg)] for pkg in ("perceptcore", "torch", "numpy", "pybullet", "h5py")]
     return rows
 
 
-def write_report(out: Path, preset: str, tables: dict, strip: dict, tracking: dict, occluded: dict, inverse: dict,
-                 done: dict) -> None:  # fmt: skip
+def write_report(
+    out: Path, preset: str, tables: dict, strip: dict, tracking: dict, occluded: dict, inverse: dict, done: dict
+) -> None:
     r = Report(f"perceptcore reproduction of Lambert et al. (ICRA 2018), preset {preset}")
-    r.paragraph("Pixels in [0, 1]. Mean L1: mean |o - ô| over all pixels and channels of all test images. RMS: "
-                "sqrt(mean (o - ô)²) per image, averaged over images. Paper numbers are the paper's own, on its "
-                "256 px renders of a WAM and a PR2; ours are PyBullet analogues (kuka_iiwa arms) at this preset's "
-                "size and training budget.")  # fmt: skip
+    r.paragraph(
+        "Pixels in [0, 1]. Mean L1: mean |o - ô| over all pixels and channels of all test images. RMS: "
+        "sqrt(mean (o - ô)²) per image, averaged over images. Paper numbers are the paper's own, on its "
+        "256 px renders of a WAM and a PR2; ours are PyBullet analogues (kuka_iiwa arms) at this preset's "
+        "size and training budget."
+    )
     r.heading("Table I: forward models on simulated data (uniform states)")
-    header = ["Model", "arm4 L1", "arm4 RMS", "paper WAM L1", "paper WAM RMS", "dual6 L1", "dual6 RMS", "paper PR2 L1",
-              "paper PR2 RMS"]  # fmt: skip
+    header = [
+        "Model",
+        "arm4 L1",
+        "arm4 RMS",
+        "paper WAM L1",
+        "paper WAM RMS",
+        "dual6 L1",
+        "dual6 RMS",
+        "paper PR2 L1",
+        "paper PR2 RMS",
+    ]
     ours = {s: {row["model"]: row for row in rows} for s, rows in tables["table1"].items()}
     rows = []
     for name in NAMES.values():
         a, d = ours["arm4_uniform"][name], ours["dual6_uniform"][name]
         pa, pd = PAPER_TABLE1["arm4"][name], PAPER_TABLE1["dual6"][name]
-        rows.append([name, f"{a['mean_l1']:.5f}", f"{a['rms']:.4f}", f"{pa[0]:.5f}", f"{pa[1]:.4f}", f"{d['mean_l1']:.5f}",
-                     f"{d['rms']:.4f}", f"{pd[0]:.5f}", f"{pd[1]:.4f}"])  # fmt: skip
+        rows.append(
+            [
+                name,
+                f"{a['mean_l1']:.5f}",
+                f"{a['rms']:.4f}",
+                f"{pa[0]:.5f}",
+                f"{pa[1]:.4f}",
+                f"{d['mean_l1']:.5f}",
+                f"{d['rms']:.4f}",
+                f"{pd[0]:.5f}",
+                f"{pd[1]:.4f}",
+            ]
+        )
     r.table(header, rows)
-    r.image(out / "stages" / "eval" / "table1" / "arm4_uniform" / "grid.png", "Fig. 5 analogue, arm4: ground truth, then each model")
+    r.image(
+        out / "stages" / "eval" / "table1" / "arm4_uniform" / "grid.png",
+        "Fig. 5 analogue, arm4: ground truth, then each model",
+    )
     r.image(out / "stages" / "eval" / "table1" / "dual6_uniform" / "grid.png", "Fig. 5 analogue, dual6")
     r.heading("Table II: forward models, trajectory protocol (arm4 linear trajectories; the paper's real WAM)")
     linear = {row["model"]: row for row in tables["table2"]["arm4_linear"]}
-    r.table(["Model", "arm4 L1", "arm4 RMS", "paper real WAM L1", "paper real WAM RMS"],
-            [[n, f"{linear[n]['mean_l1']:.5f}", f"{linear[n]['rms']:.4f}", f"{PAPER_TABLE2[n][0]:.5f}",
-              f"{PAPER_TABLE2[n][1]:.4f}"] for n in NAMES.values()])  # fmt: skip
-    r.image(strip["strip"], f"Fig. 5b analogue: a test trajectory at frames {', '.join(str(f + 1) for f in strip['frames'])}")
+    r.table(
+        ["Model", "arm4 L1", "arm4 RMS", "paper real WAM L1", "paper real WAM RMS"],
+        [
+            [
+                n,
+                f"{linear[n]['mean_l1']:.5f}",
+                f"{linear[n]['rms']:.4f}",
+                f"{PAPER_TABLE2[n][0]:.5f}",
+                f"{PAPER_TABLE2[n][1]:.4f}",
+            ]
+            for n in NAMES.values()
+        ],
+    )
+    r.image(
+        strip["strip"],
+        f"Fig. 5b analogue: a test trajectory at frames {', '.join(str(f + 1) for f in strip['frames'])}",
+    )
     r.heading("Inverse model")
     r.table(["Model", *inverse["joint_names"]], [["RMSE (degrees)", *(f"{v:.2f}" for v in inverse["rmse_deg"])]])
     r.heading("Tracking (Fig. 7 analogue)")
     names = tracking["joint_names"]
-    r.table(["Tracker", *names, *(f"{n} 2nd half" for n in names), "frames/s"],
-            [[s["label"], *(f"{v:.2f}" for v in s["rmse_deg"]), *(f"{v:.2f}" for v in s["second_half_rmse_deg"]),
-              f"{s['fps']:.1f}"] for s in tracking["summary"]])  # fmt: skip
+    r.table(
+        ["Tracker", *names, *(f"{n} 2nd half" for n in names), "frames/s"],
+        [
+            [
+                s["label"],
+                *(f"{v:.2f}" for v in s["rmse_deg"]),
+                *(f"{v:.2f}" for v in s["second_half_rmse_deg"]),
+                f"{s['fps']:.1f}",
+            ]
+            for s in tracking["summary"]
+        ],
+    )
     for png in sorted(Path(tracking["folder"]).glob("trajectory0_*.png")):
         r.image(png, f"trajectory 0: {png.stem.split('_', 1)[1]}")
     r.heading("Occlusion detection (Fig. 6 analogue)")
     if occluded["test"] is not None:
         t = occluded["test"]
-        r.table(["pairs", "threshold (px)", "slack (px)", "sampling", "precision", "recall", "IoU"],
-                [[str(occluded["pairs"]), f"{occluded['threshold_px']:g}", str(occluded["slack_px"]),
-                  occluded.get("sampling", "bilinear"),
-                  f"{t['precision']:.3f}", f"{t['recall']:.3f}", f"{t['iou']:.3f}"]])  # fmt: skip
+        r.table(
+            ["pairs", "threshold (px)", "slack (px)", "sampling", "precision", "recall", "IoU"],
+            [
+                [
+                    str(occluded["pairs"]),
+                    f"{occluded['threshold_px']:g}",
+                    str(occluded["slack_px"]),
+                    occluded.get("sampling", "bilinear"),
+                    f"{t['precision']:.3f}",
+                    f"{t['recall']:.3f}",
+                    f"{t['iou']:.3f}",
+                ]
+            ],
+        )
     r.image(Path(occluded["folder"]) / "occlusion.png", "rows: o1, o2, predicted (red: occluded at x2), ground truth")
     r.heading("Time per stage")
-    r.table(["stage", "seconds", ""], [[name, f"{d['seconds']:.0f}", "cached" if d["cached"] else ""]
-                                       for name, d in done.items()])  # fmt: skip
+    r.table(
+        ["stage", "seconds", ""],
+        [[name, f"{d['seconds']:.0f}", "cached" if d["cached"] else ""] for name, d in done.items()],
+    )
     r.heading("Versions and hardware")
     r.table(["", ""], _machine())
     r.write(out)

@@ -86,8 +86,9 @@ def _check_output(output: Path) -> bool:
         raise FileExistsError(f"output {str(output)!r} exists and is not a folder")
     names = {p.name for p in output.iterdir()}
     if names and not (names <= set(OUTPUTS) and "summary.json" in names):
-        raise FileExistsError(f"output {str(output)!r} exists and holds files that perceptcore track did not write; "
-                              "choose another -o")  # fmt: skip
+        raise FileExistsError(
+            f"output {str(output)!r} exists and holds files that perceptcore track did not write; choose another -o"
+        )
     return True
 
 
@@ -132,11 +133,20 @@ class Overlay:
             self.writer.close()
 
 
-def track_footage(model_path: str | os.PathLike, footage: Footage, output: str | os.PathLike, *,
-                  method: str = "hybrid", crop: tuple[int, int, int, int] | None = None, gamma: float | None = None,
-                  video: bool = True,
-                  truth_csv: str | os.PathLike | None = None, max_frames: int | None = None,
-                  device: str = "cpu", progress: bool = True) -> dict:  # fmt: skip
+def track_footage(
+    model_path: str | os.PathLike,
+    footage: Footage,
+    output: str | os.PathLike,
+    *,
+    method: str = "hybrid",
+    crop: tuple[int, int, int, int] | None = None,
+    gamma: float | None = None,
+    video: bool = True,
+    truth_csv: str | os.PathLike | None = None,
+    max_frames: int | None = None,
+    device: str = "cpu",
+    progress: bool = True,
+) -> dict:
     """Tracks ``footage`` with the model file ``model_path`` into the folder ``output``;
     returns the summary (see the module docstring)."""
     out = Path(output)
@@ -147,8 +157,9 @@ def track_footage(model_path: str | os.PathLike, footage: Footage, output: str |
     tracker = Tracker(model, method, crop=crop, gamma=gamma, device=device)
     names = model.joint_names
     if footage.joint_names is not None and footage.joint_names != names:
-        raise ValueError(f"{footage.name!r} records joints {', '.join(footage.joint_names)}; the model tracks "
-                         f"{', '.join(names)}")  # fmt: skip
+        raise ValueError(
+            f"{footage.name!r} records joints {', '.join(footage.joint_names)}; the model tracks {', '.join(names)}"
+        )
     truth_table = read_truth(truth_csv, names) if truth_csv is not None else None
     overlay_note = None if video else "not written (--no-video)"
     if video and model.forward is None:
@@ -160,8 +171,10 @@ def track_footage(model_path: str | os.PathLike, footage: Footage, output: str |
         times, means, stds, truths, decode = [], [], [], [], 0.0
         box, frame_size = None, None
         total = footage.count if max_frames is None else min(footage.count or max_frames, max_frames)
-        with open(tmp / "estimates.csv", "w", newline="") as f, \
-                tqdm(total=total, unit="frame", desc="track", disable=not progress) as bar:  # fmt: skip
+        with (
+            open(tmp / "estimates.csv", "w", newline="") as f,
+            tqdm(total=total, unit="frame", desc="track", disable=not progress) as bar,
+        ):
             rows = csv.writer(f)
             rows.writerow(["frame", "time", *names, *(f"{n}_std" for n in names)])
             frames = iter(footage)
@@ -178,8 +191,14 @@ def track_footage(model_path: str | os.PathLike, footage: Footage, output: str |
                     if frame.new_track:
                         tracker.reset()
                     estimate = tracker.update(frame.image, frame.time)
-                    rows.writerow([len(times), repr(estimate.time), *map(repr, estimate.x.tolist()),
-                                   *map(repr, estimate.std.tolist())])  # fmt: skip
+                    rows.writerow(
+                        [
+                            len(times),
+                            repr(estimate.time),
+                            *map(repr, estimate.x.tolist()),
+                            *map(repr, estimate.std.tolist()),
+                        ]
+                    )
                     if live:
                         f.flush()
                     times.append(estimate.time)
@@ -214,15 +233,37 @@ def track_footage(model_path: str | os.PathLike, footage: Footage, output: str |
                 coverage = (np.abs(errors) <= 2 * stds_a[known]).mean(0).tolist()
         marks = [times[i] for i in tracker.reinitialisations]
         title = f"{method} tracking of {Path(footage.name).name}"
-        plot_tracking(tmp / "tracking.png", means_a, names, title, truth=truth, rmse_deg=rmse, std=stds_a,
-                      times=times_a, marks=marks)  # fmt: skip
+        plot_tracking(
+            tmp / "tracking.png",
+            means_a,
+            names,
+            title,
+            truth=truth,
+            rmse_deg=rmse,
+            std=stds_a,
+            times=times_a,
+            marks=marks,
+        )
         x, y, w, h = box
         summary = {
-            "command": "perceptcore track", "model": str(Path(model_path).resolve()), "model_description": model.describe(),
-            "source": footage.describe(), "method": method, "gamma": tracker.gamma, "frames": len(times),
+            "command": "perceptcore track",
+            "model": str(Path(model_path).resolve()),
+            "model_description": model.describe(),
+            "source": footage.describe(),
+            "method": method,
+            "gamma": tracker.gamma,
+            "frames": len(times),
             "joint_names": names,
-            "crop": {"x": x, "y": y, "w": w, "h": h, "frame_width": int(frame_size[0]),
-                     "frame_height": int(frame_size[1]), "given": crop is not None, "model_size": model.image_size},
+            "crop": {
+                "x": x,
+                "y": y,
+                "w": w,
+                "h": h,
+                "frame_width": int(frame_size[0]),
+                "frame_height": int(frame_size[1]),
+                "given": crop is not None,
+                "model_size": model.image_size,
+            },
             "fps": len(times) / tracked,
             "seconds": {"decode": decode, **tracker.seconds, "total": tracked, "outputs": time.perf_counter() - t_out},
             "reinitialisations": {"count": len(tracker.reinitialisations), "frames": tracker.reinitialisations},
@@ -234,14 +275,23 @@ def track_footage(model_path: str | os.PathLike, footage: Footage, output: str |
             "within_2_std": None if coverage is None else dict(zip(names, coverage)),
             "overlay": "overlay.mp4" if overlay_note is None else overlay_note,
             "stopped_by_ctrl_c": stopped,
-        }  # fmt: skip
+        }
         (tmp / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
 
 
-def track(model_path: str | os.PathLike, source: str | os.PathLike | None, output: str | os.PathLike, *,
-          camera: int | None = None, image_topic: str | None = None, split: str | None = None,
-          trajectory: int | None = None, fps: float = 30.0, **options) -> dict:  # fmt: skip
+def track(
+    model_path: str | os.PathLike,
+    source: str | os.PathLike | None,
+    output: str | os.PathLike,
+    *,
+    camera: int | None = None,
+    image_topic: str | None = None,
+    split: str | None = None,
+    trajectory: int | None = None,
+    fps: float = 30.0,
+    **options,
+) -> dict:
     """:func:`track_footage` of the footage at ``source`` (or camera ``camera``)."""
     footage = open_footage(source, camera=camera, image_topic=image_topic, split=split, trajectory=trajectory, fps=fps)
     return track_footage(model_path, footage, output, **options)

@@ -27,20 +27,46 @@ from ..data import open as open_dataset
 from ..models.checkpoint import CONV_LAYOUT, FORWARD_MODELS, build_forward, model_name, save_run
 from ..models.forward import CGAN, Deconv, KNNFlow, NearestNeighbor, ReferenceSet
 from ..models.presets import TrunkConfig, trunk_preset
-from .training import (Baseline, Budget, Split, TrainOptions, autocast, distributed, fit, prepare_run,
-                       resolve_device, run_lock, seed_everything)
+from .training import (
+    Baseline,
+    Budget,
+    Split,
+    TrainOptions,
+    autocast,
+    distributed,
+    fit,
+    prepare_run,
+    resolve_device,
+    run_lock,
+    seed_everything,
+)
 
 CANDIDATES = 10  # references a training sample draws from
 
 
-def model_section(model: str, k: int, preset: str, dof: int, image_size: int, reference_split: str,
-                  flow_scale: float | None, widths: dict | None = None, gan_l2: float = 1e5,
-                  paint: bool = True) -> dict:  # fmt: skip
+def model_section(
+    model: str,
+    k: int,
+    preset: str,
+    dof: int,
+    image_size: int,
+    reference_split: str,
+    flow_scale: float | None,
+    widths: dict | None = None,
+    gan_l2: float = 1e5,
+    paint: bool = True,
+) -> dict:
     """The run config's ``model`` section; ``widths`` (fc, bottleneck, channels) override the
     preset's; ``gan_l2`` weighs the GAN generator's L2 term; ``paint``: k-NN-FLOW blends a
     painted image in."""
-    section = {"model": model, "k": k if model == "knnflow" else 1, "dof": dof, "image_size": image_size,
-               "preset": preset, "reference_split": reference_split}  # fmt: skip
+    section = {
+        "model": model,
+        "k": k if model == "knnflow" else 1,
+        "dof": dof,
+        "image_size": image_size,
+        "preset": preset,
+        "reference_split": reference_split,
+    }
     if model != "nn":
         trunk = trunk_preset(preset, image_size).to_dict()
         unknown = set(widths or {}) - {"fc", "bottleneck", "channels"}
@@ -80,10 +106,20 @@ def _draw(candidates: torch.Tensor, k: int, generator: torch.Generator) -> torch
     return candidates.gather(1, picks)
 
 
-def train_forward(run_dir: str | os.PathLike, *, data: str | os.PathLike, model: str, k: int = 1,
-                  preset: str = "small", flow_scale: float | None = None, widths: dict | None = None,
-                  gan_l2: float = 1e5, paint: bool = True, options: TrainOptions | None = None,
-                  resume: bool = False) -> dict:  # fmt: skip
+def train_forward(
+    run_dir: str | os.PathLike,
+    *,
+    data: str | os.PathLike,
+    model: str,
+    k: int = 1,
+    preset: str = "small",
+    flow_scale: float | None = None,
+    widths: dict | None = None,
+    gan_l2: float = 1e5,
+    paint: bool = True,
+    options: TrainOptions | None = None,
+    resume: bool = False,
+) -> dict:
     """Trains (or resumes) a forward model into ``run_dir``; returns the run config."""
     opts = options or TrainOptions()
     if model not in FORWARD_MODELS:
@@ -102,9 +138,18 @@ def train_forward(run_dir: str | os.PathLike, *, data: str | os.PathLike, model:
         refs = ReferenceSet.from_dataset(open_dataset(data, split="reference"))
         dof, image_size = train.states.shape[1], train.images.shape[1]
         section = model_section(model, k, preset, dof, image_size, "reference", flow_scale, widths, gan_l2, paint)
-        config = {"kind": "forward", "name": model_name(section), "model": section, "data": data,
-                  "joint_names": train.dataset.joint_names, "train": dataclasses.asdict(opts),
-                  "epoch": 0, "step": 0, "history": [], "seconds": 0.0}  # fmt: skip
+        config = {
+            "kind": "forward",
+            "name": model_name(section),
+            "model": section,
+            "data": data,
+            "joint_names": train.dataset.joint_names,
+            "train": dataclasses.asdict(opts),
+            "epoch": 0,
+            "step": 0,
+            "history": [],
+            "seconds": 0.0,
+        }
         net = build_forward(section)
         baseline = None
         if isinstance(net, KNNFlow | NearestNeighbor):
@@ -130,11 +175,23 @@ def train_forward(run_dir: str | os.PathLike, *, data: str | os.PathLike, model:
         generator = torch.Generator().manual_seed(opts.seed * 1000 + dd.rank)
 
         def step(rows: torch.Tensor) -> float:
-            return _step(net, ddp, optimizers, train, rows, refs, candidates, generator, device,
-                         lambda: autocast(opts, device))  # fmt: skip
+            return _step(
+                net, ddp, optimizers, train, rows, refs, candidates, generator, device, lambda: autocast(opts, device)
+            )
 
-        return fit(run, net, optimizers, config, opts, budget, dd, len(train), step,
-                   lambda: {"val_loss": _validate(net, val, device)}, baseline)  # fmt: skip
+        return fit(
+            run,
+            net,
+            optimizers,
+            config,
+            opts,
+            budget,
+            dd,
+            len(train),
+            step,
+            lambda: {"val_loss": _validate(net, val, device)},
+            baseline,
+        )
 
 
 def _trainable(net) -> dict[str, torch.nn.Module]:
@@ -148,9 +205,12 @@ def _trainable(net) -> dict[str, torch.nn.Module]:
 def _optimizers(net, opts: TrainOptions) -> dict[str, torch.optim.Optimizer]:
     # The GAN's discriminator gets DCGAN's settings; its generator keeps --lr, with DCGAN's momentum.
     settings = {"model": (opts.lr, 0.9), "generator": (opts.lr, 0.5), "discriminator": (2e-4, 0.5)}
-    return {name: torch.optim.AdamW(m.parameters(), lr=settings[name][0], betas=(settings[name][1], 0.999),
-                                    weight_decay=opts.weight_decay)
-            for name, m in _trainable(net).items()}  # fmt: skip
+    return {
+        name: torch.optim.AdamW(
+            m.parameters(), lr=settings[name][0], betas=(settings[name][1], 0.999), weight_decay=opts.weight_decay
+        )
+        for name, m in _trainable(net).items()
+    }
 
 
 def _step(net, ddp, optimizers, train: Split, rows, refs, candidates, generator, device, cast) -> float:
@@ -184,8 +244,9 @@ def _gan_step(net: CGAN, ddp, optimizers, x, target, generator, cast) -> float:
         fake = G(torch.cat([noisy, z], dim=1))
         # Discriminator: real (with a noisy condition) against fake, in one pass (DDP counts passes).
         d_real, d_fake = D(torch.cat([target, fake.detach()]), torch.cat([noisy, noisy])).float().chunk(2)
-    d_loss = F.binary_cross_entropy_with_logits(d_real, torch.ones_like(d_real)) + \
-        F.binary_cross_entropy_with_logits(d_fake, torch.zeros_like(d_fake))  # fmt: skip
+    d_loss = F.binary_cross_entropy_with_logits(d_real, torch.ones_like(d_real)) + F.binary_cross_entropy_with_logits(
+        d_fake, torch.zeros_like(d_fake)
+    )
     optimizers["discriminator"].zero_grad(set_to_none=True)
     d_loss.backward()
     optimizers["discriminator"].step()
@@ -196,8 +257,9 @@ def _gan_step(net: CGAN, ddp, optimizers, x, target, generator, cast) -> float:
     # (docs/design.md).
     with cast():
         g_out = D(fake, noisy).float()
-    g_loss = (F.binary_cross_entropy_with_logits(g_out, torch.ones_like(g_out)) +
-              net.l2 * F.mse_loss(fake, target)) / (1 + net.l2)  # fmt: skip
+    g_loss = (F.binary_cross_entropy_with_logits(g_out, torch.ones_like(g_out)) + net.l2 * F.mse_loss(fake, target)) / (
+        1 + net.l2
+    )
     optimizers["generator"].zero_grad(set_to_none=True)
     g_loss.backward()
     optimizers["generator"].step()
@@ -219,4 +281,3 @@ def _validate(net, val: Split, device: torch.device, batch_size: int = 64) -> fl
     for rows in torch.arange(len(val)).split(batch_size):
         total += float(F.mse_loss(net.render(val.states[rows].to(device)), val.targets(rows, device), reduction="sum"))
     return total / (len(val) * 3 * val.images.shape[1] * val.images.shape[2])
-

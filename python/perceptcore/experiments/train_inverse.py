@@ -20,25 +20,50 @@ from torch.nn.parallel import DistributedDataParallel
 from .._io import results_folder, write_results
 from ..models.checkpoint import CONV_LAYOUT, build_inverse, load_model
 from ..models.inverse import InverseCNN, InverseConfig, inverse_preset
-from .training import (Baseline, Budget, Split, TrainOptions, autocast, distributed, fit, prepare_run,
-                       resolve_device, run_lock, seed_everything)  # fmt: skip
+from .training import (
+    Baseline,
+    Budget,
+    Split,
+    TrainOptions,
+    autocast,
+    distributed,
+    fit,
+    prepare_run,
+    resolve_device,
+    run_lock,
+    seed_everything,
+)
 
 
-def inverse_section(preset: str, dof: int, image_size: int, dropout: float | None = None,
-                    head: str | None = None) -> dict:  # fmt: skip
+def inverse_section(
+    preset: str, dof: int, image_size: int, dropout: float | None = None, head: str | None = None
+) -> dict:
     """The run config's ``model`` section of an inverse model."""
     cnn = inverse_preset(preset, image_size)
     if dropout is not None:
         cnn = dataclasses.replace(cnn, dropout=dropout)
     if head is not None:
         cnn = dataclasses.replace(cnn, head=head)
-    return {"model": "inverse", "dof": dof, "image_size": image_size, "preset": preset,
-            "cnn": InverseConfig.from_dict(cnn.to_dict()).to_dict()}  # fmt: skip
+    return {
+        "model": "inverse",
+        "dof": dof,
+        "image_size": image_size,
+        "preset": preset,
+        "cnn": InverseConfig.from_dict(cnn.to_dict()).to_dict(),
+    }
 
 
-def train_inverse(run_dir: str | os.PathLike, *, data: str | os.PathLike, preset: str = "small",
-                  train_splits: str = "train,reference", dropout: float | None = None, head: str | None = None,
-                  options: TrainOptions | None = None, resume: bool = False) -> dict:  # fmt: skip
+def train_inverse(
+    run_dir: str | os.PathLike,
+    *,
+    data: str | os.PathLike,
+    preset: str = "small",
+    train_splits: str = "train,reference",
+    dropout: float | None = None,
+    head: str | None = None,
+    options: TrainOptions | None = None,
+    resume: bool = False,
+) -> dict:
     """Trains (or resumes) an inverse CNN into ``run_dir``; returns the run config."""
     opts = options or TrainOptions()
     opts.check()
@@ -52,9 +77,19 @@ def train_inverse(run_dir: str | os.PathLike, *, data: str | os.PathLike, preset
         val = Split(data, "val", opts.max_val)
         dof, image_size = train.states.shape[1], train.images.shape[1]
         section = inverse_section(preset, dof, image_size, dropout, head)
-        config = {"kind": "inverse", "name": "INVERSE", "model": section, "data": data, "train_splits": train_splits,
-                  "joint_names": train.dataset.joint_names, "train": dataclasses.asdict(opts),
-                  "epoch": 0, "step": 0, "history": [], "seconds": 0.0}  # fmt: skip
+        config = {
+            "kind": "inverse",
+            "name": "INVERSE",
+            "model": section,
+            "data": data,
+            "train_splits": train_splits,
+            "joint_names": train.dataset.joint_names,
+            "train": dataclasses.asdict(opts),
+            "epoch": 0,
+            "step": 0,
+            "history": [],
+            "seconds": 0.0,
+        }
         net = build_inverse(section)
         net.normalizer.fit(train.states)
         net.to(device, memory_format=CONV_LAYOUT)
@@ -76,8 +111,10 @@ def train_inverse(run_dir: str | os.PathLike, *, data: str | os.PathLike, preset
 
         def validate() -> dict:
             errors = joint_errors(net, val, device)
-            return {"val_loss": float((errors / net.normalizer.scale.cpu()).pow(2).mean()),
-                    "val_rmse_deg": rmse_degrees(errors)}  # fmt: skip
+            return {
+                "val_loss": float((errors / net.normalizer.scale.cpu()).pow(2).mean()),
+                "val_rmse_deg": rmse_degrees(errors),
+            }
 
         constant = ((val.states - net.normalizer.mean.cpu()) / net.normalizer.scale.cpu()).pow(2).mean()
         baseline = Baseline(float(constant), "the mean training state")
@@ -98,19 +135,33 @@ def rmse_degrees(errors: torch.Tensor) -> list[float]:
     return [math.degrees(v) for v in errors.pow(2).mean(0).sqrt().tolist()]
 
 
-def evaluate_inverse(run_dir: str | os.PathLike, data: str | os.PathLike, output: str | os.PathLike, *,
-                     split: str = "test", device: str = "auto") -> dict:  # fmt: skip
+def evaluate_inverse(
+    run_dir: str | os.PathLike,
+    data: str | os.PathLike,
+    output: str | os.PathLike,
+    *,
+    split: str = "test",
+    device: str = "auto",
+) -> dict:
     """RMSE per joint in degrees on ``split``; writes ``table.md`` and ``table.json``."""
     dev = resolve_device(device)
     net, config = load_model(run_dir, kind="inverse", device=dev)
     frames = Split(data, split)
     if frames.states.shape[1] != net.dof or frames.images.shape[1] != net.image_size:
-        raise ValueError(f"{str(data)!r} has {frames.states.shape[1]} joints and {frames.images.shape[1]}px images; "
-                         f"the model in {str(run_dir)!r} takes {net.image_size}px images of {net.dof} joints")  # fmt: skip
+        raise ValueError(
+            f"{str(data)!r} has {frames.states.shape[1]} joints and {frames.images.shape[1]}px images; "
+            f"the model in {str(run_dir)!r} takes {net.image_size}px images of {net.dof} joints"
+        )
     rmse = rmse_degrees(joint_errors(net, frames, dev))
     names = config["joint_names"]
-    table = {"run": str(run_dir), "data": str(data), "split": split, "frames": len(frames),
-             "joint_names": names, "rmse_deg": rmse}  # fmt: skip
+    table = {
+        "run": str(run_dir),
+        "data": str(data),
+        "split": split,
+        "frames": len(frames),
+        "joint_names": names,
+        "rmse_deg": rmse,
+    }
     with results_folder(output) as folder:
         write_results(folder, "table", table, inverse_table_markdown(table))
     return table

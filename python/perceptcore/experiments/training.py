@@ -24,7 +24,6 @@ from .._io import folder_lock
 from ..data import open as open_dataset
 from ..models.checkpoint import CHECKPOINT, read_checkpoint, save_run
 
-
 PRECISIONS = ("fp32", "bf16")
 
 
@@ -319,10 +318,19 @@ def prepare_run(run: Path, config: dict, net: torch.nn.Module, optimizers: dict,
     return config
 
 
-def fit(run: Path, net: torch.nn.Module, optimizers: dict[str, torch.optim.Optimizer], config: dict,
-        opts: TrainOptions, budget: Budget, dd: Distributed, n_train: int,
-        step: Callable[[torch.Tensor], float], validate: Callable[[], dict],
-        baseline: Baseline | None = None) -> dict:  # fmt: skip
+def fit(
+    run: Path,
+    net: torch.nn.Module,
+    optimizers: dict[str, torch.optim.Optimizer],
+    config: dict,
+    opts: TrainOptions,
+    budget: Budget,
+    dd: Distributed,
+    n_train: int,
+    step: Callable[[torch.Tensor], float],
+    validate: Callable[[], dict],
+    baseline: Baseline | None = None,
+) -> dict:
     """The epoch loop: shuffled (and, under torchrun, sharded) batches of row indices into
     ``step`` (which returns the batch loss), the learning-rate schedule, a progress bar with loss
     and samples/s, ``validate`` (a dict with at least ``val_loss``) after each epoch, the history
@@ -339,8 +347,12 @@ def fit(run: Path, net: torch.nn.Module, optimizers: dict[str, torch.optim.Optim
             epoch = config["epoch"]
             order = dd.shard(torch.randperm(n_train, generator=torch.Generator().manual_seed(opts.seed + epoch)))
             batches = order.split(opts.batch_size)
-            bar = tqdm(batches, desc=f"{config['name']} epoch {epoch + 1}", unit="batch",
-                       disable=not (opts.progress and dd.main))  # fmt: skip
+            bar = tqdm(
+                batches,
+                desc=f"{config['name']} epoch {epoch + 1}",
+                unit="batch",
+                disable=not (opts.progress and dd.main),
+            )
             total, seen, t0 = 0.0, 0, time.monotonic()
             for i, rows in enumerate(bar):
                 if opts.lr_schedule == "cosine":
@@ -365,15 +377,25 @@ def fit(run: Path, net: torch.nn.Module, optimizers: dict[str, torch.optim.Optim
             net.train()
             train_loss = dd.mean(total / max(seen, 1))
             config["epoch"] = epoch + 1
-            config["history"].append({"epoch": epoch + 1, "train_loss": train_loss, **metrics,
-                                      "samples_per_s": seen * dd.world / max(time.monotonic() - t0, 1e-9)})  # fmt: skip
+            config["history"].append(
+                {
+                    "epoch": epoch + 1,
+                    "train_loss": train_loss,
+                    **metrics,
+                    "samples_per_s": seen * dd.world / max(time.monotonic() - t0, 1e-9),
+                }
+            )
             board.scalar("val/loss", metrics["val_loss"], config["step"])
-            if (baseline is not None and config["step"] >= STALL_STEPS
-                    and metrics["val_loss"] >= STALL_RATIO * baseline.val_loss):  # fmt: skip
+            if (
+                baseline is not None
+                and config["step"] >= STALL_STEPS
+                and metrics["val_loss"] >= STALL_RATIO * baseline.val_loss
+            ):
                 raise TrainingStalled(
                     f"{config['name']} is not learning: after {config['step']} steps its validation loss "
                     f"{metrics['val_loss']:.5f} is still that of {baseline.what} ({baseline.val_loss:.5f}); "
-                    f"try a lower --lr (now {opts.lr:g})")  # fmt: skip
+                    f"try a lower --lr (now {opts.lr:g})"
+                )
             config["seconds"] = time.monotonic() - started
             if dd.main:
                 tqdm.write(f"{config['name']} epoch {epoch + 1}: train {train_loss:.5f}  val {metrics['val_loss']:.5f}")

@@ -40,8 +40,13 @@ def build_forward(config: dict) -> ForwardModel:
     if kind == "deconv":
         return Deconv(dof, trunk)
     if kind == "gan":
-        return CGAN(dof, trunk, int(config.get("latent", 8)), float(config.get("condition_noise", 0.05)),
-                    float(config.get("l2", 0.0)))  # runs from before the L2 term had none
+        return CGAN(
+            dof,
+            trunk,
+            int(config.get("latent", 8)),
+            float(config.get("condition_noise", 0.05)),
+            float(config.get("l2", 0.0)),
+        )  # runs from before the L2 term had none
     raise ValueError(f"unknown forward model {kind!r}; choose one of {', '.join(FORWARD_MODELS)}")
 
 
@@ -65,16 +70,26 @@ def _write_json(path: Path, payload: dict) -> None:
         tmp.write_text(json.dumps(payload, indent=2, sort_keys=True))
 
 
-def save_run(run_dir: str | os.PathLike, model: torch.nn.Module, config: dict,
-             optimizers: dict[str, torch.optim.Optimizer] | None = None) -> None:  # fmt: skip
+def save_run(
+    run_dir: str | os.PathLike,
+    model: torch.nn.Module,
+    config: dict,
+    optimizers: dict[str, torch.optim.Optimizer] | None = None,
+) -> None:
     """Writes the checkpoint, then its exports (each file replaced atomically)."""
     run = Path(run_dir)
     run.mkdir(parents=True, exist_ok=True)
     weights = model.state_dict()
     plain = json.loads(json.dumps(config))  # tuples as lists, as config.json has them
     with atomic_output(run / CHECKPOINT) as tmp:
-        torch.save({"weights": weights, "optimizers": {name: opt.state_dict() for name, opt in (optimizers or {}).items()},
-                    "config": plain}, tmp)  # fmt: skip
+        torch.save(
+            {
+                "weights": weights,
+                "optimizers": {name: opt.state_dict() for name, opt in (optimizers or {}).items()},
+                "config": plain,
+            },
+            tmp,
+        )
     with atomic_output(run / "weights.pt") as tmp:
         torch.save(weights, tmp)
     _write_json(run / "config.json", plain)
@@ -108,8 +123,13 @@ def load_weights(run_dir: str | os.PathLike, name: str = "weights.pt") -> dict:
         raise ValueError(f"{str(path)!r} cannot be loaded ({type(err).__name__}: {err})") from None
 
 
-def load_model(run_dir: str | os.PathLike, *, kind: str | None = "forward", data: str | os.PathLike | None = None,
-               device: str | torch.device = "cpu") -> tuple[ForwardModel | InverseCNN, dict]:  # fmt: skip
+def load_model(
+    run_dir: str | os.PathLike,
+    *,
+    kind: str | None = "forward",
+    data: str | os.PathLike | None = None,
+    device: str | torch.device = "cpu",
+) -> tuple[ForwardModel | InverseCNN, dict]:
     """A trained model and its run config. ``kind`` (forward, inverse, or None for either) is
     what the caller needs; k-NN models get their reference set from ``data`` (default: the
     dataset the run was trained on)."""
@@ -117,8 +137,10 @@ def load_model(run_dir: str | os.PathLike, *, kind: str | None = "forward", data
 
     config = read_config(run_dir)
     if config.get("kind") not in ("forward", "inverse") or (kind is not None and config["kind"] != kind):
-        raise ValueError(f"run {str(run_dir)!r} is a {config.get('kind')!r} run, not a{'n' if kind == 'inverse' else ''} "
-                         f"{kind or 'forward or inverse'} model")  # fmt: skip
+        raise ValueError(
+            f"run {str(run_dir)!r} is a {config.get('kind')!r} run, not a{'n' if kind == 'inverse' else ''} "
+            f"{kind or 'forward or inverse'} model"
+        )
     if config["kind"] == "inverse":
         model = build_inverse(config["model"])
         model.load_state_dict(load_weights(run_dir))

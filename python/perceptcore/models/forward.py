@@ -136,8 +136,9 @@ def _layer_jvp(layer: nn.Module, y: Tensor, B: int) -> Tensor:
         y = layer._conv_forward(y, layer.weight, None)
         bias = layer.bias.view(-1, 1, 1)
     elif isinstance(layer, nn.ConvTranspose2d):
-        y = nn.functional.conv_transpose2d(y, layer.weight, None, layer.stride, layer.padding,
-                                           layer.output_padding, layer.groups, layer.dilation)  # fmt: skip
+        y = nn.functional.conv_transpose2d(
+            y, layer.weight, None, layer.stride, layer.padding, layer.output_padding, layer.groups, layer.dilation
+        )
         bias = layer.bias.view(-1, 1, 1)
     else:
         raise TypeError(f"Trunk.jvp has no rule for {type(layer).__name__}")
@@ -153,8 +154,10 @@ class ReferenceSet:
 
     def __init__(self, states: Tensor, images: Tensor, trajectory: Tensor) -> None:
         if not (len(states) == len(images) == len(trajectory)) or len(states) == 0:
-            raise ValueError(f"a reference set needs matching, non-empty states, images and trajectory; got "
-                             f"{len(states)}, {len(images)}, {len(trajectory)}")  # fmt: skip
+            raise ValueError(
+                f"a reference set needs matching, non-empty states, images and trajectory; got "
+                f"{len(states)}, {len(images)}, {len(trajectory)}"
+            )
         self.states = states.float()
         self.images = images
         self.trajectory = trajectory
@@ -175,8 +178,9 @@ class ReferenceSet:
             raise ValueError(f"the reference set has fewer than k = {k} eligible trajectories")
         return indices
 
-    def gather(self, indices: Tensor, device: torch.device,
-               dtype: torch.dtype = torch.float32) -> tuple[Tensor, Tensor]:  # fmt: skip
+    def gather(
+        self, indices: Tensor, device: torch.device, dtype: torch.dtype = torch.float32
+    ) -> tuple[Tensor, Tensor]:
         """(states [B, k, n], images [B, k, 3, H, W] in [0, 1]) of reference indices [B, k]."""
         flat = indices.reshape(-1)
         images = self.images[flat].to(device).permute(0, 3, 1, 2).to(dtype).div_(255)
@@ -240,8 +244,9 @@ class KNNFlow(ForwardModel):
         paint: blend a painted image in as well.
     """
 
-    def __init__(self, dof: int, k: int, config: TrunkConfig, flow_scale: float | None = None,
-                 paint: bool = False) -> None:  # fmt: skip
+    def __init__(
+        self, dof: int, k: int, config: TrunkConfig, flow_scale: float | None = None, paint: bool = False
+    ) -> None:
         super().__init__()
         self.dof, self.k, self.config = dof, k, config
         self.image_size = S = config.image_size
@@ -257,8 +262,10 @@ class KNNFlow(ForwardModel):
 
     def set_references(self, references: ReferenceSet) -> None:
         if references.states.shape[1] != self.dof or references.images.shape[1] != self.image_size:
-            raise ValueError(f"references of shape {list(references.states.shape)} with {references.images.shape[1]}px "
-                             f"images do not fit a {self.dof}-joint {self.image_size}px model")  # fmt: skip
+            raise ValueError(
+                f"references of shape {list(references.states.shape)} with {references.images.shape[1]}px "
+                f"images do not fit a {self.dof}-joint {self.image_size}px model"
+            )
         self.references = references
         self.normalizer.fit(references.states)
 
@@ -333,8 +340,9 @@ class KNNFlow(ForwardModel):
         rn = self.normalizer(ref_states)
         # The branch input (xn, rn, xn - rn) moves along joint j by (e_j, 0, e_j) / scale_j.
         step = torch.diag(1 / self.normalizer.scale).to(x.dtype).unsqueeze(1).expand(n, k, n)
-        out, tangents = self.branch.jvp(torch.cat([xn, rn, xn - rn], dim=-1),
-                                        torch.cat([step, torch.zeros_like(step), step], dim=-1))  # fmt: skip
+        out, tangents = self.branch.jvp(
+            torch.cat([xn, rn, xn - rn], dim=-1), torch.cat([step, torch.zeros_like(step), step], dim=-1)
+        )
         flow, flow_tangents = out[:, :2] * self.flow_scale, tangents[:, :, :2] * self.flow_scale
         warped = warp(ref_images, flow)  # [k, 3, S, S]
         warped_tangents = warp_jvp(ref_images, flow, flow_tangents)  # [n, k, 3, S, S]
@@ -395,7 +403,7 @@ def _upgrade_painter(state_dict: dict, old: str, new: str, size: int) -> None:
     the painter under ``new`` and gives it the zero background it had, in place."""
     moved = [key for key in state_dict if key.startswith(old) and key[len(old) :].split(".")[0] in ("fc", "up", "head")]
     for key in moved:
-        state_dict[f"{new}trunk.{key[len(old):]}"] = state_dict.pop(key)
+        state_dict[f"{new}trunk.{key[len(old) :]}"] = state_dict.pop(key)
     if moved and f"{new}background" not in state_dict:
         state_dict[f"{new}background"] = torch.zeros(3, size, size)
 
@@ -457,8 +465,9 @@ class CGAN(ForwardModel):
     smaller than the discriminator's can be, and with less the generator drifted away from the
     images (docs/design.md)."""
 
-    def __init__(self, dof: int, config: TrunkConfig, latent: int = 0, condition_noise: float = 0.05,
-                 l2: float = 1e5) -> None:  # fmt: skip
+    def __init__(
+        self, dof: int, config: TrunkConfig, latent: int = 0, condition_noise: float = 0.05, l2: float = 1e5
+    ) -> None:
         super().__init__()
         self.dof, self.config, self.image_size = dof, config, config.image_size
         self.latent, self.condition_noise, self.l2 = latent, condition_noise, l2

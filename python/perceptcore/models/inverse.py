@@ -44,8 +44,9 @@ class InverseConfig:
 
     def __post_init__(self) -> None:
         if len(self.convs) != 5 or len(self.fc) != 3:
-            raise ValueError(f"an inverse CNN has 5 convolutions and 3 hidden FC layers, got {len(self.convs)} "
-                             f"and {len(self.fc)}")  # fmt: skip
+            raise ValueError(
+                f"an inverse CNN has 5 convolutions and 3 hidden FC layers, got {len(self.convs)} and {len(self.fc)}"
+            )
         if not 0 <= self.dropout < 1:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
         if self.head not in HEADS:
@@ -56,9 +57,13 @@ class InverseConfig:
 
     @staticmethod
     def from_dict(d: dict) -> InverseConfig:
-        return InverseConfig(int(d["image_size"]), tuple(tuple(int(v) for v in c) for c in d["convs"]),
-                             tuple(int(v) for v in d["fc"]), float(d.get("dropout", 0.5)),
-                             str(d.get("head", "flatten")))  # fmt: skip
+        return InverseConfig(
+            int(d["image_size"]),
+            tuple(tuple(int(v) for v in c) for c in d["convs"]),
+            tuple(int(v) for v in d["fc"]),
+            float(d.get("dropout", 0.5)),
+            str(d.get("head", "flatten")),
+        )
 
 
 HEADS = ("flatten", "keypoints")
@@ -66,11 +71,17 @@ HEADS = ("flatten", "keypoints")
 
 INVERSE_PRESETS = {
     # VGG CNN-S at 256x256: 96@7x7/2 pool 3, 256@5x5 pool 2, 512@3x3 x3 pool 3; FC 4096, 4096, 1024.
-    "paper": InverseConfig(256, ((96, 7, 2, 3), (256, 5, 1, 2), (512, 3, 1, 1), (512, 3, 1, 1), (512, 3, 1, 3)),
-                           (4096, 4096, 1024)),  # fmt: skip
+    "paper": InverseConfig(
+        256, ((96, 7, 2, 3), (256, 5, 1, 2), (512, 3, 1, 1), (512, 3, 1, 1), (512, 3, 1, 3)), (4096, 4096, 1024)
+    ),
     # 64x64 on 2 CPU cores: the same shape, narrower; 64 keypoint maps at 16x16; no dropout.
-    "small": InverseConfig(64, ((32, 5, 2, 1), (64, 3, 1, 2), (128, 3, 1, 1), (128, 3, 1, 1), (64, 3, 1, 1)),
-                           (512, 256, 128), dropout=0.0, head="keypoints"),  # fmt: skip
+    "small": InverseConfig(
+        64,
+        ((32, 5, 2, 1), (64, 3, 1, 2), (128, 3, 1, 1), (128, 3, 1, 1), (64, 3, 1, 1)),
+        (512, 256, 128),
+        dropout=0.0,
+        head="keypoints",
+    ),
 }
 
 
@@ -99,8 +110,11 @@ class InverseCNN(nn.Module):
             if keypoints and i == len(config.convs) - 1:  # the keypoint logits: a plain convolution
                 layers.append(nn.Conv2d(channels, out, kernel, stride=stride, padding=kernel // 2))
             else:
-                layers += [nn.Conv2d(channels, out, kernel, stride=stride, padding=kernel // 2, bias=False),
-                           nn.BatchNorm2d(out), nn.ReLU(inplace=True)]  # fmt: skip
+                layers += [
+                    nn.Conv2d(channels, out, kernel, stride=stride, padding=kernel // 2, bias=False),
+                    nn.BatchNorm2d(out),
+                    nn.ReLU(inplace=True),
+                ]
             size = (size + 2 * (kernel // 2) - kernel) // stride + 1
             if pool > 1:
                 layers.append(nn.MaxPool2d(pool))

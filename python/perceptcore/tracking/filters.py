@@ -40,7 +40,9 @@ def as_image(image: Tensor | np.ndarray, size: int) -> Tensor:
     image = torch.as_tensor(image)
     if image.dtype == torch.uint8:
         if tuple(image.shape) != (size, size, 3):
-            raise ValueError(f"a uint8 image must have shape [{size}, {size}, 3] for this model, got {list(image.shape)}")
+            raise ValueError(
+                f"a uint8 image must have shape [{size}, {size}, 3] for this model, got {list(image.shape)}"
+            )
         image = image.permute(2, 0, 1).float().div(255)
     if tuple(image.shape) != (3, size, size):
         raise ValueError(f"image must have shape [3, {size}, {size}] for this model, got {list(image.shape)}")
@@ -196,8 +198,19 @@ class ForwardEKF(_Dynamics):
             it was trained on, a forward model extrapolates and its Jacobian means nothing.
     """
 
-    def __init__(self, model, noise: PixelNoise, x0, P0, *, dt: float = 1.0, gamma: float = 1e-6,
-                 iterations: int = 1, blur: float = 0.0, bounds: tuple | None = None) -> None:  # fmt: skip
+    def __init__(
+        self,
+        model,
+        noise: PixelNoise,
+        x0,
+        P0,
+        *,
+        dt: float = 1.0,
+        gamma: float = 1e-6,
+        iterations: int = 1,
+        blur: float = 0.0,
+        bounds: tuple | None = None,
+    ) -> None:
         super().__init__(x0, P0, dt, gamma)
         if iterations < 1:
             raise ValueError(f"iterations must be >= 1, got {iterations}")
@@ -214,8 +227,10 @@ class ForwardEKF(_Dynamics):
         if bounds is not None:
             low, high = (torch.as_tensor(b, dtype=torch.float64).flatten() for b in bounds)
             if low.shape != self.x.shape or high.shape != self.x.shape or not bool((low <= high).all()):
-                raise ValueError(f"bounds must be (low, high) of {len(self.x)} joints each with low <= high, got "
-                                 f"{list(low.shape)} and {list(high.shape)}")  # fmt: skip
+                raise ValueError(
+                    f"bounds must be (low, high) of {len(self.x)} joints each with low <= high, got "
+                    f"{list(low.shape)} and {list(high.shape)}"
+                )
             self.bounds = (low, high)
 
     def update(self, image: Tensor | np.ndarray) -> None:
@@ -262,15 +277,36 @@ class HybridTracker(ForwardEKF):
     is the prior of the first frame and a direct measurement of the state in every later frame
     (a linear Kalman update); the image then updates the state through the forward model."""
 
-    def __init__(self, inverse, forward, noise: PixelNoise, inverse_noise: Tensor, *, dt: float = 1.0,
-                 gamma: float = 1e-6, iterations: int = 1, blur: float = 0.0,
-                 bounds: tuple | None = None) -> None:  # fmt: skip
+    def __init__(
+        self,
+        inverse,
+        forward,
+        noise: PixelNoise,
+        inverse_noise: Tensor,
+        *,
+        dt: float = 1.0,
+        gamma: float = 1e-6,
+        iterations: int = 1,
+        blur: float = 0.0,
+        bounds: tuple | None = None,
+    ) -> None:
         n = forward.dof
         if inverse.dof != n or inverse.image_size != forward.image_size:
-            raise ValueError(f"the inverse model ({inverse.dof} joints, {inverse.image_size}px) and the forward model "
-                             f"({n} joints, {forward.image_size}px) do not match")  # fmt: skip
-        super().__init__(forward, noise, torch.zeros(n), torch.eye(n), dt=dt, gamma=gamma, iterations=iterations,
-                         blur=blur, bounds=bounds)  # fmt: skip
+            raise ValueError(
+                f"the inverse model ({inverse.dof} joints, {inverse.image_size}px) and the forward model "
+                f"({n} joints, {forward.image_size}px) do not match"
+            )
+        super().__init__(
+            forward,
+            noise,
+            torch.zeros(n),
+            torch.eye(n),
+            dt=dt,
+            gamma=gamma,
+            iterations=iterations,
+            blur=blur,
+            bounds=bounds,
+        )
         self.inverse = inverse
         self.R_inverse = torch.as_tensor(inverse_noise, dtype=torch.float64)
         if tuple(self.R_inverse.shape) != (n, n):

@@ -74,9 +74,18 @@ class Tracker:
     ``HYBRID_GAMMA`` for the hybrid). ``x`` and ``P`` read like filterpy's (the last estimate,
     float64 arrays)."""
 
-    def __init__(self, model, method: str = "hybrid", *, crop: tuple[int, int, int, int] | None = None,
-                 gamma: float | None = None, gate_probability: float = 0.999, gate_frames: int = 5,
-                 iterations: int = 1, device: str | torch.device = "cpu") -> None:  # fmt: skip
+    def __init__(
+        self,
+        model,
+        method: str = "hybrid",
+        *,
+        crop: tuple[int, int, int, int] | None = None,
+        gamma: float | None = None,
+        gate_probability: float = 0.999,
+        gate_frames: int = 5,
+        iterations: int = 1,
+        device: str | torch.device = "cpu",
+    ) -> None:
         from ..modelfile import PerceptModel, load
 
         if isinstance(model, str | os.PathLike):
@@ -86,11 +95,15 @@ class Tracker:
         if method not in METHODS:
             raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
         if model.inverse is None:
-            raise ValueError(f"method {method!r} needs an inverse model to start from; this model file has only a "
-                             "forward model (export it with --inverse RUN)")  # fmt: skip
+            raise ValueError(
+                f"method {method!r} needs an inverse model to start from; this model file has only a "
+                "forward model (export it with --inverse RUN)"
+            )
         if method != "inverse" and model.forward is None:
-            raise ValueError(f"method {method!r} needs a forward model; this model file has only an inverse model "
-                             "(use --method inverse, or export it with --forward RUN)")  # fmt: skip
+            raise ValueError(
+                f"method {method!r} needs a forward model; this model file has only an inverse model "
+                "(use --method inverse, or export it with --forward RUN)"
+            )
         if not 0.5 < gate_probability < 1:
             raise ValueError(f"gate_probability must be in (0.5, 1), got {gate_probability}")
         if gamma is None:
@@ -128,15 +141,23 @@ class Tracker:
         """A camera frame as the model's input: uint8 [S, S, 3]."""
         frame = np.asarray(frame)
         if frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[2] != 3:
-            raise ValueError(f"a frame must be RGB uint8 [H, W, 3], got shape {list(frame.shape)} and dtype {frame.dtype}")
+            raise ValueError(
+                f"a frame must be RGB uint8 [H, W, 3], got shape {list(frame.shape)} and dtype {frame.dtype}"
+            )
         S = self.model.image_size
         return frame if frame.shape[:2] == (S, S) and self.crop is None else crop_resize(frame, self.box(frame), S)
 
     def _start(self, z: torch.Tensor) -> None:
         if self.filter is None:
-            self.filter = ForwardEKF(self.model.forward, self.model.pixel_noise, z, self.R_inverse,
-                                     gamma=self.gamma, iterations=self.iterations,
-                                     bounds=self.model.bounds)  # fmt: skip
+            self.filter = ForwardEKF(
+                self.model.forward,
+                self.model.pixel_noise,
+                z,
+                self.R_inverse,
+                gamma=self.gamma,
+                iterations=self.iterations,
+                bounds=self.model.bounds,
+            )
         else:
             self.filter.restart(z.double(), self.R_inverse)
         self._misses = 0
