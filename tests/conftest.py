@@ -1,6 +1,11 @@
+import os
+
 import numpy as np
 import pytest
 import torch
+
+# Progress bars also where stderr is not a terminal: tests read them to know a command is at work.
+os.environ["PERCEPTCORE_PROGRESS"] = "always"
 
 IMAGE_BAG_START = 100.0  # header stamp of an image bag's first image, seconds
 IMAGE_BAG_FPS = 15.0

@@ -108,3 +108,24 @@ def test_version():
 
     done = run("--version")
     assert done.returncode == 0 and done.stdout.strip() == f"perceptcore {perceptcore.__version__}"
+
+
+@pytest.mark.parametrize(
+    "flags, progress, bars",
+    [([], None, False), ([], "always", True), (["--quiet"], "always", False)],
+)
+def test_progress_bars_on_a_terminal_or_when_asked(tmp_path, flags, progress, bars):
+    # stderr here is a pipe, not a terminal: no bars unless asked for; --quiet wins; results on stdout.
+    env = {k: v for k, v in os.environ.items() if k != "PERCEPTCORE_PROGRESS"}
+    if progress is not None:
+        env["PERCEPTCORE_PROGRESS"] = progress
+    done = subprocess.run(
+        [PERCEPTCORE, *flags, "data", "generate", "--n", "8", "--size", "16", "-o", str(tmp_path / "d.h5")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=env,
+    )
+    assert done.returncode == 0, done.stderr
+    assert ("render arm4 uniform" in done.stderr) == bars, done.stderr
+    assert "wrote" in done.stdout and "wrote" not in done.stderr

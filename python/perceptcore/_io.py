@@ -1,4 +1,4 @@
-"""Output files that appear whole or not at all."""
+"""Output files that appear whole or not at all, and the commands' progress bars."""
 
 from __future__ import annotations
 
@@ -10,6 +10,19 @@ import os
 import shutil
 from collections.abc import Iterator
 from pathlib import Path
+
+from tqdm import tqdm
+
+PROGRESS_VARIABLE = "PERCEPTCORE_PROGRESS"  # "always" or "never"; unset: bars where stderr is a terminal
+
+
+def progress_bar(iterable=None, *, enabled: bool = True, **kwargs) -> tqdm:
+    """A tqdm bar on stderr, shown where ``enabled`` and stderr is a terminal; the environment
+    variable ``PERCEPTCORE_PROGRESS`` set to ``always`` shows it anywhere (a log file, a pipe),
+    ``never`` nowhere (what ``perceptcore --quiet`` sets)."""
+    mode = os.environ.get(PROGRESS_VARIABLE, "")
+    disable = True if mode == "never" or not enabled else False if mode == "always" else None
+    return tqdm(iterable, disable=disable, **kwargs)
 
 
 def temporary_beside(path: str | os.PathLike) -> Path:

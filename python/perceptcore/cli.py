@@ -20,6 +20,7 @@ import time
 from collections.abc import Sequence
 from importlib.metadata import version
 
+from ._io import PROGRESS_VARIABLE
 from .data.camera import DEFAULT_FOV, camera_view
 from .data.splits import DEFAULT_SPLITS
 
@@ -827,6 +828,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--debug", action="store_true", help=f"show the traceback of an error (also with {DEBUG_VARIABLE}=1)"
     )
     parser.add_argument("--version", action="version", version=f"perceptcore {version('perceptcore')}")
+    parser.add_argument(
+        "--quiet",
+        action="store_true",
+        help="no progress bars (results and errors are still printed); without it, bars are shown "
+        f"where stderr is a terminal, or anywhere with {PROGRESS_VARIABLE}=always",
+    )
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _add_data(commands)
     _add_train(commands)
@@ -870,11 +877,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         "demo": _run_demo,
         "reproduce": _run_reproduce,
     }
+    progress = os.environ.get(PROGRESS_VARIABLE)
+    if args.quiet:
+        os.environ[PROGRESS_VARIABLE] = "never"  # forked workers inherit it
     try:
         return _dispatch(commands[args.command], args, debug)
     finally:
         if main_thread:
             signal.signal(signal.SIGTERM, previous)
+        if progress is None:
+            os.environ.pop(PROGRESS_VARIABLE, None)
+        else:
+            os.environ[PROGRESS_VARIABLE] = progress
 
 
 def _dispatch(command, args: argparse.Namespace, debug: bool) -> int:

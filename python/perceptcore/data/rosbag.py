@@ -16,8 +16,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
+from .._io import progress_bar
 from .framing import square_resize
 from .pairing import Recording, pair_with_joints, store_recordings
 from .splits import DEFAULT_SPLITS
@@ -88,12 +88,12 @@ def read_bag(
             connections = [c for c in reader.connections if c.topic in (image_topic, joint_topic)]
             total = sum(c.msgcount for c in connections)
             image_times, images, joint_times, positions, seen = [], [], [], [], set()
-            for connection, _, raw in tqdm(
+            for connection, _, raw in progress_bar(
                 reader.messages(connections=connections),
                 total=total,
                 unit="msg",
                 desc=f"read {path.name}",
-                disable=not progress,
+                enabled=progress,
             ):
                 msg = reader.deserialize(raw, connection.msgtype)
                 t = _stamp(msg)

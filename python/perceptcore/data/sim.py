@@ -22,8 +22,8 @@ from importlib.metadata import version
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
+from .._io import progress_bar
 from .camera import RobotExtent, View
 from .scenes import Renderer, SceneSpec, make_scene
 from .splits import DEFAULT_SPLITS, assign_splits, parse_splits
@@ -270,7 +270,7 @@ def generate(
                     camera_intrinsics=renderer.intrinsics(),
                     camera_extrinsics=renderer.extrinsics(),
                 ) as writer,
-                tqdm(total=len(states), unit="frame", desc=f"render {scene} {mode}", disable=not progress) as bar,
+                progress_bar(total=len(states), unit="frame", desc=f"render {scene} {mode}", enabled=progress) as bar,
             ):
                 start = 0
                 extent = RobotExtent()

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
+from .._io import progress_bar
 from .csvfile import read_columns
 from .framing import square_resize
 from .pairing import Recording, pair_with_joints, store_recordings
@@ -49,7 +49,7 @@ def read_video(
             fps = float(file_fps)
         count = int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) or None
         frames = []
-        with tqdm(total=count, unit="frame", desc=f"read {Path(path).name}", disable=not progress) as bar:
+        with progress_bar(total=count, unit="frame", desc=f"read {Path(path).name}", enabled=progress) as bar:
             while True:
                 ok, bgr = capture.read()
                 if not ok:

@@ -13,8 +13,8 @@ import math
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
+from .._io import progress_bar
 from ..tracking import PixelNoise, fit_pixel_noise, fit_state_noise, gaussian_blur, image_steps, linearize
 from .train_inverse import joint_errors
 from .training import Split
@@ -43,7 +43,7 @@ def calibrate_pixel_noise(
     observed = gaussian_blur(split.targets(rows, torch.device("cpu")), blur).flatten(1)
     linear = [
         linearize(model, split.states[i].double(), blur)
-        for i in tqdm(rows.tolist(), desc="calibrate pixel noise", unit="frame", leave=False, disable=not progress)
+        for i in progress_bar(rows.tolist(), desc="calibrate pixel noise", unit="frame", leave=False, enabled=progress)
     ]
     steps, sizes = image_steps([J for _, J in linear], [z - g for z, (g, _) in zip(observed, linear)], noise)
     return {"alpha": float(sizes.mean()) / model.dof, "truth_step_rms_deg": rmse_deg(steps.numpy(), 0.0)}

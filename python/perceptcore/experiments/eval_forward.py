@@ -13,9 +13,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
-from .._io import results_folder, write_png, write_results
+from .._io import progress_bar, results_folder, write_png, write_results
 from ..data import open as open_dataset
 from ..models.checkpoint import load_model
 from .figures import labelled_grid, to_uint8
@@ -61,8 +60,8 @@ def evaluate_forward(
                 f"{str(data)!r} has {test.states.shape[1]} joints at {test.image_size[0]}px"
             )
         l1, rms = [], []
-        for items in tqdm(
-            torch.arange(len(test)).split(batch_size), desc=f"eval {config['name']}", unit="batch", disable=not progress
+        for items in progress_bar(
+            torch.arange(len(test)).split(batch_size), desc=f"eval {config['name']}", unit="batch", enabled=progress
         ):
             predicted = model.predict(test.states[items], batch_size)
             target = truth[items].permute(0, 3, 1, 2).float() / 255

@@ -26,9 +26,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
-from .._io import results_folder, write_results
+from .._io import progress_bar, results_folder, write_results
 from ..data import open as open_dataset
 from ..models.checkpoint import load_model
 from ..tracking import ForwardEKF, HybridTracker, InverseTracker
@@ -42,7 +41,7 @@ def run_tracker(tracker, images: torch.Tensor, dof: int, desc: str, progress: bo
     on, frames per second, whether it diverged)."""
     estimates, diverged = [], False
     start = time.perf_counter()
-    for t, frame in enumerate(tqdm(images, desc=desc, unit="frame", leave=False, disable=not progress)):
+    for t, frame in enumerate(progress_bar(images, desc=desc, unit="frame", leave=False, enabled=progress)):
         if t:
             tracker.predict()
         tracker.update(frame)

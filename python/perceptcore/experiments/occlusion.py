@@ -21,9 +21,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
-from .._io import results_folder, write_png, write_results
+from .._io import progress_bar, results_folder, write_png, write_results
 from ..data import open as open_dataset
 from ..data.scenes import renderer_for
 from ..models.checkpoint import load_model
@@ -77,7 +76,7 @@ def _evaluate_pairs(
     holds the whole file, so a frame's index in the file is its item)."""
     states = store.states
     out = []
-    for i1, i2 in tqdm(pairs, desc=desc, unit="pair", disable=not progress):
+    for i1, i2 in progress_bar(pairs, desc=desc, unit="pair", enabled=progress):
         x1, x2 = states[i1].numpy(), states[i2].numpy()
         t1, t2 = torch.from_numpy(x1), torch.from_numpy(x2)
         flows = flow_between(model, t1, t2), flow_between(model, t2, t1)

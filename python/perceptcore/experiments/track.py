@@ -30,9 +30,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
-from .._io import atomic_folder
+from .._io import atomic_folder, progress_bar
 from ..data.csvfile import read_columns
 from ..data.footage import Footage, open_footage
 from ..data.pairing import pair_with_joints
@@ -173,7 +172,7 @@ def track_footage(
         total = footage.count if max_frames is None else min(footage.count or max_frames, max_frames)
         with (
             open(tmp / "estimates.csv", "w", newline="") as f,
-            tqdm(total=total, unit="frame", desc="track", disable=not progress) as bar,
+            progress_bar(total=total, unit="frame", desc="track", enabled=progress) as bar,
         ):
             rows = csv.writer(f)
             rows.writerow(["frame", "time", *names, *(f"{n}_std" for n in names)])

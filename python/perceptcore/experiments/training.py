@@ -20,7 +20,7 @@ import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
-from .._io import folder_lock
+from .._io import folder_lock, progress_bar
 from ..data import open as open_dataset
 from ..models.checkpoint import CHECKPOINT, read_checkpoint, save_run
 
@@ -347,11 +347,8 @@ def fit(
             epoch = config["epoch"]
             order = dd.shard(torch.randperm(n_train, generator=torch.Generator().manual_seed(opts.seed + epoch)))
             batches = order.split(opts.batch_size)
-            bar = tqdm(
-                batches,
-                desc=f"{config['name']} epoch {epoch + 1}",
-                unit="batch",
-                disable=not (opts.progress and dd.main),
+            bar = progress_bar(
+                batches, desc=f"{config['name']} epoch {epoch + 1}", unit="batch", enabled=opts.progress and dd.main
             )
             total, seen, t0 = 0.0, 0, time.monotonic()
             for i, rows in enumerate(bar):
