@@ -108,7 +108,8 @@ def main() -> None:
     rows = np.unique(np.linspace(0, len(test) - 1, min(args.frames, len(test))).round().astype(np.int64))
     states = test.states[rows].float()
     nearest, _ = index.query(states, 1)
-    pairs = (states.double().numpy(), reference.states[nearest[:, 0]].double().numpy())
+    nearest_states = reference.states[nearest[:, 0]].float()
+    pairs = (states.double().numpy(), nearest_states.double().numpy())
 
     results = []
     own_size = test.image_size[0]
@@ -127,7 +128,7 @@ def main() -> None:
             out = torch.cat([model.render(chunk) for chunk in states.split(64)])
         row = {"model": read_config(run)["name"], "size": own_size, **metrics(out, truth)}
         if isinstance(model, KNNFlow) and exact is not None:
-            row.update(flow_errors(model, states, reference.states[nearest[:, 0]].float(), *exact))
+            row.update(flow_errors(model, states, nearest_states, *exact))
         results.append(row)
 
     print(
