@@ -123,10 +123,10 @@ def main() -> None:
         ]
     truth = test.images(rows).permute(0, 3, 1, 2).float() / 255
     for run in args.runs:
-        model, _ = load_model(run, data=args.data)
+        model = load_model(run, data=args.data).model
         with torch.no_grad():
             out = torch.cat([model.render(chunk) for chunk in states.split(64)])
-        row = {"model": read_config(run)["name"], "size": own_size, **metrics(out, truth)}
+        row = {"model": read_config(run).name, "size": own_size, **metrics(out, truth)}
         if isinstance(model, KNNFlow) and exact is not None:
             row.update(flow_errors(model, states, nearest_states, *exact))
         results.append(row)

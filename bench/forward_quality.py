@@ -16,9 +16,9 @@ from pathlib import Path
 
 from perceptcore.data import info, sim
 from perceptcore.experiments.eval_forward import evaluate_forward, table_markdown
-from perceptcore.experiments.train_forward import TrainOptions, train_forward
+from perceptcore.experiments.train_forward import ForwardSettings, train_forward
 from perceptcore.experiments.training import PRECISIONS, native_bf16
-from perceptcore.models.checkpoint import read_config
+from perceptcore.models import TrainOptions, read_config
 
 MODELS = [("knnflow", 1), ("knnflow", 2), ("knnflow", 5), ("deconv", 1), ("gan", 1), ("nn", 1)]
 PAPER_MARGINS = {("DECONV", "mean_l1"): 0.25, ("1-NN", "mean_l1"): 0.22, ("DECONV", "rms"): 0.66, ("1-NN", "rms"): 0.29}
@@ -89,7 +89,7 @@ def forward_run(folder: Path, data: Path, model: str, k: int, args: argparse.Nam
     run = folder / f"{model}{k}"
     if not (run / "config.json").is_file():
         options = TrainOptions(minutes=args.minutes, precision=precision(args))
-        train_forward(run, data=data, model=model, k=k, preset="small", paint=False, options=options)
+        train_forward(run, ForwardSettings(model, k, paint=False), data=data, options=options)
     return run
 
 
@@ -108,8 +108,8 @@ def main() -> None:
     print("| Model | training minutes | epochs | samples/s |\n|---|---:|---:|---:|")
     for run in runs:
         c = read_config(run)
-        rate = c["history"][-1].get("samples_per_s", 0.0) if c["history"] else 0.0
-        print(f"| {c['name']} | {c['seconds'] / 60:.1f} | {c['epoch']} | {rate:.0f} |")
+        rate = c.history[-1].get("samples_per_s", 0.0) if c.history else 0.0
+        print(f"| {c.name} | {c.seconds / 60:.1f} | {c.epoch} | {rate:.0f} |")
     rows = {r["model"]: r for r in table["rows"]}
     checks = []
     for flow in ("1-NN-FLOW", "2-NN-FLOW"):
@@ -126,12 +126,10 @@ def main() -> None:
                     )
     print("\n| check | ratio | paper's margin | met |\n|---|---:|---:|---|")
     for c in checks:
-        margin = PAPER_MARGINS.get((c["vs"], c["metric"])) if c["model"] == "1-NN-FLOW" else None
+        margin = PAPER_MARGINS.get((c.vs, c.metric)) if c.model == "1-NN-FLOW" else None
         margin = margin if margin is not None else 1.0
-        c["margin"], c["met"] = margin, c["ratio"] < margin
-        print(
-            f"| {c['model']} {c['metric']} / {c['vs']} | {c['ratio']:.3f} | < {margin:g} | {'yes' if c['met'] else 'NO'} |"
-        )
+        c.margin, c.met = margin, c.ratio < margin
+        print(f"| {c.model} {c.metric} / {c.vs} | {c.ratio:.3f} | < {margin:g} | {'yes' if c.met else 'NO'} |")
     (out / "quality.json").write_text(json.dumps({"table": table, "checks": checks}, indent=2))
 
 

@@ -189,7 +189,7 @@ def main() -> None:
         size=256,
         seed=args.seed + 1000,
         splits="test=1.0",
-        max_speed_deg=args.max_speed,
+        max_speed=args.max_speed,
         workers=2,
     )
     store_unseen = open_store(unseen)

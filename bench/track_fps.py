@@ -32,8 +32,15 @@ from perceptcore.experiments.figures import H264Writer
 from perceptcore.experiments.track import track_footage
 from perceptcore.experiments.training import cpu_name
 from perceptcore.modelfile import PerceptModel
-from perceptcore.models import InverseCNN, KNNFlow, ReferenceSet, inverse_preset, trunk_preset
-from perceptcore.models.inverse import InverseConfig
+from perceptcore.models import (
+    ForwardModelConfig,
+    InverseCNN,
+    InverseModelConfig,
+    KNNFlow,
+    ReferenceSet,
+    inverse_preset,
+    trunk_preset,
+)
 from perceptcore.tracking import fit_pixel_noise
 
 METHODS = ("inverse", "ekf", "hybrid")
@@ -53,15 +60,8 @@ def model_file(path: Path, size: int, references: int) -> Path:
     )
     cnn = inverse_preset("small", size)
     inverse = InverseCNN(n, cnn)
-    forward_config = {
-        "model": "knnflow",
-        "k": 2,
-        "dof": n,
-        "image_size": size,
-        "trunk": trunk.to_dict(),
-        "flow_scale": forward.flow_scale,
-    }
-    inverse_config = {"model": "inverse", "dof": n, "image_size": size, "cnn": InverseConfig.to_dict(cnn)}
+    forward_config = ForwardModelConfig("knnflow", n, size, k=2, trunk=trunk, flow_scale=forward.flow_scale)
+    inverse_config = InverseModelConfig(n, size, cnn)
     noise = fit_pixel_noise(torch.randn(64, 3 * size * size) * 0.05, 16)
     PerceptModel(
         [f"joint{j}" for j in range(n)],

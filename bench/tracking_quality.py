@@ -31,8 +31,13 @@ from perceptcore.data import sim
 from perceptcore.experiments.eval_tracking import results_markdown as track_markdown
 from perceptcore.experiments.eval_tracking import track_experiment
 from perceptcore.experiments.occlusion import occlusion_experiment, results_markdown
-from perceptcore.experiments.train_inverse import evaluate_inverse, inverse_table_markdown, train_inverse
-from perceptcore.experiments.training import TrainOptions
+from perceptcore.experiments.train_inverse import (
+    InverseSettings,
+    evaluate_inverse,
+    inverse_table_markdown,
+    train_inverse,
+)
+from perceptcore.models import TrainOptions
 
 SMOOTH = {"trajectories": 3, "frames": 450}
 FORWARD_MODELS = {"knnflow2": ("knnflow", 2), "deconv": ("deconv", 1)}  # name: (model, k)
@@ -155,9 +160,8 @@ def main() -> None:
         frames, splits = (inverse_data(arm4, args), "train") if own else (data, "train,reference")
         train_inverse(
             inverse_run,
+            InverseSettings(train_splits=splits),
             data=frames,
-            preset="small",
-            train_splits=splits,
             options=TrainOptions(minutes=args.minutes, precision=precision(args)),
         )
     forward = [forward_run(arm4, data, *FORWARD_MODELS[name], args) for name in args.forward]

@@ -237,7 +237,7 @@ CASES = [
     ),
     (
         ["train", "forward", "--model", "gan", "--data", "{store}", "--gan-l2", "nan", "-o", "{o}/r"],
-        "--gan-l2 must be >= 0, got nan",
+        "--gan-l2 must be a finite number >= 0, got nan",
     ),
     (
         ["train", "forward", "--model", "deconv", "--data", "{o}/none.h5", "-o", "{o}/r"],

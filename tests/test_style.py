@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-TREES = ["python", "tests", "bench"]
+TREES = ["python", "tests", "bench", "scripts"]
 
 
 @pytest.mark.parametrize("command", [["check"], ["format", "--check"]])

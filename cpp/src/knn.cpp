@@ -197,8 +197,8 @@ class DistinctSearch {
       }
       std::memcpy(bound + i, &sum, sizeof(Lanes));
     }
-    // The near ones listed without a branch first (5-10% faster on the AVX2-only EPYC than a
-    // branch per chunk); worst_ only shrinks, so the list holds every chunk still near.
+    // The near ones listed without a branch first (faster than a branch per chunk); worst_
+    // only shrinks, so the list holds every chunk still near.
     std::int32_t near[kLeafChunks];
     std::int64_t count = 0;
     for (i = 0; i < n; ++i) {

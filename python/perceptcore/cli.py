@@ -21,50 +21,13 @@ from collections.abc import Sequence
 from importlib.metadata import version
 
 from ._io import PROGRESS_VARIABLE
-from .data.camera import DEFAULT_FOV, camera_view
+from .data.sim import GenerateSettings
 from .data.splits import DEFAULT_SPLITS
+from .experiments.track import TrackSettings
+from .settings import add_arguments, from_args, names
 
 USER_ERRORS = (ValueError, TypeError, OSError)
 DEBUG_VARIABLE = "PERCEPTCORE_DEBUG"
-
-
-def _names(text: str) -> list[str]:
-    names = [s.strip() for s in text.split(",") if s.strip()]
-    if not names:
-        raise argparse.ArgumentTypeError(f"{text!r} names nothing")
-    return names
-
-
-def _ints(text: str) -> list[int]:
-    try:
-        values = [int(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of integers") from None
-    if not values or min(values) < 1:
-        raise argparse.ArgumentTypeError(f"{text!r}: widths must be positive integers")
-    return values
-
-
-def _point(text: str) -> tuple[float, float, float]:
-    try:
-        values = tuple(float(v) for v in text.split(","))
-    except ValueError:
-        values = ()
-    if len(values) != 3 or not all(math.isfinite(v) for v in values):
-        raise argparse.ArgumentTypeError(f"{text!r} is not three finite numbers x,y,z")
-    return values
-
-
-def _joint_range(text: str) -> tuple[str, tuple[float, float]]:
-    name, _, bounds = text.partition("=")
-    lo, _, hi = bounds.partition(":")
-    try:
-        low, high = float(lo), float(hi)
-    except ValueError:
-        low = high = math.nan
-    if not (name.strip() and math.isfinite(low) and math.isfinite(high) and low < high):
-        raise argparse.ArgumentTypeError(f"{text!r} is not NAME=LO:HI with finite LO < HI")
-    return name.strip(), (low, high)
 
 
 def _add_data(commands: argparse._SubParsersAction) -> None:
@@ -72,52 +35,14 @@ def _add_data(commands: argparse._SubParsersAction) -> None:
     sub = data.add_subparsers(dest="action", required=True, metavar="ACTION")
 
     g = sub.add_parser("generate", help="render a simulated PyBullet dataset")
-    g.add_argument("--scene", choices=["arm4", "dual6", "urdf"], default="arm4")
-    g.add_argument("--occluder", action="store_true", help="add a static box that hides part of the arm")
-    g.add_argument("--urdf", help="your robot's URDF (implies --scene urdf)")
-    g.add_argument("--joints", type=_names, help="driven joints of --urdf, comma separated")
-    g.add_argument(
-        "--joint-range",
-        action="append",
-        type=_joint_range,
-        default=[],
-        metavar="NAME=LO:HI",
-        help="sample joint NAME of --urdf in [LO, HI] (radians or metres) instead of its URDF limits; repeatable",
-    )
-    g.add_argument("--camera-eye", type=_point, metavar="X,Y,Z", help="camera position for --urdf, in metres")
-    g.add_argument("--camera-target", type=_point, metavar="X,Y,Z", help="the point the camera looks at")
-    g.add_argument("--fov", type=float, metavar="DEG", help=f"field of view for --urdf (default {DEFAULT_FOV:g})")
-    g.add_argument(
-        "--camera",
-        metavar="FILE",
-        help='a JSON file {"eye": [x, y, z], "target": [x, y, z], "fov": deg}; '
-        "without any camera option the camera frames the robot over its joint ranges",
-    )
-    g.add_argument("--mode", choices=["uniform", "linear", "smooth"], default="uniform")
-    g.add_argument("--n", type=int, default=1000, help="frames, for uniform (default 1000)")
-    g.add_argument("--trajectories", type=int, default=10, help="for linear and smooth (default 10)")
-    g.add_argument("--frames", type=int, default=450, help="frames per trajectory (default 450)")
-    g.add_argument("--fps", type=float, default=30.0)
-    g.add_argument("--max-speed", type=float, default=10.0, help="joint speed bound in deg/s (default 10)")
-    g.add_argument("--size", type=int, default=64, help="image side in pixels (default 64; the paper's 256)")
-    g.add_argument("--seed", type=int, default=0)
-    g.add_argument("--workers", type=int, default=1, help="rendering processes")
-    g.add_argument("--depth", action="store_true", help="also store depth in metres")
-    g.add_argument(
-        "--supersample",
-        type=int,
-        default=1,
-        metavar="F",
-        help="average F x F colour samples per pixel, as a camera does (default 1: one sample)",
-    )
-    g.add_argument("--splits", default=DEFAULT_SPLITS, help=f"name=size,... (default {DEFAULT_SPLITS})")
+    add_arguments(g, GenerateSettings)
     g.add_argument("-o", "--output", required=True, metavar="OUT.h5")
 
     r = sub.add_parser("import-rosbag", help="import ROS1 or ROS2 bags (no ROS install needed)")
     r.add_argument("bags", nargs="+", metavar="BAG")
     r.add_argument("--image-topic", required=True)
     r.add_argument("--joint-topic", required=True)
-    r.add_argument("--joints", type=_names, required=True, help="joint names, comma separated")
+    r.add_argument("--joints", type=names, required=True, help="joint names, comma separated")
     r.add_argument("--size", type=int, default=64)
     r.add_argument("--max-gap", type=float, default=0.1, help="seconds (default 0.1)")
     r.add_argument("--robot", default="unknown", help="robot name stored in the file")
@@ -128,7 +53,7 @@ def _add_data(commands: argparse._SubParsersAction) -> None:
     v = sub.add_parser("import-video", help="import a video and a CSV joint log")
     v.add_argument("video", metavar="VIDEO")
     v.add_argument("--csv", required=True)
-    v.add_argument("--joints", type=_names, required=True, help="joint columns, comma separated")
+    v.add_argument("--joints", type=names, required=True, help="joint columns, comma separated")
     v.add_argument("--time-column", default="time")
     v.add_argument("--video-start", type=float, default=0.0, help="time of the first frame on the CSV's clock")
     v.add_argument("--fps", type=float, default=None, help="frame rate, if the file does not say")
@@ -185,33 +110,7 @@ def _run_data(args: argparse.Namespace) -> None:
     if args.action == "generate":
         from .data import sim
 
-        if args.urdf and args.scene != "urdf":
-            args.scene = "urdf"
-        ranges = dict(args.joint_range)
-        if len(ranges) < len(args.joint_range):
-            raise ValueError("--joint-range gives some joint twice")
-        path = sim.generate(
-            args.output,
-            scene=args.scene,
-            mode=args.mode,
-            n=args.n,
-            trajectories=args.trajectories,
-            frames=args.frames,
-            size=args.size,
-            seed=args.seed,
-            workers=args.workers,
-            occluder=args.occluder,
-            urdf=args.urdf,
-            joints=args.joints,
-            splits=args.splits,
-            max_speed_deg=args.max_speed,
-            fps=args.fps,
-            depth=args.depth,
-            supersample=args.supersample,
-            view=camera_view(args.camera_eye, args.camera_target, args.fov, args.camera),
-            fov=args.fov,
-            joint_ranges=ranges,
-        )
+        path = sim.generate(args.output, from_args(GenerateSettings, args))
         frames = len(data.open(path))  # info would read every mask again
         seconds = time.perf_counter() - start
         print(f"wrote {path}: {frames} frames in {seconds:.1f} s ({frames / seconds:.1f} frames/s)")
@@ -259,72 +158,22 @@ def _run_data(args: argparse.Namespace) -> None:
 
 
 def _add_train(commands: argparse._SubParsersAction) -> None:
+    from .experiments.train_forward import ForwardSettings
+    from .experiments.train_inverse import InverseSettings
+    from .models.config import TrainOptions
+
     train = commands.add_parser("train", help="train a model into a run folder")
     sub = train.add_subparsers(dest="what", required=True, metavar="WHAT")
     f = sub.add_parser("forward", help="a forward model: k-NN-FLOW, DECONV, GAN or 1-NN")
-    f.add_argument("--model", choices=["knnflow", "deconv", "gan", "nn"], required=True)
-    f.add_argument("--k", type=int, default=1, help="references per image, for knnflow (default 1)")
     f.add_argument("--data", required=True, metavar="DATA.h5", help="a store with reference, train and val splits")
-    f.add_argument("--preset", choices=["small", "paper"], default="small")
-    f.add_argument("--flow-scale", type=float, default=None, help="pixels per unit of raw flow (default size / 8)")
-    f.add_argument("--fc", type=_ints, default=None, help="override the preset's FC widths, e.g. 64,128,256,256,512")
-    f.add_argument("--bottleneck", type=int, default=None, help="override the channels at 8x8")
-    f.add_argument("--channels", type=_ints, default=None, help="override the up-sampling widths, e.g. 32,16,8")
-    f.add_argument(
-        "--paint",
-        action=argparse.BooleanOptionalAction,
-        default=True,
-        help="k-NN-FLOW blends a painted image (a learnt background and what the network paints on it) "
-        "in with the warped references (default; --no-paint: the paper's model)",
-    )
-    f.add_argument(
-        "--gan-l2",
-        type=float,
-        default=1e5,
-        help="weight of the GAN generator's pixel L2 term, relative to its adversarial term (0: pure cGAN)",
-    )
-    _add_training_options(f)
+    add_arguments(f, ForwardSettings)
     i = sub.add_parser("inverse", help="the inverse CNN (image -> joint state)")
     i.add_argument("--data", required=True, metavar="DATA.h5", help="a store with training splits and a val split")
-    i.add_argument("--preset", choices=["small", "paper"], default="small")
-    i.add_argument("--train-splits", default="train,reference", help="splits to learn from (default train,reference)")
-    i.add_argument("--dropout", type=float, default=None, help="override the preset's dropout")
-    i.add_argument(
-        "--head",
-        choices=["flatten", "keypoints"],
-        default=None,
-        help="override how the FC layers read the last convolution: every activation (flatten, the "
-        "paper's and the paper preset's) or each map's soft-argmax position (keypoints, the small "
-        "preset's)",
-    )
-    _add_training_options(i)
-
-
-def _add_training_options(f: argparse.ArgumentParser) -> None:
-    budget = f.add_mutually_exclusive_group()
-    budget.add_argument("--epochs", type=int, default=None, help="default 10 unless --minutes is given")
-    budget.add_argument("--minutes", type=float, default=None, help="a time budget instead of --epochs")
-    f.add_argument("--batch-size", type=int, default=32)
-    f.add_argument("--lr", type=float, default=1e-3)
-    f.add_argument(
-        "--lr-schedule",
-        choices=["cosine", "constant"],
-        default="cosine",
-        help="cosine: decay to lr / 100 over the --epochs or --minutes budget (default)",
-    )
-    f.add_argument("--weight-decay", type=float, default=1e-4, help="decoupled (AdamW), default 1e-4")
-    f.add_argument(
-        "--precision",
-        choices=["fp32", "bf16"],
-        default="fp32",
-        help="bf16: mixed precision (bfloat16 convolutions and matmuls, float32 weights); twice the "
-        "small inverse CNN's samples/s on CPUs with AMX-BF16, slower on CPUs without them",
-    )
-    f.add_argument("--seed", type=int, default=0)
-    f.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda, cuda:1 ...")
-    f.add_argument("--resume", action="store_true", help="continue the run in RUN_DIR")
-    f.add_argument("--tensorboard", action="store_true", help="log to RUN_DIR/tensorboard")
-    f.add_argument("-o", "--output", required=True, metavar="RUN_DIR")
+    add_arguments(i, InverseSettings)
+    for p in (f, i):
+        add_arguments(p, TrainOptions)
+        p.add_argument("--resume", action="store_true", help="continue the run in RUN_DIR")
+        p.add_argument("-o", "--output", required=True, metavar="RUN_DIR")
 
 
 def _add_eval_predict(commands: argparse._SubParsersAction) -> None:
@@ -461,66 +310,8 @@ def _add_export_track(commands: argparse._SubParsersAction) -> None:
         nargs="?",
         help="a video file, a folder of PNG/JPEG images, a ROS 1 or 2 bag, or a perceptcore store",
     )
-    t.add_argument(
-        "--camera",
-        type=int,
-        default=None,
-        metavar="N",
-        help="track live camera N (OpenCV index) until Ctrl-C instead of a SOURCE",
-    )
-    t.add_argument(
-        "--method",
-        choices=["hybrid", "inverse", "ekf"],
-        default="hybrid",
-        help="hybrid: the EKF with the inverse model as a second measurement (default); inverse: the "
-        "inverse CNN per frame; ekf: the forward-model EKF started by the inverse model",
-    )
-    t.add_argument(
-        "--crop",
-        type=_crop,
-        default=None,
-        metavar="X,Y,W,H",
-        help="the part of each frame the model sees (default: the centred square)",
-    )
-    t.add_argument("--image-topic", default=None, metavar="TOPIC", help="the image topic of a bag")
-    t.add_argument("--split", default=None, help="a store's split (default: all frames)")
-    t.add_argument("--trajectory", type=int, default=None, metavar="ID", help="one trajectory of a store")
-    t.add_argument("--fps", type=_finite_positive, default=30.0, help="frame rate of an image folder (default 30)")
-    t.add_argument(
-        "--truth",
-        default=None,
-        metavar="CSV",
-        help="true joint states: a 'frame' or 'time' column and a column per joint (radians)",
-    )
-    t.add_argument(
-        "--gamma",
-        type=_finite_positive,
-        default=None,
-        help="process noise per frame, radians² (default: the model file's; at least 1e-3 for hybrid)",
-    )
-    t.add_argument("--max-frames", type=int, default=None, metavar="N", help="stop after N frames")
-    t.add_argument("--no-video", action="store_true", help="skip overlay.mp4")
-    t.add_argument("--device", default="cpu")
+    add_arguments(t, TrackSettings)
     t.add_argument("-o", "--output", required=True, metavar="OUT_DIR")
-
-
-def _crop(text: str) -> tuple[int, int, int, int]:
-    from .data.framing import parse_crop
-
-    try:
-        return parse_crop(text)
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(str(err)) from None
-
-
-def _finite_positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = math.nan
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number > 0")
-    return value
 
 
 def _run_export(args: argparse.Namespace) -> None:
@@ -551,23 +342,7 @@ def _run_export(args: argparse.Namespace) -> None:
 def _run_track(args: argparse.Namespace) -> None:
     from .experiments.track import track
 
-    summary = track(
-        args.model,
-        args.source,
-        args.output,
-        camera=args.camera,
-        image_topic=args.image_topic,
-        split=args.split,
-        trajectory=args.trajectory,
-        fps=args.fps,
-        method=args.method,
-        crop=args.crop,
-        gamma=args.gamma,
-        video=not args.no_video,
-        truth_csv=args.truth,
-        max_frames=args.max_frames,
-        device=args.device,
-    )
+    summary = track(args.model, args.source, args.output, from_args(TrackSettings, args))
     line = (
         f"tracked {summary['frames']} frames ({summary['method']}) at {summary['fps']:.1f} frames/s, "
         f"{summary['reinitialisations']['count']} re-initialisations"
@@ -614,7 +389,7 @@ def _add_reproduce(commands: argparse._SubParsersAction) -> None:
     )
     r.add_argument(
         "--stages",
-        type=_names,
+        type=names,
         default=None,
         help="only these stages or groups (data, train, eval, video, track, occlusion, report)",
     )
@@ -727,54 +502,23 @@ def _run_eval_tracking(args: argparse.Namespace) -> None:
 
 
 def _run_train(args: argparse.Namespace) -> None:
-    from .experiments.training import TrainOptions
+    from .models.config import TrainOptions
 
-    options = TrainOptions(
-        epochs=args.epochs,
-        minutes=args.minutes,
-        batch_size=args.batch_size,
-        lr=args.lr,
-        weight_decay=args.weight_decay,
-        lr_schedule=args.lr_schedule,
-        precision=args.precision,
-        seed=args.seed,
-        device=args.device,
-        tensorboard=args.tensorboard,
-    )
+    options = from_args(TrainOptions, args)
     if args.what == "inverse":
-        from .experiments.train_inverse import train_inverse
+        from .experiments.train_inverse import InverseSettings, train_inverse
 
-        config = train_inverse(
-            args.output,
-            data=args.data,
-            preset=args.preset,
-            train_splits=args.train_splits,
-            dropout=args.dropout,
-            head=args.head,
-            options=options,
-            resume=args.resume,
-        )
+        settings = from_args(InverseSettings, args)
+        config = train_inverse(args.output, settings, data=args.data, options=options, resume=args.resume)
     else:
-        from .experiments.train_forward import train_forward
+        from .experiments.train_forward import ForwardSettings, train_forward
 
-        widths = {"fc": args.fc, "bottleneck": args.bottleneck, "channels": args.channels}
-        config = train_forward(
-            args.output,
-            data=args.data,
-            model=args.model,
-            k=args.k,
-            preset=args.preset,
-            flow_scale=args.flow_scale,
-            widths=widths,
-            gan_l2=args.gan_l2,
-            paint=args.paint,
-            options=options,
-            resume=args.resume,
-        )
+        settings = from_args(ForwardSettings, args)
+        config = train_forward(args.output, settings, data=args.data, options=options, resume=args.resume)
     if int(os.environ.get("RANK", "0")) == 0:
-        last = config["history"][-1] if config["history"] else {}
+        last = config.history[-1] if config.history else {}
         print(
-            f"wrote {args.output}: {config['name']}, {config['epoch']} epochs, {config['seconds']:.0f} s, "
+            f"wrote {args.output}: {config.name}, {config.epoch} epochs, {config.seconds:.0f} s, "
             f"val loss {last.get('val_loss', float('nan')):.5f}"
         )
 

@@ -38,9 +38,11 @@ import torch
 
 from ._io import temporary_beside
 from .data.store import FRAMES
-from .models.checkpoint import CONV_LAYOUT, build_forward, build_inverse, model_name
+from .models.checkpoint import CONV_LAYOUT, build_forward, build_inverse
+from .models.config import ForwardModelConfig, InverseModelConfig
 from .models.forward import ForwardModel, KNNFlow, NearestNeighbor, ReferenceSet
 from .models.inverse import InverseCNN
+from .settings import from_dict, to_dict
 from .tracking.noise import PixelNoise
 
 FORMAT = "perceptcore-model"
@@ -61,9 +63,9 @@ class PerceptModel:
     joint_low: np.ndarray
     joint_high: np.ndarray
     forward: ForwardModel | None = None
-    forward_config: dict | None = None
+    forward_config: ForwardModelConfig | None = None
     inverse: InverseCNN | None = None
-    inverse_config: dict | None = None
+    inverse_config: InverseModelConfig | None = None
     pixel_noise: PixelNoise | None = None
     inverse_covariance: torch.Tensor | None = None
     gamma: float = 1e-6
@@ -105,7 +107,7 @@ class PerceptModel:
     def describe(self) -> str:
         parts = [f"{self.robot}: {self.dof} joints ({', '.join(self.joint_names)}), {self.image_size}px"]
         if self.forward is not None:
-            parts.append(f"forward model {model_name(self.forward_config)}")
+            parts.append(f"forward model {self.forward_config.name}")
         if self.inverse is not None:
             parts.append("inverse CNN")
         return ", ".join(parts)
@@ -155,18 +157,18 @@ class PerceptModel:
         return path
 
 
-def _write_network(f: h5py.File, name: str, net: torch.nn.Module, config: dict) -> h5py.Group:
+def _write_network(f: h5py.File, name: str, net: torch.nn.Module, config) -> h5py.Group:
     g = f.create_group(name)
-    g.attrs["config"] = json.dumps(config)
+    g.attrs["config"] = json.dumps(to_dict(config))
     weights = g.create_group("weights", track_order=True)
     for key, tensor in net.state_dict().items():
         weights.create_dataset(key, data=tensor.detach().cpu().contiguous().numpy())
     return g
 
 
-def _read_network(f: h5py.File, name: str, where: str) -> tuple[dict, dict[str, torch.Tensor]]:
+def _read_network(f: h5py.File, name: str, where: str, section: type) -> tuple:
     g = f[name]
-    config = json.loads(g.attrs["config"])
+    config = from_dict(section, json.loads(g.attrs["config"]), f"{where}: the {name} model's config")
     weights = {key: torch.as_tensor(np.asarray(ds[()])) for key, ds in g["weights"].items()}
     if not weights:
         raise ValueError(f"{where}: the {name} model has no weights")
@@ -191,7 +193,7 @@ def _read(f: h5py.File, where: str, device: str | torch.device) -> PerceptModel:
     meta = json.loads(f.attrs["metadata"])
     parts: dict = {}
     if "forward" in f:
-        config, weights = _read_network(f, "forward", where)
+        config, weights = _read_network(f, "forward", where, ForwardModelConfig)
         forward = build_forward(config)
         if isinstance(forward, KNNFlow | NearestNeighbor):
             r = f["forward/references"]
@@ -212,7 +214,7 @@ def _read(f: h5py.File, where: str, device: str | torch.device) -> PerceptModel:
             ),
         )
     if "inverse" in f:
-        config, weights = _read_network(f, "inverse", where)
+        config, weights = _read_network(f, "inverse", where, InverseModelConfig)
         inverse = build_inverse(config)
         inverse.load_state_dict(weights)
         parts.update(

@@ -129,7 +129,7 @@ def test_a_small_robot_draws_a_warning(box_arm, tmp_path, capsys):
         (["--camera", "{o}/extra.json"], "unknown key zoom"),
         (["--joint-range", "yaw=1:0"], "'yaw=1:0' is not NAME=LO:HI"),
         (["--joint-range", "knee=0:1"], "--joint-range knee: not one of the driven --joints"),
-        (["--joint-range", "yaw=0:1", "--joint-range", "yaw=0:2"], "gives some joint twice"),
+        (["--joint-range", "yaw=0:1", "--joint-range", "yaw=0:2"], "--joint-range gives yaw twice"),
     ],
 )
 def test_bad_camera_and_range_options(box_arm, tmp_path, extra, message, failing_cli):

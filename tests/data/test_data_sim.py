@@ -85,7 +85,7 @@ def test_linear_speed_bound_and_smooth_curvature(tmp_path):
             frames=30,
             size=16,
             seed=2,
-            max_speed_deg=10.0,
+            max_speed=10.0,
             progress=False,
         )
     )
@@ -97,7 +97,7 @@ def test_linear_speed_bound_and_smooth_curvature(tmp_path):
             frames=30,
             size=16,
             seed=2,
-            max_speed_deg=10.0,
+            max_speed=10.0,
             progress=False,
         )
     )

@@ -1,11 +1,13 @@
-"""The videos perceptcore writes: H.264 that browsers play, frames at their times."""
+"""The videos perceptcore writes: H.264 that browsers play, frames at their times; GIFs."""
 
 import time
 
 import av
 import numpy as np
+import pytest
+from PIL import Image, ImageSequence
 
-from perceptcore.experiments.figures import write_mp4
+from perceptcore.experiments.figures import write_gif, write_mp4
 
 FPS = 15.0
 
@@ -44,3 +46,25 @@ def test_mp4_plays_in_chromium(tmp_path, chromium):
         time.sleep(0.1)
     assert state["error"] is None and state["ready"] >= 2, state
     assert abs(state["duration"] - 12 / FPS) < 1e-3 and state["width"] == 34, state
+
+
+def test_gif_loops_every_frame_at_the_frame_rate_in_one_palette(tmp_path):
+    # Smooth frames (a moving gradient): what a rendered robot video looks like to a palette.
+    y, x = np.mgrid[0:24, 0:40]
+    frames = np.stack([np.stack([x * 5 + t * 4, y * 10, (x + y + t) * 3], -1) for t in range(12)]).astype(np.uint8)
+    frames[:, :, :8] = frames[0, :, :8]  # a still part of the scene
+    path = write_gif(tmp_path / "clip.gif", frames, FPS)
+    with Image.open(path) as gif:
+        assert gif.format == "GIF" and gif.n_frames == 12 and gif.info["loop"] == 0
+        durations, decoded = [], []
+        for frame in ImageSequence.Iterator(gif):
+            durations.append(frame.info["duration"])
+            decoded.append(np.asarray(frame.convert("RGB")))
+    decoded = np.stack(decoded)
+    assert durations == [70] * 12, "15 fps in hundredths of a second"
+    assert (decoded[:, :, :8] == decoded[0, :, :8]).all(), "what stands still keeps its colours"
+    error = np.abs(decoded.astype(int) - frames).mean()
+    assert error < 4, f"mean colour error {error:.2f} of 255"
+    with pytest.raises(ValueError, match="at least one frame"):
+        write_gif(tmp_path / "none.gif", frames[:0], FPS)
+    assert not (tmp_path / "none.gif").exists()

@@ -55,8 +55,9 @@ def test_run_folder_loads_with_weights_only(runs):
         config = json.loads((run / "config.json").read_text())
         assert config["kind"] == "forward" and config["history"]
         torch.load(run / "weights.pt", weights_only=True)
-        model, cfg = load_model(run)
-        assert model.predict(torch.zeros(2, 4)).shape == (2, 3, 32, 32)
+        loaded = load_model(run)
+        assert loaded.model.predict(torch.zeros(2, 4)).shape == (2, 3, 32, 32)
+        assert loaded.config.name == config["name"] and loaded.config.train.seed == config["train"]["seed"]
     assert json.loads((runs["knn2"] / "config.json").read_text())["name"] == "2-NN-FLOW+paint"
     assert json.loads((runs["gan"] / "config.json").read_text())["model"]["l2"] == 1e5
 
@@ -75,7 +76,7 @@ def test_widths_override_the_preset(tmp_path, tiny_arm4):
     run = _train(tmp_path, tiny_arm4, "deconv", "--fc", "16,16", "--bottleneck", "8", "--channels", "8,4")
     trunk = json.loads((run / "config.json").read_text())["model"]["trunk"]
     assert trunk == {"image_size": 32, "fc": [16, 16], "bottleneck": 8, "channels": [8, 4]}
-    model, _ = load_model(run)
+    model = load_model(run).model
     assert model.painter.trunk.head.in_channels == 4
 
 
@@ -128,10 +129,10 @@ def test_bfloat16_training(tmp_path, tiny_arm4):
 
 
 def test_unknown_precision_is_refused():
-    from perceptcore.experiments.training import TrainOptions
+    from perceptcore.models import TrainOptions
 
     with pytest.raises(ValueError, match="--precision must be one of fp32, bf16, got 'fp16'"):
-        TrainOptions(precision="fp16").check()
+        TrainOptions(precision="fp16")
 
 
 def test_eval_writes_tables_and_grid(tmp_path, runs, tiny_arm4, capsys):
@@ -152,7 +153,7 @@ def test_metrics_match_a_direct_computation(tmp_path, runs, tiny_arm4):
     import perceptcore.data as data
 
     test = data.open(tiny_arm4, split="test")
-    model, _ = load_model(runs["nn"])
+    model = load_model(runs["nn"]).model
     pred = model.predict(test.states).double()
     truth = test.images(range(len(test))).permute(0, 3, 1, 2).double() / 255
     from perceptcore.experiments.eval_forward import evaluate_forward
@@ -219,7 +220,7 @@ def test_predict_video_from_data_and_csv(tmp_path, runs, capsys):
         ),
         (
             ["train", "forward", "--model", "gan", "--gan-l2", "-1", "--data", "{data}", "-o", "{tmp}/r"],
-            "--gan-l2 must be >= 0",
+            "--gan-l2 must be a finite number >= 0",
         ),
         (
             ["train", "forward", "--model", "deconv", "--data", "{tmp}/none.h5", "-o", "{tmp}/r"],
@@ -352,7 +353,7 @@ def test_painters_learn_a_robot_they_were_not_tuned_for(tmp_path, box_arm_store,
     baseline = config["baseline"]
     assert baseline["what"] == "the mean training image" and baseline["val_loss"] > 0
     assert config["history"][-1]["val_loss"] < 0.8 * baseline["val_loss"]
-    images = load_model(run)[0].predict(torch.tensor([[-1.0, 0.5, 0.0], [1.5, -1.0, 2.0]]))
+    images = load_model(run).model.predict(torch.tensor([[-1.0, 0.5, 0.0], [1.5, -1.0, 2.0]]))
     assert (images[0] - images[1]).abs().amax() > 0.2, "the two poses look alike"
 
 

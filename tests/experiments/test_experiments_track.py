@@ -17,7 +17,8 @@ import perceptcore
 from perceptcore.cli import main
 from perceptcore.data.footage import Camera, natural_key
 from perceptcore.experiments.figures import H264Writer
-from perceptcore.experiments.track import track_footage
+from perceptcore.experiments.track import TrackSettings, track_footage
+from perceptcore.settings import from_dict
 
 FRAMES = 12
 
@@ -63,7 +64,7 @@ def unseen(tmp_path_factory):
         seed=11,
         progress=False,
         splits="test=1.0",
-        max_speed_deg=60,
+        max_speed=60,
     )
     store = open_store(path)
     frames = np.zeros((FRAMES, 480, 640, 3), np.uint8)
@@ -134,6 +135,7 @@ def test_track_video_folder_and_bag_without_the_store(tmp_path, model_file, unse
     table, summary = check_outputs(tmp_path / "v", names, FRAMES)
     np.testing.assert_allclose(table[:, 1], np.arange(FRAMES) / 30.0, atol=1e-6)  # the container's time stamps
     assert summary["method"] == "hybrid" and summary["source"]["kind"] == "video"
+    assert from_dict(TrackSettings, summary["settings"], "summary.json") == TrackSettings(truth=str(frames_truth))
     assert summary["crop"] == {
         "x": 80,
         "y": 0,

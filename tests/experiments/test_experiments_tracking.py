@@ -68,8 +68,8 @@ def test_inverse_run_folder_and_evaluation(tmp_path, runs, tiny_arm4, capsys):
     assert [h["epoch"] for h in config["history"]] == [1, 2, 3]
     assert all(len(h["val_rmse_deg"]) == 4 for h in config["history"])
     torch.load(runs["inverse"] / "weights.pt", weights_only=True)
-    model, _ = load_model(runs["inverse"], kind="inverse")
-    again, _ = load_model(runs["inverse"], kind=None)
+    model = load_model(runs["inverse"], kind="inverse").model
+    again = load_model(runs["inverse"], kind=None).model
     images = torch.rand(3, 3, 32, 32)
     assert torch.equal(model.predict(images), again.predict(images)), "the checkpoint round trip is exact"
     assert main(["eval", "inverse", str(runs["inverse"]), "--data", str(tiny_arm4), "-o", str(tmp_path / "e")]) == 0

@@ -217,18 +217,18 @@ def test_paper_preset_shapes(kind):
 
 
 def test_checkpoint_round_trip_and_corrupt_files(tmp_path, refs, tiny_arm4):
-    from perceptcore.experiments.train_forward import model_section
-    from perceptcore.models import build_forward, load_model, save_run
+    from perceptcore.experiments.train_forward import ForwardSettings
+    from perceptcore.models import RunConfig, build_forward, load_model, save_run
     from perceptcore.models.checkpoint import CONV_LAYOUT
 
-    section = model_section("knnflow", 2, "small", 4, 32, "reference", None)
+    section = ForwardSettings("knnflow", 2).resolve(4, 32)
     model = build_forward(section)
     model.set_references(refs)
     with torch.no_grad():
         model.branch.head.weight.normal_(std=0.05)  # a non-trivial flow
-    config = {"kind": "forward", "name": "2-NN-FLOW", "model": section, "data": str(tiny_arm4), "joint_names": []}
+    config = RunConfig("forward", section.name, section, str(tiny_arm4), ["j0", "j1", "j2", "j3"])
     save_run(tmp_path / "run", model, config)
-    loaded, _ = load_model(tmp_path / "run")
+    loaded = load_model(tmp_path / "run").model
     x = refs.states[:6] + 0.03
     assert torch.equal(loaded.predict(x), model.to(memory_format=CONV_LAYOUT).predict(x))
     (tmp_path / "run" / "weights.pt").write_bytes(b"not a checkpoint")

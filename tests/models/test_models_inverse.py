@@ -5,8 +5,16 @@ import dataclasses
 import pytest
 import torch
 
-from perceptcore.models import INVERSE_PRESETS, InverseCNN, InverseConfig, build_inverse, inverse_preset
+from perceptcore.models import (
+    INVERSE_PRESETS,
+    InverseCNN,
+    InverseConfig,
+    InverseModelConfig,
+    build_inverse,
+    inverse_preset,
+)
 from perceptcore.models.inverse import spatial_soft_argmax
+from perceptcore.settings import from_dict, to_dict
 
 
 @pytest.mark.parametrize("preset", ["small", "paper"])
@@ -47,8 +55,8 @@ def test_predict_rejects_bad_images(images, message):
 
 def test_config_round_trip_and_checks():
     config = inverse_preset("small", 48)
-    assert InverseConfig.from_dict(config.to_dict()) == config
-    net = build_inverse({"dof": 2, "cnn": config.to_dict()})
+    assert from_dict(InverseConfig, to_dict(config), "cnn") == config
+    net = build_inverse(InverseModelConfig(2, 48, config))
     assert net.predict(torch.rand(1, 3, 48, 48)).shape == (1, 2)
     with pytest.raises(ValueError, match="5 convolutions"):
         InverseConfig(64, config.convs[:4], config.fc)
@@ -61,9 +69,9 @@ def test_config_round_trip_and_checks():
 
 
 def test_configs_saved_before_the_head_option_load_as_flatten():
-    saved = inverse_preset("paper", 64).to_dict()
+    saved = to_dict(inverse_preset("paper", 64))
     del saved["head"]
-    assert InverseConfig.from_dict(saved).head == "flatten"
+    assert from_dict(InverseConfig, saved, "cnn").head == "flatten"
 
 
 def test_spatial_soft_argmax_finds_each_maps_peak():

@@ -18,18 +18,21 @@ import os
 import signal
 import sys
 import threading
+from dataclasses import dataclass
 from importlib.metadata import version
 from pathlib import Path
 
 import numpy as np
 
 from .._io import progress_bar
-from .camera import RobotExtent, View
+from ..settings import joint_range, names, point, setting
+from .camera import DEFAULT_FOV, RobotExtent, View, camera_view
 from .scenes import Renderer, SceneSpec, make_scene
 from .splits import DEFAULT_SPLITS, assign_splits, parse_splits
 from .store import StoreWriter
 
 MODES = ("uniform", "linear", "smooth")
+SCENES = ("arm4", "dual6", "urdf")
 CHUNK = 16  # frames per rendering task
 MAX_TRIES = 1000
 SMALL_ROBOT = 0.03  # mean share of robot pixels below which data generate warns
@@ -158,119 +161,163 @@ def _render_chunk(states: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarra
     return _render_all(_worker_renderer, states)
 
 
+@dataclass
+class GenerateSettings:
+    """What ``perceptcore data generate`` renders (see the module docstring for the modes)."""
+
+    scene: str = setting("arm4", "the simulated scene (urdf: your robot, with --urdf)", choices=SCENES)
+    occluder: bool = setting(False, "add a static box that hides part of the arm")
+    urdf: str | None = setting(None, "your robot's URDF (implies --scene urdf)")
+    joints: list[str] | None = setting(None, "driven joints of --urdf, comma separated", parse=names)
+    joint_ranges: dict[str, tuple[float, float]] = setting(
+        {},
+        "sample joint NAME of --urdf in [LO, HI] (radians or metres) instead of its URDF limits; repeatable",
+        flag="--joint-range",
+        parse=joint_range,
+        repeat=True,
+        metavar="NAME=LO:HI",
+    )
+    camera_eye: tuple[float, float, float] | None = setting(
+        None, "camera position for --urdf, in metres", parse=point, metavar="X,Y,Z"
+    )
+    camera_target: tuple[float, float, float] | None = setting(
+        None, "the point the camera looks at", parse=point, metavar="X,Y,Z"
+    )
+    fov: float | None = setting(None, f"field of view for --urdf (default {DEFAULT_FOV:g})", metavar="DEG")
+    camera: str | None = setting(
+        None,
+        'a JSON file {"eye": [x, y, z], "target": [x, y, z], "fov": deg}; without any camera option the '
+        "camera frames the robot over its joint ranges",
+        metavar="FILE",
+    )
+    mode: str = setting("uniform", "how joint states are sampled", choices=MODES)
+    n: int = setting(1000, "frames, for uniform")
+    trajectories: int = setting(10, "trajectories, for linear and smooth")
+    frames: int = setting(450, "frames per trajectory")
+    fps: float = setting(30.0, "frame rate of linear and smooth trajectories")
+    max_speed: float = setting(10.0, "joint speed bound in deg/s")
+    size: int = setting(64, "image side in pixels (the paper's: 256)")
+    seed: int = setting(0, "seed of the states and the splits")
+    workers: int = setting(1, "rendering processes")
+    depth: bool = setting(False, "also store depth in metres")
+    supersample: int = setting(
+        1, "average F x F colour samples per pixel, as a camera does (1: one sample)", metavar="F"
+    )
+    splits: str = setting(DEFAULT_SPLITS, "split sizes, name=size,...")
+
+    def __post_init__(self) -> None:
+        if self.urdf and self.scene != "urdf":
+            self.scene = "urdf"
+        if self.scene not in SCENES:
+            raise ValueError(f"unknown scene {self.scene!r}; choose one of {', '.join(SCENES)}")
+        if self.mode not in MODES:
+            raise ValueError(f"unknown mode {self.mode!r}; choose one of {', '.join(MODES)}")
+        for name in ("n", "trajectories", "frames", "workers"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name} must be >= 1, got {getattr(self, name)}")
+        if not 8 <= self.size <= 1024:
+            raise ValueError(f"--size must be in [8, 1024], got {self.size}")
+        if not 1 <= self.supersample <= 8:
+            raise ValueError(f"--supersample must be in [1, 8], got {self.supersample}")
+        if not (self.max_speed > 0 and self.fps > 0):
+            raise ValueError(f"--max-speed and --fps must be > 0, got {self.max_speed} and {self.fps}")
+        parse_splits(self.splits)
+
+
 def generate(
     out: str | os.PathLike,
+    settings: GenerateSettings | None = None,
     *,
-    scene: str = "arm4",
-    mode: str = "uniform",
-    n: int = 1000,
-    trajectories: int = 10,
-    frames: int = 450,
-    size: int = 64,
-    seed: int = 0,
-    workers: int = 1,
-    occluder: bool = False,
-    urdf: str | None = None,
-    joints: list[str] | None = None,
-    splits: str = DEFAULT_SPLITS,
-    max_speed_deg: float = 10.0,
-    fps: float = 30.0,
-    depth: bool = False,
-    supersample: int = 1,
     view: View | None = None,
-    fov: float | None = None,
-    joint_ranges: dict[str, tuple[float, float]] | None = None,
     progress: bool = True,
+    **fields,
 ) -> Path:
     """Renders a simulated dataset into the store at ``out`` and returns its path.
 
-    ``n`` frames for ``uniform``; ``trajectories`` x ``frames`` at ``fps`` for ``linear`` and
+    ``settings``, or the defaults with ``fields`` replaced (``generate(out, n=100)``): ``n``
+    frames for ``uniform``; ``trajectories`` x ``frames`` at ``fps`` for ``linear`` and
     ``smooth``. Masks are always stored, depth with ``depth=True``. ``supersample`` f > 1
     averages f x f colour samples per pixel (see :meth:`Renderer.render`). For a URDF robot,
-    ``view`` places the camera (default: it frames the robot, at ``fov`` degrees) and
-    ``joint_ranges`` replaces joints' URDF limits. A robot covering less than ``SMALL_ROBOT`` of
-    the pixels on average draws a warning on stderr. See the module docstring.
+    ``view`` (or the camera settings) places the camera (default: it frames the robot, at
+    ``fov`` degrees) and ``joint_ranges`` replaces joints' URDF limits. A robot covering less
+    than ``SMALL_ROBOT`` of the pixels on average draws a warning on stderr. See the module
+    docstring.
     """
-    if mode not in MODES:
-        raise ValueError(f"unknown mode {mode!r}; choose one of {', '.join(MODES)}")
-    for name, value in (("n", n), ("trajectories", trajectories), ("frames", frames), ("workers", workers)):
-        if value < 1:
-            raise ValueError(f"--{name} must be >= 1, got {value}")
-    if not 8 <= size <= 1024:
-        raise ValueError(f"--size must be in [8, 1024], got {size}")
-    if not 1 <= supersample <= 8:
-        raise ValueError(f"--supersample must be in [1, 8], got {supersample}")
-    if not (max_speed_deg > 0 and fps > 0):
-        raise ValueError(f"--max-speed and --fps must be > 0, got {max_speed_deg} and {fps}")
-    split_sizes = parse_splits(splits)
-    spec = make_scene(scene, occluder=occluder, urdf=urdf, joints=joints, view=view, fov=fov, joint_ranges=joint_ranges)
-    renderer = Renderer(spec, size, supersample)
+    s = dataclasses.replace(settings or GenerateSettings(), **fields)
+    view = view or camera_view(s.camera_eye, s.camera_target, s.fov, s.camera)
+    split_sizes = parse_splits(s.splits)
+    spec = make_scene(
+        s.scene, occluder=s.occluder, urdf=s.urdf, joints=s.joints, view=view, fov=s.fov, joint_ranges=s.joint_ranges
+    )
+    renderer = Renderer(spec, s.size, s.supersample)
     placed = renderer.view_spec
     spec = dataclasses.replace(spec, eye=placed.eye, target=placed.target, fov=placed.fov)  # workers skip the placing
     try:
-        rng = np.random.default_rng(seed)
+        rng = np.random.default_rng(s.seed)
         states, trajectory, time = sample_states(
             renderer,
-            mode,
+            s.mode,
             rng,
-            n=n,
-            trajectories=trajectories,
-            frames=frames,
-            fps=fps,
-            max_speed=math.radians(max_speed_deg),
+            n=s.n,
+            trajectories=s.trajectories,
+            frames=s.frames,
+            fps=s.fps,
+            max_speed=math.radians(s.max_speed),
         )
         source = {
             "generator": "perceptcore data generate",
             "perceptcore": version("perceptcore"),
             "pybullet": version("pybullet"),
-            "scene": scene,
-            "mode": mode,
-            "occluder": occluder,
-            "size": size,
-            "seed": seed,
-            "splits": splits,
-            "depth": depth,
-            "urdf": urdf,
-            "joints": joints,
-            "supersample": supersample,
-            "camera": {**placed.to_dict(), "placed": "scene" if scene != "urdf" else "given" if view else "framed"},
+            "scene": s.scene,
+            "mode": s.mode,
+            "occluder": s.occluder,
+            "size": s.size,
+            "seed": s.seed,
+            "splits": s.splits,
+            "depth": s.depth,
+            "urdf": s.urdf,
+            "joints": s.joints,
+            "supersample": s.supersample,
+            "camera": {**placed.to_dict(), "placed": "scene" if s.scene != "urdf" else "given" if view else "framed"},
             "joint_ranges": {
                 name: [float(lo), float(hi)] for name, lo, hi in zip(renderer.joint_names, renderer.low, renderer.high)
             },
             "unlimited_joints": renderer.unlimited,
             **(
-                {"n": n}
-                if mode == "uniform"
-                else {"trajectories": trajectories, "frames": frames, "fps": fps, "max_speed_deg": max_speed_deg}
+                {"n": s.n}
+                if s.mode == "uniform"
+                else {"trajectories": s.trajectories, "frames": s.frames, "fps": s.fps, "max_speed_deg": s.max_speed}
             ),
         }
-        robot = Path(spec.robots[0].urdf).stem if scene == "urdf" else "kuka_iiwa"
+        robot = Path(spec.robots[0].urdf).stem if s.scene == "urdf" else "kuka_iiwa"
         if len(spec.robots) > 1:
             robot = f"{len(spec.robots)}x {robot}"
         chunks = [states[i : i + CHUNK] for i in range(0, len(states), CHUNK)]
         pool = None
-        if workers > 1:
+        if s.workers > 1:
             # Forked before any file or progress-bar thread exists; each worker opens its own
             # PyBullet client. Fork starts in milliseconds where spawn re-imports torch.
             method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
             with _worker_signals():
-                pool = multiprocessing.get_context(method).Pool(workers, _init_worker, (spec, size, supersample))
+                pool = multiprocessing.get_context(method).Pool(s.workers, _init_worker, (spec, s.size, s.supersample))
         try:
             results = pool.imap(_render_chunk, chunks) if pool else (_render_all(renderer, c) for c in chunks)
             with (
                 StoreWriter(
                     out,
                     joint_names=renderer.joint_names,
-                    image_size=size,
+                    image_size=s.size,
                     robot=robot,
                     source=source,
-                    fps=0.0 if mode == "uniform" else fps,
+                    fps=0.0 if s.mode == "uniform" else s.fps,
                     masks=True,
-                    depth=depth,
+                    depth=s.depth,
                     camera_intrinsics=renderer.intrinsics(),
                     camera_extrinsics=renderer.extrinsics(),
                 ) as writer,
-                progress_bar(total=len(states), unit="frame", desc=f"render {scene} {mode}", enabled=progress) as bar,
+                progress_bar(
+                    total=len(states), unit="frame", desc=f"render {s.scene} {s.mode}", enabled=progress
+                ) as bar,
             ):
                 start = 0
                 extent = RobotExtent()
@@ -284,12 +331,12 @@ def generate(
                         "time": time[start:stop],
                         "masks": masks,
                     }
-                    if depth:
+                    if s.depth:
                         batch["depth"] = dep
                     writer.append(**batch)
                     bar.update(len(chunk))
                     start = stop
-                path = writer.close(assign_splits(trajectory, split_sizes, seed))
+                path = writer.close(assign_splits(trajectory, split_sizes, s.seed))
             _warn_if_small(extent.summary())
             return path
         finally:

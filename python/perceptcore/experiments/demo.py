@@ -29,13 +29,13 @@ from ..data import open as open_dataset
 from ..data import sim
 from ..data.scenes import Renderer, make_scene
 from ..modelfile import load
+from ..models.config import TrainOptions
 from .eval_forward import evaluate_forward, image_errors
 from .export import export_model
 from .figures import labelled_grid, to_uint8, write_gif, write_mp4
 from .track import track
-from .train_forward import train_forward
+from .train_forward import ForwardSettings, train_forward
 from .train_inverse import evaluate_inverse, train_inverse
-from .training import TrainOptions
 
 
 @dataclass
@@ -134,7 +134,7 @@ def run_demo(output: str | os.PathLike, options: DemoOptions | None = None, forc
         workers=opts.workers,
         progress=opts.progress,
         splits="test=1.0",
-        max_speed_deg=opts.max_speed_deg,
+        max_speed=opts.max_speed_deg,
         fps=opts.fps,
     )
     video, truth_csv = _unseen_video(out, unseen, opts.fps)
@@ -143,7 +143,7 @@ def run_demo(output: str | os.PathLike, options: DemoOptions | None = None, forc
     t = time.monotonic()
     train = TrainOptions(minutes=opts.forward_minutes, seed=opts.seed, device="cpu", progress=opts.progress)
     forward_run = out / "runs" / "demo_1nnflow"
-    train_forward(forward_run, data=data, model="knnflow", k=1, paint=False, options=train)
+    train_forward(forward_run, ForwardSettings("knnflow", 1, paint=False), data=data, options=train)
     stage("train 1-NN-FLOW", t)
     t = time.monotonic()
     inverse_run = out / "runs" / "demo_inverse"
@@ -168,7 +168,7 @@ def run_demo(output: str | os.PathLike, options: DemoOptions | None = None, forc
     stage("Fig. 1 loop: estimate, plan, predict", t)
 
     t = time.monotonic()
-    tracking = track(out / "demo_robot.pcm", video, out / "demo_track", truth_csv=truth_csv, progress=opts.progress)
+    tracking = track(out / "demo_robot.pcm", video, out / "demo_track", truth=str(truth_csv), progress=opts.progress)
     stage("track an unseen video (hybrid)", t)
 
     results = {

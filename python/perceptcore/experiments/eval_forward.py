@@ -53,7 +53,8 @@ def evaluate_forward(
     grid_rows = [("ground truth", truth[shown].numpy())]
     rows = []
     for run in runs:
-        model, config = load_model(run, data=references, device=dev)
+        loaded = load_model(run, data=references, device=dev)
+        model, config = loaded.model, loaded.config
         if model.dof != test.states.shape[1] or model.image_size != test.image_size[0]:
             raise ValueError(
                 f"run {str(run)!r} models {model.dof} joints at {model.image_size}px; "
@@ -61,7 +62,7 @@ def evaluate_forward(
             )
         l1, rms = [], []
         for items in progress_bar(
-            torch.arange(len(test)).split(batch_size), desc=f"eval {config['name']}", unit="batch", enabled=progress
+            torch.arange(len(test)).split(batch_size), desc=f"eval {config.name}", unit="batch", enabled=progress
         ):
             predicted = model.predict(test.states[items], batch_size)
             target = truth[items].permute(0, 3, 1, 2).float() / 255
@@ -71,15 +72,15 @@ def evaluate_forward(
         l1, rms = torch.cat(l1), torch.cat(rms)
         rows.append(
             {
-                "model": config["name"],
+                "model": config.name,
                 "run": str(run),
                 "mean_l1": float(l1.mean()),
                 "rms": float(rms.mean()),
                 "frames": len(test),
-                "epochs": config.get("epoch", 0),
+                "epochs": config.epoch,
             }
         )
-        grid_rows.append((config["name"], to_uint8(model.predict(test.states[shown]))))
+        grid_rows.append((config.name, to_uint8(model.predict(test.states[shown]))))
     table = {"data": str(data), "split": split, "metrics": __doc__.split("Metrics, ")[1].strip(), "rows": rows}
     with results_folder(out) as folder:
         write_results(folder, "table", table, table_markdown(table))

@@ -83,23 +83,25 @@ def track_experiment(
     if not blurs or not all(b >= 0 for b in blurs):
         raise ValueError(f"blur must be >= 0 pixels, got {list(blurs)}")
     dev = resolve_device(device)
-    inverse, inv_config = load_model(inverse_run, kind="inverse", device=dev)
-    inverse_val = Split(inv_config["data"], "val", NOISE_FRAMES)
+    loaded = load_model(inverse_run, kind="inverse", device=dev)
+    inverse, inv_config = loaded.model, loaded.config
+    inverse_val = Split(inv_config.data, "val", NOISE_FRAMES)
     inverse_noise = inverse_covariance(inverse, inverse_val, dev)
     forwards, calibration = [], []
     for run in forward_runs:
-        model, config = load_model(run, device=dev)
+        loaded = load_model(run, device=dev)
+        model, config = loaded.model, loaded.config
         if model.dof != inverse.dof or model.image_size != inverse.image_size:
             raise ValueError(
                 f"forward run {str(run)!r} ({model.dof} joints, {model.image_size}px) does not match the "
                 f"inverse model ({inverse.dof} joints, {inverse.image_size}px)"
             )
         model.measurement_function(torch.zeros(model.dof, device=dev))  # 1-NN fails here, before any work
-        val = Split(config["data"], "val", NOISE_FRAMES)
-        seen = open_dataset(config["data"], split="train").states.double()
+        val = Split(config.data, "val", NOISE_FRAMES)
+        seen = open_dataset(config.data, split="train").states.double()
         bounds = (seen.min(0).values, seen.max(0).values) if bounded else None
         for blur, (noise, fit) in zip(blurs, pixel_noise(model, val, rank, blurs, calibrate, progress)):
-            name = config["name"] + (f", blur {blur:g}px" if blur else "")
+            name = config.name + (f", blur {blur:g}px" if blur else "")
             calibration.append({"forward": name, "calibrated": calibrate, **fit})
             forwards.append((name, model, noise, blur, bounds))
     store = open_dataset(data)

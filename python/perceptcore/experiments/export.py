@@ -82,47 +82,49 @@ def export_model(
     info: dict = {"provenance": {}, "calibration": {}}
     stores: list[str] = []
     if forward_run is not None:
-        forward, config = load_model(forward_run, kind="forward", data=data, device=dev)
+        loaded = load_model(forward_run, kind="forward", data=data, device=dev)
+        forward, config = loaded.model, loaded.config
         if isinstance(forward, NearestNeighbor):
             raise ValueError(
                 f"forward run {str(forward_run)!r} is 1-NN, which is piecewise constant in the state: "
                 "a tracker cannot use it; export a k-NN-FLOW, DECONV or GAN run"
             )
-        store = str(data or config["data"])
+        store = str(data or config.data)
         noise, fit = pixel_noise(forward, Split(store, "val", NOISE_FRAMES), rank, progress=progress)[0]
-        parts.update(forward=forward, forward_config=config["model"], pixel_noise=noise)
+        parts.update(forward=forward, forward_config=config.model, pixel_noise=noise)
         info["provenance"]["forward"] = {
             "run": str(Path(forward_run).resolve()),
-            "name": config["name"],
+            "name": config.name,
             "data": store,
-            "epochs": config["epoch"],
-            "seconds": config["seconds"],
+            "epochs": config.epoch,
+            "seconds": config.seconds,
         }
         info["calibration"]["pixel_noise"] = {"rank": noise.rank, "sigma2": noise.sigma2, **fit}
-        names, stores = config["joint_names"], [store]
+        names, stores = config.joint_names, [store]
         low, high = _training_range(store, ("train", "reference"))
     if inverse_run is not None:
-        inverse, config = load_model(inverse_run, kind="inverse", device=dev)
-        if forward_run is not None and (config["joint_names"] != names or inverse.image_size != forward.image_size):
+        loaded = load_model(inverse_run, kind="inverse", device=dev)
+        inverse, config = loaded.model, loaded.config
+        if forward_run is not None and (config.joint_names != names or inverse.image_size != forward.image_size):
             raise ValueError(
-                f"the inverse run {str(inverse_run)!r} ({', '.join(config['joint_names'])}; "
+                f"the inverse run {str(inverse_run)!r} ({', '.join(config.joint_names)}; "
                 f"{inverse.image_size}px) does not match the forward run ({', '.join(names)}; "
                 f"{forward.image_size}px)"
             )
-        store = str(data or config["data"])
+        store = str(data or config.data)
         val = Split(store, "val", NOISE_FRAMES)
         covariance = inverse_covariance(inverse, val, dev)
-        parts.update(inverse=inverse, inverse_config=config["model"], inverse_covariance=covariance)
+        parts.update(inverse=inverse, inverse_config=config.model, inverse_covariance=covariance)
         info["provenance"]["inverse"] = {
             "run": str(Path(inverse_run).resolve()),
             "data": store,
-            "epochs": config["epoch"],
-            "seconds": config["seconds"],
+            "epochs": config.epoch,
+            "seconds": config.seconds,
         }
         info["calibration"]["inverse_val_rmse_deg"] = rmse_deg(joint_errors(inverse, val, dev).numpy(), 0.0)
         if forward_run is None:
-            names, stores = config["joint_names"], [store]
-            low, high = _training_range(store, tuple(config.get("train_splits", "train").split(",")))
+            names, stores = config.joint_names, [store]
+            low, high = _training_range(store, tuple((config.train_splits or "train").split(",")))
     if gamma is None:
         gamma, how = process_noise(stores[0])
     else:

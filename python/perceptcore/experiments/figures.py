@@ -87,13 +87,24 @@ def write_mp4(path: str | os.PathLike, frames: np.ndarray, fps: float) -> Path:
     return Path(path)
 
 
+GIF_PALETTE_FRAMES = 16  # frames the shared palette is fitted to
+
+
 def write_gif(path: str | os.PathLike, frames: np.ndarray, fps: float) -> Path:
-    animation = cv2.Animation()
-    animation.frames = [cv2.cvtColor(f, cv2.COLOR_RGB2BGR) for f in frames]
-    animation.durations = [max(int(round(1000 / fps)), 10)] * len(frames)
+    """frames [T, H, W, 3] RGB uint8 as a looping GIF (Pillow), atomically. Every frame uses one
+    256-colour palette fitted to frames spread over the video, so colours do not flicker from
+    frame to frame; a GIF's delays are in hundredths of a second (at least 2), so the frame
+    rate is rounded to that."""
+    from PIL import Image
+
+    if len(frames) == 0:
+        raise ValueError("a GIF needs at least one frame")
+    sample = frames[np.linspace(0, len(frames) - 1, min(len(frames), GIF_PALETTE_FRAMES)).round().astype(int)]
+    palette = Image.fromarray(np.concatenate(list(sample), axis=0)).quantize(256, method=Image.Quantize.MEDIANCUT)
+    images = [Image.fromarray(f).quantize(palette=palette, dither=Image.Dither.NONE) for f in frames]
+    delay = max(2, round(100 / fps)) * 10  # milliseconds, a multiple of 10
     with atomic_output(path) as tmp:
-        if not cv2.imwriteanimation(str(tmp), animation):
-            raise RuntimeError(f"OpenCV cannot write a GIF to {str(path)!r}")
+        images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=delay, loop=0)
     return Path(path)
 
 

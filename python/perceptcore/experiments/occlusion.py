@@ -153,9 +153,10 @@ def occlusion_experiment(
         raise ValueError(f"--slack must be a whole number of pixels >= 0, got {slack}")
     if sampling is not None and sampling not in SAMPLINGS:
         raise ValueError(f"--sampling must be one of {', '.join(SAMPLINGS)}, got {sampling!r}")
-    model, config = load_model(forward_run, device=resolve_device(device))
+    loaded = load_model(forward_run, device=resolve_device(device))
+    model, config = loaded.model, loaded.config
     if not isinstance(model, KNNFlow):
-        raise ValueError(f"run {str(forward_run)!r} is {config['name']}: occlusion detection needs a k-NN-FLOW model")
+        raise ValueError(f"run {str(forward_run)!r} is {config.name}: occlusion detection needs a k-NN-FLOW model")
     store = open_dataset(data)
     if store.states.shape[1] != model.dof or store.image_size[0] != model.image_size:
         raise ValueError(
@@ -193,7 +194,7 @@ def occlusion_experiment(
     threshold = 1.0 if threshold is None else float(threshold)
     results = {
         "forward": str(forward_run),
-        "model": config["name"],
+        "model": config.name,
         "data": str(data),
         "pairs": len(test),
         "threshold_px": threshold,

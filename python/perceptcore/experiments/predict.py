@@ -44,10 +44,11 @@ def predict_video(
     if fps is not None and not (math.isfinite(fps) and fps > 0):
         raise ValueError(f"--fps must be a finite number > 0, got {fps}")
     temporary_beside(out)  # the video can be written there, before any work
-    model, config = load_model(run, data=references, device=resolve_device(device))
+    loaded = load_model(run, data=references, device=resolve_device(device))
+    model, config = loaded.model, loaded.config
     truth = None
     if states_csv is not None:
-        states = torch.from_numpy(read_columns(states_csv, config["joint_names"], "states CSV")).float()
+        states = torch.from_numpy(read_columns(states_csv, config.joint_names, "states CSV")).float()
         rate = fps or 30.0
     else:
         if trajectory is None:
@@ -74,5 +75,5 @@ def predict_video(
         "frames": len(states),
         "predict_fps": len(states) / seconds,
         "side_by_side": truth is not None,
-        "model": config["name"],
+        "model": config.name,
     }

@@ -36,14 +36,15 @@ from .._io import OwnedFolder, atomic_output, write_png
 from ..data import open as open_dataset
 from ..data import sim
 from ..models.checkpoint import load_model
+from ..models.config import TrainOptions
 from .eval_forward import evaluate_forward
 from .eval_tracking import track_experiment
 from .figures import labelled_grid, to_uint8
 from .occlusion import occlusion_experiment
 from .report import Report
-from .train_forward import train_forward
-from .train_inverse import evaluate_inverse, train_inverse
-from .training import TrainOptions, cpu_name
+from .train_forward import ForwardSettings, train_forward
+from .train_inverse import InverseSettings, evaluate_inverse, train_inverse
+from .training import cpu_name
 
 FORWARD = (("knnflow", 5), ("knnflow", 2), ("knnflow", 1), ("deconv", 1), ("gan", 1), ("nn", 1))  # the paper's order
 NAMES = {
@@ -235,11 +236,8 @@ def reproduce(
             def fit(folder: Path, set_name=set_name, model=model, k=k) -> dict:
                 train_forward(
                     folder / "run",
+                    ForwardSettings(model, k, p.model_preset, paint=False),
                     data=data[set_name]["path"],
-                    model=model,
-                    k=k,
-                    preset=p.model_preset,
-                    paint=False,
                     options=options(p.forward_minutes),
                 )
                 return {"run": str(folder / "run")}
@@ -250,8 +248,8 @@ def reproduce(
     def fit_inverse(folder: Path) -> dict:
         train_inverse(
             folder / "run",
+            InverseSettings(p.model_preset),
             data=data["arm4_uniform"]["path"],
-            preset=p.model_preset,
             options=options(p.inverse_minutes, 64),
         )
         return {"run": str(folder / "run")}
@@ -263,11 +261,8 @@ def reproduce(
     def fit_occluder(folder: Path) -> dict:
         train_forward(
             folder / "run",
+            ForwardSettings("knnflow", 1, p.model_preset, paint=False),
             data=data["arm4_occluder"]["path"],
-            model="knnflow",
-            k=1,
-            preset=p.model_preset,
-            paint=False,
             options=options(p.forward_minutes),
         )
         return {"run": str(folder / "run")}
@@ -368,8 +363,9 @@ def video_strip(folder: Path, data: str, runs: list[str], device: str) -> dict:
     shown = rows[np.unique(np.r_[0, np.arange(19, len(rows), 20)])[:8]]
     grid = [("ground truth", test.images(shown).numpy())]
     for run in runs:
-        model, config = load_model(run, device="cpu")
-        grid.append((config["name"], to_uint8(model.predict(test.states[shown]))))
+        loaded = load_model(run, device="cpu")
+        model, config = loaded.model, loaded.config
+        grid.append((config.name, to_uint8(model.predict(test.states[shown]))))
     write_png(folder / "strip.png", labelled_grid(grid, scale=max(1, 128 // test.image_size[0])))
     return {"strip": str(folder / "strip.png"), "frames": [int(i) for i in (shown - rows[0]).tolist()]}
 

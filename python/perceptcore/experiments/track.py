@@ -14,18 +14,21 @@ finished and put in place). It holds:
   estimate, and the residual (grey where they agree);
 - ``tracking.png``: each joint over time with a +-2 sigma band, the truth where known.
 
-The truth is known for a store, or given by ``truth_csv``: a CSV with a ``frame`` column (the
+The truth is known for a store, or given by the ``truth`` setting: a CSV with a ``frame`` column (the
 frame index) or a ``time`` column (seconds, on the frames' clock; interpolated to each frame
 within ``TRUTH_MAX_GAP``), and a column per joint, radians.
 """
 
 from __future__ import annotations
 
+import argparse
 import csv
+import dataclasses
 import json
 import math
 import os
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -34,9 +37,11 @@ import torch
 from .._io import atomic_folder, progress_bar
 from ..data.csvfile import read_columns
 from ..data.footage import Footage, open_footage
+from ..data.framing import parse_crop
 from ..data.pairing import pair_with_joints
 from ..modelfile import load
-from ..tracking.tracker import Tracker
+from ..settings import positive, setting, to_dict
+from ..tracking.tracker import METHODS, Tracker
 from .figures import H264Writer, plot_tracking, to_uint8
 
 TRUTH_MAX_GAP = 0.1  # seconds between a frame and the truth samples it is interpolated from
@@ -132,36 +137,84 @@ class Overlay:
             self.writer.close()
 
 
+def _crop(text: str) -> tuple[int, int, int, int]:
+    try:
+        return parse_crop(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
+@dataclass(frozen=True)
+class TrackSettings:
+    """What ``perceptcore track`` does: which footage (a bag's image topic, a store's split or
+    trajectory, a folder's frame rate, or a live camera), the tracking method and its process
+    noise, the crop, the truth to score against, and the outputs."""
+
+    camera: int | None = setting(
+        None, "track live camera N (OpenCV index) until Ctrl-C instead of a SOURCE", metavar="N"
+    )
+    method: str = setting(
+        "hybrid",
+        "hybrid: the EKF with the inverse model as a second measurement; inverse: the inverse CNN per "
+        "frame; ekf: the forward-model EKF started by the inverse model",
+        choices=METHODS,
+    )
+    crop: tuple[int, int, int, int] | None = setting(
+        None, "the part of each frame the model sees (default: the centred square)", parse=_crop, metavar="X,Y,W,H"
+    )
+    image_topic: str | None = setting(None, "the image topic of a bag", metavar="TOPIC")
+    split: str | None = setting(None, "a store's split (default: all frames)")
+    trajectory: int | None = setting(None, "one trajectory of a store", metavar="ID")
+    fps: float = setting(30.0, "frame rate of an image folder", parse=positive)
+    truth: str | None = setting(
+        None, "true joint states: a 'frame' or 'time' column and a column per joint (radians)", metavar="CSV"
+    )
+    gamma: float | None = setting(
+        None,
+        "process noise per frame, radians² (default: the model file's; at least 1e-3 for hybrid)",
+        parse=positive,
+    )
+    max_frames: int | None = setting(None, "stop after N frames", metavar="N")
+    video: bool = setting(True, "write overlay.mp4")
+    device: str = setting("cpu", "cpu, cuda, cuda:1 ...")
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"unknown method {self.method!r}; choose one of {', '.join(METHODS)}")
+        if self.max_frames is not None and self.max_frames < 1:
+            raise ValueError(f"--max-frames must be >= 1, got {self.max_frames}")
+        if not (math.isfinite(self.fps) and self.fps > 0):
+            raise ValueError(f"--fps must be a finite number > 0, got {self.fps}")
+        if self.gamma is not None and not (math.isfinite(self.gamma) and self.gamma > 0):
+            raise ValueError(f"--gamma must be a finite number > 0, got {self.gamma}")
+
+
 def track_footage(
     model_path: str | os.PathLike,
     footage: Footage,
     output: str | os.PathLike,
+    settings: TrackSettings | None = None,
     *,
-    method: str = "hybrid",
-    crop: tuple[int, int, int, int] | None = None,
-    gamma: float | None = None,
-    video: bool = True,
-    truth_csv: str | os.PathLike | None = None,
-    max_frames: int | None = None,
-    device: str = "cpu",
     progress: bool = True,
+    **fields,
 ) -> dict:
     """Tracks ``footage`` with the model file ``model_path`` into the folder ``output``;
-    returns the summary (see the module docstring)."""
+    ``settings``, or the defaults with ``fields`` replaced (``max_frames=5``). Returns the
+    summary (see the module docstring)."""
+    s = dataclasses.replace(settings or TrackSettings(), **fields)
+    method, crop, truth_csv, max_frames, device = s.method, s.crop, s.truth, s.max_frames, s.device
     out = Path(output)
     replace = _check_output(out)
-    if max_frames is not None and max_frames < 1:
-        raise ValueError(f"--max-frames must be >= 1, got {max_frames}")
     model = load(model_path, device=device)
-    tracker = Tracker(model, method, crop=crop, gamma=gamma, device=device)
+    tracker = Tracker(model, method, crop=crop, gamma=s.gamma, device=device)
     names = model.joint_names
     if footage.joint_names is not None and footage.joint_names != names:
         raise ValueError(
             f"{footage.name!r} records joints {', '.join(footage.joint_names)}; the model tracks {', '.join(names)}"
         )
     truth_table = read_truth(truth_csv, names) if truth_csv is not None else None
-    overlay_note = None if video else "not written (--no-video)"
-    if video and model.forward is None:
+    overlay_note = None if s.video else "not written (--no-video)"
+    if s.video and model.forward is None:
         overlay_note = "not written: the model file has no forward model to render the estimate"
     live = footage.kind == "camera"
     started = time.perf_counter()
@@ -274,6 +327,7 @@ def track_footage(
             "within_2_std": None if coverage is None else dict(zip(names, coverage)),
             "overlay": "overlay.mp4" if overlay_note is None else overlay_note,
             "stopped_by_ctrl_c": stopped,
+            "settings": to_dict(s),
         }
         (tmp / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
@@ -283,14 +337,14 @@ def track(
     model_path: str | os.PathLike,
     source: str | os.PathLike | None,
     output: str | os.PathLike,
+    settings: TrackSettings | None = None,
     *,
-    camera: int | None = None,
-    image_topic: str | None = None,
-    split: str | None = None,
-    trajectory: int | None = None,
-    fps: float = 30.0,
-    **options,
+    progress: bool = True,
+    **fields,
 ) -> dict:
-    """:func:`track_footage` of the footage at ``source`` (or camera ``camera``)."""
-    footage = open_footage(source, camera=camera, image_topic=image_topic, split=split, trajectory=trajectory, fps=fps)
-    return track_footage(model_path, footage, output, **options)
+    """:func:`track_footage` of the footage at ``source`` (or the settings' live ``camera``)."""
+    s = dataclasses.replace(settings or TrackSettings(), **fields)
+    footage = open_footage(
+        source, camera=s.camera, image_topic=s.image_topic, split=s.split, trajectory=s.trajectory, fps=s.fps
+    )
+    return track_footage(model_path, footage, output, s, progress=progress)

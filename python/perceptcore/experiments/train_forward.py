@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -24,15 +25,16 @@ import torch.nn.functional as F
 from torch.nn.parallel import DistributedDataParallel
 
 from ..data import open as open_dataset
-from ..models.checkpoint import CONV_LAYOUT, FORWARD_MODELS, build_forward, model_name, save_run
+from ..models.checkpoint import CONV_LAYOUT, build_forward, save_run
+from ..models.config import FORWARD_MODELS, Baseline, ForwardModelConfig, RunConfig, TrainOptions
 from ..models.forward import CGAN, Deconv, KNNFlow, NearestNeighbor, ReferenceSet
-from ..models.presets import TrunkConfig, trunk_preset
+from ..models.presets import PRESETS, trunk_preset
+from ..settings import setting, widths
 from .training import (
-    Baseline,
     Budget,
     Split,
-    TrainOptions,
     autocast,
+    check_environment,
     distributed,
     fit,
     prepare_run,
@@ -44,49 +46,67 @@ from .training import (
 CANDIDATES = 10  # references a training sample draws from
 
 
-def model_section(
-    model: str,
-    k: int,
-    preset: str,
-    dof: int,
-    image_size: int,
-    reference_split: str,
-    flow_scale: float | None,
-    widths: dict | None = None,
-    gan_l2: float = 1e5,
-    paint: bool = True,
-) -> dict:
-    """The run config's ``model`` section; ``widths`` (fc, bottleneck, channels) override the
-    preset's; ``gan_l2`` weighs the GAN generator's L2 term; ``paint``: k-NN-FLOW blends a
-    painted image in."""
-    section = {
-        "model": model,
-        "k": k if model == "knnflow" else 1,
-        "dof": dof,
-        "image_size": image_size,
-        "preset": preset,
-        "reference_split": reference_split,
-    }
-    if model != "nn":
-        trunk = trunk_preset(preset, image_size).to_dict()
-        unknown = set(widths or {}) - {"fc", "bottleneck", "channels"}
-        if unknown:
-            raise ValueError(f"unknown width {', '.join(sorted(unknown))}; widths are fc, bottleneck and channels")
-        trunk.update({key: value for key, value in (widths or {}).items() if value is not None})
-        if int(trunk["bottleneck"]) < 1:
-            raise ValueError(f"--bottleneck must be >= 1, got {trunk['bottleneck']}")
-        section["trunk"] = TrunkConfig.from_dict(trunk).to_dict()
-    if model == "knnflow":
-        if flow_scale is not None and not (math.isfinite(flow_scale) and flow_scale > 0):
-            raise ValueError(f"--flow-scale must be a finite number > 0, got {flow_scale}")
-        section["flow_scale"] = flow_scale if flow_scale is not None else image_size / 8
-        section["paint"] = bool(paint)
-    if model == "gan":
-        if not gan_l2 >= 0:
-            raise ValueError(f"--gan-l2 must be >= 0, got {gan_l2}")
-        section["l2"] = float(gan_l2)
-        section["latent"] = 0
-    return section
+@dataclass(frozen=True)
+class ForwardSettings:
+    """What ``perceptcore train forward`` builds: the model, its preset and the widths that
+    override the preset's (:meth:`resolve` makes the run's :class:`ForwardModelConfig`)."""
+
+    model: str = setting(help="the forward model", choices=FORWARD_MODELS)
+    k: int = setting(1, "references per image, for knnflow")
+    preset: str = setting("small", "network widths", choices=tuple(PRESETS))
+    flow_scale: float | None = setting(None, "pixels per unit of raw flow (default size / 8)")
+    fc: tuple[int, ...] | None = setting(
+        None, "override the preset's FC widths, e.g. 64,128,256,256,512", parse=widths, metavar="W,..."
+    )
+    bottleneck: int | None = setting(None, "override the channels at 8x8")
+    channels: tuple[int, ...] | None = setting(
+        None, "override the up-sampling widths, e.g. 32,16,8", parse=widths, metavar="W,..."
+    )
+    paint: bool = setting(
+        True,
+        "k-NN-FLOW blends a painted image (a learnt background and what the network paints on it) in "
+        "with the warped references (--no-paint: the paper's model)",
+    )
+    gan_l2: float = setting(
+        1e5, "weight of the GAN generator's pixel L2 term, relative to its adversarial term (0: pure cGAN)"
+    )
+
+    def __post_init__(self) -> None:
+        if self.model not in FORWARD_MODELS:
+            raise ValueError(f"unknown forward model {self.model!r}; choose one of {', '.join(FORWARD_MODELS)}")
+        if not 1 <= self.k <= CANDIDATES:
+            raise ValueError(f"--k must be in [1, {CANDIDATES}], got {self.k}")
+        if self.preset not in PRESETS:
+            raise ValueError(f"unknown preset {self.preset!r}; choose one of {', '.join(PRESETS)}")
+        if self.bottleneck is not None and self.bottleneck < 1:
+            raise ValueError(f"--bottleneck must be >= 1, got {self.bottleneck}")
+        if self.flow_scale is not None and not (math.isfinite(self.flow_scale) and self.flow_scale > 0):
+            raise ValueError(f"--flow-scale must be a finite number > 0, got {self.flow_scale}")
+        if not (math.isfinite(self.gan_l2) and self.gan_l2 >= 0):
+            raise ValueError(f"--gan-l2 must be a finite number >= 0, got {self.gan_l2}")
+
+    def resolve(self, dof: int, image_size: int, reference_split: str = "reference") -> ForwardModelConfig:
+        """The model section for ``dof`` joints and ``image_size`` px images."""
+        trunk = None
+        if self.model != "nn":
+            widths = {"fc": self.fc, "bottleneck": self.bottleneck, "channels": self.channels}
+            trunk = dataclasses.replace(
+                trunk_preset(self.preset, image_size), **{key: v for key, v in widths.items() if v is not None}
+            )
+        knn = self.model == "knnflow"
+        return ForwardModelConfig(
+            model=self.model,
+            dof=dof,
+            image_size=image_size,
+            k=self.k if knn else 1,
+            preset=self.preset,
+            reference_split=reference_split,
+            trunk=trunk,
+            flow_scale=(self.flow_scale if self.flow_scale is not None else image_size / 8) if knn else None,
+            paint=self.paint and knn,
+            l2=self.gan_l2 if self.model == "gan" else 0.0,
+            latent=0 if self.model == "gan" else ForwardModelConfig.latent,
+        )
 
 
 def _candidates(refs: ReferenceSet, split: Split, k: int) -> torch.Tensor:
@@ -108,25 +128,15 @@ def _draw(candidates: torch.Tensor, k: int, generator: torch.Generator) -> torch
 
 def train_forward(
     run_dir: str | os.PathLike,
+    settings: ForwardSettings,
     *,
     data: str | os.PathLike,
-    model: str,
-    k: int = 1,
-    preset: str = "small",
-    flow_scale: float | None = None,
-    widths: dict | None = None,
-    gan_l2: float = 1e5,
-    paint: bool = True,
     options: TrainOptions | None = None,
     resume: bool = False,
-) -> dict:
+) -> RunConfig:
     """Trains (or resumes) a forward model into ``run_dir``; returns the run config."""
     opts = options or TrainOptions()
-    if model not in FORWARD_MODELS:
-        raise ValueError(f"unknown forward model {model!r}; choose one of {', '.join(FORWARD_MODELS)}")
-    if k < 1 or k > CANDIDATES:
-        raise ValueError(f"--k must be in [1, {CANDIDATES}], got {k}")
-    opts.check()
+    check_environment(opts)
     run = Path(run_dir)
     data = str(Path(data).resolve())
     budget = Budget(opts.epochs, opts.minutes)
@@ -136,20 +146,15 @@ def train_forward(
         train = Split(data, "train")
         val = Split(data, "val", opts.max_val)
         refs = ReferenceSet.from_dataset(open_dataset(data, split="reference"))
-        dof, image_size = train.states.shape[1], train.images.shape[1]
-        section = model_section(model, k, preset, dof, image_size, "reference", flow_scale, widths, gan_l2, paint)
-        config = {
-            "kind": "forward",
-            "name": model_name(section),
-            "model": section,
-            "data": data,
-            "joint_names": train.dataset.joint_names,
-            "train": dataclasses.asdict(opts),
-            "epoch": 0,
-            "step": 0,
-            "history": [],
-            "seconds": 0.0,
-        }
+        section = settings.resolve(train.states.shape[1], train.images.shape[1])
+        config = RunConfig(
+            kind="forward",
+            name=section.name,
+            model=section,
+            data=data,
+            joint_names=train.dataset.joint_names,
+            train=opts,
+        )
         net = build_forward(section)
         baseline = None
         if isinstance(net, KNNFlow | NearestNeighbor):
@@ -164,9 +169,9 @@ def train_forward(
         net.to(device, memory_format=CONV_LAYOUT)
         optimizers = _optimizers(net, opts)
         config = prepare_run(run, config, net, optimizers, resume)
-        if model == "nn":  # nothing to learn: validated and saved
+        if section.model == "nn":  # nothing to learn: validated and saved
             net.eval()
-            config["history"].append({"epoch": 0, "val_loss": _validate(net, val, device)})
+            config.history.append({"epoch": 0, "val_loss": _validate(net, val, device)})
             if dd.main:
                 save_run(run, net, config, optimizers)
             return config

@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -19,13 +20,14 @@ from torch.nn.parallel import DistributedDataParallel
 
 from .._io import results_folder, write_results
 from ..models.checkpoint import CONV_LAYOUT, build_inverse, load_model
-from ..models.inverse import InverseCNN, InverseConfig, inverse_preset
+from ..models.config import Baseline, InverseModelConfig, RunConfig, TrainOptions
+from ..models.inverse import HEADS, INVERSE_PRESETS, InverseCNN, inverse_preset
+from ..settings import setting
 from .training import (
-    Baseline,
     Budget,
     Split,
-    TrainOptions,
     autocast,
+    check_environment,
     distributed,
     fit,
     prepare_run,
@@ -35,61 +37,65 @@ from .training import (
 )
 
 
-def inverse_section(
-    preset: str, dof: int, image_size: int, dropout: float | None = None, head: str | None = None
-) -> dict:
-    """The run config's ``model`` section of an inverse model."""
-    cnn = inverse_preset(preset, image_size)
-    if dropout is not None:
-        cnn = dataclasses.replace(cnn, dropout=dropout)
-    if head is not None:
-        cnn = dataclasses.replace(cnn, head=head)
-    return {
-        "model": "inverse",
-        "dof": dof,
-        "image_size": image_size,
-        "preset": preset,
-        "cnn": InverseConfig.from_dict(cnn.to_dict()).to_dict(),
-    }
+@dataclass(frozen=True)
+class InverseSettings:
+    """What ``perceptcore train inverse`` builds: the preset, what overrides it, and the splits
+    it learns from (:meth:`resolve` makes the run's :class:`InverseModelConfig`)."""
+
+    preset: str = setting("small", "network widths", choices=tuple(INVERSE_PRESETS))
+    train_splits: str = setting("train,reference", "splits to learn from")
+    dropout: float | None = setting(None, "override the preset's dropout")
+    head: str | None = setting(
+        None,
+        "override how the FC layers read the last convolution: every activation (flatten, the paper's "
+        "and the paper preset's) or each map's soft-argmax position (keypoints, the small preset's)",
+        choices=HEADS,
+    )
+
+    def __post_init__(self) -> None:
+        if self.preset not in INVERSE_PRESETS:
+            raise ValueError(f"unknown preset {self.preset!r}; choose one of {', '.join(INVERSE_PRESETS)}")
+        if not [s for s in self.train_splits.split(",") if s.strip()]:
+            raise ValueError("--train-splits names no split")
+
+    def resolve(self, dof: int, image_size: int) -> InverseModelConfig:
+        """The model section for ``dof`` joints and ``image_size`` px images."""
+        cnn = inverse_preset(self.preset, image_size)
+        overrides = {"dropout": self.dropout, "head": self.head}
+        cnn = dataclasses.replace(cnn, **{key: v for key, v in overrides.items() if v is not None})
+        return InverseModelConfig(dof=dof, image_size=image_size, cnn=cnn, preset=self.preset)
 
 
 def train_inverse(
     run_dir: str | os.PathLike,
+    settings: InverseSettings | None = None,
     *,
     data: str | os.PathLike,
-    preset: str = "small",
-    train_splits: str = "train,reference",
-    dropout: float | None = None,
-    head: str | None = None,
     options: TrainOptions | None = None,
     resume: bool = False,
-) -> dict:
+) -> RunConfig:
     """Trains (or resumes) an inverse CNN into ``run_dir``; returns the run config."""
+    settings = settings or InverseSettings()
     opts = options or TrainOptions()
-    opts.check()
+    check_environment(opts)
     run = Path(run_dir)
     data = str(Path(data).resolve())
     budget = Budget(opts.epochs, opts.minutes)
     device = resolve_device(opts.device)
     with distributed(device) as (dd, device), run_lock(run, dd):
         seed_everything(opts.seed)
-        train = Split(data, train_splits)
+        train = Split(data, settings.train_splits)
         val = Split(data, "val", opts.max_val)
-        dof, image_size = train.states.shape[1], train.images.shape[1]
-        section = inverse_section(preset, dof, image_size, dropout, head)
-        config = {
-            "kind": "inverse",
-            "name": "INVERSE",
-            "model": section,
-            "data": data,
-            "train_splits": train_splits,
-            "joint_names": train.dataset.joint_names,
-            "train": dataclasses.asdict(opts),
-            "epoch": 0,
-            "step": 0,
-            "history": [],
-            "seconds": 0.0,
-        }
+        section = settings.resolve(train.states.shape[1], train.images.shape[1])
+        config = RunConfig(
+            kind="inverse",
+            name=section.name,
+            model=section,
+            data=data,
+            joint_names=train.dataset.joint_names,
+            train=opts,
+            train_splits=settings.train_splits,
+        )
         net = build_inverse(section)
         net.normalizer.fit(train.states)
         net.to(device, memory_format=CONV_LAYOUT)
@@ -145,7 +151,8 @@ def evaluate_inverse(
 ) -> dict:
     """RMSE per joint in degrees on ``split``; writes ``table.md`` and ``table.json``."""
     dev = resolve_device(device)
-    net, config = load_model(run_dir, kind="inverse", device=dev)
+    loaded = load_model(run_dir, kind="inverse", device=dev)
+    net, config = loaded.model, loaded.config
     frames = Split(data, split)
     if frames.states.shape[1] != net.dof or frames.images.shape[1] != net.image_size:
         raise ValueError(
@@ -153,7 +160,7 @@ def evaluate_inverse(
             f"the model in {str(run_dir)!r} takes {net.image_size}px images of {net.dof} joints"
         )
     rmse = rmse_degrees(joint_errors(net, frames, dev))
-    names = config["joint_names"]
+    names = config.joint_names
     table = {
         "run": str(run_dir),
         "data": str(data),

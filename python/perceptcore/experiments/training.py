@@ -4,8 +4,6 @@ TensorBoard."""
 
 from __future__ import annotations
 
-import dataclasses
-import json
 import math
 import os
 import random
@@ -23,41 +21,14 @@ from tqdm import tqdm
 from .._io import folder_lock, progress_bar
 from ..data import open as open_dataset
 from ..models.checkpoint import CHECKPOINT, read_checkpoint, save_run
+from ..models.config import Baseline, RunConfig, TrainOptions
 
-PRECISIONS = ("fp32", "bf16")
 
-
-@dataclasses.dataclass
-class TrainOptions:
-    epochs: int | None = None
-    minutes: float | None = None
-    batch_size: int = 32
-    lr: float = 1e-3
-    weight_decay: float = 1e-4
-    lr_schedule: str = "cosine"  # or "constant"
-    precision: str = "fp32"  # or "bf16": autocast of the networks' convolutions and matmuls
-    seed: int = 0
-    device: str = "auto"
-    max_val: int = 512  # validation frames used each epoch
-    tensorboard: bool = False
-    progress: bool = True
-
-    def check(self) -> None:
-        if self.lr_schedule not in ("cosine", "constant"):
-            raise ValueError(f"--lr-schedule must be cosine or constant, got {self.lr_schedule!r}")
-        if self.precision not in PRECISIONS:
-            raise ValueError(f"--precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
-        if self.batch_size < 1:
-            raise ValueError(f"--batch-size must be >= 1, got {self.batch_size}")
-        if not (math.isfinite(self.lr) and self.lr > 0):
-            raise ValueError(f"--lr must be a finite number > 0, got {self.lr}")
-        if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
-            raise ValueError(f"--weight-decay must be a finite number >= 0, got {self.weight_decay}")
-        if self.minutes is not None and not (math.isfinite(self.minutes) and self.minutes > 0):
-            raise ValueError(f"--minutes must be a finite number > 0, got {self.minutes}")
-        resolve_device(self.device)
-        if self.tensorboard:
-            TensorBoard.check_available()
+def check_environment(opts: TrainOptions) -> None:
+    """What the options need of this machine: the device, and TensorBoard when asked for."""
+    resolve_device(opts.device)
+    if opts.tensorboard:
+        TensorBoard.check_available()
 
 
 class Split:
@@ -209,13 +180,8 @@ class Budget:
     """Stops training after ``epochs`` epochs or ``minutes`` minutes, whichever comes first."""
 
     def __init__(self, epochs: int | None, minutes: float | None) -> None:
-        if epochs is None and minutes is None:
-            epochs = 10
-        if epochs is not None and epochs < 1:
-            raise ValueError(f"--epochs must be >= 1, got {epochs}")
-        if minutes is not None and not minutes > 0:
-            raise ValueError(f"--minutes must be > 0, got {minutes}")
-        self.epochs, self.minutes = epochs, minutes
+        self.epochs = 10 if epochs is None and minutes is None else epochs
+        self.minutes = minutes
         self.start = time.monotonic()
 
     def out_of_time(self) -> bool:
@@ -240,16 +206,6 @@ STALL_RATIO = 0.98
 
 class TrainingStalled(ValueError):
     """The validation loss stayed at the level of a constant output: the model is not learning."""
-
-
-@dataclass(frozen=True)
-class Baseline:
-    """The validation loss of a constant output (``what``: e.g. the mean training image). A
-    model whose validation loss is not below ``STALL_RATIO`` times it after ``STALL_STEPS``
-    steps has learnt nothing a constant does not give, and :func:`fit` stops it."""
-
-    val_loss: float
-    what: str
 
 
 def cosine_lr(base: float, progress: float) -> float:
@@ -290,7 +246,7 @@ def run_lock(run: Path, dd: Distributed):
     return folder_lock(run) if dd.main else nullcontext()
 
 
-def prepare_run(run: Path, config: dict, net: torch.nn.Module, optimizers: dict, resume: bool) -> dict:
+def prepare_run(run: Path, config: RunConfig, net: torch.nn.Module, optimizers: dict, resume: bool) -> RunConfig:
     """The config to train on: the fresh one, or (``resume``) the stored run's, after checking
     that it is the same model on the same data and loading its weights and optimiser states.
     Records each optimiser's starting learning rate for the schedule (a resumed state brings its own)."""
@@ -303,12 +259,12 @@ def prepare_run(run: Path, config: dict, net: torch.nn.Module, optimizers: dict,
         checkpoint = read_checkpoint(run)
         stored = checkpoint["config"]
         for key in ("model", "data"):
-            if stored.get(key) != json.loads(json.dumps(config[key])):  # as stored: tuples become lists
-                raise ValueError(f"--resume: the run in {str(run)!r} has a different {key} ({stored.get(key)!r})")
+            if getattr(stored, key) != getattr(config, key):
+                raise ValueError(f"--resume: the run in {str(run)!r} has a different {key} ({getattr(stored, key)!r})")
         net.load_state_dict(checkpoint["weights"])
         for name, opt in optimizers.items():
             opt.load_state_dict(checkpoint["optimizers"][name])
-        stored["train"] = config["train"]
+        stored.train = config.train
         return stored
     if resume:
         old = " (a run written by an older perceptcore, without one)" if (run / "config.json").is_file() else ""
@@ -322,7 +278,7 @@ def fit(
     run: Path,
     net: torch.nn.Module,
     optimizers: dict[str, torch.optim.Optimizer],
-    config: dict,
+    config: RunConfig,
     opts: TrainOptions,
     budget: Budget,
     dd: Distributed,
@@ -330,7 +286,7 @@ def fit(
     step: Callable[[torch.Tensor], float],
     validate: Callable[[], dict],
     baseline: Baseline | None = None,
-) -> dict:
+) -> RunConfig:
     """The epoch loop: shuffled (and, under torchrun, sharded) batches of row indices into
     ``step`` (which returns the batch loss), the learning-rate schedule, a progress bar with loss
     and samples/s, ``validate`` (a dict with at least ``val_loss``) after each epoch, the history
@@ -338,17 +294,17 @@ def fit(
     its level after ``STALL_STEPS`` steps raises :class:`TrainingStalled` (the epochs saved
     before stay). Returns the final config."""
     if baseline is not None:
-        config["baseline"] = dataclasses.asdict(baseline)
+        config.baseline = baseline
     board = TensorBoard(run, opts.tensorboard and dd.main)
-    started = time.monotonic() - config["seconds"]
+    started = time.monotonic() - config.seconds
     try:
-        first_epoch = config["epoch"]  # --epochs counts the epochs of this call, also on --resume
-        while not dd.any(not budget.more_epochs(config["epoch"] - first_epoch)):
-            epoch = config["epoch"]
+        first_epoch = config.epoch  # --epochs counts the epochs of this call, also on --resume
+        while not dd.any(not budget.more_epochs(config.epoch - first_epoch)):
+            epoch = config.epoch
             order = dd.shard(torch.randperm(n_train, generator=torch.Generator().manual_seed(opts.seed + epoch)))
             batches = order.split(opts.batch_size)
             bar = progress_bar(
-                batches, desc=f"{config['name']} epoch {epoch + 1}", unit="batch", enabled=opts.progress and dd.main
+                batches, desc=f"{config.name} epoch {epoch + 1}", unit="batch", enabled=opts.progress and dd.main
             )
             total, seen, t0 = 0.0, 0, time.monotonic()
             for i, rows in enumerate(bar):
@@ -361,10 +317,10 @@ def fit(
                 loss = step(rows)
                 total += loss * len(rows)
                 seen += len(rows)
-                config["step"] += 1
+                config.step += 1
                 rate = seen * dd.world / max(time.monotonic() - t0, 1e-9)
                 bar.set_postfix(loss=f"{loss:.5f}", samples_s=f"{rate:.0f}")
-                board.scalar("train/loss", loss, config["step"])
+                board.scalar("train/loss", loss, config.step)
                 if dd.any(budget.out_of_time()):
                     break
             bar.close()
@@ -373,8 +329,8 @@ def fit(
                 metrics = validate()
             net.train()
             train_loss = dd.mean(total / max(seen, 1))
-            config["epoch"] = epoch + 1
-            config["history"].append(
+            config.epoch = epoch + 1
+            config.history.append(
                 {
                     "epoch": epoch + 1,
                     "train_loss": train_loss,
@@ -382,22 +338,22 @@ def fit(
                     "samples_per_s": seen * dd.world / max(time.monotonic() - t0, 1e-9),
                 }
             )
-            board.scalar("val/loss", metrics["val_loss"], config["step"])
+            board.scalar("val/loss", metrics["val_loss"], config.step)
             if (
                 baseline is not None
-                and config["step"] >= STALL_STEPS
+                and config.step >= STALL_STEPS
                 and metrics["val_loss"] >= STALL_RATIO * baseline.val_loss
             ):
                 raise TrainingStalled(
-                    f"{config['name']} is not learning: after {config['step']} steps its validation loss "
+                    f"{config.name} is not learning: after {config.step} steps its validation loss "
                     f"{metrics['val_loss']:.5f} is still that of {baseline.what} ({baseline.val_loss:.5f}); "
                     f"try a lower --lr (now {opts.lr:g})"
                 )
-            config["seconds"] = time.monotonic() - started
+            config.seconds = time.monotonic() - started
             if dd.main:
-                tqdm.write(f"{config['name']} epoch {epoch + 1}: train {train_loss:.5f}  val {metrics['val_loss']:.5f}")
+                tqdm.write(f"{config.name} epoch {epoch + 1}: train {train_loss:.5f}  val {metrics['val_loss']:.5f}")
                 save_run(run, net, config, optimizers)
-        config["seconds"] = time.monotonic() - started
+        config.seconds = time.monotonic() - started
         if dd.main:
             save_run(run, net, config, optimizers)
     finally:

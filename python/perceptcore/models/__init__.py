@@ -1,7 +1,8 @@
 """Forward perceptual models (state -> image): k-NN-FLOW and its baselines; the inverse model
 (image -> state); run folders."""
 
-from .checkpoint import FORWARD_MODELS, build_forward, build_inverse, load_model, model_name, save_run
+from .checkpoint import Run, build_forward, build_inverse, load_model, read_config, save_run
+from .config import FORWARD_MODELS, ForwardModelConfig, InverseModelConfig, RunConfig, TrainOptions
 from .forward import CGAN, Deconv, ForwardModel, KNNFlow, NearestNeighbor, ReferenceSet
 from .inverse import INVERSE_PRESETS, InverseCNN, InverseConfig, inverse_preset
 from .presets import PRESETS, TrunkConfig, trunk_preset
@@ -13,17 +14,22 @@ __all__ = [
     "PRESETS",
     "Deconv",
     "ForwardModel",
+    "ForwardModelConfig",
     "InverseCNN",
     "InverseConfig",
+    "InverseModelConfig",
     "KNNFlow",
     "NearestNeighbor",
     "ReferenceSet",
+    "Run",
+    "RunConfig",
+    "TrainOptions",
     "TrunkConfig",
     "build_forward",
     "build_inverse",
     "inverse_preset",
     "load_model",
-    "model_name",
+    "read_config",
     "save_run",
     "trunk_preset",
 ]

@@ -13,56 +13,36 @@ from __future__ import annotations
 
 import json
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
 from .._io import atomic_output
+from .config import ForwardModelConfig, InverseModelConfig, RunConfig
 from .forward import CGAN, Deconv, ForwardModel, KNNFlow, NearestNeighbor, ReferenceSet
-from .inverse import InverseCNN, InverseConfig
-from .presets import TrunkConfig
+from .inverse import InverseCNN
 
-FORWARD_MODELS = ("knnflow", "deconv", "gan", "nn")
 CHECKPOINT = "checkpoint.pt"
 # Convolution weights in channels-last layout: the small preset trains faster on CPU in it than in
 # the default layout, with the same outputs to float rounding (docs/design.md).
 CONV_LAYOUT = torch.channels_last
 
 
-def build_forward(config: dict) -> ForwardModel:
-    """A fresh forward model from a run config's ``model`` section."""
-    kind, dof = config["model"], int(config["dof"])
-    if kind == "nn":
-        return NearestNeighbor(dof, int(config["image_size"]))
-    trunk = TrunkConfig.from_dict(config["trunk"])
-    if kind == "knnflow":
-        return KNNFlow(dof, int(config["k"]), trunk, config.get("flow_scale"), bool(config.get("paint", False)))
-    if kind == "deconv":
-        return Deconv(dof, trunk)
-    if kind == "gan":
-        return CGAN(
-            dof,
-            trunk,
-            int(config.get("latent", 8)),
-            float(config.get("condition_noise", 0.05)),
-            float(config.get("l2", 0.0)),
-        )  # runs from before the L2 term had none
-    raise ValueError(f"unknown forward model {kind!r}; choose one of {', '.join(FORWARD_MODELS)}")
+def build_forward(config: ForwardModelConfig) -> ForwardModel:
+    """A fresh forward model from a run config's model section."""
+    if config.model == "nn":
+        return NearestNeighbor(config.dof, config.image_size)
+    if config.model == "knnflow":
+        return KNNFlow(config.dof, config.k, config.trunk, config.flow_scale, config.paint)
+    if config.model == "deconv":
+        return Deconv(config.dof, config.trunk)
+    return CGAN(config.dof, config.trunk, config.latent, config.condition_noise, config.l2)
 
 
-def build_inverse(config: dict) -> InverseCNN:
-    """A fresh inverse model from a run config's ``model`` section."""
-    return InverseCNN(int(config["dof"]), InverseConfig.from_dict(config["cnn"]))
-
-
-def model_name(config: dict) -> str:
-    """The paper's name for a model: 2-NN-FLOW, DECONV, GAN, 1-NN, INVERSE; a k-NN-FLOW that
-    paints is 2-NN-FLOW+paint."""
-    kind = config["model"]
-    names = {"deconv": "DECONV", "gan": "GAN", "nn": "1-NN", "inverse": "INVERSE"}
-    if kind == "knnflow":
-        return f"{config.get('k', 1)}-NN-FLOW" + ("+paint" if config.get("paint") else "")
-    return names[kind]
+def build_inverse(config: InverseModelConfig) -> InverseCNN:
+    """A fresh inverse model from a run config's model section."""
+    return InverseCNN(config.dof, config.cnn)
 
 
 def _write_json(path: Path, payload: dict) -> None:
@@ -73,14 +53,14 @@ def _write_json(path: Path, payload: dict) -> None:
 def save_run(
     run_dir: str | os.PathLike,
     model: torch.nn.Module,
-    config: dict,
+    config: RunConfig,
     optimizers: dict[str, torch.optim.Optimizer] | None = None,
 ) -> None:
     """Writes the checkpoint, then its exports (each file replaced atomically)."""
     run = Path(run_dir)
     run.mkdir(parents=True, exist_ok=True)
     weights = model.state_dict()
-    plain = json.loads(json.dumps(config))  # tuples as lists, as config.json has them
+    plain = config.to_dict()
     with atomic_output(run / CHECKPOINT) as tmp:
         torch.save(
             {
@@ -96,21 +76,24 @@ def save_run(
 
 
 def read_checkpoint(run_dir: str | os.PathLike) -> dict:
-    """The run's checkpoint: {"weights", "optimizers", "config"}."""
+    """The run's checkpoint: {"weights", "optimizers", "config"} (the config as a RunConfig)."""
     checkpoint = load_weights(run_dir, CHECKPOINT)
     if not isinstance(checkpoint, dict) or set(checkpoint) != {"weights", "optimizers", "config"}:
         raise ValueError(f"{str(Path(run_dir) / CHECKPOINT)!r} is not a perceptcore checkpoint")
+    checkpoint["config"] = RunConfig.from_dict(checkpoint["config"], str(Path(run_dir) / CHECKPOINT))
     return checkpoint
 
 
-def read_config(run_dir: str | os.PathLike) -> dict:
+def read_config(run_dir: str | os.PathLike) -> RunConfig:
+    """The run folder's ``config.json``, validated."""
     path = Path(run_dir) / "config.json"
     if not path.is_file():
         raise FileNotFoundError(f"{str(run_dir)!r} is not a run folder: it has no config.json")
     try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as err:
+        payload = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise ValueError(f"{str(path)!r} is not valid JSON ({err})") from None
+    return RunConfig.from_dict(payload, repr(str(path)))
 
 
 def load_weights(run_dir: str | os.PathLike, name: str = "weights.pt") -> dict:
@@ -123,31 +106,43 @@ def load_weights(run_dir: str | os.PathLike, name: str = "weights.pt") -> dict:
         raise ValueError(f"{str(path)!r} cannot be loaded ({type(err).__name__}: {err})") from None
 
 
+@dataclass
+class Run:
+    """A trained model (eval mode) with its run folder's config."""
+
+    model: ForwardModel | InverseCNN
+    config: RunConfig
+    path: Path
+
+    @property
+    def name(self) -> str:
+        return self.config.name
+
+
 def load_model(
     run_dir: str | os.PathLike,
     *,
     kind: str | None = "forward",
     data: str | os.PathLike | None = None,
     device: str | torch.device = "cpu",
-) -> tuple[ForwardModel | InverseCNN, dict]:
+) -> Run:
     """A trained model and its run config. ``kind`` (forward, inverse, or None for either) is
     what the caller needs; k-NN models get their reference set from ``data`` (default: the
     dataset the run was trained on)."""
     from ..data import open as open_dataset
 
     config = read_config(run_dir)
-    if config.get("kind") not in ("forward", "inverse") or (kind is not None and config["kind"] != kind):
+    if kind is not None and config.kind != kind:
         raise ValueError(
-            f"run {str(run_dir)!r} is a {config.get('kind')!r} run, not a{'n' if kind == 'inverse' else ''} "
-            f"{kind or 'forward or inverse'} model"
+            f"run {str(run_dir)!r} is a {config.kind!r} run, not a{'n' if kind == 'inverse' else ''} {kind} model"
         )
-    if config["kind"] == "inverse":
-        model = build_inverse(config["model"])
-        model.load_state_dict(load_weights(run_dir))
-        return model.to(device, memory_format=CONV_LAYOUT).eval(), config
-    model = build_forward(config["model"])
-    if isinstance(model, KNNFlow | NearestNeighbor):
-        references = open_dataset(data or config["data"], split=config["model"].get("reference_split", "reference"))
-        model.set_references(ReferenceSet.from_dataset(references))
+    if isinstance(config.model, InverseModelConfig):
+        model = build_inverse(config.model)
+    else:
+        model = build_forward(config.model)
+        if isinstance(model, KNNFlow | NearestNeighbor):
+            model.set_references(
+                ReferenceSet.from_dataset(open_dataset(data or config.data, split=config.model.reference_split))
+            )
     model.load_state_dict(load_weights(run_dir))
-    return model.to(device, memory_format=CONV_LAYOUT).eval(), config
+    return Run(model.to(device, memory_format=CONV_LAYOUT).eval(), config, Path(run_dir))

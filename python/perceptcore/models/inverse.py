@@ -10,12 +10,8 @@ Two heads read the convolutions. ``flatten`` (the paper's) feeds every activatio
 convolution to the FC layers. ``keypoints`` makes the last convolution plain (no batch norm or
 ReLU), takes a softmax over each of its maps and feeds the FC layers the expected image position
 of each map (a spatial soft-argmax, as in Levine et al.'s visuomotor policies): two numbers per
-map that move smoothly with the link a map locks onto. The small preset uses it: trained 30
-minutes on arm4 (dropout 0.2, batch 64), its test RMSE per joint was 2.2, 1.5, 3.8, 3.7 degrees
-against 4.2, 2.5, 5.1, 4.8 with ``flatten``. The small preset has no dropout: a regression to a
-fraction of a degree has no use for noise on its features: 30 minutes at batch 32 reached 1.15,
-0.77, 2.55, 2.19 degrees without it and 2.35, 1.58, 3.73, 3.55 with 0.2; with mixed precision
-(``--precision bf16``) on 90k frames, 0.70, 0.57, 1.98, 1.56.
+map that move smoothly with the link a map locks onto. The small preset uses it, without
+dropout (docs/design.md gives the measured reasons).
 """
 
 from __future__ import annotations
@@ -51,19 +47,6 @@ class InverseConfig:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
         if self.head not in HEADS:
             raise ValueError(f"unknown inverse head {self.head!r}; choose one of {', '.join(HEADS)}")
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-    @staticmethod
-    def from_dict(d: dict) -> InverseConfig:
-        return InverseConfig(
-            int(d["image_size"]),
-            tuple(tuple(int(v) for v in c) for c in d["convs"]),
-            tuple(int(v) for v in d["fc"]),
-            float(d.get("dropout", 0.5)),
-            str(d.get("head", "flatten")),
-        )
 
 
 HEADS = ("flatten", "keypoints")

@@ -27,13 +27,6 @@ class TrunkConfig:
         if len(self.channels) != int(stages):
             raise ValueError(f"a {self.image_size}px trunk needs {int(stages)} stage widths, got {len(self.channels)}")
 
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-    @staticmethod
-    def from_dict(d: dict) -> TrunkConfig:
-        return TrunkConfig(int(d["image_size"]), tuple(d["fc"]), int(d["bottleneck"]), tuple(d["channels"]))
-
 
 PRESETS = {
     "paper": TrunkConfig(256, (256, 512, 1024, 1024, 2048), 256, (128, 64, 32, 16, 16)),

@@ -1,0 +1,189 @@
+"""The typed records of a run folder's ``config.json`` (:class:`RunConfig`): what the model is
+(:class:`ForwardModelConfig` or :class:`InverseModelConfig`, what :func:`build_forward` and
+:func:`build_inverse` take and a model file stores), how it was trained (:class:`TrainOptions`,
+from which ``perceptcore train``'s options are derived) and how far it got. Each is read back
+with :func:`perceptcore.settings.from_dict`, which checks every value's type, and validates
+itself in ``__post_init__``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from ..settings import from_dict, setting, to_dict
+from .inverse import InverseConfig
+from .presets import TrunkConfig
+
+FORWARD_MODELS = ("knnflow", "deconv", "gan", "nn")
+PRECISIONS = ("fp32", "bf16")
+LR_SCHEDULES = ("cosine", "constant")
+
+
+@dataclass(frozen=True)
+class ForwardModelConfig:
+    """A forward model: ``model`` (knnflow, deconv, gan, nn) for ``dof`` joints and
+    ``image_size`` px images; ``trunk`` is the network (none for 1-NN); k-NN models take their
+    ``k`` references from ``reference_split`` of the run's store; k-NN-FLOW's raw flow is scaled by
+    ``flow_scale`` pixels and ``paint`` blends in a painted image; the GAN's generator weighs its
+    pixel L2 term by ``l2`` and draws ``latent`` noise inputs, its condition jittered by
+    ``condition_noise``."""
+
+    model: str
+    dof: int
+    image_size: int
+    k: int = 1
+    preset: str = "small"
+    reference_split: str = "reference"
+    trunk: TrunkConfig | None = None
+    flow_scale: float | None = None
+    paint: bool = False
+    l2: float = 0.0
+    latent: int = 8
+    condition_noise: float = 0.05
+
+    def __post_init__(self) -> None:
+        if self.model not in FORWARD_MODELS:
+            raise ValueError(f"unknown forward model {self.model!r}; choose one of {', '.join(FORWARD_MODELS)}")
+        if self.dof < 1 or self.image_size < 8:
+            raise ValueError(
+                f"a forward model needs dof >= 1 and image_size >= 8, got {self.dof} and {self.image_size}"
+            )
+        if self.k < 1:
+            raise ValueError(f"--k must be >= 1, got {self.k}")
+        if self.model != "nn" and self.trunk is None:
+            raise ValueError(f"a {self.model} model needs a trunk")
+        if self.trunk is not None and self.trunk.image_size != self.image_size:
+            raise ValueError(f"the trunk is {self.trunk.image_size}px, the model {self.image_size}px")
+        if self.flow_scale is not None and not (math.isfinite(self.flow_scale) and self.flow_scale > 0):
+            raise ValueError(f"--flow-scale must be a finite number > 0, got {self.flow_scale}")
+        if not (math.isfinite(self.l2) and self.l2 >= 0):
+            raise ValueError(f"--gan-l2 must be a finite number >= 0, got {self.l2}")
+
+    @property
+    def name(self) -> str:
+        """The paper's name: 2-NN-FLOW (2-NN-FLOW+paint when it paints), DECONV, GAN, 1-NN."""
+        if self.model == "knnflow":
+            return f"{self.k}-NN-FLOW" + ("+paint" if self.paint else "")
+        return {"deconv": "DECONV", "gan": "GAN", "nn": "1-NN"}[self.model]
+
+
+@dataclass(frozen=True)
+class InverseModelConfig:
+    """An inverse CNN for ``dof`` joints from the named ``preset`` with ``cnn``'s layers."""
+
+    dof: int
+    image_size: int
+    cnn: InverseConfig
+    preset: str = "small"
+    model: str = "inverse"
+
+    def __post_init__(self) -> None:
+        if self.model != "inverse":
+            raise ValueError(f"an inverse model section has model 'inverse', got {self.model!r}")
+        if self.dof < 1 or self.cnn.image_size != self.image_size:
+            raise ValueError(f"an inverse model needs dof >= 1 and a {self.image_size}px CNN")
+
+    @property
+    def name(self) -> str:
+        return "INVERSE"
+
+
+def _positive(name: str, value: float | None, minimum: float = 0.0, strict: bool = True) -> None:
+    if value is None:
+        return
+    ok = math.isfinite(value) and (value > minimum if strict else value >= minimum)
+    if not ok:
+        raise ValueError(f"{name} must be a finite number {'>' if strict else '>='} {minimum:g}, got {value}")
+
+
+@dataclass
+class TrainOptions:
+    """How a model trains: the budget (``epochs`` or ``minutes``, whichever ends first; 10 epochs
+    when neither is given), the optimiser (AdamW) and its schedule, precision, seed and device."""
+
+    epochs: int | None = setting(None, "epochs to train (default 10 unless --minutes is given)", exclusive="budget")
+    minutes: float | None = setting(None, "a time budget instead of --epochs", exclusive="budget")
+    batch_size: int = setting(32, "samples per optimiser step")
+    lr: float = setting(1e-3, "learning rate")
+    lr_schedule: str = setting(
+        "cosine", "cosine: decay to lr / 100 over the --epochs or --minutes budget", choices=LR_SCHEDULES
+    )
+    weight_decay: float = setting(1e-4, "decoupled weight decay (AdamW)")
+    precision: str = setting(
+        "fp32",
+        "bf16: mixed precision (bfloat16 convolutions and matmuls, float32 weights); twice the small "
+        "inverse CNN's samples/s on CPUs with AMX-BF16, slower on CPUs without them",
+        choices=PRECISIONS,
+    )
+    seed: int = setting(0, "seed of the weights and the sample order")
+    device: str = setting("auto", "auto (CUDA when present), cpu, cuda, cuda:1 ...")
+    tensorboard: bool = setting(False, "log to RUN_DIR/tensorboard")
+    max_val: int = setting(512, "validation frames used each epoch", cli=False)
+    progress: bool = setting(True, "progress bars", cli=False)
+
+    def __post_init__(self) -> None:
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"--lr-schedule must be cosine or constant, got {self.lr_schedule!r}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"--precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
+        if self.batch_size < 1:
+            raise ValueError(f"--batch-size must be >= 1, got {self.batch_size}")
+        if self.epochs is not None and self.epochs < 1:
+            raise ValueError(f"--epochs must be >= 1, got {self.epochs}")
+        if self.max_val < 1:
+            raise ValueError(f"max_val must be >= 1, got {self.max_val}")
+        _positive("--lr", self.lr)
+        _positive("--weight-decay", self.weight_decay, strict=False)
+        _positive("--minutes", self.minutes)
+
+
+@dataclass(frozen=True)
+class Baseline:
+    """The validation loss of a constant output (``what``: e.g. the mean training image); a model
+    that does not get below it is not learning (:func:`perceptcore.experiments.training.fit`)."""
+
+    val_loss: float
+    what: str
+
+
+@dataclass
+class RunConfig:
+    """A run folder's ``config.json``: the model (``kind`` forward or inverse, its paper ``name``),
+    the store it learnt from (``data``; ``train_splits`` for an inverse model), its joints, how it
+    was trained, how far it got (``epoch``, optimiser ``step``, ``seconds``) and each epoch's
+    figures (``history``: train_loss, val_loss, samples_per_s and the model's own)."""
+
+    kind: str
+    name: str
+    model: ForwardModelConfig | InverseModelConfig
+    data: str
+    joint_names: list[str]
+    train: TrainOptions = field(default_factory=TrainOptions)
+    epoch: int = 0
+    step: int = 0
+    seconds: float = 0.0
+    history: list[dict] = field(default_factory=list)
+    train_splits: str | None = None
+    baseline: Baseline | None = None
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("forward", "inverse"):
+            raise ValueError(f"kind must be forward or inverse, got {self.kind!r}")
+        if isinstance(self.model, InverseModelConfig) != (self.kind == "inverse"):
+            raise ValueError(f"a {self.kind} run with a {type(self.model).__name__}")
+        if len(self.joint_names) != self.model.dof:
+            raise ValueError(f"{len(self.joint_names)} joint names for a {self.model.dof}-joint model")
+
+    def to_dict(self) -> dict:
+        return to_dict(self)
+
+    @staticmethod
+    def from_dict(data: dict, where: str) -> RunConfig:
+        """Reads ``config.json``'s contents; the ``kind`` picks the model section's type."""
+        if not isinstance(data, dict) or data.get("kind") not in ("forward", "inverse"):
+            kind = data.get("kind") if isinstance(data, dict) else None
+            raise ValueError(f"{where} is not a forward or inverse run (kind {kind!r})")
+        section = ForwardModelConfig if data["kind"] == "forward" else InverseModelConfig
+        model = from_dict(section, data.get("model"), f"{where}: model")
+        return from_dict(RunConfig, {**data, "model": to_dict(model)}, where)

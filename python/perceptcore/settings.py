@@ -1,0 +1,277 @@
+"""Typed settings. A command's settings are a dataclass whose fields carry their help text
+(:func:`setting`); the command line's arguments, defaults and help are derived from it
+(:func:`add_arguments`, :func:`from_args`), and it goes to JSON and back with validation
+(:func:`to_dict`, :func:`from_dict`): a run folder's ``config.json``, a model file's configs and a
+tracking folder's ``summary.json`` are read this way. A settings class checks its values in
+``__post_init__`` and names the offending flag in its ``ValueError``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import dataclasses
+import json
+import math
+import types
+import typing
+from collections.abc import Callable, Sequence
+from typing import Any
+
+T = typing.TypeVar("T")
+
+
+def setting(
+    default: Any = dataclasses.MISSING,
+    help: str = "",
+    *,
+    flag: str | None = None,
+    short: str | None = None,
+    choices: Sequence[str] | None = None,
+    parse: Callable[[str], Any] | None = None,
+    metavar: str | None = None,
+    exclusive: str | None = None,
+    repeat: bool = False,
+    cli: bool = True,
+) -> Any:
+    """A dataclass field with what its command-line flag needs. ``flag`` defaults to the field's
+    name as ``--kebab-case``; ``parse`` turns the text into the value (default: the field's type);
+    fields sharing an ``exclusive`` group name are mutually exclusive; ``repeat``: the flag may be
+    given several times, each value a (key, value) pair of a dict field; ``cli=False``: not on the
+    command line (set by the program)."""
+    metadata = {
+        "help": help,
+        "flag": flag,
+        "short": short,
+        "choices": tuple(choices) if choices is not None else None,
+        "parse": parse,
+        "metavar": metavar,
+        "exclusive": exclusive,
+        "repeat": repeat,
+        "cli": cli,
+    }
+    if isinstance(default, list | dict):
+        return dataclasses.field(default_factory=lambda: copy.deepcopy(default), metadata=metadata)
+    return dataclasses.field(default=default, metadata=metadata)
+
+
+def flag_of(cls: type, name: str) -> str:
+    """The command-line flag of field ``name`` of ``cls``."""
+    field = next(f for f in dataclasses.fields(cls) if f.name == name)
+    return field.metadata.get("flag") or "--" + name.replace("_", "-")
+
+
+def _default(field: dataclasses.Field) -> Any:
+    if field.default is not dataclasses.MISSING:
+        return field.default
+    if field.default_factory is not dataclasses.MISSING:
+        return field.default_factory()
+    return dataclasses.MISSING
+
+
+def _optional(tp: Any) -> tuple[Any, bool]:
+    """(the type without None, whether None is allowed)."""
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if len(args) == 1:
+            return args[0], len(args) < len(typing.get_args(tp))
+    return tp, False
+
+
+def _help(field: dataclasses.Field, base: Any) -> str:
+    text = field.metadata.get("help", "")
+    default = _default(field)
+    shown = not (default is None or default is dataclasses.MISSING or base is bool or default in ([], {}))
+    if not shown or "default" in text:
+        return text
+    if isinstance(default, tuple):
+        default = ",".join(map(str, default))
+    elif isinstance(default, float):
+        default = f"{default:g}"
+    return f"{text} (default {default})" if text else f"default {default}"
+
+
+def add_arguments(parser: argparse.ArgumentParser, cls: type, *, skip: Sequence[str] = ()) -> None:
+    """Adds a flag to ``parser`` for each command-line field of the dataclass ``cls``."""
+    hints = typing.get_type_hints(cls)
+    groups: dict[str, Any] = {}
+    for field in dataclasses.fields(cls):
+        meta = field.metadata
+        if not meta.get("cli", True) or field.name in skip:
+            continue
+        base, _ = _optional(hints[field.name])
+        names = [flag_of(cls, field.name)] + ([meta["short"]] if meta.get("short") else [])
+        default = _default(field)
+        kwargs: dict[str, Any] = {"dest": field.name, "help": _help(field, base)}
+        if base is bool:
+            kwargs.update(action=argparse.BooleanOptionalAction if default else "store_true", default=default)
+        else:
+            kwargs["type"] = meta.get("parse") or base
+            if meta.get("repeat"):
+                kwargs["action"] = "append"
+            if meta.get("choices"):
+                kwargs["choices"] = meta["choices"]
+            if meta.get("metavar"):
+                kwargs["metavar"] = meta["metavar"]
+            if default is dataclasses.MISSING:
+                kwargs["required"] = True
+            else:
+                kwargs["default"] = None if meta.get("repeat") else default
+        target = parser
+        if meta.get("exclusive"):
+            if meta["exclusive"] not in groups:
+                groups[meta["exclusive"]] = parser.add_mutually_exclusive_group()
+            target = groups[meta["exclusive"]]
+        target.add_argument(*names, **kwargs)
+
+
+def from_args(cls: type[T], args: argparse.Namespace, **values: Any) -> T:
+    """An instance of ``cls`` from the parsed flags that :func:`add_arguments` made (and ``values``
+    for the fields the command sets itself); its ``__post_init__`` validates it."""
+    for field in dataclasses.fields(cls):
+        if field.name in values or not hasattr(args, field.name):
+            continue
+        value = getattr(args, field.name)
+        if field.metadata.get("repeat"):
+            value = {}
+            for key, item in getattr(args, field.name) or []:
+                if key in value:
+                    raise ValueError(f"{flag_of(cls, field.name)} gives {key} twice")
+                value[key] = item
+        values[field.name] = value
+    return cls(**values)
+
+
+def to_dict(settings: Any) -> dict:
+    """The settings as plain JSON values (tuples become lists)."""
+    return json.loads(json.dumps(dataclasses.asdict(settings)))
+
+
+def from_dict(cls: type[T], data: Any, where: str) -> T:
+    """An instance of ``cls`` from :func:`to_dict`'s output, each value checked against its
+    field's type; ``where`` names the source in errors (a file and a key). Fields missing from
+    ``data`` take their defaults (files written before the field existed); an unknown key is an
+    error."""
+    if not isinstance(data, dict):
+        raise ValueError(f"{where} must be a JSON object, got {type(data).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ValueError(f"{where} has unknown setting{'s' * (len(unknown) > 1)} {', '.join(unknown)}")
+    missing = sorted(n for n, f in fields.items() if n not in data and _default(f) is dataclasses.MISSING)
+    if missing:
+        raise ValueError(f"{where} lacks {', '.join(missing)}")
+    hints = typing.get_type_hints(cls)
+    values = {name: _coerce(hints[name], value, _key(where, name)) for name, value in data.items()}
+    try:
+        return cls(**values)
+    except (ValueError, TypeError) as err:
+        raise ValueError(f"{where}: {err}") from None
+
+
+def _key(where: str, name: str) -> str:
+    """``file: a.b`` for key b of a in file."""
+    return f"{where}.{name}" if ": " in where else f"{where}: {name}"
+
+
+def _coerce(tp: Any, value: Any, where: str) -> Any:
+    """``value`` (from JSON) as type ``tp``, or a ValueError naming ``where``."""
+    base, nullable = _optional(tp)
+    if value is None:
+        if nullable or base is Any:
+            return None
+        raise ValueError(f"{where} must not be null")
+    origin, args = typing.get_origin(base), typing.get_args(base)
+    if base is Any:
+        return value
+    if dataclasses.is_dataclass(base):
+        return from_dict(base, value, where)
+    if origin in (types.UnionType, typing.Union):  # one of several dataclasses: the first that reads it
+        errors = []
+        for option in args:
+            try:
+                return _coerce(option, value, where)
+            except ValueError as err:
+                errors.append(str(err))
+        raise ValueError(errors[-1])
+    if base is bool:
+        if isinstance(value, bool):
+            return value
+    elif base is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+    elif base is float:
+        if isinstance(value, int | float) and not isinstance(value, bool):
+            return float(value)
+    elif base is str:
+        if isinstance(value, str):
+            return value
+    elif origin is tuple and isinstance(value, list | tuple):
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(args[0], v, f"{where}[{i}]") for i, v in enumerate(value))
+        if len(value) == len(args):
+            return tuple(_coerce(a, v, f"{where}[{i}]") for i, (a, v) in enumerate(zip(args, value, strict=True)))
+        raise ValueError(f"{where} must have {len(args)} values, got {len(value)}")
+    elif origin is list and isinstance(value, list | tuple):
+        return [_coerce(args[0] if args else Any, v, f"{where}[{i}]") for i, v in enumerate(value)]
+    elif (origin is dict or base is dict) and isinstance(value, dict):
+        return {k: _coerce(args[1], v, _key(where, k)) if args else v for k, v in value.items()}
+    name = getattr(base, "__name__", str(base))
+    raise ValueError(f"{where} must be {name}, got {json.dumps(value)[:60]}")
+
+
+# Parsers of flag values (``setting(parse=...)``); their errors read as argparse's.
+
+
+def names(text: str) -> list[str]:
+    """``a,b,c`` -> ["a", "b", "c"]."""
+    values = [s.strip() for s in text.split(",") if s.strip()]
+    if not values:
+        raise argparse.ArgumentTypeError(f"{text!r} names nothing")
+    return values
+
+
+def widths(text: str) -> tuple[int, ...]:
+    """``64,128`` -> (64, 128), each a positive integer."""
+    try:
+        values = tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of integers") from None
+    if not values or min(values) < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: widths must be positive integers")
+    return values
+
+
+def positive(text: str) -> float:
+    """A finite number > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number > 0")
+    return value
+
+
+def point(text: str) -> tuple[float, float, float]:
+    """``x,y,z`` -> three finite floats."""
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 3 or not all(math.isfinite(v) for v in values):
+        raise argparse.ArgumentTypeError(f"{text!r} is not three finite numbers x,y,z")
+    return values
+
+
+def joint_range(text: str) -> tuple[str, tuple[float, float]]:
+    """``NAME=LO:HI`` -> (NAME, (LO, HI)) with finite LO < HI."""
+    name, _, bounds = text.partition("=")
+    lo, _, hi = bounds.partition(":")
+    try:
+        low, high = float(lo), float(hi)
+    except ValueError:
+        low = high = math.nan
+    if not (name.strip() and math.isfinite(low) and math.isfinite(high) and low < high):
+        raise argparse.ArgumentTypeError(f"{text!r} is not NAME=LO:HI with finite LO < HI")
+    return name.strip(), (low, high)
