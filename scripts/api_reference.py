@@ -61,6 +61,7 @@ SECTIONS = [
         "perceptcore.tracking",
         ["InverseTracker", "ForwardEKF", "HybridTracker", "PixelNoise", "fit_pixel_noise"],
     ),
+    ("Viewer", "perceptcore.viewer", ["open_target", "ModelTarget", "TrackTarget", "ViewerServer", "serve"]),
     ("Operators", "perceptcore.ops", ["NeighborIndex", "warp", "warp_jvp", "kalman_update"]),
     ("Settings", "perceptcore.settings", ["setting", "add_arguments", "from_args", "to_dict", "from_dict"]),
 ]

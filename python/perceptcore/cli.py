@@ -352,7 +352,7 @@ def _run_track(args: argparse.Namespace) -> None:
     print(line)
     print(
         f"wrote {args.output}/estimates.csv, summary.json, tracking.png"
-        f"{', overlay.mp4' if summary['overlay'] == 'overlay.mp4' else ''}"
+        f"{', truth.csv' if summary['truth'] else ''}{', overlay.mp4' if summary['overlay'] == 'overlay.mp4' else ''}"
     )
 
 
@@ -377,6 +377,37 @@ def _add_occlusion(commands: argparse._SubParsersAction) -> None:
     o.add_argument("--seed", type=int, default=0)
     o.add_argument("--device", default="cpu")
     o.add_argument("-o", "--output", required=True, metavar="OUT_DIR")
+
+
+def _add_view(commands: argparse._SubParsersAction) -> None:
+    v = commands.add_parser("view", help="look at a model or a tracking run live in the browser")
+    v.add_argument(
+        "target",
+        metavar="TARGET",
+        help="a model file (perceptcore export), a forward-model run folder, or a track output folder",
+    )
+    v.add_argument("--footage", metavar="SOURCE", help="with a model file: track this footage and show the run")
+    v.add_argument("--data", metavar="STORE.h5", help="the store to draw test states from (default: the model's own)")
+    v.add_argument("--port", type=int, default=8765, help="0: any free port (default 8765)")
+    v.add_argument(
+        "--host", default="127.0.0.1", help="the address to listen on (default 127.0.0.1: this computer only)"
+    )
+    v.add_argument("--no-browser", action="store_true", help="print the URL without opening a browser")
+    v.add_argument("--device", default="cpu")
+    v.add_argument("--verbose", action="store_true", help="log each request to stderr")
+
+
+def _run_view(args: argparse.Namespace) -> None:
+    from .viewer import ViewerServer, open_target
+
+    if not 0 <= args.port <= 65535:
+        raise ValueError(f"--port must be in [0, 65535], got {args.port}")
+    server = ViewerServer(args.host, args.port, args.verbose)  # a port in use fails before any work
+    try:
+        server.show(open_target(args.target, footage=args.footage, data=args.data, device=args.device))
+        server.run(browser=not args.no_browser)
+    finally:
+        server.server_close()
 
 
 def _add_reproduce(commands: argparse._SubParsersAction) -> None:
@@ -584,6 +615,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_eval_predict(commands)
     _add_export_track(commands)
     _add_occlusion(commands)
+    _add_view(commands)
     _add_demo(commands)
     _add_reproduce(commands)
     return parser
@@ -618,6 +650,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "export": _run_export,
         "track": _run_track,
         "occlusion": _run_occlusion,
+        "view": _run_view,
         "demo": _run_demo,
         "reproduce": _run_reproduce,
     }

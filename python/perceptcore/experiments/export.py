@@ -52,7 +52,8 @@ def process_noise(data: str | os.PathLike) -> tuple[float, str]:
     return measured, f"the val trajectories' constant-velocity residual ({frames} frames)"
 
 
-def _training_range(data: str, splits: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+def training_range(data: str, splits: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """The lowest and highest state [n] of each joint over the ``splits`` a store has."""
     available = open_dataset(data).splits
     states = torch.cat([open_dataset(data, split=s).states for s in splits if s in available]).double()
     return states.min(0).values.numpy(), states.max(0).values.numpy()
@@ -101,7 +102,7 @@ def export_model(
         }
         info["calibration"]["pixel_noise"] = {"rank": noise.rank, "sigma2": noise.sigma2, **fit}
         names, stores = config.joint_names, [store]
-        low, high = _training_range(store, ("train", "reference"))
+        low, high = training_range(store, ("train", "reference"))
     if inverse_run is not None:
         loaded = load_model(inverse_run, kind="inverse", device=dev)
         inverse, config = loaded.model, loaded.config
@@ -124,7 +125,7 @@ def export_model(
         info["calibration"]["inverse_val_rmse_deg"] = rmse_deg(joint_errors(inverse, val, dev).numpy(), 0.0)
         if forward_run is None:
             names, stores = config.joint_names, [store]
-            low, high = _training_range(store, tuple((config.train_splits or "train").split(",")))
+            low, high = training_range(store, tuple((config.train_splits or "train").split(",")))
     if gamma is None:
         gamma, how = process_noise(stores[0])
     else:

@@ -12,7 +12,9 @@ finished and put in place). It holds:
   frames whose error is within 2 std (about 0.95 where the std is honest);
 - ``overlay.mp4`` (H.264): each frame as the model sees it, the forward model's image at the
   estimate, and the residual (grey where they agree);
-- ``tracking.png``: each joint over time with a +-2 sigma band, the truth where known.
+- ``tracking.png``: each joint over time with a +-2 sigma band, the truth where known;
+- ``truth.csv``: where the truth is known, ``frame,time,<joint>...`` at each frame (``nan``
+  where there is none), radians.
 
 The truth is known for a store, or given by the ``truth`` setting: a CSV with a ``frame`` column (the
 frame index) or a ``time`` column (seconds, on the frames' clock; interpolated to each frame
@@ -45,7 +47,7 @@ from ..tracking.tracker import METHODS, Tracker
 from .figures import H264Writer, plot_tracking, to_uint8
 
 TRUTH_MAX_GAP = 0.1  # seconds between a frame and the truth samples it is interpolated from
-OUTPUTS = ("estimates.csv", "summary.json", "overlay.mp4", "tracking.png")
+OUTPUTS = ("estimates.csv", "summary.json", "overlay.mp4", "tracking.png", "truth.csv")
 OVERLAY_BATCH = 32  # frames rendered by the forward model at once for the overlay
 OVERLAY_TILE = 192  # the overlay's tiles are at least this many pixels wide
 
@@ -283,6 +285,12 @@ def track_footage(
                 errors = means_a[known] - truth[known]
                 rmse = np.degrees(np.sqrt(np.mean(errors**2, axis=0))).tolist()
                 coverage = (np.abs(errors) <= 2 * stds_a[known]).mean(0).tolist()
+        if truth is not None:
+            with open(tmp / "truth.csv", "w", newline="") as f:
+                rows = csv.writer(f)
+                rows.writerow(["frame", "time", *names])
+                for i, (t, row) in enumerate(zip(times, truth, strict=True)):
+                    rows.writerow([i, repr(t), *map(repr, row.tolist())])
         marks = [times[i] for i in tracker.reinitialisations]
         title = f"{method} tracking of {Path(footage.name).name}"
         plot_tracking(

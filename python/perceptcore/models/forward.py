@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from contextlib import nullcontext
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -221,6 +222,21 @@ class ForwardModel(nn.Module):
         return torch.cat(out) if out else torch.empty(0, 3, self.image_size, self.image_size)
 
 
+@dataclass
+class BlendParts:
+    """What a k-NN-FLOW image is made of, for B states and k references: the ``image``
+    [B, 3, S, S]; each reference's ``flow`` [B, k, 2, S, S] in pixels and its image ``warped``
+    by it [B, k, 3, S, S]; the blend's per-pixel ``weights`` [B, k (+1 with paint), S, S] (None
+    for k = 1 without painting: the one warped reference is the image); the ``painted`` image
+    [B, 3, S, S] where the model paints."""
+
+    image: Tensor
+    flow: Tensor
+    warped: Tensor
+    weights: Tensor | None
+    painted: Tensor | None
+
+
 class KNNFlow(ForwardModel):
     """k-NN-FLOW. ``render(x)`` picks the k nearest references itself; ``blend(x, ref_states,
     ref_images)`` is the differentiable part, for training and for Jacobians in the EKF.
@@ -294,19 +310,25 @@ class KNNFlow(ForwardModel):
 
     def blend(self, x: Tensor, ref_states: Tensor, ref_images: Tensor) -> Tensor:
         """Images [B, 3, S, S] for states x [B, n] from references ([B, k, n], [B, k, 3, S, S])."""
+        return self.explain(x, ref_states, ref_images).image
+
+    def explain(self, x: Tensor, ref_states: Tensor, ref_images: Tensor) -> BlendParts:
+        """:meth:`blend` with what it is made of (:class:`BlendParts`)."""
         out = self._branch(x, ref_states)
         B, k = ref_states.shape[:2]
         S = self.image_size
         flow = (out[:, :, :2] * self.flow_scale).reshape(B * k, 2, S, S)
         warped = warp(ref_images.reshape(B * k, 3, S, S), flow).view(B, k, 3, S, S)
+        flow = flow.view(B, k, 2, S, S)
         if out.shape[2] == 2:
-            return warped[:, 0]
-        logits, candidates = out[:, :, 2], warped
+            return BlendParts(warped[:, 0], flow, warped, None, None)
+        logits, candidates, painted = out[:, :, 2], warped, None
         if self.background is not None:
-            painted = torch.sigmoid(self.background + out[:, :, 4:7].mean(1))
+            painted = torch.sigmoid(self.background + out[:, :, 4:7].mean(1)).to(warped.dtype)
             logits = torch.cat([logits, out[:, :, 3].mean(1, keepdim=True)], dim=1)
-            candidates = torch.cat([warped, painted.to(warped.dtype).unsqueeze(1)], dim=1)
-        return (torch.softmax(logits, dim=1).unsqueeze(2) * candidates).sum(1)
+            candidates = torch.cat([warped, painted.unsqueeze(1)], dim=1)
+        weights = torch.softmax(logits, dim=1)
+        return BlendParts((weights.unsqueeze(2) * candidates).sum(1), flow, warped, weights, painted)
 
     def forward(self, x: Tensor, ref_states: Tensor | None = None, ref_images: Tensor | None = None) -> Tensor:
         """:meth:`blend` with the given references, else :meth:`render`."""
