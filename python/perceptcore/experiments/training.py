@@ -25,7 +25,7 @@ from ..models.config import Baseline, RunConfig, TrainOptions
 
 
 def check_environment(opts: TrainOptions) -> None:
-    """What the options need of this machine: the device, and TensorBoard when asked for."""
+    """Checks that the device the options name exists, and TensorBoard where it is asked for."""
     resolve_device(opts.device)
     if opts.tensorboard:
         TensorBoard.check_available()
