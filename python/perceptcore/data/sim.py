@@ -118,21 +118,74 @@ def _render_all(renderer: Renderer, states: np.ndarray) -> tuple[np.ndarray, np.
     return np.stack(rgb), np.stack(masks), np.stack(depth)
 
 
-_worker_renderer: Renderer | None = None
+def _render_worker(connection, spec: SceneSpec, size: int, supersample: int) -> None:
+    """A rendering process: chunks of states in, (rgb, masks, depth) out, until None."""
+    renderer = Renderer(spec, size, supersample)
+    try:
+        while (states := connection.recv()) is not None:
+            connection.send(_render_all(renderer, states))
+    except EOFError:  # the parent has gone
+        pass
+    finally:
+        renderer.close()
 
 
-def _init_worker(spec: SceneSpec, size: int, supersample: int) -> None:
-    global _worker_renderer
-    _worker_renderer = Renderer(spec, size, supersample)
+class RenderPool:
+    """Worker processes, each on its own pipe, rendering chunks in order. Chunk i goes to
+    worker i mod N, with two chunks in flight per worker. Unlike ``multiprocessing.Pool`` it has
+    no handler threads and no locks shared between processes, so stopping it (Ctrl-C, SIGTERM)
+    kills the workers and cannot hang: a Pool whose worker was terminated while sending a result
+    kept that queue's lock held, and its ``terminate()`` waited for it forever."""
+
+    IN_FLIGHT = 2
+
+    def __init__(self, workers: int, spec: SceneSpec, size: int, supersample: int) -> None:
+        # Forked before any file or progress-bar thread exists; each worker opens its own PyBullet
+        # client. Fork starts in milliseconds where spawn re-imports torch.
+        context = multiprocessing.get_context("fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn")
+        self.processes, self.connections = [], []
+        with _worker_signals():
+            for _ in range(workers):
+                parent, child = context.Pipe()
+                process = context.Process(target=_render_worker, args=(child, spec, size, supersample), daemon=True)
+                process.start()
+                child.close()
+                self.processes.append(process)
+                self.connections.append(parent)
+
+    def imap(self, chunks: list[np.ndarray]):
+        """The render of each chunk, in order."""
+        n = len(self.connections)
+        sent = 0
+        for i in range(len(chunks)):
+            try:
+                while sent < len(chunks) and sent < i + n * self.IN_FLIGHT:
+                    self.connections[sent % n].send(chunks[sent])
+                    sent += 1
+                result = self.connections[i % n].recv()
+            except (EOFError, OSError):
+                self.processes[i % n].join(timeout=1)
+                code = self.processes[i % n].exitcode
+                raise RuntimeError(f"a rendering process ended unexpectedly (exit status {code})") from None
+            yield result
+
+    def close(self) -> None:
+        """Stops the workers at once (they hold nothing the parent needs) and waits for them."""
+        for process in self.processes:
+            process.kill()
+        for process in self.processes:
+            process.join()
+        for connection in self.connections:
+            connection.close()
 
 
 @contextlib.contextmanager
 def _worker_signals():
     """The signal dispositions workers are forked with. Ctrl-C reaches the whole process group:
-    the parent stops the workers (terminate), and a worker that raised KeyboardInterrupt itself
-    would print a traceback and could leave the pool waiting for its result; so workers ignore
-    SIGINT from their first instruction on, and die of SIGTERM (the parent's SIGTERM handler
-    cleans up the parent's files, not theirs)."""
+    the parent kills the workers (:meth:`RenderPool.close`), and a worker that raised
+    KeyboardInterrupt itself would print a traceback; so workers ignore SIGINT from their first
+    instruction on, and die of SIGTERM (the parent's SIGTERM handler cleans up the parent's
+    files, not theirs)."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -154,11 +207,6 @@ def _warn_if_small(extent: dict) -> None:
             f"and --fov",
             file=sys.stderr,
         )
-
-
-def _render_chunk(states: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    assert _worker_renderer is not None, "_init_worker has not run in this process"
-    return _render_all(_worker_renderer, states)
 
 
 @dataclass
@@ -293,15 +341,9 @@ def generate(
         if len(spec.robots) > 1:
             robot = f"{len(spec.robots)}x {robot}"
         chunks = [states[i : i + CHUNK] for i in range(0, len(states), CHUNK)]
-        pool = None
-        if s.workers > 1:
-            # Forked before any file or progress-bar thread exists; each worker opens its own
-            # PyBullet client. Fork starts in milliseconds where spawn re-imports torch.
-            method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
-            with _worker_signals():
-                pool = multiprocessing.get_context(method).Pool(s.workers, _init_worker, (spec, s.size, s.supersample))
+        pool = RenderPool(s.workers, spec, s.size, s.supersample) if s.workers > 1 else None
         try:
-            results = pool.imap(_render_chunk, chunks) if pool else (_render_all(renderer, c) for c in chunks)
+            results = pool.imap(chunks) if pool else (_render_all(renderer, c) for c in chunks)
             with (
                 StoreWriter(
                     out,
@@ -341,7 +383,6 @@ def generate(
             return path
         finally:
             if pool is not None:
-                pool.terminate()
-                pool.join()
+                pool.close()
     finally:
         renderer.close()
