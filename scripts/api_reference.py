@@ -22,6 +22,7 @@ SECTIONS = [
     ("Model files and tracking", "perceptcore", ["load", "PerceptModel", "Tracker", "Estimate"]),
     ("The store", "perceptcore.data", ["open", "PerceptDataset", "StoreWriter", "info"]),
     ("Simulated data", "perceptcore.data.sim", ["generate", "GenerateSettings"]),
+    ("Importers", "perceptcore.data.lerobot", ["import_lerobot", "LeRobotSettings", "LeRobotDataset"]),
     (
         "Models",
         "perceptcore.models",

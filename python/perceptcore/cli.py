@@ -21,6 +21,7 @@ from collections.abc import Sequence
 from importlib.metadata import version
 
 from ._io import PROGRESS_VARIABLE
+from .data.lerobot import LeRobotSettings
 from .data.sim import GenerateSettings
 from .data.splits import DEFAULT_SPLITS
 from .experiments.track import TrackSettings
@@ -63,6 +64,11 @@ def _add_data(commands: argparse._SubParsersAction) -> None:
     v.add_argument("--splits", default=DEFAULT_SPLITS)
     v.add_argument("--seed", type=int, default=0)
     v.add_argument("-o", "--output", required=True, metavar="OUT.h5")
+
+    le = sub.add_parser("import-lerobot", help="import a LeRobot dataset (v2.0, v2.1 or v3.0) from its folder")
+    le.add_argument("root", metavar="DIR", help="the dataset's folder (with meta/info.json)")
+    add_arguments(le, LeRobotSettings)
+    le.add_argument("-o", "--output", required=True, metavar="OUT.h5")
 
     i = sub.add_parser("info", help="counts, splits, joint ranges and size of a dataset")
     i.add_argument("file", metavar="FILE")
@@ -148,6 +154,10 @@ def _run_data(args: argparse.Namespace) -> None:
             robot=args.robot,
         )
         _print_info(data.info(path))
+    elif args.action == "import-lerobot":
+        from .data.lerobot import import_lerobot
+
+        _print_info(data.info(import_lerobot(args.root, args.output, from_args(LeRobotSettings, args))))
     elif args.action == "info":
         summary = data.info(args.file)
         print(json.dumps(summary, indent=2)) if args.json else _print_info(summary)

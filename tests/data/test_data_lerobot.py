@@ -1,0 +1,306 @@
+"""LeRobot datasets of both layouts, built here as LeRobot writes them (Parquet through pyarrow,
+AV1 through PyAV's SVT-AV1 encoder), 320x240, whose frames encode their own global index."""
+
+import json
+import math
+from fractions import Fraction
+
+import av
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from perceptcore import data
+from perceptcore.cli import main
+from perceptcore.data.lerobot import LeRobotSettings, import_lerobot, parse_episodes
+
+FPS = 10
+LENGTHS = [7, 5, 6]  # frames of episodes 0, 1, 2
+NAMES = ["shoulder", "elbow", "wrist", "gripper", "base"]
+PICKED = ["wrist", "shoulder", "gripper"]
+CAMERA = "observation.images.front"
+BITS = 8  # the index, as black and white cells of the centred square
+
+
+def frame_of(index: int) -> np.ndarray:
+    """A 320x240 RGB frame: in its centred 240x240 square, a red strip on top, then a 2x4 grid
+    of cells that are white where bit b of ``index`` is set."""
+    frame = np.full((240, 320, 3), 90, np.uint8)
+    square = frame[:, 40:280]
+    square[:48] = (255, 0, 0)
+    for b in range(BITS):
+        row, col = divmod(b, 4)
+        square[48 + row * 96 : 48 + (row + 1) * 96, col * 60 : (col + 1) * 60] = 255 if index >> b & 1 else 0
+    return frame
+
+
+def index_of(image: np.ndarray) -> int:
+    """:func:`frame_of`'s index back from the imported [S, S, 3] image."""
+    S = image.shape[0]
+    value = 0
+    for b in range(BITS):
+        row, col = divmod(b, 4)
+        y, x = int((48 + (row + 0.5) * 96) * S / 240), int((col + 0.5) * 60 * S / 240)
+        value |= int(image[y, x].mean() > 128) << b
+    return value
+
+
+def state_of(index: int) -> list[float]:
+    return [index * 0.5 + 10 * j - 20 for j in range(len(NAMES))]
+
+
+ENCODERS = {
+    "av1": ("libsvtav1", {"crf": "20", "preset": "12"}),
+    "h264": ("libx264", {"crf": "18"}),
+    "hevc": ("libx265", {"crf": "18", "x265-params": "log-level=error"}),
+}
+
+
+def write_video(path, indices, codec="av1"):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    encoder, options = ENCODERS[codec]
+    with av.open(str(path), "w") as container:
+        stream = container.add_stream(encoder, rate=Fraction(FPS))
+        stream.width, stream.height, stream.pix_fmt = 320, 240, "yuv420p"
+        stream.options = options
+        for i in indices:
+            frame = av.VideoFrame.from_ndarray(frame_of(i), format="rgb24")
+            for packet in stream.encode(frame):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+
+
+def rows(episode: int, start: int, degrees: bool) -> dict:
+    n = LENGTHS[episode]
+    index = list(range(start, start + n))
+    scale = 1.0 if degrees else math.pi / 180
+    return {
+        "observation.state": [[v * scale for v in state_of(i)] for i in index],
+        "timestamp": [k / FPS for k in range(n)],
+        "frame_index": list(range(n)),
+        "episode_index": [episode] * n,
+        "index": index,
+    }
+
+
+def features(names) -> dict:
+    return {
+        "observation.state": {"dtype": "float32", "shape": [len(NAMES)], "names": names},
+        CAMERA: {"dtype": "video", "shape": [240, 320, 3], "names": ["height", "width", "channels"]},
+        "timestamp": {"dtype": "float32", "shape": [1], "names": None},
+        "episode_index": {"dtype": "int64", "shape": [1], "names": None},
+    }
+
+
+def write_info(root, version, names, data_path, video_path):
+    (root / "meta").mkdir(parents=True, exist_ok=True)
+    info = {
+        "codebase_version": version,
+        "robot_type": "so100",
+        "fps": FPS,
+        "chunks_size": 1000,
+        "total_episodes": len(LENGTHS),
+        "data_path": data_path,
+        "video_path": video_path,
+        "features": features(names),
+    }
+    (root / "meta" / "info.json").write_text(json.dumps(info))
+
+
+def build_v21(root, codec="av1"):
+    """v2.1: a Parquet file and a video per episode, degrees, names as a list."""
+    write_info(
+        root,
+        "v2.1",
+        NAMES,
+        "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
+        "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4",
+    )
+    start = 0
+    with open(root / "meta" / "episodes.jsonl", "w") as f:
+        for e, n in enumerate(LENGTHS):
+            f.write(json.dumps({"episode_index": e, "tasks": ["pick"], "length": n}) + "\n")
+            (root / "data" / "chunk-000").mkdir(parents=True, exist_ok=True)
+            pq.write_table(pa.table(rows(e, start, True)), root / f"data/chunk-000/episode_{e:06d}.parquet")
+            write_video(root / f"videos/chunk-000/{CAMERA}/episode_{e:06d}.mp4", range(start, start + n), codec)
+            start += n
+    return root
+
+
+@pytest.fixture(scope="module")
+def v21(tmp_path_factory):
+    return build_v21(tmp_path_factory.mktemp("v21"))
+
+
+@pytest.fixture(scope="module")
+def v30(tmp_path_factory):
+    """v3.0: episodes 0 and 1 in data and video file-000, episode 2 in file-001; radians, names
+    as a dict of one list."""
+    root = tmp_path_factory.mktemp("v30")
+    write_info(
+        root,
+        "v3.0",
+        {"motors": NAMES},
+        "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+        "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4",
+    )
+    files = [[0, 1], [2]]
+    meta, start = [], 0
+    for file_index, episodes in enumerate(files):
+        table, video_indices, video_time = None, [], 0.0
+        for e in episodes:
+            part = pa.table(rows(e, start, False))
+            table = part if table is None else pa.concat_tables([table, part])
+            meta.append(
+                {
+                    "episode_index": e,
+                    "data/chunk_index": 0,
+                    "data/file_index": file_index,
+                    "dataset_from_index": start,
+                    "dataset_to_index": start + LENGTHS[e],
+                    f"videos/{CAMERA}/chunk_index": 0,
+                    f"videos/{CAMERA}/file_index": file_index,
+                    f"videos/{CAMERA}/from_timestamp": video_time,
+                    f"videos/{CAMERA}/to_timestamp": video_time + LENGTHS[e] / FPS,
+                    "length": LENGTHS[e],
+                }
+            )
+            video_indices += range(start, start + LENGTHS[e])
+            video_time += LENGTHS[e] / FPS
+            start += LENGTHS[e]
+        (root / "data" / "chunk-000").mkdir(parents=True, exist_ok=True)
+        pq.write_table(table, root / f"data/chunk-000/file-{file_index:03d}.parquet")
+        write_video(root / f"videos/{CAMERA}/chunk-000/file-{file_index:03d}.mp4", video_indices)
+    (root / "meta" / "episodes" / "chunk-000").mkdir(parents=True)
+    pq.write_table(pa.Table.from_pylist(meta), root / "meta/episodes/chunk-000/file-000.parquet")
+    return root
+
+
+def check_store(path, episodes=(0, 1, 2)):
+    store = data.open(path)
+    images = store.images(range(len(store))).numpy()
+    seen = [index_of(image) for image in images]
+    expected = [i for e in episodes for i in range(sum(LENGTHS[:e]), sum(LENGTHS[: e + 1]))]
+    assert seen == expected, "every frame once, each the image of its own row"
+    truth = np.radians([[state_of(i)[NAMES.index(j)] for j in PICKED] for i in seen])
+    np.testing.assert_allclose(store.states.double().numpy(), truth, atol=1e-4)
+    assert store.joint_names == PICKED and store.attrs["robot"] == "so100" and store.fps == FPS
+    assert store.trajectory.tolist() == [e for e in episodes for _ in range(LENGTHS[e])], "a trajectory per episode"
+    red = images[:, 2, :, :].reshape(-1, 3).mean(0)
+    assert red[0] > 200 and red[1] < 50 and red[2] < 50, f"RGB order: the red strip reads {red}"
+    return store
+
+
+@pytest.mark.parametrize(("layout", "unit"), [("v21", "deg"), ("v30", "rad")])
+def test_both_layouts_import_every_frame_with_its_row(request, tmp_path, layout, unit, capsys):
+    root = request.getfixturevalue(layout)
+    out = tmp_path / "robot.h5"
+    argv = ["data", "import-lerobot", str(root), "--camera", CAMERA, "--joints", ",".join(PICKED)]
+    assert main([*argv, "--unit", unit, "--size", "64", "--splits", "train=1.0", "-o", str(out)]) == 0
+    assert f"{sum(LENGTHS)} frames, 3 trajectories, 64x64, robot so100" in capsys.readouterr().out
+    check_store(out)
+    videos = sorted((root / "videos").rglob("*.mp4"))
+    assert len(videos) == (3 if layout == "v21" else 2)
+    with av.open(str(videos[0])) as container:
+        stream = container.streams.video[0]
+        assert stream.codec_context.codec.id == av.codec.Codec("av1", "r").id and (stream.width, stream.height) == (
+            320,
+            240,
+        )
+
+
+@pytest.mark.parametrize("codec", ["h264", "hevc"])
+def test_h264_and_hevc_videos(tmp_path, codec):
+    root = build_v21(tmp_path / codec, codec)
+    settings = LeRobotSettings(CAMERA, joints=PICKED, unit="deg", size=64, splits="train=1.0")
+    check_store(import_lerobot(root, tmp_path / "s.h5", settings, progress=False))
+    with av.open(str(root / f"videos/chunk-000/{CAMERA}/episode_000000.mp4")) as container:
+        assert container.streams.video[0].codec_context.name == codec
+
+
+def test_episodes_select_and_degrees_logged_as_radians_are_flagged(v21, tmp_path, capsys):
+    settings = LeRobotSettings(CAMERA, joints=PICKED, unit="deg", episodes="2,0:1", size=32, splits="train=1.0")
+    check_store(import_lerobot(v21, tmp_path / "some.h5", settings, progress=False), episodes=(0, 2))
+    assert parse_episodes("0:3,7") == [0, 1, 2, 7]
+    import_lerobot(v21, tmp_path / "rad.h5", LeRobotSettings(CAMERA, size=16, splits="train=1.0"), progress=False)
+    assert "import it again with --unit deg" in capsys.readouterr().err
+
+
+def test_names_default_to_state_i(v30, tmp_path):
+    info = json.loads((v30 / "meta" / "info.json").read_text())
+    root = tmp_path / "unnamed"
+    (root / "meta").mkdir(parents=True)
+    for sub in ("data", "videos"):
+        (root / sub).symlink_to(v30 / sub)
+    (root / "meta" / "episodes").symlink_to(v30 / "meta" / "episodes")
+    info["features"]["observation.state"]["names"] = None
+    (root / "meta" / "info.json").write_text(json.dumps(info))
+    store = data.open(import_lerobot(root, tmp_path / "s.h5", LeRobotSettings(CAMERA, size=16, splits="train=1.0")))
+    assert store.joint_names == [f"state_{i}" for i in range(len(NAMES))]
+
+
+def _broken(v21, tmp_path, change):
+    """A copy of the v2.1 dataset (links to its files) with ``change`` applied."""
+    root = tmp_path / "broken"
+    (root / "meta").mkdir(parents=True)
+    for sub in ("data", "videos"):
+        (root / sub).symlink_to(v21 / sub)
+    for name in ("info.json", "episodes.jsonl"):
+        (root / "meta" / name).write_bytes((v21 / "meta" / name).read_bytes())
+    change(root)
+    return root
+
+
+def _set_info(key, value):
+    def change(root):
+        info = json.loads((root / "meta" / "info.json").read_text())
+        info[key] = value
+        (root / "meta" / "info.json").write_text(json.dumps(info))
+
+    return change
+
+
+def _unlink_video(root):
+    (root / "videos").unlink()
+    (root / "videos/chunk-000" / CAMERA).mkdir(parents=True)
+
+
+def _longer_episode(root):
+    lines = (root / "meta" / "episodes.jsonl").read_text()
+    (root / "data").unlink()
+    (root / "data/chunk-000").mkdir(parents=True)
+    for e in range(len(LENGTHS)):
+        table = rows(e, sum(LENGTHS[:e]), True)
+        if e == 1:
+            table["timestamp"][-1] = 2.0  # a row 1.6 s after the video's last frame
+        pq.write_table(pa.table(table), root / f"data/chunk-000/episode_{e:06d}.parquet")
+    (root / "meta" / "episodes.jsonl").write_text(lines)
+
+
+@pytest.mark.parametrize(
+    ("args", "change", "message"),
+    [
+        (["--camera", "observation.images.top"], None, f"no camera 'observation.images.top'; its cameras: {CAMERA}"),
+        (["--camera", CAMERA, "--joints", "wrist,knee"], None, "no joint 'knee'; its joints: shoulder, elbow, wrist"),
+        (["--camera", CAMERA, "--state-key", "action"], None, "no feature 'action'; its features: episode_index"),
+        (["--camera", CAMERA, "--episodes", "5"], None, "no episode 5; it has 0 to 2"),
+        (["--camera", CAMERA, "--episodes", "3:1"], None, "not an episode index or a range"),
+        (["--camera", CAMERA], lambda root: (root / "meta" / "info.json").unlink(), "is not a LeRobot dataset"),
+        (["--camera", CAMERA], _set_info("codebase_version", "v1.6"), "codebase version 'v1.6'; perceptcore reads"),
+        (["--camera", CAMERA], _unlink_video, "episode 0's video .*episode_000000.mp4' does not exist"),
+        (["--camera", CAMERA], _longer_episode, r"episode 1: no frame of .* at 2\.000 s"),
+    ],
+)
+def test_bad_input_is_one_line_and_leaves_nothing(v21, tmp_path, failing_cli, leftovers, args, change, message):
+    import re
+
+    root = _broken(v21, tmp_path, change) if change else v21
+    out = tmp_path / "out"
+    out.mkdir()
+    code, err = failing_cli(
+        ["data", "import-lerobot", str(root), *args, "--splits", "train=1.0", "-o", str(out / "s.h5")]
+    )
+    assert code == 1 and re.search(message, err), err
+    assert leftovers(out) == []
