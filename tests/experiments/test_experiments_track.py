@@ -370,6 +370,10 @@ def bad_inputs(tmp_path, model_file, unseen, write_image_bag):
         (["track", "{model}", "{video}", "--truth", "{text}", "-o", "{tmp}/o"], "needs a 'frame' or a 'time' column"),
         (["track", "{model}", "{video}", "--truth", "{video}", "-o", "{tmp}/o"], "v.mp4' is not UTF-8 text"),
         (["track", "{model}", "{video}", "--fps", "nan", "-o", "{tmp}/o"], "not a finite number"),
+        (
+            ["track", "{model}", "{video}", "--robust", "--method", "inverse", "-o", "{tmp}/o"],
+            "use --method hybrid or ekf",
+        ),
         (["track", "{model}", "-o", "{tmp}/o"], "give a SOURCE"),
         (["track", "{model}", "--camera", "97", "-o", "{tmp}/o"], "camera 97 cannot be opened"),
         (["track", "{model}", "{video}", "-o", "{empty}/../notes.txt"], "exists and is not a folder"),
@@ -384,3 +388,34 @@ def test_bad_input(bad_inputs, failing_cli, args, message):
     assert re.search(message, err), err
     assert code in (1, 2)
     assert sorted(p.name for p in tmp.iterdir()) == before, "nothing is left behind"
+
+
+def test_robust_tracking_writes_the_outlier_video(tmp_path, model_file, tiny_arm4):
+    import av
+
+    out = tmp_path / "robust"
+    assert (
+        main(
+            [
+                "track",
+                str(model_file),
+                str(tiny_arm4),
+                "--split",
+                "test",
+                "--robust",
+                "--max-frames",
+                "12",
+                "-o",
+                str(out),
+            ]
+        )
+        == 0
+    )
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["outliers"] == "outliers.mp4" and summary["settings"]["robust"] is True
+    with av.open(str(out / "outliers.mp4")) as container:
+        stream = container.streams.video[0]
+        frames = [frame.to_ndarray(format="rgb24") for frame in container.decode(stream)]
+    assert len(frames) == 12 and frames[0].shape == (192, 3 * 192, 3), "frame, tinted frame, weights; 32 px x 6"
+    weights = np.stack([f[:, 2 * 192 :].mean(2) for f in frames]) / 255
+    assert 0.05 < weights.mean() < 1.0 and weights.min() < 0.5, "the weights vary and some pixels are weighed down"

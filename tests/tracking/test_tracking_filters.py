@@ -20,6 +20,7 @@ from perceptcore.tracking import (
     linearize,
     lowrank_log_likelihood,
 )
+from perceptcore.tracking.filters import pixel_weights
 
 
 class LinearCamera(nn.Module):
@@ -365,3 +366,37 @@ def test_bounds_keep_the_estimate_within_the_joint_limits():
         ForwardEKF(camera, noise, **prior, bounds=([0.0, 0.0], [-1.0, 1.0]))
     with pytest.raises(ValueError, match="bounds must be"):
         ForwardEKF(camera, noise, **prior, bounds=([0.0], [1.0]))
+
+
+def test_pixel_weights_are_one_where_the_residual_is_typical_and_small_where_it_is_not():
+    residual = 0.01 * torch.randn(3 * 256, dtype=torch.float64)
+    residual.view(3, 256)[:, :20] = 0.5  # 20 pixels the model cannot explain
+    w = pixel_weights(residual, torch.full((768,), 1e-4, dtype=torch.float64), 4.0)
+    assert w.shape == (256,) and float(w.max()) <= 1.0 and float(w.min()) > 0
+    assert float(w[:20].max()) < 0.01 and float(w[20:].median()) > 0.9
+    usual = torch.full((768,), 1e-4, dtype=torch.float64)
+    usual.view(3, 256)[:, :20] = 0.25  # where the model's errors usually are this large
+    assert float(pixel_weights(residual, usual, 4.0)[:20].min()) > 0.9, "an error the model usually makes weighs fully"
+
+
+@pytest.mark.parametrize("iterations", [1, 3])
+def test_robust_ekf_ignores_a_distractor_that_pulls_the_gaussian_one(iterations):
+    """The blob camera's frame with a bright box over a quarter of it: the Gaussian update is
+    pulled towards the box, the robust one stays near the truth and weighs the box down."""
+    camera, truth = BlobCamera(spread=16.0), torch.tensor([0.1, -0.1])
+    frame = camera.render(truth)[0].clone()
+    frame[:, 9:15, 9:15] = torch.tensor([1.0, 0.5, 0.0]).view(3, 1, 1)  # blob-coloured, off to one side
+    noise = PixelNoise(torch.zeros(768, 0, dtype=torch.float64), torch.zeros(0, dtype=torch.float64), 1e-3)
+    errors, weights = {}, None
+    for robust in (None, 4.0):
+        ekf = ForwardEKF(camera, noise, truth, 0.01 * torch.eye(2), iterations=iterations, robust=robust)
+        for t in range(5):
+            if t:
+                ekf.predict()
+            ekf.update(frame)
+        errors[robust] = float((ekf.x - truth).norm())
+        weights = ekf.weights
+    assert errors[4.0] < 0.3 * errors[None] and errors[4.0] < 0.02, errors
+    assert weights.shape == (16, 16) and float(weights[10:14, 10:14].max()) < 0.1 < float(weights[:6, :6].min())
+    with pytest.raises(ValueError, match="robust"):
+        ForwardEKF(camera, noise, truth, torch.eye(2), robust=0.0)

@@ -13,6 +13,8 @@ finished and put in place). It holds:
 - ``overlay.mp4`` (H.264): each frame as the model sees it, the forward model's image at the
   estimate, and the residual (grey where they agree);
 - ``tracking.png``: each joint over time with a +-2 sigma band, the truth where known;
+- ``outliers.mp4`` (H.264, with ``robust``): each frame, the same tinted red where the robust
+  update gave its pixels little weight, and the weights (black 0 to white 1);
 - ``truth.csv``: where the truth is known, ``frame,time,<joint>...`` at each frame (``nan``
   where there is none), radians.
 
@@ -47,9 +49,10 @@ from ..tracking.tracker import METHODS, Tracker
 from .figures import H264Writer, plot_tracking, to_uint8
 
 TRUTH_MAX_GAP = 0.1  # seconds between a frame and the truth samples it is interpolated from
-OUTPUTS = ("estimates.csv", "summary.json", "overlay.mp4", "tracking.png", "truth.csv")
+OUTPUTS = ("estimates.csv", "summary.json", "overlay.mp4", "tracking.png", "truth.csv", "outliers.mp4")
 OVERLAY_BATCH = 32  # frames rendered by the forward model at once for the overlay
 OVERLAY_TILE = 192  # the overlay's tiles are at least this many pixels wide
+ROBUST_DOF = 4.0  # the Student-t of --robust
 
 
 def read_truth(path: str | os.PathLike, joint_names: list[str]) -> tuple[str, np.ndarray, np.ndarray]:
@@ -139,6 +142,46 @@ class Overlay:
             self.writer.close()
 
 
+class Outliers:
+    """``outliers.mp4``: [the frame as the model saw it | the same with each pixel tinted red by
+    how little the robust update weighed it | the weights, black 0 to white 1] per frame."""
+
+    def __init__(self, path: Path, size: int) -> None:
+        self.path, self.scale = path, max(1, math.ceil(OVERLAY_TILE / size))
+        self.writer: H264Writer | None = None
+        self.times: list[float] = []
+        self.pending: list[np.ndarray] = []
+
+    def add(self, image: np.ndarray, weights: np.ndarray | None, t: float) -> None:
+        w = np.ones(image.shape[:2], np.float32) if weights is None else weights
+        ignored = (1 - w)[..., None]
+        tinted = (image * (1 - ignored) + np.array([255.0, 0.0, 0.0]) * ignored).astype(np.uint8)
+        grey = np.repeat((w[..., None] * 255).round().astype(np.uint8), 3, axis=2)
+        tile = np.concatenate([image, tinted, grey], axis=1).repeat(self.scale, axis=0).repeat(self.scale, axis=1)
+        self.pending.append(tile)
+        self.times.append(t)
+        if self.writer is None and len(self.pending) >= OVERLAY_BATCH:
+            self._open()
+        if self.writer is not None:
+            for frame in self.pending:
+                self.writer.write(frame)
+            self.pending = []
+
+    def _open(self) -> None:
+        steps = np.diff(self.times)
+        steps = steps[steps > 0]
+        fps = float(1 / np.median(steps)) if len(steps) else 30.0
+        self.writer = H264Writer(self.path, min(max(fps, 1.0), 240.0))
+
+    def close(self) -> None:
+        if self.writer is None and self.pending:
+            self._open()
+        if self.writer is not None:
+            for frame in self.pending:
+                self.writer.write(frame)
+            self.writer.close()
+
+
 def _crop(text: str) -> tuple[int, int, int, int]:
     try:
         return parse_crop(text)
@@ -177,6 +220,11 @@ class TrackSettings:
         parse=positive,
     )
     max_frames: int | None = setting(None, "stop after N frames", metavar="N")
+    robust: bool = setting(
+        False,
+        "weigh each pixel of the image update by how well the prediction explains it (a Student-t with "
+        f"{ROBUST_DOF:g} degrees of freedom), for footage with things in front of the robot; writes outliers.mp4",
+    )
     video: bool = setting(True, "write overlay.mp4")
     device: str = setting("cpu", "cpu, cuda, cuda:1 ...")
 
@@ -208,7 +256,9 @@ def track_footage(
     out = Path(output)
     replace = _check_output(out)
     model = load(model_path, device=device)
-    tracker = Tracker(model, method, crop=crop, gamma=s.gamma, device=device)
+    tracker = Tracker(model, method, crop=crop, gamma=s.gamma, robust=ROBUST_DOF if s.robust else None, device=device)
+    if s.robust and method == "inverse":
+        raise ValueError("--robust weighs the pixels of the image update: use --method hybrid or ekf")
     names = model.joint_names
     if footage.joint_names is not None and footage.joint_names != names:
         raise ValueError(
@@ -222,6 +272,7 @@ def track_footage(
     started = time.perf_counter()
     with atomic_folder(out, replace=replace) as tmp:
         overlay = Overlay(tmp / "overlay.mp4", model.forward) if overlay_note is None else None
+        outliers = Outliers(tmp / "outliers.mp4", model.image_size) if s.robust else None
         times, means, stds, truths, decode = [], [], [], [], 0.0
         box, frame_size = None, None
         total = footage.count if max_frames is None else min(footage.count or max_frames, max_frames)
@@ -261,6 +312,8 @@ def track_footage(
                     truths.append(frame.truth)
                     if overlay is not None:
                         overlay.add(tracker.image, estimate.x, estimate.time)
+                    if outliers is not None:
+                        outliers.add(tracker.image, tracker.weights, estimate.time)
                     bar.update()
             except KeyboardInterrupt:
                 if not live or not times:
@@ -272,6 +325,8 @@ def track_footage(
         t_out = time.perf_counter()
         if overlay is not None:
             overlay.close()
+        if outliers is not None:
+            outliers.close()
         times_a, means_a, stds_a = np.array(times), np.stack(means), np.stack(stds)
         truth = None
         if truth_table is not None:
@@ -334,6 +389,7 @@ def track_footage(
             "rmse_mean_deg": None if rmse is None else float(np.mean(rmse)),
             "within_2_std": None if coverage is None else dict(zip(names, coverage)),
             "overlay": "overlay.mp4" if overlay_note is None else overlay_note,
+            "outliers": "outliers.mp4" if s.robust else None,
             "stopped_by_ctrl_c": stopped,
             "settings": to_dict(s),
         }

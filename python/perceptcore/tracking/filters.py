@@ -13,6 +13,15 @@ last image under the prediction; None where there is none). States and covarianc
 - :class:`HybridTracker`: the inverse model starts the filter and enters every frame as a second,
   direct measurement of the state; the forward-model EKF then refines with the image.
 
+With ``robust`` (the degrees of freedom of a Student-t), the EKFs weigh each pixel by how well
+the prediction explains it, against the noise the model usually makes there
+(:func:`pixel_weights`), so that what the model cannot explain (a hand, a tool, a box in front
+of the robot) stops pulling the state. The weights scale the rows
+of the Jacobian and the residual: the update is the low-rank Kalman update with the pixel noise
+R replaced by W^-1/2 R W^-1/2, at no extra cost. With ``iterations`` > 1 each linearisation
+reweighs at its own estimate (iteratively reweighted least squares). ``weights`` holds the last
+update's [S, S] map, in (0, 1].
+
 Transition (the paper's): :math:`\\hat x_{t+1} = x_t + (x_t - x_{t-1}) \\Delta t` plus process
 noise :math:`Q = \\gamma I`. The filters keep the joint Gaussian of the current and the previous
 state, so the covariance follows the transition exactly, velocity included: each measurement of
@@ -79,6 +88,17 @@ def gaussian_blur(images: Tensor, sigma: float) -> Tensor:
     x = torch.nn.functional.conv2d(x, kernel.view(1, 1, 1, -1).expand(c, 1, 1, -1), groups=c)
     x = torch.nn.functional.conv2d(x, kernel.view(1, 1, -1, 1).expand(c, 1, -1, 1), groups=c)
     return x.reshape(shape)
+
+
+def pixel_weights(residual: Tensor, variance: Tensor, dof: float) -> Tensor:
+    """Student-t weights [H * W] in (0, 1], one per pixel, from the image residual [m] (a
+    flattened [3, H, W] image) and each value's noise variance [m]: with e the pixel's squared
+    residual over its variance, summed over its three channels, w = (dof + 3) / (dof + e). The
+    variance is that of the fitted pixel noise (R's diagonal before calibration): it is large
+    where the model's errors are (the robot's edges), so that only what the model does not
+    usually get wrong weighs little."""
+    e = (residual.square() / variance).view(3, -1).sum(0)
+    return ((dof + 3) / (dof + e)).clamp(max=1.0)
 
 
 def linearize(model, x: Tensor, blur: float = 0.0) -> tuple[Tensor, Tensor]:
@@ -196,6 +216,10 @@ class ForwardEKF(_Dynamics):
         bounds: (low [n], high [n]) joint limits, radians, or None. Each estimate is projected
             into them (the projection method for constrained Kalman filters): outside the states
             it was trained on, a forward model extrapolates and its Jacobian means nothing.
+        robust: None for the Gaussian image likelihood, or the degrees of freedom of the
+            Student-t that weighs each pixel (:func:`pixel_weights`).
+        outlier_noise: the pixel noise whose diagonal judges each pixel for ``robust`` (default
+            ``noise``; a calibrated noise should pass the fit it was scaled from).
     """
 
     def __init__(
@@ -210,10 +234,14 @@ class ForwardEKF(_Dynamics):
         iterations: int = 1,
         blur: float = 0.0,
         bounds: tuple | None = None,
+        robust: float | None = None,
+        outlier_noise: PixelNoise | None = None,
     ) -> None:
         super().__init__(x0, P0, dt, gamma)
         if iterations < 1:
             raise ValueError(f"iterations must be >= 1, got {iterations}")
+        if robust is not None and not (math.isfinite(robust) and robust > 0):
+            raise ValueError(f"robust (Student-t degrees of freedom) must be a finite number > 0, got {robust}")
         blur_radius(blur, model.image_size)
         self.iterations, self.blur = iterations, blur
         if len(self.x) != model.dof:
@@ -222,6 +250,9 @@ class ForwardEKF(_Dynamics):
         if noise.U.shape[0] != m:
             raise ValueError(f"the pixel noise is for {noise.U.shape[0]} values, the model's images have {m}")
         self.model, self.noise = model, noise.to(torch.float64)
+        self.robust, self.weights = robust, None
+        judge = (outlier_noise or noise).to(torch.float64)
+        self.variance = judge.U.square() @ judge.s + judge.sigma2  # its diagonal [m]
         self.linearize_seconds = 0.0  # time in the forward model and its Jacobian, for profiles
         self.bounds = None
         if bounds is not None:
@@ -247,6 +278,11 @@ class ForwardEKF(_Dynamics):
                 self.log_likelihood = lowrank_log_likelihood(self.y, J, P, self.noise)
             # The iterated EKF's residual: the measurement linearised at the estimate, seen from the prior.
             residual = z - g - J @ (prior - estimate)
+            if self.robust is not None:
+                w = pixel_weights(z - g, self.variance, self.robust)
+                self.weights = w.view(self.model.image_size, self.model.image_size).float()
+                root = w.sqrt().repeat(3)
+                J, residual = J * root[:, None], residual * root
             estimate, posterior = kalman_update(prior, P, J, residual, self.noise.U, self.noise.s, self.noise.sigma2)
             if self.bounds is not None:
                 estimate = torch.clamp(estimate, *self.bounds)
@@ -289,6 +325,8 @@ class HybridTracker(ForwardEKF):
         iterations: int = 1,
         blur: float = 0.0,
         bounds: tuple | None = None,
+        robust: float | None = None,
+        outlier_noise: PixelNoise | None = None,
     ) -> None:
         n = forward.dof
         if inverse.dof != n or inverse.image_size != forward.image_size:
@@ -306,6 +344,8 @@ class HybridTracker(ForwardEKF):
             iterations=iterations,
             blur=blur,
             bounds=bounds,
+            robust=robust,
+            outlier_noise=outlier_noise,
         )
         self.inverse = inverse
         self.R_inverse = torch.as_tensor(inverse_noise, dtype=torch.float64)

@@ -36,6 +36,7 @@ from ..data.framing import crop_box, crop_resize
 from .filters import ForwardEKF
 
 METHODS = ("hybrid", "inverse", "ekf")
+ROBUST_LOST = 0.5  # mean pixel weight at or below which a robust track counts as lost
 MAX_STEP_RATIO = 4.0  # the transition's interval ratio is clamped to [0, this] (a dropped burst of frames)
 # The hybrid's least process noise per frame (radians²). Its two measurements, the inverse
 # model's estimate and the image, repeat their errors from frame to frame, and a filter that takes
@@ -71,8 +72,10 @@ class Tracker:
     (or the path of a model file). Frames are RGB uint8 [H, W, 3] of any size: ``crop``
     (x, y, w, h) is cut out (default: the centred square) and resized to the model's size.
     ``gamma`` is the process noise per frame (default: the model file's, at least
-    ``HYBRID_GAMMA`` for the hybrid). ``x`` and ``P`` read like filterpy's (the last estimate,
-    float64 arrays)."""
+    ``HYBRID_GAMMA`` for the hybrid). ``robust`` (Student-t degrees of freedom, or None) weighs
+    each pixel of the image update by how well the prediction explains it
+    (:func:`perceptcore.tracking.filters.pixel_weights`); ``weights`` is then the last frame's
+    [S, S] map. ``x`` and ``P`` read like filterpy's (the last estimate, float64 arrays)."""
 
     def __init__(
         self,
@@ -84,6 +87,7 @@ class Tracker:
         gate_probability: float = 0.999,
         gate_frames: int = 5,
         iterations: int = 1,
+        robust: float | None = None,
         device: str | torch.device = "cpu",
     ) -> None:
         from ..modelfile import PerceptModel, load
@@ -111,10 +115,12 @@ class Tracker:
         self.gamma = float(gamma)
         if not (math.isfinite(self.gamma) and self.gamma > 0):
             raise ValueError(f"gamma (process noise) must be a finite number > 0, got {gamma}")
+        if robust is not None and not (math.isfinite(robust) and robust > 0):
+            raise ValueError(f"robust (Student-t degrees of freedom) must be a finite number > 0, got {robust}")
         if gate_frames < 1 or iterations < 1:
             raise ValueError(f"gate_frames and iterations must be >= 1, got {gate_frames} and {iterations}")
         self.model, self.method, self.crop = model, method, crop
-        self.gate_frames, self.iterations = gate_frames, iterations
+        self.gate_frames, self.iterations, self.robust = gate_frames, iterations, robust
         self.gate_bound = chi2_quantile(model.dof, gate_probability)
         self.R_inverse = model.inverse_covariance.double()
         self.seconds = {"inverse": 0.0, "forward": 0.0, "filter": 0.0}
@@ -132,6 +138,18 @@ class Tracker:
         self.P: np.ndarray | None = None
         self.nis: float | None = None
         self.image: np.ndarray | None = None  # the last frame as the model saw it, uint8 [S, S, 3]
+
+    def _fitted_noise(self):
+        """The pixel noise as fitted, before the model file's calibration scaled it."""
+        alpha = float(self.model.info.get("calibration", {}).get("pixel_noise", {}).get("alpha", 1.0))
+        return self.model.pixel_noise.scaled(1 / alpha)
+
+    @property
+    def weights(self) -> np.ndarray | None:
+        """The last image update's pixel weights [S, S] in (0, 1] (``robust`` trackers), else None."""
+        if self.method == "inverse" or self.filter is None or self.filter.weights is None:
+            return None
+        return self.filter.weights.numpy()
 
     def box(self, frame: np.ndarray) -> tuple[int, int, int, int]:
         """The crop box (x, y, w, h) of a frame."""
@@ -157,6 +175,8 @@ class Tracker:
                 gamma=self.gamma,
                 iterations=self.iterations,
                 bounds=self.model.bounds,
+                robust=self.robust,
+                outlier_noise=self._fitted_noise(),
             )
         else:
             self.filter.restart(z.double(), self.R_inverse)
@@ -195,7 +215,13 @@ class Tracker:
                 ekf.predict()
                 self.nis = ekf.state_nis(z, self.R_inverse) if bool(torch.isfinite(ekf.x).all()) else math.inf
                 self._misses = self._misses + 1 if not self.nis <= self.gate_bound else 0
-                if self._misses >= self.gate_frames:
+                # Robust: a run of inverse estimates outside the gate restarts the track only where
+                # the image does not bear the track out either (its pixels weighed ROBUST_LOST or
+                # less on average): a distractor fools the inverse CNN, which has never seen one.
+                explained = (
+                    self.robust is not None and ekf.weights is not None and float(ekf.weights.mean()) > ROBUST_LOST
+                )
+                if self._misses >= self.gate_frames and not explained:
                     self._start(z)
                     reinitialised = True
                 elif self.method == "hybrid":

@@ -1,0 +1,113 @@
+"""Tracking through distractors: each method, Gaussian and robust, on clean and occluded footage.
+
+The footage is a store's test trajectories (smooth ones, with robot masks) at the model's size.
+In the middle third of each trajectory a box of a random colour crosses the robot's bounding
+box, sized to cover ``--cover`` of the robot's pixels on average (measured on the masks). Each
+method tracks the clean and the occluded frames through :class:`perceptcore.Tracker`: the
+inverse CNN, the EKF and the hybrid, the last two also with ``robust`` (Student-t, 4 degrees of
+freedom). Reported per joint: RMSE in degrees over the whole trajectory and over the occluded
+frames alone, and frames/s. The anchor for the robust update's cost is the same method without
+it on the clean footage.
+
+    python bench/robust_tracking.py --model robot.pcm --data test.h5 [--cover 0.3] [--seed 1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+
+import perceptcore
+from perceptcore import data
+from perceptcore.experiments.training import cpu_name
+
+METHODS = [("inverse", None), ("ekf", None), ("ekf", 4.0), ("hybrid", None), ("hybrid", 4.0)]
+
+
+def occlude(images: np.ndarray, masks: np.ndarray, cover: float, rng: np.random.Generator):
+    """The frames with a box crossing the robot in their middle third; (frames, occluded [T],
+    the robot pixel share the box covers on the occluded frames)."""
+    T = len(images)
+    out, occluded, shares = images.copy(), np.zeros(T, bool), []
+    robot = masks == 1
+    ys, xs = np.nonzero(robot.any(0))
+    if len(ys) == 0:
+        return out, occluded, 0.0
+    top, bottom, left, right = ys.min(), ys.max(), xs.min(), xs.max()
+    side = max(2, int(round(np.sqrt(cover * robot.sum((1, 2)).mean()) * 1.6)))
+    colour = rng.integers(0, 256, 3)
+    start, stop = T // 3, 2 * T // 3
+    y = int(rng.integers(top, max(top + 1, bottom - side + 1)))
+    for t in range(start, stop):
+        x = int(left + (right - left) * (t - start) / max(stop - start - 1, 1)) - side // 2
+        x0, y0 = max(x, 0), max(y, 0)
+        out[t, y0 : y + side, x0 : x + side] = colour
+        occluded[t] = True
+        shares.append(robot[t, y0 : y + side, x0 : x + side].sum() / max(robot[t].sum(), 1))
+    return out, occluded, float(np.mean(shares)) if shares else 0.0
+
+
+def track(model, method, robust, frames, times):
+    tracker = perceptcore.Tracker(model, method, robust=robust)
+    started = time.perf_counter()
+    estimates = np.stack([tracker.update(f, t).x for f, t in zip(frames, times)])
+    return estimates, len(frames) / (time.perf_counter() - started)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--model", required=True, help="a model file with a forward and an inverse model")
+    p.add_argument("--data", required=True, help="a store of smooth test trajectories with masks")
+    p.add_argument("--cover", type=float, default=0.3, help="share of the robot's pixels the box covers")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--json", help="also write the figures here")
+    args = p.parse_args()
+    model = perceptcore.load(args.model)
+    store = data.open(args.data)
+    if not store.has_masks:
+        raise SystemExit(f"{args.data} has no masks to place the distractor by")
+    rng = np.random.default_rng(args.seed)
+    rows: dict[str, dict] = {}
+    shares = []
+    for traj in sorted(set(store.trajectory.tolist())):
+        items = np.flatnonzero(store.trajectory.numpy() == traj)
+        images = store.images(items).numpy()
+        if images.shape[1] != model.image_size:
+            raise SystemExit(f"{args.data} has {images.shape[1]} px images; the model takes {model.image_size} px")
+        masks = np.stack([store[int(i)]["mask"].numpy() for i in items])
+        truth, times = store.states[items].double().numpy(), store.time[items].numpy()
+        occluded_frames, occluded, share = occlude(images, masks, args.cover, rng)
+        shares.append(share)
+        for method, robust in METHODS:
+            name = method + (" robust" if robust else "")
+            for footage, frames in (("clean", images), ("distractor", occluded_frames)):
+                estimates, fps = track(model, method, robust, frames, times)
+                row = rows.setdefault(f"{name}|{footage}", {"errors": [], "occluded": [], "fps": []})
+                row["errors"].append(estimates - truth)
+                row["occluded"].append((estimates - truth)[occluded] if footage == "distractor" else estimates[:0])
+                row["fps"].append(fps)
+    names = model.joint_names
+    print(f"{args.model} on {args.data}: box over {100 * np.mean(shares):.0f}% of the robot's pixels in the middle")
+    print(f"third of each trajectory; {cpu_name()}\n")
+    print("| method | footage | RMSE per joint (deg) | RMSE, occluded frames (deg) | frames/s |")
+    print("|---|---|---|---|---:|")
+    results = {}
+    for key, row in rows.items():
+        method, footage = key.split("|")
+        rmse = np.degrees(np.sqrt(np.mean(np.concatenate(row["errors"]) ** 2, 0)))
+        occl = np.concatenate(row["occluded"])
+        hidden = np.degrees(np.sqrt(np.mean(occl**2, 0))) if len(occl) else None
+        fps = float(np.mean(row["fps"]))
+        hidden_text = ", ".join(f"{v:.2f}" for v in hidden) if hidden is not None else ""
+        print(f"| {method} | {footage} | {', '.join(f'{v:.2f}' for v in rmse)} | {hidden_text} | {fps:.0f} |")
+        results[key] = {"rmse_deg": rmse.tolist(), "occluded_rmse_deg": None if hidden is None else hidden.tolist()}
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"joints": names, "cover": float(np.mean(shares)), "rows": results}, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()
