@@ -1,15 +1,18 @@
 """Tracking through distractors: each method, Gaussian and robust, on clean and occluded footage.
 
 The footage is a store's test trajectories (smooth ones, with robot masks) at the model's size.
-In the middle third of each trajectory a box of a random colour crosses the robot's bounding
-box, sized to cover ``--cover`` of the robot's pixels on average (measured on the masks). Each
+The occluded footage is either ``--busy``, the same trajectories rendered with ``data generate
+--distractors N`` (the same command otherwise: the states are the same), its occluded frames
+those where distractors cover at least 5% of the robot's pixels; or, without it, the clean
+frames with a box of a random colour crossing the robot's bounding box in the middle third of
+each trajectory, sized to cover ``--cover`` of the robot's pixels on average (on the masks). Each
 method tracks the clean and the occluded frames through :class:`perceptcore.Tracker`: the
 inverse CNN, the EKF and the hybrid, the last two also with ``robust`` (Student-t, 4 degrees of
 freedom). Reported per joint: RMSE in degrees over the whole trajectory and over the occluded
 frames alone, and frames/s. The anchor for the robust update's cost is the same method without
 it on the clean footage.
 
-    python bench/robust_tracking.py --model robot.pcm --data test.h5 [--cover 0.3] [--seed 1]
+    python bench/robust_tracking.py --model robot.pcm --data test.h5 [--busy busy.h5 | --cover 0.3]
 """
 
 from __future__ import annotations
@@ -61,12 +64,16 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--model", required=True, help="a model file with a forward and an inverse model")
     p.add_argument("--data", required=True, help="a store of smooth test trajectories with masks")
+    p.add_argument("--busy", help="the same trajectories rendered with --distractors")
     p.add_argument("--cover", type=float, default=0.3, help="share of the robot's pixels the box covers")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--json", help="also write the figures here")
     args = p.parse_args()
     model = perceptcore.load(args.model)
     store = data.open(args.data)
+    busy = data.open(args.busy) if args.busy else None
+    if busy is not None and not (len(busy) == len(store) and np.array_equal(busy.states, store.states)):
+        raise SystemExit(f"{args.busy} does not hold the states of {args.data}")
     if not store.has_masks:
         raise SystemExit(f"{args.data} has no masks to place the distractor by")
     rng = np.random.default_rng(args.seed)
@@ -79,7 +86,15 @@ def main() -> None:
             raise SystemExit(f"{args.data} has {images.shape[1]} px images; the model takes {model.image_size} px")
         masks = np.stack([store[int(i)]["mask"].numpy() for i in items])
         truth, times = store.states[items].double().numpy(), store.time[items].numpy()
-        occluded_frames, occluded, share = occlude(images, masks, args.cover, rng)
+        if busy is None:
+            occluded_frames, occluded, share = occlude(images, masks, args.cover, rng)
+        else:
+            occluded_frames = busy.images(items).numpy()
+            robot = masks == 1
+            covered = (robot & np.stack([busy[int(i)]["mask"].numpy() == 3 for i in items])).sum((1, 2))
+            fraction = covered / np.maximum(robot.sum((1, 2)), 1)
+            occluded = fraction >= 0.05
+            share = float(fraction[occluded].mean()) if occluded.any() else 0.0
         shares.append(share)
         for method, robust in METHODS:
             name = method + (" robust" if robust else "")
@@ -90,8 +105,9 @@ def main() -> None:
                 row["occluded"].append((estimates - truth)[occluded] if footage == "distractor" else estimates[:0])
                 row["fps"].append(fps)
     names = model.joint_names
-    print(f"{args.model} on {args.data}: box over {100 * np.mean(shares):.0f}% of the robot's pixels in the middle")
-    print(f"third of each trajectory; {cpu_name()}\n")
+    what = f"{args.busy}'s distractors" if busy is not None else "a box"
+    print(f"{args.model} on {args.data}: {what} over {100 * np.mean(shares):.0f}% of the robot's pixels on the")
+    print(f"occluded frames; {cpu_name()}\n")
     print("| method | footage | RMSE per joint (deg) | RMSE, occluded frames (deg) | frames/s |")
     print("|---|---|---|---|---:|")
     results = {}

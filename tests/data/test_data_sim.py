@@ -76,6 +76,24 @@ def test_same_seed_same_bytes_with_any_workers(tmp_path):
     assert other.read_bytes() != one.read_bytes()
 
 
+def test_distractors_move_in_front_of_the_robot_and_are_masked(tmp_path):
+    kw = dict(scene="arm4", mode="smooth", trajectories=2, frames=30, max_speed=30, size=32, seed=4, progress=False)
+    one = sim.generate(tmp_path / "one.h5", distractors=3, workers=1, **kw)
+    two = sim.generate(tmp_path / "two.h5", distractors=3, workers=2, **kw)
+    assert one.read_bytes() == two.read_bytes(), "the same bytes with any number of workers"
+    store, clean = data.open(one), data.open(sim.generate(tmp_path / "clean.h5", **kw))
+    assert store.attrs["source"]["distractors"] == 3 and np.array_equal(store.states, clean.states)
+    masks = np.stack([store[i]["mask"].numpy() for i in range(len(store))])
+    clean_masks = np.stack([clean[i]["mask"].numpy() for i in range(len(clean))])
+    shown = (masks == 3).sum((1, 2))
+    assert (shown > 0).mean() > 0.5 and len(set(map(tuple, (masks == 3).reshape(len(masks), -1)[:5]))) > 1
+    hidden = ((clean_masks == 1) & (masks == 3)).sum((1, 2)) / (clean_masks == 1).sum((1, 2))
+    assert hidden.max() > 0.05, "at some frames a distractor covers part of the robot"
+    assert np.array_equal(masks == 1, (clean_masks == 1) & (masks != 3)), "robot pixels are the ones left visible"
+    with pytest.raises(ValueError, match=r"--distractors must be in \[0, 8\]"):
+        sim.generate(tmp_path / "bad.h5", distractors=9, **kw)
+
+
 def test_linear_speed_bound_and_smooth_curvature(tmp_path):
     lin = data.open(
         sim.generate(

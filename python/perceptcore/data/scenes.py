@@ -30,7 +30,8 @@ from .camera import DEFAULT_FOV, View, check_fov, frame_robot
 KUKA = "kuka_iiwa/model.urdf"
 SCENES = ("arm4", "dual6", "urdf")
 NEAR, FAR = 0.05, 10.0
-MASK_BACKGROUND, MASK_ROBOT, MASK_OCCLUDER = 0, 1, 2
+MASK_BACKGROUND, MASK_ROBOT, MASK_OCCLUDER, MASK_DISTRACTOR = 0, 1, 2, 3
+DISTRACTOR_KINDS = ("box", "cylinder", "hand")
 
 
 @dataclass(frozen=True)
@@ -56,6 +57,8 @@ class SceneSpec:
     fov: float = 46.0
     occluder_pose: tuple[float, float, float] = (0.75, 0.3, 1.12)
     occluder_half: tuple[float, float, float] = (0.04, 0.09, 0.24)
+    distractors: int = 0  # objects that move in front of the robot (Renderer.render's distractors)
+    distractor_seed: int = 0  # their shapes and colours
 
 
 TABLE_TOP = 0.626  # height of pybullet_data's table/table.urdf
@@ -195,6 +198,8 @@ class Renderer:
             pose = spec.occluder_pose if spec.name != "urdf" else tuple(0.55 * self.eye + 0.45 * self.target)
             self.occluder = p.createMultiBody(0, collision, shape, pose)
             self.obstacles.append(self.occluder)
+        rng = np.random.default_rng(spec.distractor_seed)
+        self.distractors = [self._distractor(DISTRACTOR_KINDS[i % 3], rng) for i in range(spec.distractors)]
         self.view = p.computeViewMatrix(self.eye.tolist(), self.target.tolist(), [0, 0, 1])
         self.projection = p.computeProjectionMatrixFOV(spec.fov, 1.0, NEAR, FAR)
 
@@ -231,13 +236,43 @@ class Renderer:
                         return True
         return False
 
-    def render(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """rgb uint8 [S, S, 3], mask uint8 [S, S] (0 background, 1 robot, 2 occluder) and depth
-        float32 [S, S] in metres for one joint state. With ``supersample`` f > 1 the colours are
+    def _distractor(self, kind: str, rng: np.random.Generator) -> tuple[int, list[float]]:
+        """A visual-only body (it collides with nothing) of a random size and colour: a box, a
+        cylinder, or a hand (a palm and four fingers); (its id, its orientation)."""
+        p = self.p
+        colour = [*rng.uniform(0.05, 0.95, 3).tolist(), 1.0]
+        if kind == "box":
+            shape = p.createVisualShape(p.GEOM_BOX, halfExtents=rng.uniform(0.03, 0.09, 3).tolist(), rgbaColor=colour)
+        elif kind == "cylinder":
+            radius, length = float(rng.uniform(0.025, 0.06)), float(rng.uniform(0.1, 0.3))
+            shape = p.createVisualShape(p.GEOM_CYLINDER, radius=radius, length=length, rgbaColor=colour)
+        else:
+            finger = float(rng.uniform(0.012, 0.018))
+            shape = p.createVisualShapeArray(
+                shapeTypes=[p.GEOM_BOX] + [p.GEOM_CAPSULE] * 4,
+                halfExtents=[[0.045, 0.015, 0.05]] + [[0, 0, 0]] * 4,
+                radii=[0.0] + [finger] * 4,
+                lengths=[0.0] + [0.06] * 4,
+                visualFramePositions=[[0, 0, 0]] + [[x, 0, 0.09] for x in (-0.033, -0.011, 0.011, 0.033)],
+                rgbaColors=[colour] * 5,
+            )
+        orientation = p.getQuaternionFromEuler(rng.uniform(-math.pi, math.pi, 3).tolist())
+        body = p.createMultiBody(0, -1, shape, [0, 0, -10], orientation)
+        return body, list(orientation)
+
+    def render(
+        self, state: np.ndarray, distractors: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """rgb uint8 [S, S, 3], mask uint8 [S, S] (0 background, 1 robot, 2 occluder, 3
+        distractor) and depth float32 [S, S] in metres for one joint state, the distractors at
+        ``distractors`` [D, 3] (world positions; None: out of view). With ``supersample`` f > 1 the colours are
         the mean of f x f samples per pixel, as a camera integrates over its pixel's area (the
         renderer alone samples one point, so an edge pixel is wholly one surface or the other);
         mask and depth stay those of the pixel's centre."""
         self.set_state(state)
+        for k, (body, orientation) in enumerate(self.distractors):
+            position = [0.0, 0.0, -10.0] if distractors is None else distractors[k].tolist()
+            self.p.resetBasePositionAndOrientation(body, position, orientation)
         S = self.size
         rgba, zbuffer, seg = self._camera(S)
         f = self.supersample
@@ -250,6 +285,8 @@ class Renderer:
         mask[np.isin(seg, self.robots)] = MASK_ROBOT
         if self.occluder is not None:
             mask[seg == self.occluder] = MASK_OCCLUDER
+        if self.distractors:
+            mask[np.isin(seg, [body for body, _ in self.distractors])] = MASK_DISTRACTOR
         depth = (NEAR * FAR / (FAR - (FAR - NEAR) * zbuffer)).astype(np.float32)
         return rgb, mask, depth
 

@@ -35,6 +35,7 @@ MODES = ("uniform", "linear", "smooth")
 SCENES = ("arm4", "dual6", "urdf")
 CHUNK = 16  # frames per rendering task
 MAX_TRIES = 1000
+MAX_DISTRACTORS = 8
 SMALL_ROBOT = 0.03  # mean share of robot pixels below which data generate warns
 
 
@@ -112,9 +113,43 @@ def sample_states(
     return np.concatenate(paths), trajectory, time
 
 
-def _render_all(renderer: Renderer, states: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(rgb [b, S, S, 3], masks [b, S, S], depth [b, S, S]) for states [b, n]."""
-    rgb, masks, depth = zip(*(renderer.render(state) for state in states))
+def distractor_paths(
+    renderer: Renderer, count: int, trajectory: np.ndarray, time: np.ndarray, rng: np.random.Generator
+) -> np.ndarray:
+    """World positions [N, count, 3] of the distractors at each frame: each sweeps the view on a
+    plane facing the camera, 35 to 65% of the way from the camera to what it looks at, along a
+    sum of two sinusoids (0.05 to 0.25 Hz) across up to 80% of the view's half-width; a path per
+    trajectory, and a random position per frame where the frames are independent (uniform)."""
+    eye, target = renderer.eye, renderer.target
+    distance = float(np.linalg.norm(target - eye))
+    forward = (target - eye) / distance
+    right = np.cross(forward, [0.0, 0.0, 1.0])
+    right = right / np.linalg.norm(right) if np.linalg.norm(right) > 1e-6 else np.array([1.0, 0.0, 0.0])
+    up = np.cross(right, forward)
+    half = math.tan(math.radians(renderer.view_spec.fov) / 2)
+    out = np.empty((len(trajectory), count, 3))
+    for tid in np.unique(trajectory):
+        rows = np.flatnonzero(trajectory == tid)
+        t = np.asarray(time, np.float64)[rows]
+        for k in range(count):
+            depth = rng.uniform(0.35, 0.65) * distance
+            reach = 0.8 * depth * half
+            if np.ptp(t) > 0:
+                frequency, phase = rng.uniform(0.05, 0.25, 2), rng.uniform(0, 2 * math.pi, 2)
+                offsets = reach * np.sin(2 * math.pi * frequency * t[:, None] + phase)
+            else:
+                offsets = rng.uniform(-reach, reach, (len(rows), 2))
+            out[rows, k] = eye + depth * forward + offsets[:, :1] * right + offsets[:, 1:] * up
+    return out
+
+
+def _render_all(renderer: Renderer, chunk: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(rgb [b, S, S, 3], masks [b, S, S], depth [b, S, S]) for a chunk (states [b, n],
+    distractor positions [b, D, 3] or None)."""
+    states, distractors = chunk
+    rgb, masks, depth = zip(
+        *(renderer.render(state, None if distractors is None else distractors[i]) for i, state in enumerate(states))
+    )
     return np.stack(rgb), np.stack(masks), np.stack(depth)
 
 
@@ -122,8 +157,8 @@ def _render_worker(connection, spec: SceneSpec, size: int, supersample: int) -> 
     """A rendering process: chunks of states in, (rgb, masks, depth) out, until None."""
     renderer = Renderer(spec, size, supersample)
     try:
-        while (states := connection.recv()) is not None:
-            connection.send(_render_all(renderer, states))
+        while (chunk := connection.recv()) is not None:
+            connection.send(_render_all(renderer, chunk))
     except EOFError:  # the parent has gone
         pass
     finally:
@@ -251,6 +286,12 @@ class GenerateSettings:
     supersample: int = setting(
         1, "average F x F colour samples per pixel, as a camera does (1: one sample)", metavar="F"
     )
+    distractors: int = setting(
+        0,
+        "objects of random size and colour (boxes, cylinders, hands) moving in front of the robot along "
+        "smooth paths; their pixels are 3 in the masks",
+        metavar="N",
+    )
     splits: str = setting(DEFAULT_SPLITS, "split sizes, name=size,...")
 
     def __post_init__(self) -> None:
@@ -267,6 +308,8 @@ class GenerateSettings:
             raise ValueError(f"--size must be in [8, 1024], got {self.size}")
         if not 1 <= self.supersample <= 8:
             raise ValueError(f"--supersample must be in [1, 8], got {self.supersample}")
+        if not 0 <= self.distractors <= MAX_DISTRACTORS:
+            raise ValueError(f"--distractors must be in [0, {MAX_DISTRACTORS}], got {self.distractors}")
         if not (self.max_speed > 0 and self.fps > 0):
             raise ValueError(f"--max-speed and --fps must be > 0, got {self.max_speed} and {self.fps}")
         parse_splits(self.splits)
@@ -297,6 +340,7 @@ def generate(
     spec = make_scene(
         s.scene, occluder=s.occluder, urdf=s.urdf, joints=s.joints, view=view, fov=s.fov, joint_ranges=s.joint_ranges
     )
+    spec = dataclasses.replace(spec, distractors=s.distractors, distractor_seed=s.seed)
     renderer = Renderer(spec, s.size, s.supersample)
     placed = renderer.view_spec
     spec = dataclasses.replace(spec, eye=placed.eye, target=placed.target, fov=placed.fov)  # workers skip the placing
@@ -326,6 +370,7 @@ def generate(
             "urdf": s.urdf,
             "joints": s.joints,
             "supersample": s.supersample,
+            "distractors": s.distractors,
             "camera": {**placed.to_dict(), "placed": "scene" if s.scene != "urdf" else "given" if view else "framed"},
             "joint_ranges": {
                 name: [float(lo), float(hi)] for name, lo, hi in zip(renderer.joint_names, renderer.low, renderer.high)
@@ -340,7 +385,11 @@ def generate(
         robot = Path(spec.robots[0].urdf).stem if s.scene == "urdf" else "kuka_iiwa"
         if len(spec.robots) > 1:
             robot = f"{len(spec.robots)}x {robot}"
-        chunks = [states[i : i + CHUNK] for i in range(0, len(states), CHUNK)]
+        paths = distractor_paths(renderer, s.distractors, trajectory, time, rng) if s.distractors else None
+        chunks = [
+            (states[i : i + CHUNK], None if paths is None else paths[i : i + CHUNK])
+            for i in range(0, len(states), CHUNK)
+        ]
         pool = RenderPool(s.workers, spec, s.size, s.supersample) if s.workers > 1 else None
         try:
             results = pool.imap(chunks) if pool else (_render_all(renderer, c) for c in chunks)
@@ -363,7 +412,7 @@ def generate(
             ):
                 start = 0
                 extent = RobotExtent()
-                for chunk, (rgb, masks, dep) in zip(chunks, results):
+                for (chunk, _), (rgb, masks, dep) in zip(chunks, results):
                     extent.add(masks)
                     stop = start + len(chunk)
                     batch = {

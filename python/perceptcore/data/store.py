@@ -6,7 +6,7 @@ Layout (schema version 1)::
     states      float32 [N, n]        joint positions, radians
     trajectory  int64   [N]           recording id; frames of one id are in time order
     time        float64 [N]           seconds
-    masks       uint8   [N, H, W]     optional: 0 background, 1 robot, 2 occluder
+    masks       uint8   [N, H, W]     optional: 0 background, 1 robot, 2 occluder, 3 distractor
     depth       float32 [N, H, W]     optional: metres along the optical axis
     splits/<name> int64 [*]           sorted frame indices of reference, train, val, test
 
