@@ -127,6 +127,7 @@ class LeRobotDataset:
         self.cameras = sorted(k for k, f in self.features.items() if isinstance(f, dict) and f.get("dtype") == "video")
         self.robot = str(self.info.get("robot_type") or "unknown")
         self._episodes = self._read_episodes()
+        self._table: tuple[Path, object] | None = None  # the last data file read: v3.0 files hold many episodes
 
     def joint_names(self, state_key: str) -> list[str]:
         """The state feature's joint names: its ``names`` as a list, a dict of one list, or
@@ -206,7 +207,9 @@ class LeRobotDataset:
             raise FileNotFoundError(f"episode {index}'s Parquet file {str(data)!r} does not exist")
         if not video.is_file():
             raise FileNotFoundError(f"episode {index}'s video {str(video)!r} does not exist")
-        table = _read_parquet(pq, data)
+        if self._table is None or self._table[0] != data:
+            self._table = (data, _read_parquet(pq, data))
+        table = self._table[1]
         for column in ("timestamp", "episode_index", state_key):
             if column not in table.column_names:
                 raise ValueError(f"{str(data)!r} has no column {column!r}")
@@ -255,7 +258,7 @@ def episode_frames(episode: Episode, fps: float, size: int) -> np.ndarray:
                 if frame.pts is None:
                     continue
                 t = float(frame.pts * stream.time_base)
-                while row < len(wanted) and t > wanted[row] + half:
+                if row < len(wanted) and t > wanted[row] + half:
                     _missing(episode, row)
                 if row == len(wanted):
                     break

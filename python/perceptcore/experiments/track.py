@@ -101,6 +101,14 @@ def _check_output(output: Path) -> bool:
     return True
 
 
+def _writer_for(path: Path, times: list[float]) -> H264Writer:
+    """An H.264 writer at the frame rate of the first frames' ``times`` (their median step)."""
+    steps = np.diff(times)
+    steps = steps[steps > 0]
+    fps = float(1 / np.median(steps)) if len(steps) else 30.0
+    return H264Writer(path, min(max(fps, 1.0), 240.0))
+
+
 class Overlay:
     """``overlay.mp4``: [observed | predicted at the estimate | residual] per frame, rendered in
     batches by the forward model; the frame rate is set from the first batch's times."""
@@ -124,10 +132,7 @@ class Overlay:
         if not self.images:
             return
         if self.writer is None:
-            steps = np.diff(self.times)
-            steps = steps[steps > 0]
-            fps = float(1 / np.median(steps)) if len(steps) else 30.0
-            self.writer = H264Writer(self.path, min(max(fps, 1.0), 240.0))
+            self.writer = _writer_for(self.path, self.times)
         observed = np.stack(self.images)
         predicted = to_uint8(self.model.predict(torch.from_numpy(np.stack(self.states)).float()))
         residual = np.clip(128 + (observed.astype(np.int16) - predicted) // 2, 0, 255).astype(np.uint8)
@@ -161,21 +166,15 @@ class Outliers:
         self.pending.append(tile)
         self.times.append(t)
         if self.writer is None and len(self.pending) >= OVERLAY_BATCH:
-            self._open()
+            self.writer = _writer_for(self.path, self.times)
         if self.writer is not None:
             for frame in self.pending:
                 self.writer.write(frame)
             self.pending = []
 
-    def _open(self) -> None:
-        steps = np.diff(self.times)
-        steps = steps[steps > 0]
-        fps = float(1 / np.median(steps)) if len(steps) else 30.0
-        self.writer = H264Writer(self.path, min(max(fps, 1.0), 240.0))
-
     def close(self) -> None:
         if self.writer is None and self.pending:
-            self._open()
+            self.writer = _writer_for(self.path, self.times)
         if self.writer is not None:
             for frame in self.pending:
                 self.writer.write(frame)
@@ -252,19 +251,20 @@ def track_footage(
     ``settings``, or the defaults with ``fields`` replaced (``max_frames=5``). Returns the
     summary (see the module docstring)."""
     s = dataclasses.replace(settings or TrackSettings(), **fields)
-    method, crop, truth_csv, max_frames, device = s.method, s.crop, s.truth, s.max_frames, s.device
     out = Path(output)
     replace = _check_output(out)
-    model = load(model_path, device=device)
-    tracker = Tracker(model, method, crop=crop, gamma=s.gamma, robust=ROBUST_DOF if s.robust else None, device=device)
-    if s.robust and method == "inverse":
+    model = load(model_path, device=s.device)
+    tracker = Tracker(
+        model, s.method, crop=s.crop, gamma=s.gamma, robust=ROBUST_DOF if s.robust else None, device=s.device
+    )
+    if s.robust and s.method == "inverse":
         raise ValueError("--robust weighs the pixels of the image update: use --method hybrid or ekf")
     names = model.joint_names
     if footage.joint_names is not None and footage.joint_names != names:
         raise ValueError(
             f"{footage.name!r} records joints {', '.join(footage.joint_names)}; the model tracks {', '.join(names)}"
         )
-    truth_table = read_truth(truth_csv, names) if truth_csv is not None else None
+    truth_table = read_truth(s.truth, names) if s.truth is not None else None
     overlay_note = None if s.video else "not written (--no-video)"
     if s.video and model.forward is None:
         overlay_note = "not written: the model file has no forward model to render the estimate"
@@ -275,7 +275,7 @@ def track_footage(
         outliers = Outliers(tmp / "outliers.mp4", model.image_size) if s.robust else None
         times, means, stds, truths, decode = [], [], [], [], 0.0
         box, frame_size = None, None
-        total = footage.count if max_frames is None else min(footage.count or max_frames, max_frames)
+        total = footage.count if s.max_frames is None else min(footage.count or s.max_frames, s.max_frames)
         with (
             open(tmp / "estimates.csv", "w", newline="") as f,
             progress_bar(total=total, unit="frame", desc="track", enabled=progress) as bar,
@@ -285,7 +285,7 @@ def track_footage(
             frames = iter(footage)
             stopped = False
             try:
-                while max_frames is None or len(times) < max_frames:
+                while s.max_frames is None or len(times) < s.max_frames:
                     t0 = time.perf_counter()
                     frame = next(frames, None)
                     decode += time.perf_counter() - t0
@@ -347,7 +347,7 @@ def track_footage(
                 for i, (t, row) in enumerate(zip(times, truth, strict=True)):
                     rows.writerow([i, repr(t), *map(repr, row.tolist())])
         marks = [times[i] for i in tracker.reinitialisations]
-        title = f"{method} tracking of {Path(footage.name).name}"
+        title = f"{s.method} tracking of {Path(footage.name).name}"
         plot_tracking(
             tmp / "tracking.png",
             means_a,
@@ -365,7 +365,7 @@ def track_footage(
             "model": str(Path(model_path).resolve()),
             "model_description": model.describe(),
             "source": footage.describe(),
-            "method": method,
+            "method": s.method,
             "gamma": tracker.gamma,
             "frames": len(times),
             "joint_names": names,
@@ -376,14 +376,14 @@ def track_footage(
                 "h": h,
                 "frame_width": int(frame_size[0]),
                 "frame_height": int(frame_size[1]),
-                "given": crop is not None,
+                "given": s.crop is not None,
                 "model_size": model.image_size,
             },
             "fps": len(times) / tracked,
             "seconds": {"decode": decode, **tracker.seconds, "total": tracked, "outputs": time.perf_counter() - t_out},
             "reinitialisations": {"count": len(tracker.reinitialisations), "frames": tracker.reinitialisations},
             "gate": {"nis_bound": tracker.gate_bound, "frames": tracker.gate_frames},
-            "truth": None if truth is None else ("store" if truth_table is None else str(truth_csv)),
+            "truth": None if truth is None else ("store" if truth_table is None else str(s.truth)),
             "truth_frames": None if truth is None else int(np.isfinite(truth).all(1).sum()),
             "rmse_deg": None if rmse is None else dict(zip(names, rmse)),
             "rmse_mean_deg": None if rmse is None else float(np.mean(rmse)),

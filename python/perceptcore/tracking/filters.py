@@ -90,6 +90,12 @@ def gaussian_blur(images: Tensor, sigma: float) -> Tensor:
     return x.reshape(shape)
 
 
+def check_robust(robust: float | None) -> None:
+    """``robust`` is None or a Student-t's degrees of freedom: a finite number > 0."""
+    if robust is not None and not (math.isfinite(robust) and robust > 0):
+        raise ValueError(f"robust (Student-t degrees of freedom) must be a finite number > 0, got {robust}")
+
+
 def pixel_weights(residual: Tensor, variance: Tensor, dof: float) -> Tensor:
     """Student-t weights [H * W] in (0, 1], one per pixel, from the image residual [m] (a
     flattened [3, H, W] image) and each value's noise variance [m]: with e the pixel's squared
@@ -240,8 +246,7 @@ class ForwardEKF(_Dynamics):
         super().__init__(x0, P0, dt, gamma)
         if iterations < 1:
             raise ValueError(f"iterations must be >= 1, got {iterations}")
-        if robust is not None and not (math.isfinite(robust) and robust > 0):
-            raise ValueError(f"robust (Student-t degrees of freedom) must be a finite number > 0, got {robust}")
+        check_robust(robust)
         blur_radius(blur, model.image_size)
         self.iterations, self.blur = iterations, blur
         if len(self.x) != model.dof:

@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 from ..data.framing import crop_box, crop_resize
-from .filters import ForwardEKF
+from .filters import ForwardEKF, check_robust
 
 METHODS = ("hybrid", "inverse", "ekf")
 ROBUST_LOST = 0.5  # mean pixel weight at or below which a robust track counts as lost
@@ -115,8 +115,7 @@ class Tracker:
         self.gamma = float(gamma)
         if not (math.isfinite(self.gamma) and self.gamma > 0):
             raise ValueError(f"gamma (process noise) must be a finite number > 0, got {gamma}")
-        if robust is not None and not (math.isfinite(robust) and robust > 0):
-            raise ValueError(f"robust (Student-t degrees of freedom) must be a finite number > 0, got {robust}")
+        check_robust(robust)  # here, not when the filter starts at the first frame
         if gate_frames < 1 or iterations < 1:
             raise ValueError(f"gate_frames and iterations must be >= 1, got {gate_frames} and {iterations}")
         self.model, self.method, self.crop = model, method, crop
