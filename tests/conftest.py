@@ -142,10 +142,12 @@ def box_arm(tmp_path_factory):
     return path
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def chromium():
     """A headless Chromium driven by Selenium (Debian's chromium and chromium-driver, which
-    scripts/test.sh installs); file:// pages may load the files beside them."""
+    scripts/test.sh installs); file:// pages may load the files beside them. One per test module,
+    quit after it, so that no browser is left to compete for the cores with the training tests
+    (a headless Chromium's own renderer can spin while it waits)."""
     import shutil
 
     from selenium import webdriver
