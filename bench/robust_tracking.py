@@ -1,9 +1,10 @@
 """Tracking through distractors: each method, Gaussian and robust, on clean and occluded footage.
 
-The footage is a store's test trajectories (smooth ones, with robot masks) at the model's size.
-The occluded footage is either ``--busy``, the same trajectories rendered with ``data generate
---distractors N`` (the same command otherwise: the states are the same), its occluded frames
-those where distractors cover at least 5% of the robot's pixels; or, without it, the clean
+The footage is a store's test trajectories (smooth ones, with robot masks) at any size (the
+tracker resizes each frame to the model's). The occluded footage is either ``--busy``, the same
+trajectories rendered with ``data generate --distractors N`` (the same command otherwise: the
+states are the same), its occluded frames those where distractors cover at least
+``--min-cover`` of the robot's pixels; or, without it, the clean
 frames with a box of a random colour crossing the robot's bounding box in the middle third of
 each trajectory, sized to cover ``--cover`` of the robot's pixels on average (on the masks). Each
 method tracks the clean and the occluded frames through :class:`perceptcore.Tracker`: the
@@ -66,6 +67,7 @@ def main() -> None:
     p.add_argument("--data", required=True, help="a store of smooth test trajectories with masks")
     p.add_argument("--busy", help="the same trajectories rendered with --distractors")
     p.add_argument("--cover", type=float, default=0.3, help="share of the robot's pixels the box covers")
+    p.add_argument("--min-cover", type=float, default=0.1, help="with --busy: a frame is occluded from this cover on")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--json", help="also write the figures here")
     args = p.parse_args()
@@ -82,8 +84,6 @@ def main() -> None:
     for traj in sorted(set(store.trajectory.tolist())):
         items = np.flatnonzero(store.trajectory.numpy() == traj)
         images = store.images(items).numpy()
-        if images.shape[1] != model.image_size:
-            raise SystemExit(f"{args.data} has {images.shape[1]} px images; the model takes {model.image_size} px")
         masks = np.stack([store[int(i)]["mask"].numpy() for i in items])
         truth, times = store.states[items].double().numpy(), store.time[items].numpy()
         if busy is None:
@@ -93,8 +93,12 @@ def main() -> None:
             robot = masks == 1
             covered = (robot & np.stack([busy[int(i)]["mask"].numpy() == 3 for i in items])).sum((1, 2))
             fraction = covered / np.maximum(robot.sum((1, 2)), 1)
-            occluded = fraction >= 0.05
+            occluded = fraction >= args.min_cover
             share = float(fraction[occluded].mean()) if occluded.any() else 0.0
+            print(
+                f"trajectory {traj}: {occluded.sum()} of {len(items)} frames covered >= {args.min_cover:.0%}, "
+                f"{share:.0%} on average there, {fraction.max():.0%} at most"
+            )
         shares.append(share)
         for method, robust in METHODS:
             name = method + (" robust" if robust else "")

@@ -23,7 +23,7 @@ JOINTS = 4
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory, tiny_arm4):
-    """A k-NN-FLOW run, a model file of it with an inverse model, and a track of a smooth
+    """A k-NN-FLOW run, a model file of it with an inverse model, and a robust track of a smooth
     trajectory."""
     from perceptcore.data import sim
 
@@ -38,7 +38,7 @@ def runs(tmp_path_factory, tiny_arm4):
     model = work / "robot.pcm"
     assert main(["export", "--forward", str(work / "knn2"), "--inverse", str(work / "inv"), "-o", str(model)]) == 0
     assert main(["export", "--inverse", str(work / "inv"), "-o", str(work / "inverse_only.pcm")]) == 0
-    assert main(["track", str(model), str(smooth), "-o", str(work / "track")]) == 0
+    assert main(["track", str(model), str(smooth), "--robust", "-o", str(work / "track")]) == 0
     return {"run": work / "knn2", "model": model, "inverse_only": work / "inverse_only.pcm", "track": work / "track"}
 
 
@@ -139,6 +139,9 @@ def test_tracking_page_scrubber_moves_the_cursor_and_play_advances(chromium, tra
     wait_for(lambda: chromium.execute_script("return document.body.dataset.frame") == "5", "frame 5")
     assert float(cursor.get_attribute("x1")) > x0, "the cursor follows the scrubber"
     assert chromium.find_element(By.ID, "footage").get_attribute("src") != footage0
+    weights = chromium.find_element(By.ID, "weights")
+    assert weights.is_displayed() and chromium.find_element(By.ID, "outliers").is_displayed()
+    assert weights.get_attribute("src").startswith("data:image/jpeg"), "the robust track's pixel weights"
     chromium.find_element(By.ID, "play").click()
     wait_for(lambda: int(chromium.execute_script("return document.body.dataset.frame")) > 7, "play to advance")
     chromium.find_element(By.ID, "play").click()
@@ -214,6 +217,9 @@ def test_a_track_folder_holds_the_truth_the_page_plots(runs):
     info = target.info()
     assert info["kind"] == "track" and info["video"] is True and len(info["truth_deg"]) == JOINTS
     assert len(target.tiles) == info["frames"] == 30 and target.frame(99)["index"] == 29
+    assert info["outliers"] is True and len(target.outlier_tiles) == 30
+    frame = target.frame(3)
+    assert frame["weights"] != target.frame(20)["weights"] and frame["outliers"] != frame["footage"]
     assert info["frames"] == len(info["times"]) == len(info["mean_deg"][0]) and info["truth_deg"][0][0] is not None
 
 
@@ -225,6 +231,7 @@ def test_a_model_file_with_footage_is_tracked_then_shown(runs, tmp_path):
     try:
         info = target.info()
         assert info["kind"] == "track" and info["frames"] == 6 and info["video"] and info["truth_deg"] is None
+        assert info["outliers"] is False and "weights" not in target.frame(3)
         assert "robot.pcm tracking" in target.description and target.frame(3)["footage"].startswith("data:image/jpeg")
     finally:
         target.close()
@@ -240,6 +247,7 @@ def test_a_model_file_with_footage_is_tracked_then_shown(runs, tmp_path):
         ("{inverse_only}", [], "has no forward model to show"),
         ("{run}", ["--footage", "{tmp}/notes.txt"], "--footage needs a model file"),
         ("{run}", ["--port", "70000"], r"--port must be in \[0, 65535\]"),
+        ("{run}", ["--robust"], "--robust tracks --footage"),
     ],
 )
 def test_bad_targets_and_options(tmp_path, runs, failing_cli, target, extra, message):

@@ -397,6 +397,9 @@ def _add_view(commands: argparse._SubParsersAction) -> None:
         help="a model file (perceptcore export), a forward-model run folder, or a track output folder",
     )
     v.add_argument("--footage", metavar="SOURCE", help="with a model file: track this footage and show the run")
+    v.add_argument(
+        "--robust", action="store_true", help="track --footage as track --robust does and show the pixel weights"
+    )
     v.add_argument("--data", metavar="STORE.h5", help="the store to draw test states from (default: the model's own)")
     v.add_argument("--port", type=int, default=8765, help="0: any free port (default 8765)")
     v.add_argument(
@@ -414,7 +417,8 @@ def _run_view(args: argparse.Namespace) -> None:
         raise ValueError(f"--port must be in [0, 65535], got {args.port}")
     server = ViewerServer(args.host, args.port, args.verbose)  # a port in use fails before any work
     try:
-        server.show(open_target(args.target, footage=args.footage, data=args.data, device=args.device))
+        target = open_target(args.target, footage=args.footage, data=args.data, device=args.device, robust=args.robust)
+        server.show(target)
         server.run(browser=not args.no_browser)
     finally:
         server.server_close()

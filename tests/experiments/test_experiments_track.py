@@ -419,3 +419,22 @@ def test_robust_tracking_writes_the_outlier_video(tmp_path, model_file, tiny_arm
     assert len(frames) == 12 and frames[0].shape == (192, 3 * 192, 3), "frame, tinted frame, weights; 32 px x 6"
     weights = np.stack([f[:, 2 * 192 :].mean(2) for f in frames]) / 255
     assert 0.05 < weights.mean() < 1.0 and weights.min() < 0.5, "the weights vary and some pixels are weighed down"
+
+
+def test_a_robust_hybrid_takes_little_from_an_inverse_estimate_far_from_its_prediction(model_file, unseen):
+    """One frame's inverse estimate is pushed four of its standard deviations off on every
+    joint: the Gaussian hybrid follows it by its fixed gain, the robust one widens that
+    measurement's noise by its NIS."""
+    jumps = {}
+    for robust in (None, 4.0):
+        model = perceptcore.load(model_file)
+        push = 4 * model.inverse_covariance.diagonal().sqrt().float()
+        tracker = perceptcore.Tracker(model, method="hybrid", robust=robust)
+        for frame in unseen["frames"][:6]:
+            before = tracker.update(frame).x
+        honest = model.inverse.predict
+        model.inverse.predict = lambda images, honest=honest, push=push: honest(images) + push
+        jumps[robust] = float(np.abs(tracker.update(unseen["frames"][6]).x - before).max())
+        assert tracker.nis > 4 * model.dof
+        assert tracker._inverse_inflation() > 3 if robust else tracker._inverse_inflation() == 1.0
+    assert jumps[4.0] < 0.5 * jumps[None], jumps

@@ -3,7 +3,9 @@
 L2 loss on the normalised joints, AdamW, the same epoch loop, checkpoints, budget, seeds and DDP
 as the forward models. The inverse model needs no reference set, so by default it learns from
 the reference split as well as the train split (both are training data); validation reports
-the loss and the RMSE of each joint in degrees.
+the loss and the RMSE of each joint in degrees, on the val frames as they are. ``augment
+distractors`` paints random shapes over half the training images (:mod:`.augment`), for footage
+with things in front of the robot.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from ..models.checkpoint import CONV_LAYOUT, build_inverse, load_model
 from ..models.config import Baseline, InverseModelConfig, RunConfig, TrainOptions
 from ..models.inverse import HEADS, INVERSE_PRESETS, InverseCNN, inverse_preset
 from ..settings import setting
+from .augment import AUGMENTATIONS, DistractorPaster
 from .training import (
     Budget,
     Split,
@@ -51,12 +54,20 @@ class InverseSettings:
         "and the paper preset's) or each map's soft-argmax position (keypoints, the small preset's)",
         choices=HEADS,
     )
+    augment: str | None = setting(
+        None,
+        "distractors: paint random boxes, ellipses and hands over half the training images, so "
+        "the CNN learns to look past things in front of the robot",
+        choices=AUGMENTATIONS,
+    )
 
     def __post_init__(self) -> None:
         if self.preset not in INVERSE_PRESETS:
             raise ValueError(f"unknown preset {self.preset!r}; choose one of {', '.join(INVERSE_PRESETS)}")
         if not [s for s in self.train_splits.split(",") if s.strip()]:
             raise ValueError("--train-splits names no split")
+        if self.augment is not None and self.augment not in AUGMENTATIONS:
+            raise ValueError(f"unknown --augment {self.augment!r}; choose one of {', '.join(AUGMENTATIONS)}")
 
     def resolve(self, dof: int, image_size: int) -> InverseModelConfig:
         """The model section for ``dof`` joints and ``image_size`` px images."""
@@ -95,6 +106,7 @@ def train_inverse(
             joint_names=train.dataset.joint_names,
             train=opts,
             train_splits=settings.train_splits,
+            augment=settings.augment,
         )
         net = build_inverse(section)
         net.normalizer.fit(train.states)
@@ -103,9 +115,15 @@ def train_inverse(
         config = prepare_run(run, config, net, optimizers, resume)
         module = DistributedDataParallel(net) if dd.world > 1 else net
         opt = optimizers["model"]
+        paste = None
+        if config.augment == "distractors":  # a resumed run keeps its own
+            paste = DistractorPaster(torch.Generator().manual_seed(opts.seed * 1000 + dd.rank + config.step))
 
         def step(rows: torch.Tensor) -> float:
-            images = train.targets(rows, device).contiguous(memory_format=CONV_LAYOUT)
+            images = train.targets(rows, device)
+            if paste is not None:
+                images = paste(images)
+            images = images.contiguous(memory_format=CONV_LAYOUT)
             target = net.normalizer(train.states[rows].to(device))
             with autocast(opts, device):
                 estimate = module(images)

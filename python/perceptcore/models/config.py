@@ -150,7 +150,7 @@ class Baseline:
 @dataclass
 class RunConfig:
     """A run folder's ``config.json``: the model (``kind`` forward or inverse, its paper ``name``),
-    the store it learnt from (``data``; ``train_splits`` for an inverse model), its joints, how it
+    the store it learnt from (``data``; ``train_splits`` and ``augment`` for an inverse model), its joints, how it
     was trained, how far it got (``epoch``, optimiser ``step``, ``seconds``) and each epoch's
     figures (``history``: train_loss, val_loss, samples_per_s and the model's own)."""
 
@@ -165,6 +165,7 @@ class RunConfig:
     seconds: float = 0.0
     history: list[dict] = field(default_factory=list)
     train_splits: str | None = None
+    augment: str | None = None
     baseline: Baseline | None = None
 
     def __post_init__(self) -> None:

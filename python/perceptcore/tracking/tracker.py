@@ -181,6 +181,15 @@ class Tracker:
             self.filter.restart(z.double(), self.R_inverse)
         self._misses = 0
 
+    def _inverse_inflation(self) -> float:
+        """How much a robust hybrid widens the inverse measurement's noise this frame: a
+        Student-t measurement (``robust`` degrees of freedom) by its NIS, (dof + NIS) / (dof +
+        n) where that exceeds 1, so an estimate far outside the prediction (a distractor fooled
+        the CNN) pulls little; 1 for a Gaussian tracker."""
+        if self.robust is None or self.nis is None:
+            return 1.0
+        return max(1.0, (self.robust + self.nis) / (self.robust + self.model.dof))
+
     def _step_ratio(self, t: float) -> float:
         if len(self._times) < 2:
             return 1.0
@@ -224,7 +233,7 @@ class Tracker:
                     self._start(z)
                     reinitialised = True
                 elif self.method == "hybrid":
-                    ekf.measure_state(z, self.R_inverse)
+                    ekf.measure_state(z, self.R_inverse * self._inverse_inflation())
             ekf = self.filter
             linearized = ekf.linearize_seconds
             ekf.update(image)

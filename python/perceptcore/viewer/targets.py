@@ -182,7 +182,8 @@ class ModelTarget:
 
 class TrackTarget:
     """A ``perceptcore track`` output folder: ``summary.json``, ``estimates.csv``, ``truth.csv``
-    where the truth was known, and the frames of ``overlay.mp4`` where it was written."""
+    where the truth was known, and the frames of ``overlay.mp4`` and ``outliers.mp4`` (a robust
+    track's pixel weights) where they were written."""
 
     kind = "track"
 
@@ -207,10 +208,14 @@ class TrackTarget:
         self.description = (
             f"tracking run {self.folder} ({self.summary.get('method', '?')}, {len(self.times)} frames of {what})"
         )
+        size = int(self.summary["crop"]["model_size"])
+        tile = size * max(1, math.ceil(OVERLAY_TILE / size))
         self.tiles: list[tuple[str, str, str]] = []
         if (self.folder / "overlay.mp4").is_file():
-            size = int(self.summary["crop"]["model_size"])
-            self.tiles = _overlay_tiles(self.folder / "overlay.mp4", size * max(1, math.ceil(OVERLAY_TILE / size)))
+            self.tiles = _video_tiles(self.folder / "overlay.mp4", tile)
+        self.outlier_tiles: list[tuple[str, str, str]] = []
+        if (self.folder / "outliers.mp4").is_file():
+            self.outlier_tiles = _video_tiles(self.folder / "outliers.mp4", tile)
 
     def close(self) -> None:
         if self.cleanup is not None:
@@ -230,16 +235,21 @@ class TrackTarget:
             "truth_deg": None if self.truth is None else _per_joint_degrees(self.truth),
             "rmse_deg": self.summary.get("rmse_deg"),
             "video": bool(self.tiles),
+            "outliers": bool(self.outlier_tiles),
         }
 
     def frame(self, index: int) -> dict:
         """Frame ``index`` (clamped to the run): the footage as the model saw it, the
-        prediction at the estimate and the residual, where the overlay was written."""
+        prediction at the estimate and the residual, where the overlay was written; the footage
+        tinted where the robust update ignored it and its pixel weights, where it was robust."""
         i = min(max(int(index), 0), len(self.times) - 1)
         out = {"index": i, "time": float(self.times[i])}
         if self.tiles:
             footage, prediction, residual = self.tiles[min(i, len(self.tiles) - 1)]
             out.update(footage=footage, prediction=prediction, residual=residual)
+        if self.outlier_tiles:
+            _, tinted, weights = self.outlier_tiles[min(i, len(self.outlier_tiles) - 1)]
+            out.update(outliers=tinted, weights=weights)
         return out
 
 
@@ -260,8 +270,9 @@ def _read_csv(path: Path, columns: int) -> np.ndarray:
     return table
 
 
-def _overlay_tiles(path: Path, tile: int) -> list[tuple[str, str, str]]:
-    """Each overlay frame's three tiles (footage, prediction, residual) as JPEG data URLs."""
+def _video_tiles(path: Path, tile: int) -> list[tuple[str, str, str]]:
+    """Each frame's three tiles (overlay.mp4: footage, prediction, residual; outliers.mp4:
+    footage, tinted, weights) as JPEG data URLs."""
     import av
 
     tiles = []
@@ -292,10 +303,11 @@ def open_target(
     data: str | None = None,
     device: str = "cpu",
     progress: bool = True,
+    robust: bool = False,
 ) -> ModelTarget | TrackTarget:
-    """The target at ``path``: a model file (with ``footage``: tracked through it first), a
-    forward-model run folder, or a ``track`` output folder. ``data`` is the store to draw test
-    states from (default: the one the model learnt from)."""
+    """The target at ``path``: a model file (with ``footage``: tracked through it first,
+    ``robust`` as ``track --robust``), a forward-model run folder, or a ``track`` output folder.
+    ``data`` is the store to draw test states from (default: the one the model learnt from)."""
     from ..experiments.export import training_range
     from ..modelfile import load
     from ..models.checkpoint import load_model
@@ -305,6 +317,8 @@ def open_target(
         raise FileNotFoundError(f"{str(path)!r} does not exist")
     if footage is not None and not p.is_file():
         raise ValueError("--footage needs a model file (perceptcore export) as TARGET")
+    if robust and footage is None:
+        raise ValueError("--robust tracks --footage; a track folder shows its own weights where it was robust")
     if p.is_dir():
         if (p / "summary.json").is_file() and (p / "estimates.csv").is_file():
             return TrackTarget(p)
@@ -319,7 +333,7 @@ def open_target(
         test = _test_split(store, run.model.image_size)
         return ModelTarget(run.model, run.config.joint_names, low, high, f"run {p}", run.config.name, test)
     if footage is not None:
-        return _tracked(p, footage, device, progress)
+        return _tracked(p, footage, device, progress, robust)
     model = load(p, device=device)
     if model.forward is None:
         raise ValueError(f"model file {str(path)!r} has no forward model to show; view a tracking run with --footage")
@@ -331,12 +345,12 @@ def open_target(
     )
 
 
-def _tracked(model_path: Path, footage: str, device: str, progress: bool) -> TrackTarget:
+def _tracked(model_path: Path, footage: str, device: str, progress: bool, robust: bool) -> TrackTarget:
     from ..experiments.track import track
 
     folder = Path(tempfile.mkdtemp(prefix="perceptcore-view-"))
     try:
-        track(model_path, footage, folder / "track", device=device, progress=progress)
+        track(model_path, footage, folder / "track", device=device, progress=progress, robust=robust)
         target = TrackTarget(folder / "track", cleanup=folder)
         target.description = (
             f"{model_path.name} tracking {footage} ({target.summary['method']}, {len(target.times)} frames)"

@@ -1,7 +1,8 @@
 "use strict";
 // The tracking page: the footage with a scrubber and play/pause, the prediction at the estimate
-// and the residual, and each joint's estimate over time with its +-2 sigma band and the truth,
-// with a cursor at the scrubber's frame.
+// and the residual (and, for a robust track, what its image update ignored and the pixel weights),
+// and each joint's estimate over time with its +-2 sigma band and the truth, with a cursor at the
+// scrubber's frame.
 
 const SVG = "http://www.w3.org/2000/svg";
 const WIDTH = 760;
@@ -85,11 +86,15 @@ function moveCursor(i) {
 const showFrame = latestOnly(async () => {
   const i = Number($("scrubber").value);
   moveCursor(i);
+  const out = info.video || info.outliers ? await getJSON(`api/frame?i=${i}`) : null;
   if (info.video) {
-    const out = await getJSON(`api/frame?i=${i}`);
     $("footage").src = out.footage;
     $("prediction").src = out.prediction;
     $("residual").src = out.residual;
+  }
+  if (info.outliers) {
+    $("outliers").src = out.outliers;
+    $("weights").src = out.weights;
   }
   document.body.dataset.frame = String(i);
 });
@@ -124,6 +129,7 @@ async function start() {
   $("scrubber").max = info.frames - 1;
   $("video-panels").hidden = !info.video;
   $("no-video").hidden = info.video;
+  $("outlier-panels").hidden = !info.outliers;
   const plots = $("plots");
   info.joints.forEach((_, j) => plots.append(plot(j)));
   $("scrubber").addEventListener("input", showFrame);
