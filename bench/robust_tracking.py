@@ -8,10 +8,10 @@ states are the same), its occluded frames those where distractors cover at least
 frames with a box of a random colour crossing the robot's bounding box in the middle third of
 each trajectory, sized to cover ``--cover`` of the robot's pixels on average (on the masks). Each
 method tracks the clean and the occluded frames through :class:`perceptcore.Tracker`: the
-inverse CNN, the EKF and the hybrid, the last two also with ``robust`` (Student-t, 4 degrees of
-freedom). Reported per joint: RMSE in degrees over the whole trajectory and over the occluded
-frames alone, and frames/s. The anchor for the robust update's cost is the same method without
-it on the clean footage.
+inverse CNN, the EKF and the hybrid, the last two also with ``robust`` (``--dof``, by default
+that of ``track --robust``). Reported per joint: RMSE in degrees over the whole trajectory and
+over the occluded frames alone, and frames/s. The anchor for the robust update's cost is the
+same method without it on the clean footage.
 
     python bench/robust_tracking.py --model robot.pcm --data test.h5 [--busy busy.h5 | --cover 0.3]
 """
@@ -26,9 +26,10 @@ import numpy as np
 
 import perceptcore
 from perceptcore import data
+from perceptcore.experiments.track import ROBUST_DOF
 from perceptcore.experiments.training import cpu_name
 
-METHODS = [("inverse", None), ("ekf", None), ("ekf", 4.0), ("hybrid", None), ("hybrid", 4.0)]
+METHODS = ["inverse", "ekf", "ekf robust", "hybrid", "hybrid robust"]
 
 
 def occlude(images: np.ndarray, masks: np.ndarray, cover: float, rng: np.random.Generator):
@@ -68,6 +69,7 @@ def main() -> None:
     p.add_argument("--busy", help="the same trajectories rendered with --distractors")
     p.add_argument("--cover", type=float, default=0.3, help="share of the robot's pixels the box covers")
     p.add_argument("--min-cover", type=float, default=0.1, help="with --busy: a frame is occluded from this cover on")
+    p.add_argument("--dof", type=float, default=ROBUST_DOF, help="the robust Student-t's degrees of freedom")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--json", help="also write the figures here")
     args = p.parse_args()
@@ -100,8 +102,8 @@ def main() -> None:
                 f"{share:.0%} on average there, {fraction.max():.0%} at most"
             )
         shares.append(share)
-        for method, robust in METHODS:
-            name = method + (" robust" if robust else "")
+        for name in METHODS:
+            method, robust = name.split()[0], args.dof if name.endswith("robust") else None
             for footage, frames in (("clean", images), ("distractor", occluded_frames)):
                 estimates, fps = track(model, method, robust, frames, times)
                 row = rows.setdefault(f"{name}|{footage}", {"errors": [], "occluded": [], "fps": []})

@@ -17,7 +17,7 @@ import perceptcore
 from perceptcore.cli import main
 from perceptcore.data.footage import Camera, natural_key
 from perceptcore.experiments.figures import H264Writer
-from perceptcore.experiments.track import TrackSettings, track_footage
+from perceptcore.experiments.track import ROBUST_DOF, TrackSettings, track_footage
 from perceptcore.settings import from_dict
 
 FRAMES = 12
@@ -421,20 +421,22 @@ def test_robust_tracking_writes_the_outlier_video(tmp_path, model_file, tiny_arm
     assert 0.05 < weights.mean() < 1.0 and weights.min() < 0.5, "the weights vary and some pixels are weighed down"
 
 
-def test_a_robust_hybrid_takes_little_from_an_inverse_estimate_far_from_its_prediction(model_file, unseen):
-    """One frame's inverse estimate is pushed four of its standard deviations off on every
-    joint: the Gaussian hybrid follows it by its fixed gain, the robust one widens that
-    measurement's noise by its NIS."""
-    jumps = {}
-    for robust in (None, 4.0):
+def test_a_robust_hybrid_takes_little_from_an_inverse_estimate_far_from_what_the_image_shows(model_file, unseen):
+    """One frame's inverse estimate is pushed eight of its standard deviations off on every
+    joint: the Gaussian hybrid follows it by its fixed gain, the robust one, which takes it
+    after the image, widens that measurement's noise by its NIS against the image's posterior."""
+    pulls = {}
+    for robust in (None, ROBUST_DOF):
         model = perceptcore.load(model_file)
-        push = 4 * model.inverse_covariance.diagonal().sqrt().float()
-        tracker = perceptcore.Tracker(model, method="hybrid", robust=robust)
+        push = 8 * model.inverse_covariance.diagonal().sqrt().float()
+        tracker, twin = (perceptcore.Tracker(model, method="hybrid", robust=robust) for _ in range(2))
         for frame in unseen["frames"][:6]:
-            before = tracker.update(frame).x
-        honest = model.inverse.predict
-        model.inverse.predict = lambda images, honest=honest, push=push: honest(images) + push
-        jumps[robust] = float(np.abs(tracker.update(unseen["frames"][6]).x - before).max())
-        assert tracker.nis > 4 * model.dof
-        assert tracker._inverse_inflation() > 3 if robust else tracker._inverse_inflation() == 1.0
-    assert jumps[4.0] < 0.5 * jumps[None], jumps
+            tracker.update(frame)
+            twin.update(frame)
+        honest = twin.update(unseen["frames"][6]).x
+        fooled = model.inverse.predict
+        model.inverse.predict = lambda images, fooled=fooled, push=push: fooled(images) + push
+        estimate = tracker.update(unseen["frames"][6])
+        assert not estimate.reinitialised
+        pulls[robust] = float(np.abs(estimate.x - honest).max())
+    assert 0 < pulls[ROBUST_DOF] < 0.5 * pulls[None], pulls

@@ -52,7 +52,7 @@ TRUTH_MAX_GAP = 0.1  # seconds between a frame and the truth samples it is inter
 OUTPUTS = ("estimates.csv", "summary.json", "overlay.mp4", "tracking.png", "truth.csv", "outliers.mp4")
 OVERLAY_BATCH = 32  # frames rendered by the forward model at once for the overlay
 OVERLAY_TILE = 192  # the overlay's tiles are at least this many pixels wide
-ROBUST_DOF = 4.0  # the Student-t of --robust
+ROBUST_DOF = 30.0  # the Student-t of --robust: chosen on validation footage (docs/results.md)
 
 
 def read_truth(path: str | os.PathLike, joint_names: list[str]) -> tuple[str, np.ndarray, np.ndarray]:

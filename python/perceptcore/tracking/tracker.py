@@ -181,14 +181,12 @@ class Tracker:
             self.filter.restart(z.double(), self.R_inverse)
         self._misses = 0
 
-    def _inverse_inflation(self) -> float:
-        """How much a robust hybrid widens the inverse measurement's noise this frame: a
-        Student-t measurement (``robust`` degrees of freedom) by its NIS, (dof + NIS) / (dof +
-        n) where that exceeds 1, so an estimate far outside the prediction (a distractor fooled
-        the CNN) pulls little; 1 for a Gaussian tracker."""
-        if self.robust is None or self.nis is None:
-            return 1.0
-        return max(1.0, (self.robust + self.nis) / (self.robust + self.model.dof))
+    def _inverse_inflation(self, nis: float) -> float:
+        """How much a robust hybrid widens the inverse measurement's noise: a Student-t
+        measurement (``robust`` degrees of freedom) by its NIS against the image's posterior,
+        (dof + NIS) / (dof + n) where that exceeds 1, so an estimate far from what the image
+        shows (a distractor fooled the CNN) pulls little."""
+        return max(1.0, (self.robust + nis) / (self.robust + self.model.dof))
 
     def _step_ratio(self, t: float) -> float:
         if len(self._times) < 2:
@@ -215,7 +213,8 @@ class Tracker:
             x, P = z, self.R_inverse
         else:
             ekf = self.filter
-            if not self._started:
+            started_here = not self._started
+            if started_here:
                 self._start(z)
                 self._started = True
             else:
@@ -225,15 +224,15 @@ class Tracker:
                 self._misses = self._misses + 1 if not self.nis <= self.gate_bound else 0
                 # Robust: a run of inverse estimates outside the gate restarts the track only where
                 # the image does not bear the track out either (its pixels weighed ROBUST_LOST or
-                # less on average): a distractor fools the inverse CNN, which has never seen one.
+                # less on average): a distractor fools the inverse CNN first.
                 explained = (
                     self.robust is not None and ekf.weights is not None and float(ekf.weights.mean()) > ROBUST_LOST
                 )
                 if self._misses >= self.gate_frames and not explained:
                     self._start(z)
                     reinitialised = True
-                elif self.method == "hybrid":
-                    ekf.measure_state(z, self.R_inverse * self._inverse_inflation())
+                elif self.method == "hybrid" and self.robust is None:
+                    ekf.measure_state(z, self.R_inverse)
             ekf = self.filter
             linearized = ekf.linearize_seconds
             ekf.update(image)
@@ -241,6 +240,9 @@ class Tracker:
             if not bool(torch.isfinite(ekf.x).all() and torch.isfinite(ekf.P).all()):
                 self._start(z)
                 reinitialised = True
+            elif self.method == "hybrid" and self.robust is not None and not (started_here or reinitialised):
+                # After the image, so the inverse estimate is judged against what the image shows.
+                ekf.measure_state(z, self.R_inverse * self._inverse_inflation(ekf.state_nis(z, self.R_inverse)))
             x, P = ekf.x, ekf.P
         self.seconds["forward"] += forward_seconds
         self.seconds["filter"] += _time.perf_counter() - started - forward_seconds
