@@ -84,8 +84,8 @@ class DistractorPaster:
         )
         alpha = (0.5 - distance).clamp(0, 1) * present[..., None, None]  # a pixel-wide soft edge
         across = u * p["stripe_angle"].cos()[..., None, None] + v * p["stripe_angle"].sin()[..., None, None]
-        texture = 0.5 + 0.5 * torch.sin(p["frequency"][..., None, None] * across)
-        texture = torch.where(p["stripes"][..., None, None], texture, torch.zeros_like(texture))
+        stripes = p["stripes"][..., None, None]  # plain shapes keep their first colour
+        texture = (0.5 + 0.5 * torch.sin(p["frequency"][..., None, None] * across)) * stripes
         first, second = p["colours"][:, :, 0, :, None, None], p["colours"][:, :, 1, :, None, None]
         colour = first + (second - first) * texture[:, :, None]  # [B, K, 3, H, W]
         out = images.clone()
