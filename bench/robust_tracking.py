@@ -10,7 +10,8 @@ each trajectory, sized to cover ``--cover`` of the robot's pixels on average (on
 method tracks the clean and the occluded frames through :class:`perceptcore.Tracker`: the
 inverse CNN, the EKF and the hybrid, the last two also with ``robust`` (``--dof``, by default
 that of ``track --robust``). Reported per joint: RMSE in degrees over the whole trajectory and
-over the occluded frames alone, and frames/s. The anchor for the robust update's cost is the
+over the occluded frames alone, the share of joint estimates within 2 std of the truth (about 0.95
+where the std is honest), and frames/s. The anchor for the robust update's cost is the
 same method without it on the clean footage.
 
     python bench/robust_tracking.py --model robot.pcm --data test.h5 [--busy busy.h5 | --cover 0.3]
@@ -56,10 +57,12 @@ def occlude(images: np.ndarray, masks: np.ndarray, cover: float, rng: np.random.
 
 
 def track(model, method, robust, frames, times):
+    """(estimates [T, n], their std [T, n], frames/s)."""
     tracker = perceptcore.Tracker(model, method, robust=robust)
     started = time.perf_counter()
-    estimates = np.stack([tracker.update(f, t).x for f, t in zip(frames, times)])
-    return estimates, len(frames) / (time.perf_counter() - started)
+    out = [tracker.update(f, t) for f, t in zip(frames, times)]
+    fps = len(frames) / (time.perf_counter() - started)
+    return np.stack([e.x for e in out]), np.stack([e.std for e in out]), fps
 
 
 def main() -> None:
@@ -105,17 +108,18 @@ def main() -> None:
         for name in METHODS:
             method, robust = name.split()[0], args.dof if name.endswith("robust") else None
             for footage, frames in (("clean", images), ("distractor", occluded_frames)):
-                estimates, fps = track(model, method, robust, frames, times)
-                row = rows.setdefault(f"{name}|{footage}", {"errors": [], "occluded": [], "fps": []})
+                estimates, std, fps = track(model, method, robust, frames, times)
+                row = rows.setdefault(f"{name}|{footage}", {"errors": [], "occluded": [], "within": [], "fps": []})
                 row["errors"].append(estimates - truth)
+                row["within"].append(np.abs(estimates - truth) <= 2 * std)
                 row["occluded"].append((estimates - truth)[occluded] if footage == "distractor" else estimates[:0])
                 row["fps"].append(fps)
     names = model.joint_names
     what = f"{args.busy}'s distractors" if busy is not None else "a box"
     print(f"{args.model} on {args.data}: {what} over {100 * np.mean(shares):.0f}% of the robot's pixels on the")
     print(f"occluded frames; {cpu_name()}\n")
-    print("| method | footage | RMSE per joint (deg) | RMSE, occluded frames (deg) | frames/s |")
-    print("|---|---|---|---|---:|")
+    print("| method | footage | RMSE per joint (deg) | RMSE, occluded frames (deg) | within 2 std | frames/s |")
+    print("|---|---|---|---|---:|---:|")
     results = {}
     for key, row in rows.items():
         method, footage = key.split("|")
@@ -123,9 +127,15 @@ def main() -> None:
         occl = np.concatenate(row["occluded"])
         hidden = np.degrees(np.sqrt(np.mean(occl**2, 0))) if len(occl) else None
         fps = float(np.mean(row["fps"]))
+        within = float(np.concatenate(row["within"]).mean())
         hidden_text = ", ".join(f"{v:.2f}" for v in hidden) if hidden is not None else ""
-        print(f"| {method} | {footage} | {', '.join(f'{v:.2f}' for v in rmse)} | {hidden_text} | {fps:.0f} |")
-        results[key] = {"rmse_deg": rmse.tolist(), "occluded_rmse_deg": None if hidden is None else hidden.tolist()}
+        rmse_text = ", ".join(f"{v:.2f}" for v in rmse)
+        print(f"| {method} | {footage} | {rmse_text} | {hidden_text} | {within:.2f} | {fps:.0f} |")
+        results[key] = {
+            "rmse_deg": rmse.tolist(),
+            "occluded_rmse_deg": None if hidden is None else hidden.tolist(),
+            "within_2_std": within,
+        }
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"joints": names, "cover": float(np.mean(shares)), "rows": results}, f, indent=2)

@@ -2,7 +2,7 @@
 tracking needs, in one HDF5 file that loads without running code (no pickle: arrays, and JSON
 in attributes).
 
-Layout (format version 1)::
+Layout (format version 2)::
 
     attrs   format "perceptcore-model", format_version, perceptcore (the version that wrote it),
             metadata: JSON {robot, joint_names, image_size, joint_low, joint_high, gamma,
@@ -18,10 +18,13 @@ Layout (format version 1)::
         attrs  config, name
         weights/<parameter>
         covariance                float64 [n, n]: its error covariance on the val split
+        standardised_covariance   float64 [n, n], where the CNN estimates its error variance: the
+                                  second moment on val of its errors divided by its own std
 
 ``gamma`` is the process noise Q = gamma I per frame; ``joint_low`` and ``joint_high`` bound
 the estimates (the joint range of the training data). The KD-tree of a reference set is rebuilt
-on load.
+on load. Version 2 added the inverse CNN's variance output and ``standardised_covariance``;
+version 1 files read the same.
 """
 
 from __future__ import annotations
@@ -46,7 +49,7 @@ from .settings import from_dict, to_dict
 from .tracking.noise import PixelNoise
 
 FORMAT = "perceptcore-model"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 
 
 @dataclass
@@ -54,7 +57,9 @@ class PerceptModel:
     """What a model file holds. ``forward`` and ``inverse`` are eval-mode networks (either may
     be None), each with its run config's model section (``forward_config``, ``inverse_config``,
     what :func:`perceptcore.models.build_forward` takes); ``pixel_noise`` goes with ``forward``,
-    ``inverse_covariance`` [n, n] with ``inverse``; ``joint_low``/``joint_high`` [n] bound the
+    ``inverse_covariance`` [n, n] with ``inverse``, and ``inverse_standardised_covariance`` [n, n]
+    with an inverse CNN that estimates its error variance (:meth:`inverse_estimates` says how
+    they make each frame's covariance); ``joint_low``/``joint_high`` [n] bound the
     estimates; ``gamma`` is the per-frame process noise; ``info`` holds the calibration figures
     and where the models came from."""
 
@@ -68,6 +73,7 @@ class PerceptModel:
     inverse_config: InverseModelConfig | None = None
     pixel_noise: PixelNoise | None = None
     inverse_covariance: torch.Tensor | None = None
+    inverse_standardised_covariance: torch.Tensor | None = None
     gamma: float = 1e-6
     robot: str = "unknown"
     info: dict = field(default_factory=dict)
@@ -91,6 +97,16 @@ class PerceptModel:
             raise ValueError("a forward model needs its pixel noise, and pixel noise a forward model")
         if (self.inverse is None) != (self.inverse_covariance is None):
             raise ValueError("an inverse model needs its error covariance, and the covariance an inverse model")
+        variance = self.inverse is not None and self.inverse.config.variance
+        if variance != (self.inverse_standardised_covariance is not None):
+            raise ValueError(
+                "an inverse CNN that estimates its error variance needs its standardised covariance, "
+                "and the standardised covariance such a CNN"
+            )
+        for name in ("inverse_covariance", "inverse_standardised_covariance"):
+            value = getattr(self, name)
+            if value is not None and (tuple(value.shape) != (n, n) or not bool(torch.isfinite(value).all())):
+                raise ValueError(f"{name} must be a finite {n} x {n} matrix, got shape {tuple(value.shape)}")
         self.joint_low = np.asarray(self.joint_low, np.float64).reshape(-1)
         self.joint_high = np.asarray(self.joint_high, np.float64).reshape(-1)
         if len(self.joint_low) != n or len(self.joint_high) != n or not (self.joint_low <= self.joint_high).all():
@@ -104,12 +120,26 @@ class PerceptModel:
     def bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
         return torch.from_numpy(self.joint_low), torch.from_numpy(self.joint_high)
 
+    def inverse_estimates(self, images: torch.Tensor | np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        """The inverse CNN's joint estimates [T, n] (radians, float64) of uint8 images
+        [T, S, S, 3], and each one's error covariance [T, n, n]. A CNN that estimates its error
+        variance gives diag(sigma) C diag(sigma), its own std sigma scaled and correlated by the
+        standardised covariance C; any other, the same val error covariance for every frame."""
+        if self.inverse is None:
+            raise ValueError("this model file has no inverse model")
+        if self.inverse_standardised_covariance is None:
+            z = self.inverse.predict(images).double()
+            return z, self.inverse_covariance.double().expand(len(z), -1, -1).clone()
+        z, variance = self.inverse.predict_with_variance(images)
+        sigma = variance.double().sqrt()
+        return z.double(), sigma[:, :, None] * self.inverse_standardised_covariance.double() * sigma[:, None, :]
+
     def describe(self) -> str:
         parts = [f"{self.robot}: {self.dof} joints ({', '.join(self.joint_names)}), {self.image_size}px"]
         if self.forward is not None:
             parts.append(f"forward model {self.forward_config.name}")
         if self.inverse is not None:
-            parts.append("inverse CNN")
+            parts.append("inverse CNN" + (" with its error variance" if self.inverse.config.variance else ""))
         return ", ".join(parts)
 
     def save(self, path: str | os.PathLike) -> Path:
@@ -151,6 +181,9 @@ class PerceptModel:
                 if self.inverse is not None:
                     g = _write_network(f, "inverse", self.inverse, self.inverse_config)
                     g.create_dataset("covariance", data=self.inverse_covariance.numpy().astype(np.float64))
+                    if self.inverse_standardised_covariance is not None:
+                        standardised = self.inverse_standardised_covariance.numpy().astype(np.float64)
+                        g.create_dataset("standardised_covariance", data=standardised)
             os.replace(tmp, path)
         finally:
             tmp.unlink(missing_ok=True)
@@ -222,6 +255,10 @@ def _read(f: h5py.File, where: str, device: str | torch.device) -> PerceptModel:
             inverse_config=config,
             inverse_covariance=torch.from_numpy(f["inverse/covariance"][()]).double(),
         )
+        if "standardised_covariance" in f["inverse"]:
+            parts["inverse_standardised_covariance"] = torch.from_numpy(
+                f["inverse/standardised_covariance"][()]
+            ).double()
     info = {k: v for k, v in meta.items() if k not in _FIELDS}
     return PerceptModel(
         list(meta["joint_names"]),

@@ -81,3 +81,13 @@ def test_train_inverse_with_distractors_records_it_and_changes_what_it_learns(tm
     assert any(not torch.equal(a[key], b[key]) for key in a), "the same seed learnt from other images"
     code, err = failing_cli([*common, "--augment", "noise", "-o", str(tmp_path / "bad")])
     assert code == 2 and "--augment" in err and not (tmp_path / "bad").exists()
+
+
+def test_uncertainty_leaves_the_estimate_as_it_trains_without_it(tmp_path, tiny_arm4):
+    common = ["train", "inverse", "--data", str(tiny_arm4), "--epochs", "1", "--batch-size", "16", "--device", "cpu"]
+    assert main([*common, "--augment", "distractors", "-o", str(tmp_path / "a")]) == 0
+    assert main([*common, "--augment", "distractors", "--uncertainty", "-o", str(tmp_path / "u")]) == 0
+    a = torch.load(tmp_path / "a" / "weights.pt", weights_only=True)
+    u = torch.load(tmp_path / "u" / "weights.pt", weights_only=True)
+    assert set(u) - set(a) and all(key.startswith("variance_head.") for key in set(u) - set(a))
+    assert all(torch.equal(a[key], u[key]) for key in a), "the variance head changed what the estimate learnt"

@@ -105,7 +105,7 @@ def check_outputs(out, names, frames):
 
 def test_model_file_round_trip(model_file):
     model = perceptcore.load(model_file)
-    assert isinstance(model, perceptcore.PerceptModel) and model.format_version == 1
+    assert isinstance(model, perceptcore.PerceptModel) and model.format_version == 2
     assert model.dof == 4 and model.image_size == 32 and len(model.joint_names) == 4
     assert model.forward.k == 2 and len(model.forward.references) == 64  # the reference split travels in the file
     assert model.pixel_noise.rank > 0 and model.pixel_noise.sigma2 > 0 and model.gamma > 0
@@ -287,6 +287,58 @@ def test_inverse_only_model_file(tmp_path, model_file, unseen, error_line):
     np.testing.assert_allclose(estimate.P, model.inverse_covariance.numpy())
     assert main(["track", str(inverse_only), str(unseen["store"]), "-o", str(tmp_path / "o")]) == 1
     assert "use --method inverse" in error_line()
+
+
+def test_an_inverse_cnn_with_its_variance_gives_each_frame_its_own_covariance(tmp_path, tiny_arm4, unseen):
+    from perceptcore.data import open as open_store
+
+    common = ["--data", str(tiny_arm4), "--device", "cpu", "--batch-size", "16"]
+    run, path = tmp_path / "inv", tmp_path / "u.pcm"
+    assert (
+        main(
+            ["train", "inverse", "--epochs", "2", "--uncertainty", "--augment", "distractors", *common, "-o", str(run)]
+        )
+        == 0
+    )
+    assert main(["export", "--inverse", str(run), "-o", str(path)]) == 0
+    model = perceptcore.load(path)
+    assert model.inverse.config.variance and "with its error variance" in model.describe()
+    C = model.inverse_standardised_covariance
+    assert C.shape == (4, 4) and model.info["calibration"]["inverse_standardised_std"] == pytest.approx(
+        C.diagonal().sqrt().tolist()
+    )
+    # Calibrated on val: the errors' NIS under each frame's covariance averages the joint count.
+    val = open_store(tiny_arm4, split="val")
+    z, R = model.inverse_estimates(val.images(range(len(val))))
+    errors = z - val.states.double()
+    nis = torch.einsum("ti,tij,tj->t", errors, torch.linalg.inv(R), errors)
+    assert float(nis.mean()) == pytest.approx(4.0, rel=1e-3)
+    assert not torch.allclose(R, R[:1].expand_as(R), rtol=1e-4, atol=0), "every frame the same covariance"
+    assert (torch.linalg.eigvalsh(R) > 0).all()
+    out = tmp_path / "o"
+    assert main(["track", str(path), str(unseen["store"]), "--method", "inverse", "--no-video", "-o", str(out)]) == 0
+    table = read_estimates(out, model.joint_names)
+    prepare = perceptcore.Tracker(model, method="inverse").prepare
+    seen = np.stack([prepare(image) for image in open_store(unseen["store"]).images(range(FRAMES)).numpy()])
+    expected = model.inverse_estimates(seen)[1]
+    np.testing.assert_allclose(table[:, 6:], expected.diagonal(dim1=1, dim2=2).sqrt().numpy(), rtol=1e-5)
+
+    def rebuilt(**parts):
+        return perceptcore.PerceptModel(
+            model.joint_names,
+            model.image_size,
+            model.joint_low,
+            model.joint_high,
+            inverse=model.inverse,
+            inverse_config=model.inverse_config,
+            inverse_covariance=model.inverse_covariance,
+            **parts,
+        )
+
+    with pytest.raises(ValueError, match="standardised covariance"):
+        rebuilt()
+    with pytest.raises(ValueError, match="inverse_standardised_covariance must be a finite 4 x 4"):
+        rebuilt(inverse_standardised_covariance=torch.full((4, 4), float("nan")))
 
 
 def test_live_camera_writes_as_it_goes(tmp_path, model_file, unseen):

@@ -1,10 +1,11 @@
-"""The inverse CNN: shapes for both presets, input checks, checkpoints."""
+"""The inverse CNN: shapes for both presets, input checks, checkpoints, the variance output."""
 
 import dataclasses
 
 import pytest
 import torch
 
+from perceptcore.experiments.train_inverse import gaussian_nll
 from perceptcore.models import (
     INVERSE_PRESETS,
     InverseCNN,
@@ -122,3 +123,50 @@ def test_bfloat16_autocast_keeps_the_head_float32():
     assert set(dtypes.values()) == {torch.float32}
     assert mixed.dtype == torch.float32
     assert 0 < float((mixed - exact).abs().max()) < 0.05
+
+
+def test_a_variance_cnn_keeps_forward_and_predict_and_adds_its_variance():
+    config = dataclasses.replace(inverse_preset("small", 32), variance=True)
+    net = InverseCNN(3, config).eval()
+    net.normalizer.scale.fill_(0.5)
+    images = torch.rand(5, 3, 32, 32)
+    mean, log_variance = net(images, log_variance=True)
+    assert net(images).shape == mean.shape == log_variance.shape == (5, 3)
+    z, variance = net.predict_with_variance(images)
+    assert torch.allclose(z, net.predict(images)) and torch.allclose(z, mean, atol=1e-6)
+    assert torch.allclose(variance, 0.25 * log_variance.exp(), rtol=1e-5)  # radians², by the scale squared
+    assert InverseCNN(3, inverse_preset("small", 32))(images, log_variance=True)[1] is None
+    with pytest.raises(ValueError, match="--uncertainty"):
+        InverseCNN(3, inverse_preset("small", 32)).predict_with_variance(images)
+
+
+def test_the_variance_learns_which_images_give_a_noisy_joint():
+    # The joint is the blob's column; where the blob is wide the label is noisy (sd 0.5).
+    torch.manual_seed(0)
+    net = InverseCNN(1, dataclasses.replace(inverse_preset("small", 32), head="flatten", variance=True))
+    net.normalizer.mean.zero_()
+    net.normalizer.scale.fill_(1.0)
+    x = torch.rand(64, 1) * 2 - 1
+    noisy = torch.arange(64) % 2 == 1
+    cols = torch.arange(32).float()
+    width = torch.where(noisy, 60.0, 4.0)[:, None]
+    blob = torch.exp(-((cols - ((x + 1) / 2 * 24 + 4)) ** 2) / width)
+    images = blob[:, None, None, :].expand(64, 3, 32, 32).contiguous()
+    optimiser = torch.optim.Adam(net.parameters(), lr=2e-3)
+    for _ in range(150):
+        labels = x + noisy[:, None] * 0.5 * torch.randn(64, 1)
+        mean, log_variance = net(images, log_variance=True)
+        error = mean - labels
+        loss = error.pow(2).mean() + gaussian_nll(error.detach(), log_variance)
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+    variance = net.predict_with_variance(images)[1].flatten()
+    assert variance[noisy].median() > 5 * variance[~noisy].median()
+
+
+def test_gaussian_nll_is_least_at_the_errors_second_moment():
+    error = torch.tensor([[0.3], [-0.1], [0.2]])
+    best = torch.log(error.pow(2).mean())
+    values = [float(gaussian_nll(error, torch.full((3, 1), best + d))) for d in (-0.5, 0.0, 0.5)]
+    assert values[1] < values[0] and values[1] < values[2]

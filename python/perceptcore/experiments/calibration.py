@@ -72,3 +72,15 @@ def pixel_noise(
 def inverse_covariance(inverse, val: Split, device: torch.device) -> torch.Tensor:
     """The inverse model's error second moment [n, n] on val, its measurement noise."""
     return fit_state_noise(joint_errors(inverse, val, device))
+
+
+def inverse_standardised_covariance(inverse, val: Split, device: torch.device, batch_size: int = 128) -> torch.Tensor:
+    """For an inverse CNN that estimates its error variance: the second moment [n, n] on val of
+    its errors divided by its own std, which scales (and correlates) that std into each frame's
+    measurement noise (:meth:`perceptcore.modelfile.PerceptModel.inverse_estimates`)."""
+    out = []
+    for rows in torch.arange(len(val)).split(batch_size):
+        images = val.targets(rows, device)
+        z, variance = inverse.predict_with_variance(images)
+        out.append((z - val.states[rows]) / variance.sqrt())
+    return fit_state_noise(torch.cat(out))

@@ -3,7 +3,8 @@
 The file takes each network with its config, a k-NN model's reference set (read from the
 store it was trained on, or ``data``), and the noise models, fitted on that store's val split
 (:mod:`perceptcore.experiments.calibration`): the forward model's pixel noise, scaled to be
-consistent on held-out val frames, and the inverse model's error covariance. The joint range of
+consistent on held-out val frames, and the inverse model's error covariance (and, for a CNN that
+estimates its error variance, the covariance of its errors over its own std). The joint range of
 the training splits bounds the estimates. The per-frame process noise ``gamma`` is, unless
 given, the second moment of the constant-velocity residual x[t+1] - 2 x[t] + x[t-1] over the val
 split's trajectories, and at least ``MIN_GAMMA``: the trackers' dynamics are not the robot's, and
@@ -24,7 +25,7 @@ from ..data import open as open_dataset
 from ..modelfile import PerceptModel
 from ..models.checkpoint import load_model
 from ..models.forward import NearestNeighbor
-from .calibration import NOISE_FRAMES, inverse_covariance, pixel_noise, rmse_deg
+from .calibration import NOISE_FRAMES, inverse_covariance, inverse_standardised_covariance, pixel_noise, rmse_deg
 from .train_inverse import joint_errors
 from .training import Split, resolve_device
 
@@ -116,6 +117,10 @@ def export_model(
         val = Split(store, "val", NOISE_FRAMES)
         covariance = inverse_covariance(inverse, val, dev)
         parts.update(inverse=inverse, inverse_config=config.model, inverse_covariance=covariance)
+        if inverse.config.variance:
+            standardised = inverse_standardised_covariance(inverse, val, dev)
+            parts["inverse_standardised_covariance"] = standardised
+            info["calibration"]["inverse_standardised_std"] = standardised.diagonal().sqrt().tolist()
         info["provenance"]["inverse"] = {
             "run": str(Path(inverse_run).resolve()),
             "data": store,

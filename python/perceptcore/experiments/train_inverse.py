@@ -5,7 +5,8 @@ as the forward models. The inverse model needs no reference set, so by default i
 the reference split as well as the train split (both are training data); validation reports
 the loss and the RMSE of each joint in degrees, on the val frames as they are. ``augment
 distractors`` paints random shapes over half the training images (:mod:`.augment`), for footage
-with things in front of the robot.
+with things in front of the robot. ``uncertainty`` adds a log-variance per joint to the CNN's
+output, learnt by a Gaussian likelihood of the detached error (:func:`gaussian_nll`).
 """
 
 from __future__ import annotations
@@ -17,7 +18,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-import torch.nn.functional as F
 from torch.nn.parallel import DistributedDataParallel
 
 from .._io import results_folder, write_results
@@ -60,6 +60,11 @@ class InverseSettings:
         "the CNN learns to look past things in front of the robot",
         choices=AUGMENTATIONS,
     )
+    uncertainty: bool = setting(
+        False,
+        "also estimate each joint's error variance per image (a Gaussian likelihood of the detached "
+        "error), so a tracker trusts the CNN less where it sees less; best with --augment distractors",
+    )
 
     def __post_init__(self) -> None:
         if self.preset not in INVERSE_PRESETS:
@@ -72,7 +77,7 @@ class InverseSettings:
     def resolve(self, dof: int, image_size: int) -> InverseModelConfig:
         """The model section for ``dof`` joints and ``image_size`` px images."""
         cnn = inverse_preset(self.preset, image_size)
-        overrides = {"dropout": self.dropout, "head": self.head}
+        overrides = {"dropout": self.dropout, "head": self.head, "variance": self.uncertainty or None}
         cnn = dataclasses.replace(cnn, **{key: v for key, v in overrides.items() if v is not None})
         return InverseModelConfig(dof=dof, image_size=image_size, cnn=cnn, preset=self.preset)
 
@@ -126,8 +131,13 @@ def train_inverse(
             images = images.contiguous(memory_format=CONV_LAYOUT)
             target = net.normalizer(train.states[rows].to(device))
             with autocast(opts, device):
-                estimate = module(images)
-            loss = F.mse_loss(net.normalizer(estimate), target)
+                estimate, log_variance = module(images, log_variance=True)
+            error = net.normalizer(estimate) - target
+            loss = error.pow(2).mean()
+            if log_variance is not None:
+                # The variance head learns from the detached error and features: the estimate
+                # learns by L2 alone and cannot buy a smaller loss by claiming a larger variance.
+                loss = loss + gaussian_nll(error.detach(), log_variance)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -143,6 +153,11 @@ def train_inverse(
         constant = ((val.states - net.normalizer.mean.cpu()) / net.normalizer.scale.cpu()).pow(2).mean()
         baseline = Baseline(float(constant), "the mean training state")
         return fit(run, net, optimizers, config, opts, budget, dd, len(train), step, validate, baseline)
+
+
+def gaussian_nll(error: torch.Tensor, log_variance: torch.Tensor) -> torch.Tensor:
+    """The mean negative log-likelihood (less its constant) of errors under N(0, exp(log_variance))."""
+    return 0.5 * (log_variance + error.pow(2) * torch.exp(-log_variance)).mean()
 
 
 @torch.no_grad()

@@ -12,11 +12,17 @@ ReLU), takes a softmax over each of its maps and feeds the FC layers the expecte
 of each map (a spatial soft-argmax, as in Levine et al.'s visuomotor policies): two numbers per
 map that move smoothly with the link a map locks onto. The small preset uses it, without
 dropout (docs/design.md gives the measured reasons).
+
+With ``variance`` a second head estimates the log-variance of each joint's error on this image
+(:meth:`InverseCNN.predict_with_variance`), which grows where something in front of the robot
+hides what the estimate rests on. It reads the last convolution's features detached, with each
+keypoint map's sharpness (:func:`keypoint_sharpness`), so the estimate trains as it does without it.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,13 +36,15 @@ from .forward import StateNormalizer, float32_region
 class InverseConfig:
     """Five convolutions (out channels, kernel, stride, max-pool after: 1 for none), then the
     hidden widths of the fully-connected layers (the fourth FC layer emits the joints); ``head``
-    says how the FC layers read the last convolution (see the module's docstring)."""
+    says how the FC layers read the last convolution and ``variance`` whether the CNN also
+    estimates each joint's error variance (see the module's docstring)."""
 
     image_size: int
     convs: tuple[tuple[int, int, int, int], ...]
     fc: tuple[int, ...]
     dropout: float = 0.5
     head: str = "flatten"
+    variance: bool = False
 
     def __post_init__(self) -> None:
         if len(self.convs) != 5 or len(self.fc) != 3:
@@ -50,6 +58,7 @@ class InverseConfig:
 
 
 HEADS = ("flatten", "keypoints")
+LOG_VARIANCE_RANGE = (-16.0, 8.0)  # the predicted log-variance (normalised joints) is clamped to this
 
 
 INVERSE_PRESETS = {
@@ -113,19 +122,50 @@ class InverseCNN(nn.Module):
             width = hidden
         fc.append(nn.Linear(width, dof))
         self.head = nn.Sequential(*fc)
+        if config.variance:
+            inputs = 3 * channels if keypoints else channels * size * size
+            hidden = config.fc[-1]
+            with torch.random.fork_rng(devices=[]):  # the random draws after it stay as without it
+                self.variance_head = nn.Sequential(
+                    nn.Linear(inputs, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, dof)
+                )
 
-    def forward(self, image: Tensor) -> Tensor:
+    def forward(self, image: Tensor, log_variance: bool = False) -> Tensor | tuple[Tensor, Tensor | None]:
+        """Joint states [B, n] in radians; with ``log_variance``, also the log-variance [B, n] of
+        each joint's error in normalised units (None for a CNN without ``variance``)."""
         maps = self.features(image * 2 - 1)
         # The head stays float32 under a bfloat16 autocast: bfloat16's 8-bit mantissa would round
         # the keypoint positions and the joints (about 0.4 degrees a step) coarser than the errors.
         with float32_region(maps):
             maps = maps.to(image.dtype)
-            features = spatial_soft_argmax(maps) if self.config.head == "keypoints" else maps.flatten(1)
-            return self.normalizer.mean + self.normalizer.scale * self.head(features)
+            keypoints = self.config.head == "keypoints"
+            features = spatial_soft_argmax(maps) if keypoints else maps.flatten(1)
+            mean = self.normalizer.mean + self.normalizer.scale * self.head(features)
+            if not log_variance:
+                return mean
+            if not self.config.variance:
+                return mean, None
+            seen = torch.cat([features, keypoint_sharpness(maps)], 1) if keypoints else features
+            return mean, self.variance_head(seen.detach()).clamp(*LOG_VARIANCE_RANGE)
+
+    def variance(self, log_variance: Tensor) -> Tensor:
+        """Radians² [B, n] from :meth:`forward`'s normalised log-variance."""
+        return log_variance.exp() * self.normalizer.scale**2
 
     @torch.no_grad()
     def predict(self, images: Tensor | np.ndarray, batch_size: int = 128) -> Tensor:
         """Joint states [T, n] (radians) for images [T, 3, H, W] in [0, 1] or uint8 [T, H, W, 3]."""
+        return self._predict(images, batch_size)[0]
+
+    @torch.no_grad()
+    def predict_with_variance(self, images: Tensor | np.ndarray, batch_size: int = 128) -> tuple[Tensor, Tensor]:
+        """Joint states [T, n] (radians) and the CNN's estimate of each one's error variance [T, n]
+        (radians²), for a CNN built with ``variance``."""
+        if not self.config.variance:
+            raise ValueError("this inverse CNN does not estimate its error variance (train it with --uncertainty)")
+        return self._predict(images, batch_size)
+
+    def _predict(self, images: Tensor | np.ndarray, batch_size: int) -> tuple[Tensor, Tensor | None]:
         images = torch.as_tensor(images)
         if images.dtype == torch.uint8:
             if images.dim() != 4 or images.shape[-1] != 3:
@@ -139,11 +179,23 @@ class InverseCNN(nn.Module):
         was_training = self.training
         self.eval()
         device = self.normalizer.mean.device
+        means, variances = [torch.empty(0, self.dof)], [torch.empty(0, self.dof)]
         try:
-            out = [self(chunk.to(device).float()).cpu() for chunk in images.split(batch_size)]
+            for chunk in images.split(batch_size):
+                mean, log_variance = self(chunk.to(device).float(), log_variance=True)
+                means.append(mean.cpu())
+                if log_variance is not None:
+                    variances.append(self.variance(log_variance).cpu())
         finally:
             self.train(was_training)
-        return torch.cat(out) if out else torch.empty(0, self.dof)
+        return torch.cat(means), torch.cat(variances) if self.config.variance else None
+
+
+def keypoint_sharpness(maps: Tensor) -> Tensor:
+    """[B, K, h, w] -> [B, K]: the log of each map's largest softmax weight times h w, 0 for a
+    flat map and log(h w) for a single peak."""
+    B, K, h, w = maps.shape
+    return torch.log_softmax(maps.flatten(2), dim=-1).amax(-1) + math.log(h * w)
 
 
 def spatial_soft_argmax(maps: Tensor) -> Tensor:

@@ -3,8 +3,10 @@ out, from a model file alone (no true state, no dataset).
 
 ``Tracker(model, method)`` with ``update(frame, time)`` per frame:
 
-- ``inverse``: the inverse CNN's estimate of each frame; its covariance is the model's error
-  covariance on its val split.
+- ``inverse``: the inverse CNN's estimate of each frame; its covariance is the CNN's own
+  calibrated error variance where it estimates one, else its error covariance on its val split
+  (:meth:`~perceptcore.modelfile.PerceptModel.inverse_estimates`): the inverse measurement noise
+  of every method.
 - ``ekf``: the forward-model EKF (:class:`~perceptcore.tracking.ForwardEKF`), started from the
   inverse model's estimate of the first frame with that covariance.
 - ``hybrid`` (the default): the same EKF, with the inverse model's estimate also a direct
@@ -44,6 +46,10 @@ MAX_STEP_RATIO = 4.0  # the transition's interval ratio is clamped to [0, this] 
 # validation footage (docs/results.md, the hybrid's process noise); the EKF alone did best with
 # the least process noise, and keeps the model file's.
 HYBRID_GAMMA = 1e-3
+# A robust hybrid's Student-t on the inverse estimate: heavier-tailed than the pixels' (the
+# tracker's ``robust``), since a distractor moves the whole estimate at once. Chosen on
+# validation footage over 0.25, 1, 4 and 30 (docs/results.md).
+ROBUST_INVERSE_DOF = 1.0
 
 
 def chi2_quantile(dof: int, probability: float) -> float:
@@ -121,7 +127,6 @@ class Tracker:
         self.model, self.method, self.crop = model, method, crop
         self.gate_frames, self.iterations, self.robust = gate_frames, iterations, robust
         self.gate_bound = chi2_quantile(model.dof, gate_probability)
-        self.R_inverse = model.inverse_covariance.double()
         self.seconds = {"inverse": 0.0, "forward": 0.0, "filter": 0.0}
         self.reinitialisations: list[int] = []  # frame numbers
         self.frames = 0  # frames taken, over resets
@@ -164,13 +169,13 @@ class Tracker:
         S = self.model.image_size
         return frame if frame.shape[:2] == (S, S) and self.crop is None else crop_resize(frame, self.box(frame), S)
 
-    def _start(self, z: torch.Tensor) -> None:
+    def _start(self, z: torch.Tensor, R: torch.Tensor) -> None:
         if self.filter is None:
             self.filter = ForwardEKF(
                 self.model.forward,
                 self.model.pixel_noise,
                 z,
-                self.R_inverse,
+                R,
                 gamma=self.gamma,
                 iterations=self.iterations,
                 bounds=self.model.bounds,
@@ -178,15 +183,16 @@ class Tracker:
                 outlier_noise=self._fitted_noise(),
             )
         else:
-            self.filter.restart(z.double(), self.R_inverse)
+            self.filter.restart(z.double(), R)
         self._misses = 0
 
-    def _inverse_inflation(self, nis: float) -> float:
-        """How much a robust hybrid widens the inverse measurement's noise: a Student-t
-        measurement (``robust`` degrees of freedom) by its NIS against the image's posterior,
+    def _robust_inverse_noise(self, z: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
+        """A robust hybrid's inverse measurement noise: R widened as a Student-t measurement
+        (``ROBUST_INVERSE_DOF`` degrees of freedom) by its NIS against the image's posterior,
         (dof + NIS) / (dof + n) where that exceeds 1, so an estimate far from what the image
         shows (a distractor fooled the CNN) pulls little."""
-        return max(1.0, (self.robust + nis) / (self.robust + self.model.dof))
+        nis = self.filter.state_nis(z, R)
+        return R * max(1.0, (ROBUST_INVERSE_DOF + nis) / (ROBUST_INVERSE_DOF + self.model.dof))
 
     def _step_ratio(self, t: float) -> float:
         if len(self._times) < 2:
@@ -204,23 +210,23 @@ class Tracker:
         if not math.isfinite(t):
             raise ValueError(f"frame time must be finite, got {time}")
         started = _time.perf_counter()
-        z = self.model.inverse.predict(torch.from_numpy(image).unsqueeze(0))[0].double()
+        z, R = (v[0] for v in self.model.inverse_estimates(torch.from_numpy(image).unsqueeze(0)))
         self.seconds["inverse"] += _time.perf_counter() - started
         started = _time.perf_counter()
         forward_seconds = 0.0
         reinitialised = False
         if self.method == "inverse":
-            x, P = z, self.R_inverse
+            x, P = z, R
         else:
             ekf = self.filter
             started_here = not self._started
             if started_here:
-                self._start(z)
+                self._start(z, R)
                 self._started = True
             else:
                 ekf.dt = self._step_ratio(t)
                 ekf.predict()
-                self.nis = ekf.state_nis(z, self.R_inverse) if bool(torch.isfinite(ekf.x).all()) else math.inf
+                self.nis = ekf.state_nis(z, R) if bool(torch.isfinite(ekf.x).all()) else math.inf
                 self._misses = self._misses + 1 if not self.nis <= self.gate_bound else 0
                 # Robust: a run of inverse estimates outside the gate restarts the track only where
                 # the image does not bear the track out either (its pixels weighed ROBUST_LOST or
@@ -229,20 +235,20 @@ class Tracker:
                     self.robust is not None and ekf.weights is not None and float(ekf.weights.mean()) > ROBUST_LOST
                 )
                 if self._misses >= self.gate_frames and not explained:
-                    self._start(z)
+                    self._start(z, R)
                     reinitialised = True
                 elif self.method == "hybrid" and self.robust is None:
-                    ekf.measure_state(z, self.R_inverse)
+                    ekf.measure_state(z, R)
             ekf = self.filter
             linearized = ekf.linearize_seconds
             ekf.update(image)
             forward_seconds = ekf.linearize_seconds - linearized
             if not bool(torch.isfinite(ekf.x).all() and torch.isfinite(ekf.P).all()):
-                self._start(z)
+                self._start(z, R)
                 reinitialised = True
             elif self.method == "hybrid" and self.robust is not None and not (started_here or reinitialised):
                 # After the image, so the inverse estimate is judged against what the image shows.
-                ekf.measure_state(z, self.R_inverse * self._inverse_inflation(ekf.state_nis(z, self.R_inverse)))
+                ekf.measure_state(z, self._robust_inverse_noise(z, R))
             x, P = ekf.x, ekf.P
         self.seconds["forward"] += forward_seconds
         self.seconds["filter"] += _time.perf_counter() - started - forward_seconds
