@@ -9,9 +9,10 @@ frames with a box of a random colour crossing the robot's bounding box in the mi
 each trajectory, sized to cover ``--cover`` of the robot's pixels on average (on the masks). Each
 method tracks the clean and the occluded frames through :class:`perceptcore.Tracker`: the
 inverse CNN, the EKF and the hybrid, the last two also with ``robust`` (``--dof``, by default
-that of ``track --robust``). Reported per joint: RMSE in degrees over the whole trajectory and
-over the occluded frames alone, the share of joint estimates within 2 std of the truth (about 0.95
-where the std is honest), and frames/s. The anchor for the robust update's cost is the
+that of ``track --robust``; ``--inverse-power``, the robust hybrid's
+``tracking.tracker.ROBUST_INVERSE_POWER``). Reported per joint: RMSE in degrees over the whole
+trajectory and over the occluded frames alone, the share of joint estimates within 2 std of the
+truth (about 0.95 where the std is honest), and frames/s. The anchor for the robust update's cost is the
 same method without it on the clean footage.
 
     python bench/robust_tracking.py --model robot.pcm --data test.h5 [--busy busy.h5 | --cover 0.3]
@@ -29,6 +30,7 @@ import perceptcore
 from perceptcore import data
 from perceptcore.experiments.track import ROBUST_DOF
 from perceptcore.experiments.training import cpu_name
+from perceptcore.tracking import tracker as tracking
 
 METHODS = ["inverse", "ekf", "ekf robust", "hybrid", "hybrid robust"]
 
@@ -73,9 +75,16 @@ def main() -> None:
     p.add_argument("--cover", type=float, default=0.3, help="share of the robot's pixels the box covers")
     p.add_argument("--min-cover", type=float, default=0.1, help="with --busy: a frame is occluded from this cover on")
     p.add_argument("--dof", type=float, default=ROBUST_DOF, help="the robust Student-t's degrees of freedom")
+    p.add_argument(
+        "--inverse-power",
+        type=float,
+        default=tracking.ROBUST_INVERSE_POWER,
+        help="the robust hybrid widens joint j's inverse noise by kept_j ** -this",
+    )
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--json", help="also write the figures here")
     args = p.parse_args()
+    tracking.ROBUST_INVERSE_POWER = args.inverse_power
     model = perceptcore.load(args.model)
     store = data.open(args.data)
     busy = data.open(args.busy) if args.busy else None

@@ -473,22 +473,47 @@ def test_robust_tracking_writes_the_outlier_video(tmp_path, model_file, tiny_arm
     assert 0.05 < weights.mean() < 1.0 and weights.min() < 0.5, "the weights vary and some pixels are weighed down"
 
 
+def _pull_of_a_pushed_estimate(model_file, unseen, robust, sds, frame):
+    """(how far a hybrid's estimate of ``frame`` moves when its inverse estimate of that frame
+    is pushed ``sds`` of its standard deviations off on every joint, after the first six unseen
+    frames; the estimate; the tracker)."""
+    model = perceptcore.load(model_file)
+    push = sds * model.inverse_covariance.diagonal().sqrt().float()
+    tracker, twin = (perceptcore.Tracker(model, method="hybrid", robust=robust) for _ in range(2))
+    for previous in unseen["frames"][:6]:
+        tracker.update(previous)
+        twin.update(previous)
+    honest = twin.update(frame).x
+    fooled = model.inverse.predict
+    model.inverse.predict = lambda images: fooled(images) + push
+    estimate = tracker.update(frame)
+    return float(np.abs(estimate.x - honest).max()), estimate, tracker
+
+
 def test_a_robust_hybrid_takes_little_from_an_inverse_estimate_far_from_what_the_image_shows(model_file, unseen):
     """One frame's inverse estimate is pushed eight of its standard deviations off on every
     joint: the Gaussian hybrid follows it by its fixed gain, the robust one, which takes it
     after the image, widens that measurement's noise by its NIS against the image's posterior."""
     pulls = {}
     for robust in (None, ROBUST_DOF):
-        model = perceptcore.load(model_file)
-        push = 8 * model.inverse_covariance.diagonal().sqrt().float()
-        tracker, twin = (perceptcore.Tracker(model, method="hybrid", robust=robust) for _ in range(2))
-        for frame in unseen["frames"][:6]:
-            tracker.update(frame)
-            twin.update(frame)
-        honest = twin.update(unseen["frames"][6]).x
-        fooled = model.inverse.predict
-        model.inverse.predict = lambda images, fooled=fooled, push=push: fooled(images) + push
-        estimate = tracker.update(unseen["frames"][6])
+        pulls[robust], estimate, _ = _pull_of_a_pushed_estimate(model_file, unseen, robust, 8, unseen["frames"][6])
         assert not estimate.reinitialised
-        pulls[robust] = float(np.abs(estimate.x - honest).max())
     assert 0 < pulls[ROBUST_DOF] < 0.5 * pulls[None], pulls
+
+
+def test_a_robust_hybrid_takes_less_from_the_inverse_cnn_where_a_box_hides_the_robot(model_file, unseen, monkeypatch):
+    """A box over the robot, and an inverse estimate pushed four of its standard deviations off:
+    the image update keeps less than all of some joint's image information, and widening the
+    inverse noise by that share (``ROBUST_INVERSE_POWER``) leaves the pushed estimate less pull
+    than the Student-t on its NIS alone."""
+    from perceptcore.tracking import tracker as tracking
+
+    boxed = unseen["frames"][6].copy()
+    boxed[120:360, 200:440] = (230, 40, 200)
+    pulls, kept = {}, None
+    for power in (0.0, tracking.ROBUST_INVERSE_POWER):
+        monkeypatch.setattr(tracking, "ROBUST_INVERSE_POWER", power)
+        pulls[power], _, tracker = _pull_of_a_pushed_estimate(model_file, unseen, ROBUST_DOF, 4, boxed)
+        kept = tracker.filter.kept
+    assert kept.shape == (4,) and float(kept.min()) < 0.9 and float(kept.max()) <= 1.0, kept
+    assert 0 < pulls[tracking.ROBUST_INVERSE_POWER] < 0.8 * pulls[0.0], pulls

@@ -20,7 +20,7 @@ from perceptcore.tracking import (
     linearize,
     lowrank_log_likelihood,
 )
-from perceptcore.tracking.filters import pixel_weights
+from perceptcore.tracking.filters import kept_information, pixel_weights
 
 
 class LinearCamera(nn.Module):
@@ -379,6 +379,24 @@ def test_pixel_weights_are_one_where_the_residual_is_typical_and_small_where_it_
     assert float(pixel_weights(residual, usual, 4.0)[:20].min()) > 0.9, "an error the model usually makes weighs fully"
 
 
+def test_kept_information_is_the_share_of_each_joints_image_information_the_weights_keep():
+    """Joint 0 moves pixels 0 to 19 alone, joint 1 every pixel, joint 2 none: weighing
+    pixels 0 to 9 down halves joint 0's information, takes a tenth of joint 1's at most and
+    leaves joint 2 (which the image does not see) at 1."""
+    J = torch.zeros(3 * 100, 3, dtype=torch.float64)
+    J.view(3, 100, 3)[:, :20, 0] = 1.0
+    J[:, 1] = torch.rand(300, dtype=torch.float64) + 0.5
+    variance = torch.full((300,), 1e-3, dtype=torch.float64)
+    weights = torch.ones(100, dtype=torch.float64)
+    assert torch.allclose(kept_information(J, variance, weights), torch.ones(3, dtype=torch.float64))
+    weights[:10] = 0.0
+    kept = kept_information(J, variance, weights)
+    assert abs(float(kept[0]) - 0.5) < 1e-12 and 0.8 < float(kept[1]) < 1.0 and float(kept[2]) == 1.0
+    louder = variance.clone()
+    louder.view(3, 100)[:, 10:20] = 1.0  # where the model's noise is large, its information is small
+    assert float(kept_information(J, louder, weights)[0]) < 0.01
+
+
 @pytest.mark.parametrize("iterations", [1, 3])
 def test_robust_ekf_ignores_a_distractor_that_pulls_the_gaussian_one(iterations):
     """The blob camera's frame with a bright box over a quarter of it: the Gaussian update is
@@ -398,5 +416,6 @@ def test_robust_ekf_ignores_a_distractor_that_pulls_the_gaussian_one(iterations)
         weights = ekf.weights
     assert errors[4.0] < 0.3 * errors[None] and errors[4.0] < 0.02, errors
     assert weights.shape == (16, 16) and float(weights[10:14, 10:14].max()) < 0.1 < float(weights[:6, :6].min())
+    assert ekf.kept.shape == (2,) and bool(((ekf.kept > 0) & (ekf.kept < 1)).all()), ekf.kept
     with pytest.raises(ValueError, match="robust"):
         ForwardEKF(camera, noise, truth, torch.eye(2), robust=0.0)

@@ -20,7 +20,8 @@ of the robot) stops pulling the state. The weights scale the rows
 of the Jacobian and the residual: the update is the low-rank Kalman update with the pixel noise
 R replaced by W^-1/2 R W^-1/2, at no extra cost. With ``iterations`` > 1 each linearisation
 reweighs at its own estimate (iteratively reweighted least squares). ``weights`` holds the last
-update's [S, S] map, in (0, 1].
+update's [S, S] map, in (0, 1], and ``kept`` [n] the share of each joint's image information
+the weights kept (:func:`kept_information`).
 
 Transition (the paper's): :math:`\\hat x_{t+1} = x_t + (x_t - x_{t-1}) \\Delta t` plus process
 noise :math:`Q = \\gamma I`. The filters keep the joint Gaussian of the current and the previous
@@ -105,6 +106,17 @@ def pixel_weights(residual: Tensor, variance: Tensor, dof: float) -> Tensor:
     usually get wrong weighs little."""
     e = (residual.square() / variance).view(3, -1).sum(0)
     return ((dof + 3) / (dof + e)).clamp(max=1.0)
+
+
+def kept_information(J: Tensor, variance: Tensor, weights: Tensor) -> Tensor:
+    """Per joint [n], the share of the image's information about it that the pixel weights
+    [H * W] keep: (J^T W V^-1 J)_jj / (J^T V^-1 J)_jj for the Jacobian J [m, n] and each
+    value's noise variance V [m]; 1 for a joint the image says nothing about. Low where what
+    the update ignored hides the parts that move with that joint."""
+    information = J.square() / variance[:, None]
+    total = information.sum(0)
+    kept = (information * weights.repeat(3)[:, None]).sum(0)
+    return torch.where(total > 0, kept / total.clamp(min=torch.finfo(total.dtype).tiny), torch.ones_like(total))
 
 
 def linearize(model, x: Tensor, blur: float = 0.0) -> tuple[Tensor, Tensor]:
@@ -255,7 +267,7 @@ class ForwardEKF(_Dynamics):
         if noise.U.shape[0] != m:
             raise ValueError(f"the pixel noise is for {noise.U.shape[0]} values, the model's images have {m}")
         self.model, self.noise = model, noise.to(torch.float64)
-        self.robust, self.weights = robust, None
+        self.robust, self.weights, self.kept = robust, None, None
         judge = (outlier_noise or noise).to(torch.float64)
         self.variance = judge.U.square() @ judge.s + judge.sigma2  # its diagonal [m]
         self.linearize_seconds = 0.0  # time in the forward model and its Jacobian, for profiles
@@ -286,6 +298,7 @@ class ForwardEKF(_Dynamics):
             if self.robust is not None:
                 w = pixel_weights(z - g, self.variance, self.robust)
                 self.weights = w.view(self.model.image_size, self.model.image_size).float()
+                self.kept = kept_information(J, self.variance, w)
                 root = w.sqrt().repeat(3)
                 J, residual = J * root[:, None], residual * root
             estimate, posterior = kalman_update(prior, P, J, residual, self.noise.U, self.noise.s, self.noise.sigma2)

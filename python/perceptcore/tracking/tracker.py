@@ -50,6 +50,11 @@ HYBRID_GAMMA = 1e-3
 # tracker's ``robust``), since a distractor moves the whole estimate at once. Chosen on
 # validation footage over 0.25, 1, 4 and 30 (docs/results.md).
 ROBUST_INVERSE_DOF = 1.0
+# And its noise on joint j over kept_j ** this, kept_j the share of that joint's image
+# information the pixel weights kept: a distractor that hides the parts moving with a joint
+# from the image hides them from the inverse CNN too, in this frame and the next, so its
+# estimate of that joint is worth less. Chosen on validation footage (docs/results.md).
+ROBUST_INVERSE_POWER = 4.0
 
 
 def chi2_quantile(dof: int, probability: float) -> float:
@@ -187,12 +192,23 @@ class Tracker:
         self._misses = 0
 
     def _robust_inverse_noise(self, z: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
-        """A robust hybrid's inverse measurement noise: R widened as a Student-t measurement
-        (``ROBUST_INVERSE_DOF`` degrees of freedom) by its NIS against the image's posterior,
-        (dof + NIS) / (dof + n) where that exceeds 1, so an estimate far from what the image
-        shows (a distractor fooled the CNN) pulls little."""
+        """A robust hybrid's inverse measurement noise: R with joint j's standard deviation over
+        kept_j ** (``ROBUST_INVERSE_POWER`` / 2), kept_j the share of that joint's image information
+        the image update kept, so a joint the update saw hidden takes little from the CNN; then
+        widened as a Student-t measurement (``ROBUST_INVERSE_DOF`` degrees of freedom) by its NIS
+        against the image's posterior, (dof + NIS) / (dof + n) where that exceeds 1, so an
+        estimate far from what the image shows (a distractor fooled the CNN) pulls little."""
+        scale = self.filter.kept.double().clamp(min=0.01) ** (-ROBUST_INVERSE_POWER / 2)
+        R = R * scale[:, None] * scale[None, :]
         nis = self.filter.state_nis(z, R)
         return R * max(1.0, (ROBUST_INVERSE_DOF + nis) / (ROBUST_INVERSE_DOF + self.model.dof))
+
+    def _explained(self) -> bool:
+        """Whether a robust track's last image bears it out (its pixels weighed more than
+        ROBUST_LOST on average): then a run of inverse estimates outside the gate does not
+        restart it, since a distractor fools the inverse CNN first."""
+        weights = self.filter.weights if self.robust is not None else None
+        return weights is not None and float(weights.mean()) > ROBUST_LOST
 
     def _step_ratio(self, t: float) -> float:
         if len(self._times) < 2:
@@ -228,13 +244,7 @@ class Tracker:
                 ekf.predict()
                 self.nis = ekf.state_nis(z, R) if bool(torch.isfinite(ekf.x).all()) else math.inf
                 self._misses = self._misses + 1 if not self.nis <= self.gate_bound else 0
-                # Robust: a run of inverse estimates outside the gate restarts the track only where
-                # the image does not bear the track out either (its pixels weighed ROBUST_LOST or
-                # less on average): a distractor fools the inverse CNN first.
-                explained = (
-                    self.robust is not None and ekf.weights is not None and float(ekf.weights.mean()) > ROBUST_LOST
-                )
-                if self._misses >= self.gate_frames and not explained:
+                if self._misses >= self.gate_frames and not self._explained():
                     self._start(z, R)
                     reinitialised = True
                 elif self.method == "hybrid" and self.robust is None:
