@@ -25,7 +25,8 @@ from ..data import open as open_dataset
 from ..modelfile import PerceptModel
 from ..models.checkpoint import load_model
 from ..models.forward import NearestNeighbor
-from .calibration import NOISE_FRAMES, inverse_covariance, inverse_standardised_covariance, pixel_noise, rmse_deg
+from ..tracking import fit_state_noise
+from .calibration import NOISE_FRAMES, inverse_standardised_covariance, pixel_noise, rmse_deg
 from .train_inverse import joint_errors
 from .training import Split, resolve_device
 
@@ -115,7 +116,8 @@ def export_model(
             )
         store = str(data or config.data)
         val = Split(store, "val", NOISE_FRAMES)
-        covariance = inverse_covariance(inverse, val, dev)
+        errors = joint_errors(inverse, val, dev)  # one pass: the measurement noise and the RMSE
+        covariance = fit_state_noise(errors)
         parts.update(inverse=inverse, inverse_config=config.model, inverse_covariance=covariance)
         if inverse.config.variance:
             standardised = inverse_standardised_covariance(inverse, val, dev)
@@ -127,7 +129,7 @@ def export_model(
             "epochs": config.epoch,
             "seconds": config.seconds,
         }
-        info["calibration"]["inverse_val_rmse_deg"] = rmse_deg(joint_errors(inverse, val, dev).numpy(), 0.0)
+        info["calibration"]["inverse_val_rmse_deg"] = rmse_deg(errors.numpy(), 0.0)
         if forward_run is None:
             names, stores = config.joint_names, [store]
             low, high = training_range(store, tuple((config.train_splits or "train").split(",")))

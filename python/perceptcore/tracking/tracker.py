@@ -198,6 +198,7 @@ class Tracker:
         widened as a Student-t measurement (``ROBUST_INVERSE_DOF`` degrees of freedom) by its NIS
         against the image's posterior, (dof + NIS) / (dof + n) where that exceeds 1, so an
         estimate far from what the image shows (a distractor fooled the CNN) pulls little."""
+        # A share under 1% counts as 1%: a fully hidden joint still gets a finite noise.
         scale = self.filter.kept.double().clamp(min=0.01) ** (-ROBUST_INVERSE_POWER / 2)
         R = R * scale[:, None] * scale[None, :]
         nis = self.filter.state_nis(z, R)
