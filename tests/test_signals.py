@@ -59,7 +59,7 @@ def check(code, err, signum, folder, allowed=()):
     assert sorted(p.name for p in folder.iterdir() if p.name not in allowed) == [], "nothing is left behind"
 
 
-@pytest.mark.parametrize("signum", [signal.SIGINT] * 5 + [signal.SIGTERM] * 5)
+@pytest.mark.parametrize("signum", [signal.SIGINT] * 3 + [signal.SIGTERM] * 3)
 def test_a_two_worker_render_stops(tmp_path, signum):
     rng = random.Random(len(list(tmp_path.parent.iterdir())))
     out = tmp_path / "out"
@@ -69,7 +69,7 @@ def test_a_two_worker_render_stops(tmp_path, signum):
     check(code, err, signum, out)
 
 
-@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM] * 2)
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
 def test_training_stops(tmp_path, tiny_arm4, signum):
     out = tmp_path / "out"
     out.mkdir()

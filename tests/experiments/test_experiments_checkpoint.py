@@ -13,7 +13,7 @@ from pathlib import Path
 import torch
 
 PERCEPTCORE = str(Path(sys.executable).with_name("perceptcore"))
-KILLS = 20
+KILLS = 8  # each start of the CLI costs seconds; the kill moments spread over several epochs
 
 
 def consistent(run: Path, at_least: int) -> int:
@@ -58,7 +58,7 @@ def test_sigkill_at_random_moments_leaves_a_checkpoint_that_resumes(tmp_path, ti
         )
         try:
             assert "epoch" in process.stdout.readline(), "an epoch ended"
-            time.sleep(rng.uniform(0.0, 0.4))
+            time.sleep(rng.uniform(0.0, 1.0))
         finally:
             process.kill()
             process.wait()

@@ -141,17 +141,18 @@ def test_a_variance_cnn_keeps_forward_and_predict_and_adds_its_variance():
 
 
 def test_the_variance_learns_which_images_give_a_noisy_joint():
-    # The joint is the blob's column; where the blob is wide the label is noisy (sd 0.5).
+    # The joint is the blob's column; where the blob is wide the label is noisy (sd 0.5). At 16 px
+    # the variance separates the two kinds for every seed tried (0 to 2); at 32 px, for one.
     torch.manual_seed(0)
-    net = InverseCNN(1, dataclasses.replace(inverse_preset("small", 32), head="flatten", variance=True))
+    net = InverseCNN(1, dataclasses.replace(inverse_preset("small", 16), head="flatten", variance=True))
     net.normalizer.mean.zero_()
     net.normalizer.scale.fill_(1.0)
     x = torch.rand(64, 1) * 2 - 1
     noisy = torch.arange(64) % 2 == 1
-    cols = torch.arange(32).float()
-    width = torch.where(noisy, 60.0, 4.0)[:, None]
-    blob = torch.exp(-((cols - ((x + 1) / 2 * 24 + 4)) ** 2) / width)
-    images = blob[:, None, None, :].expand(64, 3, 32, 32).contiguous()
+    cols = torch.arange(16).float()
+    width = torch.where(noisy, 15.0, 1.0)[:, None]
+    blob = torch.exp(-((cols - ((x + 1) / 2 * 12 + 2)) ** 2) / width)
+    images = blob[:, None, None, :].expand(64, 3, 16, 16).contiguous()
     optimiser = torch.optim.Adam(net.parameters(), lr=2e-3)
     for _ in range(150):
         labels = x + noisy[:, None] * 0.5 * torch.randn(64, 1)

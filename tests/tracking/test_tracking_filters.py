@@ -1,6 +1,7 @@
 """Trackers against references: exact Jacobians, the closed-form Kalman filter, dense Gaussians."""
 
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -20,7 +21,7 @@ from perceptcore.tracking import (
     linearize,
     lowrank_log_likelihood,
 )
-from perceptcore.tracking.filters import kept_information, pixel_weights
+from perceptcore.tracking.filters import kept_information, pixel_weights, student_t_cost
 
 
 class LinearCamera(nn.Module):
@@ -419,3 +420,83 @@ def test_robust_ekf_ignores_a_distractor_that_pulls_the_gaussian_one(iterations)
     assert ekf.kept.shape == (2,) and bool(((ekf.kept > 0) & (ekf.kept < 1)).all()), ekf.kept
     with pytest.raises(ValueError, match="robust"):
         ForwardEKF(camera, noise, truth, torch.eye(2), robust=0.0)
+
+
+def test_the_image_cost_prefers_the_state_that_explains_most_of_the_image_not_the_least_squares_one():
+    """The blob camera's frame with a box over part of it: the Student-t cost is least at the
+    truth, though a state that moves the blob towards the box has the smaller squared residual,
+    and it is the sum of the per-pixel costs."""
+    camera, truth = BlobCamera(spread=16.0), torch.tensor([0.1, -0.1], dtype=torch.float64)
+    frame = camera.render(truth)[0].clone()
+    frame[:, 9:15, 9:15] = torch.tensor([1.0, 0.5, 0.0]).view(3, 1, 1)
+    noise = PixelNoise(torch.zeros(768, 0, dtype=torch.float64), torch.zeros(0, dtype=torch.float64), 1e-3)
+    ekf = ForwardEKF(camera, noise, truth, 0.01 * torch.eye(2), robust=4.0)
+    towards = truth + torch.tensor([0.35, 0.35], dtype=torch.float64)
+    states = torch.stack([truth, towards])
+    cost = ekf.image_cost(frame, states)
+    squared = (frame.reshape(1, -1).double() - camera.render(states).flatten(1).double()).square().sum(1)
+    assert float(cost[0]) < float(cost[1]) and float(squared[1]) < float(squared[0]), (cost, squared)
+    residual = frame.reshape(-1).double() - camera.render(truth)[0].reshape(-1).double()
+    e = (residual.square() / ekf.variance).view(3, -1).sum(0)
+    assert math.isclose(float(cost[0]), float((3.5 * torch.log1p(e / 4.0)).sum()), rel_tol=1e-9)
+    assert math.isclose(float(student_t_cost(residual, ekf.variance, 4.0)), float(cost[0]), rel_tol=1e-6)
+    with pytest.raises(ValueError, match="robust"):
+        ForwardEKF(camera, noise, truth, 0.01 * torch.eye(2)).image_cost(frame, states)
+
+
+def test_a_robust_tracker_restarts_only_where_the_image_sides_with_the_inverse_estimate():
+    """The blob camera's frames, tracked with an inverse model that reads each frame's true
+    state. A robust EKF knocked so far off that its prediction misses the blob restarts from the
+    inverse estimates once they leave its gate, though the background keeps its mean pixel
+    weight above ROBUST_LOST: the prediction at the inverse estimate explains the frame better.
+    Where the inverse model is fooled instead, the prediction at the track explains the frame
+    better and the robust track goes on, while a Gaussian one restarts (and again, each
+    time the image pulls it back)."""
+    from perceptcore import PerceptModel, Tracker
+    from perceptcore.tracking.tracker import ROBUST_LOST
+
+    camera = BlobCamera()
+    truth = torch.stack([torch.linspace(-0.3, 0.3, 16), torch.full((16,), 0.1)], 1)
+    frames = (camera.render(truth).permute(0, 2, 3, 1) * 255).round().byte().numpy()
+    push = torch.zeros(2)
+
+    class Oracle:  # an inverse model that reads the state of the frame it is shown, pushed
+        dof, image_size, config = 2, 16, SimpleNamespace(variance=False)
+
+        def predict(self, images):
+            return (truth[tracker.frames] + push)[None]
+
+    noise = PixelNoise(torch.zeros(768, 0, dtype=torch.float64), torch.zeros(0, dtype=torch.float64), 1e-3)
+    model = PerceptModel(
+        ["x", "y"],
+        16,
+        [-1.4, -1.4],
+        [1.4, 1.4],
+        forward=camera,
+        forward_config={},
+        pixel_noise=noise,
+        inverse=Oracle(),
+        inverse_config={},
+        inverse_covariance=0.02**2 * torch.eye(2),
+        gamma=1e-4,
+    )
+
+    def tracked(robust, knock, fooled):
+        nonlocal tracker
+        tracker = Tracker(model, method="ekf", robust=robust, gate_frames=2)
+        push.zero_()
+        for frame in frames[:4]:
+            tracker.update(frame)
+        tracker.filter.restart(tracker.filter.x + torch.tensor(knock, dtype=torch.float64), tracker.filter.P)
+        push.add_(torch.tensor(fooled))
+        weights = []
+        for frame in frames[4:]:
+            tracker.update(frame)
+            weights.append(float(tracker.weights.mean()) if robust else 1.0)
+        return tracker.reinitialisations, min(weights[:2])
+
+    tracker = None
+    restarts, weight = tracked(30.0, [1.0, 0.0], [0.0, 0.0])
+    assert restarts == [5] and weight > ROBUST_LOST, (restarts, weight)
+    assert tracked(30.0, [0.0, 0.0], [0.8, 0.0])[0] == [], "the image sides with the track"
+    assert tracked(None, [0.0, 0.0], [0.8, 0.0])[0][:1] == [5], "the Gaussian EKF restarts from the fooled estimate"

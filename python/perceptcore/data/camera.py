@@ -163,13 +163,23 @@ def _zoom(renderer, eye, target, fov, hull, states) -> tuple[np.ndarray, np.ndar
     return target + (eye - target) / zoom, target
 
 
+def _sphere_directions(count: int) -> np.ndarray:
+    """[count, 3] unit vectors spread evenly over the sphere (a Fibonacci lattice)."""
+    fib = np.arange(count) + 0.5
+    polar, turn = np.arccos(1 - 2 * fib / count), math.pi * (1 + 5**0.5) * fib
+    return np.stack([np.cos(turn) * np.sin(polar), np.sin(turn) * np.sin(polar), np.cos(polar)], axis=1)
+
+
 def _extreme_points(renderer, shape: dict, states: np.ndarray) -> np.ndarray:
     """[H, 3]: of the robot's surface points (``shape``: link -> points in the link's frame)
     carried by forward kinematics into every state, those furthest out along 1000 directions,
     which bound the robot's projection from any side."""
-    fib = np.arange(1000) + 0.5
-    polar, turn = np.arccos(1 - 2 * fib / 1000), math.pi * (1 + 5**0.5) * fib
-    directions = np.stack([np.cos(turn) * np.sin(polar), np.sin(turn) * np.sin(polar), np.cos(polar)], axis=1)
+    directions = _sphere_directions(1000)
+    # A rigid motion keeps a link's outermost points outermost, so the few points furthest out
+    # along a denser set of directions in the link's own frame stand in for all of its points
+    # (any point they miss lies within a hair of their hull) in the search over every state.
+    dense = _sphere_directions(4000)
+    shape = {link: points[np.unique((dense @ points.T).argmax(1))] for link, points in shape.items()}
     kept = np.zeros((0, 3))
     for batch in np.array_split(states, max(1, len(states) // 64)):
         world = [kept]

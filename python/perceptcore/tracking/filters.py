@@ -108,6 +108,15 @@ def pixel_weights(residual: Tensor, variance: Tensor, dof: float) -> Tensor:
     return ((dof + 3) / (dof + e)).clamp(max=1.0)
 
 
+def student_t_cost(residual: Tensor, variance: Tensor, dof: float) -> Tensor:
+    """The negative log-likelihood, up to a constant, of image residuals [..., m] under the
+    Student-t of :func:`pixel_weights`: per pixel (dof + 3) / 2 log(1 + e / dof), summed [...]. A
+    pixel the prediction cannot explain costs little more than one it nearly explains, so the
+    cost compares states by what of the image they explain, not by the worst pixels."""
+    e = (residual.square() / variance).unflatten(-1, (3, -1)).sum(-2)
+    return ((dof + 3) / 2 * torch.log1p(e / dof)).sum(-1)
+
+
 def kept_information(J: Tensor, variance: Tensor, weights: Tensor) -> Tensor:
     """Per joint [n], the share of the image's information about it that the pixel weights
     [H * W] keep: (J^T W V^-1 J)_jj / (J^T V^-1 J)_jj for the Jacobian J [m, n] and each
@@ -280,6 +289,21 @@ class ForwardEKF(_Dynamics):
                     f"{list(low.shape)} and {list(high.shape)}"
                 )
             self.bounds = (low, high)
+
+    def image_cost(self, image: Tensor | np.ndarray, states: Tensor) -> Tensor:
+        """[K]: the Student-t cost (:func:`student_t_cost`) of ``image`` under the forward
+        model's prediction at each of ``states`` [K, n]; lower explains more of it. Robust
+        filters only (the cost needs their degrees of freedom)."""
+        if self.robust is None:
+            raise ValueError("image_cost needs a robust filter (robust degrees of freedom)")
+        z = gaussian_blur(as_image(image, self.model.image_size), self.blur).reshape(-1).double()
+        reference = next(iter(self.model.buffers()))  # the model's device and dtype
+        with torch.no_grad():
+            g = torch.stack(
+                [self.model.measurement_function(v)(v) for v in states.to(reference.device, reference.dtype)]
+            )
+        g = gaussian_blur(g, self.blur).flatten(1).cpu().double()
+        return student_t_cost(z - g, self.variance, self.robust)
 
     def update(self, image: Tensor | np.ndarray) -> None:
         z = gaussian_blur(as_image(image, self.model.image_size), self.blur).reshape(-1).double()

@@ -16,7 +16,10 @@ Losing the robot: each frame, the inverse model's estimate is tested against the
 prediction, by its normalised innovation squared (NIS) under P + R_inverse, which is chi-square
 with n degrees of freedom while both are right. Above the bound of ``gate_probability`` for
 ``gate_frames`` frames in a row (or a state that is no longer finite), the filter restarts from
-the inverse model's estimate; :attr:`Tracker.reinitialisations` lists where.
+the inverse model's estimate; :attr:`Tracker.reinitialisations` lists where. A robust tracker
+asks the image first: it restarts only where the forward model's prediction at the inverse
+estimate explains the frame better than its prediction at the track: a distractor that fooled
+the CNN leaves the track going, a track that lost a joint while a distractor hid it restarts.
 
 Time: the transition extrapolates the last step's velocity over the next interval, so with
 frame times the step is scaled by the ratio of the two intervals (1 for even spacing, or when
@@ -204,12 +207,18 @@ class Tracker:
         nis = self.filter.state_nis(z, R)
         return R * max(1.0, (ROBUST_INVERSE_DOF + nis) / (ROBUST_INVERSE_DOF + self.model.dof))
 
-    def _explained(self) -> bool:
-        """Whether a robust track's last image bears it out (its pixels weighed more than
-        ROBUST_LOST on average): then a run of inverse estimates outside the gate does not
-        restart it, since a distractor fools the inverse CNN first."""
+    def _explained(self, image: np.ndarray, z: torch.Tensor) -> bool:
+        """Whether a robust track still explains the image better than the inverse estimate z
+        that left its gate: its last update's pixels weighed more than ROBUST_LOST on average,
+        and the forward model's prediction at the track's state costs no more on ``image``
+        (:meth:`ForwardEKF.image_cost`) than its prediction at z. Then a distractor fooled the
+        CNN and the track goes on; otherwise the track is lost, if only on the joints a
+        distractor hid, and restarts from z."""
         weights = self.filter.weights if self.robust is not None else None
-        return weights is not None and float(weights.mean()) > ROBUST_LOST
+        if weights is None or float(weights.mean()) <= ROBUST_LOST:
+            return False
+        track, inverse = self.filter.image_cost(image, torch.stack([self.filter.x, z.double()]))
+        return bool(track <= inverse)
 
     def _step_ratio(self, t: float) -> float:
         if len(self._times) < 2:
@@ -245,7 +254,7 @@ class Tracker:
                 ekf.predict()
                 self.nis = ekf.state_nis(z, R) if bool(torch.isfinite(ekf.x).all()) else math.inf
                 self._misses = self._misses + 1 if not self.nis <= self.gate_bound else 0
-                if self._misses >= self.gate_frames and not self._explained():
+                if self._misses >= self.gate_frames and not self._explained(image, z):
                     self._start(z, R)
                     reinitialised = True
                 elif self.method == "hybrid" and self.robust is None:
