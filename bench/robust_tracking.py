@@ -12,10 +12,12 @@ inverse CNN, the EKF and the hybrid, the last two also with ``robust`` (``--dof`
 that of ``track --robust``; ``--inverse-power``, the robust hybrid's
 ``tracking.tracker.ROBUST_INVERSE_POWER``). Reported per joint: RMSE in degrees over the whole
 trajectory and over the occluded frames alone, the share of joint estimates within 2 std of the
-truth (about 0.95 where the std is honest), and frames/s. The anchor for the robust update's cost is the
+truth (about 0.95 where the std is honest), how often the track restarted from the inverse CNN,
+and frames/s. The anchor for the robust update's cost is the
 same method without it on the clean footage.
 
-    python bench/robust_tracking.py --model robot.pcm --data test.h5 [--busy busy.h5 | --cover 0.3]
+    python bench/robust_tracking.py --model robot.pcm --data test.h5 [--busy busy.h5 | --cover 0.3] \
+        [--methods "ekf robust,hybrid robust"]
 """
 
 from __future__ import annotations
@@ -59,12 +61,12 @@ def occlude(images: np.ndarray, masks: np.ndarray, cover: float, rng: np.random.
 
 
 def track(model, method, robust, frames, times):
-    """(estimates [T, n], their std [T, n], frames/s)."""
+    """(estimates [T, n], their std [T, n], frames/s, the frames where the track restarted)."""
     tracker = perceptcore.Tracker(model, method, robust=robust)
     started = time.perf_counter()
     out = [tracker.update(f, t) for f, t in zip(frames, times)]
     fps = len(frames) / (time.perf_counter() - started)
-    return np.stack([e.x for e in out]), np.stack([e.std for e in out]), fps
+    return np.stack([e.x for e in out]), np.stack([e.std for e in out]), fps, tracker.reinitialisations
 
 
 def main() -> None:
@@ -81,9 +83,17 @@ def main() -> None:
         default=tracking.ROBUST_INVERSE_POWER,
         help="the robust hybrid widens joint j's inverse noise by kept_j ** -this",
     )
+    p.add_argument(
+        "--methods",
+        default=",".join(METHODS),
+        help=f"which of {', '.join(repr(m) for m in METHODS)} to run, comma-separated",
+    )
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--json", help="also write the figures here")
     args = p.parse_args()
+    methods = [m.strip() for m in args.methods.split(",")]
+    if unknown := [m for m in methods if m not in METHODS]:
+        p.error(f"unknown methods {unknown}; choose from {METHODS}")
     tracking.ROBUST_INVERSE_POWER = args.inverse_power
     model = perceptcore.load(args.model)
     store = data.open(args.data)
@@ -114,11 +124,14 @@ def main() -> None:
                 f"{share:.0%} on average there, {fraction.max():.0%} at most"
             )
         shares.append(share)
-        for name in METHODS:
+        for name in methods:
             method, robust = name.split()[0], args.dof if name.endswith("robust") else None
             for footage, frames in (("clean", images), ("distractor", occluded_frames)):
-                estimates, std, fps = track(model, method, robust, frames, times)
-                row = rows.setdefault(f"{name}|{footage}", {"errors": [], "occluded": [], "within": [], "fps": []})
+                estimates, std, fps, restarts = track(model, method, robust, frames, times)
+                row = rows.setdefault(
+                    f"{name}|{footage}", {"errors": [], "occluded": [], "within": [], "fps": [], "restarts": 0}
+                )
+                row["restarts"] += len(restarts)
                 row["errors"].append(estimates - truth)
                 row["within"].append(np.abs(estimates - truth) <= 2 * std)
                 row["occluded"].append((estimates - truth)[occluded] if footage == "distractor" else estimates[:0])
@@ -127,8 +140,10 @@ def main() -> None:
     what = f"{args.busy}'s distractors" if busy is not None else "a box"
     print(f"{args.model} on {args.data}: {what} over {100 * np.mean(shares):.0f}% of the robot's pixels on the")
     print(f"occluded frames; {cpu_name()}\n")
-    print("| method | footage | RMSE per joint (deg) | RMSE, occluded frames (deg) | within 2 std | frames/s |")
-    print("|---|---|---|---|---:|---:|")
+    print(
+        "| method | footage | RMSE per joint (deg) | RMSE, occluded frames (deg) | within 2 std | restarts | frames/s |"
+    )
+    print("|---|---|---|---|---:|---:|---:|")
     results = {}
     for key, row in rows.items():
         method, footage = key.split("|")
@@ -139,11 +154,12 @@ def main() -> None:
         within = float(np.concatenate(row["within"]).mean())
         hidden_text = ", ".join(f"{v:.2f}" for v in hidden) if hidden is not None else ""
         rmse_text = ", ".join(f"{v:.2f}" for v in rmse)
-        print(f"| {method} | {footage} | {rmse_text} | {hidden_text} | {within:.2f} | {fps:.0f} |")
+        print(f"| {method} | {footage} | {rmse_text} | {hidden_text} | {within:.2f} | {row['restarts']} | {fps:.0f} |")
         results[key] = {
             "rmse_deg": rmse.tolist(),
             "occluded_rmse_deg": None if hidden is None else hidden.tolist(),
             "within_2_std": within,
+            "restarts": row["restarts"],
         }
     if args.json:
         with open(args.json, "w") as f:

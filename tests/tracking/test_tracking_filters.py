@@ -500,3 +500,29 @@ def test_a_robust_tracker_restarts_only_where_the_image_sides_with_the_inverse_e
     assert restarts == [5] and weight > ROBUST_LOST, (restarts, weight)
     assert tracked(30.0, [0.0, 0.0], [0.8, 0.0])[0] == [], "the image sides with the track"
     assert tracked(None, [0.0, 0.0], [0.8, 0.0])[0][:1] == [5], "the Gaussian EKF restarts from the fooled estimate"
+
+
+def test_a_coasting_robust_filter_extrapolates_each_joints_step_by_the_image_information_it_kept():
+    """With coast_hidden, the transition on the stacked state (x_t, x_{t-1}) with A = diag(1 +
+    kept), B = diag(-kept): a joint the image still shows keeps its velocity, one it hides keeps
+    a quarter; without, every joint keeps all of it."""
+    camera = BlobCamera()
+    noise = PixelNoise(torch.zeros(768, 0, dtype=torch.float64), torch.zeros(0, dtype=torch.float64), 1e-3)
+    ekf = ForwardEKF(camera, noise, torch.zeros(2), 0.01 * torch.eye(2), robust=30.0, gamma=1e-2, coast_hidden=True)
+    ekf.predict()  # at rest, x_{t-1} moves with x_t; after a transition the update takes a step
+    ekf.update(camera.render(torch.tensor([0.2, -0.1]))[0])
+    assert ekf.kept is not None and float((ekf.x - ekf.x_prev).abs().min()) > 0.01, ekf.x - ekf.x_prev
+    kept = torch.tensor([1.0, 0.25], dtype=torch.float64)
+    ekf.kept = kept
+    A, B = torch.diag(1 + kept), torch.diag(-kept)
+    T = torch.cat([torch.cat([A, B], 1), torch.cat([torch.eye(2), torch.zeros(2, 2)], 1)]).double()
+    joint = torch.cat([torch.cat([ekf.P, ekf.C], 1), torch.cat([ekf.C.T, ekf.P_prev], 1)])
+    mean, cov = T @ torch.cat([ekf.x, ekf.x_prev]), T @ joint @ T.T
+    ekf.predict()
+    torch.testing.assert_close(ekf.x, mean[:2])
+    torch.testing.assert_close(ekf.P, cov[:2, :2] + 1e-2 * torch.eye(2, dtype=torch.float64))
+    torch.testing.assert_close(ekf.C, cov[:2, 2:])
+    ekf.coast_hidden, step = False, ekf.x - ekf.x_prev
+    x = ekf.x.clone()
+    ekf.predict()
+    torch.testing.assert_close(ekf.x, x + step)

@@ -29,7 +29,10 @@ state, so the covariance follows the transition exactly, velocity included: each
 :math:`x_t` also corrects :math:`x_{t-1}` through their cross-covariance (the Kalman filter on the
 stacked state :math:`(x_t, x_{t-1})`). Without that, a filter that takes :math:`P + Q` as the
 prediction's covariance is too sure of the velocity it extrapolates, and with an honest pixel
-noise it turns each image's correction into velocity and runs away.
+noise it turns each image's correction into velocity and runs away. With ``coast_hidden`` a
+robust filter extrapolates each joint's step scaled by the share of its image information the
+last update kept (:meth:`ForwardEKF.velocity_share`), so a joint hidden from the image coasts
+to rest.
 """
 
 from __future__ import annotations
@@ -192,10 +195,17 @@ class _Dynamics:
         self.x, self.P = x.clone(), P.clone()
         self.x_prev, self.P_prev, self.C = x.clone(), P.clone(), P.clone()
 
+    def velocity_share(self) -> Tensor:
+        """[n]: the share of each joint's last step that the transition extrapolates (1: constant
+        velocity)."""
+        return torch.ones_like(self.x)
+
     def predict(self) -> None:
-        a, b = 1 + self.dt, -self.dt  # x_{t+1} = a x_t + b x_{t-1}
+        rho = self.velocity_share()
+        a, b = 1 + self.dt * rho, -self.dt * rho  # x_{t+1} = a x_t + b x_{t-1}, per joint
         x = a * self.x + b * self.x_prev
-        P = a * a * self.P + b * b * self.P_prev + a * b * (self.C + self.C.T) + self.Q
+        a, b = a[:, None], b[:, None]  # A M B = (a b^T) * M for the diagonal A, B
+        P = a * self.P * a.T + b * self.P_prev * b.T + a * self.C * b.T + b * self.C.T * a.T + self.Q
         C = a * self.P + b * self.C.T  # Cov(x_{t+1}, x_t)
         self.x_prev, self.P_prev = self.x, self.P
         self.x, self.P, self.C = x, 0.5 * (P + P.T), C
@@ -247,6 +257,10 @@ class ForwardEKF(_Dynamics):
             Student-t that weighs each pixel (:func:`pixel_weights`).
         outlier_noise: the pixel noise whose diagonal judges each pixel for ``robust`` (default
             ``noise``; a calibrated noise should pass the fit it was scaled from).
+        coast_hidden: with ``robust``, the transition extrapolates each joint's last step by the
+            share of its image information the last update kept (:meth:`velocity_share`), for a
+            filter that a second measurement of the state anchors (the hybrid): without one the
+            slower extrapolation lags the robot.
     """
 
     def __init__(
@@ -263,6 +277,7 @@ class ForwardEKF(_Dynamics):
         bounds: tuple | None = None,
         robust: float | None = None,
         outlier_noise: PixelNoise | None = None,
+        coast_hidden: bool = False,
     ) -> None:
         super().__init__(x0, P0, dt, gamma)
         if iterations < 1:
@@ -277,6 +292,7 @@ class ForwardEKF(_Dynamics):
             raise ValueError(f"the pixel noise is for {noise.U.shape[0]} values, the model's images have {m}")
         self.model, self.noise = model, noise.to(torch.float64)
         self.robust, self.weights, self.kept = robust, None, None
+        self.coast_hidden = coast_hidden
         judge = (outlier_noise or noise).to(torch.float64)
         self.variance = judge.U.square() @ judge.s + judge.sigma2  # its diagonal [m]
         self.linearize_seconds = 0.0  # time in the forward model and its Jacobian, for profiles
@@ -289,6 +305,14 @@ class ForwardEKF(_Dynamics):
                     f"{list(low.shape)} and {list(high.shape)}"
                 )
             self.bounds = (low, high)
+
+    def velocity_share(self) -> Tensor:
+        """With ``coast_hidden``, each joint's share of its image information the last robust
+        update kept: a joint a distractor hides keeps little of its velocity, where constant
+        velocity would carry a step the image no longer checks onwards frame after frame."""
+        if not self.coast_hidden or self.kept is None:
+            return super().velocity_share()
+        return self.kept.to(self.x.dtype).clamp(0.0, 1.0)
 
     def image_cost(self, image: Tensor | np.ndarray, states: Tensor) -> Tensor:
         """[K]: the Student-t cost (:func:`student_t_cost`) of ``image`` under the forward

@@ -189,6 +189,7 @@ class Tracker:
                 bounds=self.model.bounds,
                 robust=self.robust,
                 outlier_noise=self._fitted_noise(),
+                coast_hidden=self.method == "hybrid",
             )
         else:
             self.filter.restart(z.double(), R)
