@@ -312,7 +312,11 @@ class ForwardEKF(_Dynamics):
         velocity would carry a step the image no longer checks onwards frame after frame."""
         if not self.coast_hidden or self.kept is None:
             return super().velocity_share()
-        return self.kept.to(self.x.dtype).clamp(0.0, 1.0)
+        return self.kept
+
+    def _observed(self, image: Tensor | np.ndarray) -> Tensor:
+        """A frame as the update compares it: blurred like the prediction, flat [m], float64."""
+        return gaussian_blur(as_image(image, self.model.image_size), self.blur).reshape(-1).double()
 
     def image_cost(self, image: Tensor | np.ndarray, states: Tensor) -> Tensor:
         """[K]: the Student-t cost (:func:`student_t_cost`) of ``image`` under the forward
@@ -320,7 +324,7 @@ class ForwardEKF(_Dynamics):
         filters only (the cost needs their degrees of freedom)."""
         if self.robust is None:
             raise ValueError("image_cost needs a robust filter (robust degrees of freedom)")
-        z = gaussian_blur(as_image(image, self.model.image_size), self.blur).reshape(-1).double()
+        z = self._observed(image)
         reference = next(iter(self.model.buffers()))  # the model's device and dtype
         with torch.no_grad():
             g = torch.stack(
@@ -330,7 +334,7 @@ class ForwardEKF(_Dynamics):
         return student_t_cost(z - g, self.variance, self.robust)
 
     def update(self, image: Tensor | np.ndarray) -> None:
-        z = gaussian_blur(as_image(image, self.model.image_size), self.blur).reshape(-1).double()
+        z = self._observed(image)
         prior, P = self.x, self.P
         estimate, posterior = prior, P
         for i in range(self.iterations):
