@@ -10,7 +10,7 @@ each trajectory, sized to cover ``--cover`` of the robot's pixels on average (on
 method tracks the clean and the occluded frames through :class:`perceptcore.Tracker`: the
 inverse CNN, the EKF and the hybrid, the last two also with ``robust`` (``--dof``, by default
 that of ``track --robust``; ``--inverse-power``, the robust hybrid's
-``tracking.tracker.ROBUST_INVERSE_POWER``). Reported per joint: RMSE in degrees over the whole
+``tracking.filters.ROBUST_INVERSE_POWER``). Reported per joint: RMSE in degrees over the whole
 trajectory and over the occluded frames alone, the share of joint estimates within 2 std of the
 truth (about 0.95 where the std is honest), how often the track restarted from the inverse CNN,
 and frames/s. The anchor for the robust update's cost is the
@@ -32,7 +32,7 @@ import perceptcore
 from perceptcore import data
 from perceptcore.experiments.track import ROBUST_DOF
 from perceptcore.experiments.training import cpu_name
-from perceptcore.tracking import tracker as tracking
+from perceptcore.tracking import filters
 
 METHODS = ["inverse", "ekf", "ekf robust", "hybrid", "hybrid robust"]
 
@@ -80,7 +80,7 @@ def main() -> None:
     p.add_argument(
         "--inverse-power",
         type=float,
-        default=tracking.ROBUST_INVERSE_POWER,
+        default=filters.ROBUST_INVERSE_POWER,
         help="the robust hybrid widens joint j's inverse noise by kept_j ** -this",
     )
     p.add_argument(
@@ -94,7 +94,7 @@ def main() -> None:
     methods = [m.strip() for m in args.methods.split(",")]
     if unknown := [m for m in methods if m not in METHODS]:
         p.error(f"unknown methods {unknown}; choose from {METHODS}")
-    tracking.ROBUST_INVERSE_POWER = args.inverse_power
+    filters.ROBUST_INVERSE_POWER = args.inverse_power
     model = perceptcore.load(args.model)
     store = data.open(args.data)
     busy = data.open(args.busy) if args.busy else None

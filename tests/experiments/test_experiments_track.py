@@ -506,14 +506,14 @@ def test_a_robust_hybrid_takes_less_from_the_inverse_cnn_where_a_box_hides_the_r
     the image update keeps less than all of some joint's image information, and widening the
     inverse noise by that share (``ROBUST_INVERSE_POWER``) leaves the pushed estimate less pull
     than the Student-t on its NIS alone."""
-    from perceptcore.tracking import tracker as tracking
+    from perceptcore.tracking import filters
 
     boxed = unseen["frames"][6].copy()
     boxed[120:360, 200:440] = (230, 40, 200)
     pulls, kept = {}, None
-    for power in (0.0, tracking.ROBUST_INVERSE_POWER):
-        monkeypatch.setattr(tracking, "ROBUST_INVERSE_POWER", power)
+    for power in (0.0, filters.ROBUST_INVERSE_POWER):
+        monkeypatch.setattr(filters, "ROBUST_INVERSE_POWER", power)
         pulls[power], _, tracker = _pull_of_a_pushed_estimate(model_file, unseen, ROBUST_DOF, 4, boxed)
         kept = tracker.filter.kept
     assert kept.shape == (4,) and float(kept.min()) < 0.9 and float(kept.max()) <= 1.0, kept
-    assert 0 < pulls[tracking.ROBUST_INVERSE_POWER] < 0.8 * pulls[0.0], pulls
+    assert 0 < pulls[filters.ROBUST_INVERSE_POWER] < 0.8 * pulls[0.0], pulls

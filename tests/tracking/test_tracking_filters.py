@@ -526,3 +526,36 @@ def test_a_coasting_robust_filter_extrapolates_each_joints_step_by_the_image_inf
     x = ekf.x.clone()
     ekf.predict()
     torch.testing.assert_close(ekf.x, x + step)
+
+
+def test_a_robust_hybrid_tracker_takes_the_inverse_estimate_after_the_image_and_little_of_a_far_one():
+    """The blob camera's clean frames of a resting state, with an inverse model pushed 0.3 off on
+    joint 1 from frame 3: the Gaussian hybrid follows the push by its fixed gain, the robust one
+    judges the estimate against the image's posterior and takes little of it; it coasts."""
+    camera, truth = BlobCamera(), torch.tensor([0.1, -0.1], dtype=torch.float64)
+    frame = camera.render(truth)[0].float()
+    noise = PixelNoise(torch.zeros(768, 0, dtype=torch.float64), torch.zeros(0, dtype=torch.float64), 1e-2)
+    push = torch.zeros(2, dtype=torch.float64)
+
+    class Pushed:  # reads the true state, pushed
+        dof, image_size = 2, 16
+
+        def predict(self, images):
+            return (truth + push)[None]
+
+    errors = {}
+    for robust in (None, 30.0):
+        hybrid = HybridTracker(Pushed(), camera, noise, 0.02**2 * torch.eye(2), gamma=1e-4, robust=robust)
+        assert hybrid.coast_hidden is (robust is not None)
+        push.zero_()
+        for t in range(8):
+            if t == 3:
+                push[0] = 0.3
+            if t:
+                hybrid.predict()
+            hybrid.update(frame)
+        errors[robust] = float((hybrid.x - truth).abs().max())
+    assert errors[30.0] < 0.3 * errors[None] and errors[30.0] < 0.02, errors
+    fresh = ForwardEKF(camera, noise, truth, 0.01 * torch.eye(2), robust=30.0)
+    with pytest.raises(ValueError, match="first image update"):
+        fresh.robust_state_noise(truth, 0.01 * torch.eye(2))

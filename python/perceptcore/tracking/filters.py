@@ -47,6 +47,16 @@ from torch import Tensor
 from ..ops import kalman_update
 from .noise import PixelNoise
 
+# A robust hybrid's Student-t on the inverse estimate: heavier-tailed than the pixels', since a
+# distractor moves the whole estimate at once. Chosen on validation footage over 0.25, 1, 4 and
+# 30 (docs/results.md).
+ROBUST_INVERSE_DOF = 1.0
+# And its noise on joint j over kept_j ** this, kept_j the share of that joint's image
+# information the pixel weights kept: a distractor that hides the parts moving with a joint
+# from the image hides them from the inverse CNN too, in this frame and the next, so its
+# estimate of that joint is worth less. Chosen on validation footage (docs/results.md).
+ROBUST_INVERSE_POWER = 4.0
+
 
 def as_image(image: Tensor | np.ndarray, size: int) -> Tensor:
     """One frame as float32 [3, S, S] in [0, 1], from that or from uint8 [S, S, 3]."""
@@ -314,6 +324,21 @@ class ForwardEKF(_Dynamics):
             return super().velocity_share()
         return self.kept
 
+    def robust_state_noise(self, z: Tensor, R: Tensor) -> Tensor:
+        """A robust hybrid's noise for a direct measurement z [n] of the state with noise R
+        [n, n], taken after the image: R with joint j's standard deviation over kept_j **
+        (``ROBUST_INVERSE_POWER`` / 2), so a joint the image update saw hidden takes little from
+        it; then widened as a Student-t measurement (``ROBUST_INVERSE_DOF`` degrees of freedom)
+        by its NIS against the image's posterior, (dof + NIS) / (dof + n) where that exceeds 1,
+        so an estimate far from what the image shows (a distractor fooled the CNN) pulls little."""
+        if self.kept is None:
+            raise ValueError("robust_state_noise needs a robust filter after its first image update")
+        # A share under 1% counts as 1%: a fully hidden joint still gets a finite noise.
+        scale = self.kept.double().clamp(min=0.01) ** (-ROBUST_INVERSE_POWER / 2)
+        R = R.double() * scale[:, None] * scale[None, :]
+        nis = self.state_nis(z, R)
+        return R * max(1.0, (ROBUST_INVERSE_DOF + nis) / (ROBUST_INVERSE_DOF + len(self.x)))
+
     def _observed(self, image: Tensor | np.ndarray) -> Tensor:
         """A frame as the update compares it: blurred like the prediction, flat [m], float64."""
         return gaussian_blur(as_image(image, self.model.image_size), self.blur).reshape(-1).double()
@@ -381,7 +406,10 @@ class InverseTracker:
 class HybridTracker(ForwardEKF):
     """The inverse model's estimate, with its fitted error covariance ``inverse_noise`` [n, n],
     is the prior of the first frame and a direct measurement of the state in every later frame
-    (a linear Kalman update); the image then updates the state through the forward model."""
+    (a linear Kalman update); the image then updates the state through the forward model. With
+    ``robust`` the image comes first and the estimate after it, its noise widened where the image
+    update saw the joints hidden or the estimate far off (:meth:`ForwardEKF.robust_state_noise`),
+    and each hidden joint coasts (``coast_hidden``)."""
 
     def __init__(
         self,
@@ -416,6 +444,7 @@ class HybridTracker(ForwardEKF):
             bounds=bounds,
             robust=robust,
             outlier_noise=outlier_noise,
+            coast_hidden=robust is not None,
         )
         self.inverse = inverse
         self.R_inverse = torch.as_tensor(inverse_noise, dtype=torch.float64)
@@ -429,6 +458,10 @@ class HybridTracker(ForwardEKF):
         if not self.started:
             self.restart(z, self.R_inverse)
             self.started = True
-        else:
+            super().update(frame)
+        elif self.robust is None:
             self.measure_state(z, self.R_inverse)
-        super().update(frame)
+            super().update(frame)
+        else:
+            super().update(frame)  # first, so the estimate is judged against what the image shows
+            self.measure_state(z, self.robust_state_noise(z, self.R_inverse))

@@ -49,15 +49,6 @@ MAX_STEP_RATIO = 4.0  # the transition's interval ratio is clamped to [0, this] 
 # validation footage (docs/results.md, the hybrid's process noise); the EKF alone did best with
 # the least process noise, and keeps the model file's.
 HYBRID_GAMMA = 1e-3
-# A robust hybrid's Student-t on the inverse estimate: heavier-tailed than the pixels' (the
-# tracker's ``robust``), since a distractor moves the whole estimate at once. Chosen on
-# validation footage over 0.25, 1, 4 and 30 (docs/results.md).
-ROBUST_INVERSE_DOF = 1.0
-# And its noise on joint j over kept_j ** this, kept_j the share of that joint's image
-# information the pixel weights kept: a distractor that hides the parts moving with a joint
-# from the image hides them from the inverse CNN too, in this frame and the next, so its
-# estimate of that joint is worth less. Chosen on validation footage (docs/results.md).
-ROBUST_INVERSE_POWER = 4.0
 
 
 def chi2_quantile(dof: int, probability: float) -> float:
@@ -195,19 +186,6 @@ class Tracker:
             self.filter.restart(z.double(), R)
         self._misses = 0
 
-    def _robust_inverse_noise(self, z: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
-        """A robust hybrid's inverse measurement noise: R with joint j's standard deviation over
-        kept_j ** (``ROBUST_INVERSE_POWER`` / 2), kept_j the share of that joint's image information
-        the image update kept, so a joint the update saw hidden takes little from the CNN; then
-        widened as a Student-t measurement (``ROBUST_INVERSE_DOF`` degrees of freedom) by its NIS
-        against the image's posterior, (dof + NIS) / (dof + n) where that exceeds 1, so an
-        estimate far from what the image shows (a distractor fooled the CNN) pulls little."""
-        # A share under 1% counts as 1%: a fully hidden joint still gets a finite noise.
-        scale = self.filter.kept.double().clamp(min=0.01) ** (-ROBUST_INVERSE_POWER / 2)
-        R = R * scale[:, None] * scale[None, :]
-        nis = self.filter.state_nis(z, R)
-        return R * max(1.0, (ROBUST_INVERSE_DOF + nis) / (ROBUST_INVERSE_DOF + self.model.dof))
-
     def _explained(self, image: np.ndarray, z: torch.Tensor) -> bool:
         """Whether a robust track still explains the image better than the inverse estimate z
         that left its gate: its last update's pixels weighed more than ROBUST_LOST on average,
@@ -269,7 +247,7 @@ class Tracker:
                 reinitialised = True
             elif self.method == "hybrid" and self.robust is not None and not (started_here or reinitialised):
                 # After the image, so the inverse estimate is judged against what the image shows.
-                ekf.measure_state(z, self._robust_inverse_noise(z, R))
+                ekf.measure_state(z, ekf.robust_state_noise(z, R))
             x, P = ekf.x, ekf.P
         self.seconds["forward"] += forward_seconds
         self.seconds["filter"] += _time.perf_counter() - started - forward_seconds
