@@ -455,13 +455,11 @@ class HybridTracker(ForwardEKF):
     def update(self, image: Tensor | np.ndarray) -> None:
         frame = as_image(image, self.model.image_size)
         z = self.inverse.predict(frame.unsqueeze(0))[0].double()
-        if not self.started:
+        first, self.started = not self.started, True
+        if first:
             self.restart(z, self.R_inverse)
-            self.started = True
-            super().update(frame)
         elif self.robust is None:
             self.measure_state(z, self.R_inverse)
-            super().update(frame)
-        else:
-            super().update(frame)  # first, so the estimate is judged against what the image shows
+        super().update(frame)
+        if not first and self.robust is not None:  # after the image, so it judges the estimate
             self.measure_state(z, self.robust_state_noise(z, self.R_inverse))
