@@ -134,11 +134,11 @@ CASES = [
     ),
     (
         ["data", "import-video", "{text}", "--csv", "{d}/nan.csv", "--joints", "a", "--size", "0", "-o", "{o}/v.h5"],
-        r"--size must be in \[8, 1024\]",
+        r"--size must have sides in \[8, 1024\], got 0x0",
     ),
     (
         ["data", "import-video", "{text}", "--csv", "{d}/nan.csv", "--joints", "a", "--fps", "-1", "-o", "{o}/v.h5"],
-        "--max-gap and --fps > 0",
+        "--max-gap and --fps must be > 0",
     ),
     (
         [
@@ -188,7 +188,7 @@ CASES = [
             "-o",
             "{o}/b.h5",
         ],
-        "--max-gap > 0",
+        "--max-gap must be > 0",
     ),
     # train forward
     (

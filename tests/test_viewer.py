@@ -107,7 +107,7 @@ def test_model_page_has_a_slider_per_joint_and_each_moves_the_prediction(chromiu
         assert chromium.find_element(By.ID, f"value-{j}").text != shown
         wait_for(lambda before=before: prediction.screenshot_as_png != before, f"joint {j + 1} to change the picture")
     assert float(chromium.find_element(By.ID, "server-ms").text) > 0
-    assert chromium.find_element(By.ID, "size").text == "32"
+    assert chromium.find_element(By.ID, "size").text == "32px"
     assert len(chromium.find_elements(By.CSS_SELECTOR, "#references .reference")) == 2, "k = 2 references shown"
     assert chromium.find_element(By.ID, "occlusion-figure").is_displayed()
 

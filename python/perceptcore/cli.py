@@ -25,10 +25,12 @@ from .data.lerobot import LeRobotSettings
 from .data.sim import GenerateSettings
 from .data.splits import DEFAULT_SPLITS
 from .experiments.track import TrackSettings
-from .settings import add_arguments, from_args, names
+from .settings import add_arguments, from_args, image_size, names, size_text
 
 USER_ERRORS = (ValueError, TypeError, OSError)
 DEBUG_VARIABLE = "PERCEPTCORE_DEBUG"
+SIZE_HELP = "a side (a square) or width x height, e.g. 80x60; frames are cut to its aspect ratio (default 64)"
+OFFSET_HELP = "seconds by which the frames lag the joint log (perceptcore align estimates it; default 0)"
 
 
 def _add_data(commands: argparse._SubParsersAction) -> None:
@@ -44,7 +46,8 @@ def _add_data(commands: argparse._SubParsersAction) -> None:
     r.add_argument("--image-topic", required=True)
     r.add_argument("--joint-topic", required=True)
     r.add_argument("--joints", type=names, required=True, help="joint names, comma separated")
-    r.add_argument("--size", type=int, default=64)
+    r.add_argument("--size", type=image_size, default=(64, 64), help=SIZE_HELP, metavar="SIZE")
+    r.add_argument("--time-offset", type=float, default=0.0, metavar="SECONDS", help=OFFSET_HELP)
     r.add_argument("--max-gap", type=float, default=0.1, help="seconds (default 0.1)")
     r.add_argument("--robot", default="unknown", help="robot name stored in the file")
     r.add_argument("--splits", default=DEFAULT_SPLITS)
@@ -58,7 +61,8 @@ def _add_data(commands: argparse._SubParsersAction) -> None:
     v.add_argument("--time-column", default="time")
     v.add_argument("--video-start", type=float, default=0.0, help="time of the first frame on the CSV's clock")
     v.add_argument("--fps", type=float, default=None, help="frame rate, if the file does not say")
-    v.add_argument("--size", type=int, default=64)
+    v.add_argument("--size", type=image_size, default=(64, 64), help=SIZE_HELP, metavar="SIZE")
+    v.add_argument("--time-offset", type=float, default=0.0, metavar="SECONDS", help=OFFSET_HELP)
     v.add_argument("--max-gap", type=float, default=0.1)
     v.add_argument("--robot", default="unknown")
     v.add_argument("--splits", default=DEFAULT_SPLITS)
@@ -82,10 +86,9 @@ def _add_data(commands: argparse._SubParsersAction) -> None:
 
 
 def _print_info(summary: dict) -> None:
-    H, W = summary["image_size"]
     print(
         f"{summary['path']}: {summary['frames']} frames, {summary['trajectories']} trajectories, "
-        f"{H}x{W}, robot {summary['robot']}, fps {summary['fps']:g}, schema {summary['schema_version']}"
+        f"{size_text(summary['image_size'])}, robot {summary['robot']}, fps {summary['fps']:g}, schema {summary['schema_version']}"
     )
     if summary["optional"]:
         print(f"  also: {', '.join(summary['optional'])}")
@@ -131,6 +134,7 @@ def _run_data(args: argparse.Namespace) -> None:
             joints=args.joints,
             size=args.size,
             max_gap=args.max_gap,
+            time_offset=args.time_offset,
             splits=args.splits,
             seed=args.seed,
             robot=args.robot,
@@ -147,6 +151,7 @@ def _run_data(args: argparse.Namespace) -> None:
             size=args.size,
             time_column=args.time_column,
             video_start=args.video_start,
+            time_offset=args.time_offset,
             fps=args.fps,
             max_gap=args.max_gap,
             splits=args.splits,
@@ -364,6 +369,25 @@ def _run_track(args: argparse.Namespace) -> None:
         f"wrote {args.output}/estimates.csv, summary.json, tracking.png"
         f"{', truth.csv' if summary['truth'] else ''}{', overlay.mp4' if summary['overlay'] == 'overlay.mp4' else ''}"
     )
+
+
+def _add_align(commands: argparse._SubParsersAction) -> None:
+    from .experiments.align import AlignSettings
+
+    a = commands.add_parser(
+        "align", help="the time offset between a store's frames and its joint log, estimated from the images"
+    )
+    a.add_argument("model", metavar="MODEL", help="a model file (perceptcore export) trained on the store")
+    add_arguments(a, AlignSettings)
+    a.add_argument("-o", "--output", metavar="OUT_DIR", help="also write align.json, align.md and align.png here")
+
+
+def _run_align(args: argparse.Namespace) -> None:
+    from .experiments.align import AlignSettings, align, describe
+
+    result = align(args.model, from_args(AlignSettings, args), args.output)
+    print(describe(result))
+    print(f"import the recording again with --time-offset {result['offset_s']:.4f} to pair each frame with its state")
 
 
 def _add_occlusion(commands: argparse._SubParsersAction) -> None:
@@ -628,6 +652,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_train(commands)
     _add_eval_predict(commands)
     _add_export_track(commands)
+    _add_align(commands)
     _add_occlusion(commands)
     _add_view(commands)
     _add_demo(commands)
@@ -663,6 +688,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "predict": _run_predict,
         "export": _run_export,
         "track": _run_track,
+        "align": _run_align,
         "occlusion": _run_occlusion,
         "view": _run_view,
         "demo": _run_demo,

@@ -2,7 +2,7 @@
 tracking needs, in one HDF5 file that loads without running code (no pickle: arrays, and JSON
 in attributes).
 
-Layout (format version 2)::
+Layout (format version 3)::
 
     attrs   format "perceptcore-model", format_version, perceptcore (the version that wrote it),
             metadata: JSON {robot, joint_names, image_size, joint_low, joint_high, gamma,
@@ -11,7 +11,7 @@ Layout (format version 2)::
         attrs  config: JSON of the run config's model section, name
         weights/<parameter>       the state dict, one dataset per tensor
         references/states         float32 [N, n]   k-NN models: the reference set
-        references/images         uint8 [N, S, S, 3], one frame per gzip chunk
+        references/images         uint8 [N, H, W, 3], one frame per gzip chunk
         references/trajectory     int64 [N]
         noise/U [m, r], noise/s [r], attrs sigma2: the calibrated pixel noise R
     inverse/                      where there is an inverse model
@@ -23,8 +23,9 @@ Layout (format version 2)::
 
 ``gamma`` is the process noise Q = gamma I per frame; ``joint_low`` and ``joint_high`` bound
 the estimates (the joint range of the training data). The KD-tree of a reference set is rebuilt
-on load. Version 2 added the inverse CNN's variance output and ``standardised_covariance``;
-version 1 files read the same.
+on load. ``image_size`` is [height, width]. Version 3 made it that pair (an int, a square side,
+before); version 2 added the inverse CNN's variance output and ``standardised_covariance``.
+Files of versions 1 and 2 read the same.
 """
 
 from __future__ import annotations
@@ -45,11 +46,11 @@ from .models.checkpoint import CONV_LAYOUT, build_forward, build_inverse
 from .models.config import ForwardModelConfig, InverseModelConfig
 from .models.forward import ForwardModel, KNNFlow, NearestNeighbor, ReferenceSet
 from .models.inverse import InverseCNN
-from .settings import from_dict, to_dict
+from .settings import ImageSize, as_image_size, from_dict, size_text, to_dict
 from .tracking.noise import PixelNoise
 
 FORMAT = "perceptcore-model"
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 
 
 @dataclass
@@ -64,7 +65,7 @@ class PerceptModel:
     and where the models came from."""
 
     joint_names: list[str]
-    image_size: int
+    image_size: ImageSize
     joint_low: np.ndarray
     joint_high: np.ndarray
     forward: ForwardModel | None = None
@@ -81,13 +82,14 @@ class PerceptModel:
 
     def __post_init__(self) -> None:
         n = len(self.joint_names)
+        self.image_size = as_image_size(self.image_size)
         if self.forward is None and self.inverse is None:
             raise ValueError("a model file needs a forward model, an inverse model or both")
         for net in (self.forward, self.inverse):
-            if net is not None and (net.dof != n or net.image_size != self.image_size):
+            if net is not None and (net.dof != n or as_image_size(net.image_size) != self.image_size):
                 raise ValueError(
-                    f"a {net.dof}-joint {net.image_size}px network does not fit a model of {n} joints "
-                    f"and {self.image_size}px images"
+                    f"a {net.dof}-joint {size_text(as_image_size(net.image_size))} network does not fit a model of {n} joints "
+                    f"and {size_text(self.image_size)} images"
                 )
         if (self.forward is None) != (self.forward_config is None) or (self.inverse is None) != (
             self.inverse_config is None
@@ -122,7 +124,7 @@ class PerceptModel:
 
     def inverse_estimates(self, images: torch.Tensor | np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         """The inverse CNN's joint estimates [T, n] (radians, float64) of uint8 images
-        [T, S, S, 3], and each one's error covariance [T, n, n]. A CNN that estimates its error
+        [T, H, W, 3], and each one's error covariance [T, n, n]. A CNN that estimates its error
         variance gives diag(sigma) C diag(sigma), its own std sigma scaled and correlated by the
         standardised covariance C; any other, the same val error covariance for every frame."""
         if self.inverse is None:
@@ -135,7 +137,7 @@ class PerceptModel:
         return z.double(), sigma[:, :, None] * self.inverse_standardised_covariance.double() * sigma[:, None, :]
 
     def describe(self) -> str:
-        parts = [f"{self.robot}: {self.dof} joints ({', '.join(self.joint_names)}), {self.image_size}px"]
+        parts = [f"{self.robot}: {self.dof} joints ({', '.join(self.joint_names)}), {size_text(self.image_size)}"]
         if self.forward is not None:
             parts.append(f"forward model {self.forward_config.name}")
         if self.inverse is not None:
@@ -151,7 +153,7 @@ class PerceptModel:
                 metadata = {
                     "robot": self.robot,
                     "joint_names": self.joint_names,
-                    "image_size": self.image_size,
+                    "image_size": list(self.image_size),
                     "joint_low": self.joint_low.tolist(),
                     "joint_high": self.joint_high.tolist(),
                     "gamma": self.gamma,
@@ -262,7 +264,7 @@ def _read(f: h5py.File, where: str, device: str | torch.device) -> PerceptModel:
     info = {k: v for k, v in meta.items() if k not in _FIELDS}
     return PerceptModel(
         list(meta["joint_names"]),
-        int(meta["image_size"]),
+        as_image_size(meta["image_size"]),
         np.asarray(meta["joint_low"]),
         np.asarray(meta["joint_high"]),
         gamma=float(meta["gamma"]),

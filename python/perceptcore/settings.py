@@ -18,6 +18,8 @@ import typing
 from collections.abc import Callable, Sequence
 from typing import Any
 
+import numpy as np
+
 T = typing.TypeVar("T")
 
 
@@ -240,6 +242,43 @@ def widths(text: str) -> tuple[int, ...]:
     if not values or min(values) < 1:
         raise argparse.ArgumentTypeError(f"{text!r}: widths must be positive integers")
     return values
+
+
+ImageSize = tuple[int, int]  # (height, width) in pixels
+STORE_SIDES = (8, 1024)  # the sides a store's images may have (--size)
+
+
+def as_image_size(value: Any, what: str = "image size", sides: tuple[int, int] = (1, 1 << 16)) -> ImageSize:
+    """(height, width) from an int (a square side, as files written before non-square images
+    hold it) or a (height, width) pair, each side within ``sides``."""
+    if isinstance(value, int | np.integer) and not isinstance(value, bool):
+        value = (int(value), int(value))
+    try:
+        H, W = (int(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{what} must be a side or (height, width), got {value!r}") from None
+    low, high = sides
+    if not (low <= H <= high and low <= W <= high):
+        raise ValueError(f"{what} must have sides in [{low}, {high}], got {W}x{H} (width x height)")
+    return H, W
+
+
+def size_text(size: ImageSize) -> str:
+    """``64px`` for a square (height, width), ``80x60`` (width x height, as cameras say) otherwise."""
+    H, W = size
+    return f"{W}px" if H == W else f"{W}x{H}"
+
+
+def image_size(text: str) -> ImageSize:
+    """``64`` (a square) or ``80x60`` (width x height) -> (height, width); the command checks
+    the sides' range."""
+    width, sep, height = text.lower().partition("x")
+    try:
+        return (int(height), int(width)) if sep else (int(width), int(width))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not an image size: a side (64) or width x height (80x60)"
+        ) from None
 
 
 def positive(text: str) -> float:

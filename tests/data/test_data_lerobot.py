@@ -6,6 +6,7 @@ import math
 from fractions import Fraction
 
 import av
+import cv2
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -36,12 +37,14 @@ def frame_of(index: int) -> np.ndarray:
 
 
 def index_of(image: np.ndarray) -> int:
-    """:func:`frame_of`'s index back from the imported [S, S, 3] image."""
-    S = image.shape[0]
+    """:func:`frame_of`'s index back from the imported [H, W, 3] image: the centred square
+    alone (W = H) or the whole 4:3 frame (W = 4 H / 3)."""
+    H, W = image.shape[:2]
+    left = (W - H) / 2  # where the centred square starts
     value = 0
     for b in range(BITS):
         row, col = divmod(b, 4)
-        y, x = int((48 + (row + 0.5) * 96) * S / 240), int((col + 0.5) * 60 * S / 240)
+        y, x = int((48 + (row + 0.5) * 96) * H / 240), int(left + (col + 0.5) * 60 * H / 240)
         value |= int(image[y, x].mean() > 128) << b
     return value
 
@@ -109,23 +112,27 @@ def write_info(root, version, names, data_path, video_path):
     (root / "meta" / "info.json").write_text(json.dumps(info))
 
 
-def build_v21(root, codec="av1"):
-    """v2.1: a Parquet file and a video per episode, degrees, names as a list."""
+def build_v21(root, codec="av1", names=NAMES, numbers=(0, 1, 2), listing=True):
+    """v2.1: a Parquet file and a video per episode, degrees, names as a list; episode e of
+    :data:`LENGTHS` published as index ``numbers[e]``, listed in meta/episodes.jsonl or not."""
     write_info(
         root,
         "v2.1",
-        NAMES,
+        names,
         "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
         "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4",
     )
     start = 0
     with open(root / "meta" / "episodes.jsonl", "w") as f:
-        for e, n in enumerate(LENGTHS):
-            f.write(json.dumps({"episode_index": e, "tasks": ["pick"], "length": n}) + "\n")
+        for e, (number, n) in enumerate(zip(numbers, LENGTHS)):
+            f.write(json.dumps({"episode_index": number, "tasks": ["pick"], "length": n}) + "\n")
             (root / "data" / "chunk-000").mkdir(parents=True, exist_ok=True)
-            pq.write_table(pa.table(rows(e, start, True)), root / f"data/chunk-000/episode_{e:06d}.parquet")
-            write_video(root / f"videos/chunk-000/{CAMERA}/episode_{e:06d}.mp4", range(start, start + n), codec)
+            table = {**rows(e, start, True), "episode_index": [number] * n}
+            pq.write_table(pa.table(table), root / f"data/chunk-000/episode_{number:06d}.parquet")
+            write_video(root / f"videos/chunk-000/{CAMERA}/episode_{number:06d}.mp4", range(start, start + n), codec)
             start += n
+    if not listing:
+        (root / "meta" / "episodes.jsonl").unlink()
     return root
 
 
@@ -178,7 +185,7 @@ def v30(tmp_path_factory):
     return root
 
 
-def check_store(path, episodes=(0, 1, 2)):
+def check_store(path, episodes=(0, 1, 2), numbers=(0, 1, 2)):
     store = data.open(path)
     images = store.images(range(len(store))).numpy()
     seen = [index_of(image) for image in images]
@@ -187,7 +194,8 @@ def check_store(path, episodes=(0, 1, 2)):
     truth = np.radians([[state_of(i)[NAMES.index(j)] for j in PICKED] for i in seen])
     np.testing.assert_allclose(store.states.double().numpy(), truth, atol=1e-4)
     assert store.joint_names == PICKED and store.attrs["robot"] == "so100" and store.fps == FPS
-    assert store.trajectory.tolist() == [e for e in episodes for _ in range(LENGTHS[e])], "a trajectory per episode"
+    trajectories = [numbers[e] for e in episodes for _ in range(LENGTHS[e])]
+    assert store.trajectory.tolist() == trajectories, "a trajectory per episode, numbered as published"
     red = images[:, 2, :, :].reshape(-1, 3).mean(0)
     assert red[0] > 200 and red[1] < 50 and red[2] < 50, f"RGB order: the red strip reads {red}"
     return store
@@ -199,7 +207,7 @@ def test_both_layouts_import_every_frame_with_its_row(request, tmp_path, layout,
     out = tmp_path / "robot.h5"
     argv = ["data", "import-lerobot", str(root), "--camera", CAMERA, "--joints", ",".join(PICKED)]
     assert main([*argv, "--unit", unit, "--size", "64", "--splits", "train=1.0", "-o", str(out)]) == 0
-    assert f"{sum(LENGTHS)} frames, 3 trajectories, 64x64, robot so100" in capsys.readouterr().out
+    assert f"{sum(LENGTHS)} frames, 3 trajectories, 64px, robot so100" in capsys.readouterr().out
     check_store(out)
     videos = sorted((root / "videos").rglob("*.mp4"))
     assert len(videos) == (3 if layout == "v21" else 2)
@@ -226,6 +234,37 @@ def test_episodes_select_and_degrees_logged_as_radians_are_flagged(v21, tmp_path
     assert parse_episodes("0:3,7") == [0, 1, 2, 7]
     import_lerobot(v21, tmp_path / "rad.h5", LeRobotSettings(CAMERA, size=16, splits="train=1.0"), progress=False)
     assert "import it again with --unit deg" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("listing", [True, False])
+def test_a_published_dataset_nested_names_gaps_and_whole_4_3_frames(tmp_path, listing, capsys):
+    # As published datasets are: the names a list holding one list, episode indices with gaps
+    # (listed, or only there as files), and frames kept whole at the camera's 4:3.
+    root = build_v21(tmp_path / "published", names=[NAMES], numbers=(3, 7, 8), listing=listing)
+    out = tmp_path / "wide.h5"
+    argv = ["data", "import-lerobot", str(root), "--camera", CAMERA, "--joints", ",".join(PICKED), "--unit", "deg"]
+    assert main([*argv, "--size", "80x60", "--splits", "train=2,test=1", "-o", str(out)]) == 0
+    assert f"{sum(LENGTHS)} frames, 3 trajectories, 80x60, robot so100" in capsys.readouterr().out
+    store = check_store(out, numbers=(3, 7, 8))
+    assert store.image_size == (60, 80) and store.images([0]).shape == (1, 60, 80, 3)
+    frame = cv2.resize(frame_of(0), (80, 60), interpolation=cv2.INTER_AREA)
+    assert np.abs(store.images([0]).numpy()[0].astype(int) - frame).mean() < 8, "the whole frame, not its square"
+    assert sorted(len(set(data.open(out, split=name).trajectory.tolist())) for name in ("train", "test")) == [1, 2]
+
+
+def test_a_time_offset_pairs_each_frame_with_the_state_it_shows(v21, tmp_path):
+    # The frames lag the states by one frame: the frame of row i shows the state of row i - 1,
+    # and the first frame of each episode, whose state was never logged, is left out.
+    settings = LeRobotSettings(CAMERA, joints=PICKED, unit="deg", size=32, splits="train=1.0", time_offset=1 / FPS)
+    store = data.open(import_lerobot(v21, tmp_path / "late.h5", settings, progress=False))
+    seen = [index_of(image) for image in store.images(range(len(store))).numpy()]
+    starts = np.cumsum([0, *LENGTHS[:-1]])
+    assert seen == [i for s, n in zip(starts, LENGTHS) for i in range(s + 1, s + n)]
+    truth = np.radians([[state_of(i - 1)[NAMES.index(j)] for j in PICKED] for i in seen])
+    np.testing.assert_allclose(store.states.double().numpy(), truth, atol=1e-4)
+    times = np.concatenate([np.arange(1, n) / FPS - 1 / FPS for n in LENGTHS])
+    np.testing.assert_allclose(store.time.numpy(), times, atol=1e-6)
+    assert store.attrs["source"]["time_offset"] == pytest.approx(1 / FPS)
 
 
 def test_names_default_to_state_i(v30, tmp_path):
@@ -262,6 +301,22 @@ def _set_info(key, value):
     return change
 
 
+def test_a_size_that_is_no_size_is_a_usage_error(v21, tmp_path, capsys):
+    with pytest.raises(SystemExit) as stop:
+        main(["data", "import-lerobot", str(v21), "--camera", CAMERA, "--size", "80x", "-o", str(tmp_path / "s.h5")])
+    assert stop.value.code == 2 and "'80x' is not an image size" in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())
+
+
+def _set_names(names):
+    def change(root):
+        info = json.loads((root / "meta" / "info.json").read_text())
+        info["features"]["observation.state"]["names"] = names
+        (root / "meta" / "info.json").write_text(json.dumps(info))
+
+    return change
+
+
 def _unlink_video(root):
     (root / "videos").unlink()
     (root / "videos/chunk-000" / CAMERA).mkdir(parents=True)
@@ -287,6 +342,9 @@ def _longer_episode(root):
         (["--camera", CAMERA, "--state-key", "action"], None, "no feature 'action'; its features: episode_index"),
         (["--camera", CAMERA, "--episodes", "5"], None, "no episode 5; it has 0 to 2"),
         (["--camera", CAMERA, "--episodes", "3:1"], None, "not an episode index or a range"),
+        (["--camera", CAMERA, "--time-offset", "nan"], None, "--time-offset must be a finite number"),
+        (["--camera", CAMERA, "--size", "2000x1500"], None, r"--size must have sides in \[8, 1024\], got 2000x1500"),
+        (["--camera", CAMERA], _set_names([["shoulder", "elbow"], ["wrist"]]), "not 5 distinct joint names"),
         (["--camera", CAMERA], lambda root: (root / "meta" / "info.json").unlink(), "is not a LeRobot dataset"),
         (["--camera", CAMERA], _set_info("codebase_version", "v1.6"), "codebase version 'v1.6'; perceptcore reads"),
         (["--camera", CAMERA], _unlink_video, "episode 0's video .*episode_000000.mp4' does not exist"),

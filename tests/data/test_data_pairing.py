@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from perceptcore.data.framing import square_resize
+from perceptcore.data.framing import crop_box, fit_resize
 from perceptcore.data.pairing import pair_with_joints
 
 
@@ -44,8 +44,14 @@ def test_unsorted_images_are_rejected():
         pair_with_joints(np.array([1.0, 0.5]), np.array([0.0, 2.0]), np.zeros((2, 1)), 1.0)
 
 
-def test_square_resize_centre_crops():
+def test_fit_resize_cuts_the_largest_centred_box_of_the_size_s_aspect():
     image = np.zeros((40, 80, 3), np.uint8)
     image[:, 20:60] = 200  # the centre square
-    out = square_resize(image, 16)
+    out = fit_resize(image, (16, 16))
     assert out.shape == (16, 16, 3) and (out == 200).all()
+    assert crop_box(40, 80, size=(30, 40)) == (13, 0, 53, 40), "the centred 4:3 box of a 2:1 frame"
+    assert crop_box(480, 640, size=(60, 80)) == (0, 0, 640, 480), "a 4:3 frame is kept whole for a 4:3 size"
+    assert crop_box(480, 640, size=(64, 64)) == (80, 0, 480, 480)
+    assert crop_box(480, 640, size=(90, 80)) == (106, 0, 427, 480)  # taller than wide: cut at the sides
+    assert crop_box(640, 480, size=(60, 80)) == (0, 140, 480, 360)  # a portrait frame: cut top and bottom
+    assert fit_resize(np.zeros((480, 640, 3), np.uint8), (60, 80)).shape == (60, 80, 3)

@@ -75,7 +75,7 @@ def test_resume_continues_the_epoch_count(tmp_path, tiny_arm4):
 def test_widths_override_the_preset(tmp_path, tiny_arm4):
     run = _train(tmp_path, tiny_arm4, "deconv", "--fc", "16,16", "--bottleneck", "8", "--channels", "8,4")
     trunk = json.loads((run / "config.json").read_text())["model"]["trunk"]
-    assert trunk == {"image_size": 32, "fc": [16, 16], "bottleneck": 8, "channels": [8, 4]}
+    assert trunk == {"image_size": [32, 32], "fc": [16, 16], "bottleneck": 8, "channels": [8, 4]}
     model = load_model(run).model
     assert model.painter.trunk.head.in_channels == 4
 

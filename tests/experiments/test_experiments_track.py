@@ -105,8 +105,8 @@ def check_outputs(out, names, frames):
 
 def test_model_file_round_trip(model_file):
     model = perceptcore.load(model_file)
-    assert isinstance(model, perceptcore.PerceptModel) and model.format_version == 2
-    assert model.dof == 4 and model.image_size == 32 and len(model.joint_names) == 4
+    assert isinstance(model, perceptcore.PerceptModel) and model.format_version == 3
+    assert model.dof == 4 and model.image_size == (32, 32) and len(model.joint_names) == 4
     assert model.forward.k == 2 and len(model.forward.references) == 64  # the reference split travels in the file
     assert model.pixel_noise.rank > 0 and model.pixel_noise.sigma2 > 0 and model.gamma > 0
     assert model.inverse_covariance.shape == (4, 4) and bool(
@@ -144,7 +144,7 @@ def test_track_video_folder_and_bag_without_the_store(tmp_path, model_file, unse
         "frame_width": 640,
         "frame_height": 480,
         "given": False,
-        "model_size": 32,
+        "model_size": [32, 32],
     }
     assert summary["truth_frames"] == FRAMES and np.isfinite(summary["rmse_mean_deg"])
     assert "RMSE" in capsys.readouterr().out

@@ -4,7 +4,7 @@ import torch
 
 import perceptcore.data as data
 from perceptcore.models import CGAN, Deconv, KNNFlow, NearestNeighbor, ReferenceSet, trunk_preset
-from perceptcore.models.presets import PRESETS
+from perceptcore.models.presets import PRESETS, start_grid
 
 
 @pytest.fixture(scope="module")
@@ -18,8 +18,11 @@ def test_presets():
     params = sum(p.numel() for p in model.parameters())
     assert 30e6 < params < 45e6, "the paper-sized branch has about 38 M parameters"
     assert trunk_preset("small", 32).channels == (32, 16)
-    with pytest.raises(ValueError, match="8 times a power of two"):
-        trunk_preset("small", 48)
+    assert trunk_preset("small", (48, 64)).channels == (32, 16, 8)  # 8 x 6 cells doubled three times
+    assert start_grid((60, 80)) == (2, 15, 20)
+    assert start_grid((64, 64)) == (3, 8, 8) and start_grid((256, 256)) == (5, 8, 8)
+    with pytest.raises(ValueError, match="starts the trunk at 100x75 cells"):
+        trunk_preset("small", (75, 100))
     with pytest.raises(ValueError, match="unknown preset"):
         trunk_preset("huge")
 

@@ -23,7 +23,7 @@ def test_shapes_of_both_presets(preset):
     config = INVERSE_PRESETS[preset]
     with torch.device("meta"):  # the paper's CNN has 10^8 weights: shapes only
         net = InverseCNN(4, config)
-        out = net(torch.empty(2, 3, config.image_size, config.image_size))
+        out = net(torch.empty(2, 3, *config.image_size))
     assert out.shape == (2, 4)
     assert len([m for m in net.features if isinstance(m, torch.nn.Conv2d)]) == 5
     assert len([m for m in net.head if isinstance(m, torch.nn.Linear)]) == 4
@@ -59,8 +59,15 @@ def test_config_round_trip_and_checks():
     assert from_dict(InverseConfig, to_dict(config), "cnn") == config
     net = build_inverse(InverseModelConfig(2, 48, config))
     assert net.predict(torch.rand(1, 3, 48, 48)).shape == (1, 2)
+    wide = inverse_preset("small", (48, 64))  # (height, width)
+    assert from_dict(InverseConfig, to_dict(wide), "cnn") == wide and wide.image_size == (48, 64)
+    assert build_inverse(InverseModelConfig(2, (48, 64), wide)).predict(torch.rand(1, 3, 48, 64)).shape == (1, 2)
+    with pytest.raises(ValueError, match=r"\[T, 3, 48, 64\]"):
+        build_inverse(InverseModelConfig(2, (48, 64), wide)).predict(torch.rand(1, 3, 64, 48))
     with pytest.raises(ValueError, match="5 convolutions"):
         InverseConfig(64, config.convs[:4], config.fc)
+    with pytest.raises(ValueError, match="too small"):
+        InverseCNN(2, inverse_preset("paper", 8))
     with pytest.raises(ValueError, match="too small"):
         InverseCNN(2, inverse_preset("small", 2))
     with pytest.raises(ValueError, match="unknown inverse head"):

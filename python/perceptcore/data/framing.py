@@ -1,6 +1,7 @@
-"""Camera frames to a model's input: a crop box (by default the centred square, the model's
-aspect) resized to the model's size. Importers and trackers share it, so a model sees footage
-framed as its training data was."""
+"""Camera frames to a model's input: a crop box (by default the largest centred box of the
+model's aspect ratio: the whole of a 640x480 frame for an 80x60 model, its centred square for a
+64 px one) resized to the model's (height, width). Importers and trackers share it, so a model
+sees footage framed as its training data was."""
 
 from __future__ import annotations
 
@@ -19,27 +20,36 @@ def parse_crop(text: str) -> tuple[int, int, int, int]:
     return values  # type: ignore[return-value]
 
 
-def crop_box(height: int, width: int, crop: tuple[int, int, int, int] | None = None) -> tuple[int, int, int, int]:
+def crop_box(
+    height: int,
+    width: int,
+    crop: tuple[int, int, int, int] | None = None,
+    size: tuple[int, int] = (1, 1),
+) -> tuple[int, int, int, int]:
     """The (x, y, w, h) box of a ``width`` x ``height`` frame: ``crop`` checked to lie inside
-    it, or the centred square when None."""
+    it, or, when None, the largest centred box of the aspect ratio of ``size`` (height, width;
+    a square by default)."""
     if crop is None:
-        side = min(height, width)
-        return (width - side) // 2, (height - side) // 2, side, side
+        H, W = size
+        w, h = min(width, round(height * W / H)), min(height, round(width * H / W))
+        return (width - w) // 2, (height - h) // 2, w, h
     x, y, w, h = (int(v) for v in crop)
     if w < 1 or h < 1 or x < 0 or y < 0 or x + w > width or y + h > height:
         raise ValueError(f"crop {x},{y},{w},{h} (x,y,w,h) does not lie inside the {width}x{height} frame")
     return x, y, w, h
 
 
-def crop_resize(image: np.ndarray, box: tuple[int, int, int, int], size: int) -> np.ndarray:
-    """``image`` [H, W, 3] cut to ``box`` and resized to [size, size, 3] (area averaging when
-    it shrinks, as a camera's pixels average the scene)."""
+def crop_resize(image: np.ndarray, box: tuple[int, int, int, int], size: tuple[int, int]) -> np.ndarray:
+    """``image`` [h, w, 3] cut to ``box`` and resized to [H, W, 3] for ``size`` (H, W) (area
+    averaging when it shrinks, as a camera's pixels average the scene)."""
     x, y, w, h = box
+    H, W = size
     part = image[y : y + h, x : x + w]
-    interpolation = cv2.INTER_AREA if min(w, h) > size else cv2.INTER_LINEAR
-    return np.ascontiguousarray(cv2.resize(part, (size, size), interpolation=interpolation))
+    interpolation = cv2.INTER_AREA if w > W and h > H else cv2.INTER_LINEAR
+    return np.ascontiguousarray(cv2.resize(part, (W, H), interpolation=interpolation))
 
 
-def square_resize(image: np.ndarray, size: int) -> np.ndarray:
-    """Centre-crops an [H, W, 3] image to a square and resizes it to [size, size, 3]."""
-    return crop_resize(image, crop_box(*image.shape[:2]), size)
+def fit_resize(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """An [h, w, 3] image cut to its largest centred box of the aspect of ``size`` (H, W) and
+    resized to [H, W, 3]."""
+    return crop_resize(image, crop_box(*image.shape[:2], size=size), size)

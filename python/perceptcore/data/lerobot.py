@@ -14,8 +14,14 @@ HEVC, which PyAV decodes). Two layouts are read, from the templates in ``info.js
 Each Parquet row's image is the video frame whose presentation time is the row's ``timestamp``
 (plus the episode's ``from_timestamp``) to within half a frame; a row without one is an error
 naming the episode and the time. Videos are decoded as a stream (from the key frame before an
-episode's start), each frame cropped to its centred square and resized as it comes. Each episode
-becomes one trajectory (its id the episode index); the splits are dealt by trajectory.
+episode's start), each frame cut to the largest centred box of the store's aspect ratio and
+resized as it comes. With a time offset d (:mod:`perceptcore.data.pairing`), the frame of the row
+at t gets the state interpolated at t - d between the episode's rows, and the frames for which
+that lies outside the episode are left out. Each episode becomes one trajectory (its id the
+episode index, gaps kept); the splits are dealt by trajectory.
+
+A state feature's ``names`` may be a list, a list of lists or a dict of lists (as published
+datasets have them), read in order as one list.
 """
 
 from __future__ import annotations
@@ -32,8 +38,9 @@ from pathlib import Path
 import numpy as np
 
 from .._io import progress_bar
-from ..settings import names, setting
-from .framing import square_resize
+from ..settings import STORE_SIDES, ImageSize, as_image_size, image_size, names, setting
+from .framing import fit_resize
+from .pairing import check_time_offset, pair_with_joints
 from .splits import DEFAULT_SPLITS, assign_splits, parse_splits
 from .store import StoreWriter
 
@@ -73,15 +80,23 @@ class LeRobotSettings:
     state_key: str = setting("observation.state", "the feature holding the joint state")
     unit: str = setting("rad", "what the state's values are: rad or deg (the store holds radians)", choices=UNITS)
     episodes: str | None = setting(None, "episodes to import, e.g. 0:50 or 3,7,9 (default: all)", metavar="SPEC")
-    size: int = setting(64, "image side in pixels")
+    size: ImageSize = setting(
+        (64, 64),
+        "image size: a side (a square) or width x height, e.g. 80x60; frames are cut to its aspect ratio (default 64)",
+        parse=image_size,
+        metavar="SIZE",
+    )
+    time_offset: float = setting(
+        0.0, "seconds by which the frames lag the states (perceptcore align estimates it)", metavar="SECONDS"
+    )
     splits: str = setting(DEFAULT_SPLITS, "split sizes, name=size,...")
     seed: int = setting(0, "seed of the splits")
 
     def __post_init__(self) -> None:
         if self.unit not in UNITS:
             raise ValueError(f"--unit must be rad or deg, got {self.unit!r}")
-        if not 8 <= self.size <= 1024:
-            raise ValueError(f"--size must be in [8, 1024], got {self.size}")
+        object.__setattr__(self, "size", as_image_size(self.size, "--size", STORE_SIDES))
+        check_time_offset(self.time_offset)
         if self.episodes is not None:
             parse_episodes(self.episodes)
         parse_splits(self.splits)
@@ -130,21 +145,22 @@ class LeRobotDataset:
         self._table: tuple[Path, object] | None = None  # the last data file read: v3.0 files hold many episodes
 
     def joint_names(self, state_key: str) -> list[str]:
-        """The state feature's joint names: its ``names`` as a list, a dict of one list, or
-        ``state_0 ...`` where it has none."""
+        """The state feature's joint names: its ``names`` (a list, nested lists or a dict of lists,
+        flattened in order), or ``state_0 ...`` where it has none."""
         feature = self.features.get(state_key)
         if not isinstance(feature, dict) or "shape" not in feature:
             vectors = sorted(k for k, f in self.features.items() if isinstance(f, dict) and f.get("dtype") != "video")
             raise ValueError(f"the dataset has no feature {state_key!r}; its features: {', '.join(vectors)}")
         width = int(np.prod(feature["shape"]))
         given = feature.get("names")
-        if isinstance(given, dict) and len(given) == 1:
-            given = next(iter(given.values()))
         if given is None:
             return [f"state_{i}" for i in range(width)]
-        if not isinstance(given, list) or len(given) != width or not all(isinstance(n, str) for n in given):
-            raise ValueError(f"feature {state_key!r} has names {given!r}, not {width} joint names")
-        return given
+        flat = _flatten_names(given)
+        if flat is None or len(flat) != width or len(set(flat)) != width:
+            raise ValueError(
+                f"feature {state_key!r} has names {json.dumps(given)[:200]}, not {width} distinct joint names"
+            )
+        return flat
 
     def check_camera(self, camera: str) -> None:
         if camera not in self.cameras:
@@ -168,7 +184,9 @@ class LeRobotDataset:
         if listing.is_file():
             lines = [json.loads(line) for line in listing.read_text().splitlines() if line.strip()]
             return {int(d["episode_index"]): d for d in lines}
-        return {i: {} for i in range(int(self.info.get("total_episodes", 0)))}
+        # No listing: the episodes are the data files there are (indices may have gaps).
+        found = sorted(self.root.glob("data/chunk-*/episode_*.parquet"))
+        return {int(f.stem.rpartition("_")[2]): {} for f in found if f.stem.rpartition("_")[2].isdigit()}
 
     def _path(self, template: str, **fields) -> Path:
         try:
@@ -223,6 +241,23 @@ class LeRobotDataset:
         return Episode(index, times[order], states[order].reshape(len(rows), -1), video, offset)
 
 
+def _flatten_names(given) -> list[str] | None:
+    """``names`` as one list of strings (lists and dict values in order), None if it is not one."""
+    if isinstance(given, str):
+        return [given]
+    if isinstance(given, dict):
+        given = list(given.values())
+    if not isinstance(given, list):
+        return None
+    flat: list[str] = []
+    for item in given:
+        part = _flatten_names(item)
+        if part is None:
+            return None
+        flat += part
+    return flat
+
+
 def _read_parquet(pq, path: Path):
     try:
         return pq.read_table(path)
@@ -238,15 +273,15 @@ def _ranges(indices: list[int]) -> str:
     return ", ".join(map(str, indices[:20])) + (" ..." if len(indices) > 20 else "")
 
 
-def episode_frames(episode: Episode, fps: float, size: int) -> np.ndarray:
-    """The frame of each row of ``episode``, uint8 [m, size, size, 3] RGB: decoded as a stream
+def episode_frames(episode: Episode, fps: float, size: ImageSize) -> np.ndarray:
+    """The frame of each row of ``episode``, uint8 [m, H, W, 3] RGB for ``size`` (H, W): decoded as a stream
     from the key frame before its start, each frame matched to the row whose time (plus the
     episode's offset) it is within half a frame of."""
     import av
 
     wanted = episode.offset + episode.timestamps
     half = 0.5 / fps
-    out = np.empty((len(wanted), size, size, 3), np.uint8)
+    out = np.empty((len(wanted), *size, 3), np.uint8)
     row = 0
     try:
         with av.open(str(episode.video)) as container:
@@ -265,7 +300,7 @@ def episode_frames(episode: Episode, fps: float, size: int) -> np.ndarray:
                 if abs(t - wanted[row]) <= half:
                     image = frame.to_ndarray(format="rgb24")
                     while row < len(wanted) and abs(t - wanted[row]) <= half:
-                        out[row] = square_resize(image, size)
+                        out[row] = fit_resize(image, size)
                         row += 1
     except av.error.FFmpegError as err:
         raise ValueError(f"episode {episode.index}'s video {str(episode.video)!r} cannot be decoded ({err})") from None
@@ -320,7 +355,8 @@ def import_lerobot(
         "joints": chosen,
         "unit": settings.unit,
         "episodes": settings.episodes or "all",
-        "size": settings.size,
+        "size": list(settings.size),
+        "time_offset": settings.time_offset,
         "splits": settings.splits,
         "seed": settings.seed,
     }
@@ -343,11 +379,18 @@ def import_lerobot(
             largest = max(largest, float(np.abs(states).max()))
             if settings.unit == "deg":
                 states = np.radians(states)
+            images, times = episode_frames(episode, dataset.fps, settings.size), episode.timestamps
+            if settings.time_offset:
+                times = times - settings.time_offset
+                pairing = pair_with_joints(times, episode.timestamps, states, 1.5 / dataset.fps)
+                if not pairing.keep.any():
+                    raise ValueError(f"episode {index}: --time-offset {settings.time_offset:g} s leaves no frame")
+                images, times, states = images[pairing.keep], times[pairing.keep], pairing.states
             writer.append(
-                images=episode_frames(episode, dataset.fps, settings.size),
+                images=images,
                 states=states.astype(np.float32),
                 trajectory=np.full(len(states), index, np.int64),
-                time=episode.timestamps,
+                time=times,
             )
             trajectory.append(np.full(len(states), index, np.int64))
         path = writer.close(assign_splits(np.concatenate(trajectory), parse_splits(settings.splits), settings.seed))

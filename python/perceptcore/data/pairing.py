@@ -1,4 +1,4 @@
-"""Pairing camera frames with joint samples, shared by the ROS bag and video importers.
+"""Pairing camera frames with joint samples, shared by the importers.
 
 Each image is given the joint positions linearly interpolated at its time stamp between the
 joint samples just before and just after it (a sample at exactly its stamp is used as is). An
@@ -6,10 +6,16 @@ image whose nearest samples on either side are more than ``max_gap`` seconds awa
 before the first or after the last sample) is dropped. A new trajectory starts at the first kept
 image of a recording, after any dropped image, and wherever consecutive kept images have a
 joint-sample gap of more than ``max_gap`` between them.
+
+Every importer takes a time offset d (``--time-offset``, seconds; ``perceptcore align``
+estimates it): a frame stamped t shows the robot as it was at t - d on the joint log's clock (a
+camera's latency, for d > 0), so it is paired with the joints at t - d, and the store's ``time``
+is t - d.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,6 +23,13 @@ import numpy as np
 
 from .splits import assign_splits, parse_splits
 from .store import StoreWriter
+
+MAX_TIME_OFFSET = 10.0  # seconds; more is a wrong clock rather than a latency
+
+
+def check_time_offset(offset: float) -> None:
+    if not (math.isfinite(offset) and abs(offset) <= MAX_TIME_OFFSET):
+        raise ValueError(f"--time-offset must be a finite number of seconds within +-{MAX_TIME_OFFSET:g}, got {offset}")
 
 
 @dataclass
@@ -65,7 +78,7 @@ def pair_with_joints(
 
 @dataclass
 class Recording:
-    """One bag or video after pairing: its images [m, S, S, 3] and their times [m], increasing."""
+    """One bag or video after pairing: its images [m, H, W, 3] and their times [m], increasing."""
 
     name: str
     images: np.ndarray
@@ -78,7 +91,7 @@ def store_recordings(
     recordings: list[Recording],
     *,
     joint_names: list[str],
-    size: int,
+    size: tuple[int, int],
     robot: str,
     source: dict,
     splits: str,

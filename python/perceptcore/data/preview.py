@@ -49,6 +49,6 @@ def preview(
     (nearest neighbour) to about 128 pixels unless ``scale`` is given."""
     dataset = PerceptDataset(path, split)
     sheet = contact_sheet(dataset, count)
-    factor = scale or max(1, 128 // dataset.image_size[0])
+    factor = scale or max(1, 128 // max(dataset.image_size))
     sheet = cv2.resize(sheet, None, fx=factor, fy=factor, interpolation=cv2.INTER_NEAREST)
     return write_png(out, sheet)

@@ -18,8 +18,9 @@ import cv2
 import numpy as np
 
 from .._io import progress_bar
-from .framing import square_resize
-from .pairing import Recording, pair_with_joints, store_recordings
+from ..settings import STORE_SIDES, ImageSize, as_image_size
+from .framing import fit_resize
+from .pairing import Recording, check_time_offset, pair_with_joints, store_recordings
 from .splits import DEFAULT_SPLITS
 
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
@@ -64,9 +65,10 @@ def read_bag(
     image_topic: str,
     joint_topic: str,
     joints: list[str],
-    size: int,
+    size: ImageSize,
     max_gap: float,
     progress: bool = True,
+    time_offset: float = 0.0,
 ) -> Recording:
     """Reads one bag's images (resized) and joint samples and pairs them."""
     from rosbags.highlevel import AnyReader
@@ -99,7 +101,7 @@ def read_bag(
                 t = _stamp(msg)
                 if connection.topic == image_topic:
                     where = f"bag {name!r}, {image_topic} at {t:.6f} s"
-                    images.append(square_resize(decode_image(msg, connection.msgtype, where), size))
+                    images.append(fit_resize(decode_image(msg, connection.msgtype, where), size))
                     image_times.append(t)
                     continue
                 names = list(msg.name)
@@ -132,7 +134,7 @@ def read_bag(
     if not joint_times:
         raise BagError(f"no message on {joint_topic!r} in bag {name!r} has all of {', '.join(joints)}")
     order = np.argsort(image_times, kind="stable")
-    times = np.asarray(image_times)[order]
+    times = np.asarray(image_times)[order] - time_offset
     stacked = np.stack(images)[order]
     return Recording(
         name, stacked, times, pair_with_joints(times, np.asarray(joint_times), np.stack(positions), max_gap)
@@ -146,8 +148,9 @@ def import_rosbags(
     image_topic: str,
     joint_topic: str,
     joints: list[str],
-    size: int = 64,
+    size: int | ImageSize = 64,
     max_gap: float = 0.1,
+    time_offset: float = 0.0,
     splits: str = DEFAULT_SPLITS,
     seed: int = 0,
     robot: str = "unknown",
@@ -158,9 +161,11 @@ def import_rosbags(
         raise ValueError("give at least one bag")
     if not joints:
         raise ValueError("--joints names no joint")
-    if not 8 <= size <= 1024 or not max_gap > 0:
-        raise ValueError(f"--size must be in [8, 1024] and --max-gap > 0, got {size} and {max_gap}")
-    recordings = [read_bag(bag, image_topic, joint_topic, joints, size, max_gap, progress) for bag in bags]
+    size = as_image_size(size, "--size", STORE_SIDES)
+    if not max_gap > 0:
+        raise ValueError(f"--max-gap must be > 0, got {max_gap}")
+    check_time_offset(time_offset)
+    recordings = [read_bag(bag, image_topic, joint_topic, joints, size, max_gap, progress, time_offset) for bag in bags]
     source = {
         "importer": "perceptcore data import-rosbag",
         "perceptcore": version("perceptcore"),
@@ -168,8 +173,9 @@ def import_rosbags(
         "image_topic": image_topic,
         "joint_topic": joint_topic,
         "joints": joints,
-        "size": size,
+        "size": list(size),
         "max_gap": max_gap,
+        "time_offset": time_offset,
         "splits": splits,
         "seed": seed,
     }

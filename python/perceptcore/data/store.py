@@ -31,6 +31,7 @@ import numpy as np
 import torch
 
 from .._io import temporary_beside
+from ..settings import STORE_SIDES, as_image_size
 
 SCHEMA_VERSION = 1
 FRAMES = {"compression": "gzip", "compression_opts": 4}  # per-frame chunks: docs/benchmarks.md
@@ -46,7 +47,7 @@ class StoreWriter:
         path: str | os.PathLike,
         *,
         joint_names: list[str],
-        image_size: int,
+        image_size: int | tuple[int, int],
         robot: str,
         source: dict,
         fps: float = 0.0,
@@ -58,12 +59,13 @@ class StoreWriter:
         self.path = Path(path)
         self._tmp = temporary_beside(self.path)
         self._file = h5py.File(self._tmp, "w")
-        f, S, n = self._file, image_size, len(joint_names)
+        f, n = self._file, len(joint_names)
+        H, W = as_image_size(image_size, "image_size", STORE_SIDES)
         attrs = {
             "schema_version": SCHEMA_VERSION,
             "robot": robot,
             "joint_names": np.array(joint_names, dtype=h5py.string_dtype()),
-            "image_size": np.array([S, S], dtype=np.int64),
+            "image_size": np.array([H, W], dtype=np.int64),
             "fps": float(fps),
             "source": json.dumps(source, sort_keys=True),
         }
@@ -76,7 +78,7 @@ class StoreWriter:
         opts = {"track_times": False}
         self._data = {
             "images": f.create_dataset(
-                "images", (0, S, S, 3), np.uint8, maxshape=(None, S, S, 3), chunks=(1, S, S, 3), **FRAMES, **opts
+                "images", (0, H, W, 3), np.uint8, maxshape=(None, H, W, 3), chunks=(1, H, W, 3), **FRAMES, **opts
             ),
             "states": f.create_dataset("states", (0, n), np.float32, maxshape=(None, n), chunks=(4096, n), **opts),
             "trajectory": f.create_dataset("trajectory", (0,), np.int64, maxshape=(None,), chunks=(4096,), **opts),
@@ -84,11 +86,11 @@ class StoreWriter:
         }
         if masks:
             self._data["masks"] = f.create_dataset(
-                "masks", (0, S, S), np.uint8, maxshape=(None, S, S), chunks=(1, S, S), **FRAMES, **opts
+                "masks", (0, H, W), np.uint8, maxshape=(None, H, W), chunks=(1, H, W), **FRAMES, **opts
             )
         if depth:
             self._data["depth"] = f.create_dataset(
-                "depth", (0, S, S), np.float32, maxshape=(None, S, S), chunks=(1, S, S), **FRAMES, **opts
+                "depth", (0, H, W), np.float32, maxshape=(None, H, W), chunks=(1, H, W), **FRAMES, **opts
             )
         self._opts = opts
         self._n = 0
@@ -109,7 +111,7 @@ class StoreWriter:
         return self._n
 
     def append(self, **arrays: np.ndarray) -> None:
-        """Appends a batch: images [b, S, S, 3] uint8, states [b, n], trajectory [b], time [b],
+        """Appends a batch: images [b, H, W, 3] uint8, states [b, n], trajectory [b], time [b],
         and masks / depth when the store has them."""
         if set(arrays) != set(self._data):
             raise ValueError(f"append needs exactly {sorted(self._data)}, got {sorted(arrays)}")

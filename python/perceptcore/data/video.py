@@ -16,9 +16,10 @@ import cv2
 import numpy as np
 
 from .._io import progress_bar
+from ..settings import STORE_SIDES, ImageSize, as_image_size
 from .csvfile import read_columns
-from .framing import square_resize
-from .pairing import Recording, pair_with_joints, store_recordings
+from .framing import fit_resize
+from .pairing import Recording, check_time_offset, pair_with_joints, store_recordings
 from .splits import DEFAULT_SPLITS
 
 
@@ -32,9 +33,10 @@ def read_joint_csv(path: str | os.PathLike, time_column: str, joints: list[str])
 
 
 def read_video(
-    path: str | os.PathLike, size: int, fps: float | None, progress: bool = True
+    path: str | os.PathLike, size: ImageSize, fps: float | None, progress: bool = True
 ) -> tuple[np.ndarray, float]:
-    """All frames of a video as RGB uint8 [m, size, size, 3] (centre-cropped, resized), and its fps."""
+    """All frames of a video as RGB uint8 [m, H, W, 3] for ``size`` (H, W) (cut to its aspect
+    ratio, resized), and its fps."""
     name = str(path)
     if not Path(path).is_file():
         raise FileNotFoundError(f"video {name!r} does not exist")
@@ -54,7 +56,7 @@ def read_video(
                 ok, bgr = capture.read()
                 if not ok:
                     break
-                frames.append(square_resize(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), size))
+                frames.append(fit_resize(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), size))
                 bar.update()
     finally:
         capture.release()
@@ -69,9 +71,10 @@ def import_video(
     out: str | os.PathLike,
     *,
     joints: list[str],
-    size: int = 64,
+    size: int | ImageSize = 64,
     time_column: str = "time",
     video_start: float = 0.0,
+    time_offset: float = 0.0,
     fps: float | None = None,
     max_gap: float = 0.1,
     splits: str = DEFAULT_SPLITS,
@@ -82,11 +85,13 @@ def import_video(
     """Imports a video and its joint log into the store at ``out`` (see the module docstring)."""
     if not joints:
         raise ValueError("--joints names no joint")
-    if not 8 <= size <= 1024 or not max_gap > 0 or (fps is not None and not fps > 0):
-        raise ValueError(f"--size must be in [8, 1024], --max-gap and --fps > 0; got {size}, {max_gap}, {fps}")
+    size = as_image_size(size, "--size", STORE_SIDES)
+    if not max_gap > 0 or (fps is not None and not fps > 0):
+        raise ValueError(f"--max-gap and --fps must be > 0; got {max_gap} and {fps}")
+    check_time_offset(time_offset)
     joint_times, positions = read_joint_csv(csv_path, time_column, joints)
     images, fps = read_video(video, size, fps, progress)
-    times = video_start + np.arange(len(images)) / fps
+    times = video_start + np.arange(len(images)) / fps - time_offset
     pairing = pair_with_joints(times, joint_times, positions, max_gap)
     if not pairing.keep.any():
         raise ValueError(
@@ -99,9 +104,10 @@ def import_video(
         "video": str(video),
         "csv": str(csv_path),
         "joints": joints,
-        "size": size,
+        "size": list(size),
         "time_column": time_column,
         "video_start": video_start,
+        "time_offset": time_offset,
         "fps": fps,
         "max_gap": max_gap,
         "splits": splits,

@@ -176,7 +176,7 @@ def run_demo(output: str | os.PathLike, options: DemoOptions | None = None, forc
         "forward": forward_table["rows"][0],
         "inverse_rmse_deg": inverse_table["rmse_deg"],
         "joint_names": model.joint_names,
-        "image_size": model.image_size,
+        "image_size": opts.size,
         "loop": loop,
         "tracking": tracking,
         "estimates": _estimate_rows(out / "demo_track" / "estimates.csv"),

@@ -17,7 +17,8 @@ import torch
 from .._io import progress_bar, results_folder, write_png, write_results
 from ..data import open as open_dataset
 from ..models.checkpoint import load_model
-from .figures import labelled_grid, to_uint8
+from ..settings import size_text
+from .figures import grid_scale, labelled_grid, to_uint8
 from .training import resolve_device
 
 
@@ -55,10 +56,10 @@ def evaluate_forward(
     for run in runs:
         loaded = load_model(run, data=references, device=dev)
         model, config = loaded.model, loaded.config
-        if model.dof != test.states.shape[1] or model.image_size != test.image_size[0]:
+        if model.dof != test.states.shape[1] or model.image_size != test.image_size:
             raise ValueError(
-                f"run {str(run)!r} models {model.dof} joints at {model.image_size}px; "
-                f"{str(data)!r} has {test.states.shape[1]} joints at {test.image_size[0]}px"
+                f"run {str(run)!r} models {model.dof} joints at {size_text(model.image_size)}; "
+                f"{str(data)!r} has {test.states.shape[1]} joints at {size_text(test.image_size)}"
             )
         l1, rms = [], []
         for items in progress_bar(
@@ -84,7 +85,7 @@ def evaluate_forward(
     table = {"data": str(data), "split": split, "metrics": __doc__.split("Metrics, ")[1].strip(), "rows": rows}
     with results_folder(out) as folder:
         write_results(folder, "table", table, table_markdown(table))
-        write_png(folder / "grid.png", labelled_grid(grid_rows, scale=max(1, 128 // test.image_size[0])))
+        write_png(folder / "grid.png", labelled_grid(grid_rows, scale=grid_scale(test.image_size)))
     return table
 
 

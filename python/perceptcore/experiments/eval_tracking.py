@@ -30,6 +30,7 @@ import torch
 from .._io import progress_bar, results_folder, write_results
 from ..data import open as open_dataset
 from ..models.checkpoint import load_model
+from ..settings import size_text
 from ..tracking import ForwardEKF, HybridTracker, InverseTracker
 from .calibration import NOISE_FRAMES, inverse_covariance, pixel_noise, rmse_deg
 from .figures import plot_tracking
@@ -93,8 +94,8 @@ def track_experiment(
         model, config = loaded.model, loaded.config
         if model.dof != inverse.dof or model.image_size != inverse.image_size:
             raise ValueError(
-                f"forward run {str(run)!r} ({model.dof} joints, {model.image_size}px) does not match the "
-                f"inverse model ({inverse.dof} joints, {inverse.image_size}px)"
+                f"forward run {str(run)!r} ({model.dof} joints, {size_text(model.image_size)}) does not match the "
+                f"inverse model ({inverse.dof} joints, {size_text(inverse.image_size)})"
             )
         model.measurement_function(torch.zeros(model.dof, device=dev))  # 1-NN fails here, before any work
         val = Split(config.data, "val", NOISE_FRAMES)
@@ -105,10 +106,10 @@ def track_experiment(
             calibration.append({"forward": name, "calibrated": calibrate, **fit})
             forwards.append((name, model, noise, blur, bounds))
     store = open_dataset(data)
-    if store.states.shape[1] != inverse.dof or store.image_size[0] != inverse.image_size:
+    if store.states.shape[1] != inverse.dof or store.image_size != inverse.image_size:
         raise ValueError(
-            f"{str(data)!r} has {store.states.shape[1]} joints and {store.image_size[0]}px images; the "
-            f"models take {inverse.dof} joints and {inverse.image_size}px"
+            f"{str(data)!r} has {store.states.shape[1]} joints and {size_text(store.image_size)} images; the "
+            f"models take {inverse.dof} joints and {size_text(inverse.image_size)}"
         )
     available = sorted(set(store.trajectory.tolist()))
     chosen = trajectories if trajectories else available

@@ -25,6 +25,7 @@ from ..data import open as open_dataset
 from ..modelfile import PerceptModel
 from ..models.checkpoint import load_model
 from ..models.forward import NearestNeighbor
+from ..settings import size_text
 from ..tracking import fit_state_noise
 from .calibration import NOISE_FRAMES, inverse_standardised_covariance, pixel_noise, rmse_deg
 from .train_inverse import joint_errors
@@ -111,8 +112,8 @@ def export_model(
         if forward_run is not None and (config.joint_names != names or inverse.image_size != forward.image_size):
             raise ValueError(
                 f"the inverse run {str(inverse_run)!r} ({', '.join(config.joint_names)}; "
-                f"{inverse.image_size}px) does not match the forward run ({', '.join(names)}; "
-                f"{forward.image_size}px)"
+                f"{size_text(inverse.image_size)}) does not match the forward run ({', '.join(names)}; "
+                f"{size_text(forward.image_size)})"
             )
         store = str(data or config.data)
         val = Split(store, "val", NOISE_FRAMES)

@@ -19,6 +19,11 @@ def to_uint8(images: torch.Tensor) -> np.ndarray:
     return (images.clamp(0, 1) * 255).round().byte().permute(0, 2, 3, 1).cpu().numpy()
 
 
+def grid_scale(size: tuple[int, int]) -> int:
+    """How many times images of ``size`` (H, W) are enlarged in a figure's grid: to about 128 px."""
+    return max(1, 128 // max(size))
+
+
 def labelled_grid(rows: list[tuple[str, np.ndarray]], scale: int = 1, label_width: int = 110) -> np.ndarray:
     """RGB grid: one row per (label, images [N, H, W, 3]), the label on a white left margin."""
     tiles = []

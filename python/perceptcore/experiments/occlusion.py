@@ -29,7 +29,8 @@ from ..models.checkpoint import load_model
 from ..models.forward import KNNFlow
 from ..occlusion import SAMPLINGS, flow_between, round_trip_errors
 from ..ops import NeighborIndex
-from .figures import labelled_grid
+from ..settings import size_text
+from .figures import grid_scale, labelled_grid
 from .training import resolve_device
 
 THRESHOLDS = (0.25, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0)
@@ -158,10 +159,10 @@ def occlusion_experiment(
     if not isinstance(model, KNNFlow):
         raise ValueError(f"run {str(forward_run)!r} is {config.name}: occlusion detection needs a k-NN-FLOW model")
     store = open_dataset(data)
-    if store.states.shape[1] != model.dof or store.image_size[0] != model.image_size:
+    if store.states.shape[1] != model.dof or store.image_size != model.image_size:
         raise ValueError(
-            f"{str(data)!r} has {store.states.shape[1]} joints and {store.image_size[0]}px images; the "
-            f"model takes {model.dof} joints and {model.image_size}px"
+            f"{str(data)!r} has {store.states.shape[1]} joints and {size_text(store.image_size)} images; the "
+            f"model takes {model.dof} joints and {size_text(model.image_size)}"
         )
     renderer = renderer_for(store.attrs)
     rng = np.random.default_rng(seed)
@@ -223,7 +224,7 @@ def occlusion_experiment(
             if truth:
                 columns["truth"].append(overlay(o1, it["robot"], it["truth"]))
         rows = [(name, np.stack(v)) for name, v in columns.items() if v]
-        write_png(out / "occlusion.png", labelled_grid(rows, scale=max(1, 128 // model.image_size)))
+        write_png(out / "occlusion.png", labelled_grid(rows, scale=grid_scale(model.image_size)))
         write_results(out, "results", results, results_markdown(results))
     return results
 

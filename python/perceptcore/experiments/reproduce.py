@@ -39,7 +39,7 @@ from ..models.checkpoint import load_model
 from ..models.config import TrainOptions
 from .eval_forward import evaluate_forward
 from .eval_tracking import track_experiment
-from .figures import labelled_grid, to_uint8
+from .figures import grid_scale, labelled_grid, to_uint8
 from .occlusion import occlusion_experiment
 from .report import Report
 from .train_forward import ForwardSettings, train_forward
@@ -366,7 +366,7 @@ def video_strip(folder: Path, data: str, runs: list[str], device: str) -> dict:
         loaded = load_model(run, device="cpu")
         model, config = loaded.model, loaded.config
         grid.append((config.name, to_uint8(model.predict(test.states[shown]))))
-    write_png(folder / "strip.png", labelled_grid(grid, scale=max(1, 128 // test.image_size[0])))
+    write_png(folder / "strip.png", labelled_grid(grid, scale=grid_scale(test.image_size)))
     return {"strip": str(folder / "strip.png"), "frames": [int(i) for i in (shown - rows[0]).tolist()]}
 
 

@@ -101,6 +101,11 @@ def _check_output(output: Path) -> bool:
     return True
 
 
+def overlay_scale(size: tuple[int, int]) -> int:
+    """How many times a model's (H, W) image is enlarged in the overlay and outlier videos."""
+    return max(1, math.ceil(OVERLAY_TILE / size[1]))
+
+
 def _writer_for(path: Path, times: list[float]) -> H264Writer:
     """An H.264 writer at the frame rate of the first frames' ``times`` (their median step)."""
     steps = np.diff(times)
@@ -115,7 +120,7 @@ class Overlay:
 
     def __init__(self, path: Path, model) -> None:
         self.path, self.model = path, model
-        self.scale = max(1, math.ceil(OVERLAY_TILE / model.image_size))
+        self.scale = overlay_scale(model.image_size)
         self.images: list[np.ndarray] = []
         self.states: list[np.ndarray] = []
         self.times: list[float] = []
@@ -151,8 +156,8 @@ class Outliers:
     """``outliers.mp4``: [the frame as the model saw it | the same with each pixel tinted red by
     how little the robust update weighed it | the weights, black 0 to white 1] per frame."""
 
-    def __init__(self, path: Path, size: int) -> None:
-        self.path, self.scale = path, max(1, math.ceil(OVERLAY_TILE / size))
+    def __init__(self, path: Path, size: tuple[int, int]) -> None:
+        self.path, self.scale = path, overlay_scale(size)
         self.writer: H264Writer | None = None
         self.times: list[float] = []
         self.pending: list[np.ndarray] = []
@@ -377,7 +382,7 @@ def track_footage(
                 "frame_width": int(frame_size[0]),
                 "frame_height": int(frame_size[1]),
                 "given": s.crop is not None,
-                "model_size": model.image_size,
+                "model_size": list(model.image_size),
             },
             "fps": len(times) / tracked,
             "seconds": {"decode": decode, **tracker.seconds, "total": tracked, "outputs": time.perf_counter() - t_out},

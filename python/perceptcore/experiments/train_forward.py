@@ -27,9 +27,9 @@ from torch.nn.parallel import DistributedDataParallel
 from ..data import open as open_dataset
 from ..models.checkpoint import CONV_LAYOUT, build_forward, save_run
 from ..models.config import FORWARD_MODELS, Baseline, ForwardModelConfig, RunConfig, TrainOptions
-from ..models.forward import CGAN, Deconv, KNNFlow, NearestNeighbor, ReferenceSet
+from ..models.forward import CGAN, Deconv, KNNFlow, NearestNeighbor, ReferenceSet, default_flow_scale
 from ..models.presets import PRESETS, trunk_preset
-from ..settings import setting, widths
+from ..settings import as_image_size, setting, widths
 from .training import (
     Budget,
     Split,
@@ -85,8 +85,11 @@ class ForwardSettings:
         if not (math.isfinite(self.gan_l2) and self.gan_l2 >= 0):
             raise ValueError(f"--gan-l2 must be a finite number >= 0, got {self.gan_l2}")
 
-    def resolve(self, dof: int, image_size: int, reference_split: str = "reference") -> ForwardModelConfig:
-        """The model section for ``dof`` joints and ``image_size`` px images."""
+    def resolve(
+        self, dof: int, image_size: int | tuple[int, int], reference_split: str = "reference"
+    ) -> ForwardModelConfig:
+        """The model section for ``dof`` joints and images of ``image_size`` (height, width, or a square's side)."""
+        image_size = as_image_size(image_size)
         trunk = None
         if self.model != "nn":
             widths = {"fc": self.fc, "bottleneck": self.bottleneck, "channels": self.channels}
@@ -102,7 +105,9 @@ class ForwardSettings:
             preset=self.preset,
             reference_split=reference_split,
             trunk=trunk,
-            flow_scale=(self.flow_scale if self.flow_scale is not None else image_size / 8) if knn else None,
+            flow_scale=(self.flow_scale if self.flow_scale is not None else default_flow_scale(image_size))
+            if knn
+            else None,
             paint=self.paint and knn,
             l2=self.gan_l2 if self.model == "gan" else 0.0,
             latent=0 if self.model == "gan" else ForwardModelConfig.latent,
@@ -146,7 +151,7 @@ def train_forward(
         train = Split(data, "train")
         val = Split(data, "val", opts.max_val)
         refs = ReferenceSet.from_dataset(open_dataset(data, split="reference"))
-        section = settings.resolve(train.states.shape[1], train.images.shape[1])
+        section = settings.resolve(train.states.shape[1], tuple(train.images.shape[1:3]))
         config = RunConfig(
             kind="forward",
             name=section.name,

@@ -24,7 +24,7 @@ from .._io import results_folder, write_results
 from ..models.checkpoint import CONV_LAYOUT, build_inverse, load_model
 from ..models.config import Baseline, InverseModelConfig, RunConfig, TrainOptions
 from ..models.inverse import HEADS, INVERSE_PRESETS, InverseCNN, inverse_preset
-from ..settings import setting
+from ..settings import as_image_size, setting, size_text
 from .augment import AUGMENTATIONS, DistractorPaster
 from .training import (
     Budget,
@@ -74,8 +74,9 @@ class InverseSettings:
         if self.augment is not None and self.augment not in AUGMENTATIONS:
             raise ValueError(f"unknown --augment {self.augment!r}; choose one of {', '.join(AUGMENTATIONS)}")
 
-    def resolve(self, dof: int, image_size: int) -> InverseModelConfig:
-        """The model section for ``dof`` joints and ``image_size`` px images."""
+    def resolve(self, dof: int, image_size: int | tuple[int, int]) -> InverseModelConfig:
+        """The model section for ``dof`` joints and images of ``image_size`` (height, width, or a square's side)."""
+        image_size = as_image_size(image_size)
         cnn = inverse_preset(self.preset, image_size)
         overrides = {"dropout": self.dropout, "head": self.head, "variance": self.uncertainty or None}
         cnn = dataclasses.replace(cnn, **{key: v for key, v in overrides.items() if v is not None})
@@ -102,7 +103,7 @@ def train_inverse(
         seed_everything(opts.seed)
         train = Split(data, settings.train_splits)
         val = Split(data, "val", opts.max_val)
-        section = settings.resolve(train.states.shape[1], train.images.shape[1])
+        section = settings.resolve(train.states.shape[1], tuple(train.images.shape[1:3]))
         config = RunConfig(
             kind="inverse",
             name=section.name,
@@ -187,10 +188,11 @@ def evaluate_inverse(
     loaded = load_model(run_dir, kind="inverse", device=dev)
     net, config = loaded.model, loaded.config
     frames = Split(data, split)
-    if frames.states.shape[1] != net.dof or frames.images.shape[1] != net.image_size:
+    size = tuple(frames.images.shape[1:3])
+    if frames.states.shape[1] != net.dof or size != net.image_size:
         raise ValueError(
-            f"{str(data)!r} has {frames.states.shape[1]} joints and {frames.images.shape[1]}px images; "
-            f"the model in {str(run_dir)!r} takes {net.image_size}px images of {net.dof} joints"
+            f"{str(data)!r} has {frames.states.shape[1]} joints and {size_text(size)} images; "
+            f"the model in {str(run_dir)!r} takes {size_text(net.image_size)} images of {net.dof} joints"
         )
     rmse = rmse_degrees(joint_errors(net, frames, dev))
     names = config.joint_names

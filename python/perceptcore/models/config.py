@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from ..settings import from_dict, setting, to_dict
+from ..settings import ImageSize, as_image_size, from_dict, setting, size_text, to_dict
 from .inverse import InverseConfig
 from .presets import TrunkConfig
 
@@ -22,8 +22,8 @@ LR_SCHEDULES = ("cosine", "constant")
 
 @dataclass(frozen=True)
 class ForwardModelConfig:
-    """A forward model: ``model`` (knnflow, deconv, gan, nn) for ``dof`` joints and
-    ``image_size`` px images; ``trunk`` is the network (none for 1-NN); k-NN models take their
+    """A forward model: ``model`` (knnflow, deconv, gan, nn) for ``dof`` joints and images of
+    ``image_size`` (height, width; an int is a square, as older files hold it); ``trunk`` is the network (none for 1-NN); k-NN models take their
     ``k`` references from ``reference_split`` of the run's store; k-NN-FLOW's raw flow is scaled by
     ``flow_scale`` pixels and ``paint`` blends in a painted image; the GAN's generator weighs its
     pixel L2 term by ``l2`` and draws ``latent`` noise inputs, its condition jittered by
@@ -31,7 +31,7 @@ class ForwardModelConfig:
 
     model: str
     dof: int
-    image_size: int
+    image_size: int | ImageSize
     k: int = 1
     preset: str = "small"
     reference_split: str = "reference"
@@ -45,16 +45,15 @@ class ForwardModelConfig:
     def __post_init__(self) -> None:
         if self.model not in FORWARD_MODELS:
             raise ValueError(f"unknown forward model {self.model!r}; choose one of {', '.join(FORWARD_MODELS)}")
-        if self.dof < 1 or self.image_size < 8:
-            raise ValueError(
-                f"a forward model needs dof >= 1 and image_size >= 8, got {self.dof} and {self.image_size}"
-            )
+        object.__setattr__(self, "image_size", as_image_size(self.image_size))
+        if self.dof < 1:
+            raise ValueError(f"a forward model needs dof >= 1, got {self.dof}")
         if self.k < 1:
             raise ValueError(f"--k must be >= 1, got {self.k}")
         if self.model != "nn" and self.trunk is None:
             raise ValueError(f"a {self.model} model needs a trunk")
         if self.trunk is not None and self.trunk.image_size != self.image_size:
-            raise ValueError(f"the trunk is {self.trunk.image_size}px, the model {self.image_size}px")
+            raise ValueError(f"the trunk is {size_text(self.trunk.image_size)}, the model {size_text(self.image_size)}")
         if self.flow_scale is not None and not (math.isfinite(self.flow_scale) and self.flow_scale > 0):
             raise ValueError(f"--flow-scale must be a finite number > 0, got {self.flow_scale}")
         if not (math.isfinite(self.l2) and self.l2 >= 0):
@@ -73,7 +72,7 @@ class InverseModelConfig:
     """An inverse CNN for ``dof`` joints from the named ``preset`` with ``cnn``'s layers."""
 
     dof: int
-    image_size: int
+    image_size: int | ImageSize
     cnn: InverseConfig
     preset: str = "small"
     model: str = "inverse"
@@ -81,8 +80,9 @@ class InverseModelConfig:
     def __post_init__(self) -> None:
         if self.model != "inverse":
             raise ValueError(f"an inverse model section has model 'inverse', got {self.model!r}")
+        object.__setattr__(self, "image_size", as_image_size(self.image_size))
         if self.dof < 1 or self.cnn.image_size != self.image_size:
-            raise ValueError(f"an inverse model needs dof >= 1 and a {self.image_size}px CNN")
+            raise ValueError(f"an inverse model needs dof >= 1 and a {size_text(self.image_size)} CNN")
 
     @property
     def name(self) -> str:

@@ -24,7 +24,8 @@ import torch
 from torch import Tensor, nn
 
 from ..ops import NeighborIndex, warp, warp_jvp
-from .presets import TrunkConfig
+from ..settings import as_image_size, size_text
+from .presets import TrunkConfig, start_grid
 
 
 def float32_region(like: Tensor):
@@ -53,7 +54,7 @@ class StateNormalizer(nn.Module):
 
 
 class Trunk(nn.Module):
-    """Vector [B, d] -> map [B, out_channels, S, S] (see :class:`TrunkConfig`)."""
+    """Vector [B, d] -> map [B, out_channels, H, W] (see :class:`TrunkConfig`)."""
 
     def __init__(self, in_features: int, out_channels: int, config: TrunkConfig) -> None:
         super().__init__()
@@ -62,9 +63,10 @@ class Trunk(nn.Module):
         for hidden in config.fc:
             layers += [nn.Linear(width, hidden), nn.LeakyReLU(0.2)]
             width = hidden
-        layers += [nn.Linear(width, config.bottleneck * 64), nn.LeakyReLU(0.2)]
+        _, h, w = start_grid(config.image_size)
+        layers += [nn.Linear(width, config.bottleneck * h * w), nn.LeakyReLU(0.2)]
         self.fc = nn.Sequential(*layers)
-        self.bottleneck = config.bottleneck
+        self.start = (config.bottleneck, h, w)
         stages: list[nn.Module] = []
         channels = config.bottleneck
         for out in config.channels:
@@ -81,7 +83,7 @@ class Trunk(nn.Module):
             _he_init(layer)
 
     def forward(self, v: Tensor) -> Tensor:
-        h = self.up(self.fc(v).view(len(v), self.bottleneck, 8, 8))
+        h = self.up(self.fc(v).view(len(v), *self.start))
         # The last convolution stays float32 under a bfloat16 autocast: bfloat16 would round a
         # flow of 8 px to 1/16 px and a pixel near 1 to 1/256.
         with float32_region(h):
@@ -89,7 +91,7 @@ class Trunk(nn.Module):
 
     @torch.no_grad()
     def jvp(self, v: Tensor, tangents: Tensor) -> tuple[Tensor, Tensor]:
-        """(out [B, C, S, S], out_tangents [V, B, C, S, S]) for inputs v [B, d] and V input
+        """(out [B, C, H, W], out_tangents [V, B, C, H, W]) for inputs v [B, d] and V input
         tangents [V, B, d]: forward-mode AD by hand. The trunk is piecewise linear (linear layers,
         convolutions, leaky ReLUs), so a tangent takes each layer's linear part, without its bias,
         and the slopes of the primal's activations. Primal and tangents run as one batch, a layer
@@ -99,7 +101,7 @@ class Trunk(nn.Module):
         y = torch.cat([v.unsqueeze(0), tangents]).flatten(0, 1)
         for layer in self.fc:
             y = _layer_jvp(layer, y, B)
-        y = y.view(len(y), self.bottleneck, 8, 8)
+        y = y.view(len(y), *self.start)
         for layer in self.up:
             y = _layer_jvp(layer, y, B)
         y = _layer_jvp(self.head, y, B).unflatten(0, (-1, B))
@@ -198,9 +200,9 @@ class ForwardModel(nn.Module):
         return self.render(x)
 
     def measurement_function(self, x: Tensor) -> Callable[[Tensor], Tensor]:
-        """g(v) -> image [3, S, S] for one state v [n], differentiable in v (for the EKF's
+        """g(v) -> image [3, H, W] for one state v [n], differentiable in v (for the EKF's
         Jacobian), with anything that is not (a k-NN model's choice of references) fixed at x.
-        A model may also have ``image_jacobian(x) -> (g(x) [3, S, S], dg/dx [n, 3, S, S])``, the
+        A model may also have ``image_jacobian(x) -> (g(x) [3, H, W], dg/dx [n, 3, H, W])``, the
         same derivatives faster than ``torch.func.jacfwd`` of g, which the EKF then uses."""
         return lambda v: self.render(v.unsqueeze(0))[0]
 
@@ -219,16 +221,16 @@ class ForwardModel(nn.Module):
             out = [self.render(chunk.to(device)).cpu() for chunk in states.split(batch_size)]
         finally:
             self.train(was_training)
-        return torch.cat(out) if out else torch.empty(0, 3, self.image_size, self.image_size)
+        return torch.cat(out) if out else torch.empty(0, 3, *self.image_size)
 
 
 @dataclass
 class BlendParts:
     """What a k-NN-FLOW image is made of, for B states and k references: the ``image``
-    [B, 3, S, S]; each reference's ``flow`` [B, k, 2, S, S] in pixels and its image ``warped``
-    by it [B, k, 3, S, S]; the blend's per-pixel ``weights`` [B, k (+1 with paint), S, S] (None
+    [B, 3, H, W]; each reference's ``flow`` [B, k, 2, H, W] in pixels and its image ``warped``
+    by it [B, k, 3, H, W]; the blend's per-pixel ``weights`` [B, k (+1 with paint), H, W] (None
     for k = 1 without painting: the one warped reference is the image); the ``painted`` image
-    [B, 3, S, S] where the model paints."""
+    [B, 3, H, W] where the model paints."""
 
     image: Tensor
     flow: Tensor
@@ -265,22 +267,23 @@ class KNNFlow(ForwardModel):
     ) -> None:
         super().__init__()
         self.dof, self.k, self.config = dof, k, config
-        self.image_size = S = config.image_size
-        self.flow_scale = float(flow_scale if flow_scale is not None else config.image_size / 8)
+        self.image_size = config.image_size
+        self.flow_scale = float(flow_scale if flow_scale is not None else default_flow_scale(config.image_size))
         self.normalizer = StateNormalizer(dof)
         # Channels: flow x, y; the reference's logit (k > 1 or paint); the painted image's logit
         # and its RGB (paint).
         self.branch = Trunk(3 * dof, 2 + (k > 1 or paint) + 4 * paint, config)
         nn.init.normal_(self.branch.head.weight, std=1e-4)
         nn.init.zeros_(self.branch.head.bias)
-        self.background = nn.Parameter(torch.zeros(3, S, S)) if paint else None
+        self.background = nn.Parameter(torch.zeros(3, *self.image_size)) if paint else None
         self.references: ReferenceSet | None = None
 
     def set_references(self, references: ReferenceSet) -> None:
-        if references.states.shape[1] != self.dof or references.images.shape[1] != self.image_size:
+        size = tuple(references.images.shape[1:3])
+        if references.states.shape[1] != self.dof or size != self.image_size:
             raise ValueError(
-                f"references of shape {list(references.states.shape)} with {references.images.shape[1]}px "
-                f"images do not fit a {self.dof}-joint {self.image_size}px model"
+                f"references of shape {list(references.states.shape)} with {size_text(size)} "
+                f"images do not fit a {self.dof}-joint {size_text(self.image_size)} model"
             )
         self.references = references
         self.normalizer.fit(references.states)
@@ -295,7 +298,7 @@ class KNNFlow(ForwardModel):
             self.background.copy_(torch.logit(median.permute(2, 0, 1).clamp(0.01, 0.99)))
 
     def _branch(self, x: Tensor, ref_states: Tensor) -> Tensor:
-        """The branch's raw output [B, k, C, S, S] for states x [B, n] and ref_states [B, k, n]."""
+        """The branch's raw output [B, k, C, H, W] for states x [B, n] and ref_states [B, k, n]."""
         B, k, n = ref_states.shape
         xn = self.normalizer(x).unsqueeze(1).expand(B, k, n)
         rn = self.normalizer(ref_states)
@@ -303,23 +306,23 @@ class KNNFlow(ForwardModel):
         return out.view(B, k, *out.shape[1:])
 
     def flow_and_confidence(self, x: Tensor, ref_states: Tensor) -> tuple[Tensor, Tensor | None]:
-        """Flow [B, k, 2, S, S] in pixels and the references' confidence logits [B, k, S, S]
+        """Flow [B, k, 2, H, W] in pixels and the references' confidence logits [B, k, H, W]
         (None for k = 1 without painting)."""
         out = self._branch(x, ref_states)
         return out[:, :, :2] * self.flow_scale, out[:, :, 2] if out.shape[2] > 2 else None
 
     def blend(self, x: Tensor, ref_states: Tensor, ref_images: Tensor) -> Tensor:
-        """Images [B, 3, S, S] for states x [B, n] from references ([B, k, n], [B, k, 3, S, S])."""
+        """Images [B, 3, H, W] for states x [B, n] from references ([B, k, n], [B, k, 3, H, W])."""
         return self.explain(x, ref_states, ref_images).image
 
     def explain(self, x: Tensor, ref_states: Tensor, ref_images: Tensor) -> BlendParts:
         """:meth:`blend` with what it is made of (:class:`BlendParts`)."""
         out = self._branch(x, ref_states)
         B, k = ref_states.shape[:2]
-        S = self.image_size
-        flow = (out[:, :, :2] * self.flow_scale).reshape(B * k, 2, S, S)
-        warped = warp(ref_images.reshape(B * k, 3, S, S), flow).view(B, k, 3, S, S)
-        flow = flow.view(B, k, 2, S, S)
+        H, W = self.image_size
+        flow = (out[:, :, :2] * self.flow_scale).reshape(B * k, 2, H, W)
+        warped = warp(ref_images.reshape(B * k, 3, H, W), flow).view(B, k, 3, H, W)
+        flow = flow.view(B, k, 2, H, W)
         if out.shape[2] == 2:
             return BlendParts(warped[:, 0], flow, warped, None, None)
         logits, candidates, painted = out[:, :, 2], warped, None
@@ -351,12 +354,12 @@ class KNNFlow(ForwardModel):
 
     @torch.no_grad()
     def image_jacobian(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        """(image [3, S, S], d image / d x [n, 3, S, S]) at one state x [n], the references
+        """(image [3, H, W], d image / d x [n, 3, H, W]) at one state x [n], the references
         fixed at x's: the branch by :meth:`Trunk.jvp`, the warp by :func:`~perceptcore.warp_jvp`,
         the softmax blend by its derivative."""
         refs = self._refs()
         ref_states, ref_images = refs.gather(refs.neighbours(x.unsqueeze(0), self.k), x.device, x.dtype)
-        ref_states, ref_images = ref_states[0], ref_images[0]  # [k, n], [k, 3, S, S]
+        ref_states, ref_images = ref_states[0], ref_images[0]  # [k, n], [k, 3, H, W]
         k, n = ref_states.shape
         xn = self.normalizer(x).expand(k, n)
         rn = self.normalizer(ref_states)
@@ -366,19 +369,19 @@ class KNNFlow(ForwardModel):
             torch.cat([xn, rn, xn - rn], dim=-1), torch.cat([step, torch.zeros_like(step), step], dim=-1)
         )
         flow, flow_tangents = out[:, :2] * self.flow_scale, tangents[:, :, :2] * self.flow_scale
-        warped = warp(ref_images, flow)  # [k, 3, S, S]
-        warped_tangents = warp_jvp(ref_images, flow, flow_tangents)  # [n, k, 3, S, S]
+        warped = warp(ref_images, flow)  # [k, 3, H, W]
+        warped_tangents = warp_jvp(ref_images, flow, flow_tangents)  # [n, k, 3, H, W]
         if out.shape[1] == 2:
             return warped[0], warped_tangents[:, 0]
-        logits, logit_tangents = out[:, 2], tangents[:, :, 2]  # [k, S, S], [n, k, S, S]
+        logits, logit_tangents = out[:, 2], tangents[:, :, 2]  # [k, H, W], [n, k, H, W]
         if self.background is not None:
-            painted = torch.sigmoid(self.background.to(out.dtype) + out[:, 4:7].mean(0))  # [3, S, S]
-            painted_tangents = painted * (1 - painted) * tangents[:, :, 4:7].mean(1)  # [n, 3, S, S]
+            painted = torch.sigmoid(self.background.to(out.dtype) + out[:, 4:7].mean(0))  # [3, H, W]
+            painted_tangents = painted * (1 - painted) * tangents[:, :, 4:7].mean(1)  # [n, 3, H, W]
             logits = torch.cat([logits, out[:, 3].mean(0, keepdim=True)])
             logit_tangents = torch.cat([logit_tangents, tangents[:, :, 3].mean(1, keepdim=True)], dim=1)
             warped = torch.cat([warped, painted.unsqueeze(0)])
             warped_tangents = torch.cat([warped_tangents, painted_tangents.unsqueeze(1)], dim=1)
-        weights = torch.softmax(logits, dim=0)  # [k (+ 1), S, S]
+        weights = torch.softmax(logits, dim=0)  # [k (+ 1), H, W]
         weight_tangents = weights * (logit_tangents - (weights * logit_tangents).sum(1, keepdim=True))
         image = (weights.unsqueeze(1) * warped).sum(0)
         jacobian = (weight_tangents.unsqueeze(2) * warped + weights.unsqueeze(1) * warped_tangents).sum(1)
@@ -397,11 +400,11 @@ class PaintedImage(nn.Module):
     def __init__(self, in_features: int, config: TrunkConfig) -> None:
         super().__init__()
         self.trunk = Trunk(in_features, 3, config)
-        self.background = nn.Parameter(torch.zeros(3, config.image_size, config.image_size))
+        self.background = nn.Parameter(torch.zeros(3, *config.image_size))
 
     @torch.no_grad()
     def start_at(self, mean_image: Tensor) -> None:
-        """mean_image [3, S, S] in [0, 1]; clipped to [0.01, 0.99], where the sigmoid still learns."""
+        """mean_image [3, H, W] in [0, 1]; clipped to [0.01, 0.99], where the sigmoid still learns."""
         self.background.copy_(torch.logit(mean_image.clamp(0.01, 0.99)))
         nn.init.normal_(self.trunk.head.weight, std=1e-4)
         nn.init.zeros_(self.trunk.head.bias)
@@ -420,14 +423,14 @@ class PaintedImage(nn.Module):
             return image, image * (1 - image) * tangents[:, 0]
 
 
-def _upgrade_painter(state_dict: dict, old: str, new: str, size: int) -> None:
+def _upgrade_painter(state_dict: dict, old: str, new: str, size: tuple[int, int]) -> None:
     """Moves the trunk weights of a model saved before :class:`PaintedImage` (under ``old``) to
     the painter under ``new`` and gives it the zero background it had, in place."""
     moved = [key for key in state_dict if key.startswith(old) and key[len(old) :].split(".")[0] in ("fc", "up", "head")]
     for key in moved:
         state_dict[f"{new}trunk.{key[len(old) :]}"] = state_dict.pop(key)
     if moved and f"{new}background" not in state_dict:
-        state_dict[f"{new}background"] = torch.zeros(3, size, size)
+        state_dict[f"{new}background"] = torch.zeros(3, *size)
 
 
 class Deconv(ForwardModel):
@@ -447,12 +450,12 @@ class Deconv(ForwardModel):
         return self.painter(self.normalizer(x))
 
     def image_jacobian(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        """(image [3, S, S], d image / d x [n, 3, S, S]) at one state x [n], by :meth:`Trunk.jvp`."""
+        """(image [3, H, W], d image / d x [n, 3, H, W]) at one state x [n], by :meth:`Trunk.jvp`."""
         return self.painter.jacobian(self.normalizer(x), self.normalizer.scale)
 
 
 class Discriminator(nn.Module):
-    """DCGAN discriminator: strided convolutions down to 4 x 4, then the joint vector joins the
+    """DCGAN discriminator: strided convolutions down to at most 4 cells a side, then the joint vector joins the
     features in a fully-connected layer; one real/fake logit per image. No batch norm: with it,
     the discriminator told real from fake by the statistics of the batch it was shown (real and
     fake together when it learns, fake alone when it teaches the generator) and the generator
@@ -460,16 +463,16 @@ class Discriminator(nn.Module):
     gradient it hands the generator (at most 2 per image, in [0, 1] pixels), so that a fixed
     weight on the generator's L2 term keeps that term in charge."""
 
-    def __init__(self, dof: int, image_size: int, width: int = 32) -> None:
+    def __init__(self, dof: int, image_size: tuple[int, int], width: int = 32) -> None:
         super().__init__()
         sn = nn.utils.parametrizations.spectral_norm
         layers: list[nn.Module] = []
-        channels, size, out = 3, image_size, width
-        while size > 4:
+        channels, (h, w), out = 3, image_size, width
+        while max(h, w) > 4 and min(h, w) >= 2:  # each convolution halves both sides (rounding down)
             layers += [sn(nn.Conv2d(channels, out, 4, stride=2, padding=1)), nn.LeakyReLU(0.2)]
-            channels, size, out = out, size // 2, min(2 * out, 256)
+            channels, h, w, out = out, h // 2, w // 2, min(2 * out, 256)
         self.features = nn.Sequential(*layers)
-        self.head = nn.Sequential(sn(nn.Linear(channels * 16 + dof, 256)), nn.LeakyReLU(0.2), sn(nn.Linear(256, 1)))
+        self.head = nn.Sequential(sn(nn.Linear(channels * h * w + dof, 256)), nn.LeakyReLU(0.2), sn(nn.Linear(256, 1)))
 
     def forward(self, image: Tensor, xn: Tensor) -> Tensor:
         f = self.features(image * 2 - 1).flatten(1)
@@ -510,16 +513,16 @@ class CGAN(ForwardModel):
         return self.generate(self.normalizer(x))
 
     def image_jacobian(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        """(image [3, S, S], d image / d x [n, 3, S, S]) at one state x [n], the latent at its mode."""
+        """(image [3, H, W], d image / d x [n, 3, H, W]) at one state x [n], the latent at its mode."""
         return self.generator.jacobian(self.normalizer(x), self.normalizer.scale, self.latent)
 
 
 class NearestNeighbor(ForwardModel):
     """The image of the nearest reference state: the non-parametric baseline."""
 
-    def __init__(self, dof: int, image_size: int) -> None:
+    def __init__(self, dof: int, image_size: int | tuple[int, int]) -> None:
         super().__init__()
-        self.dof, self.image_size = dof, image_size
+        self.dof, self.image_size = dof, as_image_size(image_size)
         self.register_buffer("_device_marker", torch.zeros(0))
         self.references: ReferenceSet | None = None
 
@@ -534,6 +537,12 @@ class NearestNeighbor(ForwardModel):
             raise RuntimeError("this NearestNeighbor has no reference set; call set_references()")
         _, images = self.references.gather(self.references.neighbours(x, 1), x.device, x.dtype)
         return images[:, 0]
+
+
+def default_flow_scale(size: tuple[int, int]) -> float:
+    """k-NN-FLOW's default flow scale, pixels per unit of the branch's raw output: an eighth of
+    the image's longer side."""
+    return max(size) / 8
 
 
 def parameter_count(model: nn.Module) -> int:

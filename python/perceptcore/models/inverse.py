@@ -29,6 +29,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from ..settings import ImageSize, as_image_size, size_text
 from .forward import StateNormalizer, float32_region
 
 
@@ -39,7 +40,7 @@ class InverseConfig:
     says how the FC layers read the last convolution and ``variance`` whether the CNN also
     estimates each joint's error variance (see the module's docstring)."""
 
-    image_size: int
+    image_size: int | ImageSize  # (height, width); an int is a square, as older files hold it
     convs: tuple[tuple[int, int, int, int], ...]
     fc: tuple[int, ...]
     dropout: float = 0.5
@@ -47,6 +48,7 @@ class InverseConfig:
     variance: bool = False
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "image_size", as_image_size(self.image_size))
         if len(self.convs) != 5 or len(self.fc) != 3:
             raise ValueError(
                 f"an inverse CNN has 5 convolutions and 3 hidden FC layers, got {len(self.convs)} and {len(self.fc)}"
@@ -77,13 +79,13 @@ INVERSE_PRESETS = {
 }
 
 
-def inverse_preset(name: str, image_size: int | None = None) -> InverseConfig:
+def inverse_preset(name: str, image_size: int | ImageSize | None = None) -> InverseConfig:
     """The named preset for ``image_size`` (the layers are the same at any size: the first FC
     layer takes whatever the convolutions leave)."""
     if name not in INVERSE_PRESETS:
         raise ValueError(f"unknown preset {name!r}; choose one of {', '.join(INVERSE_PRESETS)}")
     base = INVERSE_PRESETS[name]
-    return base if image_size is None else dataclasses.replace(base, image_size=int(image_size))
+    return base if image_size is None else dataclasses.replace(base, image_size=as_image_size(image_size))
 
 
 class InverseCNN(nn.Module):
@@ -96,7 +98,7 @@ class InverseCNN(nn.Module):
         self.dof, self.config, self.image_size = dof, config, config.image_size
         self.normalizer = StateNormalizer(dof)
         layers: list[nn.Module] = []
-        channels, size = 3, config.image_size
+        channels, (h, w) = 3, config.image_size
         keypoints = config.head == "keypoints"
         for i, (out, kernel, stride, pool) in enumerate(config.convs):
             if keypoints and i == len(config.convs) - 1:  # the keypoint logits: a plain convolution
@@ -107,23 +109,23 @@ class InverseCNN(nn.Module):
                     nn.BatchNorm2d(out),
                     nn.ReLU(inplace=True),
                 ]
-            size = (size + 2 * (kernel // 2) - kernel) // stride + 1
+            h, w = ((side + 2 * (kernel // 2) - kernel) // stride + 1 for side in (h, w))
             if pool > 1:
                 layers.append(nn.MaxPool2d(pool))
-                size //= pool
+                h, w = h // pool, w // pool
             channels = out
-        if size < 1:
-            raise ValueError(f"a {config.image_size}px image is too small for these convolutions")
+        if min(h, w) < 1:
+            raise ValueError(f"a {size_text(config.image_size)} image is too small for these convolutions")
         self.features = nn.Sequential(*layers)
         fc: list[nn.Module] = []
-        width = 2 * channels if keypoints else channels * size * size
+        width = 2 * channels if keypoints else channels * h * w
         for hidden in config.fc:
             fc += [nn.Linear(width, hidden), nn.ReLU(inplace=True), nn.Dropout(config.dropout)]
             width = hidden
         fc.append(nn.Linear(width, dof))
         self.head = nn.Sequential(*fc)
         if config.variance:
-            inputs = 3 * channels if keypoints else channels * size * size
+            inputs = 3 * channels if keypoints else channels * h * w
             hidden = config.fc[-1]
             with torch.random.fork_rng(devices=[]):  # the random draws after it stay as without it
                 self.variance_head = nn.Sequential(
@@ -171,9 +173,12 @@ class InverseCNN(nn.Module):
             if images.dim() != 4 or images.shape[-1] != 3:
                 raise ValueError(f"uint8 images must have shape [T, H, W, 3], got {list(images.shape)}")
             images = images.permute(0, 3, 1, 2).float().div(255)
-        S = self.image_size
-        if images.dim() != 4 or tuple(images.shape[1:]) != (3, S, S):
-            raise ValueError(f"images must have shape [T, 3, {S}, {S}] for this {S}px model, got {list(images.shape)}")
+        H, W = self.image_size
+        if images.dim() != 4 or tuple(images.shape[1:]) != (3, H, W):
+            raise ValueError(
+                f"images must have shape [T, 3, {H}, {W}] for this {size_text(self.image_size)} model, "
+                f"got {list(images.shape)}"
+            )
         if not bool(torch.isfinite(images).all()):
             raise ValueError("images contain NaN or infinite values")
         was_training = self.training

@@ -20,7 +20,7 @@ of the robot) stops pulling the state. The weights scale the rows
 of the Jacobian and the residual: the update is the low-rank Kalman update with the pixel noise
 R replaced by W^-1/2 R W^-1/2, at no extra cost. With ``iterations`` > 1 each linearisation
 reweighs at its own estimate (iteratively reweighted least squares). ``weights`` holds the last
-update's [S, S] map, in (0, 1], and ``kept`` [n] the share of each joint's image information
+update's [H, W] map, in (0, 1], and ``kept`` [n] the share of each joint's image information
 the weights kept (:func:`kept_information`).
 
 Transition (the paper's): :math:`\\hat x_{t+1} = x_t + (x_t - x_{t-1}) \\Delta t` plus process
@@ -45,6 +45,7 @@ import torch
 from torch import Tensor
 
 from ..ops import kalman_update
+from ..settings import as_image_size, size_text
 from .noise import PixelNoise
 
 # A robust hybrid's Student-t on the inverse estimate: heavier-tailed than the pixels', since a
@@ -58,31 +59,31 @@ ROBUST_INVERSE_DOF = 1.0
 ROBUST_INVERSE_POWER = 4.0
 
 
-def as_image(image: Tensor | np.ndarray, size: int) -> Tensor:
-    """One frame as float32 [3, S, S] in [0, 1], from that or from uint8 [S, S, 3]."""
+def as_image(image: Tensor | np.ndarray, size: tuple[int, int]) -> Tensor:
+    """One frame as float32 [3, H, W] in [0, 1], from that or from uint8 [H, W, 3], for a
+    model of ``size`` (H, W)."""
     image = torch.as_tensor(image)
+    H, W = size
     if image.dtype == torch.uint8:
-        if tuple(image.shape) != (size, size, 3):
-            raise ValueError(
-                f"a uint8 image must have shape [{size}, {size}, 3] for this model, got {list(image.shape)}"
-            )
+        if tuple(image.shape) != (H, W, 3):
+            raise ValueError(f"a uint8 image must have shape [{H}, {W}, 3] for this model, got {list(image.shape)}")
         image = image.permute(2, 0, 1).float().div(255)
-    if tuple(image.shape) != (3, size, size):
-        raise ValueError(f"image must have shape [3, {size}, {size}] for this model, got {list(image.shape)}")
+    if tuple(image.shape) != (3, H, W):
+        raise ValueError(f"image must have shape [3, {H}, {W}] for this model, got {list(image.shape)}")
     image = image.float()
     if not bool(torch.isfinite(image).all()):
         raise ValueError("image contains NaN or infinite values")
     return image
 
 
-def blur_radius(sigma: float, size: int) -> int:
-    """The kernel radius of a Gaussian blur of ``sigma`` pixels on ``size``-pixel images (0 for
-    no blur); raises where sigma is negative or the kernel does not fit the image."""
+def blur_radius(sigma: float, size: tuple[int, int]) -> int:
+    """The kernel radius of a Gaussian blur of ``sigma`` pixels on images of ``size`` (H, W)
+    (0 for no blur); raises where sigma is negative or the kernel does not fit the image."""
     if not sigma >= 0:
         raise ValueError(f"blur sigma must be >= 0, got {sigma}")
     radius = max(1, math.ceil(3 * sigma)) if sigma > 0 else 0
-    if radius >= size:
-        raise ValueError(f"blur sigma {sigma} is too wide for {size}x{size} images")
+    if radius >= min(size):
+        raise ValueError(f"blur sigma {sigma} is too wide for {size[1]}x{size[0]} images")
     return radius
 
 
@@ -90,7 +91,7 @@ def gaussian_blur(images: Tensor, sigma: float) -> Tensor:
     """Images [..., C, H, W] blurred by a separable Gaussian of ``sigma`` pixels (reflected at
     the border); ``sigma`` 0 returns them unchanged. Linear, so it commutes with Jacobians."""
     shape = images.shape
-    radius = blur_radius(sigma, min(shape[-2:]))
+    radius = blur_radius(sigma, tuple(shape[-2:]))
     if radius == 0:
         return images
     taps = torch.arange(-radius, radius + 1, dtype=images.dtype, device=images.device)
@@ -293,11 +294,12 @@ class ForwardEKF(_Dynamics):
         if iterations < 1:
             raise ValueError(f"iterations must be >= 1, got {iterations}")
         check_robust(robust)
-        blur_radius(blur, model.image_size)
+        self.size = as_image_size(model.image_size)  # (H, W)
+        blur_radius(blur, self.size)
         self.iterations, self.blur = iterations, blur
         if len(self.x) != model.dof:
             raise ValueError(f"the prior has {len(self.x)} joints but the forward model {model.dof}")
-        m = 3 * model.image_size**2
+        m = 3 * math.prod(self.size)
         if noise.U.shape[0] != m:
             raise ValueError(f"the pixel noise is for {noise.U.shape[0]} values, the model's images have {m}")
         self.model, self.noise = model, noise.to(torch.float64)
@@ -341,7 +343,7 @@ class ForwardEKF(_Dynamics):
 
     def _observed(self, image: Tensor | np.ndarray) -> Tensor:
         """A frame as the update compares it: blurred like the prediction, flat [m], float64."""
-        return gaussian_blur(as_image(image, self.model.image_size), self.blur).reshape(-1).double()
+        return gaussian_blur(as_image(image, self.size), self.blur).reshape(-1).double()
 
     def image_cost(self, image: Tensor | np.ndarray, states: Tensor) -> Tensor:
         """[K]: the Student-t cost (:func:`student_t_cost`) of ``image`` under the forward
@@ -374,7 +376,7 @@ class ForwardEKF(_Dynamics):
             residual = z - g - J @ (prior - estimate)
             if self.robust is not None:
                 w = pixel_weights(z - g, self.variance, self.robust)
-                self.weights = w.view(self.model.image_size, self.model.image_size).float()
+                self.weights = w.view(*self.size).float()
                 self.kept = kept_information(J, self.variance, w)
                 root = w.sqrt().repeat(3)
                 J, residual = J * root[:, None], residual * root
@@ -389,7 +391,7 @@ class InverseTracker:
     error covariance when given (else None); ``predict()`` does nothing."""
 
     def __init__(self, model, covariance: Tensor | None = None) -> None:
-        self.model = model
+        self.model, self.size = model, as_image_size(model.image_size)
         self.x: Tensor | None = None
         self.P = None if covariance is None else torch.as_tensor(covariance, dtype=torch.float64)
         self.y: Tensor | None = None
@@ -399,7 +401,7 @@ class InverseTracker:
         pass
 
     def update(self, image: Tensor | np.ndarray) -> None:
-        frame = as_image(image, self.model.image_size)
+        frame = as_image(image, self.size)
         self.x = self.model.predict(frame.unsqueeze(0))[0].double()
 
 
@@ -427,10 +429,10 @@ class HybridTracker(ForwardEKF):
         outlier_noise: PixelNoise | None = None,
     ) -> None:
         n = forward.dof
-        if inverse.dof != n or inverse.image_size != forward.image_size:
+        if inverse.dof != n or as_image_size(inverse.image_size) != as_image_size(forward.image_size):
             raise ValueError(
-                f"the inverse model ({inverse.dof} joints, {inverse.image_size}px) and the forward model "
-                f"({n} joints, {forward.image_size}px) do not match"
+                f"the inverse model ({inverse.dof} joints, {size_text(as_image_size(inverse.image_size))}) and "
+                f"the forward model ({n} joints, {size_text(as_image_size(forward.image_size))}) do not match"
             )
         super().__init__(
             forward,
@@ -453,7 +455,7 @@ class HybridTracker(ForwardEKF):
         self.started = False
 
     def update(self, image: Tensor | np.ndarray) -> None:
-        frame = as_image(image, self.model.image_size)
+        frame = as_image(image, self.size)
         z = self.inverse.predict(frame.unsqueeze(0))[0].double()
         first, self.started = not self.started, True
         if first:

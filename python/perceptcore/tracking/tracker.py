@@ -75,12 +75,13 @@ class Estimate:
 class Tracker:
     """Tracks a robot through camera frames with a :class:`perceptcore.modelfile.PerceptModel`
     (or the path of a model file). Frames are RGB uint8 [H, W, 3] of any size: ``crop``
-    (x, y, w, h) is cut out (default: the centred square) and resized to the model's size.
+    (x, y, w, h) is cut out (default: the largest centred box of the model's aspect ratio, as
+    the importers cut frames) and resized to the model's size.
     ``gamma`` is the process noise per frame (default: the model file's, at least
     ``HYBRID_GAMMA`` for the hybrid). ``robust`` (Student-t degrees of freedom, or None) weighs
     each pixel of the image update by how well the prediction explains it
     (:func:`perceptcore.tracking.filters.pixel_weights`); ``weights`` is then the last frame's
-    [S, S] map. ``x`` and ``P`` read like filterpy's (the last estimate, float64 arrays)."""
+    [H, W] map. ``x`` and ``P`` read like filterpy's (the last estimate, float64 arrays)."""
 
     def __init__(
         self,
@@ -140,7 +141,7 @@ class Tracker:
         self.x: np.ndarray | None = None
         self.P: np.ndarray | None = None
         self.nis: float | None = None
-        self.image: np.ndarray | None = None  # the last frame as the model saw it, uint8 [S, S, 3]
+        self.image: np.ndarray | None = None  # the last frame as the model saw it, uint8 [H, W, 3]
 
     def _fitted_noise(self):
         """The pixel noise as fitted, before the model file's calibration scaled it."""
@@ -149,24 +150,24 @@ class Tracker:
 
     @property
     def weights(self) -> np.ndarray | None:
-        """The last image update's pixel weights [S, S] in (0, 1] (``robust`` trackers), else None."""
+        """The last image update's pixel weights [H, W] in (0, 1] (``robust`` trackers), else None."""
         if self.method == "inverse" or self.filter is None or self.filter.weights is None:
             return None
         return self.filter.weights.numpy()
 
     def box(self, frame: np.ndarray) -> tuple[int, int, int, int]:
         """The crop box (x, y, w, h) of a frame."""
-        return crop_box(frame.shape[0], frame.shape[1], self.crop)
+        return crop_box(frame.shape[0], frame.shape[1], self.crop, self.model.image_size)
 
     def prepare(self, frame: np.ndarray) -> np.ndarray:
-        """A camera frame as the model's input: uint8 [S, S, 3]."""
+        """A camera frame as the model's input: uint8 [H, W, 3] for the model's (H, W)."""
         frame = np.asarray(frame)
         if frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[2] != 3:
             raise ValueError(
                 f"a frame must be RGB uint8 [H, W, 3], got shape {list(frame.shape)} and dtype {frame.dtype}"
             )
-        S = self.model.image_size
-        return frame if frame.shape[:2] == (S, S) and self.crop is None else crop_resize(frame, self.box(frame), S)
+        size = self.model.image_size
+        return frame if frame.shape[:2] == size and self.crop is None else crop_resize(frame, self.box(frame), size)
 
     def _start(self, z: torch.Tensor, R: torch.Tensor) -> None:
         if self.filter is None:

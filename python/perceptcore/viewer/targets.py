@@ -27,6 +27,7 @@ import torch
 from ..data import open as open_dataset
 from ..models.forward import ForwardModel, KNNFlow, NearestNeighbor
 from ..occlusion import symmetry_error
+from ..settings import as_image_size, size_text
 from .pictures import colour_wheel, data_url, flow_colours, heat, rgb
 
 OCCLUSION_TOP = 4.0  # pixels of flow round-trip error at the top of the occlusion map's scale
@@ -65,7 +66,7 @@ class ModelTarget:
             "kind": self.kind,
             "description": self.description,
             "model": self.name,
-            "image_size": self.forward.image_size,
+            "image_size": size_text(self.forward.image_size),
             "k": k,
             "flow": isinstance(self.forward, KNNFlow),
             "paint": isinstance(self.forward, KNNFlow) and self.forward.background is not None,
@@ -188,7 +189,7 @@ class TrackTarget:
     kind = "track"
 
     def __init__(self, folder: str | os.PathLike, cleanup: Path | None = None) -> None:
-        from ..experiments.track import OVERLAY_TILE
+        from ..experiments.track import overlay_scale
 
         self.folder, self.cleanup = Path(folder), cleanup
         where = str(self.folder / "summary.json")
@@ -208,8 +209,8 @@ class TrackTarget:
         self.description = (
             f"tracking run {self.folder} ({self.summary.get('method', '?')}, {len(self.times)} frames of {what})"
         )
-        size = int(self.summary["crop"]["model_size"])
-        tile = size * max(1, math.ceil(OVERLAY_TILE / size))
+        size = as_image_size(self.summary["crop"]["model_size"])
+        tile = tuple(side * overlay_scale(size) for side in size)
         self.tiles: list[tuple[str, str, str]] = []
         if (self.folder / "overlay.mp4").is_file():
             self.tiles = _video_tiles(self.folder / "overlay.mp4", tile)
@@ -270,9 +271,9 @@ def _read_csv(path: Path, columns: int) -> np.ndarray:
     return table
 
 
-def _video_tiles(path: Path, tile: int) -> list[tuple[str, str, str]]:
-    """Each frame's three tiles (overlay.mp4: footage, prediction, residual; outliers.mp4:
-    footage, tinted, weights) as JPEG data URLs."""
+def _video_tiles(path: Path, tile: tuple[int, int]) -> list[tuple[str, str, str]]:
+    """Each frame's three tiles of ``tile`` (height, width) pixels (overlay.mp4: footage,
+    prediction, residual; outliers.mp4: footage, tinted, weights) as JPEG data URLs."""
     import av
 
     tiles = []
@@ -280,18 +281,19 @@ def _video_tiles(path: Path, tile: int) -> list[tuple[str, str, str]]:
         with av.open(str(path)) as container:
             for frame in container.decode(video=0):
                 image = frame.to_ndarray(format="rgb24")
-                tiles.append(tuple(data_url(image[:tile, j * tile : (j + 1) * tile], "jpg") for j in range(3)))
+                h, w = tile
+                tiles.append(tuple(data_url(image[:h, j * w : (j + 1) * w], "jpg") for j in range(3)))
     except av.error.FFmpegError as err:
         raise ValueError(f"{str(path)!r} cannot be decoded ({err})") from None
     return tiles
 
 
-def _test_split(store: str | None, image_size: int):
+def _test_split(store: str | None, image_size: tuple[int, int]):
     """The test split of ``store`` when it exists there at the model's image size, else None."""
     if store is None or not Path(store).is_file():
         return None
     dataset = open_dataset(store)
-    if "test" not in dataset.splits or dataset.image_size != (image_size, image_size):
+    if "test" not in dataset.splits or dataset.image_size != tuple(image_size):
         return None
     return open_dataset(store, split="test")
 
