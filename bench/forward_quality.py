@@ -126,10 +126,12 @@ def main() -> None:
                     )
     print("\n| check | ratio | paper's margin | met |\n|---|---:|---:|---|")
     for c in checks:
-        margin = PAPER_MARGINS.get((c.vs, c.metric)) if c.model == "1-NN-FLOW" else None
+        margin = PAPER_MARGINS.get((c["vs"], c["metric"])) if c["model"] == "1-NN-FLOW" else None
         margin = margin if margin is not None else 1.0
-        c.margin, c.met = margin, c.ratio < margin
-        print(f"| {c.model} {c.metric} / {c.vs} | {c.ratio:.3f} | < {margin:g} | {'yes' if c.met else 'NO'} |")
+        c.update(margin=margin, met=c["ratio"] < margin)
+        print(
+            f"| {c['model']} {c['metric']} / {c['vs']} | {c['ratio']:.3f} | < {margin:g} | {'yes' if c['met'] else 'NO'} |"
+        )
     (out / "quality.json").write_text(json.dumps({"table": table, "checks": checks}, indent=2))
 
 

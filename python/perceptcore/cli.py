@@ -29,7 +29,10 @@ from .settings import add_arguments, from_args, image_size, names, size_text
 
 USER_ERRORS = (ValueError, TypeError, OSError)
 DEBUG_VARIABLE = "PERCEPTCORE_DEBUG"
-SIZE_HELP = "a side (a square) or width x height, e.g. 80x60; frames are cut to its aspect ratio (default 64)"
+SIZE_HELP = (
+    "a side (a square) or width x height, e.g. 80x60; frames are cut to its aspect ratio "
+    "(default: 64 wide at the camera's aspect ratio, 64x48 for 640x480)"
+)
 OFFSET_HELP = "seconds by which the frames lag the joint log (perceptcore align estimates it; default 0)"
 
 
@@ -46,7 +49,7 @@ def _add_data(commands: argparse._SubParsersAction) -> None:
     r.add_argument("--image-topic", required=True)
     r.add_argument("--joint-topic", required=True)
     r.add_argument("--joints", type=names, required=True, help="joint names, comma separated")
-    r.add_argument("--size", type=image_size, default=(64, 64), help=SIZE_HELP, metavar="SIZE")
+    r.add_argument("--size", type=image_size, default=None, help=SIZE_HELP, metavar="SIZE")
     r.add_argument("--time-offset", type=float, default=0.0, metavar="SECONDS", help=OFFSET_HELP)
     r.add_argument("--max-gap", type=float, default=0.1, help="seconds (default 0.1)")
     r.add_argument("--robot", default="unknown", help="robot name stored in the file")
@@ -61,7 +64,7 @@ def _add_data(commands: argparse._SubParsersAction) -> None:
     v.add_argument("--time-column", default="time")
     v.add_argument("--video-start", type=float, default=0.0, help="time of the first frame on the CSV's clock")
     v.add_argument("--fps", type=float, default=None, help="frame rate, if the file does not say")
-    v.add_argument("--size", type=image_size, default=(64, 64), help=SIZE_HELP, metavar="SIZE")
+    v.add_argument("--size", type=image_size, default=None, help=SIZE_HELP, metavar="SIZE")
     v.add_argument("--time-offset", type=float, default=0.0, metavar="SECONDS", help=OFFSET_HELP)
     v.add_argument("--max-gap", type=float, default=0.1)
     v.add_argument("--robot", default="unknown")

@@ -239,15 +239,18 @@ def test_episodes_select_and_degrees_logged_as_radians_are_flagged(v21, tmp_path
 @pytest.mark.parametrize("listing", [True, False])
 def test_a_published_dataset_nested_names_gaps_and_whole_4_3_frames(tmp_path, listing, capsys):
     # As published datasets are: the names a list holding one list, episode indices with gaps
-    # (listed, or only there as files), and frames kept whole at the camera's 4:3.
+    # (listed, or only there as files), and frames kept whole at the camera's 4:3, at the size
+    # given or by default 64 wide.
     root = build_v21(tmp_path / "published", names=[NAMES], numbers=(3, 7, 8), listing=listing)
     out = tmp_path / "wide.h5"
     argv = ["data", "import-lerobot", str(root), "--camera", CAMERA, "--joints", ",".join(PICKED), "--unit", "deg"]
-    assert main([*argv, "--size", "80x60", "--splits", "train=2,test=1", "-o", str(out)]) == 0
-    assert f"{sum(LENGTHS)} frames, 3 trajectories, 80x60, robot so100" in capsys.readouterr().out
+    H, W = (60, 80) if listing else (48, 64)
+    size = ["--size", "80x60"] if listing else []
+    assert main([*argv, *size, "--splits", "train=2,test=1", "-o", str(out)]) == 0
+    assert f"{sum(LENGTHS)} frames, 3 trajectories, {W}x{H}, robot so100" in capsys.readouterr().out
     store = check_store(out, numbers=(3, 7, 8))
-    assert store.image_size == (60, 80) and store.images([0]).shape == (1, 60, 80, 3)
-    frame = cv2.resize(frame_of(0), (80, 60), interpolation=cv2.INTER_AREA)
+    assert store.image_size == (H, W) and store.images([0]).shape == (1, H, W, 3)
+    frame = cv2.resize(frame_of(0), (W, H), interpolation=cv2.INTER_AREA)
     assert np.abs(store.images([0]).numpy()[0].astype(int) - frame).mean() < 8, "the whole frame, not its square"
     assert sorted(len(set(data.open(out, split=name).trajectory.tolist())) for name in ("train", "test")) == [1, 2]
 

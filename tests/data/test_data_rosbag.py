@@ -117,6 +117,19 @@ IMAGE_TIMES = 100.0 + np.arange(0, 3.0, 1 / 15)  # 45 images at 15 fps from t = 
 JOINT_TIMES = 100.0 + np.concatenate([np.arange(-0.2, 0.99, 0.02), np.arange(1.61, 3.2, 0.02)])
 
 
+def test_a_time_offset_and_the_camera_s_aspect_by_default(tmp_path):
+    # The 32x24 images lagging the joints by 0.05 s: each is paired with the joints 0.05 s before
+    # its stamp, and the store keeps the camera's 4:3 at 64 px wide.
+    bag = write_bag(bag_name(tmp_path, "mcap"), "mcap", image_times=IMAGE_TIMES, joint_times=JOINT_TIMES)
+    common = {"image_topic": "/camera/image", "joint_topic": "/joint_states", "joints": JOINTS, "progress": False}
+    out = import_rosbags([str(bag)], tmp_path / "late.h5", time_offset=0.05, **common)
+    ds = data.open(out)
+    assert ds.image_size == (48, 64)
+    np.testing.assert_allclose(ds.states.numpy(), truth(ds.time.numpy()), atol=1e-4)
+    shown = IMAGE_TIMES - 0.05
+    assert np.isin(np.round(ds.time.numpy(), 6), np.round(shown, 6)).all()
+
+
 @pytest.mark.parametrize("kind", ["ros1", "sqlite3", "mcap"])
 def test_import_pairs_by_header_stamp(tmp_path, kind):
     bag = write_bag(bag_name(tmp_path, kind), kind, image_times=IMAGE_TIMES, joint_times=JOINT_TIMES)
@@ -131,6 +144,7 @@ def test_import_pairs_by_header_stamp(tmp_path, kind):
         progress=False,
     )
     ds = data.open(out)
+    assert ds.image_size == (16, 16)
     kept = (IMAGE_TIMES < 100.98) | (IMAGE_TIMES > 101.61)
     expected_times = IMAGE_TIMES[kept]
     np.testing.assert_allclose(ds.time.numpy(), expected_times, atol=1e-6)

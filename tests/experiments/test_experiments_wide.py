@@ -125,3 +125,5 @@ def test_a_4_3_video_imports_whole_at_a_4_3_size(tmp_path, capsys):
     assert "32x24" in capsys.readouterr().out
     images = data.open(out).images(range(6)).numpy()
     assert images.shape == (6, 24, 32, 3) and images[:, :, :3, 0].mean() > 200, "the left edge is kept"
+    assert main([*args[:-2], "--splits", "train=1.0", "-o", str(tmp_path / "default.h5")]) == 0
+    assert data.open(tmp_path / "default.h5").image_size == (48, 64), "by default 64 wide at the camera's 4:3"

@@ -39,6 +39,18 @@ def crop_box(
     return x, y, w, h
 
 
+DEFAULT_WIDTH = 64  # an imported store's width unless --size says otherwise
+
+
+def camera_size(height: int, width: int) -> tuple[int, int]:
+    """The default (H, W) of a store imported from ``width`` x ``height`` frames: 64 px wide at the
+    camera's aspect ratio, the height rounded to a multiple of 4 (64x48 for 640x480, 64x36 for
+    1280x720, 64x64 for a square camera; docs/results.md measures why whole frames)."""
+    if height < 1 or width < 1:
+        raise ValueError(f"a frame must have positive sides, got {width}x{height}")
+    return max(8, 4 * round(DEFAULT_WIDTH * height / width / 4)), DEFAULT_WIDTH
+
+
 def crop_resize(image: np.ndarray, box: tuple[int, int, int, int], size: tuple[int, int]) -> np.ndarray:
     """``image`` [h, w, 3] cut to ``box`` and resized to [H, W, 3] for ``size`` (H, W) (area
     averaging when it shrinks, as a camera's pixels average the scene)."""

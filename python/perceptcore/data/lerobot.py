@@ -39,7 +39,7 @@ import numpy as np
 
 from .._io import progress_bar
 from ..settings import STORE_SIDES, ImageSize, as_image_size, image_size, names, setting
-from .framing import fit_resize
+from .framing import camera_size, fit_resize
 from .pairing import check_time_offset, pair_with_joints
 from .splits import DEFAULT_SPLITS, assign_splits, parse_splits
 from .store import StoreWriter
@@ -80,9 +80,10 @@ class LeRobotSettings:
     state_key: str = setting("observation.state", "the feature holding the joint state")
     unit: str = setting("rad", "what the state's values are: rad or deg (the store holds radians)", choices=UNITS)
     episodes: str | None = setting(None, "episodes to import, e.g. 0:50 or 3,7,9 (default: all)", metavar="SPEC")
-    size: ImageSize = setting(
-        (64, 64),
-        "image size: a side (a square) or width x height, e.g. 80x60; frames are cut to its aspect ratio (default 64)",
+    size: ImageSize | None = setting(
+        None,
+        "image size: a side (a square) or width x height, e.g. 80x60; frames are cut to its aspect ratio "
+        "(default: 64 wide at the camera's aspect ratio, 64x48 for 640x480)",
         parse=image_size,
         metavar="SIZE",
     )
@@ -95,7 +96,8 @@ class LeRobotSettings:
     def __post_init__(self) -> None:
         if self.unit not in UNITS:
             raise ValueError(f"--unit must be rad or deg, got {self.unit!r}")
-        object.__setattr__(self, "size", as_image_size(self.size, "--size", STORE_SIDES))
+        if self.size is not None:
+            object.__setattr__(self, "size", as_image_size(self.size, "--size", STORE_SIDES))
         check_time_offset(self.time_offset)
         if self.episodes is not None:
             parse_episodes(self.episodes)
@@ -273,6 +275,18 @@ def _ranges(indices: list[int]) -> str:
     return ", ".join(map(str, indices[:20])) + (" ..." if len(indices) > 20 else "")
 
 
+def video_size(episode: Episode) -> tuple[int, int]:
+    """(height, width) of the frames of ``episode``'s video."""
+    import av
+
+    try:
+        with av.open(str(episode.video)) as container:
+            stream = container.streams.video[0]
+            return stream.codec_context.height, stream.codec_context.width
+    except (av.error.FFmpegError, IndexError) as err:
+        raise ValueError(f"episode {episode.index}'s video {str(episode.video)!r} cannot be read ({err})") from None
+
+
 def episode_frames(episode: Episode, fps: float, size: ImageSize) -> np.ndarray:
     """The frame of each row of ``episode``, uint8 [m, H, W, 3] RGB for ``size`` (H, W): decoded as a stream
     from the key frame before its start, each frame matched to the row whose time (plus the
@@ -345,6 +359,7 @@ def import_lerobot(
         )
     if not episodes:
         raise ValueError(f"{str(root)!r} lists no episodes")
+    size = settings.size or camera_size(*video_size(dataset.episode(episodes[0], settings.camera, settings.state_key)))
     source = {
         "importer": "perceptcore data import-lerobot",
         "perceptcore": version("perceptcore"),
@@ -355,7 +370,7 @@ def import_lerobot(
         "joints": chosen,
         "unit": settings.unit,
         "episodes": settings.episodes or "all",
-        "size": list(settings.size),
+        "size": list(size),
         "time_offset": settings.time_offset,
         "splits": settings.splits,
         "seed": settings.seed,
@@ -363,7 +378,7 @@ def import_lerobot(
     trajectory, largest = [], 0.0
     with (
         StoreWriter(
-            out, joint_names=chosen, image_size=settings.size, robot=dataset.robot, source=source, fps=dataset.fps
+            out, joint_names=chosen, image_size=size, robot=dataset.robot, source=source, fps=dataset.fps
         ) as writer,
         progress_bar(episodes, unit="episode", desc="import", enabled=progress) as bar,
     ):
@@ -379,7 +394,7 @@ def import_lerobot(
             largest = max(largest, float(np.abs(states).max()))
             if settings.unit == "deg":
                 states = np.radians(states)
-            images, times = episode_frames(episode, dataset.fps, settings.size), episode.timestamps
+            images, times = episode_frames(episode, dataset.fps, size), episode.timestamps
             if settings.time_offset:
                 times = times - settings.time_offset
                 pairing = pair_with_joints(times, episode.timestamps, states, 1.5 / dataset.fps)

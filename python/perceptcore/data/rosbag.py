@@ -19,7 +19,7 @@ import numpy as np
 
 from .._io import progress_bar
 from ..settings import STORE_SIDES, ImageSize, as_image_size
-from .framing import fit_resize
+from .framing import camera_size, fit_resize
 from .pairing import Recording, check_time_offset, pair_with_joints, store_recordings
 from .splits import DEFAULT_SPLITS
 
@@ -65,12 +65,13 @@ def read_bag(
     image_topic: str,
     joint_topic: str,
     joints: list[str],
-    size: ImageSize,
+    size: ImageSize | None,
     max_gap: float,
     progress: bool = True,
     time_offset: float = 0.0,
 ) -> Recording:
-    """Reads one bag's images (resized) and joint samples and pairs them."""
+    """Reads one bag's images (resized to ``size``; None: :func:`~perceptcore.data.framing.camera_size`
+    of its first image) and joint samples and pairs them."""
     from rosbags.highlevel import AnyReader
     from rosbags.typesys import Stores, get_typestore
 
@@ -101,7 +102,9 @@ def read_bag(
                 t = _stamp(msg)
                 if connection.topic == image_topic:
                     where = f"bag {name!r}, {image_topic} at {t:.6f} s"
-                    images.append(fit_resize(decode_image(msg, connection.msgtype, where), size))
+                    image = decode_image(msg, connection.msgtype, where)
+                    size = size or camera_size(*image.shape[:2])
+                    images.append(fit_resize(image, size))
                     image_times.append(t)
                     continue
                 names = list(msg.name)
@@ -148,7 +151,7 @@ def import_rosbags(
     image_topic: str,
     joint_topic: str,
     joints: list[str],
-    size: int | ImageSize = 64,
+    size: int | ImageSize | None = None,
     max_gap: float = 0.1,
     time_offset: float = 0.0,
     splits: str = DEFAULT_SPLITS,
@@ -161,11 +164,14 @@ def import_rosbags(
         raise ValueError("give at least one bag")
     if not joints:
         raise ValueError("--joints names no joint")
-    size = as_image_size(size, "--size", STORE_SIDES)
+    size = None if size is None else as_image_size(size, "--size", STORE_SIDES)
     if not max_gap > 0:
         raise ValueError(f"--max-gap must be > 0, got {max_gap}")
     check_time_offset(time_offset)
-    recordings = [read_bag(bag, image_topic, joint_topic, joints, size, max_gap, progress, time_offset) for bag in bags]
+    recordings = []
+    for bag in bags:  # the first bag's images set the size of the others' where --size does not
+        recordings.append(read_bag(bag, image_topic, joint_topic, joints, size, max_gap, progress, time_offset))
+        size = recordings[-1].images.shape[1:3]
     source = {
         "importer": "perceptcore data import-rosbag",
         "perceptcore": version("perceptcore"),

@@ -18,7 +18,7 @@ import numpy as np
 from .._io import progress_bar
 from ..settings import STORE_SIDES, ImageSize, as_image_size
 from .csvfile import read_columns
-from .framing import fit_resize
+from .framing import camera_size, fit_resize
 from .pairing import Recording, check_time_offset, pair_with_joints, store_recordings
 from .splits import DEFAULT_SPLITS
 
@@ -33,10 +33,10 @@ def read_joint_csv(path: str | os.PathLike, time_column: str, joints: list[str])
 
 
 def read_video(
-    path: str | os.PathLike, size: ImageSize, fps: float | None, progress: bool = True
+    path: str | os.PathLike, size: ImageSize | None, fps: float | None, progress: bool = True
 ) -> tuple[np.ndarray, float]:
     """All frames of a video as RGB uint8 [m, H, W, 3] for ``size`` (H, W) (cut to its aspect
-    ratio, resized), and its fps."""
+    ratio, resized; None: :func:`~perceptcore.data.framing.camera_size` of the frames), and its fps."""
     name = str(path)
     if not Path(path).is_file():
         raise FileNotFoundError(f"video {name!r} does not exist")
@@ -56,6 +56,7 @@ def read_video(
                 ok, bgr = capture.read()
                 if not ok:
                     break
+                size = size or camera_size(*bgr.shape[:2])
                 frames.append(fit_resize(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), size))
                 bar.update()
     finally:
@@ -71,7 +72,7 @@ def import_video(
     out: str | os.PathLike,
     *,
     joints: list[str],
-    size: int | ImageSize = 64,
+    size: int | ImageSize | None = None,
     time_column: str = "time",
     video_start: float = 0.0,
     time_offset: float = 0.0,
@@ -85,12 +86,13 @@ def import_video(
     """Imports a video and its joint log into the store at ``out`` (see the module docstring)."""
     if not joints:
         raise ValueError("--joints names no joint")
-    size = as_image_size(size, "--size", STORE_SIDES)
+    size = None if size is None else as_image_size(size, "--size", STORE_SIDES)
     if not max_gap > 0 or (fps is not None and not fps > 0):
         raise ValueError(f"--max-gap and --fps must be > 0; got {max_gap} and {fps}")
     check_time_offset(time_offset)
     joint_times, positions = read_joint_csv(csv_path, time_column, joints)
     images, fps = read_video(video, size, fps, progress)
+    size = images.shape[1:3]
     times = video_start + np.arange(len(images)) / fps - time_offset
     pairing = pair_with_joints(times, joint_times, positions, max_gap)
     if not pairing.keep.any():

@@ -154,8 +154,9 @@ def plot_tracking(
         ax.tick_params(labelsize=7)
     axes[0, 0].legend(fontsize=7, loc="upper right")
     axes[-1, 0].set_xlabel("frame" if times is None else "seconds", fontsize=8)
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
+    inch = 1 / fig.get_figheight()  # in figure coordinates
+    fig.suptitle(title, fontsize=10, y=1 - 0.08 * inch, va="top")
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.1 * inch))  # the title above the first row's, not over it
     with atomic_output(path) as tmp:
         fig.savefig(tmp, dpi=90)
     plt.close(fig)

@@ -209,7 +209,10 @@ class TrackSettings:
         choices=METHODS,
     )
     crop: tuple[int, int, int, int] | None = setting(
-        None, "the part of each frame the model sees (default: the centred square)", parse=_crop, metavar="X,Y,W,H"
+        None,
+        "the part of each frame the model sees (default: the largest centred box of the model's aspect ratio)",
+        parse=_crop,
+        metavar="X,Y,W,H",
     )
     image_topic: str | None = setting(None, "the image topic of a bag", metavar="TOPIC")
     split: str | None = setting(None, "a store's split (default: all frames)")

@@ -54,11 +54,11 @@ class ForwardSettings:
     model: str = setting(help="the forward model", choices=FORWARD_MODELS)
     k: int = setting(1, "references per image, for knnflow")
     preset: str = setting("small", "network widths", choices=tuple(PRESETS))
-    flow_scale: float | None = setting(None, "pixels per unit of raw flow (default size / 8)")
+    flow_scale: float | None = setting(None, "pixels per unit of raw flow (default the longer side / 8)")
     fc: tuple[int, ...] | None = setting(
         None, "override the preset's FC widths, e.g. 64,128,256,256,512", parse=widths, metavar="W,..."
     )
-    bottleneck: int | None = setting(None, "override the channels at 8x8")
+    bottleneck: int | None = setting(None, "override the channels of the first map (8x8 at 64 px)")
     channels: tuple[int, ...] | None = setting(
         None, "override the up-sampling widths, e.g. 32,16,8", parse=widths, metavar="W,..."
     )

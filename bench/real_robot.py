@@ -1,0 +1,210 @@
+"""The paper's real-robot experiment (its Table II) on a real LeRobot recording (a benchmark).
+
+``python bench/real_robot.py DATASET --joints J1,J2,... -o results/real_robot`` imports the
+dataset's camera (``data import-lerobot``: whole episodes dealt into the reference, train, val
+and test splits), trains each of ``--models`` for at most ``--minutes`` on 2 CPU cores, evaluates
+them with 1-NN on the test episodes (mean L1 and RMS, ``eval forward``'s grid of held-out frames
+against each model's prediction) and prints the table beside the paper's real-WAM figures, each
+model's ratios to 1-NN and DECONV, and the epochs each got. With ``--track N`` it also trains the
+inverse CNN (``--inverse-minutes``), exports it with the 2-NN-FLOW into one model file and runs
+``perceptcore track`` on the videos of the first N test episodes with each method, the truth
+from their Parquet rows, beside two baselines that use no model: the mean state of the
+reference and train episodes, and the state of the reference or train frame nearest in pixels.
+Every stage is kept in the output folder and reused when the script runs again.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from perceptcore.cli import main as cli
+from perceptcore.data import info
+from perceptcore.data import open as open_dataset
+from perceptcore.data.lerobot import LeRobotDataset, LeRobotSettings, import_lerobot
+from perceptcore.experiments.eval_forward import evaluate_forward, table_markdown
+from perceptcore.experiments.reproduce import PAPER_TABLE2
+from perceptcore.experiments.train_forward import ForwardSettings, train_forward
+from perceptcore.experiments.train_inverse import InverseSettings, train_inverse
+from perceptcore.models import TrainOptions, read_config
+from perceptcore.settings import image_size, names
+
+MODELS = ("knnflow1", "knnflow2", "knnflow5", "deconv1", "gan1", "nn1")
+GOALS = {"mean_l1": 0.6, "rms": 0.45}  # 2-NN-FLOW against 1-NN: the paper's margins (0.61x, 0.44x)
+
+
+def store(args: argparse.Namespace) -> Path:
+    """The imported store, made unless one with these settings is there."""
+    path = args.output / "store.h5"
+    settings = LeRobotSettings(
+        camera=args.camera, joints=args.joints, size=args.size, splits=args.splits, time_offset=args.time_offset
+    )
+    if path.is_file():
+        source = info(path)["source"]
+        if source.get("size") == list(args.size) and source.get("time_offset") == args.time_offset:
+            return path
+    return import_lerobot(args.dataset, path, settings)
+
+
+def forward_run(args: argparse.Namespace, data: Path, name: str) -> Path:
+    run = args.output / name
+    if not (run / "config.json").is_file():
+        model, k = name.rstrip("0123456789"), int(name[len(name.rstrip("0123456789")) :])
+        settings = ForwardSettings(model, k, paint=args.paint and model == "knnflow")
+        train_forward(run, settings, data=data, options=TrainOptions(minutes=args.minutes))
+    return run
+
+
+def inverse_run(args: argparse.Namespace, data: Path) -> Path:
+    run = args.output / "inverse"
+    if not (run / "config.json").is_file():
+        train_inverse(run, InverseSettings(), data=data, options=TrainOptions(minutes=args.inverse_minutes))
+    return run
+
+
+def baselines(data: Path, episodes: list[int]) -> dict[str, np.ndarray]:
+    """Per-joint RMSE (degrees) of the two model-free baselines on the test frames of ``episodes``."""
+    seen = [open_dataset(data, split=name) for name in ("reference", "train")]
+    states = torch.cat([s.states for s in seen]).double()
+    images = torch.cat([s.images(range(len(s))) for s in seen]).flatten(1).float()
+    test = open_dataset(data, split="test")
+    chosen = torch.from_numpy(np.isin(test.trajectory.numpy(), episodes))
+    truth = test.states[chosen].double()
+    nearest = []
+    for rows in torch.nonzero(chosen)[:, 0].split(256):
+        query = test.images(rows).flatten(1).float()
+        nearest.append(torch.cdist(query, images).argmin(1))
+    guesses = {"mean state": states.mean(0).expand_as(truth), "nearest frame in pixels": states[torch.cat(nearest)]}
+    return {name: np.degrees(((g - truth) ** 2).mean(0).sqrt().numpy()) for name, g in guesses.items()}
+
+
+def track_episodes(args: argparse.Namespace, model: Path, episodes: list[int], joints: list[str]) -> dict:
+    """Per-method RMSE per joint (degrees), share of frames within 2 sigma and frames/s over the
+    episodes' videos, each tracked by ``perceptcore track``."""
+    dataset = LeRobotDataset(args.dataset)
+    columns = [dataset.joint_names("observation.state").index(j) for j in joints]
+    results = {}
+    for method in ("inverse", "ekf", "hybrid"):
+        squares, inside, frames, seconds = 0.0, 0.0, 0, 0.0
+        for index in episodes:
+            episode = dataset.episode(index, args.camera, "observation.state")
+            folder = args.output / "track" / f"episode_{index}"
+            folder.mkdir(parents=True, exist_ok=True)
+            truth = folder / "truth_rows.csv"
+            with open(truth, "w", newline="") as f:  # the state logged at s is what the frame at s + d shows
+                rows = csv.writer(f)
+                rows.writerow(["time", *joints])
+                for t, state in zip(episode.timestamps, episode.states[:, columns]):
+                    rows.writerow([t + args.time_offset, *state])
+            out = folder / method
+            if not (out / "summary.json").is_file():
+                argv = ["--quiet", "track", str(model), str(episode.video), "--method", method, "--truth", str(truth)]
+                assert cli([*argv, "--no-video", "-o", str(out)]) == 0
+            summary = json.loads((out / "summary.json").read_text())
+            n = summary["truth_frames"]
+            squares = squares + n * np.square(list(summary["rmse_deg"].values()))
+            inside = inside + n * np.array(list(summary["within_2_std"].values()))
+            frames += n
+            seconds += summary["frames"] / summary["fps"]
+        results[method] = {"rmse": np.sqrt(squares / frames), "within_2_std": inside / frames, "fps": frames / seconds}
+    return results
+
+
+def print_tracking(joints: list[str], base: dict, tracked: dict) -> None:
+    print("\n| joint | " + " | ".join([*base, *tracked]) + " | hybrid / mean state |")
+    print("|---|" + "---:|" * (len(base) + len(tracked) + 1))
+    mean_state = base["mean state"]
+    for j, name in enumerate(joints):
+        values = [b[j] for b in base.values()] + [t["rmse"][j] for t in tracked.values()]
+        ratio = tracked["hybrid"]["rmse"][j] / mean_state[j]
+        print(f"| {name} | " + " | ".join(f"{v:.2f}" for v in values) + f" | {ratio:.2f} |")
+    ratios = tracked["hybrid"]["rmse"] / mean_state
+    print(f"hybrid / mean state averaged over the joints: {ratios.mean():.3f}")
+    moving = mean_state >= 5
+    print(f"worst joint spreading >= 5 degrees: {ratios[moving].max():.3f}" if moving.any() else "")
+    better = int((tracked["hybrid"]["rmse"] <= tracked["inverse"]["rmse"]).sum())
+    print(f"hybrid <= inverse CNN on {better} of {len(joints)} joints")
+    for method, t in tracked.items():
+        print(
+            f"{method}: truth within 2 sigma on {100 * t['within_2_std'].mean():.1f}% of joint-frames, {t['fps']:.1f} frames/s"
+        )
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("dataset", type=Path, help="the LeRobot dataset's folder")
+    p.add_argument("--joints", type=names, required=True, help="the joints to model, comma separated")
+    p.add_argument("--camera", default="observation.images.cam_high")
+    p.add_argument("--size", type=image_size, default=(48, 64), help="WxH or a side (default 64x48)")
+    p.add_argument("--time-offset", type=float, default=0.0, help="seconds (see perceptcore align)")
+    p.add_argument("--splits", default="reference=0.4,train=0.4,val=0.067,test=0.133")
+    p.add_argument("--minutes", type=float, default=30.0, help="training budget per model (default 30)")
+    p.add_argument("--models", default=",".join(MODELS))
+    p.add_argument(
+        "--paint",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="k-NN-FLOW blends in a painted image, train forward's default (--no-paint: the paper's model)",
+    )
+    p.add_argument("--track", type=int, default=0, metavar="N", help="track the first N test episodes' videos")
+    p.add_argument("--inverse-minutes", type=float, default=30.0, help="the inverse CNN's budget (default 30)")
+    p.add_argument("-o", "--output", type=Path, default=Path("results/real_robot"))
+    args = p.parse_args()
+    args.output.mkdir(parents=True, exist_ok=True)
+    data = store(args)
+    runs = [forward_run(args, data, name) for name in args.models.split(",")]
+    table = evaluate_forward(runs, data, args.output / "eval")
+    rows = {r["model"]: r for r in table["rows"]}
+    nn, deconv = rows.get("1-NN"), rows.get("DECONV")
+    print("\n" + table_markdown(table))
+    print("| Model | mean L1 | RMS | / 1-NN (L1, RMS) | / DECONV (L1, RMS) | paper L1 | paper RMS | epochs | minutes |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for run in runs:
+        c = read_config(run)
+        r = rows[c.name]
+        base = c.name.replace("+paint", "")
+        ratio = [f"{r[m] / o[m]:.2f}" if o else "-" for o in (nn, deconv) for m in ("mean_l1", "rms")]
+        paper = PAPER_TABLE2.get(base, ("-", "-"))  # the paper's real 4-joint WAM
+        print(
+            f"| {c.name} | {r['mean_l1']:.5f} | {r['rms']:.4f} | {ratio[0]}, {ratio[1]} | {ratio[2]}, {ratio[3]} | "
+            f"{paper[0]} | {paper[1]} | {c.epoch} | {c.seconds / 60:.1f} |"
+        )
+    flow = next((r for name, r in rows.items() if name.startswith("2-NN-FLOW")), None)
+    if flow and nn:
+        for metric, goal in GOALS.items():
+            ratio = flow[metric] / nn[metric]
+            print(f"2-NN-FLOW {metric} / 1-NN: {ratio:.3f} (goal <= {goal}): {'met' if ratio <= goal else 'NOT met'}")
+    (args.output / "table2.json").write_text(json.dumps(table, indent=2))
+    if args.track:
+        flow = next(run for run in runs if read_config(run).name.startswith("2-NN-FLOW"))
+        model = args.output / "robot.pcm"
+        if not model.is_file():
+            assert (
+                cli(
+                    [
+                        "--quiet",
+                        "export",
+                        "--forward",
+                        str(flow),
+                        "--inverse",
+                        str(inverse_run(args, data)),
+                        "-o",
+                        str(model),
+                    ]
+                )
+                == 0
+            )
+        test = open_dataset(data, split="test")
+        episodes = sorted({int(t) for t in test.trajectory.tolist()})[: args.track]
+        tracked = track_episodes(args, model, episodes, test.joint_names)
+        print(f"\ntest episodes {', '.join(map(str, episodes))}: RMSE per joint, degrees")
+        print_tracking(test.joint_names, baselines(data, episodes), tracked)
+
+
+if __name__ == "__main__":
+    main()
