@@ -86,9 +86,10 @@ class PerceptModel:
         if self.forward is None and self.inverse is None:
             raise ValueError("a model file needs a forward model, an inverse model or both")
         for net in (self.forward, self.inverse):
-            if net is not None and (net.dof != n or as_image_size(net.image_size) != self.image_size):
+            size = None if net is None else as_image_size(net.image_size)
+            if net is not None and (net.dof != n or size != self.image_size):
                 raise ValueError(
-                    f"a {net.dof}-joint {size_text(as_image_size(net.image_size))} network does not fit a model of {n} joints "
+                    f"a {net.dof}-joint {size_text(size)} network does not fit a model of {n} joints "
                     f"and {size_text(self.image_size)} images"
                 )
         if (self.forward is None) != (self.forward_config is None) or (self.inverse is None) != (

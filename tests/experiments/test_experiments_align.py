@@ -28,7 +28,7 @@ def test_the_estimator_finds_a_known_lag_within_a_tenth_of_a_frame():
     parts = trajectories(times, states, trajectory, 0.3)
     assert len(parts) == 6
     lags = np.arange(-36, 37) * 0.25 / FPS
-    sums, counts = lag_costs(parts, lags, 0.3, lambda rows, at: ((shown[rows] - at) ** 2).sum(1), progress=False)
+    sums, counts = lag_costs(parts, lags, lambda rows, at: ((shown[rows] - at) ** 2).sum(1), progress=False)
     result = estimate_offset(sums, counts, lags, bootstrap=50, seed=0)
     assert abs(result["offset_s"] - lag) < 0.1 / FPS, result["offset_s"] * FPS
     assert 0 < result["std_s"] < 0.1 / FPS

@@ -67,11 +67,14 @@ class AlignSettings:
 
 @dataclass
 class Trajectory:
-    """One trajectory's frame rows of the store, their times [m] and logged states [m, n]."""
+    """One trajectory's frame rows of the store, their times [m] and logged states [m, n], and
+    which of them are compared (positions [c]: those whose time moved by up to --max-lag either
+    way stays inside the trajectory, perhaps thinned); the log keeps every row."""
 
     rows: np.ndarray
     times: np.ndarray
     states: np.ndarray
+    compared: np.ndarray
 
     def at(self, times: np.ndarray) -> np.ndarray:
         """The log linearly interpolated at ``times`` (inside the trajectory)."""
@@ -79,8 +82,8 @@ class Trajectory:
 
 
 def trajectories(times: np.ndarray, states: np.ndarray, trajectory: np.ndarray, max_lag: float) -> list[Trajectory]:
-    """The split's trajectories, each cut to the frames whose time moved by up to ``max_lag``
-    either way stays inside it; trajectories left with fewer than two frames are dropped."""
+    """The split's trajectories, each comparing the frames whose time moved by up to ``max_lag``
+    either way stays inside it; trajectories with fewer than two such frames are dropped."""
     out = []
     for ident in np.unique(trajectory):
         rows = np.flatnonzero(trajectory == ident)
@@ -88,9 +91,9 @@ def trajectories(times: np.ndarray, states: np.ndarray, trajectory: np.ndarray, 
         t = times[rows]
         if len(t) < 2 or np.any(np.diff(t) <= 0):
             continue
-        inside = (t - max_lag >= t[0]) & (t + max_lag <= t[-1])
-        if inside.sum() >= 2:
-            out.append(Trajectory(rows, t, states[rows].astype(np.float64)))
+        inside = np.flatnonzero((t - max_lag >= t[0]) & (t + max_lag <= t[-1]))
+        if len(inside) >= 2:
+            out.append(Trajectory(rows, t, states[rows].astype(np.float64), inside))
     return out
 
 
@@ -106,9 +109,7 @@ def refine(lags: np.ndarray, cost: np.ndarray) -> float:
     return float(lags[i])
 
 
-def lag_costs(
-    parts: list[Trajectory], lags: np.ndarray, max_lag: float, cost, progress: bool
-) -> tuple[np.ndarray, np.ndarray]:
+def lag_costs(parts: list[Trajectory], lags: np.ndarray, cost, progress: bool) -> tuple[np.ndarray, np.ndarray]:
     """(summed cost [trajectories, lags], frames [trajectories]): ``cost(rows, states)`` gives each
     compared frame's cost [len(rows)] with the log at ``states``."""
     sums = np.zeros((len(parts), len(lags)))
@@ -116,8 +117,7 @@ def lag_costs(
     bar = progress_bar(total=len(parts) * len(lags), unit="lag", desc="align", enabled=progress)
     with bar:
         for j, part in enumerate(parts):
-            inside = (part.times - max_lag >= part.times[0]) & (part.times + max_lag <= part.times[-1])
-            rows, t = part.rows[inside], part.times[inside]
+            rows, t = part.rows[part.compared], part.times[part.compared]
             counts[j] = len(rows)
             for k, lag in enumerate(lags):
                 sums[j, k] = float(np.sum(cost(rows, part.at(t - lag))))
@@ -164,39 +164,33 @@ def align(
             f"no trajectory of split {settings.split!r} of {settings.data!r} is longer than twice --max-lag "
             f"({settings.max_lag:g} s)"
         )
-    total = sum(len(p.rows) for p in parts)
-    if total > settings.max_frames:  # every k-th frame of each trajectory, k the same for all
+    total = sum(len(p.compared) for p in parts)
+    if total > settings.max_frames:  # every k-th compared frame of each trajectory, k the same for all
         every = math.ceil(total / settings.max_frames)
-        parts = [Trajectory(p.rows[::every], p.times[::every], p.states[::every]) for p in parts]
-        parts = [p for p in parts if len(p.rows) >= 2]
+        for p in parts:
+            p.compared = p.compared[::every]
     step = settings.step or 0.25 / fps
     lags = np.arange(-round(settings.max_lag / step), round(settings.max_lag / step) + 1) * step
-    last: dict = {}  # the frames of the last rows compared: every lag compares the same ones
-
-    def observed(rows: np.ndarray) -> torch.Tensor:
-        if last.get("rows") is not rows:
-            last.update(rows=rows, images=store.images(rows).permute(0, 3, 1, 2).float().div(255))
-        return last["images"]
-
+    # Each compared frame is read (and the inverse CNN run on it) once, for every lag.
+    compared = np.unique(np.concatenate([p.rows[p.compared] for p in parts]))
+    images = store.images(compared)
     if settings.using == "inverse":
-        all_rows = np.concatenate([p.rows for p in parts])
-        z, covariance = model.inverse_estimates(store.images(all_rows))
-        weights = torch.linalg.inv(covariance).numpy()
-        where = {int(r): i for i, r in enumerate(all_rows)}
-        z = z.numpy()
+        z, covariance = model.inverse_estimates(images)
+        z, weights = z.numpy(), torch.linalg.inv(covariance).numpy()
 
         def cost(rows, states):
-            index = [where[int(r)] for r in rows]
-            e = z[index] - states
-            return np.einsum("ti,tij,tj->t", e, weights[index], e)
+            at = np.searchsorted(compared, rows)
+            e = z[at] - states
+            return np.einsum("ti,tij,tj->t", e, weights[at], e)
 
     else:
 
         def cost(rows, states):
+            observed = images[np.searchsorted(compared, rows)].permute(0, 3, 1, 2).float().div(255)
             predicted = model.forward.predict(torch.from_numpy(states).float())
-            return (observed(rows) - predicted).pow(2).flatten(1).mean(1).numpy()
+            return (observed - predicted).pow(2).flatten(1).mean(1).numpy()
 
-    sums, counts = lag_costs(parts, lags, settings.max_lag, cost, progress)
+    sums, counts = lag_costs(parts, lags, cost, progress)
     result = estimate_offset(sums, counts, lags, settings.bootstrap, settings.seed)
     result.update(
         {

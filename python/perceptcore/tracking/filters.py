@@ -429,10 +429,11 @@ class HybridTracker(ForwardEKF):
         outlier_noise: PixelNoise | None = None,
     ) -> None:
         n = forward.dof
-        if inverse.dof != n or as_image_size(inverse.image_size) != as_image_size(forward.image_size):
+        sizes = [as_image_size(net.image_size) for net in (inverse, forward)]
+        if inverse.dof != n or sizes[0] != sizes[1]:
             raise ValueError(
-                f"the inverse model ({inverse.dof} joints, {size_text(as_image_size(inverse.image_size))}) and "
-                f"the forward model ({n} joints, {size_text(as_image_size(forward.image_size))}) do not match"
+                f"the inverse model ({inverse.dof} joints, {size_text(sizes[0])}) and "
+                f"the forward model ({n} joints, {size_text(sizes[1])}) do not match"
             )
         super().__init__(
             forward,
