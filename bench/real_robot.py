@@ -2,11 +2,13 @@
 
 ``python bench/real_robot.py DATASET --joints J1,J2,... -o results/real_robot`` imports the
 dataset's camera (``data import-lerobot``: whole episodes dealt into the reference, train, val
-and test splits), trains each of ``--models`` for at most ``--minutes`` on 2 CPU cores, evaluates
-them with 1-NN on the test episodes (mean L1 and RMS, ``eval forward``'s grid of held-out frames
-against each model's prediction) and prints the table beside the paper's real-WAM figures, each
-model's ratios to 1-NN and DECONV, and the epochs each got. With ``--track N`` it also trains the
-inverse CNN (``--inverse-minutes``), exports it with the 2-NN-FLOW into one model file and runs
+and test splits), trains each of ``--models`` for at most ``--minutes`` (one after another on every core, or
+``--jobs`` at a time with the cores shared out), evaluates them with 1-NN on the test episodes
+(mean L1 and RMS, ``eval forward``'s grid of held-out frames against each model's prediction)
+and prints the table beside the paper's real-WAM figures, each model's ratios to 1-NN and
+DECONV, and the epochs each got. The forward models learn from the reference and train
+episodes' frames (``--train-splits``), as in the paper, whose references are a subset of the
+training set. With ``--track N`` it also trains the inverse CNN (``--inverse-minutes``), exports it with the 2-NN-FLOW into one model file and runs
 ``perceptcore track`` on the videos of the first N test episodes with each method, the truth
 from their Parquet rows, beside two baselines that use no model: the mean state of the
 reference and train episodes, and the state of the reference or train frame nearest in pixels.
@@ -18,6 +20,10 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import os
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -29,9 +35,7 @@ from perceptcore.data import open as open_dataset
 from perceptcore.data.lerobot import LeRobotDataset, LeRobotSettings, import_lerobot
 from perceptcore.experiments.eval_forward import evaluate_forward, table_markdown
 from perceptcore.experiments.reproduce import PAPER_TABLE2
-from perceptcore.experiments.train_forward import ForwardSettings, train_forward
-from perceptcore.experiments.train_inverse import InverseSettings, train_inverse
-from perceptcore.models import TrainOptions, read_config
+from perceptcore.models import read_config
 from perceptcore.settings import image_size, names
 
 MODELS = ("knnflow1", "knnflow2", "knnflow5", "deconv1", "gan1", "nn1")
@@ -51,20 +55,49 @@ def store(args: argparse.Namespace) -> Path:
     return import_lerobot(args.dataset, path, settings)
 
 
-def forward_run(args: argparse.Namespace, data: Path, name: str) -> Path:
-    run = args.output / name
-    if not (run / "config.json").is_file():
-        model, k = name.rstrip("0123456789"), int(name[len(name.rstrip("0123456789")) :])
-        settings = ForwardSettings(model, k, paint=args.paint and model == "knnflow")
-        train_forward(run, settings, data=data, options=TrainOptions(minutes=args.minutes))
-    return run
+def training_command(args: argparse.Namespace, data: Path, name: str) -> list[str]:
+    """The ``perceptcore train`` arguments for run ``name`` (a forward model, or ``inverse``)."""
+    common = ["--data", str(data), "-o", str(args.output / name)]
+    if name == "inverse":
+        return ["train", "inverse", "--minutes", str(args.inverse_minutes), *common]
+    model, k = name.rstrip("0123456789"), name[len(name.rstrip("0123456789")) :]
+    paint = ["--paint" if args.paint else "--no-paint"] if model == "knnflow" else []
+    return [
+        "train",
+        "forward",
+        "--model",
+        model,
+        "--k",
+        k,
+        *paint,
+        "--train-splits",
+        args.train_splits,
+        "--minutes",
+        str(args.minutes),
+        *common,
+    ]
 
 
-def inverse_run(args: argparse.Namespace, data: Path) -> Path:
-    run = args.output / "inverse"
-    if not (run / "config.json").is_file():
-        train_inverse(run, InverseSettings(), data=data, options=TrainOptions(minutes=args.inverse_minutes))
-    return run
+def train_runs(args: argparse.Namespace, data: Path, names: list[str]) -> None:
+    """Trains the runs of ``names`` that are not there yet: one after another on every core, or
+    ``--jobs`` at a time, each a process with the cores shared out."""
+    missing = [name for name in names if not (args.output / name / "config.json").is_file()]
+    if args.jobs == 1:
+        for name in missing:
+            assert cli(training_command(args, data, name)) == 0
+        return
+    threads = max(1, (os.cpu_count() or 1) // args.jobs)
+    environment = {**os.environ, "OMP_NUM_THREADS": str(threads)}
+    command = Path(sys.executable).with_name("perceptcore")
+
+    def train(name: str) -> None:
+        with open(args.output / f"{name}.log", "w") as log:
+            subprocess.run(
+                [str(command), *training_command(args, data, name)], env=environment, stdout=log, stderr=log, check=True
+            )
+
+    with ThreadPoolExecutor(args.jobs) as pool:
+        list(pool.map(train, missing))
 
 
 def baselines(data: Path, episodes: list[int]) -> dict[str, np.ndarray]:
@@ -146,18 +179,28 @@ def main() -> None:
     p.add_argument("--minutes", type=float, default=30.0, help="training budget per model (default 30)")
     p.add_argument("--models", default=",".join(MODELS))
     p.add_argument(
+        "--train-splits",
+        default="train,reference",
+        help="the forward models' targets (train forward's --train-splits; default train,reference, the paper's)",
+    )
+    p.add_argument(
         "--paint",
         action=argparse.BooleanOptionalAction,
         default=True,
         help="k-NN-FLOW blends in a painted image, train forward's default (--no-paint: the paper's model)",
     )
     p.add_argument("--track", type=int, default=0, metavar="N", help="track the first N test episodes' videos")
+    p.add_argument(
+        "--jobs", type=int, default=1, help="models trained at a time, the cores shared out (default 1: all cores each)"
+    )
     p.add_argument("--inverse-minutes", type=float, default=30.0, help="the inverse CNN's budget (default 30)")
     p.add_argument("-o", "--output", type=Path, default=Path("results/real_robot"))
     args = p.parse_args()
     args.output.mkdir(parents=True, exist_ok=True)
     data = store(args)
-    runs = [forward_run(args, data, name) for name in args.models.split(",")]
+    models = args.models.split(",")
+    train_runs(args, data, models + (["inverse"] if args.track else []))
+    runs = [args.output / name for name in models]
     table = evaluate_forward(runs, data, args.output / "eval")
     rows = {r["model"]: r for r in table["rows"]}
     nn, deconv = rows.get("1-NN"), rows.get("DECONV")
@@ -192,7 +235,7 @@ def main() -> None:
                         "--forward",
                         str(flow),
                         "--inverse",
-                        str(inverse_run(args, data)),
+                        str(args.output / "inverse"),
                         "-o",
                         str(model),
                     ]

@@ -355,6 +355,12 @@ def _run_export(args: argparse.Namespace) -> None:
     if "inverse_val_rmse_deg" in calibration:
         print(f"  inverse model on val: RMSE {_deg(calibration['inverse_val_rmse_deg'])}")
     print(f"  process noise gamma {model.gamma:.3g}: {calibration['gamma_source']}")
+    for method, scale in calibration.get("std_scale", {}).items():
+        print(
+            f"  {method} std scaled by {min(scale):.2f} to {max(scale):.2f} per joint, to be honest on the val trajectories"
+        )
+    if "std_scale" not in calibration and model.inverse is not None:
+        print("  trackers' std as the filters state it: the val split has no trajectory to check it on")
 
 
 def _run_track(args: argparse.Namespace) -> None:

@@ -110,6 +110,25 @@ def test_training_lowers_the_loss(tmp_path, tiny_arm4):
     assert history[-1]["train_loss"] < 0.5 * history[0]["train_loss"]
 
 
+def test_reference_frames_as_targets_draw_references_of_other_trajectories(tmp_path, tiny_arm4):
+    from perceptcore.data import open as open_dataset
+    from perceptcore.experiments.train_forward import _candidates
+    from perceptcore.experiments.training import Split
+    from perceptcore.models.forward import ReferenceSet
+
+    refs = ReferenceSet.from_dataset(open_dataset(tiny_arm4, split="reference"))
+    targets = Split(tiny_arm4, "train,reference")
+    assert len(targets) == len(Split(tiny_arm4, "train")) + len(refs)
+    candidates = _candidates(refs, targets, 2)
+    eligible = candidates >= 0
+    assert eligible.sum(1).min() >= 2
+    drawn = refs.trajectory[candidates.clamp_min(0)]
+    assert not (drawn == targets.trajectory.unsqueeze(1))[eligible].any()
+    run = _train(tmp_path, tiny_arm4, "knnflow", "--k", "2", "--train-splits", "train,reference")
+    config = json.loads((run / "config.json").read_text())
+    assert config["train_splits"] == "train,reference"
+
+
 def test_bfloat16_training(tmp_path, tiny_arm4):
     # Mixed precision: the weights stay float32, the models still learn, and the GAN's two
     # networks train under it too.
@@ -221,6 +240,21 @@ def test_predict_video_from_data_and_csv(tmp_path, runs, capsys):
         (
             ["train", "forward", "--model", "gan", "--gan-l2", "-1", "--data", "{data}", "-o", "{tmp}/r"],
             "--gan-l2 must be a finite number >= 0",
+        ),
+        (
+            [
+                "train",
+                "forward",
+                "--model",
+                "deconv",
+                "--train-splits",
+                "train,nope",
+                "--data",
+                "{data}",
+                "-o",
+                "{tmp}/r",
+            ],
+            "no split 'nope'",
         ),
         (
             ["train", "forward", "--model", "deconv", "--data", "{tmp}/none.h5", "-o", "{tmp}/r"],

@@ -517,3 +517,46 @@ def test_a_robust_hybrid_takes_less_from_the_inverse_cnn_where_a_box_hides_the_r
         kept = tracker.filter.kept
     assert kept.shape == (4,) and float(kept.min()) < 0.9 and float(kept.max()) <= 1.0, kept
     assert 0 < pulls[filters.ROBUST_INVERSE_POWER] < 0.8 * pulls[0.0], pulls
+
+
+def test_export_scales_each_trackers_std_to_be_honest_on_the_val_trajectories(tmp_path):
+    from perceptcore.data import open as open_store
+    from perceptcore.data import sim
+    from perceptcore.tracking import Tracker
+
+    store = sim.generate(
+        tmp_path / "smooth.h5",
+        scene="arm4",
+        mode="smooth",
+        trajectories=8,
+        frames=40,
+        size=32,
+        seed=3,
+        progress=False,
+        splits="reference=0.375,train=0.375,val=0.25",
+        max_speed=40,
+    )
+    common = ["--data", str(store), "--device", "cpu", "--batch-size", "16"]
+    assert main(["train", "forward", "--model", "knnflow", "--epochs", "1", *common, "-o", str(tmp_path / "fw")]) == 0
+    assert main(["train", "inverse", "--epochs", "2", *common, "-o", str(tmp_path / "inv")]) == 0
+    path = tmp_path / "r.pcm"
+    assert main(["export", "--forward", str(tmp_path / "fw"), "--inverse", str(tmp_path / "inv"), "-o", str(path)]) == 0
+    model = perceptcore.load(path)
+    scales = model.info["calibration"]["std_scale"]
+    assert set(scales) == {"hybrid", "inverse", "ekf"}
+    val = open_store(store, split="val")
+    for method, scale in scales.items():
+        assert len(scale) == 4 and min(scale) > 0
+        plain = perceptcore.load(path)
+        del plain.info["calibration"]["std_scale"]
+        inside, ratios = [], []
+        for trajectory in np.unique(val.trajectory.numpy()):
+            rows = np.flatnonzero(val.trajectory.numpy() == trajectory)
+            scaled, unscaled = Tracker(model, method), Tracker(plain, method)
+            for image, state in zip(val.images(rows).numpy(), val.states[rows].double().numpy()):
+                a, b = scaled.update(image), unscaled.update(image)
+                assert np.array_equal(a.x, b.x)
+                ratios.append(a.std / b.std)
+                inside.append(np.abs(a.x - state) <= 2 * a.std)
+        assert np.allclose(ratios, scale)
+        assert np.mean(inside, axis=0).min() >= 0.95  # 95.4% by construction, to the quantile's interpolation

@@ -15,12 +15,16 @@ import numpy as np
 import torch
 
 from .._io import progress_bar
+from ..data import open as open_dataset
 from ..tracking import PixelNoise, fit_pixel_noise, fit_state_noise, gaussian_blur, image_steps, linearize
 from .train_inverse import joint_errors
 from .training import Split
 
 NOISE_FRAMES = 512  # val frames the noise models are fitted on
 CALIBRATION_EVERY = 4  # every fourth of them calibrates the pixel noise's scale instead
+TRACK_FRAMES = 1024  # val frames each tracking method runs on to calibrate its std
+MIN_TRACK_FRAMES = 30  # the shortest val trajectory that counts
+TWO_STD_SHARE = 0.9545  # the share of a normal distribution within ±2 std
 
 
 def rmse_deg(estimates: np.ndarray, truth: np.ndarray) -> list[float]:
@@ -84,3 +88,41 @@ def inverse_standardised_covariance(inverse, val: Split, device: torch.device, b
         z, variance = inverse.predict_with_variance(images)
         out.append((z - val.states[rows]) / variance.sqrt())
     return fit_state_noise(torch.cat(out))
+
+
+def track_std_scales(model, store: str, progress: bool = True) -> dict[str, list[float]] | None:
+    """Per tracking method, the factor per joint that makes its std honest on the val split's
+    trajectories (None where it has none of ``MIN_TRACK_FRAMES`` frames or more). Each method
+    tracks up to ``TRACK_FRAMES`` frames, their first frames in time order, with the model file
+    as it stands; the factor is the 95.4% quantile of |error| / std over them, halved, so that
+    the truth is within ±2 std on 95.4% of those frames. A tracker's measurements repeat their
+    errors from one frame to the next (a pose the models misjudge, they misjudge the same way a
+    frame later), which a Kalman filter counts as new evidence each frame."""
+    from ..tracking.tracker import METHODS, Tracker
+
+    if model.inverse is None:  # every tracker starts from the inverse model
+        return None
+    val = open_dataset(store, split="val")
+    runs = []
+    for trajectory in torch.unique(val.trajectory).tolist():
+        rows = torch.nonzero(val.trajectory == trajectory).flatten()
+        if len(rows) >= MIN_TRACK_FRAMES:
+            runs.append(rows[torch.argsort(val.time[rows])])
+    if not runs:
+        return None
+    per_run = max(MIN_TRACK_FRAMES, TRACK_FRAMES // len(runs))
+    runs = [rows[:per_run] for rows in runs]
+    methods = [m for m in METHODS if m == "inverse" or model.forward is not None]
+    scales = {}
+    total = sum(len(rows) for rows in runs) * len(methods)
+    with progress_bar(total=total, desc="calibrate the trackers' std", unit="frame", enabled=progress) as bar:
+        for method in methods:
+            ratios = []
+            for rows in runs:
+                tracker = Tracker(model, method)
+                for image, state, t in zip(val.images(rows).numpy(), val.states[rows].double().numpy(), val.time[rows]):
+                    estimate = tracker.update(image, float(t))
+                    ratios.append(np.abs(estimate.x - state) / np.maximum(estimate.std, 1e-12))
+                    bar.update(1)
+            scales[method] = (np.quantile(np.stack(ratios), TWO_STD_SHARE, axis=0) / 2).tolist()
+    return scales

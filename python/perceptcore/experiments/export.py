@@ -5,7 +5,9 @@ store it was trained on, or ``data``), and the noise models, fitted on that stor
 (:mod:`perceptcore.experiments.calibration`): the forward model's pixel noise, scaled to be
 consistent on held-out val frames, and the inverse model's error covariance (and, for a CNN that
 estimates its error variance, the covariance of its errors over its own std). The joint range of
-the training splits bounds the estimates. The per-frame process noise ``gamma`` is, unless
+the training splits bounds the estimates. Where the val split has trajectories, each tracking
+method runs over them and the file keeps, per method and joint, the factor that makes its std
+honest there (:func:`perceptcore.experiments.calibration.track_std_scales`). The per-frame process noise ``gamma`` is, unless
 given, the second moment of the constant-velocity residual x[t+1] - 2 x[t] + x[t-1] over the val
 split's trajectories, and at least ``MIN_GAMMA``: the trackers' dynamics are not the robot's, and
 a filter that is told they are lags behind a robot that changes speed.
@@ -27,7 +29,7 @@ from ..models.checkpoint import load_model
 from ..models.forward import NearestNeighbor
 from ..settings import size_text
 from ..tracking import fit_state_noise
-from .calibration import NOISE_FRAMES, inverse_standardised_covariance, pixel_noise, rmse_deg
+from .calibration import NOISE_FRAMES, inverse_standardised_covariance, pixel_noise, rmse_deg, track_std_scales
 from .train_inverse import joint_errors
 from .training import Split, resolve_device
 
@@ -151,5 +153,8 @@ def export_model(
         info=info,
         **{k: (v.cpu() if isinstance(v, torch.nn.Module) else v) for k, v in parts.items()},
     )
+    scales = track_std_scales(model, stores[0], progress)
+    if scales is not None:
+        info["calibration"]["std_scale"] = scales
     model.save(output)
     return model

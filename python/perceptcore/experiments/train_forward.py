@@ -70,6 +70,12 @@ class ForwardSettings:
     gan_l2: float = setting(
         1e5, "weight of the GAN generator's pixel L2 term, relative to its adversarial term (0: pure cGAN)"
     )
+    train_splits: str = setting(
+        "train",
+        "splits whose frames are targets (train,reference: the reference frames too, as in the paper, "
+        "where the references are a subset of the training set; a k-NN model then draws a frame's "
+        "references from other trajectories than its own)",
+    )
 
     def __post_init__(self) -> None:
         if self.model not in FORWARD_MODELS:
@@ -84,6 +90,8 @@ class ForwardSettings:
             raise ValueError(f"--flow-scale must be a finite number > 0, got {self.flow_scale}")
         if not (math.isfinite(self.gan_l2) and self.gan_l2 >= 0):
             raise ValueError(f"--gan-l2 must be a finite number >= 0, got {self.gan_l2}")
+        if not [s for s in self.train_splits.split(",") if s.strip()]:
+            raise ValueError("--train-splits names no split")
 
     def resolve(
         self, dof: int, image_size: int | tuple[int, int], reference_split: str = "reference"
@@ -148,7 +156,7 @@ def train_forward(
     device = resolve_device(opts.device)
     with distributed(device) as (dd, device), run_lock(run, dd):
         seed_everything(opts.seed)
-        train = Split(data, "train")
+        train = Split(data, settings.train_splits)
         val = Split(data, "val", opts.max_val)
         refs = ReferenceSet.from_dataset(open_dataset(data, split="reference"))
         section = settings.resolve(train.states.shape[1], tuple(train.images.shape[1:3]))
@@ -159,6 +167,7 @@ def train_forward(
             data=data,
             joint_names=train.dataset.joint_names,
             train=opts,
+            train_splits=settings.train_splits,
         )
         net = build_forward(section)
         baseline = None

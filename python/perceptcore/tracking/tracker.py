@@ -21,6 +21,11 @@ asks the image first: it restarts only where the forward model's prediction at t
 estimate explains the frame better than its prediction at the track: a distractor that fooled
 the CNN leaves the track going, a track that lost a joint while a distractor hid it restarts.
 
+Uncertainty: each estimate's covariance is the filter's scaled per joint by the model file's
+``std_scale`` for the method (``export`` measures it on the val split's trajectories, where the
+truth is known), so that its std is honest there; the filter, its gate and its restarts run on
+its own covariance. A ``robust`` tracker reports the filter's own covariance.
+
 Time: the transition extrapolates the last step's velocity over the next interval, so with
 frame times the step is scaled by the ratio of the two intervals (1 for even spacing, or when
 times are not given); the process noise is per frame.
@@ -125,6 +130,11 @@ class Tracker:
         if gate_frames < 1 or iterations < 1:
             raise ValueError(f"gate_frames and iterations must be >= 1, got {gate_frames} and {iterations}")
         self.model, self.method, self.crop = model, method, crop
+        # A robust tracker keeps the filter's std: its pixel weights were not part of the calibration.
+        scale = None if robust is not None else model.info.get("calibration", {}).get("std_scale", {}).get(method)
+        self.std_scale = np.ones(model.dof) if scale is None else np.asarray(scale, dtype=np.float64)
+        if self.std_scale.shape != (model.dof,) or not bool(np.all(np.isfinite(self.std_scale) & (self.std_scale > 0))):
+            raise ValueError(f"the model file's std_scale for {method} is not {model.dof} numbers > 0: {scale}")
         self.gate_frames, self.iterations, self.robust = gate_frames, iterations, robust
         self.gate_bound = chi2_quantile(model.dof, gate_probability)
         self.seconds = {"inverse": 0.0, "forward": 0.0, "filter": 0.0}
@@ -254,7 +264,8 @@ class Tracker:
         self.seconds["filter"] += _time.perf_counter() - started - forward_seconds
         if reinitialised:
             self.reinitialisations.append(self.frames)
-        self.x, self.P = x.numpy().copy(), P.numpy().copy()
+        # The filter keeps its own P; the estimate's is scaled to what the val trajectories showed.
+        self.x, self.P = x.numpy().copy(), P.numpy() * np.outer(self.std_scale, self.std_scale)
         self._times = [*self._times[-1:], t]
         estimate = Estimate(self.frames, t, self.x, np.sqrt(np.clip(np.diag(self.P), 0.0, None)), self.P, reinitialised)
         self.frames += 1
