@@ -1,4 +1,4 @@
-"""The videos perceptcore writes: H.264 that browsers play, frames at their times; GIFs."""
+"""The pictures and videos perceptcore writes: labelled grids; H.264 that browsers play, frames at their times; GIFs."""
 
 import time
 
@@ -68,3 +68,16 @@ def test_gif_loops_every_frame_at_the_frame_rate_in_one_palette(tmp_path):
     with pytest.raises(ValueError, match="at least one frame"):
         write_gif(tmp_path / "none.gif", frames[:0], FPS)
     assert not (tmp_path / "none.gif").exists()
+
+
+def test_a_long_label_widens_the_grids_margin_to_fit():
+    from perceptcore.experiments.figures import labelled_grid
+
+    images = np.full((2, 16, 16, 3), 128, np.uint8)
+    short = labelled_grid([("1-NN", images)])
+    long = labelled_grid([("1-NN", images), ("a label far longer than the usual margin", images)])
+    strip = 2 * 18
+    assert short.shape[1] == 110 + strip and long.shape[1] > 110 + strip
+    margin = long[18:, : long.shape[1] - strip]
+    inked = np.nonzero((margin < 128).any(axis=(0, 2)))[0]
+    assert inked.max() < margin.shape[1] - 2  # the text ends inside the white margin

@@ -24,16 +24,21 @@ def grid_scale(size: tuple[int, int]) -> int:
     return max(1, 128 // max(size))
 
 
+LABEL_FONT = (cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)  # face, scale, thickness
+
+
 def labelled_grid(rows: list[tuple[str, np.ndarray]], scale: int = 1, label_width: int = 110) -> np.ndarray:
-    """RGB grid: one row per (label, images [N, H, W, 3]), the label on a white left margin."""
+    """RGB grid: one row per (label, images [N, H, W, 3]), the label on a white left margin at
+    least ``label_width`` wide, wider where a label needs it."""
+    face, size, thickness = LABEL_FONT
+    longest = max((cv2.getTextSize(label, face, size, thickness)[0][0] for label, _ in rows), default=0)
+    label_width = max(label_width, longest + 8)
     tiles = []
     for label, images in rows:
         strip = np.concatenate([np.pad(im, ((1, 1), (1, 1), (0, 0)), constant_values=255) for im in images], axis=1)
         strip = cv2.resize(strip, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
         margin = np.full((strip.shape[0], label_width, 3), 255, np.uint8)
-        cv2.putText(
-            margin, label, (4, strip.shape[0] // 2 + 5), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA
-        )
+        cv2.putText(margin, label, (4, strip.shape[0] // 2 + 5), face, size, (0, 0, 0), thickness, cv2.LINE_AA)
         tiles.append(np.concatenate([margin, strip], axis=1))
     return np.concatenate(tiles, axis=0)
 
