@@ -28,18 +28,13 @@ import perceptcore
 from perceptcore.data import open as open_dataset
 from perceptcore.data.scenes import Renderer, renderer_for
 from perceptcore.data.visibility import carry
-from perceptcore.experiments.eval_forward import image_errors
+from perceptcore.experiments.eval_forward import image_metrics as metrics
 from perceptcore.models.checkpoint import load_model, read_config
 from perceptcore.models.forward import KNNFlow
 
 
 def rendered(renderer: Renderer, state: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(renderer.render(state)[0]).permute(2, 0, 1).float() / 255
-
-
-def metrics(predicted: torch.Tensor, truth: torch.Tensor) -> dict:
-    l1, rms = image_errors(predicted, truth)
-    return {"mean_l1": float(l1.mean()), "rms": float(rms.mean())}
 
 
 def floor_at(store, size: int, states: np.ndarray, references: np.ndarray) -> tuple[dict, dict, tuple]:

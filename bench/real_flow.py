@@ -42,14 +42,9 @@ from tqdm import tqdm
 import perceptcore
 from perceptcore.data import open as open_dataset
 from perceptcore.data.optical_flow import optical_flow
-from perceptcore.experiments.eval_forward import image_errors
-from perceptcore.models.checkpoint import load_model, read_config
+from perceptcore.experiments.eval_forward import image_metrics as metrics
+from perceptcore.models.checkpoint import load_model
 from perceptcore.models.forward import KNNFlow
-
-
-def metrics(predicted: torch.Tensor, truth: torch.Tensor) -> dict:
-    l1, rms = image_errors(predicted, truth)
-    return {"mean_l1": float(l1.mean()), "rms": float(rms.mean())}
 
 
 def measured_motion_per_degree(split, pairs: int, upscale: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -130,12 +125,12 @@ def main() -> None:
         {"model": "1-NN", **metrics(refs, truth)},
         {"model": "1-NN warped by the optical flow", **metrics(perceptcore.warp(refs, motion), truth)},
     ]
-    motion_per_degree = None
+    motion_per_degree, first_name = None, None
     for run in args.runs:
-        model = load_model(run, data=args.data).model
+        loaded = load_model(run, data=args.data)
+        model, name = loaded.model, loaded.config.name
         if not isinstance(model, KNNFlow):
             raise SystemExit(f"error: {str(run)!r} is not a k-NN-FLOW run")
-        name = read_config(run).name
         with torch.no_grad():
             flow = torch.cat(
                 [
@@ -154,6 +149,7 @@ def main() -> None:
             {"model": name, **metrics(own, truth)},
         ]
         if motion_per_degree is None:
+            first_name = name
             motion_per_degree = pixel_motion_per_degree(model, states, nearest_states)
             if args.error_map is not None:
                 write_error_map(args.error_map, target_u8[len(target_u8) // 2], (own - truth).abs().mean((0, 1)))
@@ -172,7 +168,7 @@ def main() -> None:
     median = np.median(motion_per_degree, axis=0)
     print(
         f"\nPixel motion per degree: measured ({args.pairs} reference frames and their nearest of another trajectory), "
-        f"and {read_config(args.runs[0]).name}'s flow (median over the test frames)\n"
+        f"and {first_name}'s flow (median over the test frames)\n"
     )
     print("| joint | test spread (deg) | measured px/deg | its noise floor | model px/deg |")
     print("|---|---:|---:|---:|---:|")

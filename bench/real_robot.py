@@ -196,6 +196,8 @@ def main() -> None:
     p.add_argument("--inverse-minutes", type=float, default=30.0, help="the inverse CNN's budget (default 30)")
     p.add_argument("-o", "--output", type=Path, default=Path("results/real_robot"))
     args = p.parse_args()
+    if args.jobs < 1:
+        p.error(f"--jobs must be >= 1, got {args.jobs}")
     args.output.mkdir(parents=True, exist_ok=True)
     data = store(args)
     models = args.models.split(",")

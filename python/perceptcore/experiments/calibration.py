@@ -112,16 +112,18 @@ def track_std_scales(model, store: str, progress: bool = True) -> dict[str, list
         return None
     per_run = max(MIN_TRACK_FRAMES, TRACK_FRAMES // len(runs))
     runs = [rows[:per_run] for rows in runs]
+    # Each run's frames are read once, for every method.
+    frames = [(val.images(rows).numpy(), val.states[rows].double().numpy(), val.time[rows].tolist()) for rows in runs]
     methods = [m for m in METHODS if m == "inverse" or model.forward is not None]
     scales = {}
     total = sum(len(rows) for rows in runs) * len(methods)
     with progress_bar(total=total, desc="calibrate the trackers' std", unit="frame", enabled=progress) as bar:
         for method in methods:
             ratios = []
-            for rows in runs:
+            for images, states, times in frames:
                 tracker = Tracker(model, method)
-                for image, state, t in zip(val.images(rows).numpy(), val.states[rows].double().numpy(), val.time[rows]):
-                    estimate = tracker.update(image, float(t))
+                for image, state, t in zip(images, states, times):
+                    estimate = tracker.update(image, t)
                     ratios.append(np.abs(estimate.x - state) / np.maximum(estimate.std, 1e-12))
                     bar.update(1)
             scales[method] = (np.quantile(np.stack(ratios), TWO_STD_SHARE, axis=0) / 2).tolist()

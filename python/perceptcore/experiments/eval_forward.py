@@ -28,6 +28,12 @@ def image_errors(predicted: torch.Tensor, truth: torch.Tensor) -> tuple[torch.Te
     return diff.abs().mean(1), diff.pow(2).mean(1).sqrt()
 
 
+def image_metrics(predicted: torch.Tensor, truth: torch.Tensor) -> dict[str, float]:
+    """``mean_l1`` and ``rms``, the means over the images of :func:`image_errors`, as ``eval forward`` reports them."""
+    l1, rms = image_errors(predicted, truth)
+    return {"mean_l1": float(l1.mean()), "rms": float(rms.mean())}
+
+
 def evaluate_forward(
     runs: list[str | os.PathLike],
     data: str | os.PathLike,

@@ -155,6 +155,6 @@ def export_model(
     )
     scales = track_std_scales(model, stores[0], progress)
     if scales is not None:
-        info["calibration"]["std_scale"] = scales
+        model.info["calibration"]["std_scale"] = scales
     model.save(output)
     return model
