@@ -9,9 +9,10 @@ and prints the table beside the paper's real-WAM figures, each model's ratios to
 DECONV, and the epochs each got. The forward models learn from the reference and train
 episodes' frames (``--train-splits``), as in the paper, whose references are a subset of the
 training set. With ``--track N`` it also trains the inverse CNN (``--inverse-minutes``), exports it with the 2-NN-FLOW into one model file and runs
-``perceptcore track`` on the videos of the first N test episodes with each method, the truth
-from their Parquet rows, beside two baselines that use no model: the mean state of the
-reference and train episodes, and the state of the reference or train frame nearest in pixels.
+``perceptcore track`` on the videos of the first N test episodes (``--track-split val``: of the
+val episodes) with each method of ``--track-methods``, the truth from their Parquet rows, beside two baselines that use
+no model: the mean state of the reference and train episodes, and the state of the reference or
+train frame nearest in pixels. ``--gamma`` sets the filters' process noise (track's ``--gamma``).
 Every stage is kept in the output folder and reused when the script runs again.
 """
 
@@ -100,12 +101,12 @@ def train_runs(args: argparse.Namespace, data: Path, names: list[str]) -> None:
         list(pool.map(train, missing))
 
 
-def baselines(data: Path, episodes: list[int]) -> dict[str, np.ndarray]:
-    """Per-joint RMSE (degrees) of the two model-free baselines on the test frames of ``episodes``."""
+def baselines(data: Path, split: str, episodes: list[int]) -> dict[str, np.ndarray]:
+    """Per-joint RMSE (degrees) of the two model-free baselines on the frames of ``episodes`` in ``split``."""
     seen = [open_dataset(data, split=name) for name in ("reference", "train")]
     states = torch.cat([s.states for s in seen]).double()
     images = torch.cat([s.images(range(len(s))) for s in seen]).flatten(1).float()
-    test = open_dataset(data, split="test")
+    test = open_dataset(data, split=split)
     chosen = torch.from_numpy(np.isin(test.trajectory.numpy(), episodes))
     truth = test.states[chosen].double()
     nearest = []
@@ -122,7 +123,7 @@ def track_episodes(args: argparse.Namespace, model: Path, episodes: list[int], j
     dataset = LeRobotDataset(args.dataset)
     columns = [dataset.joint_names("observation.state").index(j) for j in joints]
     results = {}
-    for method in ("inverse", "ekf", "hybrid"):
+    for method in args.track_methods:
         squares, inside, frames, seconds = 0.0, 0.0, 0, 0.0
         for index in episodes:
             episode = dataset.episode(index, args.camera, "observation.state")
@@ -134,9 +135,11 @@ def track_episodes(args: argparse.Namespace, model: Path, episodes: list[int], j
                 rows.writerow(["time", *joints])
                 for t, state in zip(episode.timestamps, episode.states[:, columns]):
                     rows.writerow([t + args.time_offset, *state])
-            out = folder / method
+            gamma = [] if args.gamma is None or method == "inverse" else ["--gamma", str(args.gamma)]
+            out = folder / (method if not gamma else f"{method}_gamma{args.gamma:g}")
             if not (out / "summary.json").is_file():
                 argv = ["--quiet", "track", str(model), str(episode.video), "--method", method, "--truth", str(truth)]
+                argv += gamma
                 assert cli([*argv, "--no-video", "-o", str(out)]) == 0
             summary = json.loads((out / "summary.json").read_text())
             n = summary["truth_frames"]
@@ -149,19 +152,21 @@ def track_episodes(args: argparse.Namespace, model: Path, episodes: list[int], j
 
 
 def print_tracking(joints: list[str], base: dict, tracked: dict) -> None:
-    print("\n| joint | " + " | ".join([*base, *tracked]) + " | hybrid / mean state |")
+    lead = "hybrid" if "hybrid" in tracked else "inverse"  # the method set against the goals
+    print("\n| joint | " + " | ".join([*base, *tracked]) + f" | {lead} / mean state |")
     print("|---|" + "---:|" * (len(base) + len(tracked) + 1))
     mean_state = base["mean state"]
     for j, name in enumerate(joints):
         values = [b[j] for b in base.values()] + [t["rmse"][j] for t in tracked.values()]
-        ratio = tracked["hybrid"]["rmse"][j] / mean_state[j]
+        ratio = tracked[lead]["rmse"][j] / mean_state[j]
         print(f"| {name} | " + " | ".join(f"{v:.2f}" for v in values) + f" | {ratio:.2f} |")
-    ratios = tracked["hybrid"]["rmse"] / mean_state
-    print(f"hybrid / mean state averaged over the joints: {ratios.mean():.3f}")
+    ratios = tracked[lead]["rmse"] / mean_state
+    print(f"{lead} / mean state averaged over the joints: {ratios.mean():.3f}")
     moving = mean_state >= 5
     print(f"worst joint spreading >= 5 degrees: {ratios[moving].max():.3f}" if moving.any() else "")
-    better = int((tracked["hybrid"]["rmse"] <= tracked["inverse"]["rmse"]).sum())
-    print(f"hybrid <= inverse CNN on {better} of {len(joints)} joints")
+    if lead == "hybrid":
+        better = int((tracked["hybrid"]["rmse"] <= tracked["inverse"]["rmse"]).sum())
+        print(f"hybrid <= inverse CNN on {better} of {len(joints)} joints")
     for method, t in tracked.items():
         print(
             f"{method}: truth within 2 sigma on {100 * t['within_2_std'].mean():.1f}% of joint-frames, {t['fps']:.1f} frames/s"
@@ -190,6 +195,14 @@ def main() -> None:
         help="k-NN-FLOW blends in a painted image, train forward's default (--no-paint: the paper's model)",
     )
     p.add_argument("--track", type=int, default=0, metavar="N", help="track the first N test episodes' videos")
+    p.add_argument("--track-split", choices=("test", "val"), default="test", help="the episodes --track takes")
+    p.add_argument(
+        "--track-methods",
+        type=names,
+        default=["inverse", "ekf", "hybrid"],
+        help="the methods --track runs (default inverse,ekf,hybrid; inverse alone exports the inverse CNN alone)",
+    )
+    p.add_argument("--gamma", type=float, help="the trackers' process noise per frame (default: track's)")
     p.add_argument(
         "--jobs", type=int, default=1, help="models trained at a time, the cores shared out (default 1: all cores each)"
     )
@@ -198,6 +211,8 @@ def main() -> None:
     args = p.parse_args()
     if args.jobs < 1:
         p.error(f"--jobs must be >= 1, got {args.jobs}")
+    if "inverse" not in args.track_methods or not set(args.track_methods) <= {"inverse", "ekf", "hybrid"}:
+        p.error(f"--track-methods must name inverse and any of ekf, hybrid, got {','.join(args.track_methods)}")
     args.output.mkdir(parents=True, exist_ok=True)
     data = store(args)
     models = args.models.split(",")
@@ -226,29 +241,19 @@ def main() -> None:
             print(f"2-NN-FLOW {metric} / 1-NN: {ratio:.3f} (goal <= {goal}): {'met' if ratio <= goal else 'NOT met'}")
     (args.output / "table2.json").write_text(json.dumps(table, indent=2))
     if args.track:
-        flow = next(run for run in runs if read_config(run).name.startswith("2-NN-FLOW"))
         model = args.output / "robot.pcm"
         if not model.is_file():
-            assert (
-                cli(
-                    [
-                        "--quiet",
-                        "export",
-                        "--forward",
-                        str(flow),
-                        "--inverse",
-                        str(args.output / "inverse"),
-                        "-o",
-                        str(model),
-                    ]
-                )
-                == 0
-            )
-        test = open_dataset(data, split="test")
-        episodes = sorted({int(t) for t in test.trajectory.tolist()})[: args.track]
-        tracked = track_episodes(args, model, episodes, test.joint_names)
-        print(f"\ntest episodes {', '.join(map(str, episodes))}: RMSE per joint, degrees")
-        print_tracking(test.joint_names, baselines(data, episodes), tracked)
+            forward = []
+            if args.track_methods != ["inverse"]:
+                flow = next(run for run in runs if read_config(run).name.startswith("2-NN-FLOW"))
+                forward = ["--forward", str(flow)]
+            inverse = ["--inverse", str(args.output / "inverse")]
+            assert cli(["--quiet", "export", *forward, *inverse, "-o", str(model)]) == 0
+        tracked_split = open_dataset(data, split=args.track_split)
+        episodes = sorted({int(t) for t in tracked_split.trajectory.tolist()})[: args.track]
+        tracked = track_episodes(args, model, episodes, tracked_split.joint_names)
+        print(f"\n{args.track_split} episodes {', '.join(map(str, episodes))}: RMSE per joint, degrees")
+        print_tracking(tracked_split.joint_names, baselines(data, args.track_split, episodes), tracked)
 
 
 if __name__ == "__main__":
