@@ -25,10 +25,10 @@ import torch
 from tqdm import tqdm
 
 import perceptcore
+from perceptcore.commands.eval_forward import image_metrics as metrics
 from perceptcore.data import open as open_dataset
 from perceptcore.data.scenes import Renderer, renderer_for
 from perceptcore.data.visibility import carry
-from perceptcore.experiments.eval_forward import image_metrics as metrics
 from perceptcore.models.checkpoint import load_model, read_config
 from perceptcore.models.forward import KNNFlow
 

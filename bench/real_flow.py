@@ -40,9 +40,9 @@ import torch
 from tqdm import tqdm
 
 import perceptcore
+from perceptcore.commands.eval_forward import image_metrics as metrics
 from perceptcore.data import open as open_dataset
 from perceptcore.data.optical_flow import optical_flow
-from perceptcore.experiments.eval_forward import image_metrics as metrics
 from perceptcore.models.checkpoint import load_model
 from perceptcore.models.forward import KNNFlow
 

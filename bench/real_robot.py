@@ -31,10 +31,10 @@ import numpy as np
 import torch
 
 from perceptcore.cli import main as cli
+from perceptcore.commands.eval_forward import evaluate_forward, table_markdown
 from perceptcore.data import info
 from perceptcore.data import open as open_dataset
 from perceptcore.data.lerobot import LeRobotDataset, LeRobotSettings, import_lerobot
-from perceptcore.experiments.eval_forward import evaluate_forward, table_markdown
 from perceptcore.experiments.reproduce import PAPER_TABLE2
 from perceptcore.models import read_config
 from perceptcore.settings import image_size, names

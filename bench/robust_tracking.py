@@ -30,9 +30,9 @@ import numpy as np
 
 import perceptcore
 from perceptcore import data
-from perceptcore.experiments.track import ROBUST_DOF
-from perceptcore.experiments.training import cpu_name
+from perceptcore.commands.track import ROBUST_DOF
 from perceptcore.tracking import filters
+from perceptcore.training.loop import cpu_name
 
 METHODS = ["inverse", "ekf", "ekf robust", "hybrid", "hybrid robust"]
 

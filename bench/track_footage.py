@@ -30,9 +30,9 @@ from rosbags.typesys import Stores, get_typestore
 
 import perceptcore
 from perceptcore.cli import main as cli
+from perceptcore.commands.figures import H264Writer
 from perceptcore.data import open as open_store
 from perceptcore.data import sim
-from perceptcore.experiments.figures import H264Writer
 
 BAG_START = 1_700_000_000.0  # header stamp of the bag's first image
 

@@ -1,7 +1,7 @@
 """``perceptcore track`` end to end, video file to CSV, per method and model size.
 
 A 640x480 H.264 video of a smooth arm4 trajectory (rendered at 256 px, letterboxed) is tracked
-by :func:`perceptcore.experiments.track.track_footage` without the overlay video, with model
+by :func:`perceptcore.commands.track.track_footage` without the overlay video, with model
 files of small-preset networks with random weights (speed does not depend on what they learnt):
 a 2-NN-FLOW over ``--references`` random reference frames, the inverse CNN, rank-16 pixel noise.
 Each method's frames/s is the tracking loop's (decode, crop and resize, networks, filter, CSV
@@ -24,13 +24,12 @@ import cv2
 import numpy as np
 import torch
 
+from perceptcore.commands.figures import H264Writer
+from perceptcore.commands.track import track_footage
 from perceptcore.data import open as open_store
 from perceptcore.data import sim
 from perceptcore.data.footage import VideoFile
 from perceptcore.data.framing import square_resize
-from perceptcore.experiments.figures import H264Writer
-from perceptcore.experiments.track import track_footage
-from perceptcore.experiments.training import cpu_name
 from perceptcore.modelfile import PerceptModel
 from perceptcore.models import (
     ForwardModelConfig,
@@ -42,6 +41,7 @@ from perceptcore.models import (
     trunk_preset,
 )
 from perceptcore.tracking import fit_pixel_noise
+from perceptcore.training.loop import cpu_name
 
 METHODS = ("inverse", "ekf", "hybrid")
 

@@ -31,13 +31,13 @@ from perceptcore.data import sim
 from perceptcore.experiments.eval_tracking import results_markdown as track_markdown
 from perceptcore.experiments.eval_tracking import track_experiment
 from perceptcore.experiments.occlusion import occlusion_experiment, results_markdown
-from perceptcore.experiments.train_inverse import (
+from perceptcore.models import TrainOptions
+from perceptcore.training.inverse import (
     InverseSettings,
     evaluate_inverse,
     inverse_table_markdown,
     train_inverse,
 )
-from perceptcore.models import TrainOptions
 
 SMOOTH = {"trajectories": 3, "frames": 450}
 FORWARD_MODELS = {"knnflow2": ("knnflow", 2), "deconv": ("deconv", 1)}  # name: (model, k)

@@ -23,7 +23,7 @@ import urllib.request
 import numpy as np
 import torch
 
-from perceptcore.experiments.training import cpu_name
+from perceptcore.training.loop import cpu_name
 from perceptcore.viewer import ViewerServer, open_target
 
 

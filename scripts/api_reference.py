@@ -54,9 +54,9 @@ SECTIONS = [
             "inverse_preset",
         ],
     ),
-    ("Training", "perceptcore.experiments.train_forward", ["train_forward", "ForwardSettings"]),
-    ("", "perceptcore.experiments.train_inverse", ["train_inverse", "InverseSettings"]),
-    ("Tracking footage", "perceptcore.experiments.track", ["track", "track_footage", "TrackSettings"]),
+    ("Training", "perceptcore.training.forward", ["train_forward", "ForwardSettings"]),
+    ("", "perceptcore.training.inverse", ["train_inverse", "InverseSettings"]),
+    ("Tracking footage", "perceptcore.commands.track", ["track", "track_footage", "TrackSettings"]),
     (
         "Filters",
         "perceptcore.tracking",

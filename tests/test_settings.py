@@ -6,12 +6,12 @@ import json
 import pytest
 
 from perceptcore.cli import build_parser, main
+from perceptcore.commands.track import TrackSettings
 from perceptcore.data.sim import GenerateSettings
-from perceptcore.experiments.track import TrackSettings
-from perceptcore.experiments.train_forward import ForwardSettings
-from perceptcore.experiments.train_inverse import InverseSettings
 from perceptcore.models import RunConfig, TrainOptions
 from perceptcore.settings import from_args, from_dict, to_dict
+from perceptcore.training.forward import ForwardSettings
+from perceptcore.training.inverse import InverseSettings
 
 COMMANDS = [
     (["data", "generate", "-o", "x.h5"], [GenerateSettings]),

@@ -86,7 +86,7 @@ def runs_and_footage(tmp_path_factory, tiny_arm4):
     import numpy as np
 
     from perceptcore.cli import main
-    from perceptcore.experiments.figures import H264Writer
+    from perceptcore.commands.figures import H264Writer
 
     d = tmp_path_factory.mktemp("signals")
     common = ["--data", str(tiny_arm4), "--device", "cpu", "--epochs", "1", "--batch-size", "16"]

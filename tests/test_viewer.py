@@ -224,7 +224,7 @@ def test_a_track_folder_holds_the_truth_the_page_plots(runs):
 
 
 def test_a_model_file_with_footage_is_tracked_then_shown(runs, tmp_path):
-    from perceptcore.experiments.figures import write_mp4
+    from perceptcore.commands.figures import write_mp4
 
     video = write_mp4(tmp_path / "clip.mp4", np.full((6, 48, 64, 3), 200, np.uint8), 10.0)
     target = open_target(runs["model"], footage=str(video), progress=False)

@@ -10,7 +10,7 @@ from importlib.metadata import version as _version
 
 from .modelfile import PerceptModel, load
 from .ops import NeighborIndex, kalman_update, warp, warp_jvp
-from .tracking.tracker import Estimate, Tracker
+from .tracker import Estimate, Tracker
 
 __all__ = [
     "Estimate",

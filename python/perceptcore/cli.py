@@ -21,10 +21,10 @@ from collections.abc import Sequence
 from importlib.metadata import version
 
 from ._io import PROGRESS_VARIABLE
+from .commands.track import TrackSettings
 from .data.lerobot import LeRobotSettings
 from .data.sim import GenerateSettings
 from .data.splits import DEFAULT_SPLITS
-from .experiments.track import TrackSettings
 from .settings import add_arguments, from_args, image_size, names, size_text
 
 USER_ERRORS = (ValueError, TypeError, OSError)
@@ -176,9 +176,9 @@ def _run_data(args: argparse.Namespace) -> None:
 
 
 def _add_train(commands: argparse._SubParsersAction) -> None:
-    from .experiments.train_forward import ForwardSettings
-    from .experiments.train_inverse import InverseSettings
     from .models.config import TrainOptions
+    from .training.forward import ForwardSettings
+    from .training.inverse import InverseSettings
 
     train = commands.add_parser("train", help="train a model into a run folder")
     sub = train.add_subparsers(dest="what", required=True, metavar="WHAT")
@@ -333,7 +333,7 @@ def _add_export_track(commands: argparse._SubParsersAction) -> None:
 
 
 def _run_export(args: argparse.Namespace) -> None:
-    from .experiments.export import export_model
+    from .commands.export import export_model
 
     model = export_model(
         args.output,
@@ -364,7 +364,7 @@ def _run_export(args: argparse.Namespace) -> None:
 
 
 def _run_track(args: argparse.Namespace) -> None:
-    from .experiments.track import track
+    from .commands.track import track
 
     summary = track(args.model, args.source, args.output, from_args(TrackSettings, args))
     line = (
@@ -381,7 +381,7 @@ def _run_track(args: argparse.Namespace) -> None:
 
 
 def _add_align(commands: argparse._SubParsersAction) -> None:
-    from .experiments.align import AlignSettings
+    from .commands.align import AlignSettings
 
     a = commands.add_parser(
         "align", help="the time offset between a store's frames and its joint log, estimated from the images"
@@ -392,7 +392,7 @@ def _add_align(commands: argparse._SubParsersAction) -> None:
 
 
 def _run_align(args: argparse.Namespace) -> None:
-    from .experiments.align import AlignSettings, align, describe
+    from .commands.align import AlignSettings, align, describe
 
     result = align(args.model, from_args(AlignSettings, args), args.output)
     print(describe(result))
@@ -584,12 +584,12 @@ def _run_train(args: argparse.Namespace) -> None:
 
     options = from_args(TrainOptions, args)
     if args.what == "inverse":
-        from .experiments.train_inverse import InverseSettings, train_inverse
+        from .training.inverse import InverseSettings, train_inverse
 
         settings = from_args(InverseSettings, args)
         config = train_inverse(args.output, settings, data=args.data, options=options, resume=args.resume)
     else:
-        from .experiments.train_forward import ForwardSettings, train_forward
+        from .training.forward import ForwardSettings, train_forward
 
         settings = from_args(ForwardSettings, args)
         config = train_forward(args.output, settings, data=args.data, options=options, resume=args.resume)
@@ -606,7 +606,7 @@ def _run_eval(args: argparse.Namespace) -> None:
         _run_eval_tracking(args)
         return
     if args.what == "inverse":
-        from .experiments.train_inverse import evaluate_inverse, inverse_table_markdown
+        from .training.inverse import evaluate_inverse, inverse_table_markdown
 
         print(
             inverse_table_markdown(
@@ -615,7 +615,7 @@ def _run_eval(args: argparse.Namespace) -> None:
         )
         print(f"wrote {args.output}/table.md, table.json")
         return
-    from .experiments.eval_forward import evaluate_forward, table_markdown
+    from .commands.eval_forward import evaluate_forward, table_markdown
 
     table = evaluate_forward(
         args.runs, args.data, args.output, split=args.split, references=args.references, device=args.device
@@ -625,7 +625,7 @@ def _run_eval(args: argparse.Namespace) -> None:
 
 
 def _run_predict(args: argparse.Namespace) -> None:
-    from .experiments.predict import predict_video
+    from .commands.predict import predict_video
 
     done = predict_video(
         args.run,

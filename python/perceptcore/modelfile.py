@@ -40,7 +40,7 @@ import h5py
 import numpy as np
 import torch
 
-from ._io import temporary_beside
+from ._io import atomic_output
 from .data.store import FRAMES
 from .models.checkpoint import CONV_LAYOUT, build_forward, build_inverse
 from .models.config import ForwardModelConfig, InverseModelConfig
@@ -148,48 +148,43 @@ class PerceptModel:
     def save(self, path: str | os.PathLike) -> Path:
         """Writes the file atomically (a temporary beside ``path``, renamed at the end)."""
         path = Path(path)
-        tmp = temporary_beside(path)
-        try:
-            with h5py.File(tmp, "w", track_order=True) as f:
-                metadata = {
-                    "robot": self.robot,
-                    "joint_names": self.joint_names,
-                    "image_size": list(self.image_size),
-                    "joint_low": self.joint_low.tolist(),
-                    "joint_high": self.joint_high.tolist(),
-                    "gamma": self.gamma,
-                    **self.info,
+        with atomic_output(path) as tmp, h5py.File(tmp, "w", track_order=True) as f:
+            metadata = {
+                "robot": self.robot,
+                "joint_names": self.joint_names,
+                "image_size": list(self.image_size),
+                "joint_low": self.joint_low.tolist(),
+                "joint_high": self.joint_high.tolist(),
+                "gamma": self.gamma,
+                **self.info,
+            }
+            f.attrs.update(
+                {
+                    "format": FORMAT,
+                    "format_version": FORMAT_VERSION,
+                    "perceptcore": version("perceptcore"),
+                    "metadata": json.dumps(metadata),
                 }
-                f.attrs.update(
-                    {
-                        "format": FORMAT,
-                        "format_version": FORMAT_VERSION,
-                        "perceptcore": version("perceptcore"),
-                        "metadata": json.dumps(metadata),
-                    }
-                )
-                if self.forward is not None:
-                    g = _write_network(f, "forward", self.forward, self.forward_config)
-                    refs = getattr(self.forward, "references", None)
-                    if refs is not None:
-                        r = g.create_group("references")
-                        r.create_dataset("states", data=refs.states.numpy().astype(np.float32))
-                        r.create_dataset("trajectory", data=refs.trajectory.numpy().astype(np.int64))
-                        images = np.asarray(refs.images)
-                        r.create_dataset("images", data=images, chunks=(1, *images.shape[1:]), **FRAMES)
-                    noise = g.create_group("noise")
-                    noise.create_dataset("U", data=self.pixel_noise.U.numpy().astype(np.float32))
-                    noise.create_dataset("s", data=self.pixel_noise.s.numpy().astype(np.float64))
-                    noise.attrs["sigma2"] = float(self.pixel_noise.sigma2)
-                if self.inverse is not None:
-                    g = _write_network(f, "inverse", self.inverse, self.inverse_config)
-                    g.create_dataset("covariance", data=self.inverse_covariance.numpy().astype(np.float64))
-                    if self.inverse_standardised_covariance is not None:
-                        standardised = self.inverse_standardised_covariance.numpy().astype(np.float64)
-                        g.create_dataset("standardised_covariance", data=standardised)
-            os.replace(tmp, path)
-        finally:
-            tmp.unlink(missing_ok=True)
+            )
+            if self.forward is not None:
+                g = _write_network(f, "forward", self.forward, self.forward_config)
+                refs = getattr(self.forward, "references", None)
+                if refs is not None:
+                    r = g.create_group("references")
+                    r.create_dataset("states", data=refs.states.numpy().astype(np.float32))
+                    r.create_dataset("trajectory", data=refs.trajectory.numpy().astype(np.int64))
+                    images = np.asarray(refs.images)
+                    r.create_dataset("images", data=images, chunks=(1, *images.shape[1:]), **FRAMES)
+                noise = g.create_group("noise")
+                noise.create_dataset("U", data=self.pixel_noise.U.numpy().astype(np.float32))
+                noise.create_dataset("s", data=self.pixel_noise.s.numpy().astype(np.float64))
+                noise.attrs["sigma2"] = float(self.pixel_noise.sigma2)
+            if self.inverse is not None:
+                g = _write_network(f, "inverse", self.inverse, self.inverse_config)
+                g.create_dataset("covariance", data=self.inverse_covariance.numpy().astype(np.float64))
+                if self.inverse_standardised_covariance is not None:
+                    standardised = self.inverse_standardised_covariance.numpy().astype(np.float64)
+                    g.create_dataset("standardised_covariance", data=standardised)
         return path
 
 

@@ -112,9 +112,9 @@ def test_training_lowers_the_loss(tmp_path, tiny_arm4):
 
 def test_reference_frames_as_targets_draw_references_of_other_trajectories(tmp_path, tiny_arm4):
     from perceptcore.data import open as open_dataset
-    from perceptcore.experiments.train_forward import _candidates
-    from perceptcore.experiments.training import Split
     from perceptcore.models.forward import ReferenceSet
+    from perceptcore.training.forward import _candidates
+    from perceptcore.training.loop import Split
 
     refs = ReferenceSet.from_dataset(open_dataset(tiny_arm4, split="reference"))
     targets = Split(tiny_arm4, "train,reference")
@@ -175,7 +175,7 @@ def test_metrics_match_a_direct_computation(tmp_path, runs, tiny_arm4):
     model = load_model(runs["nn"]).model
     pred = model.predict(test.states).double()
     truth = test.images(range(len(test))).permute(0, 3, 1, 2).double() / 255
-    from perceptcore.experiments.eval_forward import evaluate_forward
+    from perceptcore.commands.eval_forward import evaluate_forward
 
     row = evaluate_forward([runs["nn"]], tiny_arm4, tmp_path, progress=False)["rows"][0]
     assert row["mean_l1"] == pytest.approx(float((pred - truth).abs().mean()))

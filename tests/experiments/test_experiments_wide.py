@@ -12,8 +12,8 @@ import torch
 import perceptcore
 from perceptcore import data
 from perceptcore.cli import main
+from perceptcore.commands.figures import H264Writer
 from perceptcore.data.store import StoreWriter
-from perceptcore.experiments.figures import H264Writer
 from perceptcore.models import Deconv, KNNFlow, ReferenceSet, trunk_preset
 
 SIZE = (24, 32)  # (height, width): 32x24

@@ -220,9 +220,9 @@ def test_paper_preset_shapes(kind):
 
 
 def test_checkpoint_round_trip_and_corrupt_files(tmp_path, refs, tiny_arm4):
-    from perceptcore.experiments.train_forward import ForwardSettings
     from perceptcore.models import RunConfig, build_forward, load_model, save_run
     from perceptcore.models.checkpoint import CONV_LAYOUT
+    from perceptcore.training.forward import ForwardSettings
 
     section = ForwardSettings("knnflow", 2).resolve(4, 32)
     model = build_forward(section)

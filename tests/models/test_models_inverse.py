@@ -5,7 +5,6 @@ import dataclasses
 import pytest
 import torch
 
-from perceptcore.experiments.train_inverse import gaussian_nll
 from perceptcore.models import (
     INVERSE_PRESETS,
     InverseCNN,
@@ -16,6 +15,7 @@ from perceptcore.models import (
 )
 from perceptcore.models.inverse import spatial_soft_argmax
 from perceptcore.settings import from_dict, to_dict
+from perceptcore.training.inverse import gaussian_nll
 
 
 @pytest.mark.parametrize("preset", ["small", "paper"])

@@ -453,7 +453,7 @@ def test_a_robust_tracker_restarts_only_where_the_image_sides_with_the_inverse_e
     better and the robust track goes on, while a Gaussian one restarts (and again, each
     time the image pulls it back)."""
     from perceptcore import PerceptModel, Tracker
-    from perceptcore.tracking.tracker import ROBUST_LOST
+    from perceptcore.tracker import ROBUST_LOST
 
     camera = BlobCamera()
     truth = torch.stack([torch.linspace(-0.3, 0.3, 16), torch.full((16,), 0.1)], 1)

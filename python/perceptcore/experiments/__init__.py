@@ -1,1 +1,2 @@
-"""The experiments behind the CLI: training, evaluation tables, prediction videos."""
+"""The paper's protocol: reproduce (its tables and figures), the demo, the report, the tracking
+evaluation and the occlusion experiment."""

@@ -25,17 +25,17 @@ import numpy as np
 import torch
 
 from .._io import OwnedFolder, atomic_output, write_png
+from ..commands.eval_forward import evaluate_forward, image_errors
+from ..commands.export import export_model
+from ..commands.figures import labelled_grid, to_uint8, write_gif, write_mp4
+from ..commands.track import track
 from ..data import open as open_dataset
 from ..data import sim
 from ..data.scenes import Renderer, make_scene
 from ..modelfile import load
 from ..models.config import TrainOptions
-from .eval_forward import evaluate_forward, image_errors
-from .export import export_model
-from .figures import labelled_grid, to_uint8, write_gif, write_mp4
-from .track import track
-from .train_forward import ForwardSettings, train_forward
-from .train_inverse import evaluate_inverse, train_inverse
+from ..training.forward import ForwardSettings, train_forward
+from ..training.inverse import evaluate_inverse, train_inverse
 
 
 @dataclass

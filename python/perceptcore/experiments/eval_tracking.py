@@ -28,13 +28,13 @@ import numpy as np
 import torch
 
 from .._io import progress_bar, results_folder, write_results
+from ..commands.calibration import NOISE_FRAMES, inverse_covariance, pixel_noise, rmse_deg
+from ..commands.figures import plot_tracking
 from ..data import open as open_dataset
 from ..models.checkpoint import load_model
 from ..settings import size_text
 from ..tracking import ForwardEKF, HybridTracker, InverseTracker
-from .calibration import NOISE_FRAMES, inverse_covariance, pixel_noise, rmse_deg
-from .figures import plot_tracking
-from .training import Split, resolve_device
+from ..training.loop import Split, resolve_device
 
 
 def run_tracker(tracker, images: torch.Tensor, dof: int, desc: str, progress: bool) -> tuple[np.ndarray, float, bool]:

@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from .._io import progress_bar, results_folder, write_png, write_results
+from ..commands.figures import grid_scale, labelled_grid
 from ..data import open as open_dataset
 from ..data.scenes import renderer_for
 from ..models.checkpoint import load_model
@@ -30,8 +31,7 @@ from ..models.forward import KNNFlow
 from ..occlusion import SAMPLINGS, flow_between, round_trip_errors
 from ..ops import NeighborIndex
 from ..settings import size_text
-from .figures import grid_scale, labelled_grid
-from .training import resolve_device
+from ..training.loop import resolve_device
 
 THRESHOLDS = (0.25, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0)
 SLACKS = (0, 1)

@@ -33,18 +33,18 @@ import numpy as np
 import torch
 
 from .._io import OwnedFolder, atomic_output, write_png
+from ..commands.eval_forward import evaluate_forward
+from ..commands.figures import grid_scale, labelled_grid, to_uint8
 from ..data import open as open_dataset
 from ..data import sim
 from ..models.checkpoint import load_model
 from ..models.config import TrainOptions
-from .eval_forward import evaluate_forward
+from ..training.forward import ForwardSettings, train_forward
+from ..training.inverse import InverseSettings, evaluate_inverse, train_inverse
+from ..training.loop import cpu_name
 from .eval_tracking import track_experiment
-from .figures import grid_scale, labelled_grid, to_uint8
 from .occlusion import occlusion_experiment
 from .report import Report
-from .train_forward import ForwardSettings, train_forward
-from .train_inverse import InverseSettings, evaluate_inverse, train_inverse
-from .training import cpu_name
 
 FORWARD = (("knnflow", 5), ("knnflow", 2), ("knnflow", 1), ("deconv", 1), ("gan", 1), ("nn", 1))  # the paper's order
 NAMES = {

@@ -141,7 +141,7 @@ class TrainOptions:
 @dataclass(frozen=True)
 class Baseline:
     """The validation loss of a constant output (``what``: e.g. the mean training image); a model
-    that does not get below it is not learning (:func:`perceptcore.experiments.training.fit`)."""
+    that does not get below it is not learning (:func:`perceptcore.training.loop.fit`)."""
 
     val_loss: float
     what: str

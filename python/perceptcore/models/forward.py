@@ -543,7 +543,3 @@ def default_flow_scale(size: tuple[int, int]) -> float:
     """k-NN-FLOW's default flow scale, pixels per unit of the branch's raw output: an eighth of
     the image's longer side."""
     return max(size) / 8
-
-
-def parameter_count(model: nn.Module) -> int:
-    return sum(p.numel() for p in model.parameters())

@@ -48,6 +48,15 @@ from ..ops import kalman_update
 from ..settings import as_image_size, size_text
 from .noise import PixelNoise
 
+# The Student-t of a robust image update (``robust=True``): chosen on validation footage over 4,
+# 30 and 100 degrees of freedom (docs/results.md, tracking through distractors).
+ROBUST_PIXEL_DOF = 30.0
+# The hybrid's least process noise per frame (radians²). Its two measurements, the inverse
+# model's estimate and the image, repeat their errors from frame to frame, and a filter that takes
+# them as independent grows too sure; more process noise lets it forget them. Chosen on
+# validation footage (docs/results.md, the hybrid's process noise); the EKF alone did best with
+# the least process noise.
+HYBRID_GAMMA = 1e-3
 # A robust hybrid's Student-t on the inverse estimate: heavier-tailed than the pixels', since a
 # distractor moves the whole estimate at once. Chosen on validation footage over 0.25, 1, 4 and
 # 30 (docs/results.md).
@@ -105,10 +114,16 @@ def gaussian_blur(images: Tensor, sigma: float) -> Tensor:
     return x.reshape(shape)
 
 
-def check_robust(robust: float | None) -> None:
-    """``robust`` is None or a Student-t's degrees of freedom: a finite number > 0."""
-    if robust is not None and not (math.isfinite(robust) and robust > 0):
+def robust_dof(robust: bool | float | None) -> float | None:
+    """The Student-t degrees of freedom that ``robust`` asks for: None (or False) for none, True
+    for the tuned ``ROBUST_PIXEL_DOF``, or a finite number > 0 as it is."""
+    if robust is None or robust is False:
+        return None
+    if robust is True:
+        return ROBUST_PIXEL_DOF
+    if not (isinstance(robust, int | float) and math.isfinite(robust) and robust > 0):
         raise ValueError(f"robust (Student-t degrees of freedom) must be a finite number > 0, got {robust}")
+    return float(robust)
 
 
 def pixel_weights(residual: Tensor, variance: Tensor, dof: float) -> Tensor:
@@ -265,7 +280,7 @@ class ForwardEKF(_Dynamics):
             into them (the projection method for constrained Kalman filters): outside the states
             it was trained on, a forward model extrapolates and its Jacobian means nothing.
         robust: None for the Gaussian image likelihood, or the degrees of freedom of the
-            Student-t that weighs each pixel (:func:`pixel_weights`).
+            Student-t that weighs each pixel (:func:`pixel_weights`); True for ``ROBUST_PIXEL_DOF``.
         outlier_noise: the pixel noise whose diagonal judges each pixel for ``robust`` (default
             ``noise``; a calibrated noise should pass the fit it was scaled from).
         coast_hidden: with ``robust``, the transition extrapolates each joint's last step by the
@@ -286,14 +301,14 @@ class ForwardEKF(_Dynamics):
         iterations: int = 1,
         blur: float = 0.0,
         bounds: tuple | None = None,
-        robust: float | None = None,
+        robust: bool | float | None = None,
         outlier_noise: PixelNoise | None = None,
         coast_hidden: bool = False,
     ) -> None:
         super().__init__(x0, P0, dt, gamma)
         if iterations < 1:
             raise ValueError(f"iterations must be >= 1, got {iterations}")
-        check_robust(robust)
+        robust = robust_dof(robust)
         self.size = as_image_size(model.image_size)  # (H, W)
         blur_radius(blur, self.size)
         self.iterations, self.blur = iterations, blur
@@ -411,7 +426,12 @@ class HybridTracker(ForwardEKF):
     (a linear Kalman update); the image then updates the state through the forward model. With
     ``robust`` the image comes first and the estimate after it, its noise widened where the image
     update saw the joints hidden or the estimate far off (:meth:`ForwardEKF.robust_state_noise`),
-    and each hidden joint coasts (``coast_hidden``)."""
+    and each hidden joint coasts (``coast_hidden``).
+
+    ``update(image, estimate=(z, R))`` takes the frame's inverse estimate z [n] and its noise R
+    [n, n] from the caller (a CNN that estimates its own variance per frame, an estimate the
+    caller already made) in place of ``inverse`` and ``inverse_noise``; ``restart=True`` starts
+    afresh from it at this frame, as on the first."""
 
     def __init__(
         self,
@@ -425,7 +445,7 @@ class HybridTracker(ForwardEKF):
         iterations: int = 1,
         blur: float = 0.0,
         bounds: tuple | None = None,
-        robust: float | None = None,
+        robust: bool | float | None = None,
         outlier_noise: PixelNoise | None = None,
     ) -> None:
         n = forward.dof
@@ -447,7 +467,7 @@ class HybridTracker(ForwardEKF):
             bounds=bounds,
             robust=robust,
             outlier_noise=outlier_noise,
-            coast_hidden=robust is not None,
+            coast_hidden=robust_dof(robust) is not None,
         )
         self.inverse = inverse
         self.R_inverse = torch.as_tensor(inverse_noise, dtype=torch.float64)
@@ -455,14 +475,20 @@ class HybridTracker(ForwardEKF):
             raise ValueError(f"inverse_noise must be [{n}, {n}], got {list(self.R_inverse.shape)}")
         self.started = False
 
-    def update(self, image: Tensor | np.ndarray) -> None:
+    def update(
+        self, image: Tensor | np.ndarray, estimate: tuple[Tensor, Tensor] | None = None, *, restart: bool = False
+    ) -> None:
         frame = as_image(image, self.size)
-        z = self.inverse.predict(frame.unsqueeze(0))[0].double()
-        first, self.started = not self.started, True
+        if estimate is None:
+            z, R = self.inverse.predict(frame.unsqueeze(0))[0].double(), self.R_inverse
+        else:
+            z, R = (torch.as_tensor(v, dtype=torch.float64) for v in estimate)
+        first, self.started = restart or not self.started, True
         if first:
-            self.restart(z, self.R_inverse)
+            self.restart(z, R)
         elif self.robust is None:
-            self.measure_state(z, self.R_inverse)
+            self.measure_state(z, R)
         super().update(frame)
-        if not first and self.robust is not None:  # after the image, so it judges the estimate
-            self.measure_state(z, self.robust_state_noise(z, self.R_inverse))
+        finite = bool(torch.isfinite(self.x).all() and torch.isfinite(self.P).all())
+        if not first and self.robust is not None and finite:  # after the image, so it judges the estimate
+            self.measure_state(z, self.robust_state_noise(z, R))

@@ -189,7 +189,7 @@ class TrackTarget:
     kind = "track"
 
     def __init__(self, folder: str | os.PathLike, cleanup: Path | None = None) -> None:
-        from ..experiments.track import overlay_scale
+        from ..commands.track import overlay_scale
 
         self.folder, self.cleanup = Path(folder), cleanup
         where = str(self.folder / "summary.json")
@@ -310,7 +310,7 @@ def open_target(
     """The target at ``path``: a model file (with ``footage``: tracked through it first,
     ``robust`` as ``track --robust``), a forward-model run folder, or a ``track`` output folder.
     ``data`` is the store to draw test states from (default: the one the model learnt from)."""
-    from ..experiments.export import training_range
+    from ..commands.export import training_range
     from ..modelfile import load
     from ..models.checkpoint import load_model
 
@@ -348,7 +348,7 @@ def open_target(
 
 
 def _tracked(model_path: Path, footage: str, device: str, progress: bool, robust: bool) -> TrackTarget:
-    from ..experiments.track import track
+    from ..commands.track import track
 
     folder = Path(tempfile.mkdtemp(prefix="perceptcore-view-"))
     try:

@@ -19,8 +19,8 @@ from .._io import temporary_beside
 from ..data import open as open_dataset
 from ..data.csvfile import read_columns
 from ..models.checkpoint import load_model
+from ..training.loop import resolve_device
 from .figures import to_uint8, write_gif, write_mp4
-from .training import resolve_device
 
 
 def predict_video(

@@ -2,12 +2,12 @@
 
 The file takes each network with its config, a k-NN model's reference set (read from the
 store it was trained on, or ``data``), and the noise models, fitted on that store's val split
-(:mod:`perceptcore.experiments.calibration`): the forward model's pixel noise, scaled to be
+(:mod:`perceptcore.commands.calibration`): the forward model's pixel noise, scaled to be
 consistent on held-out val frames, and the inverse model's error covariance (and, for a CNN that
 estimates its error variance, the covariance of its errors over its own std). The joint range of
 the training splits bounds the estimates. Where the val split has trajectories, each tracking
 method runs over them and the file keeps, per method and joint, the factor that makes its std
-honest there (:func:`perceptcore.experiments.calibration.track_std_scales`). The per-frame process noise ``gamma`` is, unless
+honest there (:func:`perceptcore.commands.calibration.track_std_scales`). The per-frame process noise ``gamma`` is, unless
 given, the second moment of the constant-velocity residual x[t+1] - 2 x[t] + x[t-1] over the val
 split's trajectories, and at least ``MIN_GAMMA``: the trackers' dynamics are not the robot's, and
 a filter that is told they are lags behind a robot that changes speed.
@@ -29,9 +29,9 @@ from ..models.checkpoint import load_model
 from ..models.forward import NearestNeighbor
 from ..settings import size_text
 from ..tracking import fit_state_noise
+from ..training.inverse import joint_errors
+from ..training.loop import Split, resolve_device
 from .calibration import NOISE_FRAMES, inverse_standardised_covariance, pixel_noise, rmse_deg, track_std_scales
-from .train_inverse import joint_errors
-from .training import Split, resolve_device
 
 MIN_GAMMA = 1e-6
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from perceptcore.cli import main
-from perceptcore.experiments.align import estimate_offset, lag_costs, refine, trajectories
+from perceptcore.commands.align import estimate_offset, lag_costs, refine, trajectories
 
 FPS = 30.0
 

@@ -42,18 +42,13 @@ from statistics import NormalDist
 import numpy as np
 import torch
 
-from ..data.framing import crop_box, crop_resize
-from .filters import ForwardEKF, check_robust
+from .data.framing import crop_box, crop_resize
+from .modelfile import PerceptModel, load
+from .tracking.filters import HYBRID_GAMMA, ForwardEKF, HybridTracker, robust_dof
 
 METHODS = ("hybrid", "inverse", "ekf")
 ROBUST_LOST = 0.5  # mean pixel weight at or below which a robust track counts as lost
 MAX_STEP_RATIO = 4.0  # the transition's interval ratio is clamped to [0, this] (a dropped burst of frames)
-# The hybrid's least process noise per frame (radians²). Its two measurements, the inverse
-# model's estimate and the image, repeat their errors from frame to frame, and a filter that takes
-# them as independent grows too sure; more process noise lets it forget them. Chosen on
-# validation footage (docs/results.md, the hybrid's process noise); the EKF alone did best with
-# the least process noise, and keeps the model file's.
-HYBRID_GAMMA = 1e-3
 
 
 def chi2_quantile(dof: int, probability: float) -> float:
@@ -83,10 +78,14 @@ class Tracker:
     (x, y, w, h) is cut out (default: the largest centred box of the model's aspect ratio, as
     the importers cut frames) and resized to the model's size.
     ``gamma`` is the process noise per frame (default: the model file's, at least
-    ``HYBRID_GAMMA`` for the hybrid). ``robust`` (Student-t degrees of freedom, or None) weighs
-    each pixel of the image update by how well the prediction explains it
+    ``HYBRID_GAMMA`` for the hybrid). ``robust`` (True for the tuned Student-t, its degrees of
+    freedom, or None) weighs each pixel of the image update by how well the prediction explains it
     (:func:`perceptcore.tracking.filters.pixel_weights`); ``weights`` is then the last frame's
-    [H, W] map. ``x`` and ``P`` read like filterpy's (the last estimate, float64 arrays)."""
+    [H, W] map. ``x`` and ``P`` read like filterpy's (the last estimate, float64 arrays). The
+    steps are those of :class:`~perceptcore.tracking.ForwardEKF` (``ekf``) and
+    :class:`~perceptcore.tracking.HybridTracker` (``hybrid``), each frame's inverse estimate and
+    its covariance from the model file; the tracker adds the crop, the frame times, the gate and
+    the calibrated std."""
 
     def __init__(
         self,
@@ -98,11 +97,9 @@ class Tracker:
         gate_probability: float = 0.999,
         gate_frames: int = 5,
         iterations: int = 1,
-        robust: float | None = None,
+        robust: bool | float | None = None,
         device: str | torch.device = "cpu",
     ) -> None:
-        from ..modelfile import PerceptModel, load
-
         if isinstance(model, str | os.PathLike):
             model = load(model, device=device)
         if not isinstance(model, PerceptModel):
@@ -126,7 +123,7 @@ class Tracker:
         self.gamma = float(gamma)
         if not (math.isfinite(self.gamma) and self.gamma > 0):
             raise ValueError(f"gamma (process noise) must be a finite number > 0, got {gamma}")
-        check_robust(robust)  # here, not when the filter starts at the first frame
+        robust = robust_dof(robust)  # here, not when the filter starts at the first frame
         if gate_frames < 1 or iterations < 1:
             raise ValueError(f"gate_frames and iterations must be >= 1, got {gate_frames} and {iterations}")
         self.model, self.method, self.crop = model, method, crop
@@ -179,23 +176,19 @@ class Tracker:
         size = self.model.image_size
         return frame if frame.shape[:2] == size and self.crop is None else crop_resize(frame, self.box(frame), size)
 
-    def _start(self, z: torch.Tensor, R: torch.Tensor) -> None:
-        if self.filter is None:
-            self.filter = ForwardEKF(
-                self.model.forward,
-                self.model.pixel_noise,
-                z,
-                R,
-                gamma=self.gamma,
-                iterations=self.iterations,
-                bounds=self.model.bounds,
-                robust=self.robust,
-                outlier_noise=self._fitted_noise(),
-                coast_hidden=self.method == "hybrid",
-            )
-        else:
-            self.filter.restart(z.double(), R)
-        self._misses = 0
+    def _make_filter(self, z: torch.Tensor, R: torch.Tensor) -> ForwardEKF:
+        """The method's filter, at the first frame's inverse estimate z and its covariance R."""
+        settings = dict(
+            gamma=self.gamma,
+            iterations=self.iterations,
+            bounds=self.model.bounds,
+            robust=self.robust,
+            outlier_noise=self._fitted_noise(),
+        )
+        forward, noise = self.model.forward, self.model.pixel_noise
+        if self.method == "hybrid":
+            return HybridTracker(self.model.inverse, forward, noise, self.model.inverse_covariance, **settings)
+        return ForwardEKF(forward, noise, z, R, **settings)
 
     def _explained(self, image: np.ndarray, z: torch.Tensor) -> bool:
         """Whether a robust track still explains the image better than the inverse estimate z
@@ -234,31 +227,29 @@ class Tracker:
         if self.method == "inverse":
             x, P = z, R
         else:
-            ekf = self.filter
-            started_here = not self._started
-            if started_here:
-                self._start(z, R)
-                self._started = True
-            else:
+            restart = not self._started
+            if self.filter is None:
+                self.filter = self._make_filter(z, R)
+            ekf, self._started = self.filter, True
+            if not restart:
                 ekf.dt = self._step_ratio(t)
                 ekf.predict()
                 self.nis = ekf.state_nis(z, R) if bool(torch.isfinite(ekf.x).all()) else math.inf
                 self._misses = self._misses + 1 if not self.nis <= self.gate_bound else 0
-                if self._misses >= self.gate_frames and not self._explained(image, z):
-                    self._start(z, R)
-                    reinitialised = True
-                elif self.method == "hybrid" and self.robust is None:
-                    ekf.measure_state(z, R)
-            ekf = self.filter
+                restart = reinitialised = self._misses >= self.gate_frames and not self._explained(image, z)
+            if restart:
+                self._misses = 0
             linearized = ekf.linearize_seconds
-            ekf.update(image)
+            if self.method == "hybrid":
+                ekf.update(image, (z, R), restart=restart)
+            else:
+                if restart:
+                    ekf.restart(z, R)
+                ekf.update(image)
             forward_seconds = ekf.linearize_seconds - linearized
             if not bool(torch.isfinite(ekf.x).all() and torch.isfinite(ekf.P).all()):
-                self._start(z, R)
-                reinitialised = True
-            elif self.method == "hybrid" and self.robust is not None and not (started_here or reinitialised):
-                # After the image, so the inverse estimate is judged against what the image shows.
-                ekf.measure_state(z, ekf.robust_state_noise(z, R))
+                ekf.restart(z, R)
+                self._misses, reinitialised = 0, True
             x, P = ekf.x, ekf.P
         self.seconds["forward"] += forward_seconds
         self.seconds["filter"] += _time.perf_counter() - started - forward_seconds

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from PIL import Image, ImageSequence
 
-from perceptcore.experiments.figures import write_gif, write_mp4
+from perceptcore.commands.figures import write_gif, write_mp4
 
 FPS = 15.0
 
@@ -71,7 +71,7 @@ def test_gif_loops_every_frame_at_the_frame_rate_in_one_palette(tmp_path):
 
 
 def test_a_long_label_widens_the_grids_margin_to_fit():
-    from perceptcore.experiments.figures import labelled_grid
+    from perceptcore.commands.figures import labelled_grid
 
     images = np.full((2, 16, 16, 3), 128, np.uint8)
     short = labelled_grid([("1-NN", images)])

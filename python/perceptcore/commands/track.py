@@ -45,14 +45,14 @@ from ..data.framing import parse_crop
 from ..data.pairing import pair_with_joints
 from ..modelfile import load
 from ..settings import positive, setting, to_dict
-from ..tracking.tracker import METHODS, Tracker
+from ..tracker import METHODS, Tracker
+from ..tracking.filters import ROBUST_PIXEL_DOF
 from .figures import H264Writer, plot_tracking, to_uint8
 
 TRUTH_MAX_GAP = 0.1  # seconds between a frame and the truth samples it is interpolated from
 OUTPUTS = ("estimates.csv", "summary.json", "overlay.mp4", "tracking.png", "truth.csv", "outliers.mp4")
 OVERLAY_BATCH = 32  # frames rendered by the forward model at once for the overlay
 OVERLAY_TILE = 192  # the overlay's tiles are at least this many pixels wide
-ROBUST_DOF = 30.0  # the Student-t of --robust: chosen on validation footage (docs/results.md)
 
 
 def read_truth(path: str | os.PathLike, joint_names: list[str]) -> tuple[str, np.ndarray, np.ndarray]:
@@ -230,7 +230,7 @@ class TrackSettings:
     robust: bool = setting(
         False,
         "weigh each pixel of the image update by how well the prediction explains it (a Student-t with "
-        f"{ROBUST_DOF:g} degrees of freedom), for footage with things in front of the robot; writes outliers.mp4",
+        f"{ROBUST_PIXEL_DOF:g} degrees of freedom), for footage with things in front of the robot; writes outliers.mp4",
     )
     video: bool = setting(True, "write overlay.mp4")
     device: str = setting("cpu", "cpu, cuda, cuda:1 ...")
@@ -262,9 +262,7 @@ def track_footage(
     out = Path(output)
     replace = _check_output(out)
     model = load(model_path, device=s.device)
-    tracker = Tracker(
-        model, s.method, crop=s.crop, gamma=s.gamma, robust=ROBUST_DOF if s.robust else None, device=s.device
-    )
+    tracker = Tracker(model, s.method, crop=s.crop, gamma=s.gamma, robust=s.robust, device=s.device)
     if s.robust and s.method == "inverse":
         raise ValueError("--robust weighs the pixels of the image update: use --method hybrid or ekf")
     names = model.joint_names

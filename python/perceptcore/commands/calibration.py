@@ -16,9 +16,10 @@ import torch
 
 from .._io import progress_bar
 from ..data import open as open_dataset
+from ..tracker import METHODS, Tracker
 from ..tracking import PixelNoise, fit_pixel_noise, fit_state_noise, gaussian_blur, image_steps, linearize
-from .train_inverse import joint_errors
-from .training import Split
+from ..training.inverse import joint_errors
+from ..training.loop import Split
 
 NOISE_FRAMES = 512  # val frames the noise models are fitted on
 CALIBRATION_EVERY = 4  # every fourth of them calibrates the pixel noise's scale instead
@@ -98,8 +99,6 @@ def track_std_scales(model, store: str, progress: bool = True) -> dict[str, list
     the truth is within ±2 std on 95.4% of those frames. A tracker's measurements repeat their
     errors from one frame to the next (a pose the models misjudge, they misjudge the same way a
     frame later), which a Kalman filter counts as new evidence each frame."""
-    from ..tracking.tracker import METHODS, Tracker
-
     if model.inverse is None:  # every tracker starts from the inverse model
         return None
     val = open_dataset(store, split="val")

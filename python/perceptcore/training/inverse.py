@@ -26,7 +26,7 @@ from ..models.config import Baseline, InverseModelConfig, RunConfig, TrainOption
 from ..models.inverse import HEADS, INVERSE_PRESETS, InverseCNN, inverse_preset
 from ..settings import as_image_size, setting, size_text
 from .augment import AUGMENTATIONS, DistractorPaster
-from .training import (
+from .loop import (
     Budget,
     Split,
     autocast,

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from perceptcore.cli import main
-from perceptcore.experiments.augment import DistractorPaster, _box, _ellipse, _hand
+from perceptcore.training.augment import DistractorPaster, _box, _ellipse, _hand
 
 
 def _grid(size: int):

@@ -15,10 +15,12 @@ import torch
 
 import perceptcore
 from perceptcore.cli import main
+from perceptcore.commands.figures import H264Writer
+from perceptcore.commands.track import TrackSettings, track_footage
 from perceptcore.data.footage import Camera, natural_key
-from perceptcore.experiments.figures import H264Writer
-from perceptcore.experiments.track import ROBUST_DOF, TrackSettings, track_footage
 from perceptcore.settings import from_dict
+from perceptcore.tracking import filters
+from perceptcore.tracking.filters import ROBUST_PIXEL_DOF
 
 FRAMES = 12
 
@@ -277,6 +279,38 @@ def test_tracker_streams_and_restarts_when_it_loses_the_robot(model_file, unseen
     np.testing.assert_allclose(restarted.P, fresh.P)
 
 
+@pytest.mark.parametrize("robust", [None, True])
+def test_the_tracker_steps_its_filter_as_driving_the_filter_by_hand_does(model_file, unseen, robust):
+    """The Tracker adds the crop, the gate and the calibrated std to the filters of tracking/:
+    the hybrid HybridTracker fed each frame's inverse estimate and covariance from the model
+    file, the EKF ForwardEKF started from the first, give its estimates; ``robust=True`` is
+    the tuned Student-t."""
+    from perceptcore.tracking import ForwardEKF, HybridTracker
+
+    model = perceptcore.load(model_file)
+    for method in ("hybrid", "ekf"):
+        tracker = perceptcore.Tracker(model, method=method, robust=robust)
+        assert tracker.robust == (ROBUST_PIXEL_DOF if robust else None)
+        frames = [tracker.prepare(frame) for frame in unseen["frames"][:6]]
+        z, R = zip(*(model.inverse_estimates(torch.from_numpy(frame).unsqueeze(0)) for frame in frames))
+        z, R = torch.cat(z), torch.cat(R)
+        settings = dict(gamma=tracker.gamma, bounds=model.bounds, robust=robust, outlier_noise=tracker._fitted_noise())
+        if method == "hybrid":
+            by_hand = HybridTracker(
+                model.inverse, model.forward, model.pixel_noise, model.inverse_covariance, **settings
+            )
+        else:
+            by_hand = ForwardEKF(model.forward, model.pixel_noise, z[0], R[0], coast_hidden=False, **settings)
+        for k, frame in enumerate(frames):
+            estimate = tracker.update(frame)
+            if k:
+                by_hand.predict()
+            by_hand.update(frame, (z[k], R[k])) if method == "hybrid" else by_hand.update(frame)
+            assert not estimate.reinitialised
+            np.testing.assert_allclose(estimate.x, by_hand.x.numpy(), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(tracker.P, by_hand.P.numpy() * np.outer(tracker.std_scale, tracker.std_scale))
+
+
 def test_inverse_only_model_file(tmp_path, model_file, unseen, error_line):
     inverse_only = model_file.with_name("inverse_only.pcm")
     model = perceptcore.load(inverse_only)
@@ -495,10 +529,10 @@ def test_a_robust_hybrid_takes_little_from_an_inverse_estimate_far_from_what_the
     joint: the Gaussian hybrid follows it by its fixed gain, the robust one, which takes it
     after the image, widens that measurement's noise by its NIS against the image's posterior."""
     pulls = {}
-    for robust in (None, ROBUST_DOF):
+    for robust in (None, ROBUST_PIXEL_DOF):
         pulls[robust], estimate, _ = _pull_of_a_pushed_estimate(model_file, unseen, robust, 8, unseen["frames"][6])
         assert not estimate.reinitialised
-    assert 0 < pulls[ROBUST_DOF] < 0.5 * pulls[None], pulls
+    assert 0 < pulls[ROBUST_PIXEL_DOF] < 0.5 * pulls[None], pulls
 
 
 def test_a_robust_hybrid_takes_less_from_the_inverse_cnn_where_a_box_hides_the_robot(model_file, unseen, monkeypatch):
@@ -506,23 +540,21 @@ def test_a_robust_hybrid_takes_less_from_the_inverse_cnn_where_a_box_hides_the_r
     the image update keeps less than all of some joint's image information, and widening the
     inverse noise by that share (``ROBUST_INVERSE_POWER``) leaves the pushed estimate less pull
     than the Student-t on its NIS alone."""
-    from perceptcore.tracking import filters
-
     boxed = unseen["frames"][6].copy()
     boxed[120:360, 200:440] = (230, 40, 200)
     pulls, kept = {}, None
     for power in (0.0, filters.ROBUST_INVERSE_POWER):
         monkeypatch.setattr(filters, "ROBUST_INVERSE_POWER", power)
-        pulls[power], _, tracker = _pull_of_a_pushed_estimate(model_file, unseen, ROBUST_DOF, 4, boxed)
+        pulls[power], _, tracker = _pull_of_a_pushed_estimate(model_file, unseen, ROBUST_PIXEL_DOF, 4, boxed)
         kept = tracker.filter.kept
     assert kept.shape == (4,) and float(kept.min()) < 0.9 and float(kept.max()) <= 1.0, kept
     assert 0 < pulls[filters.ROBUST_INVERSE_POWER] < 0.8 * pulls[0.0], pulls
 
 
 def test_export_scales_each_trackers_std_to_be_honest_on_the_val_trajectories(tmp_path):
+    from perceptcore import Tracker
     from perceptcore.data import open as open_store
     from perceptcore.data import sim
-    from perceptcore.tracking import Tracker
 
     store = sim.generate(
         tmp_path / "smooth.h5",

@@ -30,7 +30,7 @@ from ..models.config import FORWARD_MODELS, Baseline, ForwardModelConfig, RunCon
 from ..models.forward import CGAN, Deconv, KNNFlow, NearestNeighbor, ReferenceSet, default_flow_scale
 from ..models.presets import PRESETS, trunk_preset
 from ..settings import as_image_size, setting, widths
-from .training import (
+from .loop import (
     Budget,
     Split,
     autocast,

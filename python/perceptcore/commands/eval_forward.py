@@ -18,8 +18,8 @@ from .._io import progress_bar, results_folder, write_png, write_results
 from ..data import open as open_dataset
 from ..models.checkpoint import load_model
 from ..settings import size_text
+from ..training.loop import resolve_device
 from .figures import grid_scale, labelled_grid, to_uint8
-from .training import resolve_device
 
 
 def image_errors(predicted: torch.Tensor, truth: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
