@@ -26,6 +26,7 @@ from .data.lerobot import LeRobotSettings
 from .data.sim import GenerateSettings
 from .data.splits import DEFAULT_SPLITS
 from .settings import add_arguments, from_args, image_size, names, size_text
+from .tracking.filters import MIN_GAMMA
 
 USER_ERRORS = (ValueError, TypeError, OSError)
 DEBUG_VARIABLE = "PERCEPTCORE_DEBUG"
@@ -271,7 +272,7 @@ def _add_eval_tracking(sub: argparse._SubParsersAction) -> None:
         "--offsets", type=_numbers("degrees"), default=[10.0, 20.0], help="EKF prior offsets in degrees (default 10,20)"
     )
     t.add_argument("--rank", type=int, default=16, help="rank of the fitted pixel noise (default 16)")
-    t.add_argument("--gamma", type=float, default=1e-6, help="process noise Q = gamma I (default 1e-6)")
+    t.add_argument("--gamma", type=float, default=MIN_GAMMA, help=f"process noise Q = gamma I (default {MIN_GAMMA:g})")
     t.add_argument("--dt", type=float, default=1.0, help="transition time step (default 1: constant velocity)")
     t.add_argument("--iterations", type=int, default=1, help="linearisations per update (1: EKF, more: iterated EKF)")
     t.add_argument(
@@ -313,7 +314,7 @@ def _add_export_track(commands: argparse._SubParsersAction) -> None:
         "--gamma",
         type=float,
         default=None,
-        help="process noise per frame (default: from the val trajectories, at least 1e-6)",
+        help=f"process noise per frame (default: from the val trajectories, at least {MIN_GAMMA:g})",
     )
     e.add_argument("--device", default="cpu")
     e.add_argument("-o", "--output", required=True, metavar="MODEL.pcm")

@@ -47,6 +47,7 @@ from .models.config import ForwardModelConfig, InverseModelConfig
 from .models.forward import ForwardModel, KNNFlow, NearestNeighbor, ReferenceSet
 from .models.inverse import InverseCNN
 from .settings import ImageSize, as_image_size, from_dict, size_text, to_dict
+from .tracking.filters import MIN_GAMMA
 from .tracking.noise import PixelNoise
 
 FORMAT = "perceptcore-model"
@@ -75,7 +76,7 @@ class PerceptModel:
     pixel_noise: PixelNoise | None = None
     inverse_covariance: torch.Tensor | None = None
     inverse_standardised_covariance: torch.Tensor | None = None
-    gamma: float = 1e-6
+    gamma: float = MIN_GAMMA
     robot: str = "unknown"
     info: dict = field(default_factory=dict)
     format_version: int = FORMAT_VERSION

@@ -29,11 +29,10 @@ from ..models.checkpoint import load_model
 from ..models.forward import NearestNeighbor
 from ..settings import size_text
 from ..tracking import fit_state_noise
+from ..tracking.filters import MIN_GAMMA
 from ..training.inverse import joint_errors
 from ..training.loop import Split, resolve_device
 from .calibration import NOISE_FRAMES, inverse_standardised_covariance, pixel_noise, rmse_deg, track_std_scales
-
-MIN_GAMMA = 1e-6
 
 
 def process_noise(data: str | os.PathLike) -> tuple[float, str]:

@@ -34,6 +34,7 @@ from ..data import open as open_dataset
 from ..models.checkpoint import load_model
 from ..settings import size_text
 from ..tracking import ForwardEKF, HybridTracker, InverseTracker
+from ..tracking.filters import MIN_GAMMA
 from ..training.loop import Split, resolve_device
 
 
@@ -66,7 +67,7 @@ def track_experiment(
     trajectories: list[int] | None = None,
     offsets: tuple[float, ...] = (10.0, 20.0),
     rank: int = 16,
-    gamma: float = 1e-6,
+    gamma: float = MIN_GAMMA,
     dt: float = 1.0,
     iterations: int = 1,
     blurs: tuple[float, ...] = (0.0,),

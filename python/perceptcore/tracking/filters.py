@@ -51,6 +51,9 @@ from .noise import PixelNoise
 # The Student-t of a robust image update (``robust=True``): chosen on validation footage over 4,
 # 30 and 100 degrees of freedom (docs/results.md, tracking through distractors).
 ROBUST_PIXEL_DOF = 30.0
+# The least process noise per frame (radians²), and the filters' default: what export gives a
+# model file whose val split has no trajectories to measure motion on.
+MIN_GAMMA = 1e-6
 # The hybrid's least process noise per frame (radians²). Its two measurements, the inverse
 # model's estimate and the image, repeat their errors from frame to frame, and a filter that takes
 # them as independent grows too sure; more process noise lets it forget them. Chosen on
@@ -297,7 +300,7 @@ class ForwardEKF(_Dynamics):
         P0,
         *,
         dt: float = 1.0,
-        gamma: float = 1e-6,
+        gamma: float = MIN_GAMMA,
         iterations: int = 1,
         blur: float = 0.0,
         bounds: tuple | None = None,
@@ -441,7 +444,7 @@ class HybridTracker(ForwardEKF):
         inverse_noise: Tensor,
         *,
         dt: float = 1.0,
-        gamma: float = 1e-6,
+        gamma: float = MIN_GAMMA,
         iterations: int = 1,
         blur: float = 0.0,
         bounds: tuple | None = None,
