@@ -122,25 +122,27 @@ def track_episodes(args: argparse.Namespace, model: Path, episodes: list[int], j
     episodes' videos, each tracked by ``perceptcore track``."""
     dataset = LeRobotDataset(args.dataset)
     columns = [dataset.joint_names("observation.state").index(j) for j in joints]
+    videos = {}  # episode -> (its video, its truth CSV), each written once for every method
+    for index in episodes:
+        episode = dataset.episode(index, args.camera, "observation.state")
+        folder = args.output / "track" / f"episode_{index}"
+        folder.mkdir(parents=True, exist_ok=True)
+        truth = folder / "truth_rows.csv"
+        with open(truth, "w", newline="") as f:  # the state logged at s is what the frame at s + d shows
+            rows = csv.writer(f)
+            rows.writerow(["time", *joints])
+            for t, state in zip(episode.timestamps, episode.states[:, columns]):
+                rows.writerow([t + args.time_offset, *state])
+        videos[index] = (episode.video, truth)
     results = {}
     for method in args.track_methods:
         squares, inside, frames, seconds = 0.0, 0.0, 0, 0.0
-        for index in episodes:
-            episode = dataset.episode(index, args.camera, "observation.state")
-            folder = args.output / "track" / f"episode_{index}"
-            folder.mkdir(parents=True, exist_ok=True)
-            truth = folder / "truth_rows.csv"
-            with open(truth, "w", newline="") as f:  # the state logged at s is what the frame at s + d shows
-                rows = csv.writer(f)
-                rows.writerow(["time", *joints])
-                for t, state in zip(episode.timestamps, episode.states[:, columns]):
-                    rows.writerow([t + args.time_offset, *state])
-            gamma = [] if args.gamma is None or method == "inverse" else ["--gamma", str(args.gamma)]
-            out = folder / (method if not gamma else f"{method}_gamma{args.gamma:g}")
+        gamma = [] if args.gamma is None or method == "inverse" else ["--gamma", str(args.gamma)]
+        for video, truth in videos.values():
+            out = truth.parent / (method if not gamma else f"{method}_gamma{args.gamma:g}")
             if not (out / "summary.json").is_file():
-                argv = ["--quiet", "track", str(model), str(episode.video), "--method", method, "--truth", str(truth)]
-                argv += gamma
-                assert cli([*argv, "--no-video", "-o", str(out)]) == 0
+                argv = ["--quiet", "track", str(model), str(video), "--method", method, "--truth", str(truth)]
+                assert cli([*argv, *gamma, "--no-video", "-o", str(out)]) == 0
             summary = json.loads((out / "summary.json").read_text())
             n = summary["truth_frames"]
             squares = squares + n * np.square(list(summary["rmse_deg"].values()))
