@@ -92,7 +92,7 @@ def run() -> None:
             mode="smooth",
             trajectories=args.trajectories,
             frames=args.frames,
-            size=args.size,
+            image_size=args.size,
             max_speed=args.max_speed,
             seed=23,
             workers=2,

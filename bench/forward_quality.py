@@ -73,7 +73,7 @@ def uniform_data(folder: Path, scene: str, args: argparse.Namespace, occluder: b
             scene=scene,
             mode="uniform",
             n=total,
-            size=64,
+            image_size=64,
             seed=4 if occluder else 0,
             occluder=occluder,
             workers=args.workers,

@@ -47,7 +47,7 @@ def store(args: argparse.Namespace) -> Path:
     """The imported store, made unless one with these settings is there."""
     path = args.output / "store.h5"
     settings = LeRobotSettings(
-        camera=args.camera, joints=args.joints, size=args.size, splits=args.splits, time_offset=args.time_offset
+        camera=args.camera, joints=args.joints, image_size=args.size, splits=args.splits, time_offset=args.time_offset
     )
     if path.is_file():
         source = info(path)["source"]

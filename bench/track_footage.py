@@ -186,7 +186,7 @@ def main() -> None:
         mode="smooth",
         trajectories=1,
         frames=args.track_frames,
-        size=256,
+        image_size=256,
         seed=args.seed + 1000,
         splits="test=1.0",
         max_speed=args.max_speed,

@@ -86,7 +86,7 @@ def footage(path: Path, frames: int) -> Path:
         mode="smooth",
         trajectories=1,
         frames=frames,
-        size=256,
+        image_size=256,
         seed=1,
         progress=False,
         splits="test=1.0",

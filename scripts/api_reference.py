@@ -22,7 +22,11 @@ SECTIONS = [
     ("Model files and tracking", "perceptcore", ["load", "PerceptModel", "Tracker", "Estimate"]),
     ("The store", "perceptcore.data", ["open", "PerceptDataset", "StoreWriter", "info"]),
     ("Simulated data", "perceptcore.data.sim", ["generate", "GenerateSettings"]),
-    ("Importers", "perceptcore.data.lerobot", ["import_lerobot", "LeRobotSettings", "LeRobotDataset"]),
+    ("Importers", "perceptcore.data.pairing", ["ImportSettings", "LogImportSettings"]),
+    ("", "perceptcore.data.lerobot", ["import_lerobot", "LeRobotSettings", "LeRobotDataset"]),
+    ("", "perceptcore.data.rosbag", ["import_rosbags", "RosbagSettings"]),
+    ("", "perceptcore.data.video", ["import_video", "VideoSettings"]),
+    ("", "perceptcore.data.preview", ["preview", "PreviewSettings"]),
     (
         "Models",
         "perceptcore.models",
@@ -56,15 +60,33 @@ SECTIONS = [
     ),
     ("Training", "perceptcore.training.forward", ["train_forward", "ForwardSettings"]),
     ("", "perceptcore.training.inverse", ["train_inverse", "InverseSettings"]),
+    ("Evaluation", "perceptcore.training.loop", ["EvalSettings"]),
+    ("", "perceptcore.training.inverse", ["evaluate_inverse"]),
+    ("", "perceptcore.commands.eval_forward", ["evaluate_forward", "EvalForwardSettings"]),
+    ("Model files from runs", "perceptcore.commands.export", ["export_model", "ExportSettings"]),
     ("Tracking footage", "perceptcore.commands.track", ["track", "track_footage", "TrackSettings"]),
+    ("", "perceptcore.commands.align", ["align", "AlignSettings"]),
+    ("Prediction", "perceptcore.commands.predict", ["predict_video", "PredictSettings"]),
+    ("The paper's experiments", "perceptcore.experiments.eval_tracking", ["track_experiment", "TrackingSettings"]),
+    ("", "perceptcore.experiments.occlusion", ["occlusion_experiment", "OcclusionSettings"]),
+    ("", "perceptcore.experiments.reproduce", ["reproduce", "ReproduceSettings"]),
+    ("", "perceptcore.experiments.demo", ["run_demo", "DemoSettings"]),
     (
         "Filters",
         "perceptcore.tracking",
         ["InverseTracker", "ForwardEKF", "HybridTracker", "PixelNoise", "fit_pixel_noise"],
     ),
-    ("Viewer", "perceptcore.viewer", ["open_target", "ModelTarget", "TrackTarget", "ViewerServer", "serve"]),
+    (
+        "Viewer",
+        "perceptcore.viewer",
+        ["view", "ViewSettings", "open_target", "ModelTarget", "TrackTarget", "ViewerServer"],
+    ),
     ("Operators", "perceptcore.ops", ["NeighborIndex", "warp", "warp_jvp", "kalman_update"]),
-    ("Settings", "perceptcore.settings", ["setting", "add_arguments", "from_args", "to_dict", "from_dict"]),
+    (
+        "Settings",
+        "perceptcore.settings",
+        ["setting", "SettingError", "add_arguments", "from_args", "to_dict", "from_dict"],
+    ),
 ]
 
 

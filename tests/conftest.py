@@ -28,7 +28,7 @@ def tiny_arm4(tmp_path_factory):
         scene="arm4",
         mode="uniform",
         n=160,
-        size=32,
+        image_size=32,
         seed=5,
         progress=False,
         splits="reference=0.4,train=0.4,val=0.1,test=0.1",

@@ -6,26 +6,72 @@ import json
 import pytest
 
 from perceptcore.cli import build_parser, main
+from perceptcore.commands.align import AlignSettings
+from perceptcore.commands.eval_forward import EvalForwardSettings
+from perceptcore.commands.export import ExportSettings
+from perceptcore.commands.predict import PredictSettings
 from perceptcore.commands.track import TrackSettings
+from perceptcore.data.lerobot import LeRobotSettings
+from perceptcore.data.preview import PreviewSettings
+from perceptcore.data.rosbag import RosbagSettings
 from perceptcore.data.sim import GenerateSettings
+from perceptcore.data.video import VideoSettings
+from perceptcore.experiments.demo import DemoSettings
+from perceptcore.experiments.eval_tracking import TrackingSettings
+from perceptcore.experiments.occlusion import OcclusionSettings
+from perceptcore.experiments.reproduce import ReproduceSettings
 from perceptcore.models import RunConfig, TrainOptions
-from perceptcore.settings import from_args, from_dict, to_dict
+from perceptcore.settings import SettingError, from_args, from_dict, to_dict
 from perceptcore.training.forward import ForwardSettings
 from perceptcore.training.inverse import InverseSettings
+from perceptcore.training.loop import EvalSettings
+from perceptcore.viewer import ViewSettings
 
+TOPICS = ["--image-topic", "/c", "--joint-topic", "/j", "--joints", "a"]
 COMMANDS = [
     (["data", "generate", "-o", "x.h5"], [GenerateSettings]),
+    (["data", "import-rosbag", "b.bag", *TOPICS, "-o", "x.h5"], [RosbagSettings]),
+    (["data", "import-video", "v.mp4", "--csv", "j.csv", "--joints", "a", "-o", "x.h5"], [VideoSettings]),
+    (["data", "import-lerobot", "dir", "--camera", "top", "-o", "x.h5"], [LeRobotSettings]),
+    (["data", "preview", "x.h5", "-o", "p.png"], [PreviewSettings]),
     (["train", "forward", "--model", "deconv", "--data", "d.h5", "-o", "r"], [TrainOptions]),
     (["train", "inverse", "--data", "d.h5", "-o", "r"], [InverseSettings, TrainOptions]),
+    (["eval", "forward", "r", "--data", "d.h5", "-o", "o"], [EvalForwardSettings]),
+    (["eval", "inverse", "r", "--data", "d.h5", "-o", "o"], [EvalSettings]),
+    (["eval", "tracking", "--inverse", "i", "--forward", "f", "--data", "d.h5", "-o", "o"], [TrackingSettings]),
+    (["predict", "r", "--states", "s.csv", "-o", "v.mp4"], [PredictSettings]),
+    (["export", "--forward", "r", "-o", "m.pcm"], [ExportSettings]),
     (["track", "model.pcm", "video.mp4", "-o", "out"], [TrackSettings]),
+    (["align", "m.pcm", "--data", "d.h5"], [AlignSettings]),
+    (["occlusion", "--forward", "r", "--data", "d.h5", "-o", "o"], [OcclusionSettings]),
+    (["view", "m.pcm"], [ViewSettings]),
+    (["demo"], [DemoSettings]),
+    (["reproduce", "-o", "o"], [ReproduceSettings]),
 ]
+REQUIRED = {  # what the defaults cannot give
+    RosbagSettings: dict(image_topic="/c", joint_topic="/j", joints=["a"]),
+    VideoSettings: dict(joints=["a"]),
+    LeRobotSettings: dict(camera="top"),
+    AlignSettings: dict(data="d.h5"),
+}
 
 
 @pytest.mark.parametrize(("argv", "classes"), COMMANDS, ids=[" ".join(c[0][:2]) for c in COMMANDS])
 def test_command_line_defaults_are_the_dataclass_defaults(argv, classes):
     args = build_parser().parse_args(argv)
     for cls in classes:
-        assert from_args(cls, args) == cls()
+        assert from_args(cls, args) == cls(**REQUIRED.get(cls, {}))
+
+
+def test_a_setting_error_names_the_parameter_and_the_command_line_its_flag(tmp_path, capsys):
+    with pytest.raises(SettingError, match=r"^image_size must be in \[8, 1024\], got 4$"):
+        GenerateSettings(image_size=4)
+    with pytest.raises(SettingError, match=r"^step must be in \(0, max_lag\], got 2.0$"):
+        AlignSettings(data="d.h5", step=2.0)
+    assert main(["data", "generate", "--size", "4", "-o", str(tmp_path / "x.h5")]) == 1
+    assert capsys.readouterr().err == "perceptcore: error: --size must be in [8, 1024], got 4\n"
+    assert main(["align", "m.pcm", "--data", "d.h5", "--step", "2"]) == 1
+    assert capsys.readouterr().err == "perceptcore: error: --step must be in (0, --max-lag], got 2.0\n"
 
 
 def test_flags_set_fields_and_help_shows_the_defaults(capsys):
@@ -70,7 +116,7 @@ def test_json_round_trip_keeps_every_type():
         ({"batch_size": 2.5}, r"train.batch_size must be int, got 2.5"),
         ({"epochs": True}, r"train.epochs must be int, got true"),
         ({"momentum": 0.9}, r"config.json: train has unknown setting momentum"),
-        ({"lr_schedule": "step"}, r"--lr-schedule must be cosine or constant, got 'step'"),
+        ({"lr_schedule": "step"}, r"config.json: train: lr_schedule must be cosine or constant, got 'step'"),
     ],
 )
 def test_a_run_config_with_a_bad_value_names_it(change, message):

@@ -29,7 +29,7 @@ def runs(tmp_path_factory, tiny_arm4):
 
     work = tmp_path_factory.mktemp("view")
     smooth = sim.generate(
-        work / "smooth.h5", mode="smooth", trajectories=1, frames=30, size=32, splits="test=1.0", progress=False
+        work / "smooth.h5", mode="smooth", trajectories=1, frames=30, image_size=32, splits="test=1.0", progress=False
     )
     common = ["--data", str(tiny_arm4), "--device", "cpu", "--batch-size", "16"]
     forward = ["train", "forward", "--model", "knnflow", "--k", "2", "--epochs", "1", *common]

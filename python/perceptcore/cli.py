@@ -24,68 +24,39 @@ from ._io import PROGRESS_VARIABLE
 from .commands.track import TrackSettings
 from .data.lerobot import LeRobotSettings
 from .data.sim import GenerateSettings
-from .data.splits import DEFAULT_SPLITS
-from .settings import add_arguments, from_args, image_size, names, size_text
-from .tracking.filters import MIN_GAMMA
+from .settings import SettingError, add_arguments, from_args, size_text
 
 USER_ERRORS = (ValueError, TypeError, OSError)
 DEBUG_VARIABLE = "PERCEPTCORE_DEBUG"
-SIZE_HELP = (
-    "a side (a square) or width x height, e.g. 80x60; frames are cut to its aspect ratio "
-    "(default: 64 wide at the camera's aspect ratio, 64x48 for 640x480)"
-)
-OFFSET_HELP = "seconds by which the frames lag the joint log (perceptcore align estimates it; default 0)"
 
 
 def _add_data(commands: argparse._SubParsersAction) -> None:
+    from .data.preview import PreviewSettings
+    from .data.rosbag import RosbagSettings
+    from .data.video import VideoSettings
+
     data = commands.add_parser("data", help="make, import and inspect datasets (HDF5 stores)")
     sub = data.add_subparsers(dest="action", required=True, metavar="ACTION")
-
     g = sub.add_parser("generate", help="render a simulated PyBullet dataset")
     add_arguments(g, GenerateSettings)
-    g.add_argument("-o", "--output", required=True, metavar="OUT.h5")
-
     r = sub.add_parser("import-rosbag", help="import ROS1 or ROS2 bags (no ROS install needed)")
     r.add_argument("bags", nargs="+", metavar="BAG")
-    r.add_argument("--image-topic", required=True)
-    r.add_argument("--joint-topic", required=True)
-    r.add_argument("--joints", type=names, required=True, help="joint names, comma separated")
-    r.add_argument("--size", type=image_size, default=None, help=SIZE_HELP, metavar="SIZE")
-    r.add_argument("--time-offset", type=float, default=0.0, metavar="SECONDS", help=OFFSET_HELP)
-    r.add_argument("--max-gap", type=float, default=0.1, help="seconds (default 0.1)")
-    r.add_argument("--robot", default="unknown", help="robot name stored in the file")
-    r.add_argument("--splits", default=DEFAULT_SPLITS)
-    r.add_argument("--seed", type=int, default=0)
-    r.add_argument("-o", "--output", required=True, metavar="OUT.h5")
-
+    add_arguments(r, RosbagSettings)
     v = sub.add_parser("import-video", help="import a video and a CSV joint log")
     v.add_argument("video", metavar="VIDEO")
-    v.add_argument("--csv", required=True)
-    v.add_argument("--joints", type=names, required=True, help="joint columns, comma separated")
-    v.add_argument("--time-column", default="time")
-    v.add_argument("--video-start", type=float, default=0.0, help="time of the first frame on the CSV's clock")
-    v.add_argument("--fps", type=float, default=None, help="frame rate, if the file does not say")
-    v.add_argument("--size", type=image_size, default=None, help=SIZE_HELP, metavar="SIZE")
-    v.add_argument("--time-offset", type=float, default=0.0, metavar="SECONDS", help=OFFSET_HELP)
-    v.add_argument("--max-gap", type=float, default=0.1)
-    v.add_argument("--robot", default="unknown")
-    v.add_argument("--splits", default=DEFAULT_SPLITS)
-    v.add_argument("--seed", type=int, default=0)
-    v.add_argument("-o", "--output", required=True, metavar="OUT.h5")
-
+    v.add_argument("--csv", required=True, dest="csv_path", metavar="CSV", help="the joint log")
+    add_arguments(v, VideoSettings)
     le = sub.add_parser("import-lerobot", help="import a LeRobot dataset (v2.0, v2.1 or v3.0) from its folder")
     le.add_argument("root", metavar="DIR", help="the dataset's folder (with meta/info.json)")
     add_arguments(le, LeRobotSettings)
-    le.add_argument("-o", "--output", required=True, metavar="OUT.h5")
-
+    for p in (g, r, v, le):
+        p.add_argument("-o", "--output", required=True, metavar="OUT.h5")
     i = sub.add_parser("info", help="counts, splits, joint ranges and size of a dataset")
     i.add_argument("file", metavar="FILE")
     i.add_argument("--json", action="store_true", help="print JSON")
-
     p = sub.add_parser("preview", help="a PNG contact sheet of a dataset's frames")
     p.add_argument("file", metavar="FILE")
-    p.add_argument("--split", default=None)
-    p.add_argument("--count", type=int, default=16)
+    add_arguments(p, PreviewSettings)
     p.add_argument("-o", "--output", required=True, metavar="grid.png")
 
 
@@ -128,40 +99,13 @@ def _run_data(args: argparse.Namespace) -> None:
         seconds = time.perf_counter() - start
         print(f"wrote {path}: {frames} frames in {seconds:.1f} s ({frames / seconds:.1f} frames/s)")
     elif args.action == "import-rosbag":
-        from .data.rosbag import import_rosbags
+        from .data.rosbag import RosbagSettings, import_rosbags
 
-        path = import_rosbags(
-            args.bags,
-            args.output,
-            image_topic=args.image_topic,
-            joint_topic=args.joint_topic,
-            joints=args.joints,
-            size=args.size,
-            max_gap=args.max_gap,
-            time_offset=args.time_offset,
-            splits=args.splits,
-            seed=args.seed,
-            robot=args.robot,
-        )
-        _print_info(data.info(path))
+        _print_info(data.info(import_rosbags(args.bags, args.output, from_args(RosbagSettings, args))))
     elif args.action == "import-video":
-        from .data.video import import_video
+        from .data.video import VideoSettings, import_video
 
-        path = import_video(
-            args.video,
-            args.csv,
-            args.output,
-            joints=args.joints,
-            size=args.size,
-            time_column=args.time_column,
-            video_start=args.video_start,
-            time_offset=args.time_offset,
-            fps=args.fps,
-            max_gap=args.max_gap,
-            splits=args.splits,
-            seed=args.seed,
-            robot=args.robot,
-        )
+        path = import_video(args.video, args.csv_path, args.output, from_args(VideoSettings, args))
         _print_info(data.info(path))
     elif args.action == "import-lerobot":
         from .data.lerobot import import_lerobot
@@ -171,9 +115,9 @@ def _run_data(args: argparse.Namespace) -> None:
         summary = data.info(args.file)
         print(json.dumps(summary, indent=2)) if args.json else _print_info(summary)
     elif args.action == "preview":
-        from .data.preview import preview
+        from .data.preview import PreviewSettings, preview
 
-        print(f"wrote {preview(args.file, args.output, split=args.split, count=args.count)}")
+        print(f"wrote {preview(args.file, args.output, from_args(PreviewSettings, args))}")
 
 
 def _add_train(commands: argparse._SubParsersAction) -> None:
@@ -196,127 +140,67 @@ def _add_train(commands: argparse._SubParsersAction) -> None:
 
 
 def _add_eval_predict(commands: argparse._SubParsersAction) -> None:
+    from .commands.eval_forward import EvalForwardSettings
+    from .commands.predict import PredictSettings
+    from .experiments.eval_tracking import TrackingSettings
+    from .training.loop import EvalSettings
+
     ev = commands.add_parser("eval", help="evaluate trained models")
     sub = ev.add_subparsers(dest="what", required=True, metavar="WHAT")
     f = sub.add_parser("forward", help="mean L1 and RMS pixel error of forward models, and an image grid")
     f.add_argument("runs", nargs="+", metavar="RUN_DIR")
     f.add_argument("--data", required=True, metavar="DATA.h5")
-    f.add_argument("--split", default="test")
-    f.add_argument(
-        "--references",
-        default=None,
-        metavar="REF.h5",
-        help="reference images for k-NN models (default: the data each run was trained on)",
-    )
-    f.add_argument("--device", default="auto")
-    f.add_argument("-o", "--output", required=True, metavar="OUT_DIR")
+    add_arguments(f, EvalForwardSettings)
     i = sub.add_parser("inverse", help="RMSE per joint (degrees) of an inverse model")
     i.add_argument("run", metavar="RUN_DIR")
     i.add_argument("--data", required=True, metavar="DATA.h5")
-    i.add_argument("--split", default="test")
-    i.add_argument("--device", default="auto")
-    i.add_argument("-o", "--output", required=True, metavar="OUT_DIR")
-    _add_eval_tracking(sub)
-
-    p = commands.add_parser("predict", help="the predicted video of a trajectory (MP4 and GIF)")
-    p.add_argument("run", metavar="RUN_DIR")
-    source = p.add_mutually_exclusive_group(required=True)
-    source.add_argument("--states", metavar="STATES.csv", help="a CSV with a column per joint (radians)")
-    source.add_argument("--data", metavar="DATA.h5", help="a store; with --trajectory, shown beside the truth")
-    p.add_argument("--trajectory", type=int, default=None)
-    p.add_argument("--fps", type=float, default=None, help="video frame rate (default: the data's, or 30)")
-    p.add_argument("--references", default=None, metavar="REF.h5")
-    p.add_argument("--device", default="auto")
-    p.add_argument("-o", "--output", required=True, metavar="OUT.mp4")
-
-
-def _numbers(unit: str):
-    """An argparse type: a comma-separated list of finite numbers (of ``unit``)."""
-
-    def parse(text: str) -> list[float]:
-        try:
-            values = [float(v) for v in text.split(",") if v.strip()]
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of {unit}") from None
-        if not values or not all(math.isfinite(v) for v in values):
-            raise argparse.ArgumentTypeError(f"{text!r}: values must be finite numbers of {unit}")
-        return values
-
-    return parse
-
-
-def _add_eval_tracking(sub: argparse._SubParsersAction) -> None:
+    add_arguments(i, EvalSettings)
     t = sub.add_parser(
         "tracking",
         help="the paper's tracking protocol on a store's test trajectories: inverse model, "
         "forward-model EKFs from offset priors, hybrid",
     )
-    t.add_argument("--inverse", required=True, metavar="RUN", help="an inverse-model run")
+    t.add_argument("--inverse", required=True, dest="inverse_run", metavar="RUN", help="an inverse-model run")
     t.add_argument(
         "--forward",
         required=True,
         action="append",
+        dest="forward_runs",
         metavar="RUN",
         help="a forward-model run (k-NN-FLOW, DECONV or GAN); repeat for several",
     )
     t.add_argument("--data", required=True, metavar="TEST.h5", help="a store of test trajectories")
-    t.add_argument(
-        "--trajectory",
-        type=int,
-        action="append",
-        default=None,
-        metavar="ID",
-        help="a trajectory to track (repeat for several; default: all)",
+    add_arguments(t, TrackingSettings)
+    for parser in (f, i, t):
+        parser.add_argument("-o", "--output", required=True, metavar="OUT_DIR")
+
+    p = commands.add_parser("predict", help="the predicted video of a trajectory (MP4 and GIF)")
+    p.add_argument("run", metavar="RUN_DIR")
+    source = p.add_mutually_exclusive_group(required=True)
+    source.add_argument(
+        "--states", dest="states_csv", metavar="STATES.csv", help="a CSV with a column per joint (radians)"
     )
-    t.add_argument(
-        "--offsets", type=_numbers("degrees"), default=[10.0, 20.0], help="EKF prior offsets in degrees (default 10,20)"
-    )
-    t.add_argument("--rank", type=int, default=16, help="rank of the fitted pixel noise (default 16)")
-    t.add_argument("--gamma", type=float, default=MIN_GAMMA, help=f"process noise Q = gamma I (default {MIN_GAMMA:g})")
-    t.add_argument("--dt", type=float, default=1.0, help="transition time step (default 1: constant velocity)")
-    t.add_argument("--iterations", type=int, default=1, help="linearisations per update (1: EKF, more: iterated EKF)")
-    t.add_argument(
-        "--blur",
-        type=_numbers("pixels"),
-        default=[0.0],
-        metavar="PIXELS",
-        help="EKFs compare images blurred by a Gaussian of this sigma; a list runs each (default 0: none)",
-    )
-    t.add_argument(
-        "--unbounded",
-        action="store_true",
-        help="let EKF estimates leave the joint range the forward model was trained on (the paper's EKF)",
-    )
-    t.add_argument(
-        "--calibrate",
-        action=argparse.BooleanOptionalAction,
-        default=True,
-        help="scale the pixel noise fitted to val residuals until it is consistent on held-out val frames "
-        "(default; --no-calibrate: the residual fit as is)",
-    )
-    t.add_argument("--device", default="cpu")
-    t.add_argument("-o", "--output", required=True, metavar="OUT_DIR")
+    source.add_argument("--data", metavar="DATA.h5", help="a store; with --trajectory, shown beside the truth")
+    add_arguments(p, PredictSettings)
+    p.add_argument("-o", "--output", required=True, metavar="OUT.mp4")
 
 
 def _add_export_track(commands: argparse._SubParsersAction) -> None:
+    from .commands.export import ExportSettings
+
     e = commands.add_parser(
         "export", help="run folders into one portable model file, with noise models calibrated on the val split"
     )
-    e.add_argument("--forward", metavar="RUN", help="a forward-model run (k-NN-FLOW, DECONV or GAN)")
-    e.add_argument("--inverse", metavar="RUN", help="an inverse-model run")
+    e.add_argument(
+        "--forward", dest="forward_run", metavar="RUN", help="a forward-model run (k-NN-FLOW, DECONV or GAN)"
+    )
+    e.add_argument("--inverse", dest="inverse_run", metavar="RUN", help="an inverse-model run")
     e.add_argument(
         "--data",
         metavar="STORE.h5",
         help="the store to take references and calibration from (default: the one each run was trained on)",
     )
-    e.add_argument("--rank", type=int, default=16, help="rank of the pixel noise (default 16)")
-    e.add_argument(
-        "--gamma",
-        type=float,
-        default=None,
-        help=f"process noise per frame (default: from the val trajectories, at least {MIN_GAMMA:g})",
-    )
-    e.add_argument("--device", default="cpu")
+    add_arguments(e, ExportSettings)
     e.add_argument("-o", "--output", required=True, metavar="MODEL.pcm")
 
     t = commands.add_parser(
@@ -334,16 +218,11 @@ def _add_export_track(commands: argparse._SubParsersAction) -> None:
 
 
 def _run_export(args: argparse.Namespace) -> None:
-    from .commands.export import export_model
+    from .commands.export import ExportSettings, export_model
 
+    settings = from_args(ExportSettings, args)
     model = export_model(
-        args.output,
-        forward_run=args.forward,
-        inverse_run=args.inverse,
-        data=args.data,
-        rank=args.rank,
-        gamma=args.gamma,
-        device=args.device,
+        args.output, settings, forward_run=args.forward_run, inverse_run=args.inverse_run, data=args.data
     )
     calibration = model.info["calibration"]
     print(f"wrote {args.output}: {model.describe()}")
@@ -401,120 +280,62 @@ def _run_align(args: argparse.Namespace) -> None:
 
 
 def _add_occlusion(commands: argparse._SubParsersAction) -> None:
+    from .experiments.occlusion import OcclusionSettings
+
     o = commands.add_parser("occlusion", help="occlusion detection from flow symmetry, scored against the simulator")
-    o.add_argument("--forward", required=True, metavar="RUN", help="a k-NN-FLOW run")
+    o.add_argument("--forward", required=True, dest="forward_run", metavar="RUN", help="a k-NN-FLOW run")
     o.add_argument("--data", required=True, metavar="DATA.h5", help="a store with val, test and reference splits")
-    o.add_argument("--pairs", type=int, default=200, help="state pairs from each of val and test (default 200)")
-    o.add_argument("--threshold", type=float, default=None, help="symmetry threshold in pixels (default: tuned on val)")
-    o.add_argument(
-        "--slack",
-        type=int,
-        default=None,
-        help="pixels of slack in the flow round trip, 0 for the paper's exact check (default: 0 or 1, tuned on val)",
-    )
-    o.add_argument(
-        "--sampling",
-        choices=["bilinear", "nearest"],
-        default=None,
-        help="how the back flow is read where a pixel lands (default: either, tuned on val)",
-    )
-    o.add_argument("--seed", type=int, default=0)
-    o.add_argument("--device", default="cpu")
+    add_arguments(o, OcclusionSettings)
     o.add_argument("-o", "--output", required=True, metavar="OUT_DIR")
 
 
 def _add_view(commands: argparse._SubParsersAction) -> None:
+    from .viewer import ViewSettings
+
     v = commands.add_parser("view", help="look at a model or a tracking run live in the browser")
     v.add_argument(
         "target",
         metavar="TARGET",
         help="a model file (perceptcore export), a forward-model run folder, or a track output folder",
     )
-    v.add_argument("--footage", metavar="SOURCE", help="with a model file: track this footage and show the run")
-    v.add_argument(
-        "--robust", action="store_true", help="track --footage as track --robust does and show the pixel weights"
-    )
-    v.add_argument("--data", metavar="STORE.h5", help="the store to draw test states from (default: the model's own)")
-    v.add_argument("--port", type=int, default=8765, help="0: any free port (default 8765)")
-    v.add_argument(
-        "--host", default="127.0.0.1", help="the address to listen on (default 127.0.0.1: this computer only)"
-    )
-    v.add_argument("--no-browser", action="store_true", help="print the URL without opening a browser")
-    v.add_argument("--device", default="cpu")
-    v.add_argument("--verbose", action="store_true", help="log each request to stderr")
+    add_arguments(v, ViewSettings)
 
 
 def _run_view(args: argparse.Namespace) -> None:
-    from .viewer import ViewerServer, open_target
+    from .viewer import ViewSettings, view
 
-    if not 0 <= args.port <= 65535:
-        raise ValueError(f"--port must be in [0, 65535], got {args.port}")
-    server = ViewerServer(args.host, args.port, args.verbose)  # a port in use fails before any work
-    try:
-        target = open_target(args.target, footage=args.footage, data=args.data, device=args.device, robust=args.robust)
-        server.show(target)
-        server.run(browser=not args.no_browser)
-    finally:
-        server.server_close()
+    view(args.target, from_args(ViewSettings, args))
 
 
 def _add_reproduce(commands: argparse._SubParsersAction) -> None:
+    from .experiments.reproduce import ReproduceSettings
+
     r = commands.add_parser("reproduce", help="every experiment of the paper into DIR/report.md and report.html")
-    r.add_argument(
-        "--preset",
-        choices=["tiny", "small", "paper"],
-        default="small",
-        help="small: 2 CPU cores, under two hours (default); paper: 256 px, for a GPU; tiny: minutes",
-    )
-    r.add_argument(
-        "--stages",
-        type=names,
-        default=None,
-        help="only these stages or groups (data, train, eval, video, track, occlusion, report)",
-    )
-    r.add_argument("--device", default="auto")
-    r.add_argument(
-        "--force", action="store_true", help="write into a folder that holds other files (reproduce's own files only)"
-    )
+    add_arguments(r, ReproduceSettings)
     r.add_argument("-o", "--output", required=True, metavar="DIR")
 
 
 def _run_reproduce(args: argparse.Namespace) -> None:
-    from .experiments.reproduce import reproduce
+    from .experiments.reproduce import ReproduceSettings, reproduce
 
-    done = reproduce(args.output, args.preset, args.stages, device=args.device, force=args.force)
+    done = reproduce(args.output, from_args(ReproduceSettings, args))
     ran = [name for name, d in done.items() if not d["cached"]]
     print(f"wrote {args.output}/report.md and report.html ({len(ran)} stages run, {len(done) - len(ran)} cached)")
 
 
 def _add_demo(commands: argparse._SubParsersAction) -> None:
+    from .experiments.demo import DemoSettings
+
     d = commands.add_parser("demo", help="the paper's Fig. 1 loop from nothing, in minutes: estimate, plan, predict")
     d.add_argument("-o", "--output", default="demo", metavar="DIR", help="where it writes (default ./demo)")
-    d.add_argument("--frames", type=int, default=6000, help="frames rendered for training (default 6000)")
-    d.add_argument("--size", type=int, default=64, help="image size (default 64)")
-    d.add_argument("--minutes", type=float, default=2.5, help="training budget of each model (default 2.5)")
-    d.add_argument("--track-frames", type=int, default=150, help="frames of the unseen trajectory (default 150)")
-    d.add_argument("--seed", type=int, default=0)
-    d.add_argument("--workers", type=int, default=2, help="rendering processes (default 2)")
-    d.add_argument(
-        "--force", action="store_true", help="write into a folder that holds other files (the demo's own files only)"
-    )
+    add_arguments(d, DemoSettings)
 
 
 def _run_demo(args: argparse.Namespace) -> None:
-    from .experiments.demo import DemoOptions, run_demo
+    from .experiments.demo import DemoSettings, run_demo
 
     started = time.monotonic()
-    options = DemoOptions(
-        frames=args.frames,
-        size=args.size,
-        forward_minutes=args.minutes,
-        inverse_minutes=args.minutes,
-        track_frames=args.track_frames,
-        seed=args.seed,
-        workers=args.workers,
-    )
-    results = run_demo(args.output, options, force=args.force)
+    results = run_demo(args.output, from_args(DemoSettings, args))
     loop = results["loop"]
     print(
         f"\ninverse model: the true state {_deg(loop['true_state_deg'])} was estimated as {_deg(loop['estimate_deg'])}"
@@ -540,42 +361,18 @@ def _deg(values: list[float]) -> str:
 
 
 def _run_occlusion(args: argparse.Namespace) -> None:
-    from .experiments.occlusion import occlusion_experiment, results_markdown
+    from .experiments.occlusion import OcclusionSettings, occlusion_experiment, results_markdown
 
-    results = occlusion_experiment(
-        args.forward,
-        args.data,
-        args.output,
-        pairs=args.pairs,
-        threshold=args.threshold,
-        slack=args.slack,
-        sampling=args.sampling,
-        seed=args.seed,
-        device=args.device,
-    )
+    results = occlusion_experiment(args.forward_run, args.data, args.output, from_args(OcclusionSettings, args))
     print(results_markdown(results))
     print(f"wrote {args.output}/results.md, results.json, occlusion.png")
 
 
 def _run_eval_tracking(args: argparse.Namespace) -> None:
-    from .experiments.eval_tracking import results_markdown, track_experiment
+    from .experiments.eval_tracking import TrackingSettings, results_markdown, track_experiment
 
-    results = track_experiment(
-        args.inverse,
-        args.forward,
-        args.data,
-        args.output,
-        trajectories=args.trajectory,
-        offsets=tuple(args.offsets),
-        rank=args.rank,
-        gamma=args.gamma,
-        dt=args.dt,
-        iterations=args.iterations,
-        blurs=tuple(args.blur),
-        bounded=not args.unbounded,
-        calibrate=args.calibrate,
-        device=args.device,
-    )
+    settings = from_args(TrackingSettings, args)
+    results = track_experiment(args.inverse_run, args.forward_runs, args.data, args.output, settings)
     print(results_markdown(results))
     print(f"wrote {args.output}/results.md, results.json and {len(results['runs'])} plots")
 
@@ -608,36 +405,24 @@ def _run_eval(args: argparse.Namespace) -> None:
         return
     if args.what == "inverse":
         from .training.inverse import evaluate_inverse, inverse_table_markdown
+        from .training.loop import EvalSettings
 
-        print(
-            inverse_table_markdown(
-                evaluate_inverse(args.run, args.data, args.output, split=args.split, device=args.device)
-            )
-        )
+        table = evaluate_inverse(args.run, args.data, args.output, from_args(EvalSettings, args))
+        print(inverse_table_markdown(table))
         print(f"wrote {args.output}/table.md, table.json")
         return
-    from .commands.eval_forward import evaluate_forward, table_markdown
+    from .commands.eval_forward import EvalForwardSettings, evaluate_forward, table_markdown
 
-    table = evaluate_forward(
-        args.runs, args.data, args.output, split=args.split, references=args.references, device=args.device
-    )
+    table = evaluate_forward(args.runs, args.data, args.output, from_args(EvalForwardSettings, args))
     print(table_markdown(table))
     print(f"wrote {args.output}/table.md, table.json, grid.png")
 
 
 def _run_predict(args: argparse.Namespace) -> None:
-    from .commands.predict import predict_video
+    from .commands.predict import PredictSettings, predict_video
 
-    done = predict_video(
-        args.run,
-        args.output,
-        states_csv=args.states,
-        data=args.data,
-        trajectory=args.trajectory,
-        fps=args.fps,
-        references=args.references,
-        device=args.device,
-    )
+    settings = from_args(PredictSettings, args)
+    done = predict_video(args.run, args.output, settings, states_csv=args.states_csv, data=args.data)
     print(
         f"wrote {done['video']} and {done['gif']}: {done['frames']} frames of {done['model']}"
         f"{' beside the recorded images' if done['side_by_side'] else ''}; "
@@ -667,7 +452,23 @@ def build_parser() -> argparse.ArgumentParser:
     _add_view(commands)
     _add_demo(commands)
     _add_reproduce(commands)
+    _name_flags(parser)
     return parser
+
+
+def _name_flags(parser: argparse.ArgumentParser) -> None:
+    """Gives each command's parsed arguments ``_flags``, each parameter's flag, so that a
+    SettingError from the library reads as the flag the user typed."""
+    flags = {}
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                _name_flags(sub)
+        elif action.option_strings and action.dest != "help":
+            flags[action.dest] = next(
+                (o for o in action.option_strings if o.startswith("--")), action.option_strings[0]
+            )
+    parser.set_defaults(_flags=flags)
 
 
 def _quiet_stdout() -> int:
@@ -734,7 +535,8 @@ def _dispatch(command, args: argparse.Namespace, debug: bool) -> int:
     except USER_ERRORS as err:
         if debug:
             raise
-        print(f"perceptcore: error: {err}", file=sys.stderr)
+        text = err.with_flags(args._flags) if isinstance(err, SettingError) else err
+        print(f"perceptcore: error: {text}", file=sys.stderr)
         return 1
     except Exception as err:  # the last resort: one line, not a traceback
         if debug:

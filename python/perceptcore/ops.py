@@ -248,6 +248,15 @@ def warp(image: Tensor, flow: Tensor, padding: str = "border") -> Tensor:
 
     Returns:
         ``[B, C, H, W]`` warped images, same dtype and device as ``image``.
+
+    Example:
+        >>> import torch
+        >>> from perceptcore.ops import warp
+        >>> image = torch.arange(16.0).view(1, 1, 4, 4)
+        >>> flow = torch.zeros(1, 2, 4, 4)
+        >>> flow[:, 0] = 1.0  # each pixel reads the one to its right
+        >>> warp(image, flow)[0, 0, 0].tolist()  # the last one clamped to the border
+        [1.0, 2.0, 3.0, 3.0]
     """
     check_tensor(image, "image", (None, None, None, None))
     B, _, H, W = image.shape
@@ -279,6 +288,15 @@ def warp_jvp(image: Tensor, flow: Tensor, flow_tangents: Tensor, padding: str = 
 
     Returns:
         ``[V, B, C, H, W]`` tangents of the warped images.
+
+    Example:
+        >>> import torch
+        >>> from perceptcore.ops import warp_jvp
+        >>> image = torch.arange(16.0).view(1, 1, 4, 4)  # rising by 4 down each column
+        >>> along_y = torch.zeros(1, 1, 2, 4, 4)
+        >>> along_y[0, :, 1] = 1.0
+        >>> warp_jvp(image, torch.full((1, 2, 4, 4), 0.5), along_y)[0, 0, 0, 0].tolist()
+        [4.0, 4.0, 4.0, 4.0]
     """
     check_tensor(image, "image", (None, None, None, None))
     B, _, H, W = image.shape
@@ -338,6 +356,16 @@ class NeighborIndex:
     Args:
         states: ``[N, n]`` float tensor or array of reference joint states (radians).
         trajectory: ``[N]`` integer trajectory id of each reference state.
+
+    Example:
+        >>> import torch
+        >>> from perceptcore.ops import NeighborIndex
+        >>> index = NeighborIndex(torch.tensor([[0.0], [0.1], [1.0], [2.0]]), torch.tensor([0, 0, 1, 2]))
+        >>> indices, dist2 = index.query(torch.tensor([[0.08]]), k=2)
+        >>> indices.tolist()  # the nearest of trajectory 0, then of trajectory 1
+        [[1, 2]]
+        >>> index.query(torch.tensor([[0.08]]), k=1, exclude=torch.tensor([0]))[0].tolist()
+        [[2]]
     """
 
     def __init__(self, states: Tensor | np.ndarray, trajectory: Tensor | np.ndarray) -> None:
@@ -484,6 +512,18 @@ def kalman_update(
 
     Returns:
         ``(mean [n], cov [n, n])`` posterior, ``cov`` symmetric; dtype of the inputs.
+
+    Example:
+        >>> import torch
+        >>> from perceptcore.ops import kalman_update
+        >>> f64 = torch.float64
+        >>> mean, cov = torch.zeros(1, dtype=f64), torch.eye(1, dtype=f64)
+        >>> jacobian = torch.ones(3, 1, dtype=f64)  # three pixels that each see the joint
+        >>> residual = torch.full((3,), 0.5, dtype=f64)
+        >>> U, s = torch.zeros(3, 0, dtype=f64), torch.zeros(0, dtype=f64)  # isotropic noise only
+        >>> mean, cov = kalman_update(mean, cov, jacobian, residual, U, s, 1.0)
+        >>> round(mean.item(), 4), round(cov.item(), 4)
+        (0.375, 0.25)
     """
     check_tensor(mean, "mean", (None,))
     n = mean.shape[0]

@@ -3,7 +3,8 @@
 (:func:`add_arguments`, :func:`from_args`), and it goes to JSON and back with validation
 (:func:`to_dict`, :func:`from_dict`): a run folder's ``config.json``, a model file's configs and a
 tracking folder's ``summary.json`` are read this way. A settings class checks its values in
-``__post_init__`` and names the offending flag in its ``ValueError``.
+``__post_init__`` and raises :class:`SettingError`, which names the offending parameter; the
+command line shows that parameter as its flag.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import copy
 import dataclasses
 import json
 import math
+import re
 import types
 import typing
 from collections.abc import Callable, Sequence
@@ -21,6 +23,32 @@ from typing import Any
 import numpy as np
 
 T = typing.TypeVar("T")
+_PARAMETER = re.compile(r"`(\w+)`")
+
+
+class SettingError(ValueError):
+    """A parameter out of range. The message marks each parameter it names in backticks,
+    ```size` must be in [8, 1024]``; ``str()`` reads ``size must be in [8, 1024]`` and
+    :meth:`with_flags` ``--size must be in [8, 1024]``.
+
+    Example:
+        >>> err = SettingError("`max_lag` must be in (0, 5], got 9")
+        >>> str(err)
+        'max_lag must be in (0, 5], got 9'
+        >>> err.with_flags({"max_lag": "--max-lag"})
+        '--max-lag must be in (0, 5], got 9'
+    """
+
+    def __init__(self, message: str) -> None:
+        super().__init__(message)
+        self.message = message
+
+    def __str__(self) -> str:
+        return _PARAMETER.sub(r"\1", self.message)
+
+    def with_flags(self, flags: dict[str, str]) -> str:
+        """The message with each parameter that ``flags`` knows as its command-line flag."""
+        return _PARAMETER.sub(lambda m: flags.get(m.group(1), m.group(1)), self.message)
 
 
 def setting(
@@ -39,8 +67,8 @@ def setting(
     """A dataclass field with what its command-line flag needs. ``flag`` defaults to the field's
     name as ``--kebab-case``; ``parse`` turns the text into the value (default: the field's type);
     fields sharing an ``exclusive`` group name are mutually exclusive; ``repeat``: the flag may be
-    given several times, each value a (key, value) pair of a dict field; ``cli=False``: not on the
-    command line (set by the program)."""
+    given several times, each value an item of a list field or a (key, value) pair of a dict
+    field; ``cli=False``: not on the command line (set by the program)."""
     metadata = {
         "help": help,
         "flag": flag,
@@ -130,13 +158,17 @@ def add_arguments(parser: argparse.ArgumentParser, cls: type, *, skip: Sequence[
 def from_args(cls: type[T], args: argparse.Namespace, **values: Any) -> T:
     """An instance of ``cls`` from the parsed flags that :func:`add_arguments` made (and ``values``
     for the fields the command sets itself); its ``__post_init__`` validates it."""
+    hints = typing.get_type_hints(cls)
     for field in dataclasses.fields(cls):
         if field.name in values or not hasattr(args, field.name):
             continue
         value = getattr(args, field.name)
-        if field.metadata.get("repeat"):
+        if field.metadata.get("repeat") and value is None:
+            value = _default(field)
+        elif field.metadata.get("repeat") and typing.get_origin(_optional(hints[field.name])[0]) is dict:
+            pairs = value
             value = {}
-            for key, item in getattr(args, field.name) or []:
+            for key, item in pairs:
                 if key in value:
                     raise ValueError(f"{flag_of(cls, field.name)} gives {key} twice")
                 value[key] = item
@@ -245,7 +277,71 @@ def widths(text: str) -> tuple[int, ...]:
 
 
 ImageSize = tuple[int, int]  # (height, width) in pixels
-STORE_SIDES = (8, 1024)  # the sides a store's images may have (--size)
+STORE_SIDES = (8, 1024)  # the sides a store's images may have
+BATCH_DEVICE = "auto"  # training, evaluation and prediction run batches, which a GPU speeds up
+FRAME_DEVICE = "cpu"  # tracking, calibration and the viewer run a frame at a time, small work for a GPU
+_DEVICE = re.compile(r"auto|cpu|cuda(:\d+)?")
+
+
+def device_setting(default: str) -> Any:
+    """The ``device`` field of a command: ``auto`` (CUDA when present), ``cpu``, ``cuda``, ``cuda:N``."""
+    return setting(default, "auto (CUDA when present), cpu, cuda, cuda:1 ...")
+
+
+def check_device(name: str) -> None:
+    """A SettingError unless ``name`` is a device :func:`device_setting` allows."""
+    if not (isinstance(name, str) and _DEVICE.fullmatch(name)):
+        raise SettingError(
+            f"`device` {name!r} is not a device; use auto, cpu, cuda or cuda:N (perceptcore runs on cpu or cuda)"
+        )
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class OnDevice:
+    """The settings of a command that runs a frame at a time: its ``device`` (default cpu)."""
+
+    device: str = device_setting(FRAME_DEVICE)
+
+    def __post_init__(self) -> None:
+        check_device(self.device)
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class OnBatchDevice(OnDevice):
+    """The settings of a command that runs batches: its ``device`` (default auto)."""
+
+    device: str = device_setting(BATCH_DEVICE)
+
+
+def seed_setting(what: str) -> Any:
+    """The ``seed`` field of a command, of ``what`` it draws."""
+    return setting(0, f"seed of {what}")
+
+
+def check_positive(settings: Any, *names: str, low: float = 0.0, inclusive: bool = False) -> None:
+    """A SettingError for the first field of ``names`` that is not a finite number above ``low``
+    (or at it, with ``inclusive``); a field that is None is left alone."""
+    for name in names:
+        value = getattr(settings, name)
+        if value is None:
+            continue
+        inside = math.isfinite(value) and (value >= low if inclusive else value > low)
+        if not inside:
+            raise SettingError(f"`{name}` must be a finite number {'>=' if inclusive else '>'} {low:g}, got {value}")
+
+
+def check_at_least(settings: Any, low: int, *names: str) -> None:
+    """A SettingError for the first field of ``names`` below ``low``."""
+    for name in names:
+        if getattr(settings, name) < low:
+            raise SettingError(f"`{name}` must be >= {low}, got {getattr(settings, name)}")
+
+
+def check_within(settings: Any, name: str, low: float, high: float) -> None:
+    """A SettingError unless field ``name`` lies in [low, high]."""
+    value = getattr(settings, name)
+    if not low <= value <= high:
+        raise SettingError(f"`{name}` must be in [{low:g}, {high:g}], got {value}")
 
 
 def as_image_size(value: Any, what: str = "image size", sides: tuple[int, int] = (1, 1 << 16)) -> ImageSize:
@@ -279,6 +375,21 @@ def image_size(text: str) -> ImageSize:
         raise argparse.ArgumentTypeError(
             f"{text!r} is not an image size: a side (64) or width x height (80x60)"
         ) from None
+
+
+def numbers(unit: str) -> Callable[[str], tuple[float, ...]]:
+    """A parser of a comma-separated list of finite numbers of ``unit``: ``10,20`` -> (10.0, 20.0)."""
+
+    def parse(text: str) -> tuple[float, ...]:
+        try:
+            values = tuple(float(v) for v in text.split(",") if v.strip())
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of {unit}") from None
+        if not values or not all(math.isfinite(v) for v in values):
+            raise argparse.ArgumentTypeError(f"{text!r}: values must be finite numbers of {unit}")
+        return values
+
+    return parse
 
 
 def positive(text: str) -> float:

@@ -48,7 +48,7 @@ def smooth_model(tmp_path_factory):
         mode="smooth",
         trajectories=5,
         frames=40,
-        size=32,
+        image_size=32,
         seed=3,
         progress=False,
         splits="reference=1,train=2,val=1,test=1",

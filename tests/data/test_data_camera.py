@@ -17,7 +17,7 @@ JOINTS = ["yaw", "elbow", "wrist"]
 def framed(box_arm, tmp_path_factory):
     """400 uniform frames of the box arm with the default camera, at 32 px."""
     path = tmp_path_factory.mktemp("framed") / "arm.h5"
-    return sim.generate(path, scene="urdf", urdf=str(box_arm), joints=JOINTS, n=400, size=32, progress=False)
+    return sim.generate(path, scene="urdf", urdf=str(box_arm), joints=JOINTS, n=400, image_size=32, progress=False)
 
 
 def test_default_camera_frames_the_robot(framed):
@@ -105,7 +105,7 @@ def test_a_small_robot_draws_a_warning(box_arm, tmp_path, capsys):
         urdf=str(box_arm),
         joints=JOINTS,
         n=16,
-        size=32,
+        image_size=32,
         view=View((6.0, 0.0, 2.0), (0.0, 0.0, 0.4)),
         progress=False,
     )

@@ -222,17 +222,17 @@ def test_both_layouts_import_every_frame_with_its_row(request, tmp_path, layout,
 @pytest.mark.parametrize("codec", ["h264", "hevc"])
 def test_h264_and_hevc_videos(tmp_path, codec):
     root = build_v21(tmp_path / codec, codec)
-    settings = LeRobotSettings(CAMERA, joints=PICKED, unit="deg", size=64, splits="train=1.0")
+    settings = LeRobotSettings(CAMERA, joints=PICKED, unit="deg", image_size=64, splits="train=1.0")
     check_store(import_lerobot(root, tmp_path / "s.h5", settings, progress=False))
     with av.open(str(root / f"videos/chunk-000/{CAMERA}/episode_000000.mp4")) as container:
         assert container.streams.video[0].codec_context.name == codec
 
 
 def test_episodes_select_and_degrees_logged_as_radians_are_flagged(v21, tmp_path, capsys):
-    settings = LeRobotSettings(CAMERA, joints=PICKED, unit="deg", episodes="2,0:1", size=32, splits="train=1.0")
+    settings = LeRobotSettings(CAMERA, joints=PICKED, unit="deg", episodes="2,0:1", image_size=32, splits="train=1.0")
     check_store(import_lerobot(v21, tmp_path / "some.h5", settings, progress=False), episodes=(0, 2))
     assert parse_episodes("0:3,7") == [0, 1, 2, 7]
-    import_lerobot(v21, tmp_path / "rad.h5", LeRobotSettings(CAMERA, size=16, splits="train=1.0"), progress=False)
+    import_lerobot(v21, tmp_path / "rad.h5", LeRobotSettings(CAMERA, image_size=16, splits="train=1.0"), progress=False)
     assert "import it again with --unit deg" in capsys.readouterr().err
 
 
@@ -258,7 +258,9 @@ def test_a_published_dataset_nested_names_gaps_and_whole_4_3_frames(tmp_path, li
 def test_a_time_offset_pairs_each_frame_with_the_state_it_shows(v21, tmp_path):
     # The frames lag the states by one frame: the frame of row i shows the state of row i - 1,
     # and the first frame of each episode, whose state was never logged, is left out.
-    settings = LeRobotSettings(CAMERA, joints=PICKED, unit="deg", size=32, splits="train=1.0", time_offset=1 / FPS)
+    settings = LeRobotSettings(
+        CAMERA, joints=PICKED, unit="deg", image_size=32, splits="train=1.0", time_offset=1 / FPS
+    )
     store = data.open(import_lerobot(v21, tmp_path / "late.h5", settings, progress=False))
     seen = [index_of(image) for image in store.images(range(len(store))).numpy()]
     starts = np.cumsum([0, *LENGTHS[:-1]])
@@ -279,7 +281,9 @@ def test_names_default_to_state_i(v30, tmp_path):
     (root / "meta" / "episodes").symlink_to(v30 / "meta" / "episodes")
     info["features"]["observation.state"]["names"] = None
     (root / "meta" / "info.json").write_text(json.dumps(info))
-    store = data.open(import_lerobot(root, tmp_path / "s.h5", LeRobotSettings(CAMERA, size=16, splits="train=1.0")))
+    store = data.open(
+        import_lerobot(root, tmp_path / "s.h5", LeRobotSettings(CAMERA, image_size=16, splits="train=1.0"))
+    )
     assert store.joint_names == [f"state_{i}" for i in range(len(NAMES))]
 
 

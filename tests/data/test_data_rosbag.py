@@ -139,7 +139,7 @@ def test_import_pairs_by_header_stamp(tmp_path, kind):
         image_topic="/camera/image",
         joint_topic="/joint_states",
         joints=JOINTS,
-        size=16,
+        image_size=16,
         max_gap=0.1,
         progress=False,
     )
@@ -169,7 +169,7 @@ def test_encodings(tmp_path, encoding):
             image_topic="/camera/image",
             joint_topic="/joint_states",
             joints=JOINTS,
-            size=8,
+            image_size=8,
             progress=False,
         )
     )
@@ -188,7 +188,7 @@ def test_compressed_images_and_several_bags(tmp_path):
             image_topic="/camera/image",
             joint_topic="/joint_states",
             joints=JOINTS,
-            size=8,
+            image_size=8,
             progress=False,
         )
     )

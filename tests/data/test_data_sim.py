@@ -18,7 +18,7 @@ def test_scene_and_mode(tmp_path, scene, occluder, dof, mode):
         n=4,
         trajectories=2,
         frames=3,
-        size=32,
+        image_size=32,
         seed=1,
         progress=False,
     )
@@ -55,7 +55,7 @@ def test_supersampled_colours_are_the_mean_of_a_finer_render():
 
 
 def test_a_supersampled_store_is_rendered_again_alike(tmp_path):
-    kw = dict(scene="arm4", n=3, size=16, seed=5, progress=False)
+    kw = dict(scene="arm4", n=3, image_size=16, seed=5, progress=False)
     store = data.open(sim.generate(tmp_path / "aa.h5", supersample=2, **kw))
     plain = data.open(sim.generate(tmp_path / "plain.h5", **kw))
     assert store.attrs["source"]["supersample"] == 2 and plain.attrs["source"]["supersample"] == 1
@@ -68,7 +68,7 @@ def test_a_supersampled_store_is_rendered_again_alike(tmp_path):
 
 
 def test_same_seed_same_bytes_with_any_workers(tmp_path):
-    kw = dict(scene="arm4", mode="linear", trajectories=2, frames=4, size=16, seed=7, progress=False)
+    kw = dict(scene="arm4", mode="linear", trajectories=2, frames=4, image_size=16, seed=7, progress=False)
     one = sim.generate(tmp_path / "one.h5", workers=1, **kw)
     two = sim.generate(tmp_path / "two.h5", workers=2, **kw)
     assert one.read_bytes() == two.read_bytes()
@@ -77,7 +77,9 @@ def test_same_seed_same_bytes_with_any_workers(tmp_path):
 
 
 def test_distractors_move_in_front_of_the_robot_and_are_masked(tmp_path):
-    kw = dict(scene="arm4", mode="smooth", trajectories=2, frames=30, max_speed=30, size=32, seed=4, progress=False)
+    kw = dict(
+        scene="arm4", mode="smooth", trajectories=2, frames=30, max_speed=30, image_size=32, seed=4, progress=False
+    )
     one = sim.generate(tmp_path / "one.h5", distractors=3, workers=1, **kw)
     two = sim.generate(tmp_path / "two.h5", distractors=3, workers=2, **kw)
     assert one.read_bytes() == two.read_bytes(), "the same bytes with any number of workers"
@@ -90,7 +92,7 @@ def test_distractors_move_in_front_of_the_robot_and_are_masked(tmp_path):
     hidden = ((clean_masks == 1) & (masks == 3)).sum((1, 2)) / (clean_masks == 1).sum((1, 2))
     assert hidden.max() > 0.05, "at some frames a distractor covers part of the robot"
     assert np.array_equal(masks == 1, (clean_masks == 1) & (masks != 3)), "robot pixels are the ones left visible"
-    with pytest.raises(ValueError, match=r"--distractors must be in \[0, 8\]"):
+    with pytest.raises(ValueError, match=r"distractors must be in \[0, 8\]"):
         sim.generate(tmp_path / "bad.h5", distractors=9, **kw)
 
 
@@ -101,7 +103,7 @@ def test_linear_speed_bound_and_smooth_curvature(tmp_path):
             mode="linear",
             trajectories=3,
             frames=30,
-            size=16,
+            image_size=16,
             seed=2,
             max_speed=10.0,
             progress=False,
@@ -113,7 +115,7 @@ def test_linear_speed_bound_and_smooth_curvature(tmp_path):
             mode="smooth",
             trajectories=3,
             frames=30,
-            size=16,
+            image_size=16,
             seed=2,
             max_speed=10.0,
             progress=False,
@@ -140,7 +142,7 @@ def test_user_urdf(tmp_path):
         urdf=urdf,
         joints=["lbr_iiwa_joint_2", "lbr_iiwa_joint_4"],
         n=3,
-        size=32,
+        image_size=32,
         progress=False,
     )
     ds = data.open(path)
@@ -153,19 +155,19 @@ def test_user_urdf(tmp_path):
     [
         (dict(scene="arm5"), "unknown scene 'arm5'"),
         (dict(mode="spiral"), "unknown mode 'spiral'"),
-        (dict(n=0), "--n must be >= 1"),
-        (dict(size=4), "--size must be in"),
-        (dict(scene="urdf"), "needs --urdf FILE and --joints"),
-        (dict(scene="urdf", urdf="nowhere.urdf", joints=["a"]), "--urdf 'nowhere.urdf' does not exist"),
+        (dict(n=0), "n must be >= 1"),
+        (dict(image_size=4), "image_size must be in"),
+        (dict(scene="urdf"), "needs urdf FILE and joints"),
+        (dict(scene="urdf", urdf="nowhere.urdf", joints=["a"]), "URDF 'nowhere.urdf' does not exist"),
         (
             dict(scene="urdf", urdf=f"{pybullet_data.getDataPath()}/kuka_iiwa/model.urdf", joints=["elbow"]),
             "joint 'elbow' is not in .*; it has lbr_iiwa_joint_1",
         ),
-        (dict(splits="train=2.5"), "--splits"),
-        (dict(supersample=0), "--supersample must be in"),
+        (dict(splits="train=2.5"), "splits"),
+        (dict(supersample=0), "supersample must be in"),
     ],
 )
 def test_generate_rejects(tmp_path, kw, message, leftovers):
     with pytest.raises((ValueError, FileNotFoundError), match=message):
-        sim.generate(tmp_path / "bad.h5", **{"n": 2, "size": 16, "progress": False, **kw})
+        sim.generate(tmp_path / "bad.h5", **{"n": 2, "image_size": 16, "progress": False, **kw})
     assert leftovers(tmp_path) == []

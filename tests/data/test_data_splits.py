@@ -23,7 +23,7 @@ def test_parse_fractions_and_counts():
     ],
 )
 def test_parse_rejects(spec, words):
-    with pytest.raises(ValueError, match="--splits") as err:
+    with pytest.raises(ValueError, match="^splits") as err:
         parse_splits(spec)
     assert words in str(err.value)
 

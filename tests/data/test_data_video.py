@@ -44,7 +44,7 @@ def test_import_pairs_frames_with_the_log(tmp_path):
     # Joints at 25 Hz from 0.5 s to 2.0 s; the video starts at 0.3 s, so frames 0 and 1 (0.3, 0.4 s)
     # come before the log and are dropped; the last frame, at 1.4 s, is inside.
     csv = write_csv(tmp_path / "j.csv", np.arange(0.5, 2.0, 0.04))
-    out = import_video(video, csv, tmp_path / "o.h5", joints=JOINTS, size=8, video_start=0.3, progress=False)
+    out = import_video(video, csv, tmp_path / "o.h5", joints=JOINTS, image_size=8, video_start=0.3, progress=False)
     ds = data.open(out)
     times = 0.3 + np.arange(12) / FPS
     np.testing.assert_allclose(ds.time.numpy(), times[2:], atol=1e-9)

@@ -150,7 +150,7 @@ def test_bfloat16_training(tmp_path, tiny_arm4):
 def test_unknown_precision_is_refused():
     from perceptcore.models import TrainOptions
 
-    with pytest.raises(ValueError, match="--precision must be one of fp32, bf16, got 'fp16'"):
+    with pytest.raises(ValueError, match="^precision must be one of fp32, bf16, got 'fp16'"):
         TrainOptions(precision="fp16")
 
 
@@ -185,7 +185,9 @@ def test_metrics_match_a_direct_computation(tmp_path, runs, tiny_arm4):
 def test_predict_video_from_data_and_csv(tmp_path, runs, capsys):
     from perceptcore.data import sim
 
-    smooth = sim.generate(tmp_path / "smooth.h5", mode="smooth", trajectories=1, frames=12, size=32, progress=False)
+    smooth = sim.generate(
+        tmp_path / "smooth.h5", mode="smooth", trajectories=1, frames=12, image_size=32, progress=False
+    )
     out = tmp_path / "pred.mp4"
     assert (
         main(
@@ -320,7 +322,7 @@ def test_ddp_with_two_cpu_processes(tmp_path, tiny_arm4):
 def test_data_with_other_joints_is_rejected(tmp_path, runs, capsys):
     from perceptcore.data import sim
 
-    dual = sim.generate(tmp_path / "dual6.h5", scene="dual6", n=10, size=32, progress=False)
+    dual = sim.generate(tmp_path / "dual6.h5", scene="dual6", n=10, image_size=32, progress=False)
     assert (
         main(
             ["eval", "forward", str(runs["deconv"]), "--data", str(dual), "--split", "train", "-o", str(tmp_path / "e")]
@@ -373,7 +375,7 @@ def box_arm_store(tmp_path_factory, box_arm):
         urdf=str(box_arm),
         joints=["yaw", "elbow", "wrist"],
         n=600,
-        size=32,
+        image_size=32,
         workers=2,
         progress=False,
     )

@@ -41,7 +41,15 @@ def smooth(tmp_path_factory):
 
     path = tmp_path_factory.mktemp("smooth") / "smooth.h5"
     return sim.generate(
-        path, scene="arm4", mode="smooth", trajectories=2, frames=8, size=32, seed=2, progress=False, splits="test=1.0"
+        path,
+        scene="arm4",
+        mode="smooth",
+        trajectories=2,
+        frames=8,
+        image_size=32,
+        seed=2,
+        progress=False,
+        splits="test=1.0",
     )
 
 
@@ -55,7 +63,7 @@ def occluder(tmp_path_factory):
         scene="arm4",
         occluder=True,
         n=120,
-        size=32,
+        image_size=32,
         seed=4,
         progress=False,
         splits="reference=0.5,train=0.3,val=0.1,test=0.1",
@@ -281,7 +289,7 @@ def test_models_and_data_of_other_robots_are_rejected(tmp_path, runs, capsys):
     from perceptcore.data import sim
 
     dual = sim.generate(
-        tmp_path / "dual6.h5", scene="dual6", mode="smooth", trajectories=1, frames=4, size=32, progress=False
+        tmp_path / "dual6.h5", scene="dual6", mode="smooth", trajectories=1, frames=4, image_size=32, progress=False
     )
     assert (
         main(

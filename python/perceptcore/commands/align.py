@@ -30,7 +30,7 @@ import torch
 
 from .._io import progress_bar, results_folder, write_results
 from ..data import open as open_dataset
-from ..settings import setting, size_text, to_dict
+from ..settings import SettingError, seed_setting, setting, size_text, to_dict
 
 USING = ("inverse", "forward")
 
@@ -50,18 +50,18 @@ class AlignSettings:
     step: float | None = setting(None, "the grid's step in seconds (default a quarter of a frame)", metavar="SECONDS")
     max_frames: int = setting(3000, "frames compared at most, evenly spread over the split")
     bootstrap: int = setting(200, "bootstrap resamplings of the trajectories for the uncertainty")
-    seed: int = setting(0, "seed of the bootstrap")
+    seed: int = seed_setting("the bootstrap")
 
     def __post_init__(self) -> None:
         if self.using not in USING:
-            raise ValueError(f"--using must be inverse or forward, got {self.using!r}")
+            raise SettingError(f"`using` must be inverse or forward, got {self.using!r}")
         if not (math.isfinite(self.max_lag) and 0 < self.max_lag <= 5):
-            raise ValueError(f"--max-lag must be in (0, 5] seconds, got {self.max_lag}")
+            raise SettingError(f"`max_lag` must be in (0, 5] seconds, got {self.max_lag}")
         if self.step is not None and not (math.isfinite(self.step) and 0 < self.step <= self.max_lag):
-            raise ValueError(f"--step must be in (0, --max-lag], got {self.step}")
+            raise SettingError(f"`step` must be in (0, `max_lag`], got {self.step}")
         if self.max_frames < 10 or self.bootstrap < 1:
-            raise ValueError(
-                f"--max-frames must be >= 10 and --bootstrap >= 1, got {self.max_frames} and {self.bootstrap}"
+            raise SettingError(
+                f"`max_frames` must be >= 10 and `bootstrap` >= 1, got {self.max_frames} and {self.bootstrap}"
             )
 
 
@@ -152,16 +152,16 @@ def align(
             f"the model file {str(model_path)!r} takes {', '.join(model.joint_names)} at {size_text(model.image_size)}"
         )
     if settings.using == "forward" and model.forward is None:
-        raise ValueError(f"--using forward needs a forward model; {str(model_path)!r} has none")
+        raise SettingError(f"`using` forward needs a forward model; {str(model_path)!r} has none")
     if settings.using == "inverse" and model.inverse is None:
-        raise ValueError(f"--using inverse needs an inverse model; {str(model_path)!r} has none")
+        raise SettingError(f"`using` inverse needs an inverse model; {str(model_path)!r} has none")
     fps = store.fps
     if not fps > 0:
         raise ValueError(f"{settings.data!r} has no frame rate; the offset needs frame times")
     parts = trajectories(store.time.numpy(), store.states.numpy(), store.trajectory.numpy(), settings.max_lag)
     if not parts:
-        raise ValueError(
-            f"no trajectory of split {settings.split!r} of {settings.data!r} is longer than twice --max-lag "
+        raise SettingError(
+            f"no trajectory of split {settings.split!r} of {settings.data!r} is longer than twice `max_lag` "
             f"({settings.max_lag:g} s)"
         )
     total = sum(len(p.compared) for p in parts)

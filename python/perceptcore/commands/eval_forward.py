@@ -8,7 +8,9 @@ Metrics, with pixels in [0, 1] and ``o``, ``ô`` the true and predicted images:
 
 from __future__ import annotations
 
+import dataclasses
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -17,8 +19,8 @@ import torch
 from .._io import progress_bar, results_folder, write_png, write_results
 from ..data import open as open_dataset
 from ..models.checkpoint import load_model
-from ..settings import size_text
-from ..training.loop import resolve_device
+from ..settings import setting, size_text
+from ..training.loop import EvalSettings, resolve_device
 from .figures import grid_scale, labelled_grid, to_uint8
 
 
@@ -34,24 +36,46 @@ def image_metrics(predicted: torch.Tensor, truth: torch.Tensor) -> dict[str, flo
     return {"mean_l1": float(l1.mean()), "rms": float(rms.mean())}
 
 
+@dataclass(frozen=True)
+class EvalForwardSettings(EvalSettings):
+    """What ``perceptcore eval forward`` scores, and the k-NN models' references."""
+
+    references: str | None = setting(
+        None, "reference images for k-NN models (default: the data each run was trained on)", metavar="REF.h5"
+    )
+
+
 def evaluate_forward(
     runs: list[str | os.PathLike],
     data: str | os.PathLike,
     out_dir: str | os.PathLike,
+    settings: EvalForwardSettings | None = None,
     *,
-    split: str = "test",
-    references: str | os.PathLike | None = None,
     columns: int = 8,
     batch_size: int = 64,
-    device: str = "auto",
     progress: bool = True,
+    **fields,
 ) -> dict:
-    """Evaluates each run on ``split`` of ``data``; writes table.md, table.json and grid.png to
-    ``out_dir`` and returns the table."""
+    """Scores each forward-model run on a split of ``data``.
+
+    Args:
+        runs: forward-model run folders.
+        data: the store whose split is scored.
+        out_dir: the folder for table.md, table.json and grid.png.
+        settings: the split, device and references; ``fields`` (``split="val"``) set or override them.
+        columns: frames shown in the grid.
+        batch_size: frames predicted at once.
+        progress: show progress bars.
+
+    Returns:
+        The table: each model's mean L1 and RMS pixel error.
+    """
+    s = dataclasses.replace(settings, **fields) if settings else EvalForwardSettings(**fields)
+    split, references = s.split, s.references
     if not runs:
         raise ValueError("give at least one run folder")
     out = Path(out_dir)
-    dev = resolve_device(device)
+    dev = resolve_device(s.device)
     test = open_dataset(data, split=split)
     if len(test) == 0:
         raise ValueError(f"split {split!r} of {str(data)!r} is empty")

@@ -15,8 +15,9 @@ a filter that is told they are lags behind a robot that changes speed.
 
 from __future__ import annotations
 
-import math
+import dataclasses
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +28,7 @@ from ..data import open as open_dataset
 from ..modelfile import PerceptModel
 from ..models.checkpoint import load_model
 from ..models.forward import NearestNeighbor
-from ..settings import size_text
+from ..settings import OnDevice, SettingError, check_at_least, check_positive, setting, size_text
 from ..tracking import fit_state_noise
 from ..tracking.filters import MIN_GAMMA
 from ..training.inverse import joint_errors
@@ -63,97 +64,140 @@ def training_range(data: str, splits: tuple[str, ...]) -> tuple[np.ndarray, np.n
     return states.min(0).values.numpy(), states.max(0).values.numpy()
 
 
+@dataclass(frozen=True)
+class ExportSettings(OnDevice):
+    """How ``perceptcore export`` calibrates: the pixel noise's rank, the process noise and the device."""
+
+    rank: int = setting(16, "rank of the pixel noise")
+    gamma: float | None = setting(
+        None, f"process noise per frame (default: from the val trajectories, at least {MIN_GAMMA:g})"
+    )
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_at_least(self, 0, "rank")
+        check_positive(self, "gamma")
+
+
+@dataclass
+class _Part:
+    """One run's share of a model file: its modules and matrices, provenance and calibration."""
+
+    modules: dict
+    provenance: dict
+    calibration: dict
+    joint_names: list[str]
+    store: str
+    state_range: tuple[np.ndarray, np.ndarray]
+
+
+def _forward_part(run, data, rank: int, device: torch.device, progress: bool) -> _Part:
+    loaded = load_model(run, kind="forward", data=data, device=device)
+    forward, config = loaded.model, loaded.config
+    if isinstance(forward, NearestNeighbor):
+        raise ValueError(
+            f"forward run {str(run)!r} is 1-NN, which is piecewise constant in the state: "
+            "a tracker cannot use it; export a k-NN-FLOW, DECONV or GAN run"
+        )
+    store = str(data or config.data)
+    noise, fit = pixel_noise(forward, Split(store, "val", NOISE_FRAMES), rank, progress=progress)[0]
+    return _Part(
+        {"forward": forward, "forward_config": config.model, "pixel_noise": noise},
+        {"run": str(Path(run).resolve()), "name": config.name, "data": store}
+        | {"epochs": config.epoch, "seconds": config.seconds},
+        {"pixel_noise": {"rank": noise.rank, "sigma2": noise.sigma2, **fit}},
+        config.joint_names,
+        store,
+        training_range(store, ("train", "reference")),
+    )
+
+
+def _inverse_part(run, data, device: torch.device) -> _Part:
+    loaded = load_model(run, kind="inverse", device=device)
+    inverse, config = loaded.model, loaded.config
+    store = str(data or config.data)
+    val = Split(store, "val", NOISE_FRAMES)
+    errors = joint_errors(inverse, val, device)  # one pass: the measurement noise and the RMSE
+    modules = {"inverse": inverse, "inverse_config": config.model, "inverse_covariance": fit_state_noise(errors)}
+    calibration = {"inverse_val_rmse_deg": rmse_deg(errors.numpy(), 0.0)}
+    if inverse.config.variance:
+        standardised = inverse_standardised_covariance(inverse, val, device)
+        modules["inverse_standardised_covariance"] = standardised
+        calibration["inverse_standardised_std"] = standardised.diagonal().sqrt().tolist()
+    return _Part(
+        modules,
+        {"run": str(Path(run).resolve()), "data": store, "epochs": config.epoch, "seconds": config.seconds},
+        calibration,
+        config.joint_names,
+        store,
+        training_range(store, tuple((config.train_splits or "train").split(","))),
+    )
+
+
 def export_model(
     output: str | os.PathLike,
+    settings: ExportSettings | None = None,
     *,
     forward_run: str | os.PathLike | None = None,
     inverse_run: str | os.PathLike | None = None,
     data: str | os.PathLike | None = None,
-    rank: int = 16,
-    gamma: float | None = None,
-    device: str = "cpu",
     progress: bool = True,
+    **fields,
 ) -> PerceptModel:
-    """Writes the model file ``output`` from a forward run, an inverse run or both; returns it."""
+    """Writes the model file ``output`` from a forward run, an inverse run or both.
+
+    Args:
+        output: the model file to write (``.pcm``).
+        settings: how to calibrate; ``fields`` (``rank=8``) set or override its fields.
+        forward_run: a k-NN-FLOW, DECONV or GAN run folder.
+        inverse_run: an inverse-CNN run folder.
+        data: the store to take references and calibration from (default: each run's own).
+        progress: show progress bars.
+
+    Returns:
+        The model as written.
+    """
+    s = dataclasses.replace(settings, **fields) if settings else ExportSettings(**fields)
     if forward_run is None and inverse_run is None:
-        raise ValueError("give --forward RUN, --inverse RUN or both")
-    if rank < 0:
-        raise ValueError(f"--rank must be >= 0, got {rank}")
-    if gamma is not None and not (math.isfinite(gamma) and gamma > 0):
-        raise ValueError(f"--gamma must be a finite number > 0, got {gamma}")
+        raise SettingError("give `forward_run` RUN, `inverse_run` RUN or both")
     temporary_beside(output)  # the output can be written there, before any work
-    dev = resolve_device(device)
-    parts: dict = {}
-    info: dict = {"provenance": {}, "calibration": {}}
-    stores: list[str] = []
+    device = resolve_device(s.device)
+    parts = {}
     if forward_run is not None:
-        loaded = load_model(forward_run, kind="forward", data=data, device=dev)
-        forward, config = loaded.model, loaded.config
-        if isinstance(forward, NearestNeighbor):
-            raise ValueError(
-                f"forward run {str(forward_run)!r} is 1-NN, which is piecewise constant in the state: "
-                "a tracker cannot use it; export a k-NN-FLOW, DECONV or GAN run"
-            )
-        store = str(data or config.data)
-        noise, fit = pixel_noise(forward, Split(store, "val", NOISE_FRAMES), rank, progress=progress)[0]
-        parts.update(forward=forward, forward_config=config.model, pixel_noise=noise)
-        info["provenance"]["forward"] = {
-            "run": str(Path(forward_run).resolve()),
-            "name": config.name,
-            "data": store,
-            "epochs": config.epoch,
-            "seconds": config.seconds,
-        }
-        info["calibration"]["pixel_noise"] = {"rank": noise.rank, "sigma2": noise.sigma2, **fit}
-        names, stores = config.joint_names, [store]
-        low, high = training_range(store, ("train", "reference"))
+        parts["forward"] = _forward_part(forward_run, data, s.rank, device, progress)
     if inverse_run is not None:
-        loaded = load_model(inverse_run, kind="inverse", device=dev)
-        inverse, config = loaded.model, loaded.config
-        if forward_run is not None and (config.joint_names != names or inverse.image_size != forward.image_size):
-            raise ValueError(
-                f"the inverse run {str(inverse_run)!r} ({', '.join(config.joint_names)}; "
-                f"{size_text(inverse.image_size)}) does not match the forward run ({', '.join(names)}; "
-                f"{size_text(forward.image_size)})"
-            )
-        store = str(data or config.data)
-        val = Split(store, "val", NOISE_FRAMES)
-        errors = joint_errors(inverse, val, dev)  # one pass: the measurement noise and the RMSE
-        covariance = fit_state_noise(errors)
-        parts.update(inverse=inverse, inverse_config=config.model, inverse_covariance=covariance)
-        if inverse.config.variance:
-            standardised = inverse_standardised_covariance(inverse, val, dev)
-            parts["inverse_standardised_covariance"] = standardised
-            info["calibration"]["inverse_standardised_std"] = standardised.diagonal().sqrt().tolist()
-        info["provenance"]["inverse"] = {
-            "run": str(Path(inverse_run).resolve()),
-            "data": store,
-            "epochs": config.epoch,
-            "seconds": config.seconds,
-        }
-        info["calibration"]["inverse_val_rmse_deg"] = rmse_deg(errors.numpy(), 0.0)
-        if forward_run is None:
-            names, stores = config.joint_names, [store]
-            low, high = training_range(store, tuple((config.train_splits or "train").split(",")))
-    if gamma is None:
-        gamma, how = process_noise(stores[0])
-    else:
-        how = "given"
+        parts["inverse"] = _inverse_part(inverse_run, data, device)
+    if len(parts) == 2:
+        _check_match(parts["forward"], parts["inverse"], inverse_run)
+    first = next(iter(parts.values()))  # the forward run's names, store and range where there is one
+    gamma, how = process_noise(first.store) if s.gamma is None else (s.gamma, "given")
+    info = {
+        "provenance": {name: part.provenance for name, part in parts.items()},
+        "calibration": {k: v for part in parts.values() for k, v in part.calibration.items()},
+    }
     info["calibration"]["gamma_source"] = how
-    robot = open_dataset(stores[0]).attrs.get("robot", "unknown")
-    image_size = (parts.get("forward") or parts.get("inverse")).image_size
+    modules = {k: v for part in parts.values() for k, v in part.modules.items()}
     model = PerceptModel(
-        list(names),
-        image_size,
-        low,
-        high,
+        list(first.joint_names),
+        first.modules.get("forward", first.modules.get("inverse")).image_size,
+        *first.state_range,
         gamma=gamma,
-        robot=str(robot),
+        robot=str(open_dataset(first.store).attrs.get("robot", "unknown")),
         info=info,
-        **{k: (v.cpu() if isinstance(v, torch.nn.Module) else v) for k, v in parts.items()},
+        **{k: (v.cpu() if isinstance(v, torch.nn.Module) else v) for k, v in modules.items()},
     )
-    scales = track_std_scales(model, stores[0], progress)
+    scales = track_std_scales(model, first.store, progress)
     if scales is not None:
         model.info["calibration"]["std_scale"] = scales
     model.save(output)
     return model
+
+
+def _check_match(forward: _Part, inverse: _Part, inverse_run) -> None:
+    f, i = forward.modules["forward"], inverse.modules["inverse"]
+    if inverse.joint_names != forward.joint_names or i.image_size != f.image_size:
+        raise ValueError(
+            f"the inverse run {str(inverse_run)!r} ({', '.join(inverse.joint_names)}; "
+            f"{size_text(i.image_size)}) does not match the forward run ({', '.join(forward.joint_names)}; "
+            f"{size_text(f.image_size)})"
+        )

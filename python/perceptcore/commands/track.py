@@ -44,7 +44,7 @@ from ..data.footage import Footage, open_footage
 from ..data.framing import parse_crop
 from ..data.pairing import pair_with_joints
 from ..modelfile import load
-from ..settings import positive, setting, to_dict
+from ..settings import OnDevice, SettingError, check_at_least, check_positive, positive, setting, to_dict
 from ..tracker import METHODS, Tracker
 from ..tracking.filters import ROBUST_PIXEL_DOF
 from .figures import H264Writer, plot_tracking, to_uint8
@@ -194,7 +194,7 @@ def _crop(text: str) -> tuple[int, int, int, int]:
 
 
 @dataclass(frozen=True)
-class TrackSettings:
+class TrackSettings(OnDevice):
     """What ``perceptcore track`` does: which footage (a bag's image topic, a store's split or
     trajectory, a folder's frame rate, or a live camera), the tracking method and its process
     noise, the crop, the truth to score against, and the outputs."""
@@ -233,17 +233,32 @@ class TrackSettings:
         f"{ROBUST_PIXEL_DOF:g} degrees of freedom), for footage with things in front of the robot; writes outliers.mp4",
     )
     video: bool = setting(True, "write overlay.mp4")
-    device: str = setting("cpu", "cpu, cuda, cuda:1 ...")
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         if self.method not in METHODS:
-            raise ValueError(f"unknown method {self.method!r}; choose one of {', '.join(METHODS)}")
-        if self.max_frames is not None and self.max_frames < 1:
-            raise ValueError(f"--max-frames must be >= 1, got {self.max_frames}")
-        if not (math.isfinite(self.fps) and self.fps > 0):
-            raise ValueError(f"--fps must be a finite number > 0, got {self.fps}")
-        if self.gamma is not None and not (math.isfinite(self.gamma) and self.gamma > 0):
-            raise ValueError(f"--gamma must be a finite number > 0, got {self.gamma}")
+            raise SettingError(f"unknown `method` {self.method!r}; choose one of {', '.join(METHODS)}")
+        if self.max_frames is not None:
+            check_at_least(self, 1, "max_frames")
+        check_positive(self, "fps", "gamma")
+        if self.robust and self.method == "inverse":
+            raise SettingError("`robust` weighs the pixels of the image update: use `method` hybrid or ekf")
+
+
+@dataclass
+class _Frames:
+    """What the frame loop gathered: each frame's time, estimate, std and truth (None where the
+    footage has none), the crop box and frame size, the seconds spent decoding, and whether
+    Ctrl-C ended a live camera's run."""
+
+    times: list[float] = dataclasses.field(default_factory=list)
+    means: list[np.ndarray] = dataclasses.field(default_factory=list)
+    stds: list[np.ndarray] = dataclasses.field(default_factory=list)
+    truths: list[np.ndarray | None] = dataclasses.field(default_factory=list)
+    box: tuple[int, int, int, int] | None = None
+    frame_size: tuple[int, int] | None = None
+    decode: float = 0.0
+    stopped: bool = False
 
 
 def track_footage(
@@ -255,16 +270,24 @@ def track_footage(
     progress: bool = True,
     **fields,
 ) -> dict:
-    """Tracks ``footage`` with the model file ``model_path`` into the folder ``output``;
-    ``settings``, or the defaults with ``fields`` replaced (``max_frames=5``). Returns the
-    summary (see the module docstring)."""
+    """Tracks ``footage`` with a model file into a folder (see the module docstring).
+
+    Args:
+        model_path: a model file (``perceptcore export``).
+        footage: what :func:`perceptcore.data.footage.open_footage` opened.
+        output: the folder to write; it is written beside and renamed into place at the end.
+        settings: the method, crop, truth and outputs; ``fields`` (``max_frames=5``) set or
+            override its fields.
+        progress: show a progress bar.
+
+    Returns:
+        The summary, as ``summary.json`` holds it.
+    """
     s = dataclasses.replace(settings or TrackSettings(), **fields)
     out = Path(output)
     replace = _check_output(out)
     model = load(model_path, device=s.device)
     tracker = Tracker(model, s.method, crop=s.crop, gamma=s.gamma, robust=s.robust, device=s.device)
-    if s.robust and s.method == "inverse":
-        raise ValueError("--robust weighs the pixels of the image update: use --method hybrid or ekf")
     names = model.joint_names
     if footage.joint_names is not None and footage.joint_names != names:
         raise ValueError(
@@ -274,133 +297,175 @@ def track_footage(
     overlay_note = None if s.video else "not written (--no-video)"
     if s.video and model.forward is None:
         overlay_note = "not written: the model file has no forward model to render the estimate"
-    live = footage.kind == "camera"
     started = time.perf_counter()
     with atomic_folder(out, replace=replace) as tmp:
         overlay = Overlay(tmp / "overlay.mp4", model.forward) if overlay_note is None else None
         outliers = Outliers(tmp / "outliers.mp4", model.image_size) if s.robust else None
-        times, means, stds, truths, decode = [], [], [], [], 0.0
-        box, frame_size = None, None
-        total = footage.count if s.max_frames is None else min(footage.count or s.max_frames, s.max_frames)
-        with (
-            open(tmp / "estimates.csv", "w", newline="") as f,
-            progress_bar(total=total, unit="frame", desc="track", enabled=progress) as bar,
-        ):
-            rows = csv.writer(f)
-            rows.writerow(["frame", "time", *names, *(f"{n}_std" for n in names)])
-            frames = iter(footage)
-            stopped = False
-            try:
-                while s.max_frames is None or len(times) < s.max_frames:
-                    t0 = time.perf_counter()
-                    frame = next(frames, None)
-                    decode += time.perf_counter() - t0
-                    if frame is None:
-                        break
-                    if box is None:
-                        box, frame_size = tracker.box(frame.image), frame.image.shape[1::-1]
-                    if frame.new_track:
-                        tracker.reset()
-                    estimate = tracker.update(frame.image, frame.time)
-                    rows.writerow(
-                        [
-                            len(times),
-                            repr(estimate.time),
-                            *map(repr, estimate.x.tolist()),
-                            *map(repr, estimate.std.tolist()),
-                        ]
-                    )
-                    if live:
-                        f.flush()
-                    times.append(estimate.time)
-                    means.append(estimate.x)
-                    stds.append(estimate.std)
-                    truths.append(frame.truth)
-                    if overlay is not None:
-                        overlay.add(tracker.image, estimate.x, estimate.time)
-                    if outliers is not None:
-                        outliers.add(tracker.image, tracker.weights, estimate.time)
-                    bar.update()
-            except KeyboardInterrupt:
-                if not live or not times:
-                    raise
-                stopped = True
-        if not times:
-            raise ValueError(f"{footage.name!r} gave no frame")
+        run = _frame_loop(footage, tracker, s, tmp / "estimates.csv", overlay, outliers, progress)
         tracked = time.perf_counter() - started
         t_out = time.perf_counter()
-        if overlay is not None:
-            overlay.close()
-        if outliers is not None:
-            outliers.close()
-        times_a, means_a, stds_a = np.array(times), np.stack(means), np.stack(stds)
-        truth = None
-        if truth_table is not None:
-            truth = truth_at(*truth_table, times_a)
-        elif truths[0] is not None:
-            truth = np.stack(truths)
-        rmse = coverage = None
+        for writer in (overlay, outliers):
+            if writer is not None:
+                writer.close()
+        truth, rmse, coverage = _score(run, truth_table)
         if truth is not None:
-            known = np.isfinite(truth).all(1)
-            if known.any():
-                errors = means_a[known] - truth[known]
-                rmse = np.degrees(np.sqrt(np.mean(errors**2, axis=0))).tolist()
-                coverage = (np.abs(errors) <= 2 * stds_a[known]).mean(0).tolist()
-        if truth is not None:
-            with open(tmp / "truth.csv", "w", newline="") as f:
-                rows = csv.writer(f)
-                rows.writerow(["frame", "time", *names])
-                for i, (t, row) in enumerate(zip(times, truth, strict=True)):
-                    rows.writerow([i, repr(t), *map(repr, row.tolist())])
-        marks = [times[i] for i in tracker.reinitialisations]
-        title = f"{s.method} tracking of {Path(footage.name).name}"
+            _write_truth(tmp / "truth.csv", names, run.times, truth)
         plot_tracking(
             tmp / "tracking.png",
-            means_a,
+            np.stack(run.means),
             names,
-            title,
+            f"{s.method} tracking of {Path(footage.name).name}",
             truth=truth,
             rmse_deg=rmse,
-            std=stds_a,
-            times=times_a,
-            marks=marks,
+            std=np.stack(run.stds),
+            times=np.array(run.times),
+            marks=[run.times[i] for i in tracker.reinitialisations],
         )
-        x, y, w, h = box
-        summary = {
-            "command": "perceptcore track",
-            "model": str(Path(model_path).resolve()),
-            "model_description": model.describe(),
-            "source": footage.describe(),
-            "method": s.method,
-            "gamma": tracker.gamma,
-            "frames": len(times),
-            "joint_names": names,
-            "crop": {
-                "x": x,
-                "y": y,
-                "w": w,
-                "h": h,
-                "frame_width": int(frame_size[0]),
-                "frame_height": int(frame_size[1]),
-                "given": s.crop is not None,
-                "model_size": list(model.image_size),
-            },
-            "fps": len(times) / tracked,
-            "seconds": {"decode": decode, **tracker.seconds, "total": tracked, "outputs": time.perf_counter() - t_out},
-            "reinitialisations": {"count": len(tracker.reinitialisations), "frames": tracker.reinitialisations},
-            "gate": {"nis_bound": tracker.gate_bound, "frames": tracker.gate_frames},
-            "truth": None if truth is None else ("store" if truth_table is None else str(s.truth)),
-            "truth_frames": None if truth is None else int(np.isfinite(truth).all(1).sum()),
-            "rmse_deg": None if rmse is None else dict(zip(names, rmse)),
-            "rmse_mean_deg": None if rmse is None else float(np.mean(rmse)),
-            "within_2_std": None if coverage is None else dict(zip(names, coverage)),
-            "overlay": "overlay.mp4" if overlay_note is None else overlay_note,
-            "outliers": "outliers.mp4" if s.robust else None,
-            "stopped_by_ctrl_c": stopped,
-            "settings": to_dict(s),
-        }
+        seconds = {"decode": run.decode, **tracker.seconds, "total": tracked, "outputs": time.perf_counter() - t_out}
+        overlay_written = "overlay.mp4" if overlay_note is None else overlay_note
+        summary = _summary(
+            model_path, model, footage, tracker, run, s, seconds, truth, truth_table, rmse, coverage, overlay_written
+        )
         (tmp / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
+
+
+def _summary(
+    model_path,
+    model,
+    footage: Footage,
+    tracker: Tracker,
+    run: _Frames,
+    s: TrackSettings,
+    seconds: dict,
+    truth,
+    truth_table,
+    rmse,
+    coverage,
+    overlay: str,
+) -> dict:
+    """``summary.json``: what was tracked with which model and settings, where the time went, and the scores."""
+    names = model.joint_names
+    return {
+        "command": "perceptcore track",
+        "model": str(Path(model_path).resolve()),
+        "model_description": model.describe(),
+        "source": footage.describe(),
+        "method": s.method,
+        "gamma": tracker.gamma,
+        "frames": len(run.times),
+        "joint_names": names,
+        "crop": _crop_summary(run, s, model.image_size),
+        "fps": len(run.times) / seconds["total"],
+        "seconds": seconds,
+        "reinitialisations": {"count": len(tracker.reinitialisations), "frames": tracker.reinitialisations},
+        "gate": {"nis_bound": tracker.gate_bound, "frames": tracker.gate_frames},
+        "truth": None if truth is None else ("store" if truth_table is None else str(s.truth)),
+        "truth_frames": None if truth is None else int(np.isfinite(truth).all(1).sum()),
+        "rmse_deg": None if rmse is None else dict(zip(names, rmse)),
+        "rmse_mean_deg": None if rmse is None else float(np.mean(rmse)),
+        "within_2_std": None if coverage is None else dict(zip(names, coverage)),
+        "overlay": overlay,
+        "outliers": "outliers.mp4" if s.robust else None,
+        "stopped_by_ctrl_c": run.stopped,
+        "settings": to_dict(s),
+    }
+
+
+def _frame_loop(
+    footage: Footage, tracker: Tracker, s: TrackSettings, csv_path: Path, overlay, outliers, progress
+) -> _Frames:
+    """Tracks each frame, writing its row of ``estimates.csv`` (flushed per frame for a live
+    camera) and its overlay frames, until the footage ends, ``max_frames``, or a live camera's Ctrl-C."""
+    run, live = _Frames(), footage.kind == "camera"
+    names = tracker.model.joint_names
+    total = footage.count if s.max_frames is None else min(footage.count or s.max_frames, s.max_frames)
+    with (
+        open(csv_path, "w", newline="") as f,
+        progress_bar(total=total, unit="frame", desc="track", enabled=progress) as bar,
+    ):
+        rows = csv.writer(f)
+        rows.writerow(["frame", "time", *names, *(f"{n}_std" for n in names)])
+        frames = iter(footage)
+        try:
+            while s.max_frames is None or len(run.times) < s.max_frames:
+                t0 = time.perf_counter()
+                frame = next(frames, None)
+                run.decode += time.perf_counter() - t0
+                if frame is None:
+                    break
+                if run.box is None:
+                    run.box, run.frame_size = tracker.box(frame.image), frame.image.shape[1::-1]
+                if frame.new_track:
+                    tracker.reset()
+                estimate = tracker.update(frame.image, frame.time)
+                rows.writerow(
+                    [
+                        len(run.times),
+                        repr(estimate.time),
+                        *map(repr, estimate.x.tolist()),
+                        *map(repr, estimate.std.tolist()),
+                    ]
+                )
+                if live:
+                    f.flush()
+                run.times.append(estimate.time)
+                run.means.append(estimate.x)
+                run.stds.append(estimate.std)
+                run.truths.append(frame.truth)
+                if overlay is not None:
+                    overlay.add(tracker.image, estimate.x, estimate.time)
+                if outliers is not None:
+                    outliers.add(tracker.image, tracker.weights, estimate.time)
+                bar.update()
+        except KeyboardInterrupt:
+            if not live or not run.times:
+                raise
+            run.stopped = True
+    if not run.times:
+        raise ValueError(f"{footage.name!r} gave no frame")
+    return run
+
+
+def _score(run: _Frames, truth_table) -> tuple[np.ndarray | None, list[float] | None, list[float] | None]:
+    """(the truth at each frame [T, n] or None, the RMSE per joint in degrees and the share of
+    frames within 2 std, over the frames where the truth is known)."""
+    truth = None
+    if truth_table is not None:
+        truth = truth_at(*truth_table, np.array(run.times))
+    elif run.truths[0] is not None:
+        truth = np.stack(run.truths)
+    if truth is None:
+        return None, None, None
+    known = np.isfinite(truth).all(1)
+    if not known.any():
+        return truth, None, None
+    errors = np.stack(run.means)[known] - truth[known]
+    rmse = np.degrees(np.sqrt(np.mean(errors**2, axis=0))).tolist()
+    coverage = (np.abs(errors) <= 2 * np.stack(run.stds)[known]).mean(0).tolist()
+    return truth, rmse, coverage
+
+
+def _write_truth(path: Path, names: list[str], times: list[float], truth: np.ndarray) -> None:
+    with open(path, "w", newline="") as f:
+        rows = csv.writer(f)
+        rows.writerow(["frame", "time", *names])
+        for i, (t, row) in enumerate(zip(times, truth, strict=True)):
+            rows.writerow([i, repr(t), *map(repr, row.tolist())])
+
+
+def _crop_summary(run: _Frames, s: TrackSettings, image_size: tuple[int, int]) -> dict:
+    x, y, w, h = run.box
+    return {
+        "x": x,
+        "y": y,
+        "w": w,
+        "h": h,
+        "frame_width": int(run.frame_size[0]),
+        "frame_height": int(run.frame_size[1]),
+        "given": s.crop is not None,
+        "model_size": list(image_size),
+    }
 
 
 def track(

@@ -24,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..settings import SettingError
+
 SPAN = 0.92  # share of the frame's larger dimension the robot's extent is placed to fill
 HULL_SPAN = 0.98  # the most the bound on that extent may fill: the robot is never cut off
 DEFAULT_FOV = 50.0
@@ -38,7 +40,7 @@ _ELEVATIONS = (15.0, 35.0, 55.0)  # degrees above the horizon
 
 def check_fov(fov: float) -> None:
     if not (math.isfinite(fov) and 1.0 <= fov <= 170.0):
-        raise ValueError(f"--fov must be in [1, 170] degrees, got {fov}")
+        raise SettingError(f"`fov` must be in [1, 170] degrees, got {fov}")
 
 
 @dataclass(frozen=True)
@@ -99,20 +101,20 @@ def camera_view(
     which :func:`frame_robot` then takes)."""
     if file is not None:
         if eye is not None or target is not None:
-            raise ValueError("--camera FILE already gives eye and target; drop --camera-eye and --camera-target")
+            raise SettingError("`camera` FILE already gives eye and target; drop `camera_eye` and `camera_target`")
         try:
             d = json.loads(Path(file).read_text())
         except OSError as err:
-            raise ValueError(f"--camera {str(file)!r} cannot be read ({err.strerror})") from None
+            raise SettingError(f"`camera` {str(file)!r} cannot be read ({err.strerror})") from None
         except (json.JSONDecodeError, UnicodeDecodeError) as err:
-            raise ValueError(f"--camera {str(file)!r} is not JSON ({err})") from None
+            raise SettingError(f"`camera` {str(file)!r} is not JSON ({err})") from None
         if not isinstance(d, dict):
-            raise ValueError(f"--camera {str(file)!r} must hold a JSON object with eye, target and fov")
+            raise SettingError(f"`camera` {str(file)!r} must hold a JSON object with eye, target and fov")
         if fov is not None:
             d = {**d, "fov": fov}
-        return View.from_dict(d, f"--camera {str(file)!r}")
+        return View.from_dict(d, f"camera file {str(file)!r}")
     if (eye is None) != (target is None):
-        raise ValueError("give both --camera-eye and --camera-target, or neither (then the camera frames the robot)")
+        raise SettingError("give both `camera_eye` and `camera_target`, or neither (then the camera frames the robot)")
     if eye is None:
         return None
     return View(tuple(eye), tuple(target), DEFAULT_FOV if fov is None else fov)

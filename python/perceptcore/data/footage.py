@@ -27,6 +27,8 @@ import cv2
 import h5py
 import numpy as np
 
+from ..settings import SettingError
+
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 BAG_SUFFIXES = (".bag", ".mcap", ".db3")
 
@@ -144,7 +146,7 @@ class RosBag(Footage):
         images = sorted(t for t, m in topics.items() if m in IMAGE_TYPES)
         listing = ", ".join(images) or "none"
         if topic is None:
-            raise ValueError(f"bag {str(path)!r} needs --image-topic; its image topics: {listing}")
+            raise SettingError(f"bag {str(path)!r} needs `image_topic`; its image topics: {listing}")
         if topic not in topics:
             raise ValueError(f"bag {str(path)!r} has no topic {topic!r}; its image topics: {listing}")
         if topics[topic] not in IMAGE_TYPES:
@@ -259,12 +261,12 @@ def open_footage(
     camera ``camera``."""
     if camera is not None:
         if source is not None:
-            raise ValueError("give SOURCE or --camera, not both")
+            raise SettingError("give SOURCE or `camera`, not both")
         return Camera(camera)
     if source is None:
-        raise ValueError("give a SOURCE (video, image folder, bag or store) or --camera N")
+        raise SettingError("give a SOURCE (video, image folder, bag or store) or `camera` N")
     if not fps > 0 or fps == float("inf"):
-        raise ValueError(f"--fps must be a finite number > 0, got {fps}")
+        raise SettingError(f"`fps` must be a finite number > 0, got {fps}")
     path = Path(source)
     if not path.exists():
         raise FileNotFoundError(f"source {str(path)!r} does not exist")

@@ -8,6 +8,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from ..settings import SettingError
+
 
 def parse_crop(text: str) -> tuple[int, int, int, int]:
     """``x,y,w,h`` in pixels (x, y the top left corner) as a tuple of ints."""
@@ -16,7 +18,7 @@ def parse_crop(text: str) -> tuple[int, int, int, int]:
     except ValueError:
         values = ()
     if len(values) != 4:
-        raise ValueError(f"--crop {text!r} must be x,y,w,h: four integers in pixels")
+        raise SettingError(f"`crop` {text!r} must be x,y,w,h: four integers in pixels")
     return values  # type: ignore[return-value]
 
 

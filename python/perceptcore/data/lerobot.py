@@ -38,10 +38,10 @@ from pathlib import Path
 import numpy as np
 
 from .._io import progress_bar
-from ..settings import STORE_SIDES, ImageSize, as_image_size, image_size, names, setting
+from ..settings import ImageSize, SettingError, names, setting
 from .framing import camera_size, fit_resize
-from .pairing import check_time_offset, pair_with_joints
-from .splits import DEFAULT_SPLITS, assign_splits, parse_splits
+from .pairing import ImportSettings, pair_with_joints
+from .splits import assign_splits, parse_splits
 from .store import StoreWriter
 
 VERSIONS = ("v2.0", "v2.1", "v3.0")
@@ -63,16 +63,16 @@ def parse_episodes(text: str) -> list[int]:
             else:
                 chosen.add(int(part))
         except ValueError:
-            raise ValueError(
-                f"--episodes {text!r}: {part!r} is not an episode index or a range A:B with A < B"
+            raise SettingError(
+                f"`episodes` {text!r}: {part!r} is not an episode index or a range A:B with A < B"
             ) from None
     if not chosen or min(chosen) < 0:
-        raise ValueError(f"--episodes {text!r} selects no episode (indices are >= 0)")
+        raise SettingError(f"`episodes` {text!r} selects no episode (indices are >= 0)")
     return sorted(chosen)
 
 
 @dataclass(frozen=True)
-class LeRobotSettings:
+class LeRobotSettings(ImportSettings):
     """What ``perceptcore data import-lerobot`` reads (see the module docstring)."""
 
     camera: str = setting(help="the camera's feature key, e.g. observation.images.top")
@@ -80,28 +80,13 @@ class LeRobotSettings:
     state_key: str = setting("observation.state", "the feature holding the joint state")
     unit: str = setting("rad", "what the state's values are: rad or deg (the store holds radians)", choices=UNITS)
     episodes: str | None = setting(None, "episodes to import, e.g. 0:50 or 3,7,9 (default: all)", metavar="SPEC")
-    size: ImageSize | None = setting(
-        None,
-        "image size: a side (a square) or width x height, e.g. 80x60; frames are cut to its aspect ratio "
-        "(default: 64 wide at the camera's aspect ratio, 64x48 for 640x480)",
-        parse=image_size,
-        metavar="SIZE",
-    )
-    time_offset: float = setting(
-        0.0, "seconds by which the frames lag the states (perceptcore align estimates it)", metavar="SECONDS"
-    )
-    splits: str = setting(DEFAULT_SPLITS, "split sizes, name=size,...")
-    seed: int = setting(0, "seed of the splits")
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         if self.unit not in UNITS:
-            raise ValueError(f"--unit must be rad or deg, got {self.unit!r}")
-        if self.size is not None:
-            object.__setattr__(self, "size", as_image_size(self.size, "--size", STORE_SIDES))
-        check_time_offset(self.time_offset)
+            raise SettingError(f"`unit` must be rad or deg, got {self.unit!r}")
         if self.episodes is not None:
             parse_episodes(self.episodes)
-        parse_splits(self.splits)
 
 
 @dataclass
@@ -330,6 +315,31 @@ def _missing(episode: Episode, row: int):
     )
 
 
+def _episode(
+    dataset: LeRobotDataset, index: int, settings: LeRobotSettings, columns: list[int], width: int, size: ImageSize
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """One episode's (frames, states of the chosen joints in radians, times, the largest
+    value as recorded), the states interpolated at each frame's time less the time offset where
+    there is one."""
+    episode = dataset.episode(index, settings.camera, settings.state_key)
+    if episode.states.shape[1] != width:
+        raise ValueError(f"episode {index}: {settings.state_key!r} has {episode.states.shape[1]} values, not {width}")
+    states = episode.states[:, columns]
+    if not np.isfinite(states).all():
+        raise ValueError(f"episode {index}: {settings.state_key!r} holds NaN or infinite values")
+    largest = float(np.abs(states).max())
+    if settings.unit == "deg":
+        states = np.radians(states)
+    images, times = episode_frames(episode, dataset.fps, size), episode.timestamps
+    if settings.time_offset:
+        times = times - settings.time_offset
+        pairing = pair_with_joints(times, episode.timestamps, states, 1.5 / dataset.fps)
+        if not pairing.keep.any():
+            raise SettingError(f"episode {index}: `time_offset` {settings.time_offset:g} s leaves no frame")
+        images, times, states = images[pairing.keep], times[pairing.keep], pairing.states
+    return images, states, times, largest
+
+
 def import_lerobot(
     root: str | os.PathLike,
     out: str | os.PathLike,
@@ -354,12 +364,14 @@ def import_lerobot(
     episodes = dataset.episode_indices if settings.episodes is None else parse_episodes(settings.episodes)
     unknown = sorted(set(episodes) - set(dataset.episode_indices))
     if unknown:
-        raise ValueError(
-            f"--episodes: the dataset has no episode {unknown[0]}; it has {_ranges(dataset.episode_indices)}"
+        raise SettingError(
+            f"`episodes`: the dataset has no episode {unknown[0]}; it has {_ranges(dataset.episode_indices)}"
         )
     if not episodes:
         raise ValueError(f"{str(root)!r} lists no episodes")
-    size = settings.size or camera_size(*video_size(dataset.episode(episodes[0], settings.camera, settings.state_key)))
+    size = settings.image_size or camera_size(
+        *video_size(dataset.episode(episodes[0], settings.camera, settings.state_key))
+    )
     source = {
         "importer": "perceptcore data import-lerobot",
         "perceptcore": version("perceptcore"),
@@ -383,24 +395,8 @@ def import_lerobot(
         progress_bar(episodes, unit="episode", desc="import", enabled=progress) as bar,
     ):
         for index in bar:
-            episode = dataset.episode(index, settings.camera, settings.state_key)
-            if episode.states.shape[1] != len(available):
-                raise ValueError(
-                    f"episode {index}: {settings.state_key!r} has {episode.states.shape[1]} values, not {len(available)}"
-                )
-            states = episode.states[:, columns]
-            if not np.isfinite(states).all():
-                raise ValueError(f"episode {index}: {settings.state_key!r} holds NaN or infinite values")
-            largest = max(largest, float(np.abs(states).max()))
-            if settings.unit == "deg":
-                states = np.radians(states)
-            images, times = episode_frames(episode, dataset.fps, size), episode.timestamps
-            if settings.time_offset:
-                times = times - settings.time_offset
-                pairing = pair_with_joints(times, episode.timestamps, states, 1.5 / dataset.fps)
-                if not pairing.keep.any():
-                    raise ValueError(f"episode {index}: --time-offset {settings.time_offset:g} s leaves no frame")
-                images, times, states = images[pairing.keep], times[pairing.keep], pairing.states
+            images, states, times, recorded = _episode(dataset, index, settings, columns, len(available), size)
+            largest = max(largest, recorded)
             writer.append(
                 images=images,
                 states=states.astype(np.float32),

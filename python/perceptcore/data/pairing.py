@@ -7,7 +7,7 @@ before the first or after the last sample) is dropped. A new trajectory starts a
 image of a recording, after any dropped image, and wherever consecutive kept images have a
 joint-sample gap of more than ``max_gap`` between them.
 
-Every importer takes a time offset d (``--time-offset``, seconds; ``perceptcore align``
+Every importer takes a time offset d (``time_offset``, seconds; ``perceptcore align``
 estimates it): a frame stamped t shows the robot as it was at t - d on the joint log's clock (a
 camera's latency, for d > 0), so it is paired with the joints at t - d, and the store's ``time``
 is t - d.
@@ -21,15 +21,59 @@ from pathlib import Path
 
 import numpy as np
 
-from .splits import assign_splits, parse_splits
+from ..settings import STORE_SIDES, ImageSize, SettingError, as_image_size, image_size, names, seed_setting, setting
+from .splits import DEFAULT_SPLITS, assign_splits, parse_splits
 from .store import StoreWriter
 
 MAX_TIME_OFFSET = 10.0  # seconds; more is a wrong clock rather than a latency
 
 
-def check_time_offset(offset: float) -> None:
-    if not (math.isfinite(offset) and abs(offset) <= MAX_TIME_OFFSET):
-        raise ValueError(f"--time-offset must be a finite number of seconds within +-{MAX_TIME_OFFSET:g}, got {offset}")
+@dataclass(frozen=True, kw_only=True)
+class ImportSettings:
+    """What every importer takes: the stored image size, the frames' time offset and the splits."""
+
+    image_size: ImageSize | None = setting(
+        None,
+        "a side (a square) or width x height, e.g. 80x60; frames are cut to its aspect ratio "
+        "(default: 64 wide at the camera's aspect ratio, 64x48 for 640x480)",
+        flag="--size",
+        parse=image_size,
+        metavar="SIZE",
+    )
+    time_offset: float = setting(
+        0.0, "seconds by which the frames lag the joint log (perceptcore align estimates it)", metavar="SECONDS"
+    )
+    splits: str = setting(DEFAULT_SPLITS, "split sizes, name=size,...")
+    seed: int = seed_setting("the splits")
+
+    def __post_init__(self) -> None:
+        if self.image_size is not None:
+            try:
+                object.__setattr__(self, "image_size", as_image_size(self.image_size, "`image_size`", STORE_SIDES))
+            except ValueError as err:
+                raise SettingError(str(err)) from None
+        if not (math.isfinite(self.time_offset) and abs(self.time_offset) <= MAX_TIME_OFFSET):
+            raise SettingError(
+                f"`time_offset` must be a finite number of seconds within +-{MAX_TIME_OFFSET:g}, got {self.time_offset}"
+            )
+        parse_splits(self.splits)
+
+
+@dataclass(frozen=True, kw_only=True)
+class LogImportSettings(ImportSettings):
+    """What the importers of frames and a separate joint log take: the joints, how far apart a
+    frame and its joint samples may be, and the robot's name."""
+
+    joints: list[str] = setting(help="joint names, comma separated", parse=names)
+    max_gap: float = setting(0.1, "seconds between a frame and the joint samples it is paired with")
+    robot: str = setting("unknown", "robot name stored in the file")
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not self.joints:
+            raise SettingError("`joints` names no joint")
+        if not self.max_gap > 0:
+            raise SettingError(f"`max_gap` must be > 0, got {self.max_gap}")
 
 
 @dataclass
@@ -102,7 +146,7 @@ def store_recordings(
     trajectory, next_id = [], 0
     for rec in recordings:
         if not rec.pairing.keep.any():
-            raise ValueError(f"{rec.name}: no image has joint samples within --max-gap of its time stamp")
+            raise SettingError(f"{rec.name}: no image has joint samples within `max_gap` of its time stamp")
         ids = np.cumsum(rec.pairing.new_trajectory) - 1 + next_id
         trajectory.append(ids)
         next_id = int(ids[-1]) + 1

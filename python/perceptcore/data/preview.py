@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from .._io import write_png
+from ..settings import check_at_least, setting
 from .store import PerceptDataset
 
 # Mask colours (RGB) blended over the image: robot red, occluder blue.
@@ -37,18 +40,39 @@ def contact_sheet(dataset: PerceptDataset, count: int = 16, columns: int = 4) ->
     return np.concatenate(rows, axis=0)
 
 
+@dataclass(frozen=True)
+class PreviewSettings:
+    """Which frames ``perceptcore data preview`` shows."""
+
+    split: str | None = setting(None, "a split's frames (default: all)")
+    count: int = setting(16, "frames shown, evenly spread")
+
+    def __post_init__(self) -> None:
+        check_at_least(self, 1, "count")
+
+
 def preview(
     path: str | os.PathLike,
     out: str | os.PathLike,
+    settings: PreviewSettings | None = None,
     *,
-    split: str | None = None,
-    count: int = 16,
     scale: int | None = None,
+    **fields,
 ) -> Path:
-    """Writes :func:`contact_sheet` of the store at ``path`` as a PNG; small frames are enlarged
-    (nearest neighbour) to about 128 pixels unless ``scale`` is given."""
-    dataset = PerceptDataset(path, split)
-    sheet = contact_sheet(dataset, count)
+    """Writes :func:`contact_sheet` of the store at ``path`` as a PNG.
+
+    Args:
+        path: a store.
+        out: the PNG to write.
+        settings: the split and the number of frames; ``fields`` (``count=4``) set or override them.
+        scale: the enlargement (nearest neighbour); default: small frames to about 128 pixels.
+
+    Returns:
+        ``out``.
+    """
+    s = dataclasses.replace(settings, **fields) if settings else PreviewSettings(**fields)
+    dataset = PerceptDataset(path, s.split)
+    sheet = contact_sheet(dataset, s.count)
     factor = scale or max(1, 128 // max(dataset.image_size))
     sheet = cv2.resize(sheet, None, fx=factor, fy=factor, interpolation=cv2.INTER_NEAREST)
     return write_png(out, sheet)

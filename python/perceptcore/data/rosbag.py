@@ -10,7 +10,9 @@ stamps as :mod:`perceptcore.data.pairing` describes, centre-cropped and resized.
 
 from __future__ import annotations
 
+import dataclasses
 import os
+from dataclasses import dataclass
 from importlib.metadata import version
 from pathlib import Path
 
@@ -18,10 +20,9 @@ import cv2
 import numpy as np
 
 from .._io import progress_bar
-from ..settings import STORE_SIDES, ImageSize, as_image_size
+from ..settings import ImageSize, setting
 from .framing import camera_size, fit_resize
-from .pairing import Recording, check_time_offset, pair_with_joints, store_recordings
-from .splits import DEFAULT_SPLITS
+from .pairing import LogImportSettings, Recording, pair_with_joints, store_recordings
 
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
 JOINT_TYPE = "sensor_msgs/msg/JointState"
@@ -61,17 +62,11 @@ def decode_image(msg, msgtype: str, where: str) -> np.ndarray:
 
 
 def read_bag(
-    bag: str | os.PathLike,
-    image_topic: str,
-    joint_topic: str,
-    joints: list[str],
-    size: ImageSize | None,
-    max_gap: float,
-    progress: bool = True,
-    time_offset: float = 0.0,
+    bag: str | os.PathLike, settings: RosbagSettings, size: ImageSize | None, progress: bool = True
 ) -> Recording:
     """Reads one bag's images (resized to ``size``; None: :func:`~perceptcore.data.framing.camera_size`
-    of its first image) and joint samples and pairs them."""
+    of its first image) and joint samples and pairs them as ``settings`` say."""
+    image_topic, joint_topic, joints = settings.image_topic, settings.joint_topic, settings.joints
     from rosbags.highlevel import AnyReader
     from rosbags.typesys import Stores, get_typestore
 
@@ -137,54 +132,60 @@ def read_bag(
     if not joint_times:
         raise BagError(f"no message on {joint_topic!r} in bag {name!r} has all of {', '.join(joints)}")
     order = np.argsort(image_times, kind="stable")
-    times = np.asarray(image_times)[order] - time_offset
+    times = np.asarray(image_times)[order] - settings.time_offset
     stacked = np.stack(images)[order]
-    return Recording(
-        name, stacked, times, pair_with_joints(times, np.asarray(joint_times), np.stack(positions), max_gap)
-    )
+    pairing = pair_with_joints(times, np.asarray(joint_times), np.stack(positions), settings.max_gap)
+    return Recording(name, stacked, times, pairing)
+
+
+@dataclass(frozen=True)
+class RosbagSettings(LogImportSettings):
+    """What ``perceptcore data import-rosbag`` reads: an image topic and a joint-state topic."""
+
+    image_topic: str = setting(help="the sensor_msgs/Image or CompressedImage topic")
+    joint_topic: str = setting(help="the sensor_msgs/JointState topic")
 
 
 def import_rosbags(
     bags: list[str],
     out: str | os.PathLike,
+    settings: RosbagSettings | None = None,
     *,
-    image_topic: str,
-    joint_topic: str,
-    joints: list[str],
-    size: int | ImageSize | None = None,
-    max_gap: float = 0.1,
-    time_offset: float = 0.0,
-    splits: str = DEFAULT_SPLITS,
-    seed: int = 0,
-    robot: str = "unknown",
     progress: bool = True,
+    **fields,
 ) -> Path:
-    """Imports one or more bags into the store at ``out``; each bag is at least one trajectory."""
+    """Imports one or more bags into the store at ``out``; each bag is at least one trajectory.
+
+    Args:
+        bags: ROS 1 ``.bag`` files or ROS 2 bag folders.
+        out: the store to write (``.h5``).
+        settings: what to read; ``fields`` (``image_topic=``, ``joint_topic=``, ``joints=`` at
+            least) set or override its fields.
+        progress: show a progress bar per bag.
+
+    Returns:
+        The store's path.
+    """
+    s = dataclasses.replace(settings, **fields) if settings else RosbagSettings(**fields)
     if not bags:
         raise ValueError("give at least one bag")
-    if not joints:
-        raise ValueError("--joints names no joint")
-    size = None if size is None else as_image_size(size, "--size", STORE_SIDES)
-    if not max_gap > 0:
-        raise ValueError(f"--max-gap must be > 0, got {max_gap}")
-    check_time_offset(time_offset)
-    recordings = []
-    for bag in bags:  # the first bag's images set the size of the others' where --size does not
-        recordings.append(read_bag(bag, image_topic, joint_topic, joints, size, max_gap, progress, time_offset))
+    size, recordings = s.image_size, []
+    for bag in bags:  # the first bag's images set the size of the others' where image_size does not
+        recordings.append(read_bag(bag, s, size, progress))
         size = recordings[-1].images.shape[1:3]
     source = {
         "importer": "perceptcore data import-rosbag",
         "perceptcore": version("perceptcore"),
         "bags": [str(b) for b in bags],
-        "image_topic": image_topic,
-        "joint_topic": joint_topic,
-        "joints": joints,
+        "image_topic": s.image_topic,
+        "joint_topic": s.joint_topic,
+        "joints": s.joints,
         "size": list(size),
-        "max_gap": max_gap,
-        "time_offset": time_offset,
-        "splits": splits,
-        "seed": seed,
+        "max_gap": s.max_gap,
+        "time_offset": s.time_offset,
+        "splits": s.splits,
+        "seed": s.seed,
     }
     return store_recordings(
-        out, recordings, joint_names=joints, size=size, robot=robot, source=source, splits=splits, seed=seed
+        out, recordings, joint_names=s.joints, size=size, robot=s.robot, source=source, splits=s.splits, seed=s.seed
     )

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..settings import SettingError
 from .camera import DEFAULT_FOV, View, check_fov, frame_robot
 
 KUKA = "kuka_iiwa/model.urdf"
@@ -79,7 +80,7 @@ def make_scene(
     ``view`` places the camera (else it frames the robot, at ``fov`` degrees) and
     ``joint_ranges`` (name -> (low, high)) replaces joints' URDF limits."""
     if name != "urdf" and (view is not None or fov is not None or joint_ranges):
-        raise ValueError(f"the camera and joint-range options are for --urdf robots; scene {name!r} has its own")
+        raise SettingError(f"the camera and joint-range options are for `urdf` robots; scene {name!r} has its own")
     if name == "arm4":
         arm = RobotSpec(KUKA, (0.0, 0.0, TABLE_TOP), _KUKA_JOINTS[:4], (-1.5, -1.0, -1.5, -1.8), (1.5, 1.0, 1.5, 1.8))
         return SceneSpec("arm4", (arm,), True, occluder, (1.8, 0.4, 1.5), (0.0, 0.0, 1.28))
@@ -99,15 +100,15 @@ def make_scene(
         )
     if name == "urdf":
         if not urdf or not joints:
-            raise ValueError("scene 'urdf' needs --urdf FILE and --joints a,b,c")
+            raise SettingError("scene 'urdf' needs `urdf` FILE and `joints` a,b,c")
         if not Path(urdf).is_file():
-            raise FileNotFoundError(f"--urdf {urdf!r} does not exist")
+            raise FileNotFoundError(f"URDF {urdf!r} does not exist")
         ranges = tuple((joint, float(lo), float(hi)) for joint, (lo, hi) in (joint_ranges or {}).items())
         for joint, lo, hi in ranges:
             if joint not in joints:
-                raise ValueError(f"--joint-range {joint}: not one of the driven --joints ({', '.join(joints)})")
+                raise SettingError(f"`joint_ranges` {joint}: not one of the driven `joints` ({', '.join(joints)})")
             if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
-                raise ValueError(f"--joint-range {joint}={lo:g}:{hi:g}: needs finite LO < HI")
+                raise SettingError(f"`joint_ranges` {joint}={lo:g}:{hi:g}: needs finite LO < HI")
         robot = RobotSpec(str(Path(urdf).resolve()), (0.0, 0.0, 0.0), tuple(joints), ranges=ranges)
         if view is None:
             fov = DEFAULT_FOV if fov is None else fov

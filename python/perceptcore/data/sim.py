@@ -25,7 +25,17 @@ from pathlib import Path
 import numpy as np
 
 from .._io import progress_bar
-from ..settings import joint_range, names, point, setting
+from ..settings import (
+    STORE_SIDES,
+    SettingError,
+    check_at_least,
+    check_within,
+    joint_range,
+    names,
+    point,
+    seed_setting,
+    setting,
+)
 from .camera import DEFAULT_FOV, RobotExtent, View, camera_view
 from .scenes import Renderer, SceneSpec, make_scene
 from .splits import DEFAULT_SPLITS, assign_splits, parse_splits
@@ -53,7 +63,7 @@ def _free_path(renderer: Renderer, make_path) -> np.ndarray:
         path = make_path()
         if not any(renderer.in_collision(state) for state in path):
             return path
-    raise ValueError(f"found no collision-free trajectory in {MAX_TRIES} tries; lower --frames or check the ranges")
+    raise SettingError(f"found no collision-free trajectory in {MAX_TRIES} tries; lower `frames` or check the ranges")
 
 
 def linear_path(renderer: Renderer, rng: np.random.Generator, frames: int, fps: float, max_speed: float) -> np.ndarray:
@@ -279,8 +289,8 @@ class GenerateSettings:
     frames: int = setting(450, "frames per trajectory")
     fps: float = setting(30.0, "frame rate of linear and smooth trajectories")
     max_speed: float = setting(10.0, "joint speed bound in deg/s")
-    size: int = setting(64, "image side in pixels (the paper's: 256)")
-    seed: int = setting(0, "seed of the states and the splits")
+    image_size: int = setting(64, "image side in pixels (the paper's: 256)", flag="--size")
+    seed: int = seed_setting("the states and the splits")
     workers: int = setting(1, "rendering processes")
     depth: bool = setting(False, "also store depth in metres")
     supersample: int = setting(
@@ -298,20 +308,15 @@ class GenerateSettings:
         if self.urdf and self.scene != "urdf":
             self.scene = "urdf"
         if self.scene not in SCENES:
-            raise ValueError(f"unknown scene {self.scene!r}; choose one of {', '.join(SCENES)}")
+            raise SettingError(f"unknown `scene` {self.scene!r}; choose one of {', '.join(SCENES)}")
         if self.mode not in MODES:
-            raise ValueError(f"unknown mode {self.mode!r}; choose one of {', '.join(MODES)}")
-        for name in ("n", "trajectories", "frames", "workers"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"--{name} must be >= 1, got {getattr(self, name)}")
-        if not 8 <= self.size <= 1024:
-            raise ValueError(f"--size must be in [8, 1024], got {self.size}")
-        if not 1 <= self.supersample <= 8:
-            raise ValueError(f"--supersample must be in [1, 8], got {self.supersample}")
-        if not 0 <= self.distractors <= MAX_DISTRACTORS:
-            raise ValueError(f"--distractors must be in [0, {MAX_DISTRACTORS}], got {self.distractors}")
+            raise SettingError(f"unknown `mode` {self.mode!r}; choose one of {', '.join(MODES)}")
+        check_at_least(self, 1, "n", "trajectories", "frames", "workers")
+        check_within(self, "image_size", *STORE_SIDES)
+        check_within(self, "supersample", 1, 8)
+        check_within(self, "distractors", 0, MAX_DISTRACTORS)
         if not (self.max_speed > 0 and self.fps > 0):
-            raise ValueError(f"--max-speed and --fps must be > 0, got {self.max_speed} and {self.fps}")
+            raise SettingError(f"`max_speed` and `fps` must be > 0, got {self.max_speed} and {self.fps}")
         parse_splits(self.splits)
 
 
@@ -341,7 +346,7 @@ def generate(
         s.scene, occluder=s.occluder, urdf=s.urdf, joints=s.joints, view=view, fov=s.fov, joint_ranges=s.joint_ranges
     )
     spec = dataclasses.replace(spec, distractors=s.distractors, distractor_seed=s.seed)
-    renderer = Renderer(spec, s.size, s.supersample)
+    renderer = Renderer(spec, s.image_size, s.supersample)
     placed = renderer.view_spec
     spec = dataclasses.replace(spec, eye=placed.eye, target=placed.target, fov=placed.fov)  # workers skip the placing
     try:
@@ -356,32 +361,6 @@ def generate(
             fps=s.fps,
             max_speed=math.radians(s.max_speed),
         )
-        source = {
-            "generator": "perceptcore data generate",
-            "perceptcore": version("perceptcore"),
-            "pybullet": version("pybullet"),
-            "scene": s.scene,
-            "mode": s.mode,
-            "occluder": s.occluder,
-            "size": s.size,
-            "seed": s.seed,
-            "splits": s.splits,
-            "depth": s.depth,
-            "urdf": s.urdf,
-            "joints": s.joints,
-            "supersample": s.supersample,
-            "distractors": s.distractors,
-            "camera": {**placed.to_dict(), "placed": "scene" if s.scene != "urdf" else "given" if view else "framed"},
-            "joint_ranges": {
-                name: [float(lo), float(hi)] for name, lo, hi in zip(renderer.joint_names, renderer.low, renderer.high)
-            },
-            "unlimited_joints": renderer.unlimited,
-            **(
-                {"n": s.n}
-                if s.mode == "uniform"
-                else {"trajectories": s.trajectories, "frames": s.frames, "fps": s.fps, "max_speed_deg": s.max_speed}
-            ),
-        }
         robot = Path(spec.robots[0].urdf).stem if s.scene == "urdf" else "kuka_iiwa"
         if len(spec.robots) > 1:
             robot = f"{len(spec.robots)}x {robot}"
@@ -390,43 +369,22 @@ def generate(
             (states[i : i + CHUNK], None if paths is None else paths[i : i + CHUNK])
             for i in range(0, len(states), CHUNK)
         ]
-        pool = RenderPool(s.workers, spec, s.size, s.supersample) if s.workers > 1 else None
+        store = {
+            "joint_names": renderer.joint_names,
+            "image_size": s.image_size,
+            "robot": robot,
+            "source": _source(s, renderer, placed, view),
+            "fps": 0.0 if s.mode == "uniform" else s.fps,
+            "masks": True,
+            "depth": s.depth,
+            "camera_intrinsics": renderer.intrinsics(),
+            "camera_extrinsics": renderer.extrinsics(),
+        }
+        pool = RenderPool(s.workers, spec, s.image_size, s.supersample) if s.workers > 1 else None
         try:
             results = pool.imap(chunks) if pool else (_render_all(renderer, c) for c in chunks)
-            with (
-                StoreWriter(
-                    out,
-                    joint_names=renderer.joint_names,
-                    image_size=s.size,
-                    robot=robot,
-                    source=source,
-                    fps=0.0 if s.mode == "uniform" else s.fps,
-                    masks=True,
-                    depth=s.depth,
-                    camera_intrinsics=renderer.intrinsics(),
-                    camera_extrinsics=renderer.extrinsics(),
-                ) as writer,
-                progress_bar(
-                    total=len(states), unit="frame", desc=f"render {s.scene} {s.mode}", enabled=progress
-                ) as bar,
-            ):
-                start = 0
-                extent = RobotExtent()
-                for (chunk, _), (rgb, masks, dep) in zip(chunks, results):
-                    extent.add(masks)
-                    stop = start + len(chunk)
-                    batch = {
-                        "images": rgb,
-                        "states": chunk.astype(np.float32),
-                        "trajectory": trajectory[start:stop],
-                        "time": time[start:stop],
-                        "masks": masks,
-                    }
-                    if s.depth:
-                        batch["depth"] = dep
-                    writer.append(**batch)
-                    bar.update(len(chunk))
-                    start = stop
+            with StoreWriter(out, **store) as writer:
+                extent = _write_chunks(writer, chunks, results, trajectory, time, s, progress)
                 path = writer.close(assign_splits(trajectory, split_sizes, s.seed))
             _warn_if_small(extent.summary())
             return path
@@ -435,3 +393,57 @@ def generate(
                 pool.close()
     finally:
         renderer.close()
+
+
+def _source(s: GenerateSettings, renderer: Renderer, placed: View, view: View | None) -> dict:
+    """The store's ``source``: how it was rendered, the camera and the joints' sampled ranges."""
+    return {
+        "generator": "perceptcore data generate",
+        "perceptcore": version("perceptcore"),
+        "pybullet": version("pybullet"),
+        "scene": s.scene,
+        "mode": s.mode,
+        "occluder": s.occluder,
+        "size": s.image_size,
+        "seed": s.seed,
+        "splits": s.splits,
+        "depth": s.depth,
+        "urdf": s.urdf,
+        "joints": s.joints,
+        "supersample": s.supersample,
+        "distractors": s.distractors,
+        "camera": {**placed.to_dict(), "placed": "scene" if s.scene != "urdf" else "given" if view else "framed"},
+        "joint_ranges": {
+            name: [float(lo), float(hi)] for name, lo, hi in zip(renderer.joint_names, renderer.low, renderer.high)
+        },
+        "unlimited_joints": renderer.unlimited,
+        **(
+            {"n": s.n}
+            if s.mode == "uniform"
+            else {"trajectories": s.trajectories, "frames": s.frames, "fps": s.fps, "max_speed_deg": s.max_speed}
+        ),
+    }
+
+
+def _write_chunks(writer: StoreWriter, chunks, results, trajectory, time, s: GenerateSettings, progress) -> RobotExtent:
+    """Appends each rendered chunk to the store; returns how much of the frames the robot covers."""
+    extent = RobotExtent()
+    total = sum(len(chunk) for chunk, _ in chunks)
+    with progress_bar(total=total, unit="frame", desc=f"render {s.scene} {s.mode}", enabled=progress) as bar:
+        start = 0
+        for (chunk, _), (rgb, masks, dep) in zip(chunks, results):
+            extent.add(masks)
+            stop = start + len(chunk)
+            batch = {
+                "images": rgb,
+                "states": chunk.astype(np.float32),
+                "trajectory": trajectory[start:stop],
+                "time": time[start:stop],
+                "masks": masks,
+            }
+            if s.depth:
+                batch["depth"] = dep
+            writer.append(**batch)
+            bar.update(len(chunk))
+            start = stop
+    return extent

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..settings import SettingError
+
 SPLIT_NAMES = ("reference", "train", "val", "test")
 DEFAULT_SPLITS = "reference=0.3,train=0.5,val=0.1,test=0.1"
 
@@ -20,21 +22,21 @@ def parse_splits(spec: str) -> dict[str, float | int]:
         name, sep, value = item.partition("=")
         name = name.strip()
         if not sep or name not in SPLIT_NAMES:
-            raise ValueError(f"--splits: {item!r} is not name=size with a name in {', '.join(SPLIT_NAMES)}")
+            raise SettingError(f"`splits`: {item!r} is not name=size with a name in {', '.join(SPLIT_NAMES)}")
         if name in sizes:
-            raise ValueError(f"--splits: {name!r} is given twice")
+            raise SettingError(f"`splits`: {name!r} is given twice")
         try:
             size: float | int = float(value) if "." in value else int(value)
         except ValueError:
-            raise ValueError(f"--splits: size {value!r} of {name!r} is not a number") from None
+            raise SettingError(f"`splits`: size {value!r} of {name!r} is not a number") from None
         if not (size >= 0 and np.isfinite(size)) or (isinstance(size, float) and size > 1):
-            raise ValueError(f"--splits: size {value!r} of {name!r} must be a count >= 0 or a fraction in [0, 1]")
+            raise SettingError(f"`splits`: size {value!r} of {name!r} must be a count >= 0 or a fraction in [0, 1]")
         sizes[name] = size
     if not sizes:
-        raise ValueError(f"--splits: {spec!r} names no split")
+        raise SettingError(f"`splits`: {spec!r} names no split")
     fractions = sum(v for v in sizes.values() if isinstance(v, float))
     if fractions > 1 + 1e-9:
-        raise ValueError(f"--splits: the fractions in {spec!r} add up to {fractions:g} > 1")
+        raise SettingError(f"`splits`: the fractions in {spec!r} add up to {fractions:g} > 1")
     return sizes
 
 
@@ -50,7 +52,7 @@ def assign_splits(trajectory: np.ndarray, sizes: dict[str, float | int], seed: i
     counts = {name: size for name, size in sizes.items() if isinstance(size, int)}
     rest = len(ids) - sum(counts.values())
     if rest < 0:
-        raise ValueError(f"--splits asks for {sum(counts.values())} trajectories but the data has {len(ids)}")
+        raise SettingError(f"`splits` asks for {sum(counts.values())} trajectories but the data has {len(ids)}")
     exact = {name: size * rest for name, size in sizes.items() if isinstance(size, float)}
     rounded = {name: int(np.floor(v)) for name, v in exact.items()}
     left = min(int(np.floor(sum(exact.values()) + 0.5)), rest) - sum(rounded.values())

@@ -40,7 +40,35 @@ REQUIRED = ("images", "states", "trajectory", "time")
 
 class StoreWriter:
     """Writes a store frame batch by frame batch into a temporary file that is renamed into place
-    by :meth:`close`; leaving the ``with`` block without ``close()`` (an exception) removes it."""
+    by :meth:`close`; leaving the ``with`` block without ``close()`` (an exception) removes it.
+
+    Args:
+        path: the store to write (``.h5``).
+        joint_names: the joints, in the order of the states' columns.
+        image_size: (height, width) of every image, or one side of a square.
+        robot: the robot's name.
+        source: how the data was made (JSON), kept in the file.
+        fps: the frame rate (0: frames are not a video).
+        masks, depth: whether the store holds per-pixel masks and depth.
+        camera_intrinsics, camera_extrinsics: the camera's 3x3 and 4x4 matrices, where known.
+
+    Example:
+        >>> import os, tempfile
+        >>> import numpy as np
+        >>> from perceptcore import data
+        >>> path = os.path.join(tempfile.mkdtemp(), "tiny.h5")
+        >>> with data.StoreWriter(path, joint_names=["a"], image_size=(8, 8), robot="toy", source={}) as writer:
+        ...     writer.append(
+        ...         images=np.zeros((4, 8, 8, 3), np.uint8),
+        ...         states=np.linspace(0, 1, 4, dtype=np.float32)[:, None],
+        ...         trajectory=np.zeros(4, np.int64),
+        ...         time=np.arange(4) / 30,
+        ...     )
+        ...     path = writer.close({"train": np.arange(3), "test": np.array([3])})
+        >>> test = data.open(path, split="test")
+        >>> len(test), test[0]["state"].tolist()
+        (1, [1.0])
+    """
 
     def __init__(
         self,

@@ -7,8 +7,10 @@ frames are paired with the joints as :mod:`perceptcore.data.pairing` describes.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
+from dataclasses import dataclass
 from importlib.metadata import version
 from pathlib import Path
 
@@ -16,11 +18,10 @@ import cv2
 import numpy as np
 
 from .._io import progress_bar
-from ..settings import STORE_SIDES, ImageSize, as_image_size
+from ..settings import ImageSize, SettingError, setting
 from .csvfile import read_columns
 from .framing import camera_size, fit_resize
-from .pairing import Recording, check_time_offset, pair_with_joints, store_recordings
-from .splits import DEFAULT_SPLITS
+from .pairing import LogImportSettings, Recording, pair_with_joints, store_recordings
 
 
 def read_joint_csv(path: str | os.PathLike, time_column: str, joints: list[str]) -> tuple[np.ndarray, np.ndarray]:
@@ -47,7 +48,7 @@ def read_video(
         file_fps = capture.get(cv2.CAP_PROP_FPS)
         if fps is None:
             if not (file_fps > 0 and math.isfinite(file_fps)):
-                raise ValueError(f"video {name!r} does not say its frame rate; give --fps")
+                raise SettingError(f"video {name!r} does not say its frame rate; give `fps`")
             fps = float(file_fps)
         count = int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) or None
         frames = []
@@ -66,39 +67,58 @@ def read_video(
     return np.stack(frames), fps
 
 
+@dataclass(frozen=True)
+class VideoSettings(LogImportSettings):
+    """What ``perceptcore data import-video`` reads from the CSV and how the video's frames are timed."""
+
+    time_column: str = setting("time", "the CSV's column of times in seconds")
+    video_start: float = setting(0.0, "time of the first frame on the CSV's clock")
+    fps: float | None = setting(None, "frame rate, if the file does not say")
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.fps is not None and not self.fps > 0:
+            raise SettingError(f"`max_gap` and `fps` must be > 0; got {self.max_gap} and {self.fps}")
+
+
 def import_video(
     video: str | os.PathLike,
     csv_path: str | os.PathLike,
     out: str | os.PathLike,
+    settings: VideoSettings | None = None,
     *,
-    joints: list[str],
-    size: int | ImageSize | None = None,
-    time_column: str = "time",
-    video_start: float = 0.0,
-    time_offset: float = 0.0,
-    fps: float | None = None,
-    max_gap: float = 0.1,
-    splits: str = DEFAULT_SPLITS,
-    seed: int = 0,
-    robot: str = "unknown",
     progress: bool = True,
+    **fields,
 ) -> Path:
-    """Imports a video and its joint log into the store at ``out`` (see the module docstring)."""
-    if not joints:
-        raise ValueError("--joints names no joint")
-    size = None if size is None else as_image_size(size, "--size", STORE_SIDES)
-    if not max_gap > 0 or (fps is not None and not fps > 0):
-        raise ValueError(f"--max-gap and --fps must be > 0; got {max_gap} and {fps}")
-    check_time_offset(time_offset)
+    """Imports a video and its joint log into the store at ``out`` (see the module docstring).
+
+    Args:
+        video: any file OpenCV decodes.
+        csv_path: the joint log, a time column and one column per joint.
+        out: the store to write (``.h5``).
+        settings: what to read; ``fields`` (``joints=`` at least) set or override its fields.
+        progress: show a progress bar.
+
+    Returns:
+        The store's path.
+    """
+    s = dataclasses.replace(settings, **fields) if settings else VideoSettings(**fields)
+    joints, time_column, video_start, time_offset, max_gap = (
+        s.joints,
+        s.time_column,
+        s.video_start,
+        s.time_offset,
+        s.max_gap,
+    )
     joint_times, positions = read_joint_csv(csv_path, time_column, joints)
-    images, fps = read_video(video, size, fps, progress)
+    images, fps = read_video(video, s.image_size, s.fps, progress)
     size = images.shape[1:3]
     times = video_start + np.arange(len(images)) / fps - time_offset
     pairing = pair_with_joints(times, joint_times, positions, max_gap)
     if not pairing.keep.any():
-        raise ValueError(
+        raise SettingError(
             f"no frame of {str(video)!r} (times {times[0]:.3f} to {times[-1]:.3f} s) lies within "
-            f"--max-gap of the joint log's times ({joint_times[0]:.3f} to {joint_times[-1]:.3f} s)"
+            f"`max_gap` of the joint log's times ({joint_times[0]:.3f} to {joint_times[-1]:.3f} s)"
         )
     source = {
         "importer": "perceptcore data import-video",
@@ -112,16 +132,16 @@ def import_video(
         "time_offset": time_offset,
         "fps": fps,
         "max_gap": max_gap,
-        "splits": splits,
-        "seed": seed,
+        "splits": s.splits,
+        "seed": s.seed,
     }
     return store_recordings(
         out,
         [Recording(str(video), images, times, pairing)],
         joint_names=joints,
         size=size,
-        robot=robot,
+        robot=s.robot,
         source=source,
-        splits=splits,
-        seed=seed,
+        splits=s.splits,
+        seed=s.seed,
     )

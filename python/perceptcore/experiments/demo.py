@@ -15,6 +15,7 @@ refuses a folder with other files in it unless ``force``.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import time
@@ -34,39 +35,38 @@ from ..data import sim
 from ..data.scenes import Renderer, make_scene
 from ..modelfile import load
 from ..models.config import TrainOptions
+from ..settings import SettingError, check_at_least, check_positive, check_within, seed_setting, setting
 from ..training.forward import ForwardSettings, train_forward
 from ..training.inverse import evaluate_inverse, train_inverse
 
 
-@dataclass
-class DemoOptions:
-    frames: int = 6000  # rendered for training: 40% reference, 50% train, 5% val, 5% test
-    size: int = 64
-    supersample: int = 4  # colour samples per pixel side, as a camera's pixels average the scene
-    forward_minutes: float = 2.5
-    inverse_minutes: float = 2.5
-    track_frames: int = 150
-    max_speed_deg: float = 30.0  # of the planned path, degrees per second
-    fps: float = 30.0
-    seed: int = 0
-    workers: int = 2
-    progress: bool = True
+@dataclass(frozen=True)
+class DemoSettings:
+    """What ``perceptcore demo`` renders and trains: the frames (40% reference, 50% train, 5% val,
+    5% test), their size, each model's training budget and the unseen trajectory's length."""
 
-    def check(self) -> None:
-        """Every option in range, before the demo touches its folder."""
-        if not (isinstance(self.size, int) and self.size >= 16 and self.size & (self.size - 1) == 0):
-            raise ValueError(f"--size must be a power of two >= 16, got {self.size}")
+    frames: int = setting(6000, "frames rendered for training")
+    image_size: int = setting(64, "image side in pixels, a power of two", flag="--size")
+    minutes: float = setting(2.5, "training budget of each model")
+    track_frames: int = setting(150, "frames of the unseen trajectory")
+    seed: int = seed_setting("the states and the weights")
+    workers: int = setting(2, "rendering processes")
+    force: bool = setting(False, "write into a folder that holds other files (the demo's own files only)")
+    supersample: int = setting(4, "colour samples per pixel side, as a camera's pixels average the scene", cli=False)
+    max_speed_deg: float = setting(30.0, "the planned path's joint speed bound, degrees per second", cli=False)
+    fps: float = setting(30.0, "frame rate of the unseen video", cli=False)
+    progress: bool = setting(True, "progress bars", cli=False)
+
+    def __post_init__(self) -> None:
+        size = self.image_size
+        if not (isinstance(size, int) and size >= 16 and size & (size - 1) == 0):
+            raise SettingError(f"`image_size` must be a power of two >= 16, got {size}")
         if self.frames < 100:
-            raise ValueError(f"--frames must be >= 100 (the splits need frames of each kind), got {self.frames}")
-        if self.track_frames < 2:
-            raise ValueError(f"--track-frames must be >= 2, got {self.track_frames}")
-        for minutes in (self.forward_minutes, self.inverse_minutes):
-            if not (math.isfinite(minutes) and minutes > 0):
-                raise ValueError(f"--minutes must be a finite number > 0, got {minutes}")
-        if self.workers < 1 or not 1 <= self.supersample <= 8:
-            raise ValueError(
-                f"--workers must be >= 1 and supersample in [1, 8], got {self.workers}, {self.supersample}"
-            )
+            raise SettingError(f"`frames` must be >= 100 (the splits need frames of each kind), got {self.frames}")
+        check_at_least(self, 2, "track_frames")
+        check_at_least(self, 1, "workers")
+        check_positive(self, "minutes", "max_speed_deg", "fps")
+        check_within(self, "supersample", 1, 8)
 
 
 def plan_path(renderer: Renderer, start: np.ndarray, goal: np.ndarray, fps: float, max_speed: float) -> np.ndarray:
@@ -97,94 +97,126 @@ OUTPUTS = [
 ]
 
 
-def run_demo(output: str | os.PathLike, options: DemoOptions | None = None, force: bool = False) -> dict:
-    """Runs the demo into ``output``; returns what it measured and where it wrote it."""
-    opts = options or DemoOptions()
-    opts.check()
+def run_demo(output: str | os.PathLike, settings: DemoSettings | None = None, **fields) -> dict:
+    """The paper's Fig. 1 loop from nothing: renders an arm, trains a 1-NN-FLOW and an inverse
+    CNN, exports them, estimates a state from one image, plans and predicts a path, and tracks an
+    unseen video.
+
+    Args:
+        output: the demo's folder (its own files only, unless ``force``).
+        settings: what to render and train; ``fields`` (``minutes=1``) set or override them.
+
+    Returns:
+        What it measured (each stage's seconds, the models' errors, the loop and the tracking)
+        and where it wrote it; ``report.md`` in ``output`` says the same.
+    """
+    opts = dataclasses.replace(settings, **fields) if settings else DemoSettings(**fields)
     out = Path(output)
-    OwnedFolder(out, "demo", OUTPUTS, force).clear()
+    OwnedFolder(out, "demo", OUTPUTS, opts.force).clear()
     (out / "data").mkdir(exist_ok=True)
     (out / "runs").mkdir(exist_ok=True)
     seconds: dict[str, float] = {}
-
-    def stage(name: str, started: float) -> None:
+    state: dict = {}
+    for name, step in _STAGES:
+        started = time.monotonic()
+        state.update(step(out, opts, state))
         seconds[name] = time.monotonic() - started
-
-    t = time.monotonic()
-    data = sim.generate(
-        out / "data" / "demo_arm4.h5",
-        scene="arm4",
-        mode="uniform",
-        n=opts.frames,
-        size=opts.size,
-        seed=opts.seed,
-        workers=opts.workers,
-        progress=opts.progress,
-        supersample=opts.supersample,
-        splits="reference=0.4,train=0.5,val=0.05,test=0.05",
-    )
-    unseen = sim.generate(
-        out / "data" / "demo_unseen.h5",
-        scene="arm4",
-        mode="smooth",
-        trajectories=1,
-        frames=opts.track_frames,
-        size=4 * opts.size,
-        seed=opts.seed + 1,
-        workers=opts.workers,
-        progress=opts.progress,
-        splits="test=1.0",
-        max_speed=opts.max_speed_deg,
-        fps=opts.fps,
-    )
-    video, truth_csv = _unseen_video(out, unseen, opts.fps)
-    stage("render datasets", t)
-
-    t = time.monotonic()
-    train = TrainOptions(minutes=opts.forward_minutes, seed=opts.seed, device="cpu", progress=opts.progress)
-    forward_run = out / "runs" / "demo_1nnflow"
-    train_forward(forward_run, ForwardSettings("knnflow", 1, paint=False), data=data, options=train)
-    stage("train 1-NN-FLOW", t)
-    t = time.monotonic()
-    inverse_run = out / "runs" / "demo_inverse"
-    train = TrainOptions(
-        minutes=opts.inverse_minutes, batch_size=64, seed=opts.seed, device="cpu", progress=opts.progress
-    )
-    train_inverse(inverse_run, data=data, options=train)
-    stage("train inverse CNN", t)
-
-    t = time.monotonic()
-    forward_table = evaluate_forward([forward_run], data, out / "demo_eval", progress=opts.progress, device="cpu")
-    inverse_table = evaluate_inverse(inverse_run, data, out / "demo_eval_inverse", device="cpu")
-    stage("evaluate", t)
-
-    t = time.monotonic()
-    export_model(out / "demo_robot.pcm", forward_run=forward_run, inverse_run=inverse_run, progress=opts.progress)
-    stage("export the model file", t)
-
-    t = time.monotonic()
-    model = load(out / "demo_robot.pcm")
-    loop = _figure1_loop(out, model.forward, model.inverse, opts)
-    stage("Fig. 1 loop: estimate, plan, predict", t)
-
-    t = time.monotonic()
-    tracking = track(out / "demo_robot.pcm", video, out / "demo_track", truth=str(truth_csv), progress=opts.progress)
-    stage("track an unseen video (hybrid)", t)
-
     results = {
         "seconds": seconds,
-        "forward": forward_table["rows"][0],
-        "inverse_rmse_deg": inverse_table["rmse_deg"],
-        "joint_names": model.joint_names,
-        "image_size": opts.size,
-        "loop": loop,
-        "tracking": tracking,
+        "forward": state["forward_table"]["rows"][0],
+        "inverse_rmse_deg": state["inverse_table"]["rmse_deg"],
+        "joint_names": state["model"].joint_names,
+        "image_size": opts.image_size,
+        "loop": state["loop"],
+        "tracking": state["tracking"],
         "estimates": _estimate_rows(out / "demo_track" / "estimates.csv"),
         "output": str(out),
     }
     with atomic_output(out / "report.md") as tmp:
         tmp.write_text(report_markdown(results))
     return results
+
+
+def _render(out: Path, opts: DemoSettings, state: dict) -> dict:
+    common = {"scene": "arm4", "workers": opts.workers, "progress": opts.progress}
+    data = sim.generate(
+        out / "data" / "demo_arm4.h5",
+        mode="uniform",
+        n=opts.frames,
+        image_size=opts.image_size,
+        seed=opts.seed,
+        supersample=opts.supersample,
+        splits="reference=0.4,train=0.5,val=0.05,test=0.05",
+        **common,
+    )
+    unseen = sim.generate(
+        out / "data" / "demo_unseen.h5",
+        mode="smooth",
+        trajectories=1,
+        frames=opts.track_frames,
+        image_size=4 * opts.image_size,
+        seed=opts.seed + 1,
+        splits="test=1.0",
+        max_speed=opts.max_speed_deg,
+        fps=opts.fps,
+        **common,
+    )
+    video, truth_csv = _unseen_video(out, unseen, opts.fps)
+    return {"data": data, "video": video, "truth_csv": truth_csv}
+
+
+def _train_forward(out: Path, opts: DemoSettings, state: dict) -> dict:
+    train = TrainOptions(minutes=opts.minutes, seed=opts.seed, device="cpu", progress=opts.progress)
+    run = out / "runs" / "demo_1nnflow"
+    train_forward(run, ForwardSettings("knnflow", 1, paint=False), data=state["data"], options=train)
+    return {"forward_run": run}
+
+
+def _train_inverse(out: Path, opts: DemoSettings, state: dict) -> dict:
+    train = TrainOptions(minutes=opts.minutes, batch_size=64, seed=opts.seed, device="cpu", progress=opts.progress)
+    run = out / "runs" / "demo_inverse"
+    train_inverse(run, data=state["data"], options=train)
+    return {"inverse_run": run}
+
+
+def _evaluate(out: Path, opts: DemoSettings, state: dict) -> dict:
+    data = state["data"]
+    return {
+        "forward_table": evaluate_forward(
+            [state["forward_run"]], data, out / "demo_eval", progress=opts.progress, device="cpu"
+        ),
+        "inverse_table": evaluate_inverse(state["inverse_run"], data, out / "demo_eval_inverse", device="cpu"),
+    }
+
+
+def _export(out: Path, opts: DemoSettings, state: dict) -> dict:
+    path = out / "demo_robot.pcm"
+    export_model(path, forward_run=state["forward_run"], inverse_run=state["inverse_run"], progress=opts.progress)
+    return {"model": load(path)}
+
+
+def _loop(out: Path, opts: DemoSettings, state: dict) -> dict:
+    return {"loop": _figure1_loop(out, state["model"].forward, state["model"].inverse, opts)}
+
+
+def _track(out: Path, opts: DemoSettings, state: dict) -> dict:
+    truth = str(state["truth_csv"])
+    return {
+        "tracking": track(
+            out / "demo_robot.pcm", state["video"], out / "demo_track", truth=truth, progress=opts.progress
+        )
+    }
+
+
+_STAGES = [  # (what the report calls it, what it does); each adds to the state the later ones read
+    ("render datasets", _render),
+    ("train 1-NN-FLOW", _train_forward),
+    ("train inverse CNN", _train_inverse),
+    ("evaluate", _evaluate),
+    ("export the model file", _export),
+    ("Fig. 1 loop: estimate, plan, predict", _loop),
+    ("track an unseen video (hybrid)", _track),
+]
 
 
 def _unseen_video(out: Path, unseen: Path, fps: float) -> tuple[Path, Path]:
@@ -205,9 +237,9 @@ def _estimate_rows(path: Path, count: int = 5) -> list[list[float]]:
     return rows[np.unique(np.linspace(0, len(rows) - 1, count).round().astype(int))].tolist()
 
 
-def _figure1_loop(out: Path, forward, inverse, opts: DemoOptions) -> dict:
+def _figure1_loop(out: Path, forward, inverse, opts: DemoSettings) -> dict:
     """Estimate the state from one camera image, plan to a goal from there, predict the video."""
-    renderer = Renderer(make_scene("arm4"), opts.size, opts.supersample)
+    renderer = Renderer(make_scene("arm4"), opts.image_size, opts.supersample)
     try:
         rng = np.random.default_rng(opts.seed + 2)
         current = sim.free_state(renderer, rng)
@@ -232,7 +264,7 @@ def _figure1_loop(out: Path, forward, inverse, opts: DemoOptions) -> dict:
     write_gif(out / "demo_prediction.gif", frames, opts.fps)
     shown = np.unique(np.linspace(0, len(path) - 1, 8).round().astype(np.int64))
     strip = labelled_grid(
-        [("simulator", truth[shown]), ("1-NN-FLOW", to_uint8(predicted[shown]))], scale=max(1, 128 // opts.size)
+        [("simulator", truth[shown]), ("1-NN-FLOW", to_uint8(predicted[shown]))], scale=max(1, 128 // opts.image_size)
     )
     write_png(out / "demo_prediction_strip.png", strip)
     write_png(out / "demo_camera_image.png", image)

@@ -18,10 +18,12 @@ model's training split (``bounded``), where its images mean something.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import re
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -32,7 +34,7 @@ from ..commands.calibration import NOISE_FRAMES, inverse_covariance, pixel_noise
 from ..commands.figures import plot_tracking
 from ..data import open as open_dataset
 from ..models.checkpoint import load_model
-from ..settings import size_text
+from ..settings import OnDevice, SettingError, check_at_least, check_positive, numbers, setting, size_text
 from ..tracking import ForwardEKF, HybridTracker, InverseTracker
 from ..tracking.filters import MIN_GAMMA
 from ..training.loop import Split, resolve_device
@@ -58,54 +60,81 @@ def run_tracker(tracker, images: torch.Tensor, dof: int, desc: str, progress: bo
     return out, len(estimates) / max(seconds, 1e-9), diverged
 
 
+@dataclass(frozen=True)
+class TrackingSettings(OnDevice):
+    """What ``perceptcore eval tracking`` runs: the trajectories, the EKFs' prior offsets, the
+    filters' noise, transition and linearisations, the image blurs, and the device."""
+
+    trajectories: list[int] | None = setting(
+        None, "a trajectory to track (repeat for several; default: all)", flag="--trajectory", repeat=True, metavar="ID"
+    )
+    offsets: tuple[float, ...] = setting((10.0, 20.0), "EKF prior offsets in degrees", parse=numbers("degrees"))
+    rank: int = setting(16, "rank of the fitted pixel noise")
+    gamma: float = setting(MIN_GAMMA, "process noise Q = gamma I")
+    dt: float = setting(1.0, "transition time step (1: constant velocity)")
+    iterations: int = setting(1, "linearisations per update (1: EKF, more: iterated EKF)")
+    blurs: tuple[float, ...] = setting(
+        (0.0,),
+        "EKFs compare images blurred by a Gaussian of this sigma; a list runs each (0: none)",
+        flag="--blur",
+        parse=numbers("pixels"),
+        metavar="PIXELS",
+    )
+    unbounded: bool = setting(
+        False, "let EKF estimates leave the joint range the forward model was trained on (the paper's EKF)"
+    )
+    calibrate: bool = setting(
+        True,
+        "scale the pixel noise fitted to val residuals until it is consistent on held-out val frames "
+        "(--no-calibrate: the residual fit as is)",
+    )
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_at_least(self, 1, "iterations")
+        check_at_least(self, 0, "rank")
+        check_positive(self, "gamma", "dt")
+        if not self.blurs or not all(b >= 0 for b in self.blurs):
+            raise SettingError(f"`blurs` must be >= 0 pixels, got {list(self.blurs)}")
+
+
 def track_experiment(
     inverse_run: str | os.PathLike,
     forward_runs: list[str | os.PathLike],
     data: str | os.PathLike,
     output: str | os.PathLike,
+    settings: TrackingSettings | None = None,
     *,
-    trajectories: list[int] | None = None,
-    offsets: tuple[float, ...] = (10.0, 20.0),
-    rank: int = 16,
-    gamma: float = MIN_GAMMA,
-    dt: float = 1.0,
-    iterations: int = 1,
-    blurs: tuple[float, ...] = (0.0,),
-    bounded: bool = True,
-    calibrate: bool = True,
-    device: str = "cpu",
     progress: bool = True,
+    **fields,
 ) -> dict:
-    """Runs every tracker on every chosen trajectory of ``data``; writes ``results.md``,
-    ``results.json`` and one Fig. 7-style PNG per trajectory, tracker and offset to ``output``.
-    Each forward model's EKFs and hybrid run once per image blur in ``blurs`` (pixels; 0: none);
-    ``calibrate`` scales each pixel noise to its held-out frames (False: the residual fit as is)."""
-    if iterations < 1:
-        raise ValueError(f"iterations must be >= 1, got {iterations}")
-    if not blurs or not all(b >= 0 for b in blurs):
-        raise ValueError(f"blur must be >= 0 pixels, got {list(blurs)}")
-    dev = resolve_device(device)
+    """Runs every tracker on every chosen trajectory of ``data``.
+
+    Each forward model's EKFs and hybrid run once per image blur; ``calibrate`` scales each
+    pixel noise to its held-out frames.
+
+    Args:
+        inverse_run: an inverse-CNN run folder.
+        forward_runs: forward-model run folders (k-NN-FLOW, DECONV or GAN).
+        data: a store of test trajectories.
+        output: the folder for ``results.md``, ``results.json`` and one Fig. 7-style PNG per
+            trajectory, tracker and offset.
+        settings: what to run; ``fields`` (``offsets=(10.0,)``) set or override its fields.
+        progress: show progress bars.
+
+    Returns:
+        The results: every run's RMSE per joint and frames/s, and their summary per tracker.
+    """
+    s = dataclasses.replace(settings, **fields) if settings else TrackingSettings(**fields)
+    dev = resolve_device(s.device)
     loaded = load_model(inverse_run, kind="inverse", device=dev)
     inverse, inv_config = loaded.model, loaded.config
-    inverse_val = Split(inv_config.data, "val", NOISE_FRAMES)
-    inverse_noise = inverse_covariance(inverse, inverse_val, dev)
+    inverse_noise = inverse_covariance(inverse, Split(inv_config.data, "val", NOISE_FRAMES), dev)
     forwards, calibration = [], []
     for run in forward_runs:
-        loaded = load_model(run, device=dev)
-        model, config = loaded.model, loaded.config
-        if model.dof != inverse.dof or model.image_size != inverse.image_size:
-            raise ValueError(
-                f"forward run {str(run)!r} ({model.dof} joints, {size_text(model.image_size)}) does not match the "
-                f"inverse model ({inverse.dof} joints, {size_text(inverse.image_size)})"
-            )
-        model.measurement_function(torch.zeros(model.dof, device=dev))  # 1-NN fails here, before any work
-        val = Split(config.data, "val", NOISE_FRAMES)
-        seen = open_dataset(config.data, split="train").states.double()
-        bounds = (seen.min(0).values, seen.max(0).values) if bounded else None
-        for blur, (noise, fit) in zip(blurs, pixel_noise(model, val, rank, blurs, calibrate, progress)):
-            name = config.name + (f", blur {blur:g}px" if blur else "")
-            calibration.append({"forward": name, "calibrated": calibrate, **fit})
-            forwards.append((name, model, noise, blur, bounds))
+        made, fits = _forward_filters(run, inverse, s, dev, progress)
+        forwards += made
+        calibration += fits
     store = open_dataset(data)
     if store.states.shape[1] != inverse.dof or store.image_size != inverse.image_size:
         raise ValueError(
@@ -113,87 +142,107 @@ def track_experiment(
             f"models take {inverse.dof} joints and {size_text(inverse.image_size)}"
         )
     available = sorted(set(store.trajectory.tolist()))
-    chosen = trajectories if trajectories else available
+    chosen = s.trajectories or available
     missing = sorted(set(chosen) - set(available))
     if missing:
         raise ValueError(f"{str(data)!r} has no trajectory {missing[0]}; it has {available[0]}..{available[-1]}")
     with results_folder(output) as out:
-        names = store.joint_names
-        filter_name = "EKF" if iterations == 1 else f"IEKF{iterations}"
         runs: list[dict] = []
         for traj in chosen:
             rows = torch.nonzero(store.trajectory == traj).flatten()
             rows = rows[torch.argsort(store.time[rows])]
             truth = store.states[rows].double().numpy()
             images = store.images(rows)
-            trackers = [("INVERSE", None, InverseTracker(inverse, inverse_noise))]
-            for name, model, noise, blur, bounds in forwards:
-                for offset in offsets:
-                    x0 = torch.as_tensor(truth[0]) + math.radians(offset)
-                    P0 = math.radians(offset) ** 2 * torch.eye(len(x0), dtype=torch.float64)
-                    ekf = ForwardEKF(
-                        model, noise, x0, P0, dt=dt, gamma=gamma, iterations=iterations, blur=blur, bounds=bounds
-                    )
-                    trackers.append((f"{filter_name}({name})", offset, ekf))
-                hybrid = HybridTracker(
-                    inverse,
-                    model,
-                    noise,
-                    inverse_noise,
-                    dt=dt,
-                    gamma=gamma,
-                    iterations=iterations,
-                    blur=blur,
-                    bounds=bounds,
-                )
-                trackers.append((f"HYBRID{'' if iterations == 1 else iterations}({name})", None, hybrid))
-            for name, offset, tracker in trackers:
-                label = name + (f" +{offset:g}°" if offset is not None else "")
-                estimates, fps, diverged = run_tracker(
-                    tracker, images, len(names), f"trajectory {traj} {label}", progress
-                )
-                half = len(truth) // 2
-                result = {
-                    "trajectory": int(traj),
-                    "tracker": name,
-                    "offset_deg": offset,
-                    "label": label,
-                    "frames": len(truth),
-                    "fps": fps,
-                    "diverged": diverged,
-                    "rmse_deg": rmse_deg(estimates, truth),
-                    "second_half_rmse_deg": rmse_deg(estimates[half:], truth[half:]),
-                }
-                slug = label.replace(", blur ", "_blur").replace("(", "_").replace(")", "").replace(" +", "_")
-                # The label holds a run config's model name: only these characters may reach a file name.
-                slug = re.sub(r"[^a-z0-9_.]+", "", slug.replace("°", "deg").lower())
-                plot_tracking(
-                    out / f"trajectory{traj}_{slug}.png",
-                    estimates,
-                    names,
-                    f"{label}, trajectory {traj}",
-                    truth=truth,
-                    rmse_deg=result["rmse_deg"],
-                )
-                runs.append(result)
+            for name, offset, tracker in _trackers(truth[0], inverse, inverse_noise, forwards, s):
+                runs.append(_track_one(out, tracker, images, truth, store.joint_names, traj, name, offset, progress))
         results = {
             "data": str(data),
             "inverse": str(inverse_run),
             "forward": [str(r) for r in forward_runs],
-            "offsets_deg": list(offsets),
-            "noise_rank": rank,
-            "gamma": gamma,
-            "dt": dt,
-            "iterations": iterations,
-            "blur_px": list(blurs),
-            "bounded": bounded,
+            "offsets_deg": list(s.offsets),
+            "noise_rank": s.rank,
+            "gamma": s.gamma,
+            "dt": s.dt,
+            "iterations": s.iterations,
+            "blur_px": list(s.blurs),
+            "bounded": not s.unbounded,
             "noise_calibration": calibration,
-            "joint_names": names,
+            "joint_names": store.joint_names,
             "runs": runs,
             "summary": summarize(runs),
         }
         write_results(out, "results", results, results_markdown(results))
     return results
+
+
+def _forward_filters(run, inverse, s: TrackingSettings, device: torch.device, progress: bool) -> tuple[list, list]:
+    """A forward run's (name, model, pixel noise, blur, bounds) for each blur, and their noise fits."""
+    loaded = load_model(run, device=device)
+    model, config = loaded.model, loaded.config
+    if model.dof != inverse.dof or model.image_size != inverse.image_size:
+        raise ValueError(
+            f"forward run {str(run)!r} ({model.dof} joints, {size_text(model.image_size)}) does not match the "
+            f"inverse model ({inverse.dof} joints, {size_text(inverse.image_size)})"
+        )
+    model.measurement_function(torch.zeros(model.dof, device=device))  # 1-NN fails here, before any work
+    val = Split(config.data, "val", NOISE_FRAMES)
+    seen = open_dataset(config.data, split="train").states.double()
+    bounds = None if s.unbounded else (seen.min(0).values, seen.max(0).values)
+    made, fits = [], []
+    for blur, (noise, fit) in zip(s.blurs, pixel_noise(model, val, s.rank, s.blurs, s.calibrate, progress)):
+        name = config.name + (f", blur {blur:g}px" if blur else "")
+        fits.append({"forward": name, "calibrated": s.calibrate, **fit})
+        made.append((name, model, noise, blur, bounds))
+    return made, fits
+
+
+def _trackers(first: np.ndarray, inverse, inverse_noise, forwards: list, s: TrackingSettings) -> list[tuple]:
+    """(name, offset, tracker) of the inverse tracker, each forward model's EKF from each prior
+    offset of the true first state, and each forward model's hybrid."""
+    trackers = [("INVERSE", None, InverseTracker(inverse, inverse_noise))]
+    filter_name = "EKF" if s.iterations == 1 else f"IEKF{s.iterations}"
+    common = {"dt": s.dt, "gamma": s.gamma, "iterations": s.iterations}
+    for name, model, noise, blur, bounds in forwards:
+        for offset in s.offsets:
+            x0 = torch.as_tensor(first) + math.radians(offset)
+            P0 = math.radians(offset) ** 2 * torch.eye(len(x0), dtype=torch.float64)
+            ekf = ForwardEKF(model, noise, x0, P0, blur=blur, bounds=bounds, **common)
+            trackers.append((f"{filter_name}({name})", offset, ekf))
+        hybrid = HybridTracker(inverse, model, noise, inverse_noise, blur=blur, bounds=bounds, **common)
+        trackers.append((f"HYBRID{'' if s.iterations == 1 else s.iterations}({name})", None, hybrid))
+    return trackers
+
+
+def _track_one(
+    out: Path, tracker, images, truth: np.ndarray, names: list[str], traj: int, name: str, offset, progress
+) -> dict:
+    """Runs one tracker over one trajectory, plots it and returns its scores."""
+    label = name + (f" +{offset:g}°" if offset is not None else "")
+    estimates, fps, diverged = run_tracker(tracker, images, len(names), f"trajectory {traj} {label}", progress)
+    half = len(truth) // 2
+    result = {
+        "trajectory": int(traj),
+        "tracker": name,
+        "offset_deg": offset,
+        "label": label,
+        "frames": len(truth),
+        "fps": fps,
+        "diverged": diverged,
+        "rmse_deg": rmse_deg(estimates, truth),
+        "second_half_rmse_deg": rmse_deg(estimates[half:], truth[half:]),
+    }
+    slug = label.replace(", blur ", "_blur").replace("(", "_").replace(")", "").replace(" +", "_")
+    # The label holds a run config's model name: only these characters may reach a file name.
+    slug = re.sub(r"[^a-z0-9_.]+", "", slug.replace("°", "deg").lower())
+    plot_tracking(
+        out / f"trajectory{traj}_{slug}.png",
+        estimates,
+        names,
+        f"{label}, trajectory {traj}",
+        truth=truth,
+        rmse_deg=result["rmse_deg"],
+    )
+    return result
 
 
 def summarize(runs: list[dict]) -> list[dict]:

@@ -16,7 +16,9 @@ the forward model's.
 
 from __future__ import annotations
 
+import dataclasses
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +32,7 @@ from ..models.checkpoint import load_model
 from ..models.forward import KNNFlow
 from ..occlusion import SAMPLINGS, flow_between, round_trip_errors
 from ..ops import NeighborIndex
-from ..settings import size_text
+from ..settings import OnDevice, SettingError, check_at_least, seed_setting, setting, size_text
 from ..training.loop import resolve_device
 
 THRESHOLDS = (0.25, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0)
@@ -131,30 +133,57 @@ def overlay(image: np.ndarray, robot: np.ndarray, occluded: np.ndarray) -> np.nd
     return out.round().astype(np.uint8)
 
 
+@dataclass(frozen=True)
+class OcclusionSettings(OnDevice):
+    """What ``perceptcore occlusion`` scores: how many state pairs, and the detector's threshold,
+    slack and back-flow sampling (each tuned on val pairs unless given)."""
+
+    pairs: int = setting(200, "state pairs from each of val and test")
+    threshold: float | None = setting(None, "symmetry threshold in pixels (default: tuned on val)")
+    slack: int | None = setting(
+        None, "pixels of slack in the flow round trip, 0 for the paper's exact check (default: 0 or 1, tuned on val)"
+    )
+    sampling: str | None = setting(
+        None, "how the back flow is read where a pixel lands (default: either, tuned on val)", choices=SAMPLINGS
+    )
+    seed: int = seed_setting("the state pairs")
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_at_least(self, 1, "pairs")
+        if self.slack is not None and (self.slack < 0 or self.slack != int(self.slack)):
+            raise SettingError(f"`slack` must be a whole number of pixels >= 0, got {self.slack}")
+        if self.sampling is not None and self.sampling not in SAMPLINGS:
+            raise SettingError(f"`sampling` must be one of {', '.join(SAMPLINGS)}, got {self.sampling!r}")
+
+
 def occlusion_experiment(
     forward_run: str | os.PathLike,
     data: str | os.PathLike,
     output: str | os.PathLike,
+    settings: OcclusionSettings | None = None,
     *,
-    pairs: int = 200,
-    threshold: float | None = None,
-    slack: int | None = None,
-    sampling: str | None = None,
     figure_rows: int = 6,
-    seed: int = 0,
-    device: str = "cpu",
     progress: bool = True,
+    **fields,
 ) -> dict:
     """Tunes the threshold, slack and sampling on val pairs (each unless given), scores test
     pairs, writes ``results.md``, ``results.json`` and ``occlusion.png`` (rows: o1, o2,
-    prediction on o1, truth on o1)."""
-    if pairs < 1:
-        raise ValueError(f"--pairs must be >= 1, got {pairs}")
-    if slack is not None and (slack < 0 or slack != int(slack)):
-        raise ValueError(f"--slack must be a whole number of pixels >= 0, got {slack}")
-    if sampling is not None and sampling not in SAMPLINGS:
-        raise ValueError(f"--sampling must be one of {', '.join(SAMPLINGS)}, got {sampling!r}")
-    loaded = load_model(forward_run, device=resolve_device(device))
+    prediction on o1, truth on o1).
+
+    Args:
+        forward_run: a k-NN-FLOW run folder.
+        data: a store with val, test and reference splits (simulated, for the truth).
+        output: the folder to write.
+        settings: the pairs and the detector; ``fields`` (``pairs=50``) set or override them.
+        figure_rows: test pairs shown in the figure.
+        progress: show progress bars.
+
+    Returns:
+        The results: the chosen detector, the val tuning, the test scores.
+    """
+    s = dataclasses.replace(settings, **fields) if settings else OcclusionSettings(**fields)
+    loaded = load_model(forward_run, device=resolve_device(s.device))
     model, config = loaded.model, loaded.config
     if not isinstance(model, KNNFlow):
         raise ValueError(f"run {str(forward_run)!r} is {config.name}: occlusion detection needs a k-NN-FLOW model")
@@ -165,34 +194,13 @@ def occlusion_experiment(
             f"model takes {model.dof} joints and {size_text(model.image_size)}"
         )
     renderer = renderer_for(store.attrs)
-    rng = np.random.default_rng(seed)
-    truth = renderer is not None
-    samplings = SAMPLINGS if truth and sampling is None else (sampling or "bilinear",)
-    slacks = SLACKS if truth and slack is None else (0 if slack is None else int(slack),)
-    chosen = [(m, s) for m in samplings for s in slacks]
-    sampling, slack = chosen[0]  # unless tuned below
-    settings = sorted(set(chosen) | set(SETTINGS)) if truth else chosen  # the true flows are tuned over all
-    tune = truth and (threshold is None or len(chosen) > 1)
     try:
-        test_pairs = state_pairs(store, "test", pairs, rng)
-        test = _evaluate_pairs(model, store, renderer, test_pairs, settings, "test pairs", progress)
-        tuning, oracle = [], None
-        if truth:
-            val_pairs = state_pairs(store, "val", pairs, rng)
-            val = _evaluate_pairs(model, store, renderer, val_pairs, settings, "val pairs", progress)
-            best = max(
-                (scores(val, t, s, "oracle_error", m) for m, s in SETTINGS for t in THRESHOLDS), key=lambda r: r["iou"]
-            )
-            oracle = scores(test, best["threshold_px"], best["slack_px"], "oracle_error", best["sampling"])
-        if tune:
-            tried = THRESHOLDS if threshold is None else (threshold,)
-            tuning = [scores(val, t, s, sampling=m) for m, s in chosen for t in tried]
-            best = max(tuning, key=lambda r: r["iou"])
-            threshold, (sampling, slack) = best["threshold_px"], (best["sampling"], best["slack_px"])
+        test, detector, tuning, oracle = _score_pairs(model, store, renderer, s, progress)
     finally:
         if renderer is not None:
             renderer.close()
-    threshold = 1.0 if threshold is None else float(threshold)
+    threshold, slack, sampling = detector
+    truth = renderer is not None
     results = {
         "forward": str(forward_run),
         "model": config.name,
@@ -205,28 +213,63 @@ def occlusion_experiment(
         "test": scores(test, threshold, slack, sampling=sampling) if truth else None,
         "true_flow_test": oracle,
     }
+    with results_folder(output) as out:
+        figure = _figure(store, test, detector, truth, figure_rows)
+        write_png(out / "occlusion.png", labelled_grid(figure, scale=grid_scale(model.image_size)))
+        write_results(out, "results", results, results_markdown(results))
+    return results
+
+
+def _score_pairs(model, store, renderer, s: OcclusionSettings, progress: bool) -> tuple:
+    """(the test pairs' errors, the detector (threshold, slack, sampling), the val tuning, the
+    true flow's scores on test): tuned on val pairs where the simulator gives the truth."""
+    rng = np.random.default_rng(s.seed)
+    truth = renderer is not None
+    threshold = s.threshold
+    samplings = SAMPLINGS if truth and s.sampling is None else (s.sampling or "bilinear",)
+    slacks = SLACKS if truth and s.slack is None else (0 if s.slack is None else int(s.slack),)
+    chosen = [(m, k) for m in samplings for k in slacks]
+    sampling, slack = chosen[0]  # unless tuned below
+    tried = sorted(set(chosen) | set(SETTINGS)) if truth else chosen  # the true flows are tuned over all
+    test = _evaluate_pairs(
+        model, store, renderer, state_pairs(store, "test", s.pairs, rng), tried, "test pairs", progress
+    )
+    tuning, oracle = [], None
+    if truth:
+        val_pairs = state_pairs(store, "val", s.pairs, rng)
+        val = _evaluate_pairs(model, store, renderer, val_pairs, tried, "val pairs", progress)
+        best = max(
+            (scores(val, t, k, "oracle_error", m) for m, k in SETTINGS for t in THRESHOLDS), key=lambda r: r["iou"]
+        )
+        oracle = scores(test, best["threshold_px"], best["slack_px"], "oracle_error", best["sampling"])
+        if threshold is None or len(chosen) > 1:
+            thresholds = THRESHOLDS if threshold is None else (threshold,)
+            tuning = [scores(val, t, k, sampling=m) for m, k in chosen for t in thresholds]
+            best = max(tuning, key=lambda r: r["iou"])
+            threshold, sampling, slack = best["threshold_px"], best["sampling"], best["slack_px"]
+    threshold = 1.0 if threshold is None else float(threshold)
+    return test, (threshold, slack, sampling), tuning, oracle
+
+
+def _figure(store, test: list[dict], detector: tuple, truth: bool, rows: int) -> list[tuple[str, np.ndarray]]:
+    """The figure's columns over the test pairs with the most occluded robot pixels (truth where known)."""
+    threshold, slack, sampling = detector
 
     def predicted(it: dict) -> np.ndarray:
         return it["robot"] & (it["error"][sampling, slack] > threshold)
 
     def shown_first(it: dict) -> int:
-        """The figure shows the test pairs with the most occluded robot pixels (truth where known)."""
         return int(it["truth"].sum()) if truth else int(predicted(it).sum())
 
-    with results_folder(output) as out:
-        shown = sorted(test, key=shown_first, reverse=True)[:figure_rows]
-        columns = {"o1": [], "o2": [], "predicted": [], "truth": []}
-        for it in shown:
-            o1, o2 = store.images([it["i1"], it["i2"]]).numpy()
-            columns["o1"].append(o1)
-            columns["o2"].append(o2)
-            columns["predicted"].append(overlay(o1, it["robot"], predicted(it)))
-            if truth:
-                columns["truth"].append(overlay(o1, it["robot"], it["truth"]))
-        rows = [(name, np.stack(v)) for name, v in columns.items() if v]
-        write_png(out / "occlusion.png", labelled_grid(rows, scale=grid_scale(model.image_size)))
-        write_results(out, "results", results, results_markdown(results))
-    return results
+    columns = {"o1": [], "o2": [], "predicted": [], "truth": []}
+    for it in sorted(test, key=shown_first, reverse=True)[:rows]:
+        o1, o2 = store.images([it["i1"], it["i2"]]).numpy()
+        columns["o1"].append(o1)
+        columns["o2"].append(o2)
+        columns["predicted"].append(overlay(o1, it["robot"], predicted(it)))
+        if truth:
+            columns["truth"].append(overlay(o1, it["robot"], it["truth"]))
+    return [(name, np.stack(v)) for name, v in columns.items() if v]
 
 
 def results_markdown(results: dict) -> str:

@@ -26,6 +26,7 @@ import shutil
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
 from importlib.metadata import version
 from pathlib import Path
 
@@ -39,6 +40,7 @@ from ..data import open as open_dataset
 from ..data import sim
 from ..models.checkpoint import load_model
 from ..models.config import TrainOptions
+from ..settings import OnBatchDevice, SettingError, names, setting
 from ..training.forward import ForwardSettings, train_forward
 from ..training.inverse import InverseSettings, evaluate_inverse, train_inverse
 from ..training.loop import cpu_name
@@ -151,7 +153,7 @@ class Pipeline:
                     print(f"[reproduce] {name}: cached")
                 return stored["result"]
         if not self._wanted(name):
-            raise ValueError(f"stage {name} is not done with this configuration; run it (add it to --stages)")
+            raise SettingError(f"stage {name} is not done with this configuration; run it (add it to `stages`)")
         if folder.exists():
             shutil.rmtree(folder)  # an interrupted or outdated stage starts over
         folder.mkdir(parents=True)
@@ -166,33 +168,67 @@ class Pipeline:
         return result
 
 
-def reproduce(
-    output: str | os.PathLike,
-    preset: str = "small",
-    stages: list[str] | None = None,
-    device: str = "auto",
-    progress: bool = True,
-    force: bool = False,
-) -> dict:
-    """Runs (or resumes) the whole reproduction into ``output``; returns the stage records. The
-    folder is reproduce's own (:class:`perceptcore._io.OwnedFolder`): one with other files in it
-    is refused unless ``force``."""
-    if preset not in PRESETS:
-        raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
-    for s in stages or []:
-        if s.split("/")[0] not in GROUPS:
-            raise ValueError(f"--stages: unknown stage {s!r}; groups are {', '.join(GROUPS)}")
-    p = PRESETS[preset]
-    if preset == "paper" and not torch.cuda.is_available():
-        print("[reproduce] the paper preset trains 256 px models for hours each: it is meant for a GPU")
-    out = Path(output)
-    OwnedFolder(out, "reproduce", ["stages", "report.md", "report.html"], force)
-    pipe = Pipeline(out, stages, progress)
-    base = {"preset": dataclasses.asdict(p), "perceptcore": version("perceptcore")}
+@dataclass(frozen=True)
+class ReproduceSettings(OnBatchDevice):
+    """What ``perceptcore reproduce`` runs: the preset's sizes and budgets, which stages, where."""
 
+    preset: str = setting(
+        "small",
+        "small: 2 CPU cores, under two hours; paper: 256 px, for a GPU; tiny: minutes",
+        choices=tuple(PRESETS),
+    )
+    stages: list[str] | None = setting(
+        None, "only these stages or groups (data, train, eval, video, track, occlusion, report)", parse=names
+    )
+    force: bool = setting(False, "write into a folder that holds other files (reproduce's own files only)")
+    progress: bool = setting(True, "progress bars and a line per stage", cli=False)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.preset not in PRESETS:
+            raise SettingError(f"unknown `preset` {self.preset!r}; choose one of {', '.join(PRESETS)}")
+        for stage in self.stages or []:
+            if stage.split("/")[0] not in GROUPS:
+                raise SettingError(f"`stages`: unknown stage {stage!r}; groups are {', '.join(GROUPS)}")
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One step of the reproduction. Its cache key is made of ``config`` and the keys of the
+    stages in ``reads`` (each under its own name in the key); ``run(ctx, folder)`` computes it."""
+
+    name: str
+    run: Callable[[Context, Path], dict]
+    config: dict = dataclasses.field(default_factory=dict)
+    reads: dict[str, str] = dataclasses.field(default_factory=dict)
+
+
+@dataclass
+class Context:
+    """What the stages share: the settings, the preset and each finished stage's result."""
+
+    settings: ReproduceSettings
+    preset: Preset
+    results: dict[str, dict] = dataclasses.field(default_factory=dict)
+
+    def path(self, data: str) -> str:
+        return self.results[f"data/{data}"]["path"]
+
+    def run_of(self, data: str, model: str) -> str:
+        return self.results[f"train/{data}/{model}"]["run"]
+
+    def options(self, minutes: float | None, batch_size: int = 32) -> TrainOptions:
+        s, p = self.settings, self.preset
+        return TrainOptions(
+            epochs=p.epochs, minutes=minutes, batch_size=batch_size, device=s.device, progress=s.progress
+        )
+
+
+def data_specs(p: Preset) -> dict[str, dict]:
+    """The simulated sets: the ``data generate`` fields of each (image size and workers aside)."""
     splits = ",".join(f"{k}={v}" for k, v in p.uniform.items())
     n_uniform = sum(p.uniform.values())
-    data_specs = {
+    return {
         "arm4_uniform": dict(scene="arm4", mode="uniform", n=n_uniform, splits=splits, seed=0),
         "dual6_uniform": dict(scene="dual6", mode="uniform", n=n_uniform, splits=splits, seed=1),
         "arm4_linear": dict(
@@ -213,140 +249,140 @@ def reproduce(
         ),
         "arm4_occluder": dict(scene="arm4", mode="uniform", n=n_uniform, occluder=True, splits=splits, seed=4),
     }
-    data: dict[str, dict] = {}
-    for name, spec in data_specs.items():
 
-        def make(folder: Path, name=name, spec=spec) -> dict:
-            path = sim.generate(folder / f"{name}.h5", size=p.size, workers=2, progress=progress, **spec)
-            return {"path": str(path)}
 
-        data[name] = {
-            "path": pipe.run(f"data/{name}", {**base, **spec}, make)["path"],
-            "key": pipe.done[f"data/{name}"]["key"],
+def _generate(name: str, spec: dict):
+    def run(ctx: Context, folder: Path) -> dict:
+        size, progress = ctx.preset.size, ctx.settings.progress
+        return {"path": str(sim.generate(folder / f"{name}.h5", image_size=size, workers=2, progress=progress, **spec))}
+
+    return run
+
+
+def _train(data: str, model: str, k: int):
+    def run(ctx: Context, folder: Path) -> dict:
+        settings = ForwardSettings(model, k, ctx.preset.model_preset, paint=False)
+        train_forward(folder / "run", settings, data=ctx.path(data), options=ctx.options(ctx.preset.forward_minutes))
+        return {"run": str(folder / "run")}
+
+    return run
+
+
+def _train_inverse(ctx: Context, folder: Path) -> dict:
+    options = ctx.options(ctx.preset.inverse_minutes, 64)
+    train_inverse(
+        folder / "run", InverseSettings(ctx.preset.model_preset), data=ctx.path("arm4_uniform"), options=options
+    )
+    return {"run": str(folder / "run")}
+
+
+def _evaluate(sets: tuple[str, ...]):
+    def run(ctx: Context, folder: Path) -> dict:
+        device, progress = ctx.settings.device, ctx.settings.progress
+        return {
+            s: evaluate_forward(
+                [ctx.run_of(s, f"{m}{k}") for m, k in FORWARD],
+                ctx.path(s),
+                folder / s,
+                device=device,
+                progress=progress,
+            )["rows"]
+            for s in sets
         }
 
-    def options(minutes: float | None, batch_size: int = 32) -> TrainOptions:
-        return TrainOptions(epochs=p.epochs, minutes=minutes, batch_size=batch_size, device=device, progress=progress)
+    return run
 
-    runs: dict[tuple[str, str], str] = {}
-    for set_name in ("arm4_uniform", "dual6_uniform", "arm4_linear"):
+
+def _video(ctx: Context, folder: Path) -> dict:
+    runs = [ctx.run_of("arm4_linear", t) for t in VIDEO_MODELS]
+    return video_strip(folder, ctx.path("arm4_linear"), runs, ctx.settings.device)
+
+
+def _track(ctx: Context, folder: Path) -> dict:
+    results = track_experiment(
+        ctx.run_of("arm4_uniform", "inverse"),
+        [ctx.run_of("arm4_uniform", "knnflow2"), ctx.run_of("arm4_uniform", "deconv1")],
+        ctx.path("arm4_smooth"),
+        folder,
+        offsets=ctx.preset.offsets,
+        blurs=TRACK_BLURS,
+        progress=ctx.settings.progress,
+    )
+    return {"summary": results["summary"], "joint_names": results["joint_names"], "folder": str(folder)}
+
+
+def _occlusion(ctx: Context, folder: Path) -> dict:
+    run, data = ctx.run_of("arm4_occluder", "knnflow1"), ctx.path("arm4_occluder")
+    results = occlusion_experiment(run, data, folder, pairs=ctx.preset.pairs, progress=ctx.settings.progress)
+    return {**results, "folder": str(folder)}
+
+
+def _inverse_eval(ctx: Context, folder: Path) -> dict:
+    return evaluate_inverse(
+        ctx.run_of("arm4_uniform", "inverse"), ctx.path("arm4_uniform"), folder, device=ctx.settings.device
+    )
+
+
+VIDEO_MODELS = ("knnflow1", "deconv1", "gan1")  # Fig. 5b's rows
+
+
+def stages(p: Preset, device: str) -> list[Stage]:
+    """The reproduction, in order: each stage after the stages it reads."""
+    table: list[Stage] = [Stage(f"data/{name}", _generate(name, spec), spec) for name, spec in data_specs(p).items()]
+    for data in ("arm4_uniform", "dual6_uniform", "arm4_linear"):
         for model, k in FORWARD:
-            tag = f"{model}{k}"
-
-            def fit(folder: Path, set_name=set_name, model=model, k=k) -> dict:
-                train_forward(
-                    folder / "run",
-                    ForwardSettings(model, k, p.model_preset, paint=False),
-                    data=data[set_name]["path"],
-                    options=options(p.forward_minutes),
-                )
-                return {"run": str(folder / "run")}
-
-            config = {**base, "data": data[set_name]["key"], "model": model, "k": k, "device": device}
-            runs[(set_name, tag)] = pipe.run(f"train/{set_name}/{tag}", config, fit)["run"]
-
-    def fit_inverse(folder: Path) -> dict:
-        train_inverse(
-            folder / "run",
-            InverseSettings(p.model_preset),
-            data=data["arm4_uniform"]["path"],
-            options=options(p.inverse_minutes, 64),
-        )
-        return {"run": str(folder / "run")}
-
-    runs[("arm4_uniform", "inverse")] = pipe.run(
-        "train/arm4_uniform/inverse", {**base, "data": data["arm4_uniform"]["key"], "device": device}, fit_inverse
-    )["run"]
-
-    def fit_occluder(folder: Path) -> dict:
-        train_forward(
-            folder / "run",
-            ForwardSettings("knnflow", 1, p.model_preset, paint=False),
-            data=data["arm4_occluder"]["path"],
-            options=options(p.forward_minutes),
-        )
-        return {"run": str(folder / "run")}
-
-    runs[("arm4_occluder", "knnflow1")] = pipe.run(
-        "train/arm4_occluder/knnflow1", {**base, "data": data["arm4_occluder"]["key"], "device": device}, fit_occluder
-    )["run"]
-
-    def keys(*names: str) -> dict:
-        return {n: pipe.done[n]["key"] for n in names}
-
-    tables = {}
-    for table, sets in (("table1", ("arm4_uniform", "dual6_uniform")), ("table2", ("arm4_linear",))):
-
-        def evaluate(folder: Path, sets=sets) -> dict:
-            return {
-                s: evaluate_forward(
-                    [runs[(s, f"{m}{k}")] for m, k in FORWARD],
-                    data[s]["path"],
-                    folder / s,
-                    device=device,
-                    progress=progress,
-                )["rows"]
-                for s in sets
-            }
-
-        names = [f"train/{s}/{m}{k}" for s in sets for m, k in FORWARD]
-        tables[table] = pipe.run(f"eval/{table}", {**base, **keys(*names)}, evaluate)
-
-    def video(folder: Path) -> dict:
-        return video_strip(
-            folder,
-            data["arm4_linear"]["path"],
-            [runs[("arm4_linear", t)] for t in ("knnflow1", "deconv1", "gan1")],
-            device,
-        )
-
-    strip = pipe.run(
-        "video", {**base, **keys(*(f"train/arm4_linear/{t}" for t in ("knnflow1", "deconv1", "gan1")))}, video
+            config = {"model": model, "k": k, "device": device}
+            table.append(Stage(f"train/{data}/{model}{k}", _train(data, model, k), config, {"data": f"data/{data}"}))
+    reads = {"data": "data/arm4_uniform"}
+    table.append(Stage("train/arm4_uniform/inverse", _train_inverse, {"device": device}, reads))
+    reads = {"data": "data/arm4_occluder"}
+    table.append(
+        Stage("train/arm4_occluder/knnflow1", _train("arm4_occluder", "knnflow", 1), {"device": device}, reads)
     )
+    for name, sets in (("table1", ("arm4_uniform", "dual6_uniform")), ("table2", ("arm4_linear",))):
+        trained = [f"train/{s}/{m}{k}" for s in sets for m, k in FORWARD]
+        table.append(Stage(f"eval/{name}", _evaluate(sets), reads=_same(trained)))
+    table.append(Stage("video", _video, reads=_same(f"train/arm4_linear/{t}" for t in VIDEO_MODELS)))
+    tracked = ("train/arm4_uniform/inverse", "train/arm4_uniform/knnflow2", "train/arm4_uniform/deconv1")
+    reads = _same([*tracked, "data/arm4_smooth"])
+    table.append(Stage("track", _track, {"blurs": TRACK_BLURS, "bounded": True}, reads))
+    table.append(Stage("occlusion", _occlusion, reads=_same(["train/arm4_occluder/knnflow1"])))
+    table.append(Stage("eval/inverse", _inverse_eval, reads=_same(["train/arm4_uniform/inverse"])))
+    return table
 
-    def track(folder: Path) -> dict:
-        results = track_experiment(
-            runs[("arm4_uniform", "inverse")],
-            [runs[("arm4_uniform", "knnflow2")], runs[("arm4_uniform", "deconv1")]],
-            data["arm4_smooth"]["path"],
-            folder,
-            offsets=p.offsets,
-            blurs=TRACK_BLURS,
-            progress=progress,
-        )
-        return {"summary": results["summary"], "joint_names": results["joint_names"], "folder": str(folder)}
 
-    tracking = pipe.run(
-        "track",
-        {
-            **base,
-            **keys(
-                "train/arm4_uniform/inverse",
-                "train/arm4_uniform/knnflow2",
-                "train/arm4_uniform/deconv1",
-                "data/arm4_smooth",
-            ),
-            "blurs": TRACK_BLURS,
-            "bounded": True,
-        },
-        track,
-    )
+def _same(names) -> dict[str, str]:
+    return {name: name for name in names}
 
-    def occlusion(folder: Path) -> dict:
-        results = occlusion_experiment(
-            runs[("arm4_occluder", "knnflow1")], data["arm4_occluder"]["path"], folder, pairs=p.pairs, progress=progress
-        )
-        return {**results, "folder": str(folder)}
 
-    occluded = pipe.run("occlusion", {**base, **keys("train/arm4_occluder/knnflow1")}, occlusion)
+def reproduce(output: str | os.PathLike, settings: ReproduceSettings | None = None, **fields) -> dict:
+    """Runs (or resumes) the whole reproduction into ``output``.
 
-    def inverse_eval(folder: Path) -> dict:
-        return evaluate_inverse(runs[("arm4_uniform", "inverse")], data["arm4_uniform"]["path"], folder, device=device)
+    Args:
+        output: reproduce's own folder (:class:`perceptcore._io.OwnedFolder`): one with other
+            files in it is refused unless ``force``.
+        settings: the preset, stages and device; ``fields`` (``preset="tiny"``) set or override them.
 
-    inverse = pipe.run("eval/inverse", {**base, **keys("train/arm4_uniform/inverse")}, inverse_eval)
+    Returns:
+        The stage records: each stage's key, config, result, seconds and whether it was cached.
+    """
+    s = dataclasses.replace(settings, **fields) if settings else ReproduceSettings(**fields)
+    p = PRESETS[s.preset]
+    if s.preset == "paper" and not torch.cuda.is_available():
+        print("[reproduce] the paper preset trains 256 px models for hours each: it is meant for a GPU")
+    out = Path(output)
+    OwnedFolder(out, "reproduce", ["stages", "report.md", "report.html"], s.force)
+    pipe = Pipeline(out, s.stages, s.progress)
+    base = {"preset": dataclasses.asdict(p), "perceptcore": version("perceptcore")}
+    ctx = Context(s, p)
+    for stage in stages(p, s.device):
+        keys = {name: pipe.done[read]["key"] for name, read in stage.reads.items()}
+        ctx.results[stage.name] = pipe.run(stage.name, {**base, **keys, **stage.config}, partial(stage.run, ctx))
 
     def report(folder: Path) -> dict:
-        write_report(out, preset, tables, strip, tracking, occluded, inverse, pipe.done)
+        tables = {name: ctx.results[f"eval/{name}"] for name in ("table1", "table2")}
+        results = [ctx.results[name] for name in ("video", "track", "occlusion", "eval/inverse")]
+        write_report(out, s.preset, tables, *results, pipe.done)
         return {"report": str(out / "report.md")}
 
     # The report always reflects this run's stage times, so it is never cached.
@@ -393,6 +429,23 @@ def write_report(
         "256 px renders of a WAM and a PR2; ours are PyBullet analogues (kuka_iiwa arms) at this preset's "
         "size and training budget."
     )
+    _table1(r, out, tables["table1"])
+    _table2(r, tables["table2"], strip)
+    r.heading("Inverse model")
+    r.table(["Model", *inverse["joint_names"]], [["RMSE (degrees)", *(f"{v:.2f}" for v in inverse["rmse_deg"])]])
+    _tracking(r, tracking)
+    _occlusion(r, occluded)
+    r.heading("Time per stage")
+    r.table(
+        ["stage", "seconds", ""],
+        [[name, f"{d['seconds']:.0f}", "cached" if d["cached"] else ""] for name, d in done.items()],
+    )
+    r.heading("Versions and hardware")
+    r.table(["", ""], _machine())
+    r.write(out)
+
+
+def _table1(r: Report, out: Path, table1: dict) -> None:
     r.heading("Table I: forward models on simulated data (uniform states)")
     header = [
         "Model",
@@ -405,7 +458,7 @@ def write_report(
         "paper PR2 L1",
         "paper PR2 RMS",
     ]
-    ours = {s: {row["model"]: row for row in rows} for s, rows in tables["table1"].items()}
+    ours = {s: {row["model"]: row for row in rows} for s, rows in table1.items()}
     rows = []
     for name in NAMES.values():
         a, d = ours["arm4_uniform"][name], ours["dual6_uniform"][name]
@@ -429,8 +482,11 @@ def write_report(
         "Fig. 5 analogue, arm4: ground truth, then each model",
     )
     r.image(out / "stages" / "eval" / "table1" / "dual6_uniform" / "grid.png", "Fig. 5 analogue, dual6")
+
+
+def _table2(r: Report, table2: dict, strip: dict) -> None:
     r.heading("Table II: forward models, trajectory protocol (arm4 linear trajectories; the paper's real WAM)")
-    linear = {row["model"]: row for row in tables["table2"]["arm4_linear"]}
+    linear = {row["model"]: row for row in table2["arm4_linear"]}
     r.table(
         ["Model", "arm4 L1", "arm4 RMS", "paper real WAM L1", "paper real WAM RMS"],
         [
@@ -448,8 +504,9 @@ def write_report(
         strip["strip"],
         f"Fig. 5b analogue: a test trajectory at frames {', '.join(str(f + 1) for f in strip['frames'])}",
     )
-    r.heading("Inverse model")
-    r.table(["Model", *inverse["joint_names"]], [["RMSE (degrees)", *(f"{v:.2f}" for v in inverse["rmse_deg"])]])
+
+
+def _tracking(r: Report, tracking: dict) -> None:
     r.heading("Tracking (Fig. 7 analogue)")
     names = tracking["joint_names"]
     r.table(
@@ -466,6 +523,9 @@ def write_report(
     )
     for png in sorted(Path(tracking["folder"]).glob("trajectory0_*.png")):
         r.image(png, f"trajectory 0: {png.stem.split('_', 1)[1]}")
+
+
+def _occlusion(r: Report, occluded: dict) -> None:
     r.heading("Occlusion detection (Fig. 6 analogue)")
     if occluded["test"] is not None:
         t = occluded["test"]
@@ -484,11 +544,3 @@ def write_report(
             ],
         )
     r.image(Path(occluded["folder"]) / "occlusion.png", "rows: o1, o2, predicted (red: occluded at x2), ground truth")
-    r.heading("Time per stage")
-    r.table(
-        ["stage", "seconds", ""],
-        [[name, f"{d['seconds']:.0f}", "cached" if d["cached"] else ""] for name, d in done.items()],
-    )
-    r.heading("Versions and hardware")
-    r.table(["", ""], _machine())
-    r.write(out)

@@ -11,7 +11,21 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from ..settings import ImageSize, as_image_size, from_dict, setting, size_text, to_dict
+from ..settings import (
+    BATCH_DEVICE,
+    ImageSize,
+    SettingError,
+    as_image_size,
+    check_at_least,
+    check_device,
+    check_positive,
+    device_setting,
+    from_dict,
+    seed_setting,
+    setting,
+    size_text,
+    to_dict,
+)
 from .inverse import InverseConfig
 from .presets import TrunkConfig
 
@@ -49,15 +63,15 @@ class ForwardModelConfig:
         if self.dof < 1:
             raise ValueError(f"a forward model needs dof >= 1, got {self.dof}")
         if self.k < 1:
-            raise ValueError(f"--k must be >= 1, got {self.k}")
+            raise SettingError(f"`k` must be >= 1, got {self.k}")
         if self.model != "nn" and self.trunk is None:
             raise ValueError(f"a {self.model} model needs a trunk")
         if self.trunk is not None and self.trunk.image_size != self.image_size:
             raise ValueError(f"the trunk is {size_text(self.trunk.image_size)}, the model {size_text(self.image_size)}")
         if self.flow_scale is not None and not (math.isfinite(self.flow_scale) and self.flow_scale > 0):
-            raise ValueError(f"--flow-scale must be a finite number > 0, got {self.flow_scale}")
+            raise SettingError(f"`flow_scale` must be a finite number > 0, got {self.flow_scale}")
         if not (math.isfinite(self.l2) and self.l2 >= 0):
-            raise ValueError(f"--gan-l2 must be a finite number >= 0, got {self.l2}")
+            raise SettingError(f"`gan_l2` must be a finite number >= 0, got {self.l2}")
 
     @property
     def name(self) -> str:
@@ -89,14 +103,6 @@ class InverseModelConfig:
         return "INVERSE"
 
 
-def _positive(name: str, value: float | None, minimum: float = 0.0, strict: bool = True) -> None:
-    if value is None:
-        return
-    ok = math.isfinite(value) and (value > minimum if strict else value >= minimum)
-    if not ok:
-        raise ValueError(f"{name} must be a finite number {'>' if strict else '>='} {minimum:g}, got {value}")
-
-
 @dataclass
 class TrainOptions:
     """How a model trains: the budget (``epochs`` or ``minutes``, whichever ends first; 10 epochs
@@ -116,26 +122,23 @@ class TrainOptions:
         "inverse CNN's samples/s on CPUs with AMX-BF16, slower on CPUs without them",
         choices=PRECISIONS,
     )
-    seed: int = setting(0, "seed of the weights and the sample order")
-    device: str = setting("auto", "auto (CUDA when present), cpu, cuda, cuda:1 ...")
+    seed: int = seed_setting("the weights and the sample order")
+    device: str = device_setting(BATCH_DEVICE)
     tensorboard: bool = setting(False, "log to RUN_DIR/tensorboard")
     max_val: int = setting(512, "validation frames used each epoch", cli=False)
     progress: bool = setting(True, "progress bars", cli=False)
 
     def __post_init__(self) -> None:
         if self.lr_schedule not in LR_SCHEDULES:
-            raise ValueError(f"--lr-schedule must be cosine or constant, got {self.lr_schedule!r}")
+            raise SettingError(f"`lr_schedule` must be cosine or constant, got {self.lr_schedule!r}")
         if self.precision not in PRECISIONS:
-            raise ValueError(f"--precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
-        if self.batch_size < 1:
-            raise ValueError(f"--batch-size must be >= 1, got {self.batch_size}")
-        if self.epochs is not None and self.epochs < 1:
-            raise ValueError(f"--epochs must be >= 1, got {self.epochs}")
-        if self.max_val < 1:
-            raise ValueError(f"max_val must be >= 1, got {self.max_val}")
-        _positive("--lr", self.lr)
-        _positive("--weight-decay", self.weight_decay, strict=False)
-        _positive("--minutes", self.minutes)
+            raise SettingError(f"`precision` must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
+        check_at_least(self, 1, "batch_size", "max_val")
+        if self.epochs is not None:
+            check_at_least(self, 1, "epochs")
+        check_positive(self, "lr", "minutes")
+        check_positive(self, "weight_decay", inclusive=True)
+        check_device(self.device)
 
 
 @dataclass(frozen=True)

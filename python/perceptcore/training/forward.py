@@ -18,7 +18,6 @@ import dataclasses
 import math
 import os
 from dataclasses import dataclass
-from pathlib import Path
 
 import torch
 import torch.nn.functional as F
@@ -29,16 +28,15 @@ from ..models.checkpoint import CONV_LAYOUT, build_forward, save_run
 from ..models.config import FORWARD_MODELS, Baseline, ForwardModelConfig, RunConfig, TrainOptions
 from ..models.forward import CGAN, Deconv, KNNFlow, NearestNeighbor, ReferenceSet, default_flow_scale
 from ..models.presets import PRESETS, trunk_preset
-from ..settings import as_image_size, setting, widths
+from ..settings import SettingError, as_image_size, setting, widths
 from .loop import (
-    Budget,
     Split,
     autocast,
-    check_environment,
+    begin_training,
     distributed,
     fit,
+    new_run_config,
     prepare_run,
-    resolve_device,
     run_lock,
     seed_everything,
 )
@@ -81,17 +79,17 @@ class ForwardSettings:
         if self.model not in FORWARD_MODELS:
             raise ValueError(f"unknown forward model {self.model!r}; choose one of {', '.join(FORWARD_MODELS)}")
         if not 1 <= self.k <= CANDIDATES:
-            raise ValueError(f"--k must be in [1, {CANDIDATES}], got {self.k}")
+            raise SettingError(f"`k` must be in [1, {CANDIDATES}], got {self.k}")
         if self.preset not in PRESETS:
             raise ValueError(f"unknown preset {self.preset!r}; choose one of {', '.join(PRESETS)}")
         if self.bottleneck is not None and self.bottleneck < 1:
-            raise ValueError(f"--bottleneck must be >= 1, got {self.bottleneck}")
+            raise SettingError(f"`bottleneck` must be >= 1, got {self.bottleneck}")
         if self.flow_scale is not None and not (math.isfinite(self.flow_scale) and self.flow_scale > 0):
-            raise ValueError(f"--flow-scale must be a finite number > 0, got {self.flow_scale}")
+            raise SettingError(f"`flow_scale` must be a finite number > 0, got {self.flow_scale}")
         if not (math.isfinite(self.gan_l2) and self.gan_l2 >= 0):
-            raise ValueError(f"--gan-l2 must be a finite number >= 0, got {self.gan_l2}")
+            raise SettingError(f"`gan_l2` must be a finite number >= 0, got {self.gan_l2}")
         if not [s for s in self.train_splits.split(",") if s.strip()]:
-            raise ValueError("--train-splits names no split")
+            raise SettingError("`train_splits` names no split")
 
     def resolve(
         self, dof: int, image_size: int | tuple[int, int], reference_split: str = "reference"
@@ -148,27 +146,14 @@ def train_forward(
     resume: bool = False,
 ) -> RunConfig:
     """Trains (or resumes) a forward model into ``run_dir``; returns the run config."""
-    opts = options or TrainOptions()
-    check_environment(opts)
-    run = Path(run_dir)
-    data = str(Path(data).resolve())
-    budget = Budget(opts.epochs, opts.minutes)
-    device = resolve_device(opts.device)
-    with distributed(device) as (dd, device), run_lock(run, dd):
+    opts, run, data, budget, device = begin_training(run_dir, data, options)
+    with distributed(device) as (ranks, device), run_lock(run, ranks):
         seed_everything(opts.seed)
         train = Split(data, settings.train_splits)
         val = Split(data, "val", opts.max_val)
         refs = ReferenceSet.from_dataset(open_dataset(data, split="reference"))
         section = settings.resolve(train.states.shape[1], tuple(train.images.shape[1:3]))
-        config = RunConfig(
-            kind="forward",
-            name=section.name,
-            model=section,
-            data=data,
-            joint_names=train.dataset.joint_names,
-            train=opts,
-            train_splits=settings.train_splits,
-        )
+        config = new_run_config("forward", section, data, settings.train_splits, train, opts)
         net = build_forward(section)
         baseline = None
         if isinstance(net, KNNFlow | NearestNeighbor):
@@ -186,12 +171,12 @@ def train_forward(
         if section.model == "nn":  # nothing to learn: validated and saved
             net.eval()
             config.history.append({"epoch": 0, "val_loss": _validate(net, val, device)})
-            if dd.main:
+            if ranks.main:
                 save_run(run, net, config, optimizers)
             return config
-        ddp = {name: DistributedDataParallel(m) for name, m in _trainable(net).items()} if dd.world > 1 else {}
+        ddp = {name: DistributedDataParallel(m) for name, m in _trainable(net).items()} if ranks.world > 1 else {}
         candidates = _candidates(refs, train, net.k) if isinstance(net, KNNFlow) else None
-        generator = torch.Generator().manual_seed(opts.seed * 1000 + dd.rank)
+        generator = torch.Generator().manual_seed(opts.seed * 1000 + ranks.rank)
 
         def step(rows: torch.Tensor) -> float:
             return _step(
@@ -205,7 +190,7 @@ def train_forward(
             config,
             opts,
             budget,
-            dd,
+            ranks,
             len(train),
             step,
             lambda: {"val_loss": _validate(net, val, device)},

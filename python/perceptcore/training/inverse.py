@@ -15,7 +15,6 @@ import dataclasses
 import math
 import os
 from dataclasses import dataclass
-from pathlib import Path
 
 import torch
 from torch.nn.parallel import DistributedDataParallel
@@ -24,15 +23,16 @@ from .._io import results_folder, write_results
 from ..models.checkpoint import CONV_LAYOUT, build_inverse, load_model
 from ..models.config import Baseline, InverseModelConfig, RunConfig, TrainOptions
 from ..models.inverse import HEADS, INVERSE_PRESETS, InverseCNN, inverse_preset
-from ..settings import as_image_size, setting, size_text
+from ..settings import SettingError, as_image_size, setting, size_text
 from .augment import AUGMENTATIONS, DistractorPaster
 from .loop import (
-    Budget,
+    EvalSettings,
     Split,
     autocast,
-    check_environment,
+    begin_training,
     distributed,
     fit,
+    new_run_config,
     prepare_run,
     resolve_device,
     run_lock,
@@ -70,9 +70,9 @@ class InverseSettings:
         if self.preset not in INVERSE_PRESETS:
             raise ValueError(f"unknown preset {self.preset!r}; choose one of {', '.join(INVERSE_PRESETS)}")
         if not [s for s in self.train_splits.split(",") if s.strip()]:
-            raise ValueError("--train-splits names no split")
+            raise SettingError("`train_splits` names no split")
         if self.augment is not None and self.augment not in AUGMENTATIONS:
-            raise ValueError(f"unknown --augment {self.augment!r}; choose one of {', '.join(AUGMENTATIONS)}")
+            raise SettingError(f"unknown `augment` {self.augment!r}; choose one of {', '.join(AUGMENTATIONS)}")
 
     def resolve(self, dof: int, image_size: int | tuple[int, int]) -> InverseModelConfig:
         """The model section for ``dof`` joints and images of ``image_size`` (height, width, or a square's side)."""
@@ -93,37 +93,23 @@ def train_inverse(
 ) -> RunConfig:
     """Trains (or resumes) an inverse CNN into ``run_dir``; returns the run config."""
     settings = settings or InverseSettings()
-    opts = options or TrainOptions()
-    check_environment(opts)
-    run = Path(run_dir)
-    data = str(Path(data).resolve())
-    budget = Budget(opts.epochs, opts.minutes)
-    device = resolve_device(opts.device)
-    with distributed(device) as (dd, device), run_lock(run, dd):
+    opts, run, data, budget, device = begin_training(run_dir, data, options)
+    with distributed(device) as (ranks, device), run_lock(run, ranks):
         seed_everything(opts.seed)
         train = Split(data, settings.train_splits)
         val = Split(data, "val", opts.max_val)
         section = settings.resolve(train.states.shape[1], tuple(train.images.shape[1:3]))
-        config = RunConfig(
-            kind="inverse",
-            name=section.name,
-            model=section,
-            data=data,
-            joint_names=train.dataset.joint_names,
-            train=opts,
-            train_splits=settings.train_splits,
-            augment=settings.augment,
-        )
+        config = new_run_config("inverse", section, data, settings.train_splits, train, opts, augment=settings.augment)
         net = build_inverse(section)
         net.normalizer.fit(train.states)
         net.to(device, memory_format=CONV_LAYOUT)
         optimizers = {"model": torch.optim.AdamW(net.parameters(), lr=opts.lr, weight_decay=opts.weight_decay)}
         config = prepare_run(run, config, net, optimizers, resume)
-        module = DistributedDataParallel(net) if dd.world > 1 else net
+        module = DistributedDataParallel(net) if ranks.world > 1 else net
         opt = optimizers["model"]
         paste = None
         if config.augment == "distractors":  # a resumed run keeps its own
-            paste = DistractorPaster(torch.Generator().manual_seed(opts.seed * 1000 + dd.rank + config.step))
+            paste = DistractorPaster(torch.Generator().manual_seed(opts.seed * 1000 + ranks.rank + config.step))
 
         def step(rows: torch.Tensor) -> float:
             images = train.targets(rows, device)
@@ -153,7 +139,7 @@ def train_inverse(
 
         constant = ((val.states - net.normalizer.mean.cpu()) / net.normalizer.scale.cpu()).pow(2).mean()
         baseline = Baseline(float(constant), "the mean training state")
-        return fit(run, net, optimizers, config, opts, budget, dd, len(train), step, validate, baseline)
+        return fit(run, net, optimizers, config, opts, budget, ranks, len(train), step, validate, baseline)
 
 
 def gaussian_nll(error: torch.Tensor, log_variance: torch.Tensor) -> torch.Tensor:
@@ -179,12 +165,23 @@ def evaluate_inverse(
     run_dir: str | os.PathLike,
     data: str | os.PathLike,
     output: str | os.PathLike,
-    *,
-    split: str = "test",
-    device: str = "auto",
+    settings: EvalSettings | None = None,
+    **fields,
 ) -> dict:
-    """RMSE per joint in degrees on ``split``; writes ``table.md`` and ``table.json``."""
-    dev = resolve_device(device)
+    """RMSE per joint in degrees on a split; writes ``table.md`` and ``table.json``.
+
+    Args:
+        run_dir: an inverse-CNN run folder.
+        data: a store of the model's joints and image size.
+        output: the folder to write.
+        settings: the split and device; ``fields`` (``split="val"``) set or override them.
+
+    Returns:
+        The table: ``rmse_deg`` per joint and its mean.
+    """
+    s = dataclasses.replace(settings, **fields) if settings else EvalSettings(**fields)
+    split = s.split
+    dev = resolve_device(s.device)
     loaded = load_model(run_dir, kind="inverse", device=dev)
     net, config = loaded.model, loaded.config
     frames = Split(data, split)

@@ -22,6 +22,7 @@ from .._io import folder_lock, progress_bar
 from ..data import open as open_dataset
 from ..models.checkpoint import CHECKPOINT, read_checkpoint, save_run
 from ..models.config import Baseline, RunConfig, TrainOptions
+from ..settings import OnBatchDevice, SettingError, check_device, setting
 
 
 def check_environment(opts: TrainOptions) -> None:
@@ -69,18 +70,21 @@ class Split:
         return (total / (255 * len(self))).permute(2, 0, 1).float()
 
 
+@dataclass(frozen=True)
+class EvalSettings(OnBatchDevice):
+    """What an evaluation scores: one split of a store, on one device."""
+
+    split: str = setting("test", "the split scored")
+
+
 def resolve_device(name: str) -> torch.device:
     """``auto``: CUDA when present, else CPU; ``cuda`` without CUDA is an error."""
+    check_device(name)
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        device = torch.device(name)
-    except RuntimeError:
-        raise ValueError(f"--device {name!r} is not a device; use auto, cpu, cuda or cuda:N") from None
-    if device.type not in ("cpu", "cuda"):
-        raise ValueError(f"--device {name!r}: perceptcore runs on cpu or cuda")
+    device = torch.device(name)
     if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"--device {name}: this torch has no CUDA device (use --device auto or cpu)")
+        raise SettingError(f"`device` {name}: this torch has no CUDA device (use `device` auto or cpu)")
     return device
 
 
@@ -229,7 +233,7 @@ class TensorBoard:
         try:
             import torch.utils.tensorboard  # noqa: F401
         except ImportError:
-            raise ValueError("--tensorboard needs the tensorboard package: pip install tensorboard") from None
+            raise SettingError("`tensorboard` needs the tensorboard package: pip install tensorboard") from None
 
     def scalar(self, name: str, value: float, step: int) -> None:
         if self.writer is not None:
@@ -240,10 +244,10 @@ class TensorBoard:
             self.writer.close()
 
 
-def run_lock(run: Path, dd: Distributed):
+def run_lock(run: Path, ranks: Distributed):
     """The run folder's lock (:func:`perceptcore._io.folder_lock`), held by the process that
     writes the run (rank 0 under torchrun): a second command that would write it fails at once."""
-    return folder_lock(run) if dd.main else nullcontext()
+    return folder_lock(run) if ranks.main else nullcontext()
 
 
 def prepare_run(run: Path, config: RunConfig, net: torch.nn.Module, optimizers: dict, resume: bool) -> RunConfig:
@@ -260,7 +264,9 @@ def prepare_run(run: Path, config: RunConfig, net: torch.nn.Module, optimizers: 
         stored = checkpoint["config"]
         for key in ("model", "data"):
             if getattr(stored, key) != getattr(config, key):
-                raise ValueError(f"--resume: the run in {str(run)!r} has a different {key} ({getattr(stored, key)!r})")
+                raise SettingError(
+                    f"`resume`: the run in {str(run)!r} has a different {key} ({getattr(stored, key)!r})"
+                )
         net.load_state_dict(checkpoint["weights"])
         for name, opt in optimizers.items():
             opt.load_state_dict(checkpoint["optimizers"][name])
@@ -274,6 +280,37 @@ def prepare_run(run: Path, config: RunConfig, net: torch.nn.Module, optimizers: 
     return config
 
 
+def begin_training(
+    run_dir: str | os.PathLike, data: str | os.PathLike, options: TrainOptions | None
+) -> tuple[TrainOptions, Path, str, Budget, torch.device]:
+    """What a trainer starts from: its options (the defaults where None), checked against this
+    machine; the run folder; the store's absolute path; the budget; the device."""
+    opts = options or TrainOptions()
+    check_environment(opts)
+    return (
+        opts,
+        Path(run_dir),
+        str(Path(data).resolve()),
+        Budget(opts.epochs, opts.minutes),
+        resolve_device(opts.device),
+    )
+
+
+def new_run_config(kind: str, section, data: str, splits: str, train: Split, opts: TrainOptions, **extra) -> RunConfig:
+    """The config of a new run of ``section`` trained on the ``splits`` (held in ``train``) of
+    the store ``data`` with ``opts``."""
+    return RunConfig(
+        kind=kind,
+        name=section.name,
+        model=section,
+        data=data,
+        joint_names=train.dataset.joint_names,
+        train=opts,
+        train_splits=splits,
+        **extra,
+    )
+
+
 def fit(
     run: Path,
     net: torch.nn.Module,
@@ -281,7 +318,7 @@ def fit(
     config: RunConfig,
     opts: TrainOptions,
     budget: Budget,
-    dd: Distributed,
+    ranks: Distributed,
     n_train: int,
     step: Callable[[torch.Tensor], float],
     validate: Callable[[], dict],
@@ -295,67 +332,80 @@ def fit(
     before stay). Returns the final config."""
     if baseline is not None:
         config.baseline = baseline
-    board = TensorBoard(run, opts.tensorboard and dd.main)
+    board = TensorBoard(run, opts.tensorboard and ranks.main)
     started = time.monotonic() - config.seconds
     try:
         first_epoch = config.epoch  # --epochs counts the epochs of this call, also on --resume
-        while not dd.any(not budget.more_epochs(config.epoch - first_epoch)):
+        while not ranks.any(not budget.more_epochs(config.epoch - first_epoch)):
             epoch = config.epoch
-            order = dd.shard(torch.randperm(n_train, generator=torch.Generator().manual_seed(opts.seed + epoch)))
+            order = ranks.shard(torch.randperm(n_train, generator=torch.Generator().manual_seed(opts.seed + epoch)))
             batches = order.split(opts.batch_size)
             bar = progress_bar(
-                batches, desc=f"{config.name} epoch {epoch + 1}", unit="batch", enabled=opts.progress and dd.main
+                batches, desc=f"{config.name} epoch {epoch + 1}", unit="batch", enabled=opts.progress and ranks.main
             )
-            total, seen, t0 = 0.0, 0, time.monotonic()
-            for i, rows in enumerate(bar):
-                if opts.lr_schedule == "cosine":
-                    # Ranks average their progress so that they keep identical weights.
-                    progress = dd.mean(budget.progress(epoch - first_epoch + i / len(batches)))
-                    for opt in optimizers.values():
-                        for group in opt.param_groups:
-                            group["lr"] = cosine_lr(group["initial_lr"], progress)
-                loss = step(rows)
-                total += loss * len(rows)
-                seen += len(rows)
-                config.step += 1
-                rate = seen * dd.world / max(time.monotonic() - t0, 1e-9)
-                bar.set_postfix(loss=f"{loss:.5f}", samples_s=f"{rate:.0f}")
-                board.scalar("train/loss", loss, config.step)
-                if dd.any(budget.out_of_time()):
-                    break
+            t0 = time.monotonic()
+            total, seen = _epoch_steps(
+                bar, batches, optimizers, config, opts, budget, ranks, step, board, epoch - first_epoch
+            )
             bar.close()
             net.eval()
             with torch.no_grad():
                 metrics = validate()
             net.train()
-            train_loss = dd.mean(total / max(seen, 1))
+            train_loss = ranks.mean(total / max(seen, 1))
             config.epoch = epoch + 1
             config.history.append(
                 {
                     "epoch": epoch + 1,
                     "train_loss": train_loss,
                     **metrics,
-                    "samples_per_s": seen * dd.world / max(time.monotonic() - t0, 1e-9),
+                    "samples_per_s": seen * ranks.world / max(time.monotonic() - t0, 1e-9),
                 }
             )
             board.scalar("val/loss", metrics["val_loss"], config.step)
-            if (
-                baseline is not None
-                and config.step >= STALL_STEPS
-                and metrics["val_loss"] >= STALL_RATIO * baseline.val_loss
-            ):
-                raise TrainingStalled(
-                    f"{config.name} is not learning: after {config.step} steps its validation loss "
-                    f"{metrics['val_loss']:.5f} is still that of {baseline.what} ({baseline.val_loss:.5f}); "
-                    f"try a lower --lr (now {opts.lr:g})"
-                )
+            _check_learning(config, metrics["val_loss"], baseline, opts.lr)
             config.seconds = time.monotonic() - started
-            if dd.main:
+            if ranks.main:
                 tqdm.write(f"{config.name} epoch {epoch + 1}: train {train_loss:.5f}  val {metrics['val_loss']:.5f}")
                 save_run(run, net, config, optimizers)
         config.seconds = time.monotonic() - started
-        if dd.main:
+        if ranks.main:
             save_run(run, net, config, optimizers)
     finally:
         board.close()
     return config
+
+
+def _epoch_steps(
+    bar, batches, optimizers, config: RunConfig, opts: TrainOptions, budget, ranks, step, board, done: int
+):
+    """One epoch's optimiser steps (``done`` epochs of this call before it), the learning rate
+    following the schedule; (the summed batch loss, the samples seen) on this rank."""
+    total, seen, t0 = 0.0, 0, time.monotonic()
+    for i, rows in enumerate(bar):
+        if opts.lr_schedule == "cosine":
+            # Ranks average their progress so that they keep identical weights.
+            progress = ranks.mean(budget.progress(done + i / len(batches)))
+            for opt in optimizers.values():
+                for group in opt.param_groups:
+                    group["lr"] = cosine_lr(group["initial_lr"], progress)
+        loss = step(rows)
+        total += loss * len(rows)
+        seen += len(rows)
+        config.step += 1
+        rate = seen * ranks.world / max(time.monotonic() - t0, 1e-9)
+        bar.set_postfix(loss=f"{loss:.5f}", samples_s=f"{rate:.0f}")
+        board.scalar("train/loss", loss, config.step)
+        if ranks.any(budget.out_of_time()):
+            break
+    return total, seen
+
+
+def _check_learning(config: RunConfig, val_loss: float, baseline: Baseline | None, lr: float) -> None:
+    """TrainingStalled where, after ``STALL_STEPS`` steps, the validation loss is still the baseline's."""
+    if baseline is not None and config.step >= STALL_STEPS and val_loss >= STALL_RATIO * baseline.val_loss:
+        raise TrainingStalled(
+            f"{config.name} is not learning: after {config.step} steps its validation loss "
+            f"{val_loss:.5f} is still that of {baseline.what} ({baseline.val_loss:.5f}); "
+            f"try a lower --lr (now {lr:g})"
+        )

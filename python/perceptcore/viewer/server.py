@@ -18,16 +18,20 @@ API (states in degrees; answers are JSON, pictures in them PNG or JPEG data URLs
 
 from __future__ import annotations
 
+import dataclasses
 import errno
 import http.server
 import json
+import os
 import socket
 import sys
 import time
+from dataclasses import dataclass
 from importlib import resources
 from urllib.parse import parse_qs, urlsplit
 
-from .targets import ModelTarget, TrackTarget
+from ..settings import OnDevice, check_within, setting
+from .targets import ModelTarget, TrackTarget, open_target
 
 ASSETS = {
     "/viewer.css": ("viewer.css", "text/css; charset=utf-8"),
@@ -175,18 +179,37 @@ class ViewerHandler(http.server.BaseHTTPRequestHandler):
             sys.stderr.write(f"view: {self.address_string()} {format % args}\n")
 
 
-def serve(
-    target: ModelTarget | TrackTarget,
-    host: str = "127.0.0.1",
-    port: int = 8765,
-    *,
-    browser: bool = True,
-    verbose: bool = False,
-) -> None:
-    """Serves ``target`` until Ctrl-C, printing the URL (and opening it in the browser)."""
-    server = ViewerServer(host, port, verbose)
+@dataclass(frozen=True)
+class ViewSettings(OnDevice):
+    """What ``perceptcore view`` shows and where it listens."""
+
+    footage: str | None = setting(None, "with a model file: track this footage and show the run", metavar="SOURCE")
+    robust: bool = setting(False, "track the footage as track --robust does and show the pixel weights")
+    data: str | None = setting(
+        None, "the store to draw test states from (default: the model's own)", metavar="STORE.h5"
+    )
+    port: int = setting(8765, "0: any free port")
+    host: str = setting("127.0.0.1", "the address to listen on (127.0.0.1: this computer only)")
+    browser: bool = setting(True, "open the page in a browser (--no-browser: print the URL only)")
+    verbose: bool = setting(False, "log each request to stderr")
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_within(self, "port", 0, 65535)
+
+
+def view(path: str | os.PathLike, settings: ViewSettings | None = None, **fields) -> None:
+    """Serves what ``path`` holds (see :func:`open_target`) until Ctrl-C, printing the URL.
+
+    Args:
+        path: a model file, a forward-model run folder or a ``track`` output folder.
+        settings: the footage, address and device; ``fields`` (``port=0``) set or override them.
+    """
+    s = dataclasses.replace(settings, **fields) if settings else ViewSettings(**fields)
+    server = ViewerServer(s.host, s.port, s.verbose)  # a port in use fails before any work
     try:
+        target = open_target(path, footage=s.footage, data=s.data, device=s.device, robust=s.robust)
         server.show(target)
-        server.run(browser)
+        server.run(browser=s.browser)
     finally:
         server.server_close()

@@ -27,7 +27,7 @@ import torch
 from ..data import open as open_dataset
 from ..models.forward import ForwardModel, KNNFlow, NearestNeighbor
 from ..occlusion import symmetry_error
-from ..settings import as_image_size, size_text
+from ..settings import SettingError, as_image_size, size_text
 from .pictures import colour_wheel, data_url, flow_colours, heat, rgb
 
 OCCLUSION_TOP = 4.0  # pixels of flow round-trip error at the top of the occlusion map's scale
@@ -318,9 +318,9 @@ def open_target(
     if not p.exists():
         raise FileNotFoundError(f"{str(path)!r} does not exist")
     if footage is not None and not p.is_file():
-        raise ValueError("--footage needs a model file (perceptcore export) as TARGET")
+        raise SettingError("`footage` needs a model file (perceptcore export) as TARGET")
     if robust and footage is None:
-        raise ValueError("--robust tracks --footage; a track folder shows its own weights where it was robust")
+        raise SettingError("`robust` tracks `footage`; a track folder shows its own weights where it was robust")
     if p.is_dir():
         if (p / "summary.json").is_file() and (p / "estimates.csv").is_file():
             return TrackTarget(p)
@@ -338,7 +338,7 @@ def open_target(
         return _tracked(p, footage, device, progress, robust)
     model = load(p, device=device)
     if model.forward is None:
-        raise ValueError(f"model file {str(path)!r} has no forward model to show; view a tracking run with --footage")
+        raise SettingError(f"model file {str(path)!r} has no forward model to show; view a tracking run with `footage`")
     store = data or model.info.get("provenance", {}).get("forward", {}).get("data")
     test = _test_split(store, model.image_size)
     name = model.forward_config.name
