@@ -5,7 +5,18 @@ import importlib
 
 import pytest
 
-MODULES = ["perceptcore.ops", "perceptcore.data.store", "perceptcore.settings"]
+MODULES = [
+    "perceptcore.ops",
+    "perceptcore.data.store",
+    "perceptcore.settings",
+    "perceptcore.tracking.filters",
+    "perceptcore.modelfile",
+    "perceptcore.tracker",
+    "perceptcore.data.sim",
+    "perceptcore.data.video",
+    "perceptcore.data.rosbag",
+    "perceptcore.data.lerobot",
+]
 
 
 @pytest.mark.parametrize("name", MODULES)

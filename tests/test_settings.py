@@ -63,6 +63,13 @@ def test_command_line_defaults_are_the_dataclass_defaults(argv, classes):
         assert from_args(cls, args) == cls(**REQUIRED.get(cls, {}))
 
 
+def test_a_repeated_flag_gives_a_list_of_its_items():
+    argv = ["eval", "tracking", "--inverse", "i", "--forward", "f", "--data", "d.h5", "-o", "o"]
+    args = build_parser().parse_args([*argv, "--trajectory", "9", "--trajectory", "3"])
+    assert from_args(TrackingSettings, args).trajectories == [9, 3]
+    assert args.forward_runs == ["f"]
+
+
 def test_a_setting_error_names_the_parameter_and_the_command_line_its_flag(tmp_path, capsys):
     with pytest.raises(SettingError, match=r"^image_size must be in \[8, 1024\], got 4$"):
         GenerateSettings(image_size=4)

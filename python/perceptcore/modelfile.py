@@ -63,7 +63,25 @@ class PerceptModel:
     with an inverse CNN that estimates its error variance (:meth:`inverse_estimates` says how
     they make each frame's covariance); ``joint_low``/``joint_high`` [n] bound the
     estimates; ``gamma`` is the per-frame process noise; ``info`` holds the calibration figures
-    and where the models came from."""
+    and where the models came from. ``perceptcore export`` makes one from run folders.
+
+    Example:
+        >>> import os, tempfile
+        >>> import numpy as np, torch
+        >>> import perceptcore
+        >>> from perceptcore.models import build_inverse
+        >>> from perceptcore.training.inverse import InverseSettings
+        >>> config = InverseSettings().resolve(2, (16, 16))  # an untrained 16 px inverse CNN
+        >>> model = perceptcore.PerceptModel(
+        ...     ["shoulder", "elbow"], (16, 16), np.array([-1.0, -1.0]), np.array([1.0, 1.0]),
+        ...     inverse=build_inverse(config).eval(), inverse_config=config,
+        ...     inverse_covariance=0.01 * torch.eye(2, dtype=torch.float64),
+        ... )
+        >>> path = os.path.join(tempfile.mkdtemp(), "robot.pcm")
+        >>> path = model.save(path)
+        >>> perceptcore.load(path).describe()
+        'unknown: 2 joints (shoulder, elbow), 16px, inverse CNN'
+    """
 
     joint_names: list[str]
     image_size: ImageSize
@@ -275,7 +293,33 @@ _FIELDS = ("robot", "joint_names", "image_size", "joint_low", "joint_high", "gam
 
 
 def load(path: str | os.PathLike, device: str | torch.device = "cpu") -> PerceptModel:
-    """Reads a model file (see the module docstring); errors name the file and what is wrong."""
+    """Reads a model file (see the module docstring); errors name the file and what is wrong.
+
+    Args:
+        path: a model file (``perceptcore export``, :meth:`PerceptModel.save`).
+        device: where its networks go.
+
+    Returns:
+        The :class:`PerceptModel` it holds, its networks in eval mode.
+
+    Example:
+        >>> import os, tempfile
+        >>> import numpy as np, torch
+        >>> import perceptcore
+        >>> from perceptcore.models import build_inverse
+        >>> from perceptcore.training.inverse import InverseSettings
+        >>> config = InverseSettings().resolve(2, (16, 16))  # an untrained 16 px inverse CNN
+        >>> model = perceptcore.PerceptModel(
+        ...     ["shoulder", "elbow"], (16, 16), np.array([-1.0, -1.0]), np.array([1.0, 1.0]),
+        ...     inverse=build_inverse(config).eval(), inverse_config=config,
+        ...     inverse_covariance=0.01 * torch.eye(2, dtype=torch.float64),
+        ... )
+        >>> path = os.path.join(tempfile.mkdtemp(), "robot.pcm")
+        >>> path = model.save(path)
+        >>> model = perceptcore.load(path)
+        >>> model.joint_names, model.image_size
+        (['shoulder', 'elbow'], (16, 16))
+    """
     path = Path(path)
     where = f"model file {str(path)!r}"
     if not path.is_file():

@@ -136,7 +136,8 @@ def add_arguments(parser: argparse.ArgumentParser, cls: type, *, skip: Sequence[
         if base is bool:
             kwargs.update(action=argparse.BooleanOptionalAction if default else "store_true", default=default)
         else:
-            kwargs["type"] = meta.get("parse") or base
+            repeated_item = meta.get("repeat") and typing.get_origin(base) is list
+            kwargs["type"] = meta.get("parse") or (typing.get_args(base)[0] if repeated_item else base)
             if meta.get("repeat"):
                 kwargs["action"] = "append"
             if meta.get("choices"):

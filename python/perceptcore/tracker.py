@@ -85,7 +85,39 @@ class Tracker:
     steps are those of :class:`~perceptcore.tracking.ForwardEKF` (``ekf``) and
     :class:`~perceptcore.tracking.HybridTracker` (``hybrid``), each frame's inverse estimate and
     its covariance from the model file; the tracker adds the crop, the frame times, the gate and
-    the calibrated std."""
+    the calibrated std.
+
+    Args:
+        model: a :class:`~perceptcore.modelfile.PerceptModel` or a model file's path.
+        method: ``hybrid``, ``ekf`` or ``inverse``.
+        crop: (x, y, w, h) of each frame that the model sees.
+        gamma: the process noise per frame, radians².
+        gate_probability, gate_frames: a frame whose innovation lies beyond this chi-square
+            quantile is gated; after ``gate_frames`` gated frames in a row the filter restarts
+            from the inverse model.
+        iterations: linearisations per image update (1: the EKF).
+        robust: the Student-t pixel weights (True: the tuned degrees of freedom).
+        device: where the networks run.
+
+    Example:
+        >>> import os, tempfile
+        >>> import numpy as np, torch
+        >>> import perceptcore
+        >>> from perceptcore.models import build_inverse
+        >>> from perceptcore.training.inverse import InverseSettings
+        >>> config = InverseSettings().resolve(2, (16, 16))  # an untrained 16 px inverse CNN
+        >>> model = perceptcore.PerceptModel(
+        ...     ["shoulder", "elbow"], (16, 16), np.array([-1.0, -1.0]), np.array([1.0, 1.0]),
+        ...     inverse=build_inverse(config).eval(), inverse_config=config,
+        ...     inverse_covariance=0.01 * torch.eye(2, dtype=torch.float64),
+        ... )
+        >>> path = os.path.join(tempfile.mkdtemp(), "robot.pcm")
+        >>> path = model.save(path)
+        >>> tracker = perceptcore.Tracker(path, "inverse")
+        >>> estimate = tracker.update(np.zeros((48, 64, 3), np.uint8), time=0.0)  # any frame size
+        >>> estimate.x.shape, estimate.std.shape, estimate.time
+        ((2,), (2,), 0.0)
+    """
 
     def __init__(
         self,

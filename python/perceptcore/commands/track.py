@@ -477,7 +477,20 @@ def track(
     progress: bool = True,
     **fields,
 ) -> dict:
-    """:func:`track_footage` of the footage at ``source`` (or the settings' live ``camera``)."""
+    """Tracks the footage at ``source`` into a folder (see the module docstring).
+
+    Args:
+        model_path: a model file (``perceptcore export``).
+        source: a video, a folder of images, a ROS bag or a store; None for the settings'
+            live ``camera``.
+        output: the folder to write.
+        settings: the footage's options, the method and the outputs; ``fields``
+            (``method="inverse"``) set or override its fields.
+        progress: show a progress bar.
+
+    Returns:
+        The summary, as ``summary.json`` holds it (:func:`track_footage`).
+    """
     s = dataclasses.replace(settings or TrackSettings(), **fields)
     footage = open_footage(
         source, camera=s.camera, image_topic=s.image_topic, split=s.split, trajectory=s.trajectory, fps=s.fps

@@ -348,8 +348,23 @@ def import_lerobot(
     progress: bool = True,
     **fields,
 ) -> Path:
-    """Imports the LeRobot dataset in ``root`` into the store at ``out`` (see the module
-    docstring); ``settings``, or ``fields`` (``camera=...`` at least) over them."""
+    """Imports the LeRobot dataset in ``root`` into the store at ``out`` (see the module docstring).
+
+    Args:
+        root: the dataset's folder (with ``meta/info.json``).
+        out: the store to write (``.h5``).
+        settings: what to read; ``fields`` (``camera=`` at least) set or override its fields.
+        progress: show a progress bar over the episodes.
+
+    Returns:
+        The store's path.
+
+    Example:
+        >>> from perceptcore.data.lerobot import LeRobotSettings, parse_episodes
+        >>> settings = LeRobotSettings("observation.images.top", episodes="0:3,7", unit="deg")
+        >>> parse_episodes(settings.episodes), settings.state_key
+        ([0, 1, 2, 7], 'observation.state')
+    """
     settings = dataclasses.replace(settings, **fields) if settings else LeRobotSettings(**fields)
     dataset = LeRobotDataset(root)
     dataset.check_camera(settings.camera)

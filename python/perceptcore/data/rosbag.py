@@ -165,6 +165,15 @@ def import_rosbags(
 
     Returns:
         The store's path.
+
+    Example:
+        >>> from perceptcore.data.rosbag import RosbagSettings
+        >>> settings = RosbagSettings(image_topic="/camera/color", joint_topic="/joint_states", joints=["elbow"])
+        >>> settings.max_gap, settings.image_size  # each frame within 0.1 s of a joint sample; 64 px wide
+        (0.1, None)
+        >>> RosbagSettings(image_topic="/camera/color", joint_topic="/joint_states", joints=[])
+        Traceback (most recent call last):
+        perceptcore.settings.SettingError: joints names no joint
     """
     s = dataclasses.replace(settings, **fields) if settings else RosbagSettings(**fields)
     if not bags:

@@ -338,6 +338,15 @@ def generate(
     ``fov`` degrees) and ``joint_ranges`` replaces joints' URDF limits. A robot covering less
     than ``SMALL_ROBOT`` of the pixels on average draws a warning on stderr. See the module
     docstring.
+
+    Example:
+        >>> import os, tempfile
+        >>> from perceptcore import data
+        >>> from perceptcore.data import sim
+        >>> path = sim.generate(os.path.join(tempfile.mkdtemp(), "arm4.h5"), n=8, image_size=16, progress=False)
+        >>> store = data.open(path)
+        >>> len(store), store.image_size, len(store.joint_names)
+        (8, (16, 16), 4)
     """
     s = dataclasses.replace(settings or GenerateSettings(), **fields)
     view = view or camera_view(s.camera_eye, s.camera_target, s.fov, s.camera)

@@ -353,14 +353,28 @@ class PerceptDataset(torch.utils.data.Dataset):
 
 
 def open(path: str | os.PathLike, split: str | None = None) -> PerceptDataset:  # noqa: A001
-    """Opens a store as a :class:`PerceptDataset`; ``split`` picks one of its named splits
-    (``reference``, ``train``, ``val``, ``test``), None gives every frame."""
+    """Opens a store as a :class:`PerceptDataset` (an example: :class:`StoreWriter`).
+
+    Args:
+        path: a store (``.h5``).
+        split: one of its named splits (``reference``, ``train``, ``val``, ``test``); None: every frame.
+
+    Returns:
+        The split's frames, a torch ``Dataset``.
+    """
     return PerceptDataset(path, split)
 
 
 def info(path: str | os.PathLike) -> dict:
-    """A summary of a store: frames, trajectories, splits, joint ranges, image size, attributes,
-    and, where it has masks, how it frames the robot (:class:`~perceptcore.data.camera.RobotExtent`)."""
+    """A summary of a store (what ``perceptcore data info`` prints).
+
+    Args:
+        path: a store (``.h5``).
+
+    Returns:
+        Frames, trajectories, splits, joint ranges, image size, attributes, and, where it has
+        masks, how it frames the robot (:class:`~perceptcore.data.camera.RobotExtent`).
+    """
     from .camera import RobotExtent
 
     with _open_h5(path) as f:

@@ -429,12 +429,12 @@ def write_report(
         "256 px renders of a WAM and a PR2; ours are PyBullet analogues (kuka_iiwa arms) at this preset's "
         "size and training budget."
     )
-    _table1(r, out, tables["table1"])
-    _table2(r, tables["table2"], strip)
+    _report_table1(r, out, tables["table1"])
+    _report_table2(r, tables["table2"], strip)
     r.heading("Inverse model")
     r.table(["Model", *inverse["joint_names"]], [["RMSE (degrees)", *(f"{v:.2f}" for v in inverse["rmse_deg"])]])
-    _tracking(r, tracking)
-    _occlusion(r, occluded)
+    _report_tracking(r, tracking)
+    _report_occlusion(r, occluded)
     r.heading("Time per stage")
     r.table(
         ["stage", "seconds", ""],
@@ -445,7 +445,7 @@ def write_report(
     r.write(out)
 
 
-def _table1(r: Report, out: Path, table1: dict) -> None:
+def _report_table1(r: Report, out: Path, table1: dict) -> None:
     r.heading("Table I: forward models on simulated data (uniform states)")
     header = [
         "Model",
@@ -484,7 +484,7 @@ def _table1(r: Report, out: Path, table1: dict) -> None:
     r.image(out / "stages" / "eval" / "table1" / "dual6_uniform" / "grid.png", "Fig. 5 analogue, dual6")
 
 
-def _table2(r: Report, table2: dict, strip: dict) -> None:
+def _report_table2(r: Report, table2: dict, strip: dict) -> None:
     r.heading("Table II: forward models, trajectory protocol (arm4 linear trajectories; the paper's real WAM)")
     linear = {row["model"]: row for row in table2["arm4_linear"]}
     r.table(
@@ -506,7 +506,7 @@ def _table2(r: Report, table2: dict, strip: dict) -> None:
     )
 
 
-def _tracking(r: Report, tracking: dict) -> None:
+def _report_tracking(r: Report, tracking: dict) -> None:
     r.heading("Tracking (Fig. 7 analogue)")
     names = tracking["joint_names"]
     r.table(
@@ -525,7 +525,7 @@ def _tracking(r: Report, tracking: dict) -> None:
         r.image(png, f"trajectory 0: {png.stem.split('_', 1)[1]}")
 
 
-def _occlusion(r: Report, occluded: dict) -> None:
+def _report_occlusion(r: Report, occluded: dict) -> None:
     r.heading("Occlusion detection (Fig. 6 analogue)")
     if occluded["test"] is not None:
         t = occluded["test"]

@@ -290,6 +290,20 @@ class ForwardEKF(_Dynamics):
             share of its image information the last update kept (:meth:`velocity_share`), for a
             filter that a second measurement of the state anchors (the hybrid): without one the
             slower extrapolation lags the robot.
+
+    Example:
+        >>> import torch
+        >>> from perceptcore.models import build_forward
+        >>> from perceptcore.tracking import ForwardEKF, PixelNoise
+        >>> from perceptcore.training.forward import ForwardSettings
+        >>> model = build_forward(ForwardSettings("deconv").resolve(2, 16)).eval()  # untrained, 16 px
+        >>> noise = PixelNoise(torch.zeros(3 * 16 * 16, 0), torch.zeros(0), 0.01)  # isotropic
+        >>> ekf = ForwardEKF(model, noise, torch.zeros(2), 0.1 * torch.eye(2))
+        >>> frame = model.predict(torch.tensor([[0.2, -0.1]]))[0]  # what the model shows there
+        >>> ekf.predict()
+        >>> ekf.update(frame)
+        >>> ekf.x.shape, ekf.P.shape, bool(torch.isfinite(ekf.x).all())
+        (torch.Size([2]), torch.Size([2, 2]), True)
     """
 
     def __init__(
@@ -406,7 +420,22 @@ class ForwardEKF(_Dynamics):
 
 class InverseTracker:
     """Each frame's state is the inverse model's estimate. ``P`` is the inverse model's fitted
-    error covariance when given (else None); ``predict()`` does nothing."""
+    error covariance when given (else None); ``predict()`` does nothing.
+
+    Args:
+        model: an inverse CNN.
+        covariance: its error covariance [n, n] on held-out frames, radians².
+
+    Example:
+        >>> import torch
+        >>> from perceptcore.models import InverseCNN, inverse_preset
+        >>> from perceptcore.tracking import InverseTracker
+        >>> cnn = InverseCNN(2, inverse_preset("small", 16)).eval()  # untrained, 16 px
+        >>> tracker = InverseTracker(cnn, 0.01 * torch.eye(2, dtype=torch.float64))
+        >>> tracker.update(torch.zeros(16, 16, 3, dtype=torch.uint8))  # an RGB frame
+        >>> tracker.x.shape
+        torch.Size([2])
+    """
 
     def __init__(self, model, covariance: Tensor | None = None) -> None:
         self.model, self.size = model, as_image_size(model.image_size)
@@ -434,7 +463,23 @@ class HybridTracker(ForwardEKF):
     ``update(image, estimate=(z, R))`` takes the frame's inverse estimate z [n] and its noise R
     [n, n] from the caller (a CNN that estimates its own variance per frame, an estimate the
     caller already made) in place of ``inverse`` and ``inverse_noise``; ``restart=True`` starts
-    afresh from it at this frame, as on the first."""
+    afresh from it at this frame, as on the first.
+
+    Example:
+        >>> import torch
+        >>> from perceptcore.models import InverseCNN, build_forward, inverse_preset
+        >>> from perceptcore.tracking import HybridTracker, PixelNoise
+        >>> from perceptcore.training.forward import ForwardSettings
+        >>> forward = build_forward(ForwardSettings("deconv").resolve(2, 16)).eval()  # untrained
+        >>> inverse = InverseCNN(2, inverse_preset("small", 16)).eval()
+        >>> noise = PixelNoise(torch.zeros(3 * 16 * 16, 0), torch.zeros(0), 0.01)
+        >>> hybrid = HybridTracker(inverse, forward, noise, 0.01 * torch.eye(2, dtype=torch.float64))
+        >>> hybrid.update(forward.predict(torch.tensor([[0.2, -0.1]]))[0])  # starts at the CNN's estimate
+        >>> hybrid.predict()
+        >>> hybrid.update(forward.predict(torch.tensor([[0.21, -0.1]]))[0])
+        >>> hybrid.x.shape
+        torch.Size([2])
+    """
 
     def __init__(
         self,
