@@ -303,20 +303,8 @@ def load(path: str | os.PathLike, device: str | torch.device = "cpu") -> Percept
         The :class:`PerceptModel` it holds, its networks in eval mode.
 
     Example:
-        >>> import os, tempfile
-        >>> import numpy as np, torch
         >>> import perceptcore
-        >>> from perceptcore.models import build_inverse
-        >>> from perceptcore.training.inverse import InverseSettings
-        >>> config = InverseSettings().resolve(2, (16, 16))  # an untrained 16 px inverse CNN
-        >>> model = perceptcore.PerceptModel(
-        ...     ["shoulder", "elbow"], (16, 16), np.array([-1.0, -1.0]), np.array([1.0, 1.0]),
-        ...     inverse=build_inverse(config).eval(), inverse_config=config,
-        ...     inverse_covariance=0.01 * torch.eye(2, dtype=torch.float64),
-        ... )
-        >>> path = os.path.join(tempfile.mkdtemp(), "robot.pcm")
-        >>> path = model.save(path)
-        >>> model = perceptcore.load(path)
+        >>> model = perceptcore.load(model_path)  # what PerceptModel's example saves
         >>> model.joint_names, model.image_size
         (['shoulder', 'elbow'], (16, 16))
     """

@@ -125,7 +125,8 @@ def add_arguments(parser: argparse.ArgumentParser, cls: type, *, skip: Sequence[
     """Adds a flag to ``parser`` for each command-line field of the dataclass ``cls``."""
     hints = typing.get_type_hints(cls)
     groups: dict[str, Any] = {}
-    for field in dataclasses.fields(cls):
+    # A class's own fields first, then those it shares with others (keyword-only, from a base).
+    for field in sorted(dataclasses.fields(cls), key=lambda f: bool(f.kw_only)):
         meta = field.metadata
         if not meta.get("cli", True) or field.name in skip:
             continue

@@ -100,20 +100,9 @@ class Tracker:
         device: where the networks run.
 
     Example:
-        >>> import os, tempfile
-        >>> import numpy as np, torch
+        >>> import numpy as np
         >>> import perceptcore
-        >>> from perceptcore.models import build_inverse
-        >>> from perceptcore.training.inverse import InverseSettings
-        >>> config = InverseSettings().resolve(2, (16, 16))  # an untrained 16 px inverse CNN
-        >>> model = perceptcore.PerceptModel(
-        ...     ["shoulder", "elbow"], (16, 16), np.array([-1.0, -1.0]), np.array([1.0, 1.0]),
-        ...     inverse=build_inverse(config).eval(), inverse_config=config,
-        ...     inverse_covariance=0.01 * torch.eye(2, dtype=torch.float64),
-        ... )
-        >>> path = os.path.join(tempfile.mkdtemp(), "robot.pcm")
-        >>> path = model.save(path)
-        >>> tracker = perceptcore.Tracker(path, "inverse")
+        >>> tracker = perceptcore.Tracker(model_path, "inverse")  # what PerceptModel's example saves
         >>> estimate = tracker.update(np.zeros((48, 64, 3), np.uint8), time=0.0)  # any frame size
         >>> estimate.x.shape, estimate.std.shape, estimate.time
         ((2,), (2,), 0.0)

@@ -477,19 +477,14 @@ def track(
     progress: bool = True,
     **fields,
 ) -> dict:
-    """Tracks the footage at ``source`` into a folder (see the module docstring).
+    """:func:`track_footage` of the footage at ``source``.
 
     Args:
-        model_path: a model file (``perceptcore export``).
         source: a video, a folder of images, a ROS bag or a store; None for the settings'
-            live ``camera``.
-        output: the folder to write.
-        settings: the footage's options, the method and the outputs; ``fields``
-            (``method="inverse"``) set or override its fields.
-        progress: show a progress bar.
+            live ``camera``. The other arguments are :func:`track_footage`'s.
 
     Returns:
-        The summary, as ``summary.json`` holds it (:func:`track_footage`).
+        The summary, as ``summary.json`` holds it.
     """
     s = dataclasses.replace(settings or TrackSettings(), **fields)
     footage = open_footage(

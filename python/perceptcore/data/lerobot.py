@@ -340,6 +340,25 @@ def _episode(
     return images, states, times, largest
 
 
+def _source(root, dataset: LeRobotDataset, settings: LeRobotSettings, joints: list[str], size: ImageSize) -> dict:
+    """The store's ``source``: the dataset, camera, state feature and how it was imported."""
+    return {
+        "importer": "perceptcore data import-lerobot",
+        "perceptcore": version("perceptcore"),
+        "dataset": str(Path(root).resolve()),
+        "codebase_version": dataset.version,
+        "video_key": settings.camera,
+        "state_key": settings.state_key,
+        "joints": joints,
+        "unit": settings.unit,
+        "episodes": settings.episodes or "all",
+        "size": list(size),
+        "time_offset": settings.time_offset,
+        "splits": settings.splits,
+        "seed": settings.seed,
+    }
+
+
 def import_lerobot(
     root: str | os.PathLike,
     out: str | os.PathLike,
@@ -387,21 +406,7 @@ def import_lerobot(
     size = settings.image_size or camera_size(
         *video_size(dataset.episode(episodes[0], settings.camera, settings.state_key))
     )
-    source = {
-        "importer": "perceptcore data import-lerobot",
-        "perceptcore": version("perceptcore"),
-        "dataset": str(Path(root).resolve()),
-        "codebase_version": dataset.version,
-        "video_key": settings.camera,
-        "state_key": settings.state_key,
-        "joints": chosen,
-        "unit": settings.unit,
-        "episodes": settings.episodes or "all",
-        "size": list(size),
-        "time_offset": settings.time_offset,
-        "splits": settings.splits,
-        "seed": settings.seed,
-    }
+    source = _source(root, dataset, settings, chosen, size)
     trajectory, largest = [], 0.0
     with (
         StoreWriter(

@@ -6,6 +6,15 @@ goal, slowed so that no joint exceeds ``max_speed``), ``smooth`` (a sum of three
 joint, so velocity and acceleration vary, within the ranges and the same speed bound). Poses in
 collision are resampled. States come from one seeded generator in the main process and rendering
 is deterministic, so the same arguments give the same bytes with any number of workers.
+
+Example:
+    >>> import os, tempfile
+    >>> from perceptcore import data
+    >>> from perceptcore.data import sim
+    >>> path = sim.generate(os.path.join(tempfile.mkdtemp(), "arm4.h5"), n=8, image_size=16, progress=False)
+    >>> store = data.open(path)
+    >>> len(store), store.image_size, len(store.joint_names)
+    (8, (16, 16), 4)
 """
 
 from __future__ import annotations
@@ -289,7 +298,7 @@ class GenerateSettings:
     frames: int = setting(450, "frames per trajectory")
     fps: float = setting(30.0, "frame rate of linear and smooth trajectories")
     max_speed: float = setting(10.0, "joint speed bound in deg/s")
-    image_size: int = setting(64, "image side in pixels (the paper's: 256)", flag="--size")
+    image_size: int = setting(64, "image side in pixels (the paper's: 256)", flag="--size", metavar="SIDE")
     seed: int = seed_setting("the states and the splits")
     workers: int = setting(1, "rendering processes")
     depth: bool = setting(False, "also store depth in metres")
@@ -338,15 +347,6 @@ def generate(
     ``fov`` degrees) and ``joint_ranges`` replaces joints' URDF limits. A robot covering less
     than ``SMALL_ROBOT`` of the pixels on average draws a warning on stderr. See the module
     docstring.
-
-    Example:
-        >>> import os, tempfile
-        >>> from perceptcore import data
-        >>> from perceptcore.data import sim
-        >>> path = sim.generate(os.path.join(tempfile.mkdtemp(), "arm4.h5"), n=8, image_size=16, progress=False)
-        >>> store = data.open(path)
-        >>> len(store), store.image_size, len(store.joint_names)
-        (8, (16, 16), 4)
     """
     s = dataclasses.replace(settings or GenerateSettings(), **fields)
     view = view or camera_view(s.camera_eye, s.camera_target, s.fov, s.camera)

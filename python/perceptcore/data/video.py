@@ -3,6 +3,24 @@
 Frame i of the video is at time ``video_start + i / fps`` on the CSV's clock (fps from the file
 unless given). The CSV has a header row, a time column in seconds and one column per joint;
 frames are paired with the joints as :mod:`perceptcore.data.pairing` describes.
+
+Example:
+    >>> import os, tempfile
+    >>> import cv2, numpy as np
+    >>> from perceptcore import data
+    >>> from perceptcore.data.video import import_video
+    >>> folder = tempfile.mkdtemp()
+    >>> video = cv2.VideoWriter(os.path.join(folder, "arm.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (64, 48))
+    >>> for i in range(20):  # two seconds at 10 frames/s
+    ...     _ = video.write(np.full((48, 64, 3), 10 * i, np.uint8))
+    >>> video.release()
+    >>> t = np.arange(40) / 20  # the joint log at 20 Hz
+    >>> log = os.path.join(folder, "joints.csv")
+    >>> np.savetxt(log, np.c_[t, np.sin(t)], delimiter=",", header="time,elbow", comments="")
+    >>> out = os.path.join(folder, "arm.h5")
+    >>> store = data.open(import_video(os.path.join(folder, "arm.avi"), log, out, joints=["elbow"], progress=False))
+    >>> len(store), store.image_size, store.joint_names
+    (20, (48, 64), ['elbow'])
 """
 
 from __future__ import annotations
@@ -101,24 +119,6 @@ def import_video(
 
     Returns:
         The store's path.
-
-    Example:
-        >>> import os, tempfile
-        >>> import cv2, numpy as np
-        >>> from perceptcore import data
-        >>> from perceptcore.data.video import import_video
-        >>> folder = tempfile.mkdtemp()
-        >>> video = cv2.VideoWriter(os.path.join(folder, "arm.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (64, 48))
-        >>> for i in range(20):  # two seconds at 10 frames/s
-        ...     _ = video.write(np.full((48, 64, 3), 10 * i, np.uint8))
-        >>> video.release()
-        >>> t = np.arange(40) / 20  # the joint log at 20 Hz
-        >>> log = os.path.join(folder, "joints.csv")
-        >>> np.savetxt(log, np.c_[t, np.sin(t)], delimiter=",", header="time,elbow", comments="")
-        >>> out = os.path.join(folder, "arm.h5")
-        >>> store = data.open(import_video(os.path.join(folder, "arm.avi"), log, out, joints=["elbow"], progress=False))
-        >>> len(store), store.image_size, store.joint_names
-        (20, (48, 64), ['elbow'])
     """
     s = dataclasses.replace(settings, **fields) if settings else VideoSettings(**fields)
     joints, time_column, video_start, time_offset, max_gap = (

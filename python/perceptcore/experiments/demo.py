@@ -46,7 +46,7 @@ class DemoSettings:
     5% test), their size, each model's training budget and the unseen trajectory's length."""
 
     frames: int = setting(6000, "frames rendered for training")
-    image_size: int = setting(64, "image side in pixels, a power of two", flag="--size")
+    image_size: int = setting(64, "image side in pixels, a power of two", flag="--size", metavar="SIDE")
     minutes: float = setting(2.5, "training budget of each model")
     track_frames: int = setting(150, "frames of the unseen trajectory")
     seed: int = seed_setting("the states and the weights")
