@@ -374,6 +374,15 @@ def info(path: str | os.PathLike) -> dict:
     Returns:
         Frames, trajectories, splits, joint ranges, image size, attributes, and, where it has
         masks, how it frames the robot (:class:`~perceptcore.data.camera.RobotExtent`).
+
+    Example:
+        >>> import os, tempfile
+        >>> from perceptcore import data
+        >>> from perceptcore.data import sim
+        >>> path = sim.generate(os.path.join(tempfile.mkdtemp(), "a.h5"), n=10, image_size=16, progress=False)
+        >>> summary = data.info(path)  # as JSON holds it
+        >>> summary["frames"], summary["image_size"], sorted(summary["splits"])
+        (10, [16, 16], ['reference', 'test', 'train', 'val'])
     """
     from .camera import RobotExtent
 

@@ -465,6 +465,12 @@ class HybridTracker(ForwardEKF):
     caller already made) in place of ``inverse`` and ``inverse_noise``; ``restart=True`` starts
     afresh from it at this frame, as on the first.
 
+    Args:
+        inverse: the inverse CNN whose estimate of each frame is a measurement.
+        forward, noise: the forward model and its pixel noise, as :class:`ForwardEKF` takes them.
+        inverse_noise: the inverse CNN's error covariance [n, n], radians².
+        dt, gamma, iterations, blur, bounds, robust, outlier_noise: as :class:`ForwardEKF`'s.
+
     Example:
         >>> import torch
         >>> from perceptcore.models import InverseCNN, build_forward, inverse_preset
