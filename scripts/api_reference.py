@@ -21,6 +21,7 @@ PAGE = Path(__file__).resolve().parent.parent / "docs" / "api.md"
 SECTIONS = [
     ("Model files and tracking", "perceptcore", ["load", "PerceptModel", "Tracker", "Estimate"]),
     ("The store", "perceptcore.data", ["open", "PerceptDataset", "StoreWriter", "info"]),
+    ("", "perceptcore.data.store", ["Camera"]),
     ("Simulated data", "perceptcore.data.sim", ["generate", "GenerateSettings"]),
     ("Importers", "perceptcore.data.pairing", ["ImportSettings", "LogImportSettings"]),
     ("", "perceptcore.data.lerobot", ["import_lerobot", "LeRobotSettings", "LeRobotDataset"]),

@@ -67,6 +67,11 @@ def _print_info(summary: dict) -> None:
     )
     if summary["optional"]:
         print(f"  also: {', '.join(summary['optional'])}")
+    cameras = summary.get("cameras", {})
+    if len(cameras) > 1:
+        for name, camera in cameras.items():
+            also = f", {', '.join(camera['optional'])}" if camera["optional"] else ""
+            print(f"  camera {name:<10} {size_text(camera['image_size'])}{also}")
     for name, split in summary["splits"].items():
         print(f"  split {name:<9} {split['frames']:>8} frames {split['trajectories']:>7} trajectories")
     unlimited = summary["source"].get("unlimited_joints", [])

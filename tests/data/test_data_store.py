@@ -5,6 +5,7 @@ import torch
 
 import perceptcore.data as data
 from perceptcore.data import StoreWriter
+from perceptcore.data.store import ONE_CAMERA_SCHEMA
 
 
 def _write(path, frames=6, n=2, size=8, **kw):
@@ -29,7 +30,7 @@ def test_layout_and_attributes(arm4_linear):
         assert f["trajectory"].dtype == np.int64 and f["time"].dtype == np.float64
         assert f["masks"].shape == (48, 32, 32) and f["depth"].dtype == np.float32
         assert set(f["splits"]) == {"reference", "train", "val", "test"}
-        assert f.attrs["schema_version"] == data.SCHEMA_VERSION
+        assert f.attrs["schema_version"] == ONE_CAMERA_SCHEMA
         assert list(f.attrs["image_size"]) == [32, 32]
         assert f.attrs["camera_intrinsics"].shape == (3, 3) and f.attrs["camera_extrinsics"].shape == (4, 4)
         assert f.attrs["fps"] == 30.0

@@ -59,7 +59,8 @@ def preview(
     scale: int | None = None,
     **fields,
 ) -> Path:
-    """Writes :func:`contact_sheet` of the store at ``path`` as a PNG.
+    """Writes :func:`contact_sheet` of the store at ``path`` as a PNG, one under the other for
+    each camera of the store.
 
     Args:
         path: a store.
@@ -72,7 +73,17 @@ def preview(
     """
     s = dataclasses.replace(settings, **fields) if settings else PreviewSettings(**fields)
     dataset = PerceptDataset(path, s.split)
-    sheet = contact_sheet(dataset, s.count)
-    factor = scale or max(1, 128 // max(dataset.image_size))
-    sheet = cv2.resize(sheet, None, fx=factor, fy=factor, interpolation=cv2.INTER_NEAREST)
-    return write_png(out, sheet)
+    sheets = []
+    for camera in dataset.cameras:  # a sheet per camera, the same frames, one under the other
+        view = dataset if camera == dataset.camera else PerceptDataset(path, s.split, camera)
+        factor = scale or max(1, 128 // max(view.image_size))
+        sheet = cv2.resize(contact_sheet(view, s.count), None, fx=factor, fy=factor, interpolation=cv2.INTER_NEAREST)
+        if len(dataset.cameras) > 1:
+            label = np.full((18, sheet.shape[1], 3), 255, np.uint8)
+            cv2.putText(label, camera, (4, 13), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+            sheet = np.concatenate([label, sheet], axis=0)
+        sheets.append(sheet)
+    width = max(sheet.shape[1] for sheet in sheets)
+    gap = np.full((8 * (len(sheets) > 1), width, 3), 255, np.uint8)
+    padded = [np.pad(sheet, ((0, 0), (0, width - sheet.shape[1]), (0, 0)), constant_values=255) for sheet in sheets]
+    return write_png(out, np.concatenate([part for sheet in padded for part in (sheet, gap)][:-1], axis=0))

@@ -48,9 +48,10 @@ from ..settings import (
 from .camera import DEFAULT_FOV, RobotExtent, View, camera_view
 from .scenes import Renderer, SceneSpec, make_scene
 from .splits import DEFAULT_SPLITS, assign_splits, parse_splits
-from .store import StoreWriter
+from .store import Camera, StoreWriter
 
 MODES = ("uniform", "linear", "smooth")
+MAX_CAMERAS = 8
 SCENES = ("arm4", "dual6", "urdf")
 CHUNK = 16  # frames per rendering task
 MAX_TRIES = 1000
@@ -312,6 +313,12 @@ class GenerateSettings:
         metavar="N",
     )
     splits: str = setting(DEFAULT_SPLITS, "split sizes, name=size,...")
+    cameras: int = setting(
+        1,
+        "cameras that see each state: cam0 placed as the camera options say, the others turned about "
+        "the vertical through its target, 360/N degrees apart",
+        metavar="N",
+    )
 
     def __post_init__(self) -> None:
         if self.urdf and self.scene != "urdf":
@@ -324,6 +331,7 @@ class GenerateSettings:
         check_within(self, "image_size", *STORE_SIDES)
         check_within(self, "supersample", 1, 8)
         check_within(self, "distractors", 0, MAX_DISTRACTORS)
+        check_within(self, "cameras", 1, MAX_CAMERAS)
         if not (self.max_speed > 0 and self.fps > 0):
             raise SettingError(f"`max_speed` and `fps` must be > 0, got {self.max_speed} and {self.fps}")
         parse_splits(self.splits)
@@ -357,7 +365,8 @@ def generate(
     spec = dataclasses.replace(spec, distractors=s.distractors, distractor_seed=s.seed)
     renderer = Renderer(spec, s.image_size, s.supersample)
     placed = renderer.view_spec
-    spec = dataclasses.replace(spec, eye=placed.eye, target=placed.target, fov=placed.fov)  # workers skip the placing
+    # Each camera's scene, placed, so that workers skip the placing.
+    specs = [dataclasses.replace(spec, eye=v.eye, target=v.target, fov=v.fov) for v in camera_ring(placed, s.cameras)]
     try:
         rng = np.random.default_rng(s.seed)
         states, trajectory, time = sample_states(
@@ -370,38 +379,71 @@ def generate(
             fps=s.fps,
             max_speed=math.radians(s.max_speed),
         )
-        robot = Path(spec.robots[0].urdf).stem if s.scene == "urdf" else "kuka_iiwa"
-        if len(spec.robots) > 1:
-            robot = f"{len(spec.robots)}x {robot}"
         paths = distractor_paths(renderer, s.distractors, trajectory, time, rng) if s.distractors else None
         chunks = [
             (states[i : i + CHUNK], None if paths is None else paths[i : i + CHUNK])
             for i in range(0, len(states), CHUNK)
         ]
-        store = {
-            "joint_names": renderer.joint_names,
-            "image_size": s.image_size,
-            "robot": robot,
-            "source": _source(s, renderer, placed, view),
-            "fps": 0.0 if s.mode == "uniform" else s.fps,
-            "masks": True,
-            "depth": s.depth,
-            "camera_intrinsics": renderer.intrinsics(),
-            "camera_extrinsics": renderer.extrinsics(),
-        }
-        pool = RenderPool(s.workers, spec, s.image_size, s.supersample) if s.workers > 1 else None
-        try:
-            results = pool.imap(chunks) if pool else (_render_all(renderer, c) for c in chunks)
+        with contextlib.ExitStack() as stack:
+            renderers = [renderer] + [
+                stack.enter_context(contextlib.closing(Renderer(sp, s.image_size, s.supersample))) for sp in specs[1:]
+            ]
+            store = {
+                "joint_names": renderer.joint_names,
+                "image_size": s.image_size,
+                "robot": _robot_name(spec, s),
+                "source": _source(s, renderer, placed, view),
+                "fps": 0.0 if s.mode == "uniform" else s.fps,
+                "masks": True,
+                "depth": s.depth,
+                "camera_intrinsics": renderer.intrinsics(),
+                "camera_extrinsics": renderer.extrinsics(),
+                **_more_cameras(renderers),
+            }
+            if s.workers > 1:
+                pools = [
+                    stack.enter_context(contextlib.closing(RenderPool(s.workers, sp, s.image_size, s.supersample)))
+                    for sp in specs
+                ]
+                results = zip(*(pool.imap(chunks) for pool in pools))
+            else:
+                results = (tuple(_render_all(r, c) for r in renderers) for c in chunks)
             with StoreWriter(out, **store) as writer:
                 extent = _write_chunks(writer, chunks, results, trajectory, time, s, progress)
                 path = writer.close(assign_splits(trajectory, split_sizes, s.seed))
             _warn_if_small(extent.summary())
             return path
-        finally:
-            if pool is not None:
-                pool.close()
     finally:
         renderer.close()
+
+
+def _robot_name(spec: SceneSpec, s: GenerateSettings) -> str:
+    robot = Path(spec.robots[0].urdf).stem if s.scene == "urdf" else "kuka_iiwa"
+    return f"{len(spec.robots)}x {robot}" if len(spec.robots) > 1 else robot
+
+
+def camera_ring(view: View, count: int) -> list[View]:
+    """``view`` and ``count - 1`` more, turned about the vertical through its target by equal
+    steps of 360 / count degrees: cameras that see the robot from around it."""
+    eye, target = np.array(view.eye), np.array(view.target)
+    views = []
+    for i in range(count):
+        a = 2 * math.pi * i / count
+        turn = np.array([[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]])
+        views.append(View(tuple((target + turn @ (eye - target)).tolist()), view.target, view.fov))
+    return views
+
+
+def _more_cameras(renderers: list[Renderer]) -> dict:
+    """StoreWriter's camera arguments for a ring of more than one camera, cam0 first."""
+    if len(renderers) == 1:
+        return {}
+    return {
+        "camera_name": "cam0",
+        "cameras": [
+            Camera(f"cam{i}", r.size, r.intrinsics(), r.extrinsics()) for i, r in enumerate(renderers) if i > 0
+        ],
+    }
 
 
 def _source(s: GenerateSettings, renderer: Renderer, placed: View, view: View | None) -> dict:
@@ -421,6 +463,7 @@ def _source(s: GenerateSettings, renderer: Renderer, placed: View, view: View | 
         "joints": s.joints,
         "supersample": s.supersample,
         "distractors": s.distractors,
+        **({"cameras": s.cameras} if s.cameras > 1 else {}),
         "camera": {**placed.to_dict(), "placed": "scene" if s.scene != "urdf" else "given" if view else "framed"},
         "joint_ranges": {
             name: [float(lo), float(hi)] for name, lo, hi in zip(renderer.joint_names, renderer.low, renderer.high)
@@ -435,12 +478,13 @@ def _source(s: GenerateSettings, renderer: Renderer, placed: View, view: View | 
 
 
 def _write_chunks(writer: StoreWriter, chunks, results, trajectory, time, s: GenerateSettings, progress) -> RobotExtent:
-    """Appends each rendered chunk to the store; returns how much of the frames the robot covers."""
+    """Appends each rendered chunk (every camera's) to the store; returns how much of the first
+    camera's frames the robot covers."""
     extent = RobotExtent()
     total = sum(len(chunk) for chunk, _ in chunks)
     with progress_bar(total=total, unit="frame", desc=f"render {s.scene} {s.mode}", enabled=progress) as bar:
         start = 0
-        for (chunk, _), (rgb, masks, dep) in zip(chunks, results):
+        for (chunk, _), ((rgb, masks, dep), *more) in zip(chunks, results):
             extent.add(masks)
             stop = start + len(chunk)
             batch = {
@@ -452,7 +496,11 @@ def _write_chunks(writer: StoreWriter, chunks, results, trajectory, time, s: Gen
             }
             if s.depth:
                 batch["depth"] = dep
-            writer.append(**batch)
+            views = {
+                f"cam{i}": {"images": r, "masks": m, **({"depth": d} if s.depth else {})}
+                for i, (r, m, d) in enumerate(more, start=1)
+            }
+            writer.append(views=views, **batch)
             bar.update(len(chunk))
             start = stop
     return extent

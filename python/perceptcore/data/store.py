@@ -15,6 +15,13 @@ File attributes: ``schema_version``, ``robot``, ``joint_names``, ``image_size`` 
 ``camera_extrinsics`` 4x4 world-to-camera (OpenCV axes: x right, y down, z forward) where known,
 and ``source``: JSON of the command or generator config that made the file.
 
+A store of several synchronised cameras (schema version 2) keeps its first camera as above and
+lists every camera's name in the attribute ``camera_names``; each further camera is a group
+``cameras/<name>`` with its own ``images`` (and ``masks``, ``depth`` where the store has them)
+of the same frames, and its own ``image_size``, ``camera_intrinsics`` and ``camera_extrinsics``
+attributes. A store of one camera is written as version 1, as before; its camera is called
+``camera``.
+
 Frames, masks and depth are gzip-compressed, which every HDF5 tool reads (h5py, h5dump,
 HDFView) and which writes the same data into the same bytes; stores written with h5py's lzf
 filter open as well.
@@ -24,6 +31,8 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import h5py
@@ -31,11 +40,41 @@ import numpy as np
 import torch
 
 from .._io import temporary_beside
-from ..settings import STORE_SIDES, as_image_size
+from ..settings import STORE_SIDES, ImageSize, as_image_size
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # the newest this reads: 1, one camera; 2, several
+ONE_CAMERA_SCHEMA = 1
+DEFAULT_CAMERA = "camera"  # the name of a one-camera store's camera
 FRAMES = {"compression": "gzip", "compression_opts": 4}  # per-frame chunks: docs/benchmarks.md
 REQUIRED = ("images", "states", "trajectory", "time")
+
+
+@dataclass(frozen=True)
+class Camera:
+    """A further camera of a store: its name, image size and, where known, its 3x3 intrinsics
+    and 4x4 world-to-camera extrinsics."""
+
+    name: str
+    image_size: int | ImageSize
+    intrinsics: np.ndarray | None = None
+    extrinsics: np.ndarray | None = None
+
+
+def _check_camera_names(names: list[str]) -> None:
+    for name in names:
+        if not (isinstance(name, str) and name.strip() and "/" not in name and name == name.strip()):
+            raise ValueError(f"a camera's name must be a non-empty name without '/', got {name!r}")
+    if len(set(names)) != len(names):
+        raise ValueError(f"the cameras' names must differ, got {', '.join(names)}")
+
+
+def _camera_attrs(size: ImageSize, intrinsics, extrinsics) -> dict:
+    attrs = {"image_size": np.array(size, dtype=np.int64)}
+    if intrinsics is not None:
+        attrs["camera_intrinsics"] = np.asarray(intrinsics, dtype=np.float64)
+    if extrinsics is not None:
+        attrs["camera_extrinsics"] = np.asarray(extrinsics, dtype=np.float64)
+    return attrs
 
 
 class StoreWriter:
@@ -51,6 +90,8 @@ class StoreWriter:
         fps: the frame rate (0: frames are not a video).
         masks, depth: whether the store holds per-pixel masks and depth.
         camera_intrinsics, camera_extrinsics: the camera's 3x3 and 4x4 matrices, where known.
+        camera_name: the first camera's name, where there are several.
+        cameras: the further cameras; :meth:`append` then takes each one's frames in ``views``.
 
     Example:
         >>> import os, tempfile
@@ -83,45 +124,64 @@ class StoreWriter:
         depth: bool = False,
         camera_intrinsics: np.ndarray | None = None,
         camera_extrinsics: np.ndarray | None = None,
+        camera_name: str = DEFAULT_CAMERA,
+        cameras: Sequence[Camera] = (),
     ) -> None:
         self.path = Path(path)
+        size = as_image_size(image_size, "image_size", STORE_SIDES)
+        sizes = [as_image_size(c.image_size, f"camera {c.name!r}'s image_size", STORE_SIDES) for c in cameras]
+        _check_camera_names([camera_name, *(c.name for c in cameras)])
         self._tmp = temporary_beside(self.path)
         self._file = h5py.File(self._tmp, "w")
         f, n = self._file, len(joint_names)
-        H, W = as_image_size(image_size, "image_size", STORE_SIDES)
+        first = _camera_attrs(size, camera_intrinsics, camera_extrinsics)
         attrs = {
-            "schema_version": SCHEMA_VERSION,
+            "schema_version": SCHEMA_VERSION if cameras else ONE_CAMERA_SCHEMA,
             "robot": robot,
             "joint_names": np.array(joint_names, dtype=h5py.string_dtype()),
-            "image_size": np.array([H, W], dtype=np.int64),
+            "image_size": first.pop("image_size"),
             "fps": float(fps),
             "source": json.dumps(source, sort_keys=True),
+            **first,
         }
-        if camera_intrinsics is not None:
-            attrs["camera_intrinsics"] = np.asarray(camera_intrinsics, dtype=np.float64)
-        if camera_extrinsics is not None:
-            attrs["camera_extrinsics"] = np.asarray(camera_extrinsics, dtype=np.float64)
+        if cameras:
+            attrs["camera_names"] = np.array([camera_name, *(c.name for c in cameras)], dtype=h5py.string_dtype())
         f.attrs.update(attrs)
         # No time stamps in the file, so that the same input gives the same bytes.
-        opts = {"track_times": False}
-        self._data = {
-            "images": f.create_dataset(
-                "images", (0, H, W, 3), np.uint8, maxshape=(None, H, W, 3), chunks=(1, H, W, 3), **FRAMES, **opts
-            ),
+        self._opts = opts = {"track_times": False}
+        optional = ("masks",) * masks + ("depth",) * depth
+        self._data = {  # in this order, so that one-camera stores keep their bytes
+            **self._frames(f, size, ("images",)),
             "states": f.create_dataset("states", (0, n), np.float32, maxshape=(None, n), chunks=(4096, n), **opts),
             "trajectory": f.create_dataset("trajectory", (0,), np.int64, maxshape=(None,), chunks=(4096,), **opts),
             "time": f.create_dataset("time", (0,), np.float64, maxshape=(None,), chunks=(4096,), **opts),
+            **self._frames(f, size, optional),
         }
-        if masks:
-            self._data["masks"] = f.create_dataset(
-                "masks", (0, H, W), np.uint8, maxshape=(None, H, W), chunks=(1, H, W), **FRAMES, **opts
-            )
-        if depth:
-            self._data["depth"] = f.create_dataset(
-                "depth", (0, H, W), np.float32, maxshape=(None, H, W), chunks=(1, H, W), **FRAMES, **opts
-            )
-        self._opts = opts
+        self._views = {}
+        if cameras:
+            group = f.create_group("cameras", track_order=True)
+            for camera, camera_size in zip(cameras, sizes):
+                sub = group.create_group(camera.name)
+                sub.attrs.update(_camera_attrs(camera_size, camera.intrinsics, camera.extrinsics))
+                self._views[camera.name] = self._frames(sub, camera_size, ("images", *optional))
         self._n = 0
+
+    def _frames(self, group: h5py.Group, size: ImageSize, parts: Sequence[str]) -> dict:
+        """Empty datasets of one camera's ``parts`` (images, masks, depth) in ``group``, a frame a chunk."""
+        H, W = size
+        shapes = {"images": ((H, W, 3), np.uint8), "masks": ((H, W), np.uint8), "depth": ((H, W), np.float32)}
+        return {
+            name: group.create_dataset(
+                name,
+                (0, *shapes[name][0]),
+                shapes[name][1],
+                maxshape=(None, *shapes[name][0]),
+                chunks=(1, *shapes[name][0]),
+                **FRAMES,
+                **self._opts,
+            )
+            for name in parts
+        }
 
     def __enter__(self) -> StoreWriter:
         return self
@@ -138,21 +198,31 @@ class StoreWriter:
     def __len__(self) -> int:
         return self._n
 
-    def append(self, **arrays: np.ndarray) -> None:
+    def append(self, views: dict[str, dict[str, np.ndarray]] | None = None, **arrays: np.ndarray) -> None:
         """Appends a batch: images [b, H, W, 3] uint8, states [b, n], trajectory [b], time [b],
-        and masks / depth when the store has them."""
+        and masks / depth when the store has them; ``views``: each further camera's images (and
+        masks, depth) of the same b frames, by name."""
         if set(arrays) != set(self._data):
             raise ValueError(f"append needs exactly {sorted(self._data)}, got {sorted(arrays)}")
+        views = views or {}
+        if set(views) != set(self._views):
+            raise ValueError(f"append needs the frames of cameras {sorted(self._views)}, got {sorted(views)}")
+        for name, frames in views.items():
+            if set(frames) != set(self._views[name]):
+                raise ValueError(f"camera {name!r} needs exactly {sorted(self._views[name])}, got {sorted(frames)}")
         b = len(arrays["states"])
-        for name, value in arrays.items():
-            ds = self._data[name]
-            value = np.asarray(value)
-            if value.shape != (b, *ds.shape[1:]):
-                raise ValueError(f"{name} must have shape {[b, *ds.shape[1:]]}, got {list(value.shape)}")
+        columns = [(self._data[k], v, k) for k, v in arrays.items()]
+        columns += [
+            (self._views[c][k], v, f"camera {c!r}'s {k}") for c, frames in views.items() for k, v in frames.items()
+        ]
+        for ds, value, name in columns:  # every shape checked before anything is written
+            if np.shape(value) != (b, *ds.shape[1:]):
+                raise ValueError(f"{name} must have shape {[b, *ds.shape[1:]]}, got {list(np.shape(value))}")
             if name == "states" and not np.isfinite(value).all():
                 raise ValueError("states contain NaN or infinite values")
+        for ds, value, _ in columns:
             ds.resize(self._n + b, axis=0)
-            ds[self._n :] = value
+            ds[self._n :] = np.asarray(value)
         self._n += b
 
     def close(self, splits: dict[str, np.ndarray]) -> Path:
@@ -195,6 +265,7 @@ def _open_h5(path: str | os.PathLike) -> h5py.File:
 
 
 ATTRIBUTES = ("robot", "joint_names", "image_size", "fps", "source")
+CAMERA_ATTRIBUTES = ("image_size", "camera_intrinsics", "camera_extrinsics")
 
 
 def _layout_problem(f: h5py.File) -> str | None:
@@ -228,6 +299,9 @@ def _layout_problem(f: h5py.File) -> str | None:
         return f"images must be uint8, got {images.dtype}"
     if N == 0:
         return "it has no frames"
+    problem = _cameras_problem(f, N, "masks" in f, "depth" in f)
+    if problem:
+        return problem
     for name, ds in f["splits"].items() if "splits" in f else []:
         rows = ds[()] if isinstance(ds, h5py.Dataset) else None
         if (
@@ -237,6 +311,43 @@ def _layout_problem(f: h5py.File) -> str | None:
             or (len(rows) and (rows.min() < 0 or rows.max() >= N))
         ):
             return f"split {name!r} must hold frame indices in [0, {N})"
+    return None
+
+
+def camera_names(f: h5py.File) -> list[str]:
+    """The cameras of an open store, the first one's frames at the top level."""
+    if "camera_names" not in f.attrs:
+        return [DEFAULT_CAMERA]
+    return [v.decode() if isinstance(v, bytes) else str(v) for v in np.atleast_1d(f.attrs["camera_names"])]
+
+
+def _camera_group(f: h5py.File, name: str) -> h5py.Group:
+    """Where camera ``name``'s frames and attributes are."""
+    return f if name == camera_names(f)[0] else f["cameras"][name]
+
+
+def _cameras_problem(f: h5py.File, N: int, masks: bool, depth: bool) -> str | None:
+    """What is wrong with a store's further cameras (None: nothing)."""
+    names = camera_names(f)
+    try:
+        _check_camera_names(names)
+    except ValueError as err:
+        return f"its camera_names are wrong: {err}"
+    for name in names[1:]:
+        group = f.get(f"cameras/{name}")
+        if not isinstance(group, h5py.Group):
+            return f"it lists camera {name!r} but has no group cameras/{name}"
+        try:
+            H, W = (int(v) for v in np.atleast_1d(group.attrs["image_size"]))
+        except (KeyError, TypeError, ValueError):
+            return f"camera {name!r} has no image_size [H, W]"
+        expected = {"images": (np.uint8, (N, H, W, 3)), "masks": (np.uint8, (N, H, W)), "depth": (None, (N, H, W))}
+        for part in ["images"] + ["masks"] * masks + ["depth"] * depth:
+            ds = group.get(part)
+            dtype, shape = expected[part]
+            if not isinstance(ds, h5py.Dataset) or ds.shape != shape or (dtype is not None and ds.dtype != dtype):
+                got = f"{ds.dtype} {list(ds.shape)}" if isinstance(ds, h5py.Dataset) else "nothing"
+                return f"camera {name!r}'s {part} must be {list(shape)}, got {got}"
     return None
 
 
@@ -262,12 +373,22 @@ class PerceptDataset(torch.utils.data.Dataset):
 
     Small per-frame arrays (states, trajectory, time, indices) are read into memory at once and
     are available as tensors: :attr:`states`, :attr:`trajectory`, :attr:`time`, :attr:`indices`.
+    Images, masks and depth are those of :attr:`camera` (default the store's first of
+    :attr:`cameras`), whose size and matrices :attr:`camera_attrs` holds.
     """
 
-    def __init__(self, path: str | os.PathLike, split: str | None = None) -> None:
+    def __init__(self, path: str | os.PathLike, split: str | None = None, camera: str | None = None) -> None:
         self.path = Path(path)
         with _open_h5(self.path) as f:
             self.attrs = _attrs(f)
+            self.cameras = camera_names(f)
+            if camera is not None and camera not in self.cameras:
+                raise ValueError(
+                    f"dataset {str(self.path)!r} has no camera {camera!r}; it has {', '.join(self.cameras)}"
+                )
+            self.camera = camera or self.cameras[0]
+            group = _camera_group(f, self.camera)
+            self.camera_attrs = {k: np.asarray(v) for k, v in group.attrs.items() if k in CAMERA_ATTRIBUTES}
             available = list(f["splits"]) if "splits" in f else []
             if split is None:
                 indices = np.arange(len(f["states"]), dtype=np.int64)
@@ -277,8 +398,8 @@ class PerceptDataset(torch.utils.data.Dataset):
                 indices = f["splits"][split][()]
             self.split = split
             self.splits = available
-            self.has_masks = "masks" in f
-            self.has_depth = "depth" in f
+            self.has_masks = "masks" in group
+            self.has_depth = "depth" in group
             self.indices = torch.from_numpy(indices)
             self.states = torch.from_numpy(f["states"][()][indices])
             self.trajectory = torch.from_numpy(f["trajectory"][()][indices])
@@ -292,7 +413,8 @@ class PerceptDataset(torch.utils.data.Dataset):
 
     @property
     def image_size(self) -> tuple[int, int]:
-        H, W = self.attrs["image_size"]
+        """(height, width) of this dataset's camera's images."""
+        H, W = self.camera_attrs["image_size"]
         return int(H), int(W)
 
     @property
@@ -309,6 +431,10 @@ class PerceptDataset(torch.utils.data.Dataset):
             self._pid = os.getpid()
         return self._file
 
+    def _frames(self) -> h5py.Group:
+        """This dataset's camera's images, masks and depth."""
+        return _camera_group(self._h5(), self.camera)
+
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
         state["_file"] = None
@@ -319,7 +445,7 @@ class PerceptDataset(torch.utils.data.Dataset):
         """Images of the given items of this split as uint8 [b, H, W, 3] (as stored)."""
         rows = self.indices[torch.as_tensor(items, dtype=torch.int64)].numpy()
         order = np.argsort(rows, kind="stable")
-        images = self._h5()["images"]
+        images = self._frames()["images"]
         out = np.empty((len(rows), *images.shape[1:]), np.uint8)
         for i in order:
             images.read_direct(out, np.s_[rows[i]], np.s_[i])
@@ -329,7 +455,7 @@ class PerceptDataset(torch.utils.data.Dataset):
         if not -len(self) <= item < len(self):
             raise IndexError(f"item {item} is out of range for a split of {len(self)} frames")
         row = int(self.indices[item])
-        f = self._h5()
+        f = self._frames()
         image = torch.from_numpy(f["images"][row]).permute(2, 0, 1).float().div_(255)
         sample = {
             "image": image,
@@ -352,17 +478,18 @@ class PerceptDataset(torch.utils.data.Dataset):
         )
 
 
-def open(path: str | os.PathLike, split: str | None = None) -> PerceptDataset:  # noqa: A001
+def open(path: str | os.PathLike, split: str | None = None, camera: str | None = None) -> PerceptDataset:  # noqa: A001
     """Opens a store as a :class:`PerceptDataset` (an example: :class:`StoreWriter`).
 
     Args:
         path: a store (``.h5``).
         split: one of its named splits (``reference``, ``train``, ``val``, ``test``); None: every frame.
+        camera: which camera's frames (default: the first); ``.cameras`` lists them.
 
     Returns:
         The split's frames, a torch ``Dataset``.
     """
-    return PerceptDataset(path, split)
+    return PerceptDataset(path, split, camera)
 
 
 def info(path: str | os.PathLike) -> dict:
@@ -373,7 +500,9 @@ def info(path: str | os.PathLike) -> dict:
 
     Returns:
         Frames, trajectories, splits, joint ranges, image size, attributes, and, where it has
-        masks, how it frames the robot (:class:`~perceptcore.data.camera.RobotExtent`).
+        masks, how it frames the robot (:class:`~perceptcore.data.camera.RobotExtent`); the
+        image size, optional arrays and framing of the first camera, and under ``cameras`` of
+        each camera by name.
 
     Example:
         >>> import os, tempfile
@@ -394,17 +523,26 @@ def info(path: str | os.PathLike) -> dict:
         for name in f["splits"] if "splits" in f else []:
             rows = f["splits"][name][()]
             splits[name] = {"frames": len(rows), "trajectories": len(np.unique(trajectory[rows]))}
-        extent = None
-        if "masks" in f:
-            accumulate = RobotExtent()
-            for start in range(0, len(f["masks"]), 1024):
-                accumulate.add(f["masks"][start : start + 1024])
-            extent = accumulate.summary()
+        cameras = {}
+        for name in camera_names(f):
+            group = _camera_group(f, name)
+            extent = None
+            if "masks" in group:
+                accumulate = RobotExtent()
+                for start in range(0, len(group["masks"]), 1024):
+                    accumulate.add(group["masks"][start : start + 1024])
+                extent = accumulate.summary()
+            cameras[name] = {
+                "image_size": [int(v) for v in group.attrs["image_size"]],
+                "optional": [part for part in ("masks", "depth") if part in group],
+                "robot_extent": extent,
+            }
+        first = next(iter(cameras.values()))
         return {
             "path": str(path),
             "frames": len(states),
             "trajectories": len(np.unique(trajectory)),
-            "image_size": [int(v) for v in attrs["image_size"]],
+            "image_size": first["image_size"],
             "robot": attrs["robot"],
             "fps": float(attrs["fps"]),
             "joints": {
@@ -412,8 +550,9 @@ def info(path: str | os.PathLike) -> dict:
                 for j, name in enumerate(attrs["joint_names"])
             },
             "splits": splits,
-            "optional": [name for name in ("masks", "depth") if name in f],
-            "robot_extent": extent,
+            "optional": first["optional"],
+            "robot_extent": first["robot_extent"],
+            "cameras": cameras,
             "schema_version": int(attrs["schema_version"]),
             "source": attrs["source"],
         }
