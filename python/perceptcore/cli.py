@@ -43,7 +43,7 @@ def _add_data(commands: argparse._SubParsersAction) -> None:
     r.add_argument("bags", nargs="+", metavar="BAG")
     add_arguments(r, RosbagSettings)
     v = sub.add_parser("import-video", help="import a video and a CSV joint log")
-    v.add_argument("video", metavar="VIDEO")
+    v.add_argument("videos", nargs="+", metavar="VIDEO", help="a video, or several synchronised ones (a camera each)")
     v.add_argument("--csv", required=True, dest="csv_path", metavar="CSV", help="the joint log")
     add_arguments(v, VideoSettings)
     le = sub.add_parser("import-lerobot", help="import a LeRobot dataset (v2.0, v2.1 or v3.0) from its folder")
@@ -110,7 +110,7 @@ def _run_data(args: argparse.Namespace) -> None:
     elif args.action == "import-video":
         from .data.video import VideoSettings, import_video
 
-        path = import_video(args.video, args.csv_path, args.output, from_args(VideoSettings, args))
+        path = import_video(args.videos, args.csv_path, args.output, from_args(VideoSettings, args))
         _print_info(data.info(path))
     elif args.action == "import-lerobot":
         from .data.lerobot import import_lerobot

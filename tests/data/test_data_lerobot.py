@@ -21,6 +21,8 @@ LENGTHS = [7, 5, 6]  # frames of episodes 0, 1, 2
 NAMES = ["shoulder", "elbow", "wrist", "gripper", "base"]
 PICKED = ["wrist", "shoulder", "gripper"]
 CAMERA = "observation.images.front"
+WRIST = "observation.images.wrist"  # a second camera's frames show their index + WRIST_SHIFT
+WRIST_SHIFT = 100
 BITS = 8  # the index, as black and white cells of the centred square
 
 
@@ -88,16 +90,17 @@ def rows(episode: int, start: int, degrees: bool) -> dict:
     }
 
 
-def features(names) -> dict:
+def features(names, cameras=(CAMERA,)) -> dict:
+    video = {"dtype": "video", "shape": [240, 320, 3], "names": ["height", "width", "channels"]}
     return {
         "observation.state": {"dtype": "float32", "shape": [len(NAMES)], "names": names},
-        CAMERA: {"dtype": "video", "shape": [240, 320, 3], "names": ["height", "width", "channels"]},
+        **{camera: video for camera in cameras},
         "timestamp": {"dtype": "float32", "shape": [1], "names": None},
         "episode_index": {"dtype": "int64", "shape": [1], "names": None},
     }
 
 
-def write_info(root, version, names, data_path, video_path):
+def write_info(root, version, names, data_path, video_path, cameras=(CAMERA,)):
     (root / "meta").mkdir(parents=True, exist_ok=True)
     info = {
         "codebase_version": version,
@@ -107,20 +110,22 @@ def write_info(root, version, names, data_path, video_path):
         "total_episodes": len(LENGTHS),
         "data_path": data_path,
         "video_path": video_path,
-        "features": features(names),
+        "features": features(names, cameras),
     }
     (root / "meta" / "info.json").write_text(json.dumps(info))
 
 
-def build_v21(root, codec="av1", names=NAMES, numbers=(0, 1, 2), listing=True):
-    """v2.1: a Parquet file and a video per episode, degrees, names as a list; episode e of
-    :data:`LENGTHS` published as index ``numbers[e]``, listed in meta/episodes.jsonl or not."""
+def build_v21(root, codec="av1", names=NAMES, numbers=(0, 1, 2), listing=True, cameras=(CAMERA,)):
+    """v2.1: a Parquet file and a video per episode and camera, degrees, names as a list; episode
+    e of :data:`LENGTHS` published as index ``numbers[e]``, listed in meta/episodes.jsonl or not;
+    camera k's frames show their index + k * WRIST_SHIFT."""
     write_info(
         root,
         "v2.1",
         names,
         "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
         "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4",
+        cameras,
     )
     start = 0
     with open(root / "meta" / "episodes.jsonl", "w") as f:
@@ -129,7 +134,9 @@ def build_v21(root, codec="av1", names=NAMES, numbers=(0, 1, 2), listing=True):
             (root / "data" / "chunk-000").mkdir(parents=True, exist_ok=True)
             table = {**rows(e, start, True), "episode_index": [number] * n}
             pq.write_table(pa.table(table), root / f"data/chunk-000/episode_{number:06d}.parquet")
-            write_video(root / f"videos/chunk-000/{CAMERA}/episode_{number:06d}.mp4", range(start, start + n), codec)
+            for k, camera in enumerate(cameras):
+                shown = range(start + k * WRIST_SHIFT, start + n + k * WRIST_SHIFT)
+                write_video(root / f"videos/chunk-000/{camera}/episode_{number:06d}.mp4", shown, codec)
             start += n
     if not listing:
         (root / "meta" / "episodes.jsonl").unlink()
@@ -270,6 +277,20 @@ def test_a_time_offset_pairs_each_frame_with_the_state_it_shows(v21, tmp_path):
     times = np.concatenate([np.arange(1, n) / FPS - 1 / FPS for n in LENGTHS])
     np.testing.assert_allclose(store.time.numpy(), times, atol=1e-6)
     assert store.attrs["source"]["time_offset"] == pytest.approx(1 / FPS)
+
+
+def test_two_cameras_into_one_store_each_frame_with_its_row(tmp_path, capsys):
+    root = build_v21(tmp_path / "two", cameras=(CAMERA, WRIST))
+    out = tmp_path / "two.h5"
+    argv = ["data", "import-lerobot", str(root), "--camera", CAMERA, "--camera", WRIST, "--size", "64x48"]
+    assert main([*argv, "--joints", ",".join(PICKED), "--time-offset", "0.05", "-o", str(out)]) == 0
+    assert "camera observation.images.wrist" in capsys.readouterr().out
+    front, wrist = data.open(out, camera=CAMERA), data.open(out, camera=WRIST)
+    assert front.cameras == [CAMERA, WRIST] and wrist.image_size == (48, 64)
+    shown = [index_of(image) for image in front.images(range(len(front))).numpy()]
+    assert [index_of(image) - WRIST_SHIFT for image in wrist.images(range(len(wrist))).numpy()] == shown
+    assert np.array_equal(front.states, wrist.states) and len(shown) < sum(LENGTHS)
+    assert data.info(out)["source"]["video_keys"] == [CAMERA, WRIST]
 
 
 def test_names_default_to_state_i(v30, tmp_path):

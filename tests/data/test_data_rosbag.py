@@ -38,6 +38,7 @@ def write_bag(
     nan_at=None,
     joint_msgtype="sensor_msgs/msg/JointState",
     shape=(24, 32),
+    side_times=(),
 ):
     ts = get_typestore(Stores.ROS1_NOETIC if kind == "ros1" else Stores.ROS2_HUMBLE)
     T = ts.types
@@ -94,6 +95,12 @@ def write_bag(
             data=np.ascontiguousarray(pixels).ravel(),
         )
         messages.append((t, "/camera/image", msg, "sensor_msgs/msg/Image"))
+    for k, t in enumerate(side_times):  # a second camera: 16x16 frames of colour(k + 3)
+        rgb = np.tile(colour(k + 3), (16, 16, 1))
+        msg = T["sensor_msgs/msg/Image"](
+            header=header(t), height=16, width=16, encoding="rgb8", is_bigendian=0, step=48, data=rgb.ravel()
+        )
+        messages.append((t, "/side/image", msg, "sensor_msgs/msg/Image"))
     with writer:
         connections = {}
         for t, topic, msg, msgtype in sorted(messages, key=lambda m: m[0]):
@@ -128,6 +135,26 @@ def test_a_time_offset_and_the_camera_s_aspect_by_default(tmp_path):
     np.testing.assert_allclose(ds.states.numpy(), truth(ds.time.numpy()), atol=1e-4)
     shown = IMAGE_TIMES - 0.05
     assert np.isin(np.round(ds.time.numpy(), 6), np.round(shown, 6)).all()
+
+
+def test_two_image_topics_are_one_store_with_a_camera_each(tmp_path, capsys):
+    side_times = 100.01 + np.arange(0, 2.0, 1 / 30)  # 30 frames/s, 10 ms late, ending near 102 s
+    bag = write_bag(
+        bag_name(tmp_path, "mcap"), "mcap", image_times=IMAGE_TIMES, joint_times=JOINT_TIMES, side_times=side_times
+    )
+    argv = ["data", "import-rosbag", str(bag), "--image-topic", "/camera/image", "--image-topic", "/side/image"]
+    assert (
+        main([*argv, "--joint-topic", "/joint_states", "--joints", ",".join(JOINTS), "-o", str(tmp_path / "o.h5")]) == 0
+    )
+    assert "camera side.image" in capsys.readouterr().out
+    rows, side = data.open(tmp_path / "o.h5", camera="camera.image"), data.open(tmp_path / "o.h5", camera="side.image")
+    assert rows.cameras == ["camera.image", "side.image"] and side.image_size == (64, 64)
+    times = rows.time.numpy()
+    assert times.max() < side_times[-1] + 1 / 60, "rows after the side camera's last frame are dropped"
+    nearest = np.abs(side_times[None] - times[:, None]).argmin(1)
+    seen = side.images(range(len(side))).numpy()[:, 0, 0]
+    np.testing.assert_array_equal(seen, np.stack([colour(k + 3) for k in nearest]))
+    np.testing.assert_allclose(rows.states.numpy(), truth(times), atol=1e-4)
 
 
 @pytest.mark.parametrize("kind", ["ros1", "sqlite3", "mcap"])

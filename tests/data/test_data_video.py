@@ -54,6 +54,27 @@ def test_import_pairs_frames_with_the_log(tmp_path):
     assert ds.trajectory.unique().tolist() == [0] and abs(ds.fps - FPS) < 1e-6
 
 
+def test_several_videos_are_one_store_with_a_camera_each(tmp_path, capsys):
+    front = write_video(tmp_path / "front.avi")  # 12 frames at 10 frames/s: the rows
+    side = tmp_path / "side.avi"  # 16 frames at 20 frames/s, half as bright: it ends at 0.75 s
+    writer = cv2.VideoWriter(str(side), cv2.VideoWriter_fourcc(*"MJPG"), 2 * FPS, (20, 30))
+    for k in range(16):
+        writer.write(np.full((30, 20, 3), level(k) // 2, np.uint8))
+    writer.release()
+    csv = write_csv(tmp_path / "j.csv", np.arange(0.0, 2.0, 0.04))
+    argv = ["data", "import-video", str(front), str(side), "--csv", str(csv), "--joints", "a,b", "--size", "16"]
+    assert main([*argv, "-o", str(tmp_path / "o.h5")]) == 0
+    assert "camera side" in capsys.readouterr().out
+    rows, other = data.open(tmp_path / "o.h5", camera="front"), data.open(tmp_path / "o.h5", camera="side")
+    assert rows.cameras == ["front", "side"] and np.array_equal(rows.time, other.time)
+    # Rows after 0.775 s have no side frame within half of its interval: they are dropped.
+    np.testing.assert_allclose(rows.time.numpy(), np.arange(8) / FPS, atol=1e-9)
+    grey = other.images(range(len(other))).numpy().reshape(len(other), -1).mean(1)
+    np.testing.assert_allclose(grey, [level(2 * k) // 2 for k in range(8)], atol=3)  # the frame at each row's time
+    with pytest.raises(ValueError, match="name their cameras by file name, which must differ"):
+        import_video([front, front], csv, tmp_path / "x.h5", joints=JOINTS, progress=False)
+
+
 def _cli(tmp_path, video, csv, *extra):
     return main(
         [

@@ -42,7 +42,7 @@ from ..settings import ImageSize, SettingError, names, setting
 from .framing import camera_size, fit_resize
 from .pairing import ImportSettings, pair_with_joints
 from .splits import assign_splits, parse_splits
-from .store import StoreWriter
+from .store import Camera, StoreWriter
 
 VERSIONS = ("v2.0", "v2.1", "v3.0")
 UNITS = ("rad", "deg")
@@ -75,7 +75,11 @@ def parse_episodes(text: str) -> list[int]:
 class LeRobotSettings(ImportSettings):
     """What ``perceptcore data import-lerobot`` reads (see the module docstring)."""
 
-    camera: str = setting(help="the camera's feature key, e.g. observation.images.top")
+    camera: list[str] = setting(
+        help="a camera's feature key, e.g. observation.images.top; repeat for several (one store, a camera each)",
+        repeat=True,
+        metavar="KEY",
+    )
     joints: list[str] | None = setting(None, "joints to keep, in this order (default: all)", parse=names)
     state_key: str = setting("observation.state", "the feature holding the joint state")
     unit: str = setting("rad", "what the state's values are: rad or deg (the store holds radians)", choices=UNITS)
@@ -83,6 +87,10 @@ class LeRobotSettings(ImportSettings):
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        cameras = [self.camera] if isinstance(self.camera, str) else list(self.camera)
+        if not cameras or len(set(cameras)) != len(cameras):
+            raise SettingError(f"`camera` must name one camera or several different ones, got {cameras}")
+        object.__setattr__(self, "camera", cameras)
         if self.unit not in UNITS:
             raise SettingError(f"`unit` must be rad or deg, got {self.unit!r}")
         if self.episodes is not None:
@@ -316,12 +324,13 @@ def _missing(episode: Episode, row: int):
 
 
 def _episode(
-    dataset: LeRobotDataset, index: int, settings: LeRobotSettings, columns: list[int], width: int, size: ImageSize
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-    """One episode's (frames, states of the chosen joints in radians, times, the largest
-    value as recorded), the states interpolated at each frame's time less the time offset where
-    there is one."""
-    episode = dataset.episode(index, settings.camera, settings.state_key)
+    dataset: LeRobotDataset, index: int, settings: LeRobotSettings, columns: list[int], width: int, sizes: list
+) -> tuple[list[np.ndarray], np.ndarray, np.ndarray, float]:
+    """One episode's (each camera's frames, states of the chosen joints in radians, times, the
+    largest value as recorded), the states interpolated at each frame's time less the time
+    offset where there is one."""
+    episodes = [dataset.episode(index, camera, settings.state_key) for camera in settings.camera]
+    episode = episodes[0]
     if episode.states.shape[1] != width:
         raise ValueError(f"episode {index}: {settings.state_key!r} has {episode.states.shape[1]} values, not {width}")
     states = episode.states[:, columns]
@@ -330,13 +339,14 @@ def _episode(
     largest = float(np.abs(states).max())
     if settings.unit == "deg":
         states = np.radians(states)
-    images, times = episode_frames(episode, dataset.fps, size), episode.timestamps
+    images = [episode_frames(e, dataset.fps, size) for e, size in zip(episodes, sizes)]
+    times = episode.timestamps
     if settings.time_offset:
         times = times - settings.time_offset
         pairing = pair_with_joints(times, episode.timestamps, states, 1.5 / dataset.fps)
         if not pairing.keep.any():
             raise SettingError(f"episode {index}: `time_offset` {settings.time_offset:g} s leaves no frame")
-        images, times, states = images[pairing.keep], times[pairing.keep], pairing.states
+        images, times, states = [i[pairing.keep] for i in images], times[pairing.keep], pairing.states
     return images, states, times, largest
 
 
@@ -347,7 +357,8 @@ def _source(root, dataset: LeRobotDataset, settings: LeRobotSettings, joints: li
         "perceptcore": version("perceptcore"),
         "dataset": str(Path(root).resolve()),
         "codebase_version": dataset.version,
-        "video_key": settings.camera,
+        "video_key": settings.camera[0],
+        **({"video_keys": settings.camera} if len(settings.camera) > 1 else {}),
         "state_key": settings.state_key,
         "joints": joints,
         "unit": settings.unit,
@@ -386,7 +397,8 @@ def import_lerobot(
     """
     settings = dataclasses.replace(settings, **fields) if settings else LeRobotSettings(**fields)
     dataset = LeRobotDataset(root)
-    dataset.check_camera(settings.camera)
+    for camera in settings.camera:
+        dataset.check_camera(camera)
     available = dataset.joint_names(settings.state_key)
     chosen = settings.joints or available
     missing = [j for j in chosen if j not in available]
@@ -403,22 +415,26 @@ def import_lerobot(
         )
     if not episodes:
         raise ValueError(f"{str(root)!r} lists no episodes")
-    size = settings.image_size or camera_size(
-        *video_size(dataset.episode(episodes[0], settings.camera, settings.state_key))
-    )
-    source = _source(root, dataset, settings, chosen, size)
+    sizes = [
+        settings.image_size or camera_size(*video_size(dataset.episode(episodes[0], camera, settings.state_key)))
+        for camera in settings.camera
+    ]
+    source = _source(root, dataset, settings, chosen, sizes[0])
+    more = [Camera(name, size) for name, size in zip(settings.camera[1:], sizes[1:])]
+    store = {"camera_name": settings.camera[0], "cameras": more} if more else {}
     trajectory, largest = [], 0.0
     with (
         StoreWriter(
-            out, joint_names=chosen, image_size=size, robot=dataset.robot, source=source, fps=dataset.fps
+            out, joint_names=chosen, image_size=sizes[0], robot=dataset.robot, source=source, fps=dataset.fps, **store
         ) as writer,
         progress_bar(episodes, unit="episode", desc="import", enabled=progress) as bar,
     ):
         for index in bar:
-            images, states, times, recorded = _episode(dataset, index, settings, columns, len(available), size)
+            images, states, times, recorded = _episode(dataset, index, settings, columns, len(available), sizes)
             largest = max(largest, recorded)
             writer.append(
-                images=images,
+                views={camera.name: {"images": frames} for camera, frames in zip(more, images[1:])},
+                images=images[0],
                 states=states.astype(np.float32),
                 trajectory=np.full(len(states), index, np.int64),
                 time=times,

@@ -16,14 +16,14 @@ is t - d.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from ..settings import STORE_SIDES, ImageSize, SettingError, as_image_size, image_size, names, seed_setting, setting
 from .splits import DEFAULT_SPLITS, assign_splits, parse_splits
-from .store import StoreWriter
+from .store import DEFAULT_CAMERA, Camera, StoreWriter
 
 MAX_TIME_OFFSET = 10.0  # seconds; more is a wrong clock rather than a latency
 
@@ -84,10 +84,15 @@ class Pairing:
 
 
 def pair_with_joints(
-    image_times: np.ndarray, joint_times: np.ndarray, joint_positions: np.ndarray, max_gap: float
+    image_times: np.ndarray,
+    joint_times: np.ndarray,
+    joint_positions: np.ndarray,
+    max_gap: float,
+    usable: np.ndarray | None = None,
 ) -> Pairing:
     """Pairs images (times [m], increasing) with joint samples (times [j] in any order,
-    positions [j, n]); see the module docstring."""
+    positions [j, n]); see the module docstring. An image that ``usable`` [m] marks False is
+    dropped as one without joint samples is (another camera has no frame at its time)."""
     image_times = np.asarray(image_times, np.float64)
     if np.any(np.diff(image_times) < 0):
         raise ValueError("image time stamps must be in increasing order")
@@ -103,7 +108,7 @@ def pair_with_joints(
     inside = (left >= 0) & (right < len(jt))
     li, ri = np.clip(left, 0, len(jt) - 1), np.clip(right, 0, len(jt) - 1)
     close = inside & (image_times - jt[li] <= max_gap) & (jt[ri] - image_times <= max_gap)
-    keep = exact | close
+    keep = (exact | close) & (True if usable is None else np.asarray(usable, bool))
     span = np.where(inside, jt[ri] - jt[li], 1.0)
     weight = np.where(exact | ~inside, 0.0, (image_times - jt[li]) / np.where(span > 0, span, 1.0))
     states = np.where(exact[:, None], jp[ri], jp[li] + weight[:, None] * (jp[ri] - jp[li]))[keep]
@@ -122,27 +127,33 @@ def pair_with_joints(
 
 @dataclass
 class Recording:
-    """One bag or video after pairing: its images [m, H, W, 3] and their times [m], increasing."""
+    """One bag or video after pairing: its images [m, H, W, 3] and their times [m], increasing;
+    ``views``: each further camera's frames [m, H', W', 3] at the same times, by name."""
 
     name: str
     images: np.ndarray
     times: np.ndarray
     pairing: Pairing
+    views: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+def nearest_frames(times: np.ndarray, frame_times: np.ndarray, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
+    """For each of ``times``, the index of the nearest of ``frame_times`` (increasing) and
+    whether it lies within ``tolerance`` seconds: another camera's frame at each time."""
+    frame_times = np.asarray(frame_times, np.float64)
+    right = np.clip(np.searchsorted(frame_times, times), 0, len(frame_times) - 1)
+    left = np.clip(right - 1, 0, len(frame_times) - 1)
+    index = np.where(np.abs(frame_times[left] - times) <= np.abs(frame_times[right] - times), left, right)
+    return index, np.abs(frame_times[index] - times) <= tolerance
 
 
 def store_recordings(
-    out,
-    recordings: list[Recording],
-    *,
-    joint_names: list[str],
-    size: tuple[int, int],
-    robot: str,
-    source: dict,
-    splits: str,
-    seed: int,
+    out, recordings: list[Recording], settings: LogImportSettings, *, source: dict, camera_name: str = DEFAULT_CAMERA
 ) -> Path:
-    """Writes the kept frames of the recordings to one store; every recording starts at least
-    one trajectory. ``fps`` is taken from the median frame interval."""
+    """Writes the kept frames of the recordings to one store, with the joints, robot name and
+    splits of ``settings``; every recording starts at least one trajectory. ``fps`` is taken
+    from the median frame interval. Recordings with ``views`` make a store of several cameras,
+    the first one called ``camera_name``."""
     trajectory, next_id = [], 0
     for rec in recordings:
         if not rec.pairing.keep.any():
@@ -154,14 +165,21 @@ def store_recordings(
     intervals = intervals[intervals > 0]
     fps = float(1.0 / np.median(intervals)) if len(intervals) else 0.0
     all_trajectory = np.concatenate(trajectory)
-    split_sizes = parse_splits(splits)
-    with StoreWriter(out, joint_names=joint_names, image_size=size, robot=robot, source=source, fps=fps) as writer:
+    split_sizes = parse_splits(settings.splits)
+    names = list(recordings[0].views)
+    cameras = [Camera(name, recordings[0].views[name].shape[1:3]) for name in names]
+    more = {"camera_name": camera_name, "cameras": cameras} if cameras else {}
+    size = recordings[0].images.shape[1:3]
+    with StoreWriter(
+        out, joint_names=settings.joints, image_size=size, robot=settings.robot, source=source, fps=fps, **more
+    ) as writer:
         for rec, ids in zip(recordings, trajectory):
             keep = rec.pairing.keep
             writer.append(
+                views={name: {"images": rec.views[name][keep]} for name in names},
                 images=rec.images[keep],
                 states=rec.pairing.states.astype(np.float32),
                 trajectory=ids.astype(np.int64),
                 time=rec.times[keep],
             )
-        return writer.close(assign_splits(all_trajectory, split_sizes, seed))
+        return writer.close(assign_splits(all_trajectory, split_sizes, settings.seed))

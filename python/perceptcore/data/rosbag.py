@@ -11,6 +11,7 @@ stamps as :mod:`perceptcore.data.pairing` describes, centre-cropped and resized.
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 from dataclasses import dataclass
 from importlib.metadata import version
@@ -20,9 +21,10 @@ import cv2
 import numpy as np
 
 from .._io import progress_bar
-from ..settings import ImageSize, setting
+from ..settings import ImageSize, SettingError, setting
 from .framing import camera_size, fit_resize
-from .pairing import LogImportSettings, Recording, pair_with_joints, store_recordings
+from .pairing import LogImportSettings, Recording, nearest_frames, pair_with_joints, store_recordings
+from .store import DEFAULT_CAMERA
 
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
 JOINT_TYPE = "sensor_msgs/msg/JointState"
@@ -61,89 +63,128 @@ def decode_image(msg, msgtype: str, where: str) -> np.ndarray:
     return cv2.cvtColor(image, _TO_RGB[msg.encoding]) if msg.encoding in _TO_RGB else image.copy()
 
 
+def camera_name(topic: str) -> str:
+    """The store's name for the camera of an image topic: ``/left/image_raw`` -> ``left.image_raw``."""
+    return topic.strip("/").replace("/", ".") or topic
+
+
 def read_bag(
-    bag: str | os.PathLike, settings: RosbagSettings, size: ImageSize | None, progress: bool = True
+    bag: str | os.PathLike, settings: RosbagSettings, sizes: dict[str, ImageSize | None], progress: bool = True
 ) -> Recording:
-    """Reads one bag's images (resized to ``size``; None: :func:`~perceptcore.data.framing.camera_size`
-    of its first image) and joint samples and pairs them as ``settings`` say."""
-    image_topic, joint_topic, joints = settings.image_topic, settings.joint_topic, settings.joints
+    """Reads one bag's images and joint samples and pairs them as ``settings`` say. Each image
+    topic's frames are resized to its entry of ``sizes`` (None: set to
+    :func:`~perceptcore.data.framing.camera_size` of its first image); the first topic's frames
+    are the rows, each further topic gives its frame nearest each row's stamp (within half its
+    median interval; a row without one is dropped)."""
     from rosbags.highlevel import AnyReader
     from rosbags.typesys import Stores, get_typestore
 
-    path = Path(bag)
-    name = str(bag)
+    path, name = Path(bag), str(bag)
     if not path.exists():
         raise FileNotFoundError(f"bag {name!r} does not exist")
     try:
         with AnyReader([path], default_typestore=get_typestore(Stores.LATEST)) as reader:
             topics = {c.topic: c.msgtype for c in reader.connections}
-            for topic, allowed in ((image_topic, IMAGE_TYPES), (joint_topic, (JOINT_TYPE,))):
+            wanted = [(t, IMAGE_TYPES) for t in settings.image_topic] + [(settings.joint_topic, (JOINT_TYPE,))]
+            for topic, allowed in wanted:
                 if topic not in topics:
                     listing = ", ".join(f"{t} ({m})" for t, m in sorted(topics.items())) or "none"
                     raise BagError(f"bag {name!r} has no topic {topic!r}; its topics: {listing}")
                 if topics[topic] not in allowed:
                     raise BagError(f"topic {topic!r} in bag {name!r} is {topics[topic]}, not {' or '.join(allowed)}")
-            connections = [c for c in reader.connections if c.topic in (image_topic, joint_topic)]
-            total = sum(c.msgcount for c in connections)
-            image_times, images, joint_times, positions, seen = [], [], [], [], set()
-            for connection, _, raw in progress_bar(
-                reader.messages(connections=connections),
-                total=total,
-                unit="msg",
-                desc=f"read {path.name}",
-                enabled=progress,
-            ):
-                msg = reader.deserialize(raw, connection.msgtype)
-                t = _stamp(msg)
-                if connection.topic == image_topic:
-                    where = f"bag {name!r}, {image_topic} at {t:.6f} s"
-                    image = decode_image(msg, connection.msgtype, where)
-                    size = size or camera_size(*image.shape[:2])
-                    images.append(fit_resize(image, size))
-                    image_times.append(t)
-                    continue
-                names = list(msg.name)
-                seen.update(names)
-                if not all(j in names for j in joints):
-                    continue
-                if len(msg.position) < len(names):
-                    raise BagError(
-                        f"bag {name!r}, {joint_topic} at {t:.6f} s: {len(names)} names but {len(msg.position)} positions"
-                    )
-                sample = np.array([msg.position[names.index(j)] for j in joints], np.float64)
-                if not np.isfinite(sample).all():
-                    bad = [j for j, v in zip(joints, sample) if not np.isfinite(v)]
-                    raise BagError(
-                        f"bag {name!r}, {joint_topic} at {t:.6f} s: joint {', '.join(bad)} is NaN or infinite"
-                    )
-                joint_times.append(t)
-                positions.append(sample)
+            frames, joint_times, positions, seen = _read_messages(reader, path, settings, sizes, progress)
     except (BagError, FileNotFoundError):
         raise
     except Exception as err:  # rosbags reports a damaged bag with many exception types
         raise BagError(f"bag {name!r} cannot be read: {type(err).__name__}: {err}") from None
+    joint_topic, joints = settings.joint_topic, settings.joints
     unknown = [j for j in joints if j not in seen]
     if unknown:
         raise BagError(
             f"joint {', '.join(map(repr, unknown))} is not in {joint_topic!r} of bag {name!r}; it has {', '.join(sorted(seen)) or 'no joints'}"
         )
-    if not images:
-        raise BagError(f"topic {image_topic!r} in bag {name!r} has no messages")
+    for topic, (times, _) in frames.items():
+        if not times:
+            raise BagError(f"topic {topic!r} in bag {name!r} has no messages")
     if not joint_times:
         raise BagError(f"no message on {joint_topic!r} in bag {name!r} has all of {', '.join(joints)}")
-    order = np.argsort(image_times, kind="stable")
-    times = np.asarray(image_times)[order] - settings.time_offset
-    stacked = np.stack(images)[order]
-    pairing = pair_with_joints(times, np.asarray(joint_times), np.stack(positions), settings.max_gap)
-    return Recording(name, stacked, times, pairing)
+    return _pair(name, frames, np.asarray(joint_times), np.stack(positions), settings)
+
+
+def _read_messages(reader, path: Path, settings: RosbagSettings, sizes: dict, progress: bool) -> tuple:
+    """Every image topic's (stamps, frames) and the joint samples' stamps, positions and the
+    joint names seen, in the bag's order."""
+    name, joints = str(path), settings.joints
+    connections = [c for c in reader.connections if c.topic in (*settings.image_topic, settings.joint_topic)]
+    frames = {topic: ([], []) for topic in settings.image_topic}
+    joint_times, positions, seen = [], [], set()
+    messages = reader.messages(connections=connections)
+    total = sum(c.msgcount for c in connections)
+    for connection, _, raw in progress_bar(
+        messages, total=total, unit="msg", desc=f"read {path.name}", enabled=progress
+    ):
+        msg = reader.deserialize(raw, connection.msgtype)
+        t = _stamp(msg)
+        where = f"bag {name!r}, {connection.topic} at {t:.6f} s"
+        if connection.topic in frames:
+            image = decode_image(msg, connection.msgtype, where)
+            sizes[connection.topic] = sizes[connection.topic] or camera_size(*image.shape[:2])
+            frames[connection.topic][0].append(t)
+            frames[connection.topic][1].append(fit_resize(image, sizes[connection.topic]))
+            continue
+        names = list(msg.name)
+        seen.update(names)
+        if not all(j in names for j in joints):
+            continue
+        if len(msg.position) < len(names):
+            raise BagError(f"{where}: {len(names)} names but {len(msg.position)} positions")
+        sample = np.array([msg.position[names.index(j)] for j in joints], np.float64)
+        if not np.isfinite(sample).all():
+            bad = [j for j, v in zip(joints, sample) if not np.isfinite(v)]
+            raise BagError(f"{where}: joint {', '.join(bad)} is NaN or infinite")
+        joint_times.append(t)
+        positions.append(sample)
+    return frames, joint_times, positions, seen
+
+
+def _pair(
+    name: str, frames: dict, joint_times: np.ndarray, positions: np.ndarray, settings: RosbagSettings
+) -> Recording:
+    """The first topic's frames as rows, paired with the joints; the other topics' nearest frames beside them."""
+    streams = []
+    for topic in settings.image_topic:
+        times, images = frames[topic]
+        order = np.argsort(times, kind="stable")
+        streams.append((np.asarray(times)[order] - settings.time_offset, np.stack(images)[order]))
+    times, images = streams[0]
+    usable, views = np.ones(len(times), bool), {}
+    for topic, (frame_times, frame_images) in zip(settings.image_topic[1:], streams[1:]):
+        interval = float(np.median(np.diff(frame_times))) if len(frame_times) > 1 else math.inf
+        index, near = nearest_frames(times, frame_times, 0.5 * interval)
+        usable &= near
+        views[camera_name(topic)] = frame_images[index]
+    pairing = pair_with_joints(times, joint_times, positions, settings.max_gap, usable)
+    return Recording(name, images, times, pairing, views)
 
 
 @dataclass(frozen=True)
 class RosbagSettings(LogImportSettings):
     """What ``perceptcore data import-rosbag`` reads: an image topic and a joint-state topic."""
 
-    image_topic: str = setting(help="the sensor_msgs/Image or CompressedImage topic")
+    image_topic: list[str] = setting(
+        help="a sensor_msgs/Image or CompressedImage topic; repeat for several (one store, a camera each)",
+        repeat=True,
+        metavar="TOPIC",
+    )
     joint_topic: str = setting(help="the sensor_msgs/JointState topic")
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        topics = [self.image_topic] if isinstance(self.image_topic, str) else list(self.image_topic)
+        names = [camera_name(t) for t in topics]
+        if not topics or len(set(names)) != len(names):
+            raise SettingError(f"`image_topic` must name one topic or several of different cameras, got {topics}")
+        object.__setattr__(self, "image_topic", topics)
 
 
 def import_rosbags(
@@ -178,15 +219,15 @@ def import_rosbags(
     s = dataclasses.replace(settings, **fields) if settings else RosbagSettings(**fields)
     if not bags:
         raise ValueError("give at least one bag")
-    size, recordings = s.image_size, []
-    for bag in bags:  # the first bag's images set the size of the others' where image_size does not
-        recordings.append(read_bag(bag, s, size, progress))
-        size = recordings[-1].images.shape[1:3]
+    sizes = {topic: s.image_size for topic in s.image_topic}  # the first bag's set the others' where None
+    recordings = [read_bag(bag, s, sizes, progress) for bag in bags]
+    size = recordings[0].images.shape[1:3]
     source = {
         "importer": "perceptcore data import-rosbag",
         "perceptcore": version("perceptcore"),
         "bags": [str(b) for b in bags],
-        "image_topic": s.image_topic,
+        "image_topic": s.image_topic[0],
+        **({"image_topics": s.image_topic} if len(s.image_topic) > 1 else {}),
         "joint_topic": s.joint_topic,
         "joints": s.joints,
         "size": list(size),
@@ -195,6 +236,5 @@ def import_rosbags(
         "splits": s.splits,
         "seed": s.seed,
     }
-    return store_recordings(
-        out, recordings, joint_names=s.joints, size=size, robot=s.robot, source=source, splits=s.splits, seed=s.seed
-    )
+    first = camera_name(s.image_topic[0]) if len(s.image_topic) > 1 else DEFAULT_CAMERA
+    return store_recordings(out, recordings, s, source=source, camera_name=first)

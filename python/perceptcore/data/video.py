@@ -2,7 +2,9 @@
 
 Frame i of the video is at time ``video_start + i / fps`` on the CSV's clock (fps from the file
 unless given). The CSV has a header row, a time column in seconds and one column per joint;
-frames are paired with the joints as :mod:`perceptcore.data.pairing` describes.
+frames are paired with the joints as :mod:`perceptcore.data.pairing` describes. Several videos
+of the same run (synchronised cameras, the same start) make a store of several cameras: the first
+video's frames are the rows, each other video gives its frame nearest each row's time.
 
 Example:
     >>> import os, tempfile
@@ -28,6 +30,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from importlib.metadata import version
 from pathlib import Path
@@ -39,7 +42,8 @@ from .._io import progress_bar
 from ..settings import ImageSize, SettingError, setting
 from .csvfile import read_columns
 from .framing import camera_size, fit_resize
-from .pairing import LogImportSettings, Recording, pair_with_joints, store_recordings
+from .pairing import LogImportSettings, Recording, nearest_frames, pair_with_joints, store_recordings
+from .store import DEFAULT_CAMERA
 
 
 def read_joint_csv(path: str | os.PathLike, time_column: str, joints: list[str]) -> tuple[np.ndarray, np.ndarray]:
@@ -100,7 +104,7 @@ class VideoSettings(LogImportSettings):
 
 
 def import_video(
-    video: str | os.PathLike,
+    video: str | os.PathLike | Sequence[str | os.PathLike],
     csv_path: str | os.PathLike,
     out: str | os.PathLike,
     settings: VideoSettings | None = None,
@@ -108,10 +112,13 @@ def import_video(
     progress: bool = True,
     **fields,
 ) -> Path:
-    """Imports a video and its joint log into the store at ``out`` (see the module docstring).
+    """Imports a video (or several synchronised ones, a camera each) and its joint log into the
+    store at ``out`` (see the module docstring).
 
     Args:
-        video: any file OpenCV decodes.
+        video: any file OpenCV decodes, or several: the first one's frames are the store's rows,
+            each other video gives the frame nearest each row's time (within half of its frame
+            interval; a row without one is dropped), and the cameras are named by the files' stems.
         csv_path: the joint log, a time column and one column per joint.
         out: the store to write (``.h5``).
         settings: what to read; ``fields`` (``joints=`` at least) set or override its fields.
@@ -121,45 +128,41 @@ def import_video(
         The store's path.
     """
     s = dataclasses.replace(settings, **fields) if settings else VideoSettings(**fields)
-    joints, time_column, video_start, time_offset, max_gap = (
-        s.joints,
-        s.time_column,
-        s.video_start,
-        s.time_offset,
-        s.max_gap,
-    )
-    joint_times, positions = read_joint_csv(csv_path, time_column, joints)
-    images, fps = read_video(video, s.image_size, s.fps, progress)
-    size = images.shape[1:3]
-    times = video_start + np.arange(len(images)) / fps - time_offset
-    pairing = pair_with_joints(times, joint_times, positions, max_gap)
+    videos = [video] if isinstance(video, str | os.PathLike) else list(video)
+    names = [Path(v).stem for v in videos]
+    if len(set(names)) != len(names):
+        raise ValueError(f"the videos name their cameras by file name, which must differ: {', '.join(names)}")
+    joint_times, positions = read_joint_csv(csv_path, s.time_column, s.joints)
+    streams = [read_video(v, s.image_size, s.fps, progress) for v in videos]
+    times = [s.video_start + np.arange(len(images)) / fps - s.time_offset for images, fps in streams]
+    usable, views = np.ones(len(times[0]), bool), {}
+    for name, (images, fps), frame_times in zip(names[1:], streams[1:], times[1:]):
+        index, near = nearest_frames(times[0], frame_times, 0.5 / fps)
+        usable &= near
+        views[name] = images[index]
+    pairing = pair_with_joints(times[0], joint_times, positions, s.max_gap, usable)
     if not pairing.keep.any():
+        others = " and a frame of each other video" if views else ""
         raise SettingError(
-            f"no frame of {str(video)!r} (times {times[0]:.3f} to {times[-1]:.3f} s) lies within "
-            f"`max_gap` of the joint log's times ({joint_times[0]:.3f} to {joint_times[-1]:.3f} s)"
+            f"no frame of {str(videos[0])!r} (times {times[0][0]:.3f} to {times[0][-1]:.3f} s) lies within "
+            f"`max_gap` of the joint log's times ({joint_times[0]:.3f} to {joint_times[-1]:.3f} s){others}"
         )
+    size = streams[0][0].shape[1:3]
     source = {
         "importer": "perceptcore data import-video",
         "perceptcore": version("perceptcore"),
-        "video": str(video),
+        "video": str(videos[0]),
+        **({"videos": [str(v) for v in videos]} if views else {}),
         "csv": str(csv_path),
-        "joints": joints,
+        "joints": s.joints,
         "size": list(size),
-        "time_column": time_column,
-        "video_start": video_start,
-        "time_offset": time_offset,
-        "fps": fps,
-        "max_gap": max_gap,
+        "time_column": s.time_column,
+        "video_start": s.video_start,
+        "time_offset": s.time_offset,
+        "fps": streams[0][1],
+        "max_gap": s.max_gap,
         "splits": s.splits,
         "seed": s.seed,
     }
-    return store_recordings(
-        out,
-        [Recording(str(video), images, times, pairing)],
-        joint_names=joints,
-        size=size,
-        robot=s.robot,
-        source=source,
-        splits=s.splits,
-        seed=s.seed,
-    )
+    recording = Recording(str(videos[0]), streams[0][0], times[0], pairing, views)
+    return store_recordings(out, [recording], s, source=source, camera_name=names[0] if views else DEFAULT_CAMERA)
