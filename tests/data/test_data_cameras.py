@@ -1,6 +1,8 @@
 """Stores of several synchronised cameras: rendered, written, read per camera, described, shown;
 one-camera stores keep their layout."""
 
+from pathlib import Path
+
 import h5py
 import numpy as np
 import pytest
@@ -102,3 +104,51 @@ def test_a_store_that_lists_a_camera_it_lacks_is_refused(ring, tmp_path):
         del f["cameras/cam2"]
     with pytest.raises(ValueError, match="lists camera 'cam2' but has no group cameras/cam2"):
         data.open(broken)
+
+
+FIXTURE = Path(__file__).parent / "fixtures" / "store_v1.h5"  # written by the StoreWriter of one-camera stores
+
+
+def _fixture_arrays():
+    rng = np.random.default_rng(0)
+    images = rng.integers(0, 255, (5, 8, 12, 3), dtype=np.uint8)
+    states = rng.normal(size=(5, 2)).astype(np.float32)
+    return images, states, rng.integers(0, 3, (5, 8, 12), dtype=np.uint8)
+
+
+def _layout(path):
+    """Every dataset's name, dtype, shape, chunks, filter and values, and every attribute."""
+    out = {}
+    with h5py.File(path, "r") as f:
+        f.visititems(lambda name, ds: out.setdefault(name, _describe(ds)))
+        out["attrs"] = {k: np.asarray(v).tolist() for k, v in f.attrs.items()}
+    return out
+
+
+def _describe(ds):
+    if not isinstance(ds, h5py.Dataset):
+        return None
+    return (str(ds.dtype), ds.shape, ds.chunks, ds.compression, ds.compression_opts, ds[()].tolist())
+
+
+def test_a_store_written_before_several_cameras_reads_and_is_written_alike(tmp_path):
+    images, states, masks = _fixture_arrays()
+    old = data.open(FIXTURE, split="test")
+    assert old.cameras == ["camera"] and old.image_size == (8, 12) and old.attrs["schema_version"] == 1
+    assert np.array_equal(old.images([0, 1]).numpy(), images[3:]) and np.array_equal(old[1]["mask"], masks[4])
+    np.testing.assert_array_equal(old.states.numpy(), states[3:])
+    source = {"made by": "perceptcore 0.x StoreWriter"}
+    with StoreWriter(
+        tmp_path / "new.h5",
+        joint_names=["a", "b"],
+        image_size=(8, 12),
+        robot="toy",
+        source=source,
+        fps=30.0,
+        masks=True,
+    ) as writer:
+        writer.append(
+            images=images, states=states, trajectory=np.array([0, 0, 0, 1, 1]), time=np.arange(5) / 30, masks=masks
+        )
+        path = writer.close({"train": np.arange(3), "test": np.array([3, 4])})
+    assert _layout(path) == _layout(FIXTURE)
