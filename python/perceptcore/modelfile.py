@@ -6,7 +6,8 @@ Layout (format version 3)::
 
     attrs   format "perceptcore-model", format_version, perceptcore (the version that wrote it),
             metadata: JSON {robot, joint_names, image_size, joint_low, joint_high, gamma,
-                            calibration, provenance}
+                            calibration, provenance, and camera: the store's camera the models
+                            learnt, where it is not the first}
     forward/                      where there is a forward model
         attrs  config: JSON of the run config's model section, name
         weights/<parameter>       the state dict, one dataset per tensor
@@ -97,6 +98,7 @@ class PerceptModel:
     gamma: float = MIN_GAMMA
     robot: str = "unknown"
     info: dict = field(default_factory=dict)
+    camera: str | None = None  # the camera of its store the models learnt (None: the store's first)
     format_version: int = FORMAT_VERSION
 
     def __post_init__(self) -> None:
@@ -175,6 +177,7 @@ class PerceptModel:
                 "joint_low": self.joint_low.tolist(),
                 "joint_high": self.joint_high.tolist(),
                 "gamma": self.gamma,
+                **({"camera": self.camera} if self.camera is not None else {}),
                 **self.info,
             }
             f.attrs.update(
@@ -285,11 +288,12 @@ def _read(f: h5py.File, where: str, device: str | torch.device) -> PerceptModel:
         gamma=float(meta["gamma"]),
         robot=str(meta.get("robot", "unknown")),
         info=info,
+        camera=meta.get("camera"),
         **parts,
     )
 
 
-_FIELDS = ("robot", "joint_names", "image_size", "joint_low", "joint_high", "gamma")
+_FIELDS = ("robot", "joint_names", "image_size", "joint_low", "joint_high", "gamma", "camera")
 
 
 def load(path: str | os.PathLike, device: str | torch.device = "cpu") -> PerceptModel:

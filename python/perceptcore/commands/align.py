@@ -145,7 +145,7 @@ def align(
     from ..modelfile import load
 
     model = load(model_path)
-    store = open_dataset(settings.data, split=settings.split)
+    store = open_dataset(settings.data, split=settings.split, camera=model.camera)
     if store.image_size != model.image_size or store.joint_names != model.joint_names:
         raise ValueError(
             f"{settings.data!r} has joints {', '.join(store.joint_names)} at {size_text(store.image_size)}; "

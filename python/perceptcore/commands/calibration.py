@@ -101,7 +101,7 @@ def track_std_scales(model, store: str, progress: bool = True) -> dict[str, list
     frame later), which a Kalman filter counts as new evidence each frame."""
     if model.inverse is None:  # every tracker starts from the inverse model
         return None
-    val = open_dataset(store, split="val")
+    val = open_dataset(store, split="val", camera=model.camera)
     runs = []
     for trajectory in torch.unique(val.trajectory).tolist():
         rows = torch.nonzero(val.trajectory == trajectory).flatten()

@@ -18,7 +18,7 @@ import torch
 
 from .._io import progress_bar, results_folder, write_png, write_results
 from ..data import open as open_dataset
-from ..models.checkpoint import load_model
+from ..models.checkpoint import load_model, read_config
 from ..settings import setting, size_text
 from ..training.loop import EvalSettings, resolve_device
 from .figures import grid_scale, labelled_grid, to_uint8
@@ -76,7 +76,12 @@ def evaluate_forward(
         raise ValueError("give at least one run folder")
     out = Path(out_dir)
     dev = resolve_device(s.device)
-    test = open_dataset(data, split=split)
+    cameras = {read_config(run).camera for run in runs}  # the truth is the frames of the camera they learnt
+    if len(cameras) > 1:
+        raise ValueError(
+            f"the runs learnt different cameras ({', '.join(sorted(map(str, cameras)))}); evaluate each apart"
+        )
+    test = open_dataset(data, split=split, camera=cameras.pop())
     if len(test) == 0:
         raise ValueError(f"split {split!r} of {str(data)!r} is empty")
     truth = test.images(range(len(test)))

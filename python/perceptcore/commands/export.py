@@ -89,6 +89,7 @@ class _Part:
     joint_names: list[str]
     store: str
     state_range: tuple[np.ndarray, np.ndarray]
+    camera: str | None  # the store's camera the run learnt
 
 
 def _forward_part(run, data, rank: int, device: torch.device, progress: bool) -> _Part:
@@ -100,7 +101,7 @@ def _forward_part(run, data, rank: int, device: torch.device, progress: bool) ->
             "a tracker cannot use it; export a k-NN-FLOW, DECONV or GAN run"
         )
     store = str(data or config.data)
-    noise, fit = pixel_noise(forward, Split(store, "val", NOISE_FRAMES), rank, progress=progress)[0]
+    noise, fit = pixel_noise(forward, Split(store, "val", NOISE_FRAMES, config.camera), rank, progress=progress)[0]
     return _Part(
         {"forward": forward, "forward_config": config.model, "pixel_noise": noise},
         {"run": str(Path(run).resolve()), "name": config.name, "data": store}
@@ -109,6 +110,7 @@ def _forward_part(run, data, rank: int, device: torch.device, progress: bool) ->
         config.joint_names,
         store,
         training_range(store, ("train", "reference")),
+        config.camera,
     )
 
 
@@ -116,7 +118,7 @@ def _inverse_part(run, data, device: torch.device) -> _Part:
     loaded = load_model(run, kind="inverse", device=device)
     inverse, config = loaded.model, loaded.config
     store = str(data or config.data)
-    val = Split(store, "val", NOISE_FRAMES)
+    val = Split(store, "val", NOISE_FRAMES, config.camera)
     errors = joint_errors(inverse, val, device)  # one pass: the measurement noise and the RMSE
     modules = {"inverse": inverse, "inverse_config": config.model, "inverse_covariance": fit_state_noise(errors)}
     calibration = {"inverse_val_rmse_deg": rmse_deg(errors.numpy(), 0.0)}
@@ -131,6 +133,7 @@ def _inverse_part(run, data, device: torch.device) -> _Part:
         config.joint_names,
         store,
         training_range(store, tuple((config.train_splits or "train").split(","))),
+        config.camera,
     )
 
 
@@ -184,6 +187,7 @@ def export_model(
         gamma=gamma,
         robot=str(open_dataset(first.store).attrs.get("robot", "unknown")),
         info=info,
+        camera=first.camera,
         **{k: (v.cpu() if isinstance(v, torch.nn.Module) else v) for k, v in modules.items()},
     )
     scales = track_std_scales(model, first.store, progress)
@@ -195,6 +199,11 @@ def export_model(
 
 def _check_match(forward: _Part, inverse: _Part, inverse_run) -> None:
     f, i = forward.modules["forward"], inverse.modules["inverse"]
+    if inverse.camera != forward.camera:
+        raise ValueError(
+            f"the inverse run {str(inverse_run)!r} learnt camera {inverse.camera or 'the first'}, the forward run "
+            f"{forward.camera or 'the first'}: a model file's two models see through one camera"
+        )
     if inverse.joint_names != forward.joint_names or i.image_size != f.image_size:
         raise ValueError(
             f"the inverse run {str(inverse_run)!r} ({', '.join(inverse.joint_names)}; "

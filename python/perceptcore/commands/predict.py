@@ -81,7 +81,7 @@ def predict_video(
     else:
         if trajectory is None:
             raise SettingError("`data` needs `trajectory` ID")
-        ds = open_dataset(data)
+        ds = open_dataset(data, camera=config.camera)
         rows = torch.nonzero(ds.trajectory == trajectory).flatten()
         if len(rows) == 0:
             raise ValueError(f"{str(data)!r} has no trajectory {trajectory}")

@@ -40,7 +40,7 @@ import torch
 
 from .._io import atomic_folder, progress_bar
 from ..data.csvfile import read_columns
-from ..data.footage import Footage, open_footage
+from ..data.footage import Footage, StoreFootage, open_footage
 from ..data.framing import parse_crop
 from ..data.pairing import pair_with_joints
 from ..modelfile import load
@@ -287,6 +287,8 @@ def track_footage(
     out = Path(output)
     replace = _check_output(out)
     model = load(model_path, device=s.device)
+    if isinstance(footage, StoreFootage):  # a store's frames as the model's camera saw them
+        footage.see_through(model.camera)
     tracker = Tracker(model, s.method, crop=s.crop, gamma=s.gamma, robust=s.robust, device=s.device)
     names = model.joint_names
     if footage.joint_names is not None and footage.joint_names != names:

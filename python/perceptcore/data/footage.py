@@ -216,8 +216,14 @@ class StoreFootage(Footage):
                 )
                 previous = traj
 
+    def see_through(self, camera: str | None) -> None:
+        """Gives the frames of the store's ``camera`` (None: its first), the rows the same."""
+        from .store import open as open_store
+
+        self.store = open_store(self.store.path, split=self.split, camera=camera)
+
     def describe(self) -> dict:
-        return {**super().describe(), "split": self.split, "trajectory": self.trajectory}
+        return {**super().describe(), "split": self.split, "trajectory": self.trajectory, "camera": self.store.camera}
 
 
 class Camera(Footage):

@@ -129,13 +129,13 @@ def track_experiment(
     dev = resolve_device(s.device)
     loaded = load_model(inverse_run, kind="inverse", device=dev)
     inverse, inv_config = loaded.model, loaded.config
-    inverse_noise = inverse_covariance(inverse, Split(inv_config.data, "val", NOISE_FRAMES), dev)
+    inverse_noise = inverse_covariance(inverse, Split(inv_config.data, "val", NOISE_FRAMES, inv_config.camera), dev)
     forwards, calibration = [], []
     for run in forward_runs:
-        made, fits = _forward_filters(run, inverse, s, dev, progress)
+        made, fits = _forward_filters(run, inverse, inv_config.camera, s, dev, progress)
         forwards += made
         calibration += fits
-    store = open_dataset(data)
+    store = open_dataset(data, camera=inv_config.camera)
     if store.states.shape[1] != inverse.dof or store.image_size != inverse.image_size:
         raise ValueError(
             f"{str(data)!r} has {store.states.shape[1]} joints and {size_text(store.image_size)} images; the "
@@ -175,7 +175,9 @@ def track_experiment(
     return results
 
 
-def _forward_filters(run, inverse, s: TrackingSettings, device: torch.device, progress: bool) -> tuple[list, list]:
+def _forward_filters(
+    run, inverse, camera, s: TrackingSettings, device: torch.device, progress: bool
+) -> tuple[list, list]:
     """A forward run's (name, model, pixel noise, blur, bounds) for each blur, and their noise fits."""
     loaded = load_model(run, device=device)
     model, config = loaded.model, loaded.config
@@ -184,8 +186,12 @@ def _forward_filters(run, inverse, s: TrackingSettings, device: torch.device, pr
             f"forward run {str(run)!r} ({model.dof} joints, {size_text(model.image_size)}) does not match the "
             f"inverse model ({inverse.dof} joints, {size_text(inverse.image_size)})"
         )
+    if config.camera != camera:
+        raise ValueError(
+            f"forward run {str(run)!r} learnt another camera than the inverse run ({config.camera} against {camera})"
+        )
     model.measurement_function(torch.zeros(model.dof, device=device))  # 1-NN fails here, before any work
-    val = Split(config.data, "val", NOISE_FRAMES)
+    val = Split(config.data, "val", NOISE_FRAMES, config.camera)
     seen = open_dataset(config.data, split="train").states.double()
     bounds = None if s.unbounded else (seen.min(0).values, seen.max(0).values)
     made, fits = [], []

@@ -188,6 +188,11 @@ def occlusion_experiment(
     if not isinstance(model, KNNFlow):
         raise ValueError(f"run {str(forward_run)!r} is {config.name}: occlusion detection needs a k-NN-FLOW model")
     store = open_dataset(data)
+    if config.camera not in (None, store.camera):
+        raise ValueError(
+            f"run {str(forward_run)!r} learnt camera {config.camera!r}; occlusion is scored against the "
+            f"simulator from {str(data)!r}'s first camera"
+        )
     if store.states.shape[1] != model.dof or store.image_size != model.image_size:
         raise ValueError(
             f"{str(data)!r} has {store.states.shape[1]} joints and {size_text(store.image_size)} images; the "

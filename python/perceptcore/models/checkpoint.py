@@ -142,7 +142,9 @@ def load_model(
         model = build_forward(config.model)
         if isinstance(model, KNNFlow | NearestNeighbor):
             model.set_references(
-                ReferenceSet.from_dataset(open_dataset(data or config.data, split=config.model.reference_split))
+                ReferenceSet.from_dataset(
+                    open_dataset(data or config.data, split=config.model.reference_split, camera=config.camera)
+                )
             )
     model.load_state_dict(load_weights(run_dir))
     return Run(model.to(device, memory_format=CONV_LAYOUT).eval(), config, Path(run_dir))

@@ -153,7 +153,7 @@ class Baseline:
 @dataclass
 class RunConfig:
     """A run folder's ``config.json``: the model (``kind`` forward or inverse, its paper ``name``),
-    the store it learnt from (``data``; ``train_splits`` and ``augment`` for an inverse model), its joints, how it
+    the store it learnt from (``data``, its ``camera``; ``train_splits`` and ``augment`` for an inverse model), its joints, how it
     was trained, how far it got (``epoch``, optimiser ``step``, ``seconds``) and each epoch's
     figures (``history``: train_loss, val_loss, samples_per_s and the model's own)."""
 
@@ -170,6 +170,7 @@ class RunConfig:
     train_splits: str | None = None
     augment: str | None = None
     baseline: Baseline | None = None
+    camera: str | None = None  # the store's camera it learnt (None: the first, as runs made before several cameras)
 
     def __post_init__(self) -> None:
         if self.kind not in ("forward", "inverse"):

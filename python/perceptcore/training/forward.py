@@ -74,6 +74,7 @@ class ForwardSettings:
         "where the references are a subset of the training set; a k-NN model then draws a frame's "
         "references from other trajectories than its own)",
     )
+    camera: str | None = setting(None, "the store's camera whose frames it learns (default: the store's first)")
 
     def __post_init__(self) -> None:
         if self.model not in FORWARD_MODELS:
@@ -149,11 +150,11 @@ def train_forward(
     opts, run, data, budget, device = begin_training(run_dir, data, options)
     with distributed(device) as (ranks, device), run_lock(run, ranks):
         seed_everything(opts.seed)
-        train = Split(data, settings.train_splits)
-        val = Split(data, "val", opts.max_val)
-        refs = ReferenceSet.from_dataset(open_dataset(data, split="reference"))
+        train = Split(data, settings.train_splits, camera=settings.camera)
+        val = Split(data, "val", opts.max_val, settings.camera)
+        refs = ReferenceSet.from_dataset(open_dataset(data, split="reference", camera=settings.camera))
         section = settings.resolve(train.states.shape[1], tuple(train.images.shape[1:3]))
-        config = new_run_config("forward", section, data, settings.train_splits, train, opts)
+        config = new_run_config("forward", section, data, settings.train_splits, train, opts, camera=settings.camera)
         net = build_forward(section)
         baseline = None
         if isinstance(net, KNNFlow | NearestNeighbor):

@@ -65,6 +65,7 @@ class InverseSettings:
         "also estimate each joint's error variance per image (a Gaussian likelihood of the detached "
         "error), so a tracker trusts the CNN less where it sees less; best with --augment distractors",
     )
+    camera: str | None = setting(None, "the store's camera whose frames it learns (default: the store's first)")
 
     def __post_init__(self) -> None:
         if self.preset not in INVERSE_PRESETS:
@@ -96,10 +97,19 @@ def train_inverse(
     opts, run, data, budget, device = begin_training(run_dir, data, options)
     with distributed(device) as (ranks, device), run_lock(run, ranks):
         seed_everything(opts.seed)
-        train = Split(data, settings.train_splits)
-        val = Split(data, "val", opts.max_val)
+        train = Split(data, settings.train_splits, camera=settings.camera)
+        val = Split(data, "val", opts.max_val, settings.camera)
         section = settings.resolve(train.states.shape[1], tuple(train.images.shape[1:3]))
-        config = new_run_config("inverse", section, data, settings.train_splits, train, opts, augment=settings.augment)
+        config = new_run_config(
+            "inverse",
+            section,
+            data,
+            settings.train_splits,
+            train,
+            opts,
+            augment=settings.augment,
+            camera=settings.camera,
+        )
         net = build_inverse(section)
         net.normalizer.fit(train.states)
         net.to(device, memory_format=CONV_LAYOUT)
@@ -184,7 +194,7 @@ def evaluate_inverse(
     dev = resolve_device(s.device)
     loaded = load_model(run_dir, kind="inverse", device=dev)
     net, config = loaded.model, loaded.config
-    frames = Split(data, split)
+    frames = Split(data, split, camera=config.camera)
     size = tuple(frames.images.shape[1:3])
     if frames.states.shape[1] != net.dof or size != net.image_size:
         raise ValueError(

@@ -34,10 +34,11 @@ def check_environment(opts: TrainOptions) -> None:
 
 class Split:
     """One or more splits in memory: states [N, n], images uint8 [N, H, W, 3], trajectory [N].
-    ``name`` may join splits with commas (``train,reference``); ``limit`` takes evenly spaced frames."""
+    ``name`` may join splits with commas (``train,reference``); ``limit`` takes evenly spaced
+    frames; the images are ``camera``'s (default: the store's first)."""
 
-    def __init__(self, path, name: str, limit: int | None = None) -> None:
-        parts = [open_dataset(path, split=part.strip()) for part in name.split(",")]
+    def __init__(self, path, name: str, limit: int | None = None, camera: str | None = None) -> None:
+        parts = [open_dataset(path, split=part.strip(), camera=camera) for part in name.split(",")]
         total = sum(len(ds) for ds in parts)
         if total == 0:
             raise ValueError(f"split {name!r} of {str(path)!r} is empty")
@@ -262,7 +263,7 @@ def prepare_run(run: Path, config: RunConfig, net: torch.nn.Module, optimizers: 
     if resume and (run / CHECKPOINT).is_file():
         checkpoint = read_checkpoint(run)
         stored = checkpoint["config"]
-        for key in ("model", "data"):
+        for key in ("model", "data", "camera"):
             if getattr(stored, key) != getattr(config, key):
                 raise SettingError(
                     f"`resume`: the run in {str(run)!r} has a different {key} ({getattr(stored, key)!r})"

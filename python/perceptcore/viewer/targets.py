@@ -288,14 +288,16 @@ def _video_tiles(path: Path, tile: tuple[int, int]) -> list[tuple[str, str, str]
     return tiles
 
 
-def _test_split(store: str | None, image_size: tuple[int, int]):
-    """The test split of ``store`` when it exists there at the model's image size, else None."""
+def _test_split(store: str | None, image_size: tuple[int, int], camera: str | None):
+    """The test split of ``store`` seen by ``camera`` when it exists there at the model's image
+    size, else None."""
     if store is None or not Path(store).is_file():
         return None
     dataset = open_dataset(store)
-    if "test" not in dataset.splits or dataset.image_size != tuple(image_size):
+    if "test" not in dataset.splits or camera not in (None, *dataset.cameras):
         return None
-    return open_dataset(store, split="test")
+    test = open_dataset(store, split="test", camera=camera)
+    return test if test.image_size == tuple(image_size) else None
 
 
 def open_target(
@@ -332,7 +334,7 @@ def open_target(
         run = load_model(p, kind="forward", data=data, device=device)
         store = data or run.config.data
         low, high = training_range(store, ("train", "reference"))
-        test = _test_split(store, run.model.image_size)
+        test = _test_split(store, run.model.image_size, run.config.camera)
         return ModelTarget(run.model, run.config.joint_names, low, high, f"run {p}", run.config.name, test)
     if footage is not None:
         return _tracked(p, footage, device, progress, robust)
@@ -340,7 +342,7 @@ def open_target(
     if model.forward is None:
         raise SettingError(f"model file {str(path)!r} has no forward model to show; view a tracking run with `footage`")
     store = data or model.info.get("provenance", {}).get("forward", {}).get("data")
-    test = _test_split(store, model.image_size)
+    test = _test_split(store, model.image_size, model.camera)
     name = model.forward_config.name
     return ModelTarget(
         model.forward, model.joint_names, model.joint_low, model.joint_high, f"model file {p}", name, test
