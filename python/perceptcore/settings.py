@@ -315,6 +315,22 @@ class OnBatchDevice(OnDevice):
     device: str = device_setting(BATCH_DEVICE)
 
 
+def camera_setting() -> Any:
+    """The ``camera`` field of a trainer: which of a store's cameras it learns."""
+    return setting(None, "the store's camera whose frames it learns (default: the store's first)")
+
+
+def check_distinct(settings: Any, name: str, key: Callable[[str], str] | None = None) -> None:
+    """Sets field ``name`` to a list (a single value given becomes a list of it); a SettingError
+    unless it holds one or more values, no two alike (compared by ``key``)."""
+    value = getattr(settings, name)
+    values = [value] if isinstance(value, str) else list(value)
+    keys = [key(v) for v in values] if key else values
+    if not values or len(set(keys)) != len(keys):
+        raise SettingError(f"`{name}` must name one or several different ones, got {values}")
+    object.__setattr__(settings, name, values)
+
+
 def seed_setting(what: str) -> Any:
     """The ``seed`` field of a command, of ``what`` it draws."""
     return setting(0, f"seed of {what}")

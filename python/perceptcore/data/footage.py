@@ -220,7 +220,8 @@ class StoreFootage(Footage):
         """Gives the frames of the store's ``camera`` (None: its first), the rows the same."""
         from .store import open as open_store
 
-        self.store = open_store(self.store.path, split=self.split, camera=camera)
+        if camera not in (None, self.store.camera):
+            self.store = open_store(self.store.path, split=self.split, camera=camera)
 
     def describe(self) -> dict:
         return {**super().describe(), "split": self.split, "trajectory": self.trajectory, "camera": self.store.camera}

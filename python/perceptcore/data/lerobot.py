@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from .._io import progress_bar
-from ..settings import ImageSize, SettingError, names, setting
+from ..settings import ImageSize, SettingError, check_distinct, names, setting
 from .framing import camera_size, fit_resize
 from .pairing import ImportSettings, pair_with_joints
 from .splits import assign_splits, parse_splits
@@ -87,10 +87,7 @@ class LeRobotSettings(ImportSettings):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        cameras = [self.camera] if isinstance(self.camera, str) else list(self.camera)
-        if not cameras or len(set(cameras)) != len(cameras):
-            raise SettingError(f"`camera` must name one camera or several different ones, got {cameras}")
-        object.__setattr__(self, "camera", cameras)
+        check_distinct(self, "camera")
         if self.unit not in UNITS:
             raise SettingError(f"`unit` must be rad or deg, got {self.unit!r}")
         if self.episodes is not None:

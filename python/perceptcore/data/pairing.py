@@ -137,6 +137,18 @@ class Recording:
     views: dict[str, np.ndarray] = field(default_factory=dict)
 
 
+def match_streams(times: np.ndarray, streams: list[tuple[str, np.ndarray, np.ndarray, float]]) -> tuple:
+    """Each further stream's frame nearest each of ``times``: for streams of (name, frame times,
+    frames, tolerance in seconds), (whether every stream has one within its tolerance [m], the
+    frames [m, ...] by name)."""
+    usable, views = np.ones(len(times), bool), {}
+    for name, frame_times, frames, tolerance in streams:
+        index, near = nearest_frames(times, frame_times, tolerance)
+        usable &= near
+        views[name] = frames[index]
+    return usable, views
+
+
 def nearest_frames(times: np.ndarray, frame_times: np.ndarray, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
     """For each of ``times``, the index of the nearest of ``frame_times`` (increasing) and
     whether it lies within ``tolerance`` seconds: another camera's frame at each time."""

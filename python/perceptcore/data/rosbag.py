@@ -21,9 +21,9 @@ import cv2
 import numpy as np
 
 from .._io import progress_bar
-from ..settings import ImageSize, SettingError, setting
+from ..settings import ImageSize, check_distinct, setting
 from .framing import camera_size, fit_resize
-from .pairing import LogImportSettings, Recording, nearest_frames, pair_with_joints, store_recordings
+from .pairing import LogImportSettings, Recording, match_streams, pair_with_joints, store_recordings
 from .store import DEFAULT_CAMERA
 
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
@@ -157,12 +157,11 @@ def _pair(
         order = np.argsort(times, kind="stable")
         streams.append((np.asarray(times)[order] - settings.time_offset, np.stack(images)[order]))
     times, images = streams[0]
-    usable, views = np.ones(len(times), bool), {}
-    for topic, (frame_times, frame_images) in zip(settings.image_topic[1:], streams[1:]):
-        interval = float(np.median(np.diff(frame_times))) if len(frame_times) > 1 else math.inf
-        index, near = nearest_frames(times, frame_times, 0.5 * interval)
-        usable &= near
-        views[camera_name(topic)] = frame_images[index]
+    others = [
+        (camera_name(topic), t, frames, 0.5 * float(np.median(np.diff(t))) if len(t) > 1 else math.inf)
+        for topic, (t, frames) in zip(settings.image_topic[1:], streams[1:])
+    ]
+    usable, views = match_streams(times, others)
     pairing = pair_with_joints(times, joint_times, positions, settings.max_gap, usable)
     return Recording(name, images, times, pairing, views)
 
@@ -180,11 +179,7 @@ class RosbagSettings(LogImportSettings):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        topics = [self.image_topic] if isinstance(self.image_topic, str) else list(self.image_topic)
-        names = [camera_name(t) for t in topics]
-        if not topics or len(set(names)) != len(names):
-            raise SettingError(f"`image_topic` must name one topic or several of different cameras, got {topics}")
-        object.__setattr__(self, "image_topic", topics)
+        check_distinct(self, "image_topic", camera_name)  # topics of different cameras
 
 
 def import_rosbags(

@@ -42,7 +42,7 @@ from .._io import progress_bar
 from ..settings import ImageSize, SettingError, setting
 from .csvfile import read_columns
 from .framing import camera_size, fit_resize
-from .pairing import LogImportSettings, Recording, nearest_frames, pair_with_joints, store_recordings
+from .pairing import LogImportSettings, Recording, match_streams, pair_with_joints, store_recordings
 from .store import DEFAULT_CAMERA
 
 
@@ -135,11 +135,8 @@ def import_video(
     joint_times, positions = read_joint_csv(csv_path, s.time_column, s.joints)
     streams = [read_video(v, s.image_size, s.fps, progress) for v in videos]
     times = [s.video_start + np.arange(len(images)) / fps - s.time_offset for images, fps in streams]
-    usable, views = np.ones(len(times[0]), bool), {}
-    for name, (images, fps), frame_times in zip(names[1:], streams[1:], times[1:]):
-        index, near = nearest_frames(times[0], frame_times, 0.5 / fps)
-        usable &= near
-        views[name] = images[index]
+    others = [(name, t, images, 0.5 / fps) for name, (images, fps), t in zip(names[1:], streams[1:], times[1:])]
+    usable, views = match_streams(times[0], others)
     pairing = pair_with_joints(times[0], joint_times, positions, s.max_gap, usable)
     if not pairing.keep.any():
         others = " and a frame of each other video" if views else ""

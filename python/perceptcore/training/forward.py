@@ -28,7 +28,7 @@ from ..models.checkpoint import CONV_LAYOUT, build_forward, save_run
 from ..models.config import FORWARD_MODELS, Baseline, ForwardModelConfig, RunConfig, TrainOptions
 from ..models.forward import CGAN, Deconv, KNNFlow, NearestNeighbor, ReferenceSet, default_flow_scale
 from ..models.presets import PRESETS, trunk_preset
-from ..settings import SettingError, as_image_size, setting, widths
+from ..settings import SettingError, as_image_size, camera_setting, setting, widths
 from .loop import (
     Split,
     autocast,
@@ -74,7 +74,7 @@ class ForwardSettings:
         "where the references are a subset of the training set; a k-NN model then draws a frame's "
         "references from other trajectories than its own)",
     )
-    camera: str | None = setting(None, "the store's camera whose frames it learns (default: the store's first)")
+    camera: str | None = camera_setting()
 
     def __post_init__(self) -> None:
         if self.model not in FORWARD_MODELS:

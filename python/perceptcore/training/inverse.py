@@ -23,7 +23,7 @@ from .._io import results_folder, write_results
 from ..models.checkpoint import CONV_LAYOUT, build_inverse, load_model
 from ..models.config import Baseline, InverseModelConfig, RunConfig, TrainOptions
 from ..models.inverse import HEADS, INVERSE_PRESETS, InverseCNN, inverse_preset
-from ..settings import SettingError, as_image_size, setting, size_text
+from ..settings import SettingError, as_image_size, camera_setting, setting, size_text
 from .augment import AUGMENTATIONS, DistractorPaster
 from .loop import (
     EvalSettings,
@@ -65,7 +65,7 @@ class InverseSettings:
         "also estimate each joint's error variance per image (a Gaussian likelihood of the detached "
         "error), so a tracker trusts the CNN less where it sees less; best with --augment distractors",
     )
-    camera: str | None = setting(None, "the store's camera whose frames it learns (default: the store's first)")
+    camera: str | None = camera_setting()
 
     def __post_init__(self) -> None:
         if self.preset not in INVERSE_PRESETS:
