@@ -172,3 +172,54 @@ def chromium():
         yield session
     finally:
         session.quit()
+
+
+@pytest.fixture(scope="session")
+def two_camera_ring(tmp_path_factory):
+    """arm4 seen by two cameras, 32 px, 8 smooth trajectories of 32 frames, and runs on it: an
+    inverse CNN per camera, cam1's 2-NN-FLOW and cam0's DECONV."""
+    from perceptcore.cli import main
+    from perceptcore.data import sim
+
+    folder = tmp_path_factory.mktemp("ring")
+    store = sim.generate(
+        folder / "ring.h5",
+        mode="smooth",
+        trajectories=8,
+        frames=32,
+        image_size=32,
+        cameras=2,
+        seed=5,
+        progress=False,
+        splits="reference=3,train=3,val=1,test=1",
+    )
+    runs = {}
+    for name, args in {
+        "inverse": ["inverse", "--epochs", "2", "--camera", "cam1"],
+        "inverse0": ["inverse", "--epochs", "2"],
+        "knn": ["forward", "--model", "knnflow", "--k", "2", "--epochs", "1", "--camera", "cam1"],
+        "deconv0": ["forward", "--model", "deconv", "--epochs", "1"],
+    }.items():
+        runs[name] = folder / name
+        argv = ["train", *args[:1], "--data", str(store), "--batch-size", "16", "--device", "cpu", *args[1:]]
+        assert main([*argv, "-o", str(runs[name])]) == 0
+    return store, runs
+
+
+@pytest.fixture(scope="session")
+def two_cameras(two_camera_ring, tmp_path_factory):
+    """The model file of both cameras (cam0's DECONV and inverse CNN, cam1's 2-NN-FLOW and
+    inverse CNN) and what export printed."""
+    import contextlib
+    import io
+
+    from perceptcore.cli import main
+
+    store, runs = two_camera_ring
+    path = tmp_path_factory.mktemp("two") / "two.pcm"
+    argv = ["export", "--forward", str(runs["deconv0"]), "--forward", str(runs["knn"])]
+    argv += ["--inverse", str(runs["inverse0"]), "--inverse", str(runs["inverse"]), "-o", str(path)]
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        assert main(argv) == 0
+    return path, printed.getvalue()

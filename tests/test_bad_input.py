@@ -292,6 +292,10 @@ CASES = [
     (["export", "--inverse", "{inv}", "--rank", "-1", "-o", "{o}/m.pcm"], "--rank must be >= 0, got -1"),
     (["export", "--inverse", "{inv}", "-o", "{o}/missing/m.pcm"], "output folder .*missing' does not exist"),
     (["export", "--forward", "{inv}", "-o", "{o}/m.pcm"], "is a 'inverse' run, not a forward model"),
+    (
+        ["export", "--forward", "{knn}", "--forward", "{knn}", "-o", "{o}/m.pcm"],
+        "two forward runs learnt camera camera: .*knn' and .*knn'",
+    ),
     # reproduce and demo
     (["reproduce", "--stages", "plots", "-o", "{o}/r"], "unknown stage 'plots'"),
     (["reproduce", "--preset", "tiny", "-o", "{d}"], "is not empty and was not made by perceptcore reproduce"),

@@ -148,6 +148,39 @@ def test_tracking_page_scrubber_moves_the_cursor_and_play_advances(chromium, tra
     assert chromium.find_element(By.ID, "play").text == "Play"
 
 
+@pytest.fixture(scope="module")
+def two_camera_views(two_camera_ring, two_cameras, tmp_path_factory):
+    """The model page and the tracking page of the model file of two cameras."""
+    store, _ = two_camera_ring
+    track = tmp_path_factory.mktemp("two-track") / "track"
+    assert main(["track", str(two_cameras[0]), str(store), "--split", "test", "-o", str(track)]) == 0
+    views = View(two_cameras[0]), View(track)
+    yield views
+    assert all(view.stop() == 0 for view in views)
+
+
+def test_both_pages_show_each_camera_of_a_model_file_of_two(chromium, two_camera_views):
+    model_view, track_view = two_camera_views
+    chromium.get(model_view.url)
+    wait_for(lambda: renders(chromium) >= 1, "the first render")
+    picker = chromium.find_element(By.ID, "camera")
+    assert picker.is_displayed() and [o.text for o in picker.find_elements(By.TAG_NAME, "option")] == ["cam0", "cam1"]
+    assert chromium.find_element(By.ID, "model-name").text == "DECONV"
+    first, count = chromium.find_element(By.ID, "prediction").get_attribute("src"), renders(chromium)
+    picker.find_element(By.CSS_SELECTOR, "option[value=cam1]").click()
+    wait_for(lambda: renders(chromium) > count, "a render of cam1")
+    assert chromium.find_element(By.ID, "prediction").get_attribute("src") != first, "cam1's model, its own picture"
+    assert len(chromium.find_elements(By.CSS_SELECTOR, "#references .reference")) == 2, "cam1's 2-NN-FLOW"
+    chromium.get(track_view.url)
+    wait_for(lambda: chromium.execute_script("return document.body.dataset.frame") == "0", "frame 0")
+    footage = chromium.find_element(By.ID, "footage").get_attribute("src")
+    picker = chromium.find_element(By.ID, "camera")
+    picker.find_element(By.CSS_SELECTOR, "option[value=cam1]").click()
+    wait_for(lambda: chromium.find_element(By.ID, "footage").get_attribute("src") != footage, "cam1's footage")
+    status, body = _get(track_view.url, "/api/frame?i=0&camera=cam7")
+    assert status == 400 and b"no camera 'cam7'; the cameras: cam0, cam1" in body
+
+
 def _get(url, path):
     """A raw GET (the path is sent as written, not normalised)."""
     host, port = re.match(r"http://([\d.]+):(\d+)/", url).groups()

@@ -197,9 +197,19 @@ def _add_export_track(commands: argparse._SubParsersAction) -> None:
         "export", help="run folders into one portable model file, with noise models calibrated on the val split"
     )
     e.add_argument(
-        "--forward", dest="forward_run", metavar="RUN", help="a forward-model run (k-NN-FLOW, DECONV or GAN)"
+        "--forward",
+        dest="forward_run",
+        metavar="RUN",
+        action="append",
+        help="a forward-model run (k-NN-FLOW, DECONV or GAN); repeated, one per camera of a store",
     )
-    e.add_argument("--inverse", dest="inverse_run", metavar="RUN", help="an inverse-model run")
+    e.add_argument(
+        "--inverse",
+        dest="inverse_run",
+        metavar="RUN",
+        action="append",
+        help="an inverse-model run; repeated, per camera",
+    )
     e.add_argument(
         "--data",
         metavar="STORE.h5",
@@ -231,14 +241,17 @@ def _run_export(args: argparse.Namespace) -> None:
     )
     calibration = model.info["calibration"]
     print(f"wrote {args.output}: {model.describe()}")
-    if "pixel_noise" in calibration:
-        c = calibration["pixel_noise"]
-        print(
-            f"  pixel noise: rank {c['rank']}, scaled by {c['alpha']:.1f} on held-out val frames; image-only step "
-            f"from the truth {_deg(c['truth_step_rms_deg'])} RMS"
-        )
-    if "inverse_val_rmse_deg" in calibration:
-        print(f"  inverse model on val: RMSE {_deg(calibration['inverse_val_rmse_deg'])}")
+    for name, view in model.views.items():
+        camera = f"camera {name} " if model.others else ""
+        c = view.info["calibration"]
+        if "pixel_noise" in c:
+            noise = c["pixel_noise"]
+            print(
+                f"  {camera}pixel noise: rank {noise['rank']}, scaled by {noise['alpha']:.1f} on held-out val frames; "
+                f"image-only step from the truth {_deg(noise['truth_step_rms_deg'])} RMS"
+            )
+        if "inverse_val_rmse_deg" in c:
+            print(f"  {camera}inverse model on val: RMSE {_deg(c['inverse_val_rmse_deg'])}")
     print(f"  process noise gamma {model.gamma:.3g}: {calibration['gamma_source']}")
     for method, scale in calibration.get("std_scale", {}).items():
         print(

@@ -22,6 +22,13 @@ Layout (format version 3)::
         standardised_covariance   float64 [n, n], where the CNN estimates its error variance: the
                                   second moment on val of its errors divided by its own std
 
+A model file of several cameras (format version 4) keeps its first camera's models as above,
+each further camera's under ``cameras/<name>/`` (``forward/`` and ``inverse/`` as above, and
+attrs metadata: JSON {camera, image_size, and that camera's calibration and provenance}); the
+top-level metadata then lists ``cameras`` (every camera's name, the first's first) and its
+calibration's ``std_scale`` is that of the trackers fusing every camera. A file of one camera
+is written as version 3, as before.
+
 ``gamma`` is the process noise Q = gamma I per frame; ``joint_low`` and ``joint_high`` bound
 the estimates (the joint range of the training data). The KD-tree of a reference set is rebuilt
 on load. ``image_size`` is [height, width]. Version 3 made it that pair (an int, a square side,
@@ -52,7 +59,8 @@ from .tracking.filters import MIN_GAMMA
 from .tracking.noise import PixelNoise
 
 FORMAT = "perceptcore-model"
-FORMAT_VERSION = 3
+FORMAT_VERSION = 4
+ONE_CAMERA_VERSION = 3  # what a file of one camera is written as
 
 
 @dataclass
@@ -65,6 +73,10 @@ class PerceptModel:
     they make each frame's covariance); ``joint_low``/``joint_high`` [n] bound the
     estimates; ``gamma`` is the per-frame process noise; ``info`` holds the calibration figures
     and where the models came from. ``perceptcore export`` makes one from run folders.
+
+    Several cameras: ``others`` holds a model of each further camera, of the same joints, bounds
+    and kinds of network, its own ``camera`` named (the first's too); :attr:`views` maps each
+    camera's name to its model, this one first.
 
     Example:
         >>> import os, tempfile
@@ -99,11 +111,39 @@ class PerceptModel:
     robot: str = "unknown"
     info: dict = field(default_factory=dict)
     camera: str | None = None  # the camera of its store the models learnt (None: the store's first)
+    others: list[PerceptModel] = field(default_factory=list)  # the models of further cameras
     format_version: int = FORMAT_VERSION
 
     def __post_init__(self) -> None:
         n = len(self.joint_names)
         self.image_size = as_image_size(self.image_size)
+        self._check_networks(n)
+        self.joint_low = np.asarray(self.joint_low, np.float64).reshape(-1)
+        self.joint_high = np.asarray(self.joint_high, np.float64).reshape(-1)
+        if len(self.joint_low) != n or len(self.joint_high) != n or not (self.joint_low <= self.joint_high).all():
+            raise ValueError(f"joint_low and joint_high must be {n} values each with low <= high")
+        self._check_others()
+
+    def _check_others(self) -> None:
+        if not self.others:
+            return
+        names = [self.camera, *(other.camera for other in self.others)]
+        if None in names or len(set(names)) != len(names):
+            raise ValueError(f"the cameras of a model of several need distinct names, got {names}")
+        kinds = (self.forward is not None, self.inverse is not None)
+        for other in self.others:
+            if other.others or other.joint_names != self.joint_names:
+                raise ValueError(f"camera {other.camera!r}'s model must be of one camera and joints {self.joint_names}")
+            if (other.forward is not None, other.inverse is not None) != kinds:
+                raise ValueError(f"camera {other.camera!r}'s model must have the same kinds of network as the first's")
+            other.joint_low, other.joint_high, other.gamma, other.robot = (
+                self.joint_low,
+                self.joint_high,
+                self.gamma,
+                self.robot,
+            )
+
+    def _check_networks(self, n: int) -> None:
         if self.forward is None and self.inverse is None:
             raise ValueError("a model file needs a forward model, an inverse model or both")
         for net in (self.forward, self.inverse):
@@ -131,14 +171,23 @@ class PerceptModel:
             value = getattr(self, name)
             if value is not None and (tuple(value.shape) != (n, n) or not bool(torch.isfinite(value).all())):
                 raise ValueError(f"{name} must be a finite {n} x {n} matrix, got shape {tuple(value.shape)}")
-        self.joint_low = np.asarray(self.joint_low, np.float64).reshape(-1)
-        self.joint_high = np.asarray(self.joint_high, np.float64).reshape(-1)
-        if len(self.joint_low) != n or len(self.joint_high) != n or not (self.joint_low <= self.joint_high).all():
-            raise ValueError(f"joint_low and joint_high must be {n} values each with low <= high")
 
     @property
     def dof(self) -> int:
         return len(self.joint_names)
+
+    @property
+    def views(self) -> dict[str | None, PerceptModel]:
+        """Each camera's model by the camera's name, this one (the first camera) first."""
+        return {self.camera: self, **{other.camera: other for other in self.others}}
+
+    def view(self, camera: str | None) -> PerceptModel:
+        """The model of ``camera`` (None: the first); raises naming the cameras it has."""
+        views = self.views
+        if camera not in views:
+            names = ", ".join(str(name) for name in views)
+            raise ValueError(f"the model file has no camera {camera!r}; its cameras: {names}")
+        return views[camera]
 
     @property
     def bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
@@ -164,6 +213,9 @@ class PerceptModel:
             parts.append(f"forward model {self.forward_config.name}")
         if self.inverse is not None:
             parts.append("inverse CNN" + (" with its error variance" if self.inverse.config.variance else ""))
+        if self.others:
+            cameras = (f"{name} ({size_text(view.image_size)})" for name, view in self.views.items())
+            parts.append(f"{len(self.views)} cameras: {', '.join(cameras)}")
         return ", ".join(parts)
 
     def save(self, path: str | os.PathLike) -> Path:
@@ -178,36 +230,46 @@ class PerceptModel:
                 "joint_high": self.joint_high.tolist(),
                 "gamma": self.gamma,
                 **({"camera": self.camera} if self.camera is not None else {}),
+                **({"cameras": list(self.views)} if self.others else {}),
                 **self.info,
             }
             f.attrs.update(
                 {
                     "format": FORMAT,
-                    "format_version": FORMAT_VERSION,
+                    "format_version": FORMAT_VERSION if self.others else ONE_CAMERA_VERSION,
                     "perceptcore": version("perceptcore"),
                     "metadata": json.dumps(metadata),
                 }
             )
-            if self.forward is not None:
-                g = _write_network(f, "forward", self.forward, self.forward_config)
-                refs = getattr(self.forward, "references", None)
-                if refs is not None:
-                    r = g.create_group("references")
-                    r.create_dataset("states", data=refs.states.numpy().astype(np.float32))
-                    r.create_dataset("trajectory", data=refs.trajectory.numpy().astype(np.int64))
-                    images = np.asarray(refs.images)
-                    r.create_dataset("images", data=images, chunks=(1, *images.shape[1:]), **FRAMES)
-                noise = g.create_group("noise")
-                noise.create_dataset("U", data=self.pixel_noise.U.numpy().astype(np.float32))
-                noise.create_dataset("s", data=self.pixel_noise.s.numpy().astype(np.float64))
-                noise.attrs["sigma2"] = float(self.pixel_noise.sigma2)
-            if self.inverse is not None:
-                g = _write_network(f, "inverse", self.inverse, self.inverse_config)
-                g.create_dataset("covariance", data=self.inverse_covariance.numpy().astype(np.float64))
-                if self.inverse_standardised_covariance is not None:
-                    standardised = self.inverse_standardised_covariance.numpy().astype(np.float64)
-                    g.create_dataset("standardised_covariance", data=standardised)
+            self._write_networks(f)
+            for other in self.others:
+                group = f.create_group(f"cameras/{other.camera}", track_order=True)
+                view = {"camera": other.camera, "image_size": list(other.image_size), **other.info}
+                group.attrs["metadata"] = json.dumps(view)
+                other._write_networks(group)
         return path
+
+    def _write_networks(self, f: h5py.Group) -> None:
+        """This camera's networks, references and noise models into ``f``."""
+        if self.forward is not None:
+            g = _write_network(f, "forward", self.forward, self.forward_config)
+            refs = getattr(self.forward, "references", None)
+            if refs is not None:
+                r = g.create_group("references")
+                r.create_dataset("states", data=refs.states.numpy().astype(np.float32))
+                r.create_dataset("trajectory", data=refs.trajectory.numpy().astype(np.int64))
+                images = np.asarray(refs.images)
+                r.create_dataset("images", data=images, chunks=(1, *images.shape[1:]), **FRAMES)
+            noise = g.create_group("noise")
+            noise.create_dataset("U", data=self.pixel_noise.U.numpy().astype(np.float32))
+            noise.create_dataset("s", data=self.pixel_noise.s.numpy().astype(np.float64))
+            noise.attrs["sigma2"] = float(self.pixel_noise.sigma2)
+        if self.inverse is not None:
+            g = _write_network(f, "inverse", self.inverse, self.inverse_config)
+            g.create_dataset("covariance", data=self.inverse_covariance.numpy().astype(np.float64))
+            if self.inverse_standardised_covariance is not None:
+                standardised = self.inverse_standardised_covariance.numpy().astype(np.float64)
+                g.create_dataset("standardised_covariance", data=standardised)
 
 
 def _write_network(f: h5py.File, name: str, net: torch.nn.Module, config) -> h5py.Group:
@@ -242,8 +304,8 @@ def _check_format(f: h5py.File, where: str) -> int:
     return int(file_version)
 
 
-def _read(f: h5py.File, where: str, device: str | torch.device) -> PerceptModel:
-    meta = json.loads(f.attrs["metadata"])
+def _read_networks(f: h5py.Group, where: str, device: str | torch.device) -> dict:
+    """A camera's networks, references and noise models, as PerceptModel's fields."""
     parts: dict = {}
     if "forward" in f:
         config, weights = _read_network(f, "forward", where, ForwardModelConfig)
@@ -279,21 +341,35 @@ def _read(f: h5py.File, where: str, device: str | torch.device) -> PerceptModel:
             parts["inverse_standardised_covariance"] = torch.from_numpy(
                 f["inverse/standardised_covariance"][()]
             ).double()
+    return parts
+
+
+def _read(f: h5py.File, where: str, device: str | torch.device) -> PerceptModel:
+    meta = json.loads(f.attrs["metadata"])
+    joints = (list(meta["joint_names"]), np.asarray(meta["joint_low"]), np.asarray(meta["joint_high"]))
+    others = []
+    for name in meta.get("cameras", [])[1:]:
+        group = f[f"cameras/{name}"]
+        view = json.loads(group.attrs["metadata"])
+        info = {k: v for k, v in view.items() if k not in ("camera", "image_size")}
+        parts = _read_networks(group, f"{where}, camera {name!r}", device)
+        size = as_image_size(view["image_size"])
+        others.append(PerceptModel(joints[0], size, *joints[1:], info=info, camera=str(view["camera"]), **parts))
     info = {k: v for k, v in meta.items() if k not in _FIELDS}
     return PerceptModel(
-        list(meta["joint_names"]),
+        joints[0],
         as_image_size(meta["image_size"]),
-        np.asarray(meta["joint_low"]),
-        np.asarray(meta["joint_high"]),
+        *joints[1:],
         gamma=float(meta["gamma"]),
         robot=str(meta.get("robot", "unknown")),
         info=info,
         camera=meta.get("camera"),
-        **parts,
+        others=others,
+        **_read_networks(f, where, device),
     )
 
 
-_FIELDS = ("robot", "joint_names", "image_size", "joint_low", "joint_high", "gamma", "camera")
+_FIELDS = ("robot", "joint_names", "image_size", "joint_low", "joint_high", "gamma", "camera", "cameras")
 
 
 def load(path: str | os.PathLike, device: str | torch.device = "cpu") -> PerceptModel:

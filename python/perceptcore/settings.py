@@ -432,6 +432,14 @@ def point(text: str) -> tuple[float, float, float]:
     return values
 
 
+def named_path(text: str) -> tuple[str, str]:
+    """``NAME=PATH`` -> (NAME, PATH), both non-empty."""
+    name, _, path = text.partition("=")
+    if not (name.strip() and path.strip()):
+        raise argparse.ArgumentTypeError(f"{text!r} is not NAME=PATH")
+    return name.strip(), path.strip()
+
+
 def joint_range(text: str) -> tuple[str, tuple[float, float]]:
     """``NAME=LO:HI`` -> (NAME, (LO, HI)) with finite LO < HI."""
     name, _, bounds = text.partition("=")

@@ -26,6 +26,16 @@ Uncertainty: each estimate's covariance is the filter's scaled per joint by the 
 truth is known), so that its std is honest there; the filter, its gate and its restarts run on
 its own covariance. A ``robust`` tracker reports the filter's own covariance.
 
+Several cameras: with a model file of several (:attr:`PerceptModel.views`), ``update`` takes a
+step's frames by camera, ``{name: frame}``, any of its cameras (one missing is skipped for that
+step; a frame alone is the first camera's). The inverse estimates of the cameras present are
+fused (:func:`~perceptcore.tracking.filters.fuse_estimates`) into the one inverse estimate of
+the step, which the gate, the hybrid's measurement and the ``inverse`` method take; the EKFs
+then update by each camera's image in turn. :attr:`Tracker.camera_estimates` keeps each camera's
+own inverse estimate of the last step. A camera whose own estimate disagrees with the others'
+beyond the gate bound is left out of that step, image and estimate (:attr:`Tracker.left_out`):
+a view blacked out or covered then costs the track that camera's information, not the track.
+
 Time: the transition extrapolates the last step's velocity over the next interval, so with
 frame times the step is scaled by the ratio of the two intervals (1 for even spacing, or when
 times are not given); the process noise is per frame.
@@ -44,7 +54,7 @@ import torch
 
 from .data.framing import crop_box, crop_resize
 from .modelfile import PerceptModel, load
-from .tracking.filters import HYBRID_GAMMA, ForwardEKF, HybridTracker, robust_dof
+from .tracking.filters import HYBRID_GAMMA, ForwardEKF, HybridTracker, fuse_estimates, robust_dof
 
 METHODS = ("hybrid", "inverse", "ekf")
 ROBUST_LOST = 0.5  # mean pixel weight at or below which a robust track counts as lost
@@ -170,32 +180,61 @@ class Tracker:
         self.P: np.ndarray | None = None
         self.nis: float | None = None
         self.image: np.ndarray | None = None  # the last frame as the model saw it, uint8 [H, W, 3]
+        self.images: dict = {}  # the last step's frames by camera, as each model saw them
+        self.camera_estimates: dict = {}  # the last step's inverse estimate (z, R) by camera
+        self.left_out: list = []  # the cameras the last step left out (:meth:`_consistent_cameras`)
 
-    def _fitted_noise(self):
-        """The pixel noise as fitted, before the model file's calibration scaled it."""
-        alpha = float(self.model.info.get("calibration", {}).get("pixel_noise", {}).get("alpha", 1.0))
-        return self.model.pixel_noise.scaled(1 / alpha)
+    @staticmethod
+    def _fitted_noise(view: PerceptModel):
+        """A camera's pixel noise as fitted, before the model file's calibration scaled it."""
+        alpha = float(view.info.get("calibration", {}).get("pixel_noise", {}).get("alpha", 1.0))
+        return view.pixel_noise.scaled(1 / alpha)
 
     @property
     def weights(self) -> np.ndarray | None:
-        """The last image update's pixel weights [H, W] in (0, 1] (``robust`` trackers), else None."""
-        if self.method == "inverse" or self.filter is None or self.filter.weights is None:
-            return None
-        return self.filter.weights.numpy()
+        """The last image update's pixel weights [H, W] in (0, 1] (``robust`` trackers), else
+        None: the first camera's, where the model has several."""
+        return self.camera_weights.get(self.model.camera)
 
-    def box(self, frame: np.ndarray) -> tuple[int, int, int, int]:
-        """The crop box (x, y, w, h) of a frame."""
-        return crop_box(frame.shape[0], frame.shape[1], self.crop, self.model.image_size)
+    @property
+    def camera_weights(self) -> dict:
+        """The last image update's pixel weights [H, W] by camera (``robust`` trackers)."""
+        if self.method == "inverse" or self.filter is None:
+            return {}
+        return {name: w.numpy() for name, w in self.filter.camera_weights.items()}
 
-    def prepare(self, frame: np.ndarray) -> np.ndarray:
-        """A camera frame as the model's input: uint8 [H, W, 3] for the model's (H, W)."""
+    def box(self, frame: np.ndarray, camera: str | None = None) -> tuple[int, int, int, int]:
+        """The crop box (x, y, w, h) of a frame of ``camera`` (None: the first)."""
+        return crop_box(frame.shape[0], frame.shape[1], self.crop, self.model.view(camera).image_size)
+
+    def prepare(self, frame: np.ndarray, camera: str | None = None) -> np.ndarray:
+        """A frame of ``camera`` (None: the first) as its model's input: uint8 [H, W, 3] for
+        that model's (H, W)."""
         frame = np.asarray(frame)
         if frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[2] != 3:
             raise ValueError(
                 f"a frame must be RGB uint8 [H, W, 3], got shape {list(frame.shape)} and dtype {frame.dtype}"
             )
-        size = self.model.image_size
-        return frame if frame.shape[:2] == size and self.crop is None else crop_resize(frame, self.box(frame), size)
+        size = self.model.view(camera).image_size
+        if frame.shape[:2] == size and self.crop is None:
+            return frame
+        return crop_resize(frame, self.box(frame, camera), size)
+
+    def _prepared(self, frame) -> dict:
+        """A step's frames by camera, each as its model's input (see the module docstring)."""
+        frames = frame if isinstance(frame, dict) else {self.model.camera: frame}
+        if not frames:
+            raise ValueError("a step needs the frame of at least one camera")
+        return {name: self.prepare(image, name) for name, image in frames.items()}
+
+    def _inverse_estimate(self, images: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        """The fused inverse estimate (z [n], R [n, n]) of a step's prepared frames; each
+        camera's own is kept in :attr:`camera_estimates`."""
+        self.camera_estimates = {
+            name: tuple(v[0] for v in self.model.view(name).inverse_estimates(torch.from_numpy(image).unsqueeze(0)))
+            for name, image in images.items()
+        }
+        return fuse_estimates(list(self.camera_estimates.values()))
 
     def _make_filter(self, z: torch.Tensor, R: torch.Tensor) -> ForwardEKF:
         """The method's filter, at the first frame's inverse estimate z and its covariance R."""
@@ -204,12 +243,17 @@ class Tracker:
             iterations=self.iterations,
             bounds=self.model.bounds,
             robust=self.robust,
-            outlier_noise=self._fitted_noise(),
+            outlier_noise=self._fitted_noise(self.model),
+            camera=self.model.camera,
         )
         forward, noise = self.model.forward, self.model.pixel_noise
         if self.method == "hybrid":
-            return HybridTracker(self.model.inverse, forward, noise, self.model.inverse_covariance, **settings)
-        return ForwardEKF(forward, noise, z, R, **settings)
+            ekf = HybridTracker(self.model.inverse, forward, noise, self.model.inverse_covariance, **settings)
+        else:
+            ekf = ForwardEKF(forward, noise, z, R, **settings)
+        for view in self.model.others:
+            ekf.add_camera(view.camera, view.forward, view.pixel_noise, self._fitted_noise(view))
+        return ekf
 
     def _explained(self, image: np.ndarray, z: torch.Tensor) -> bool:
         """Whether a robust track still explains the image better than the inverse estimate z
@@ -218,11 +262,41 @@ class Tracker:
         (:meth:`ForwardEKF.image_cost`) than its prediction at z. Then a distractor fooled the
         CNN and the track goes on; otherwise the track is lost, if only on the joints a
         distractor hid, and restarts from z."""
-        weights = self.filter.weights if self.robust is not None else None
-        if weights is None or float(weights.mean()) <= ROBUST_LOST:
+        weights = list(self.filter.camera_weights.values()) if self.robust is not None else []
+        if not weights or float(torch.cat([w.flatten() for w in weights]).mean()) <= ROBUST_LOST:
             return False
         track, inverse = self.filter.image_cost(image, torch.stack([self.filter.x, z.double()]))
         return bool(track <= inverse)
+
+    def _consistent_cameras(self, images: dict, z: torch.Tensor, R: torch.Tensor) -> tuple:
+        """A step's frames and fused inverse estimate without the cameras whose own estimate
+        disagrees with the others' (a camera blacked out, covered or knocked askew): while some
+        camera's estimate lies beyond the gate bound of the fusion of the others' (normalised by
+        the sum of their covariances), the one of those farthest from the filter's prediction
+        (under P + its covariance) is left out, image too, and listed in :attr:`left_out`, as
+        long as two cameras remain to compare."""
+        estimates = dict(self.camera_estimates)
+        if len(estimates) < 2 or not bool(torch.isfinite(self.filter.x).all()):
+            return images, z, R
+        while len(estimates) > 1:
+            suspects = [name for name in estimates if self._disagreement(name, estimates) > self.gate_bound]
+            if not suspects:
+                break
+            worst = max(suspects, key=lambda name: self.filter.state_nis(*estimates[name]))
+            self.left_out.append(worst)
+            del estimates[worst]
+        if not self.left_out:
+            return images, z, R
+        z, R = fuse_estimates(list(estimates.values()))
+        return {name: images[name] for name in estimates}, z, R
+
+    @staticmethod
+    def _disagreement(name, estimates: dict) -> float:
+        """The NIS of camera ``name``'s estimate against the fusion of the others'."""
+        z, R = estimates[name]
+        others = fuse_estimates([estimate for other, estimate in estimates.items() if other != name])
+        difference = z - others[0]
+        return float(difference @ torch.linalg.solve(R + others[1], difference))
 
     def _step_ratio(self, t: float) -> float:
         if len(self._times) < 2:
@@ -232,15 +306,17 @@ class Tracker:
             return 1.0
         return min((t - last) / (last - before), MAX_STEP_RATIO)
 
-    def update(self, frame: np.ndarray, time: float | None = None) -> Estimate:
-        """Takes the next frame (RGB uint8 [H, W, 3]) and its time in seconds (None: the frame
-        count); returns the estimate after it."""
-        image = self.image = self.prepare(frame)
+    def update(self, frame, time: float | None = None) -> Estimate:
+        """Takes the next frame (RGB uint8 [H, W, 3]), or a step's frames by camera
+        (``{name: frame}``), and its time in seconds (None: the frame count); returns the
+        estimate after it."""
+        image = self.images = self._prepared(frame)
+        self.image, self.left_out = next(iter(image.values())), []
         t = float(self.frames if time is None else time)  # without times, the frame count
         if not math.isfinite(t):
             raise ValueError(f"frame time must be finite, got {time}")
         started = _time.perf_counter()
-        z, R = (v[0] for v in self.model.inverse_estimates(torch.from_numpy(image).unsqueeze(0)))
+        z, R = self._inverse_estimate(image)
         self.seconds["inverse"] += _time.perf_counter() - started
         started = _time.perf_counter()
         forward_seconds = 0.0
@@ -255,6 +331,7 @@ class Tracker:
             if not restart:
                 ekf.dt = self._step_ratio(t)
                 ekf.predict()
+                image, z, R = self._consistent_cameras(image, z, R)
                 self.nis = ekf.state_nis(z, R) if bool(torch.isfinite(ekf.x).all()) else math.inf
                 self._misses = self._misses + 1 if not self.nis <= self.gate_bound else 0
                 restart = reinitialised = self._misses >= self.gate_frames and not self._explained(image, z)

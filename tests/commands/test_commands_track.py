@@ -294,7 +294,9 @@ def test_the_tracker_steps_its_filter_as_driving_the_filter_by_hand_does(model_f
         frames = [tracker.prepare(frame) for frame in unseen["frames"][:6]]
         z, R = zip(*(model.inverse_estimates(torch.from_numpy(frame).unsqueeze(0)) for frame in frames))
         z, R = torch.cat(z), torch.cat(R)
-        settings = dict(gamma=tracker.gamma, bounds=model.bounds, robust=robust, outlier_noise=tracker._fitted_noise())
+        settings = dict(
+            gamma=tracker.gamma, bounds=model.bounds, robust=robust, outlier_noise=tracker._fitted_noise(model)
+        )
         if method == "hybrid":
             by_hand = HybridTracker(
                 model.inverse, model.forward, model.pixel_noise, model.inverse_covariance, **settings

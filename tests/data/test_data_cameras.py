@@ -39,6 +39,18 @@ def test_each_camera_sees_the_same_states_from_its_own_side(ring):
     assert np.allclose(turns, [0, 120, 240], atol=1e-6)
 
 
+def test_a_camera_step_turns_the_ring_by_that_many_degrees(tmp_path):
+    store = sim.generate(tmp_path / "side.h5", n=4, image_size=16, cameras=3, camera_step=90, progress=False)
+    views = [data.open(store, camera=name) for name in ("cam0", "cam1", "cam2")]
+    eyes = [np.linalg.inv(view.camera_attrs["camera_extrinsics"])[:3, 3] for view in views]
+    target = np.array(views[0].attrs["source"]["camera"]["target"])
+    angles = [np.degrees(np.arctan2(*(eye - target)[1::-1])) for eye in eyes]
+    assert np.allclose((np.array(angles) - angles[0]) % 360, [0, 90, 180], atol=1e-6)
+    assert views[0].attrs["source"]["camera_step"] == 90 and "source_frame_size" not in views[0].camera_attrs
+    with pytest.raises(ValueError, match="camera_step must be in"):
+        sim.generate(tmp_path / "x.h5", n=4, image_size=16, cameras=2, camera_step=400, progress=False)
+
+
 def test_a_ring_renders_the_same_bytes_with_any_workers(ring, tmp_path):
     again = sim.generate(tmp_path / "again.h5", n=24, image_size=24, cameras=3, seed=3, workers=2, progress=False)
     with h5py.File(ring, "r") as a, h5py.File(again, "r") as b:

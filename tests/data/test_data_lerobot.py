@@ -12,7 +12,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from perceptcore import data
+from perceptcore import data, load
 from perceptcore.cli import main
 from perceptcore.data.lerobot import LeRobotSettings, import_lerobot, parse_episodes
 
@@ -287,6 +287,8 @@ def test_two_cameras_into_one_store_each_frame_with_its_row(tmp_path, capsys):
     assert "camera observation.images.wrist" in capsys.readouterr().out
     front, wrist = data.open(out, camera=CAMERA), data.open(out, camera=WRIST)
     assert front.cameras == [CAMERA, WRIST] and wrist.image_size == (48, 64)
+    for view in (front, wrist):  # the size of the videos' frames that were cut and resized
+        assert view.camera_attrs["source_frame_size"].tolist() == [240, 320]
     shown = [index_of(image) for image in front.images(range(len(front))).numpy()]
     assert [index_of(image) - WRIST_SHIFT for image in wrist.images(range(len(wrist))).numpy()] == shown
     assert np.array_equal(front.states, wrist.states) and len(shown) < sum(LENGTHS)
@@ -390,3 +392,27 @@ def test_bad_input_is_one_line_and_leaves_nothing(v21, tmp_path, failing_cli, le
     )
     assert code == 1 and re.search(message, err), err
     assert leftovers(out) == []
+
+
+def test_two_cameras_imported_trained_exported_and_tracked_with_a_source_each(tmp_path):
+    root = build_v21(tmp_path / "two", cameras=(CAMERA, WRIST))
+    store = tmp_path / "two.h5"
+    argv = ["data", "import-lerobot", str(root), "--camera", CAMERA, "--camera", WRIST, "--size", "32"]
+    assert main([*argv, "--splits", "reference=1,train=1,val=1", "-o", str(store)]) == 0
+    runs = []
+    for camera in (CAMERA, WRIST):
+        run = tmp_path / camera
+        train = ["train", "inverse", "--data", str(store), "--camera", camera, "--epochs", "1", "--batch-size", "4"]
+        assert main([*train, "--device", "cpu", "-o", str(run)]) == 0
+        runs += ["--inverse", str(run)]
+    model_file = tmp_path / "two.pcm"
+    assert main(["export", *runs, "-o", str(model_file)]) == 0
+    model = load(model_file)
+    assert list(model.views) == [CAMERA, WRIST] and model.view(WRIST).info["frame_size"] == [240, 320]
+    videos = root / "videos" / "chunk-000"
+    sources = [f"--source={name}={videos / name / 'episode_000001.mp4'}" for name in (CAMERA, WRIST)]
+    out = tmp_path / "track"
+    assert main(["track", str(model_file), *sources, "--method", "inverse", "-o", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames"] == LENGTHS[1] and list(summary["cameras"]) == [CAMERA, WRIST]
+    assert all(camera["frames"] == LENGTHS[1] for camera in summary["cameras"].values())

@@ -149,6 +149,7 @@ def test_two_image_topics_are_one_store_with_a_camera_each(tmp_path, capsys):
     assert "camera side.image" in capsys.readouterr().out
     rows, side = data.open(tmp_path / "o.h5", camera="camera.image"), data.open(tmp_path / "o.h5", camera="side.image")
     assert rows.cameras == ["camera.image", "side.image"] and side.image_size == (64, 64)
+    assert rows.camera_attrs["source_frame_size"].tolist() == [24, 32]
     times = rows.time.numpy()
     assert times.max() < side_times[-1] + 1 / 60, "rows after the side camera's last frame are dropped"
     nearest = np.abs(side_times[None] - times[:, None]).argmin(1)

@@ -67,6 +67,8 @@ def test_several_videos_are_one_store_with_a_camera_each(tmp_path, capsys):
     assert "camera side" in capsys.readouterr().out
     rows, other = data.open(tmp_path / "o.h5", camera="front"), data.open(tmp_path / "o.h5", camera="side")
     assert rows.cameras == ["front", "side"] and np.array_equal(rows.time, other.time)
+    assert rows.camera_attrs["source_frame_size"].tolist() == [30, 40]
+    assert other.camera_attrs["source_frame_size"].tolist() == [30, 20]
     # Rows after 0.775 s have no side frame within half of its interval: they are dropped.
     np.testing.assert_allclose(rows.time.numpy(), np.arange(8) / FPS, atol=1e-9)
     grey = other.images(range(len(other))).numpy().reshape(len(other), -1).mean(1)

@@ -16,6 +16,7 @@ from perceptcore.tracking import (
     PixelNoise,
     fit_pixel_noise,
     fit_state_noise,
+    fuse_estimates,
     gaussian_blur,
     image_steps,
     linearize,
@@ -139,6 +140,62 @@ def test_ekf_on_a_linear_gaussian_model_is_the_kalman_filter():
         assert np.allclose(ekf.y.numpy(), residual, atol=1e-12)
         assert ekf.log_likelihood == pytest.approx(loglik, rel=1e-9)
     assert not np.allclose(ekf.x.numpy(), ekf.x_prev.numpy()), "the velocity was learned, not left at zero"
+
+
+def test_ekf_of_two_cameras_is_the_kalman_filter_of_their_stacked_images_and_skips_a_missing_one():
+    torch.manual_seed(4)
+    cameras = {"front": LinearCamera(3, 4), "side": LinearCamera(3, 3)}
+    noises, blocks = {}, {}
+    for name, camera in cameras.items():
+        m = 3 * camera.image_size**2
+        U, _ = torch.linalg.qr(torch.randn(m, 3, dtype=torch.float64))
+        noises[name] = PixelNoise(U, torch.tensor([0.2, 0.1, 0.05], dtype=torch.float64), 0.02)
+        blocks[name] = (U @ torch.diag(noises[name].s) @ U.T).numpy() + 0.02 * np.eye(m)
+    x0, P0 = torch.tensor([0.1, -0.2, 0.3], dtype=torch.float64), 0.04 * torch.eye(3, dtype=torch.float64)
+    ekf = ForwardEKF(cameras["front"], noises["front"], x0, P0, gamma=1e-4, camera="front")
+    ekf.add_camera("side", cameras["side"], noises["side"])
+    s, S = np.concatenate([x0.numpy(), x0.numpy()]), np.tile(P0.numpy(), (2, 2))
+    rng = np.random.default_rng(0)
+    for t in range(6):
+        truth = np.array([0.05 * t, 0.02 * t, -0.03 * t])
+        seen = ["front", "side"] if t != 3 else ["side"]  # the front camera misses a frame
+        frames = {}
+        for name in seen:
+            camera = cameras[name]
+            z = camera.A.numpy() @ truth + camera.b.numpy() + 0.02 * rng.standard_normal(len(camera.b))
+            frames[name] = torch.from_numpy(z).view(3, camera.image_size, camera.image_size).float()
+        if t:
+            ekf.predict()
+        ekf.update(frames)
+        A = np.vstack([cameras[name].A.numpy() for name in seen])
+        b = np.concatenate([cameras[name].b.numpy() for name in seen])
+        R = torch.block_diag(*(torch.from_numpy(blocks[name]) for name in seen)).numpy()
+        z = np.concatenate([frames[name].double().reshape(-1).numpy() for name in seen])
+        s, S, loglik, residual = _dense_kalman(s, S, A, b, R, 1e-4 * np.eye(3), z, 1.0, t == 0)
+        assert np.allclose(ekf.x.numpy(), s[:3], atol=1e-9) and np.allclose(ekf.x_prev.numpy(), s[3:], atol=1e-9)
+        assert np.allclose(ekf.P.numpy(), S[:3, :3], atol=1e-10)
+        assert np.allclose(ekf.C.numpy(), S[:3, 3:], atol=1e-10)
+        assert ekf.log_likelihood == pytest.approx(loglik, rel=1e-9)
+        assert ekf.y.shape == residual.shape
+    with pytest.raises(ValueError, match="no camera top; its cameras: front, side"):
+        ekf.update({"top": frames["side"]})
+    with pytest.raises(ValueError, match="at least one camera"):
+        ekf.update({})
+
+
+def test_fused_inverse_estimates_are_the_sequential_measurements_of_each():
+    rng = np.random.default_rng(1)
+    estimates = []
+    for _ in range(3):
+        L = torch.from_numpy(rng.standard_normal((3, 3)))
+        estimates.append((torch.from_numpy(rng.standard_normal(3)), L @ L.T + 0.1 * torch.eye(3, dtype=torch.float64)))
+    z, R = fuse_estimates(estimates)
+    sequential = ForwardEKF(LinearCamera(3, 2), _lowrank_noise(12, [], 0.1), estimates[0][0], estimates[0][1])
+    for measured in estimates[1:]:
+        sequential.measure_state(*measured)
+    assert torch.allclose(z, sequential.x, atol=1e-10) and torch.allclose(R, sequential.P, atol=1e-10)
+    one = fuse_estimates(estimates[:1])
+    assert torch.equal(one[0], estimates[0][0]) and torch.equal(one[1], estimates[0][1])
 
 
 def test_lowrank_log_likelihood_matches_a_dense_gaussian():

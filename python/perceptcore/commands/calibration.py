@@ -98,10 +98,12 @@ def track_std_scales(model, store: str, progress: bool = True) -> dict[str, list
     as it stands; the factor is the 95.4% quantile of |error| / std over them, halved, so that
     the truth is within ±2 std on 95.4% of those frames. A tracker's measurements repeat their
     errors from one frame to the next (a pose the models misjudge, they misjudge the same way a
-    frame later), which a Kalman filter counts as new evidence each frame."""
+    frame later), which a Kalman filter counts as new evidence each frame. A model of several
+    cameras is calibrated as its trackers fuse them, on every camera's frames."""
     if model.inverse is None:  # every tracker starts from the inverse model
         return None
-    val = open_dataset(store, split="val", camera=model.camera)
+    views = {name: open_dataset(store, split="val", camera=name) for name in model.views}
+    val = views[model.camera]
     runs = []
     for trajectory in torch.unique(val.trajectory).tolist():
         rows = torch.nonzero(val.trajectory == trajectory).flatten()
@@ -111,8 +113,13 @@ def track_std_scales(model, store: str, progress: bool = True) -> dict[str, list
         return None
     per_run = max(MIN_TRACK_FRAMES, TRACK_FRAMES // len(runs))
     runs = [rows[:per_run] for rows in runs]
-    # Each run's frames are read once, for every method.
-    frames = [(val.images(rows).numpy(), val.states[rows].double().numpy(), val.time[rows].tolist()) for rows in runs]
+
+    # Each run's frames are read once, for every method: by camera, where the model has several.
+    def images(rows: torch.Tensor) -> list:
+        frames = {name: split.images(rows).numpy() for name, split in views.items()}
+        return [dict(zip(frames, step)) for step in zip(*frames.values())] if model.others else frames[model.camera]
+
+    frames = [(images(rows), val.states[rows].double().numpy(), val.time[rows].tolist()) for rows in runs]
     methods = [m for m in METHODS if m == "inverse" or model.forward is not None]
     scales = {}
     total = sum(len(rows) for rows in runs) * len(methods)

@@ -18,6 +18,17 @@ finished and put in place). It holds:
 - ``truth.csv``: where the truth is known, ``frame,time,<joint>...`` at each frame (``nan``
   where there is none), radians.
 
+Several cameras: a model file of several tracks a store of those cameras (every camera's frame
+of each row), or one source per camera (``sources``: ``--source NAME=PATH``, a video, an image
+folder or a bag's ``BAG:/topic``), matched by time (:class:`~perceptcore.data.footage.SyncedFootage`);
+a camera without a frame at a step is skipped for it. ``overlay.mp4`` and ``outliers.mp4`` then
+have a row per camera (black where it had no frame), and ``summary.json`` a ``cameras`` entry:
+per camera, its source, the steps it had a frame at, the steps the tracker left it out of, its
+crop and, where the truth is known, the RMSE of its own inverse estimates.
+
+Where a camera's store was imported, the model file knows the size of the frames it was cut
+from, and footage of another size is refused unless ``crop`` says what to cut from it.
+
 The truth is known for a store, or given by the ``truth`` setting: a CSV with a ``frame`` column (the
 frame index) or a ``time`` column (seconds, on the frames' clock; interpolated to each frame
 within ``TRUTH_MAX_GAP``), and a column per joint, radians.
@@ -40,11 +51,20 @@ import torch
 
 from .._io import atomic_folder, progress_bar
 from ..data.csvfile import read_columns
-from ..data.footage import Footage, StoreFootage, open_footage
+from ..data.footage import Footage, StoreFootage, SyncedFootage, open_footage
 from ..data.framing import parse_crop
 from ..data.pairing import pair_with_joints
 from ..modelfile import load
-from ..settings import OnDevice, SettingError, check_at_least, check_positive, positive, setting, to_dict
+from ..settings import (
+    OnDevice,
+    SettingError,
+    check_at_least,
+    check_positive,
+    named_path,
+    positive,
+    setting,
+    to_dict,
+)
 from ..tracker import METHODS, Tracker
 from ..tracking.filters import ROBUST_PIXEL_DOF
 from .figures import H264Writer, plot_tracking, to_uint8
@@ -114,20 +134,27 @@ def _writer_for(path: Path, times: list[float]) -> H264Writer:
     return H264Writer(path, min(max(fps, 1.0), 240.0))
 
 
+def camera_rows(rows: list[np.ndarray]) -> np.ndarray:
+    """Each camera's row of tiles [T, h, w, 3], enlarged by :func:`overlay_scale`, one under
+    the other and padded with black on the right to the widest: [T, sum h, max w, 3]."""
+    width = max(row.shape[2] for row in rows)
+    return np.concatenate([np.pad(row, ((0, 0), (0, 0), (0, width - row.shape[2]), (0, 0))) for row in rows], axis=1)
+
+
 class Overlay:
-    """``overlay.mp4``: [observed | predicted at the estimate | residual] per frame, rendered in
-    batches by the forward model; the frame rate is set from the first batch's times."""
+    """``overlay.mp4``: [observed | predicted at the estimate | residual] per frame, a row per
+    camera, rendered in batches by each camera's forward model; the frame rate is set from the
+    first batch's times. A camera without a frame at a step shows black."""
 
     def __init__(self, path: Path, model) -> None:
-        self.path, self.model = path, model
-        self.scale = overlay_scale(model.image_size)
-        self.images: list[np.ndarray] = []
+        self.path, self.views = path, model.views
+        self.images: list[dict] = []
         self.states: list[np.ndarray] = []
         self.times: list[float] = []
         self.writer: H264Writer | None = None
 
-    def add(self, image: np.ndarray, state: np.ndarray, t: float) -> None:
-        self.images.append(image)
+    def add(self, images: dict, state: np.ndarray, t: float) -> None:
+        self.images.append(images)
         self.states.append(state)
         self.times.append(t)
         if len(self.images) == OVERLAY_BATCH:
@@ -138,11 +165,17 @@ class Overlay:
             return
         if self.writer is None:
             self.writer = _writer_for(self.path, self.times)
-        observed = np.stack(self.images)
-        predicted = to_uint8(self.model.predict(torch.from_numpy(np.stack(self.states)).float()))
-        residual = np.clip(128 + (observed.astype(np.int16) - predicted) // 2, 0, 255).astype(np.uint8)
-        tiles = np.concatenate([observed, predicted, residual], axis=2)
-        for tile in tiles.repeat(self.scale, axis=1).repeat(self.scale, axis=2):
+        states = torch.from_numpy(np.stack(self.states)).float()
+        rows = []
+        for name, view in self.views.items():
+            predicted = to_uint8(view.forward.predict(states))
+            black = np.zeros_like(predicted[0])
+            observed = np.stack([images.get(name, black) for images in self.images])
+            residual = np.clip(128 + (observed.astype(np.int16) - predicted) // 2, 0, 255).astype(np.uint8)
+            residual[[name not in images for images in self.images]] = 0
+            scale = overlay_scale(view.image_size)
+            rows.append(np.concatenate([observed, predicted, residual], axis=2).repeat(scale, 1).repeat(scale, 2))
+        for tile in camera_rows(rows):
             self.writer.write(tile)
         self.images, self.states, self.times = [], [], []
 
@@ -154,20 +187,29 @@ class Overlay:
 
 class Outliers:
     """``outliers.mp4``: [the frame as the model saw it | the same with each pixel tinted red by
-    how little the robust update weighed it | the weights, black 0 to white 1] per frame."""
+    how little the robust update weighed it | the weights, black 0 to white 1] per frame, a row
+    per camera (black where it had no frame)."""
 
-    def __init__(self, path: Path, size: tuple[int, int]) -> None:
-        self.path, self.scale = path, overlay_scale(size)
+    def __init__(self, path: Path, model) -> None:
+        self.path, self.sizes = path, {name: view.image_size for name, view in model.views.items()}
         self.writer: H264Writer | None = None
         self.times: list[float] = []
         self.pending: list[np.ndarray] = []
 
-    def add(self, image: np.ndarray, weights: np.ndarray | None, t: float) -> None:
-        w = np.ones(image.shape[:2], np.float32) if weights is None else weights
-        ignored = (1 - w)[..., None]
-        tinted = (image * (1 - ignored) + np.array([255.0, 0.0, 0.0]) * ignored).astype(np.uint8)
-        grey = np.repeat((w[..., None] * 255).round().astype(np.uint8), 3, axis=2)
-        tile = np.concatenate([image, tinted, grey], axis=1).repeat(self.scale, axis=0).repeat(self.scale, axis=1)
+    def add(self, images: dict, weights: dict, t: float) -> None:
+        rows = []
+        for name, size in self.sizes.items():
+            scale = overlay_scale(size)
+            if name not in images:
+                rows.append(np.zeros((1, size[0] * scale, 3 * size[1] * scale, 3), np.uint8))
+                continue
+            image = images[name]
+            w = weights.get(name, np.ones(image.shape[:2], np.float32))
+            ignored = (1 - w)[..., None]
+            tinted = (image * (1 - ignored) + np.array([255.0, 0.0, 0.0]) * ignored).astype(np.uint8)
+            grey = np.repeat((w[..., None] * 255).round().astype(np.uint8), 3, axis=2)
+            rows.append(np.concatenate([image, tinted, grey], axis=1).repeat(scale, 0).repeat(scale, 1)[None])
+        tile = camera_rows(rows)[0]
         self.pending.append(tile)
         self.times.append(t)
         if self.writer is None and len(self.pending) >= OVERLAY_BATCH:
@@ -233,6 +275,15 @@ class TrackSettings(OnDevice):
         f"{ROBUST_PIXEL_DOF:g} degrees of freedom), for footage with things in front of the robot; writes outliers.mp4",
     )
     video: bool = setting(True, "write overlay.mp4")
+    sources: dict[str, str] = setting(
+        {},
+        "a camera's footage for a model file of several cameras (a video, an image folder, or a bag as BAG:/TOPIC), "
+        "matched by time; repeat per camera",
+        flag="--source",
+        parse=named_path,
+        repeat=True,
+        metavar="NAME=PATH",
+    )
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -259,6 +310,17 @@ class _Frames:
     frame_size: tuple[int, int] | None = None
     decode: float = 0.0
     stopped: bool = False
+    cameras: dict = dataclasses.field(default_factory=dict)  # per camera: box, frame size, steps, estimates
+
+
+def step_frames(image, model) -> dict:
+    """A footage frame's image(s) by the model's camera names: an image alone is the first
+    camera's, and a model of one camera takes one source of any name as its camera."""
+    if not isinstance(image, dict):
+        return {model.camera: image}
+    if len(image) == 1 and not model.others and model.camera is None:
+        return {model.camera: next(iter(image.values()))}
+    return image
 
 
 def track_footage(
@@ -287,8 +349,15 @@ def track_footage(
     out = Path(output)
     replace = _check_output(out)
     model = load(model_path, device=s.device)
-    if isinstance(footage, StoreFootage):  # a store's frames as the model's camera saw them
-        footage.see_through(model.camera)
+    if isinstance(footage, StoreFootage):  # a store's frames as the model's cameras saw them
+        footage.see_through(list(model.views))
+    if isinstance(footage, SyncedFootage) and (model.others or model.camera is not None or len(footage.sources) > 1):
+        unknown = [name for name in footage.sources if name not in model.views]
+        if unknown:
+            cameras = ", ".join(str(name) for name in model.views)
+            raise SettingError(
+                f"`sources` names camera {', '.join(unknown)}, which the model file lacks; its cameras: {cameras}"
+            )
     tracker = Tracker(model, s.method, crop=s.crop, gamma=s.gamma, robust=s.robust, device=s.device)
     names = model.joint_names
     if footage.joint_names is not None and footage.joint_names != names:
@@ -301,8 +370,8 @@ def track_footage(
         overlay_note = "not written: the model file has no forward model to render the estimate"
     started = time.perf_counter()
     with atomic_folder(out, replace=replace) as tmp:
-        overlay = Overlay(tmp / "overlay.mp4", model.forward) if overlay_note is None else None
-        outliers = Outliers(tmp / "outliers.mp4", model.image_size) if s.robust else None
+        overlay = Overlay(tmp / "overlay.mp4", model) if overlay_note is None else None
+        outliers = Outliers(tmp / "outliers.mp4", model) if s.robust else None
         run = _frame_loop(footage, tracker, s, tmp / "estimates.csv", overlay, outliers, progress)
         tracked = time.perf_counter() - started
         t_out = time.perf_counter()
@@ -370,8 +439,37 @@ def _summary(
         "overlay": overlay,
         "outliers": "outliers.mp4" if s.robust else None,
         "stopped_by_ctrl_c": run.stopped,
+        **({"cameras": _camera_summary(run, model, footage, truth)} if model.others else {}),
         "settings": to_dict(s),
     }
+
+
+def _camera_summary(run: _Frames, model, footage: Footage, truth) -> dict:
+    """Per camera: its source, the steps it had a frame at, those the tracker left it out of (its
+    estimate beyond the gate, another's within), its crop, and (where the truth is known) the
+    RMSE per joint of its own inverse estimates, degrees."""
+    sources = footage.sources if isinstance(footage, SyncedFootage) else {}
+    out = {}
+    for name, seen in run.cameras.items():
+        estimates = np.stack(seen["estimates"])
+        entry = {
+            "source": sources[name].describe() if name in sources else None,
+            "frames": int(np.isfinite(estimates).all(1).sum()),
+            "left_out": seen["left_out"],
+            "crop": None if seen["box"] is None else dict(zip("xywh", seen["box"])),
+            "frame_size": seen["frame_size"],
+            "model_size": list(model.view(name).image_size),
+            "inverse_rmse_deg": None,
+        }
+        if truth is not None:
+            known = np.isfinite(truth).all(1) & np.isfinite(estimates).all(1)
+            if known.any():
+                errors = estimates[known] - truth[known]
+                entry["inverse_rmse_deg"] = np.degrees(np.sqrt(np.mean(errors**2, axis=0))).tolist()
+        if seen["weights"]:
+            entry["mean_pixel_weight"] = float(np.mean(seen["weights"]))
+        out[name] = entry
+    return out
 
 
 def _frame_loop(
@@ -380,7 +478,9 @@ def _frame_loop(
     """Tracks each frame, writing its row of ``estimates.csv`` (flushed per frame for a live
     camera) and its overlay frames, until the footage ends, ``max_frames``, or a live camera's Ctrl-C."""
     run, live = _Frames(), footage.kind == "camera"
-    names = tracker.model.joint_names
+    model = tracker.model
+    unchecked = set() if s.crop is not None or isinstance(footage, StoreFootage) else set(model.views)
+    names = model.joint_names
     total = footage.count if s.max_frames is None else min(footage.count or s.max_frames, s.max_frames)
     with (
         open(csv_path, "w", newline="") as f,
@@ -396,11 +496,12 @@ def _frame_loop(
                 run.decode += time.perf_counter() - t0
                 if frame is None:
                     break
-                if run.box is None:
-                    run.box, run.frame_size = tracker.box(frame.image), frame.image.shape[1::-1]
+                images = step_frames(frame.image, model)
+                _check_frame_sizes(images, model, unchecked)
                 if frame.new_track:
                     tracker.reset()
-                estimate = tracker.update(frame.image, frame.time)
+                estimate = tracker.update(images, frame.time)
+                _note_cameras(run, tracker, images)
                 rows.writerow(
                     [
                         len(run.times),
@@ -416,9 +517,9 @@ def _frame_loop(
                 run.stds.append(estimate.std)
                 run.truths.append(frame.truth)
                 if overlay is not None:
-                    overlay.add(tracker.image, estimate.x, estimate.time)
+                    overlay.add(tracker.images, estimate.x, estimate.time)
                 if outliers is not None:
-                    outliers.add(tracker.image, tracker.weights, estimate.time)
+                    outliers.add(tracker.images, tracker.camera_weights, estimate.time)
                 bar.update()
         except KeyboardInterrupt:
             if not live or not run.times:
@@ -427,6 +528,44 @@ def _frame_loop(
     if not run.times:
         raise ValueError(f"{footage.name!r} gave no frame")
     return run
+
+
+def _check_frame_sizes(images: dict, model, unchecked: set) -> None:
+    """A SettingError where a camera's first frame is not of the size its model learnt from
+    (the model file's ``frame_size``, where its store was imported); each camera is checked once."""
+    for name in unchecked & set(images):
+        unchecked.discard(name)
+        learnt = model.view(name).info.get("frame_size")
+        if learnt is not None and list(images[name].shape[:2]) != list(learnt):
+            (H, W), (h, w) = learnt, images[name].shape[:2]
+            camera = f"camera {name}'s" if name is not None else "the"
+            raise SettingError(
+                f"the footage of {camera} model gives {w}x{h} frames, but the model learnt from {W}x{H} frames; "
+                "give `crop` X,Y,W,H to say what of each frame to track"
+            )
+
+
+def _note_cameras(run: _Frames, tracker: Tracker, images: dict) -> None:
+    """A step's share of what :class:`_Frames` keeps per camera: the crop box and frame size
+    where the camera is first seen (the first seen's, the first camera's at the first step, also
+    as the run's), its own inverse
+    estimate (NaN where it had no frame) and its mean pixel weight."""
+    n = tracker.model.dof
+    for name in tracker.model.views:
+        seen = run.cameras.setdefault(
+            name, {"box": None, "frame_size": None, "estimates": [], "weights": [], "left_out": 0}
+        )
+        seen["left_out"] += name in tracker.left_out
+        if name in images and seen["box"] is None:
+            seen["box"], seen["frame_size"] = tracker.box(images[name], name), list(images[name].shape[1::-1])
+        z = tracker.camera_estimates.get(name)
+        seen["estimates"].append(np.full(n, np.nan) if z is None else z[0].numpy())
+        weights = tracker.camera_weights.get(name)
+        if weights is not None:
+            seen["weights"].append(float(weights.mean()))
+    first = next((seen for seen in run.cameras.values() if seen["box"] is not None), None)
+    if run.box is None and first is not None:
+        run.box, run.frame_size = first["box"], first["frame_size"]
 
 
 def _score(run: _Frames, truth_table) -> tuple[np.ndarray | None, list[float] | None, list[float] | None]:
@@ -489,7 +628,22 @@ def track(
         The summary, as ``summary.json`` holds it.
     """
     s = dataclasses.replace(settings or TrackSettings(), **fields)
-    footage = open_footage(
-        source, camera=s.camera, image_topic=s.image_topic, split=s.split, trajectory=s.trajectory, fps=s.fps
-    )
+    if s.sources:
+        if source is not None or s.camera is not None:
+            raise SettingError("give SOURCE, `camera` or `sources`, not two of them")
+        footage = SyncedFootage({name: _open_source(path, s) for name, path in s.sources.items()})
+    else:
+        footage = open_footage(
+            source, camera=s.camera, image_topic=s.image_topic, split=s.split, trajectory=s.trajectory, fps=s.fps
+        )
     return track_footage(model_path, footage, output, s, progress=progress)
+
+
+def _open_source(path: str, s: TrackSettings) -> Footage:
+    """One camera's footage of ``sources``: ``BAG:/TOPIC`` names a bag's image topic."""
+    bag, colon, topic = path.partition(":/")
+    if colon and Path(bag).exists():
+        path, image_topic = bag, "/" + topic
+    else:
+        image_topic = s.image_topic
+    return open_footage(path, image_topic=image_topic, split=s.split, trajectory=s.trajectory, fps=s.fps)

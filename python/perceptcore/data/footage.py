@@ -10,6 +10,12 @@
   states come along;
 - a live camera (an OpenCV device index): time from the system clock, from the first frame.
 
+Several cameras: :class:`SyncedFootage` steps through sources of several cameras, the first
+source's frames giving the steps and each other source's frame nearest a step's time (within half
+of that source's frame interval) joining it; a store of several cameras gives every camera's
+frame of each row (:meth:`StoreFootage.see_through`). Their frames' ``image`` is then a dict of
+each camera's image by name.
+
 :func:`open_footage` checks the source before any frame is read, so that a missing file, an
 empty folder or a missing topic is an error before any work.
 """
@@ -35,10 +41,11 @@ BAG_SUFFIXES = (".bag", ".mcap", ".db3")
 
 @dataclass
 class Frame:
-    """One frame: RGB uint8 [H, W, 3], its time in seconds, the true state [n] where known, and
-    whether a new recording starts here (a store's next trajectory)."""
+    """One frame: RGB uint8 [H, W, 3] (or, from several cameras, such images by camera name),
+    its time in seconds, the true state [n] where known, and whether a new recording starts
+    here (a store's next trajectory)."""
 
-    image: np.ndarray
+    image: np.ndarray | dict[str, np.ndarray]
     time: float
     truth: np.ndarray | None = None
     new_track: bool = False
@@ -60,6 +67,11 @@ class Footage:
 
     def describe(self) -> dict:
         return {"kind": self.kind, "path": self.name}
+
+    def span(self) -> tuple[float, float] | None:
+        """The times of the first and the last frame where they are known before reading the
+        frames (None: not known)."""
+        return None
 
 
 def natural_key(name: str) -> list:
@@ -90,6 +102,9 @@ class ImageFolder(Footage):
     def describe(self) -> dict:
         return {**super().describe(), "fps": self.fps, "first": self.files[0].name, "last": self.files[-1].name}
 
+    def span(self) -> tuple[float, float]:
+        return 0.0, (len(self.files) - 1) / self.fps
+
 
 class VideoFile(Footage):
     kind = "video"
@@ -105,6 +120,8 @@ class VideoFile(Footage):
                 stream = container.streams.video[0]
                 self.codec, self.count = stream.codec_context.name, (stream.frames or None)
                 self.size = (stream.codec_context.width, stream.codec_context.height)
+                seconds = stream.duration * stream.time_base if stream.duration and stream.time_base else None
+                self.duration = float(seconds) if seconds is not None else None
         except av.FFmpegError as err:
             raise ValueError(f"file {str(path)!r} is not a video that PyAV can decode ({err})") from None
 
@@ -126,6 +143,9 @@ class VideoFile(Footage):
 
     def describe(self) -> dict:
         return {**super().describe(), "codec": self.codec, "width": self.size[0], "height": self.size[1]}
+
+    def span(self) -> tuple[float, float] | None:
+        return None if self.duration is None else (0.0, self.duration)
 
 
 class RosBag(Footage):
@@ -201,11 +221,17 @@ class StoreFootage(Footage):
         self.split, self.trajectory, self.count = split, trajectory, len(self.rows)
         self.joint_names = self.store.joint_names
 
+        self.views: dict | None = None  # the stores of each camera, where frames come by camera
+
     def __iter__(self) -> Iterator[Frame]:
         previous = None
         for start in range(0, len(self.rows), 256):
             rows = self.rows[start : start + 256]
-            images = self.store.images(rows).numpy()
+            if self.views is None:
+                images = list(self.store.images(rows).numpy())
+            else:
+                by_camera = {name: view.images(rows).numpy() for name, view in self.views.items()}
+                images = [dict(zip(by_camera, step)) for step in zip(*by_camera.values())]
             for row, image in zip(rows.tolist(), images):
                 traj = int(self.store.trajectory[row])
                 yield Frame(
@@ -216,15 +242,25 @@ class StoreFootage(Footage):
                 )
                 previous = traj
 
-    def see_through(self, camera: str | None) -> None:
-        """Gives the frames of the store's ``camera`` (None: its first), the rows the same."""
+    def see_through(self, cameras) -> None:
+        """Gives the frames of the store's camera ``cameras`` (None: its first), the rows the
+        same; a list of several gives each row's frame of each, by name (None: the first)."""
         from .store import open as open_store
 
+        if isinstance(cameras, list) and len(cameras) > 1:
+            self.views = {name: open_store(self.store.path, split=self.split, camera=name) for name in cameras}
+            return
+        camera = cameras[0] if isinstance(cameras, list) else cameras
         if camera not in (None, self.store.camera):
             self.store = open_store(self.store.path, split=self.split, camera=camera)
 
     def describe(self) -> dict:
-        return {**super().describe(), "split": self.split, "trajectory": self.trajectory, "camera": self.store.camera}
+        camera = list(self.views) if self.views is not None else self.store.camera
+        return {**super().describe(), "split": self.split, "trajectory": self.trajectory, "camera": camera}
+
+    def span(self) -> tuple[float, float]:
+        times = self.store.time[self.rows]
+        return float(times.min()), float(times.max())
 
 
 class Camera(Footage):
@@ -253,6 +289,85 @@ class Camera(Footage):
 
     def describe(self) -> dict:
         return {"kind": self.kind, "device": self.index}
+
+
+class SyncedFootage(Footage):
+    """Sources of several cameras stepped through together by time: each frame of the first
+    source is a step, and each other source's frame nearest its time joins it when it lies within
+    half of that source's frame interval (the median of its intervals so far); a step without
+    one lacks that camera. Frames carry images by camera name, and the first source's truth.
+    Sources whose time spans are known must overlap; one that never joins a step is an error."""
+
+    kind = "cameras"
+
+    def __init__(self, sources: dict[str, Footage]) -> None:
+        if not sources:
+            raise SettingError("give at least one `source` NAME=PATH")
+        live = [name for name, footage in sources.items() if isinstance(footage, Camera)]
+        if live:
+            raise SettingError(f"a live camera cannot be matched by time with other sources ({', '.join(live)})")
+        names = list(sources)
+        super().__init__(", ".join(f"{name}={footage.name}" for name, footage in sources.items()))
+        self.sources, self.count = sources, sources[names[0]].count
+        self.joint_names = sources[names[0]].joint_names
+        first = sources[names[0]].span()
+        for name in names[1:]:
+            span = sources[name].span()
+            if first is not None and span is not None and (span[0] > first[1] or span[1] < first[0]):
+                raise ValueError(
+                    self._apart(
+                        name, f"({span[0]:.3f} to {span[1]:.3f} s, {names[0]} {first[0]:.3f} to {first[1]:.3f} s)"
+                    )
+                )
+
+    def _apart(self, name: str, detail: str) -> str:
+        first = next(iter(self.sources))
+        return f"the clocks of source {name} ({self.sources[name].name}) and {first} do not overlap {detail}"
+
+    def __iter__(self) -> Iterator[Frame]:
+        names = list(self.sources)
+        others = {name: _Nearest(iter(self.sources[name])) for name in names[1:]}
+        for frame in self.sources[names[0]]:
+            images = {names[0]: frame.image}
+            for name, stream in others.items():
+                image = stream.at(frame.time)
+                if image is not None:
+                    images[name] = image
+            yield Frame(images, frame.time, frame.truth, frame.new_track)
+        for name, stream in others.items():
+            if not stream.joined:
+                raise ValueError(self._apart(name, "(no frame of it lies within half its frame interval of a step)"))
+
+    def describe(self) -> dict:
+        return {"kind": self.kind, "sources": {name: footage.describe() for name, footage in self.sources.items()}}
+
+
+class _Nearest:
+    """A source's frame nearest each of increasing times, read once, one frame ahead."""
+
+    def __init__(self, frames: Iterator[Frame]) -> None:
+        self.frames = frames
+        self.current, self.upcoming = next(frames, None), None
+        self.intervals: list[float] = []
+        self.joined = 0  # steps it joined
+        self._advance()
+
+    def _advance(self) -> None:
+        self.upcoming = next(self.frames, None)
+        if self.current is not None and self.upcoming is not None and len(self.intervals) < 101:
+            self.intervals.append(self.upcoming.time - self.current.time)
+
+    def at(self, t: float) -> np.ndarray | None:
+        """The image nearest time ``t`` within half the frame interval, else None."""
+        while self.upcoming is not None and abs(self.upcoming.time - t) <= abs(self.current.time - t):
+            self.current = self.upcoming
+            self._advance()
+        if self.current is None or not self.intervals:
+            return None
+        if abs(self.current.time - t) > 0.5 * float(np.median(self.intervals)):
+            return None
+        self.joined += 1
+        return self.current.image
 
 
 def open_footage(

@@ -412,13 +412,12 @@ def import_lerobot(
         )
     if not episodes:
         raise ValueError(f"{str(root)!r} lists no episodes")
-    sizes = [
-        settings.image_size or camera_size(*video_size(dataset.episode(episodes[0], camera, settings.state_key)))
-        for camera in settings.camera
-    ]
+    frame_sizes = [video_size(dataset.episode(episodes[0], camera, settings.state_key)) for camera in settings.camera]
+    sizes = [settings.image_size or camera_size(*frame_size) for frame_size in frame_sizes]
     source = _source(root, dataset, settings, chosen, sizes[0])
-    more = [Camera(name, size) for name, size in zip(settings.camera[1:], sizes[1:])]
+    more = [Camera(name, size, frame_size=f) for name, size, f in zip(settings.camera[1:], sizes[1:], frame_sizes[1:])]
     store = {"camera_name": settings.camera[0], "cameras": more} if more else {}
+    store["camera_frame_size"] = frame_sizes[0]
     trajectory, largest = [], 0.0
     with (
         StoreWriter(

@@ -128,13 +128,15 @@ def pair_with_joints(
 @dataclass
 class Recording:
     """One bag or video after pairing: its images [m, H, W, 3] and their times [m], increasing;
-    ``views``: each further camera's frames [m, H', W', 3] at the same times, by name."""
+    ``views``: each further camera's frames [m, H', W', 3] at the same times, by name;
+    ``frame_sizes``: the (height, width) of each camera's source frames, the first's first."""
 
     name: str
     images: np.ndarray
     times: np.ndarray
     pairing: Pairing
     views: dict[str, np.ndarray] = field(default_factory=dict)
+    frame_sizes: list[tuple[int, int]] = field(default_factory=list)
 
 
 def match_streams(times: np.ndarray, streams: list[tuple[str, np.ndarray, np.ndarray, float]]) -> tuple:
@@ -179,11 +181,23 @@ def store_recordings(
     all_trajectory = np.concatenate(trajectory)
     split_sizes = parse_splits(settings.splits)
     names = list(recordings[0].views)
-    cameras = [Camera(name, recordings[0].views[name].shape[1:3]) for name in names]
+    # The source's frame sizes where every recording had the same.
+    shared = all(rec.frame_sizes == recordings[0].frame_sizes for rec in recordings)
+    frame_sizes = recordings[0].frame_sizes if shared and recordings[0].frame_sizes else [None] * (len(names) + 1)
+    cameras = [
+        Camera(name, recordings[0].views[name].shape[1:3], frame_size=f) for name, f in zip(names, frame_sizes[1:])
+    ]
     more = {"camera_name": camera_name, "cameras": cameras} if cameras else {}
     size = recordings[0].images.shape[1:3]
     with StoreWriter(
-        out, joint_names=settings.joints, image_size=size, robot=settings.robot, source=source, fps=fps, **more
+        out,
+        joint_names=settings.joints,
+        image_size=size,
+        robot=settings.robot,
+        source=source,
+        fps=fps,
+        camera_frame_size=frame_sizes[0],
+        **more,
     ) as writer:
         for rec, ids in zip(recordings, trajectory):
             keep = rec.pairing.keep

@@ -92,7 +92,7 @@ def read_bag(
                     raise BagError(f"bag {name!r} has no topic {topic!r}; its topics: {listing}")
                 if topics[topic] not in allowed:
                     raise BagError(f"topic {topic!r} in bag {name!r} is {topics[topic]}, not {' or '.join(allowed)}")
-            frames, joint_times, positions, seen = _read_messages(reader, path, settings, sizes, progress)
+            frames, joint_times, positions, seen, shapes = _read_messages(reader, path, settings, sizes, progress)
     except (BagError, FileNotFoundError):
         raise
     except Exception as err:  # rosbags reports a damaged bag with many exception types
@@ -108,16 +108,18 @@ def read_bag(
             raise BagError(f"topic {topic!r} in bag {name!r} has no messages")
     if not joint_times:
         raise BagError(f"no message on {joint_topic!r} in bag {name!r} has all of {', '.join(joints)}")
-    return _pair(name, frames, np.asarray(joint_times), np.stack(positions), settings)
+    recording = _pair(name, frames, np.asarray(joint_times), np.stack(positions), settings)
+    recording.frame_sizes = [shapes[topic] for topic in settings.image_topic]
+    return recording
 
 
 def _read_messages(reader, path: Path, settings: RosbagSettings, sizes: dict, progress: bool) -> tuple:
-    """Every image topic's (stamps, frames) and the joint samples' stamps, positions and the
-    joint names seen, in the bag's order."""
+    """Every image topic's (stamps, frames), the joint samples' stamps, positions and the joint
+    names seen, in the bag's order, and each image topic's (height, width) of its first image."""
     name, joints = str(path), settings.joints
     connections = [c for c in reader.connections if c.topic in (*settings.image_topic, settings.joint_topic)]
     frames = {topic: ([], []) for topic in settings.image_topic}
-    joint_times, positions, seen = [], [], set()
+    joint_times, positions, seen, shapes = [], [], set(), {}
     messages = reader.messages(connections=connections)
     total = sum(c.msgcount for c in connections)
     for connection, _, raw in progress_bar(
@@ -129,6 +131,7 @@ def _read_messages(reader, path: Path, settings: RosbagSettings, sizes: dict, pr
         if connection.topic in frames:
             image = decode_image(msg, connection.msgtype, where)
             sizes[connection.topic] = sizes[connection.topic] or camera_size(*image.shape[:2])
+            shapes.setdefault(connection.topic, image.shape[:2])
             frames[connection.topic][0].append(t)
             frames[connection.topic][1].append(fit_resize(image, sizes[connection.topic]))
             continue
@@ -144,7 +147,7 @@ def _read_messages(reader, path: Path, settings: RosbagSettings, sizes: dict, pr
             raise BagError(f"{where}: joint {', '.join(bad)} is NaN or infinite")
         joint_times.append(t)
         positions.append(sample)
-    return frames, joint_times, positions, seen
+    return frames, joint_times, positions, seen, shapes
 
 
 def _pair(

@@ -319,6 +319,11 @@ class GenerateSettings:
         "the vertical through its target, 360/N degrees apart",
         metavar="N",
     )
+    camera_step: float | None = setting(
+        None,
+        "degrees between neighbouring cameras of --cameras (default 360/N): 90 puts two side by side",
+        metavar="DEG",
+    )
 
     def __post_init__(self) -> None:
         if self.urdf and self.scene != "urdf":
@@ -332,6 +337,8 @@ class GenerateSettings:
         check_within(self, "supersample", 1, 8)
         check_within(self, "distractors", 0, MAX_DISTRACTORS)
         check_within(self, "cameras", 1, MAX_CAMERAS)
+        if self.camera_step is not None:
+            check_within(self, "camera_step", -360.0, 360.0)
         if not (self.max_speed > 0 and self.fps > 0):
             raise SettingError(f"`max_speed` and `fps` must be > 0, got {self.max_speed} and {self.fps}")
         parse_splits(self.splits)
@@ -365,8 +372,7 @@ def generate(
     spec = dataclasses.replace(spec, distractors=s.distractors, distractor_seed=s.seed)
     renderer = Renderer(spec, s.image_size, s.supersample)
     placed = renderer.view_spec
-    # Each camera's scene, placed, so that workers skip the placing.
-    specs = [dataclasses.replace(spec, eye=v.eye, target=v.target, fov=v.fov) for v in camera_ring(placed, s.cameras)]
+    specs = _ring_specs(spec, placed, s)
     try:
         rng = np.random.default_rng(s.seed)
         states, trajectory, time = sample_states(
@@ -422,16 +428,23 @@ def _robot_name(spec: SceneSpec, s: GenerateSettings) -> str:
     return f"{len(spec.robots)}x {robot}" if len(spec.robots) > 1 else robot
 
 
-def camera_ring(view: View, count: int) -> list[View]:
+def camera_ring(view: View, count: int, step: float | None = None) -> list[View]:
     """``view`` and ``count - 1`` more, turned about the vertical through its target by equal
-    steps of 360 / count degrees: cameras that see the robot from around it."""
+    steps of ``step`` degrees (default 360 / count): cameras that see the robot from around it."""
     eye, target = np.array(view.eye), np.array(view.target)
+    step = 360.0 / count if step is None else step
     views = []
     for i in range(count):
-        a = 2 * math.pi * i / count
+        a = math.radians(step * i)
         turn = np.array([[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]])
         views.append(View(tuple((target + turn @ (eye - target)).tolist()), view.target, view.fov))
     return views
+
+
+def _ring_specs(spec: SceneSpec, placed: View, s: GenerateSettings) -> list[SceneSpec]:
+    """Each camera's scene, placed (so that workers skip the placing), cam0's first."""
+    ring = camera_ring(placed, s.cameras, s.camera_step)
+    return [dataclasses.replace(spec, eye=v.eye, target=v.target, fov=v.fov) for v in ring]
 
 
 def _more_cameras(renderers: list[Renderer]) -> dict:
@@ -464,6 +477,7 @@ def _source(s: GenerateSettings, renderer: Renderer, placed: View, view: View | 
         "supersample": s.supersample,
         "distractors": s.distractors,
         **({"cameras": s.cameras} if s.cameras > 1 else {}),
+        **({"camera_step": s.camera_step} if s.cameras > 1 and s.camera_step is not None else {}),
         "camera": {**placed.to_dict(), "placed": "scene" if s.scene != "urdf" else "given" if view else "framed"},
         "joint_ranges": {
             name: [float(lo), float(hi)] for name, lo, hi in zip(renderer.joint_names, renderer.low, renderer.high)

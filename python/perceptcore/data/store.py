@@ -51,13 +51,15 @@ REQUIRED = ("images", "states", "trajectory", "time")
 
 @dataclass(frozen=True)
 class Camera:
-    """A further camera of a store: its name, image size and, where known, its 3x3 intrinsics
-    and 4x4 world-to-camera extrinsics."""
+    """A further camera of a store: its name, image size and, where known, its 3x3 intrinsics,
+    4x4 world-to-camera extrinsics, and the (height, width) of the source's frames that an
+    importer cut and resized to the image size."""
 
     name: str
     image_size: int | ImageSize
     intrinsics: np.ndarray | None = None
     extrinsics: np.ndarray | None = None
+    frame_size: tuple[int, int] | None = None
 
 
 def _check_camera_names(names: list[str]) -> None:
@@ -68,8 +70,10 @@ def _check_camera_names(names: list[str]) -> None:
         raise ValueError(f"the cameras' names must differ, got {', '.join(names)}")
 
 
-def _camera_attrs(size: ImageSize, intrinsics, extrinsics) -> dict:
+def _camera_attrs(size: ImageSize, intrinsics, extrinsics, frame_size=None) -> dict:
     attrs = {"image_size": np.array(size, dtype=np.int64)}
+    if frame_size is not None:
+        attrs["source_frame_size"] = np.array(as_image_size(frame_size), dtype=np.int64)
     if intrinsics is not None:
         attrs["camera_intrinsics"] = np.asarray(intrinsics, dtype=np.float64)
     if extrinsics is not None:
@@ -90,6 +94,8 @@ class StoreWriter:
         fps: the frame rate (0: frames are not a video).
         masks, depth: whether the store holds per-pixel masks and depth.
         camera_intrinsics, camera_extrinsics: the camera's 3x3 and 4x4 matrices, where known.
+        camera_frame_size: the (height, width) of the source's frames before they were cut and
+            resized, where imported.
         camera_name: the first camera's name, where there are several.
         cameras: the further cameras; :meth:`append` then takes each one's frames in ``views``.
 
@@ -124,6 +130,7 @@ class StoreWriter:
         depth: bool = False,
         camera_intrinsics: np.ndarray | None = None,
         camera_extrinsics: np.ndarray | None = None,
+        camera_frame_size: tuple[int, int] | None = None,
         camera_name: str = DEFAULT_CAMERA,
         cameras: Sequence[Camera] = (),
     ) -> None:
@@ -134,7 +141,7 @@ class StoreWriter:
         self._tmp = temporary_beside(self.path)
         self._file = h5py.File(self._tmp, "w")
         f, n = self._file, len(joint_names)
-        first = _camera_attrs(size, camera_intrinsics, camera_extrinsics)
+        first = _camera_attrs(size, camera_intrinsics, camera_extrinsics, camera_frame_size)
         attrs = {
             "schema_version": SCHEMA_VERSION if cameras else ONE_CAMERA_SCHEMA,
             "robot": robot,
@@ -162,7 +169,7 @@ class StoreWriter:
             group = f.create_group("cameras", track_order=True)
             for camera, camera_size in zip(cameras, sizes):
                 sub = group.create_group(camera.name)
-                sub.attrs.update(_camera_attrs(camera_size, camera.intrinsics, camera.extrinsics))
+                sub.attrs.update(_camera_attrs(camera_size, camera.intrinsics, camera.extrinsics, camera.frame_size))
                 self._views[camera.name] = self._frames(sub, camera_size, ("images", *optional))
         self._n = 0
 
@@ -265,7 +272,7 @@ def _open_h5(path: str | os.PathLike) -> h5py.File:
 
 
 ATTRIBUTES = ("robot", "joint_names", "image_size", "fps", "source")
-CAMERA_ATTRIBUTES = ("image_size", "camera_intrinsics", "camera_extrinsics")
+CAMERA_ATTRIBUTES = ("image_size", "camera_intrinsics", "camera_extrinsics", "source_frame_size")
 
 
 def _layout_problem(f: h5py.File) -> str | None:

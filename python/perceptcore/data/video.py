@@ -57,9 +57,10 @@ def read_joint_csv(path: str | os.PathLike, time_column: str, joints: list[str])
 
 def read_video(
     path: str | os.PathLike, size: ImageSize | None, fps: float | None, progress: bool = True
-) -> tuple[np.ndarray, float]:
+) -> tuple[np.ndarray, float, tuple[int, int]]:
     """All frames of a video as RGB uint8 [m, H, W, 3] for ``size`` (H, W) (cut to its aspect
-    ratio, resized; None: :func:`~perceptcore.data.framing.camera_size` of the frames), and its fps."""
+    ratio, resized; None: :func:`~perceptcore.data.framing.camera_size` of the frames), its fps,
+    and the (height, width) of its frames."""
     name = str(path)
     if not Path(path).is_file():
         raise FileNotFoundError(f"video {name!r} does not exist")
@@ -80,13 +81,14 @@ def read_video(
                 if not ok:
                     break
                 size = size or camera_size(*bgr.shape[:2])
+                frame_size = bgr.shape[:2]
                 frames.append(fit_resize(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), size))
                 bar.update()
     finally:
         capture.release()
     if not frames:
         raise ValueError(f"video {name!r} has no frame OpenCV can decode")
-    return np.stack(frames), fps
+    return np.stack(frames), fps, frame_size
 
 
 @dataclass(frozen=True)
@@ -134,8 +136,8 @@ def import_video(
         raise ValueError(f"the videos name their cameras by file name, which must differ: {', '.join(names)}")
     joint_times, positions = read_joint_csv(csv_path, s.time_column, s.joints)
     streams = [read_video(v, s.image_size, s.fps, progress) for v in videos]
-    times = [s.video_start + np.arange(len(images)) / fps - s.time_offset for images, fps in streams]
-    others = [(name, t, images, 0.5 / fps) for name, (images, fps), t in zip(names[1:], streams[1:], times[1:])]
+    times = [s.video_start + np.arange(len(images)) / fps - s.time_offset for images, fps, _ in streams]
+    others = [(name, t, images, 0.5 / fps) for name, (images, fps, _), t in zip(names[1:], streams[1:], times[1:])]
     usable, views = match_streams(times[0], others)
     pairing = pair_with_joints(times[0], joint_times, positions, s.max_gap, usable)
     if not pairing.keep.any():
@@ -161,5 +163,5 @@ def import_video(
         "splits": s.splits,
         "seed": s.seed,
     }
-    recording = Recording(str(videos[0]), streams[0][0], times[0], pairing, views)
+    recording = Recording(str(videos[0]), streams[0][0], times[0], pairing, views, [f for _, _, f in streams])
     return store_recordings(out, [recording], s, source=source, camera_name=names[0] if views else DEFAULT_CAMERA)

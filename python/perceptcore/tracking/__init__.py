@@ -1,7 +1,15 @@
 """Tracking joint state from images: the inverse model, a forward-model EKF, and both, and the
 pixel noise they weigh the image by; :class:`perceptcore.Tracker` runs them from a model file."""
 
-from .filters import ForwardEKF, HybridTracker, InverseTracker, gaussian_blur, linearize, lowrank_log_likelihood
+from .filters import (
+    ForwardEKF,
+    HybridTracker,
+    InverseTracker,
+    fuse_estimates,
+    gaussian_blur,
+    linearize,
+    lowrank_log_likelihood,
+)
 from .noise import PixelNoise, fit_pixel_noise, fit_state_noise, image_steps
 
 __all__ = [
@@ -11,6 +19,7 @@ __all__ = [
     "PixelNoise",
     "fit_pixel_noise",
     "fit_state_noise",
+    "fuse_estimates",
     "gaussian_blur",
     "image_steps",
     "linearize",

@@ -149,15 +149,39 @@ def student_t_cost(residual: Tensor, variance: Tensor, dof: float) -> Tensor:
     return ((dof + 3) / 2 * torch.log1p(e / dof)).sum(-1)
 
 
+def image_information(J: Tensor, variance: Tensor, weights: Tensor) -> tuple[Tensor, Tensor]:
+    """Per joint, (J^T W V^-1 J)_jj and (J^T V^-1 J)_jj [n]: the image's information about it
+    that the pixel weights [H * W] keep, and all of it, for the Jacobian J [m, n] and each
+    value's noise variance V [m]. Over several cameras, each sums."""
+    information = J.square() / variance[:, None]
+    return (information * weights.repeat(3)[:, None]).sum(0), information.sum(0)
+
+
+def kept_share(kept: Tensor, total: Tensor) -> Tensor:
+    """kept / total per joint, 1 for a joint the images say nothing about (total 0)."""
+    return torch.where(total > 0, kept / total.clamp(min=torch.finfo(total.dtype).tiny), torch.ones_like(total))
+
+
 def kept_information(J: Tensor, variance: Tensor, weights: Tensor) -> Tensor:
     """Per joint [n], the share of the image's information about it that the pixel weights
-    [H * W] keep: (J^T W V^-1 J)_jj / (J^T V^-1 J)_jj for the Jacobian J [m, n] and each
-    value's noise variance V [m]; 1 for a joint the image says nothing about. Low where what
-    the update ignored hides the parts that move with that joint."""
-    information = J.square() / variance[:, None]
-    total = information.sum(0)
-    kept = (information * weights.repeat(3)[:, None]).sum(0)
-    return torch.where(total > 0, kept / total.clamp(min=torch.finfo(total.dtype).tiny), torch.ones_like(total))
+    [H * W] keep (:func:`image_information`); 1 for a joint the image says nothing about. Low
+    where what the update ignored hides the parts that move with that joint."""
+    return kept_share(*image_information(J, variance, weights))
+
+
+def fuse_estimates(estimates: list[tuple[Tensor, Tensor]]) -> tuple[Tensor, Tensor]:
+    """One estimate (z [n], R [n, n]) from several independent ones of the same state, each a
+    camera's inverse estimate with its covariance: R = (sum R_c^-1)^-1 and z = R sum R_c^-1 z_c,
+    the same as measuring the state by each in turn. One estimate is returned as it is."""
+    if not estimates:
+        raise ValueError("fuse_estimates needs at least one estimate")
+    if len(estimates) == 1:
+        z, R = estimates[0]
+        return z.double(), R.double()
+    information = [torch.linalg.inv(R.double()) for _, R in estimates]
+    R = torch.linalg.inv(sum(information))
+    z = R @ sum(L @ z.double() for L, (z, _) in zip(information, estimates))
+    return z, 0.5 * (R + R.T)
 
 
 def linearize(model, x: Tensor, blur: float = 0.0) -> tuple[Tensor, Tensor]:
@@ -264,6 +288,23 @@ class _Dynamics:
         self.x, self.P = x, P
 
 
+class CameraView:
+    """One camera's measurement model in a filter: its forward model, the model's image size
+    (H, W), its pixel noise (float64), and the variance [m] of each image value under the noise
+    that judges each pixel for a robust update (R's diagonal, before calibration)."""
+
+    def __init__(self, model, noise: PixelNoise, dof: int, outlier_noise: PixelNoise | None = None) -> None:
+        if model.dof != dof:
+            raise ValueError(f"the prior has {dof} joints but the forward model {model.dof}")
+        self.model, self.size = model, as_image_size(model.image_size)
+        m = 3 * math.prod(self.size)
+        if noise.U.shape[0] != m:
+            raise ValueError(f"the pixel noise is for {noise.U.shape[0]} values, the model's images have {m}")
+        self.noise = noise.to(torch.float64)
+        judge = (outlier_noise or noise).to(torch.float64)
+        self.variance = judge.U.square() @ judge.s + judge.sigma2
+
+
 class ForwardEKF(_Dynamics):
     """EKF with a forward model as the measurement model.
 
@@ -290,6 +331,16 @@ class ForwardEKF(_Dynamics):
             share of its image information the last update kept (:meth:`velocity_share`), for a
             filter that a second measurement of the state anchors (the hybrid): without one the
             slower extrapolation lags the robot.
+        camera: the name of the camera ``model`` sees through, for filters of several cameras.
+
+    Several cameras: :meth:`add_camera` gives the filter each further camera's forward model
+    and pixel noise, and ``update({name: image, ...})`` takes the frames of a step, any of its
+    cameras (a camera without a frame is skipped). Each camera's image updates the state in
+    turn, linearised at the estimate the cameras before it left: for independent pixel noise
+    that is the update by all residuals stacked, each camera's noise its own block of R.
+    ``camera_weights`` then holds each camera's pixel weights, ``y`` the residuals end to end,
+    ``log_likelihood`` their sum (that of the stacked images), and ``kept`` the share of each
+    joint's information over all the cameras.
 
     Example:
         >>> import torch
@@ -321,24 +372,19 @@ class ForwardEKF(_Dynamics):
         robust: bool | float | None = None,
         outlier_noise: PixelNoise | None = None,
         coast_hidden: bool = False,
+        camera: str | None = None,
     ) -> None:
         super().__init__(x0, P0, dt, gamma)
         if iterations < 1:
             raise ValueError(f"iterations must be >= 1, got {iterations}")
         robust = robust_dof(robust)
-        self.size = as_image_size(model.image_size)  # (H, W)
+        self.camera = camera
+        self.views = {camera: CameraView(model, noise, len(self.x), outlier_noise)}
         blur_radius(blur, self.size)
         self.iterations, self.blur = iterations, blur
-        if len(self.x) != model.dof:
-            raise ValueError(f"the prior has {len(self.x)} joints but the forward model {model.dof}")
-        m = 3 * math.prod(self.size)
-        if noise.U.shape[0] != m:
-            raise ValueError(f"the pixel noise is for {noise.U.shape[0]} values, the model's images have {m}")
-        self.model, self.noise = model, noise.to(torch.float64)
-        self.robust, self.weights, self.kept = robust, None, None
+        self.robust, self.kept = robust, None
+        self.camera_weights: dict[str | None, Tensor] = {}
         self.coast_hidden = coast_hidden
-        judge = (outlier_noise or noise).to(torch.float64)
-        self.variance = judge.U.square() @ judge.s + judge.sigma2  # its diagonal [m]
         self.linearize_seconds = 0.0  # time in the forward model and its Jacobian, for profiles
         self.bounds = None
         if bounds is not None:
@@ -349,6 +395,50 @@ class ForwardEKF(_Dynamics):
                     f"{list(low.shape)} and {list(high.shape)}"
                 )
             self.bounds = (low, high)
+
+    @property
+    def model(self):
+        """The first camera's forward model."""
+        return self.views[self.camera].model
+
+    @property
+    def noise(self) -> PixelNoise:
+        """The first camera's pixel noise."""
+        return self.views[self.camera].noise
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """The first camera's image size (H, W)."""
+        return self.views[self.camera].size
+
+    @property
+    def variance(self) -> Tensor:
+        """The first camera's variance [m] of each image value that judges its pixels."""
+        return self.views[self.camera].variance
+
+    @property
+    def weights(self) -> Tensor | None:
+        """The first camera's pixel weights [H, W] of the last update (``robust``), else None."""
+        return self.camera_weights.get(self.camera)
+
+    def add_camera(self, name: str, model, noise: PixelNoise, outlier_noise: PixelNoise | None = None) -> None:
+        """Another camera's forward model and pixel noise, for ``update({name: image})``."""
+        if name in self.views:
+            raise ValueError(f"the filter already has camera {name!r}")
+        view = CameraView(model, noise, len(self.x), outlier_noise)
+        blur_radius(self.blur, view.size)
+        self.views[name] = view
+
+    def frames(self, image) -> dict:
+        """A step's frames by camera: ``image`` alone is the first camera's; a dict names its cameras."""
+        frames = image if isinstance(image, dict) else {self.camera: image}
+        if not frames:
+            raise ValueError("an update needs the frame of at least one camera")
+        unknown = [str(name) for name in frames if name not in self.views]
+        if unknown:
+            known = ", ".join(str(name) for name in self.views)
+            raise ValueError(f"the filter has no camera {', '.join(unknown)}; its cameras: {known}")
+        return frames
 
     def velocity_share(self) -> Tensor:
         """With ``coast_hidden``, each joint's share of its image information the last robust
@@ -373,49 +463,73 @@ class ForwardEKF(_Dynamics):
         nis = self.state_nis(z, R)
         return R * max(1.0, (ROBUST_INVERSE_DOF + nis) / (ROBUST_INVERSE_DOF + len(self.x)))
 
-    def _observed(self, image: Tensor | np.ndarray) -> Tensor:
+    def _observed(self, image: Tensor | np.ndarray, view: CameraView) -> Tensor:
         """A frame as the update compares it: blurred like the prediction, flat [m], float64."""
-        return gaussian_blur(as_image(image, self.size), self.blur).reshape(-1).double()
+        return gaussian_blur(as_image(image, view.size), self.blur).reshape(-1).double()
 
-    def image_cost(self, image: Tensor | np.ndarray, states: Tensor) -> Tensor:
-        """[K]: the Student-t cost (:func:`student_t_cost`) of ``image`` under the forward
-        model's prediction at each of ``states`` [K, n]; lower explains more of it. Robust
-        filters only (the cost needs their degrees of freedom)."""
+    def image_cost(self, image, states: Tensor) -> Tensor:
+        """[K]: the Student-t cost (:func:`student_t_cost`) of ``image`` (or of a step's frames
+        by camera, summed) under the forward model's prediction at each of ``states`` [K, n];
+        lower explains more of it. Robust filters only (the cost needs their degrees of freedom)."""
         if self.robust is None:
             raise ValueError("image_cost needs a robust filter (robust degrees of freedom)")
-        z = self._observed(image)
-        reference = next(iter(self.model.buffers()))  # the model's device and dtype
-        with torch.no_grad():
-            g = torch.stack(
-                [self.model.measurement_function(v)(v) for v in states.to(reference.device, reference.dtype)]
-            )
-        g = gaussian_blur(g, self.blur).flatten(1).cpu().double()
-        return student_t_cost(z - g, self.variance, self.robust)
+        cost = torch.zeros(len(states), dtype=torch.float64)
+        for name, frame in self.frames(image).items():
+            view = self.views[name]
+            z = self._observed(frame, view)
+            reference = next(iter(view.model.buffers()))  # the model's device and dtype
+            with torch.no_grad():
+                g = torch.stack(
+                    [view.model.measurement_function(v)(v) for v in states.to(reference.device, reference.dtype)]
+                )
+            g = gaussian_blur(g, self.blur).flatten(1).cpu().double()
+            cost += student_t_cost(z - g, view.variance, self.robust)
+        return cost
 
-    def update(self, image: Tensor | np.ndarray) -> None:
-        z = self._observed(image)
+    def update(self, image) -> None:
+        """The image update by a frame, or by a step's frames by camera (see the class docstring)."""
+        frames = self.frames(image)
+        residuals, log_likelihood, information = [], 0.0, []
+        self.camera_weights = {}
+        for name, frame in frames.items():
+            y, likelihood, kept = self._image_update(name, frame)
+            residuals.append(y)
+            log_likelihood += likelihood
+            if kept is not None:
+                information.append(kept)
+        self.y, self.log_likelihood = torch.cat(residuals), log_likelihood
+        if information:
+            self.kept = kept_share(*(sum(parts) for parts in zip(*information)))
+
+    def _image_update(self, name: str | None, image) -> tuple[Tensor, float, tuple[Tensor, Tensor] | None]:
+        """One camera's image update of the state: (its residual at the prior, its log-likelihood,
+        and for a robust filter the image information per joint the weights kept, and all of it)."""
+        view = self.views[name]
+        z = self._observed(image, view)
         prior, P = self.x, self.P
         estimate, posterior = prior, P
+        y = likelihood = information = None
         for i in range(self.iterations):
             started = time.perf_counter()
-            g, J = linearize(self.model, estimate, self.blur)
+            g, J = linearize(view.model, estimate, self.blur)
             self.linearize_seconds += time.perf_counter() - started
             g, J = g.double(), J.double()
             if i == 0:
-                self.y = z - g
-                self.log_likelihood = lowrank_log_likelihood(self.y, J, P, self.noise)
+                y = z - g
+                likelihood = lowrank_log_likelihood(y, J, P, view.noise)
             # The iterated EKF's residual: the measurement linearised at the estimate, seen from the prior.
             residual = z - g - J @ (prior - estimate)
             if self.robust is not None:
-                w = pixel_weights(z - g, self.variance, self.robust)
-                self.weights = w.view(*self.size).float()
-                self.kept = kept_information(J, self.variance, w)
+                w = pixel_weights(z - g, view.variance, self.robust)
+                self.camera_weights[name] = w.view(*view.size).float()
+                information = image_information(J, view.variance, w)
                 root = w.sqrt().repeat(3)
                 J, residual = J * root[:, None], residual * root
-            estimate, posterior = kalman_update(prior, P, J, residual, self.noise.U, self.noise.s, self.noise.sigma2)
+            estimate, posterior = kalman_update(prior, P, J, residual, view.noise.U, view.noise.s, view.noise.sigma2)
             if self.bounds is not None:
                 estimate = torch.clamp(estimate, *self.bounds)
         self.condition(estimate, posterior)
+        return y, likelihood, information
 
 
 class InverseTracker:
@@ -465,6 +579,10 @@ class HybridTracker(ForwardEKF):
     caller already made) in place of ``inverse`` and ``inverse_noise``; ``restart=True`` starts
     afresh from it at this frame, as on the first.
 
+    Several cameras (:meth:`add_camera`, each with its own inverse CNN): ``update({name: image})``
+    fuses the inverse estimates of the cameras that have a frame (:func:`fuse_estimates`), the
+    one direct measurement of the step, then updates by each camera's image.
+
     Args:
         inverse: the inverse CNN whose estimate of each frame is a measurement.
         forward, noise: the forward model and its pixel noise, as :class:`ForwardEKF` takes them.
@@ -501,14 +619,9 @@ class HybridTracker(ForwardEKF):
         bounds: tuple | None = None,
         robust: bool | float | None = None,
         outlier_noise: PixelNoise | None = None,
+        camera: str | None = None,
     ) -> None:
         n = forward.dof
-        sizes = [as_image_size(net.image_size) for net in (inverse, forward)]
-        if inverse.dof != n or sizes[0] != sizes[1]:
-            raise ValueError(
-                f"the inverse model ({inverse.dof} joints, {size_text(sizes[0])}) and "
-                f"the forward model ({n} joints, {size_text(sizes[1])}) do not match"
-            )
         super().__init__(
             forward,
             noise,
@@ -522,19 +635,65 @@ class HybridTracker(ForwardEKF):
             robust=robust,
             outlier_noise=outlier_noise,
             coast_hidden=robust_dof(robust) is not None,
+            camera=camera,
         )
-        self.inverse = inverse
-        self.R_inverse = torch.as_tensor(inverse_noise, dtype=torch.float64)
-        if tuple(self.R_inverse.shape) != (n, n):
-            raise ValueError(f"inverse_noise must be [{n}, {n}], got {list(self.R_inverse.shape)}")
+        self.inverses: dict[str | None, tuple] = {}
+        self._add_inverse(camera, inverse, inverse_noise)
         self.started = False
 
-    def update(
-        self, image: Tensor | np.ndarray, estimate: tuple[Tensor, Tensor] | None = None, *, restart: bool = False
+    def _add_inverse(self, name: str | None, inverse, inverse_noise: Tensor) -> None:
+        n, size, forward_size = len(self.x), as_image_size(inverse.image_size), self.views[name].size
+        if inverse.dof != n or size != forward_size:
+            raise ValueError(
+                f"the inverse model ({inverse.dof} joints, {size_text(size)}) and "
+                f"the forward model ({n} joints, {size_text(forward_size)}) do not match"
+            )
+        R = torch.as_tensor(inverse_noise, dtype=torch.float64)
+        if tuple(R.shape) != (n, n):
+            raise ValueError(f"inverse_noise must be [{n}, {n}], got {list(R.shape)}")
+        self.inverses[name] = (inverse, R)
+
+    @property
+    def inverse(self):
+        """The first camera's inverse CNN."""
+        return self.inverses[self.camera][0]
+
+    @property
+    def R_inverse(self) -> Tensor:
+        """The first camera's inverse error covariance [n, n]."""
+        return self.inverses[self.camera][1]
+
+    def add_camera(
+        self,
+        name: str,
+        model,
+        noise: PixelNoise,
+        outlier_noise: PixelNoise | None = None,
+        *,
+        inverse=None,
+        inverse_noise: Tensor | None = None,
     ) -> None:
-        frame = as_image(image, self.size)
+        """Another camera's forward model and pixel noise, and its inverse CNN with its error
+        covariance (needed where ``update`` is not given the step's estimate)."""
+        super().add_camera(name, model, noise, outlier_noise)
+        if inverse is not None:
+            self._add_inverse(name, inverse, inverse_noise)
+
+    def _estimate(self, frames: dict) -> tuple[Tensor, Tensor]:
+        """The fused inverse estimate of a step's frames (float [3, H, W] by camera)."""
+        missing = [str(name) for name in frames if name not in self.inverses]
+        if missing:
+            raise ValueError(f"camera {', '.join(missing)} has no inverse CNN: give update its estimate")
+        estimates = []
+        for name, frame in frames.items():
+            inverse, R = self.inverses[name]
+            estimates.append((inverse.predict(frame.unsqueeze(0))[0].double(), R))
+        return fuse_estimates(estimates)
+
+    def update(self, image, estimate: tuple[Tensor, Tensor] | None = None, *, restart: bool = False) -> None:
+        frames = {name: as_image(frame, self.views[name].size) for name, frame in self.frames(image).items()}
         if estimate is None:
-            z, R = self.inverse.predict(frame.unsqueeze(0))[0].double(), self.R_inverse
+            z, R = self._estimate(frames)
         else:
             z, R = (torch.as_tensor(v, dtype=torch.float64) for v in estimate)
         first, self.started = restart or not self.started, True
@@ -542,7 +701,7 @@ class HybridTracker(ForwardEKF):
             self.restart(z, R)
         elif self.robust is None:
             self.measure_state(z, R)
-        super().update(frame)
+        super().update(frames)
         finite = bool(torch.isfinite(self.x).all() and torch.isfinite(self.P).all())
         if not first and self.robust is not None and finite:  # after the image, so it judges the estimate
             self.measure_state(z, self.robust_state_noise(z, R))

@@ -59,6 +59,10 @@ def _numbers(query: dict, key: str) -> list[float]:
         raise BadRequest(f"{key} must be comma-separated numbers") from None
 
 
+def _camera(query: dict) -> str | None:
+    return query["camera"][0] if "camera" in query else None
+
+
 def _integer(query: dict, key: str) -> int | None:
     if key not in query:
         return None
@@ -133,14 +137,14 @@ class ViewerServer(http.server.ThreadingHTTPServer):
         if path == "/api/info":
             return 200, self.info, "application/json"
         if path == "/api/render" and isinstance(target, ModelTarget):
-            answer = target.render(_numbers(query, "x"), _integer(query, "test"))
+            answer = target.at(_camera(query)).render(_numbers(query, "x"), _integer(query, "test"))
         elif path == "/api/test" and isinstance(target, ModelTarget):
-            answer = target.test_state()
+            answer = target.at(_camera(query)).test_state()
         elif path == "/api/frame" and isinstance(target, TrackTarget):
             index = _integer(query, "i")
             if index is None:
                 raise BadRequest("missing parameter i")
-            answer = target.frame(index)
+            answer = target.frame(index, _camera(query))
         else:
             return 404, json.dumps({"error": "no such page"}).encode(), "application/json"
         return 200, json.dumps(answer).encode(), "application/json"

@@ -39,7 +39,8 @@ ERROR_TOP = 0.25  # absolute pixel error (of 1) at the top of the error map's sc
 class ModelTarget:
     """A forward model for joints ``joint_names`` over [``low``, ``high``] (radians); ``test``
     (a store split of the model's image size), where given, supplies random test states with
-    their true images. Rendering is serialised: tabs share one model."""
+    their true images. Rendering is serialised: tabs share one model. A model file of several
+    cameras is a target per camera, ``views`` by name, the first's; :meth:`at` picks one."""
 
     kind = "model"
 
@@ -52,18 +53,29 @@ class ModelTarget:
         description: str,
         name: str,
         test=None,
+        camera: str | None = None,
     ) -> None:
         self.forward, self.joint_names, self.description, self.name = forward, joint_names, description, name
+        self.camera, self.views = camera, {camera: self}
         self.low, self.high = np.asarray(low, np.float64), np.asarray(high, np.float64)
         self.test = test
         self.device = next(iter(forward.buffers())).device
         self.lock = threading.Lock()
         self.random = random.Random(0)
 
+    def at(self, camera: str | None) -> ModelTarget:
+        """The target of ``camera`` (None: the first); a ValueError names the cameras there are."""
+        if camera is None:
+            return self
+        if camera not in self.views:
+            raise ValueError(f"there is no camera {camera!r}; the cameras: {', '.join(map(str, self.views))}")
+        return self.views[camera]
+
     def info(self) -> dict:
         k = getattr(self.forward, "k", 1) if isinstance(self.forward, KNNFlow) else 0
         return {
             "kind": self.kind,
+            "cameras": [str(name) for name in self.views] if len(self.views) > 1 else [],
             "description": self.description,
             "model": self.name,
             "image_size": size_text(self.forward.image_size),
@@ -209,14 +221,20 @@ class TrackTarget:
         self.description = (
             f"tracking run {self.folder} ({self.summary.get('method', '?')}, {len(self.times)} frames of {what})"
         )
-        size = as_image_size(self.summary["crop"]["model_size"])
-        tile = tuple(side * overlay_scale(size) for side in size)
-        self.tiles: list[tuple[str, str, str]] = []
+        # Each camera's row of tiles in the videos: (name, top, tile size), one row for one camera.
+        cameras = self.summary.get("cameras") or {None: {"model_size": self.summary["crop"]["model_size"]}}
+        self.rows, top = [], 0
+        for name, camera in cameras.items():
+            size = as_image_size(camera["model_size"])
+            tile = tuple(side * overlay_scale(size) for side in size)
+            self.rows.append((name, top, tile))
+            top += tile[0]
+        self.tiles: list[dict] = []
         if (self.folder / "overlay.mp4").is_file():
-            self.tiles = _video_tiles(self.folder / "overlay.mp4", tile)
-        self.outlier_tiles: list[tuple[str, str, str]] = []
+            self.tiles = _video_tiles(self.folder / "overlay.mp4", self.rows)
+        self.outlier_tiles: list[dict] = []
         if (self.folder / "outliers.mp4").is_file():
-            self.outlier_tiles = _video_tiles(self.folder / "outliers.mp4", tile)
+            self.outlier_tiles = _video_tiles(self.folder / "outliers.mp4", self.rows)
 
     def close(self) -> None:
         if self.cleanup is not None:
@@ -237,19 +255,25 @@ class TrackTarget:
             "rmse_deg": self.summary.get("rmse_deg"),
             "video": bool(self.tiles),
             "outliers": bool(self.outlier_tiles),
+            "cameras": [str(name) for name, _, _ in self.rows] if len(self.rows) > 1 else [],
         }
 
-    def frame(self, index: int) -> dict:
-        """Frame ``index`` (clamped to the run): the footage as the model saw it, the
-        prediction at the estimate and the residual, where the overlay was written; the footage
-        tinted where the robust update ignored it and its pixel weights, where it was robust."""
+    def frame(self, index: int, camera: str | None = None) -> dict:
+        """Frame ``index`` (clamped to the run) of ``camera`` (None: the first): the footage as
+        the model saw it, the prediction at the estimate and the residual, where the overlay was
+        written; the footage tinted where the robust update ignored it and its pixel weights,
+        where it was robust."""
+        names = [name for name, _, _ in self.rows]
+        if camera is not None and camera not in names:
+            raise ValueError(f"there is no camera {camera!r}; the cameras: {', '.join(map(str, names))}")
+        camera = names[0] if camera is None else camera
         i = min(max(int(index), 0), len(self.times) - 1)
         out = {"index": i, "time": float(self.times[i])}
         if self.tiles:
-            footage, prediction, residual = self.tiles[min(i, len(self.tiles) - 1)]
+            footage, prediction, residual = self.tiles[min(i, len(self.tiles) - 1)][camera]
             out.update(footage=footage, prediction=prediction, residual=residual)
         if self.outlier_tiles:
-            _, tinted, weights = self.outlier_tiles[min(i, len(self.outlier_tiles) - 1)]
+            _, tinted, weights = self.outlier_tiles[min(i, len(self.outlier_tiles) - 1)][camera]
             out.update(outliers=tinted, weights=weights)
         return out
 
@@ -271,9 +295,10 @@ def _read_csv(path: Path, columns: int) -> np.ndarray:
     return table
 
 
-def _video_tiles(path: Path, tile: tuple[int, int]) -> list[tuple[str, str, str]]:
-    """Each frame's three tiles of ``tile`` (height, width) pixels (overlay.mp4: footage,
-    prediction, residual; outliers.mp4: footage, tinted, weights) as JPEG data URLs."""
+def _video_tiles(path: Path, rows: list[tuple]) -> list[dict]:
+    """Each frame's three tiles per camera (overlay.mp4: footage, prediction, residual;
+    outliers.mp4: footage, tinted, weights) as JPEG data URLs, by camera: ``rows`` says where
+    each camera's row is, (name, top, (height, width) of a tile)."""
     import av
 
     tiles = []
@@ -281,8 +306,12 @@ def _video_tiles(path: Path, tile: tuple[int, int]) -> list[tuple[str, str, str]
         with av.open(str(path)) as container:
             for frame in container.decode(video=0):
                 image = frame.to_ndarray(format="rgb24")
-                h, w = tile
-                tiles.append(tuple(data_url(image[:h, j * w : (j + 1) * w], "jpg") for j in range(3)))
+                tiles.append(
+                    {
+                        name: tuple(data_url(image[y : y + h, j * w : (j + 1) * w], "jpg") for j in range(3))
+                        for name, y, (h, w) in rows
+                    }
+                )
     except av.error.FFmpegError as err:
         raise ValueError(f"{str(path)!r} cannot be decoded ({err})") from None
     return tiles
@@ -341,12 +370,18 @@ def open_target(
     model = load(p, device=device)
     if model.forward is None:
         raise SettingError(f"model file {str(path)!r} has no forward model to show; view a tracking run with `footage`")
-    store = data or model.info.get("provenance", {}).get("forward", {}).get("data")
-    test = _test_split(store, model.image_size, model.camera)
-    name = model.forward_config.name
-    return ModelTarget(
-        model.forward, model.joint_names, model.joint_low, model.joint_high, f"model file {p}", name, test
-    )
+    targets = {}
+    for camera, view in model.views.items():
+        store = data or view.info.get("provenance", {}).get("forward", {}).get("data")
+        test = _test_split(store, view.image_size, camera)
+        name = view.forward_config.name
+        where = f"model file {p}" + (f", camera {camera}" if model.others else "")
+        targets[camera] = ModelTarget(
+            view.forward, model.joint_names, model.joint_low, model.joint_high, where, name, test, camera
+        )
+    first = targets[model.camera]
+    first.views = targets
+    return first
 
 
 def _tracked(model_path: Path, footage: str, device: str, progress: bool, robust: bool) -> TrackTarget:

@@ -8,6 +8,19 @@ function showError(err) {
   $("status").className = "error";
 }
 
+// The camera picker of a target of several cameras (hidden for one): its choice as a query
+// parameter, and `changed` called on each new choice.
+function cameraPicker(cameras, changed) {
+  $("camera-choice").hidden = cameras.length < 2;
+  cameras.forEach((name) => $("camera").append(new Option(name, name)));
+  $("camera").addEventListener("change", changed);
+}
+
+function cameraQuery() {
+  const choice = $("camera").value;
+  return choice ? `&camera=${encodeURIComponent(choice)}` : "";
+}
+
 async function getJSON(url) {
   const response = await fetch(url);
   const out = await response.json();

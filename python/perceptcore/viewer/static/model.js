@@ -113,7 +113,7 @@ function show(out, roundTrip) {
 }
 
 const render = latestOnly(async () => {
-  let url = "api/render?x=" + sliders().map((s) => Number(s.value).toFixed(4)).join(",");
+  let url = "api/render?x=" + sliders().map((s) => Number(s.value).toFixed(4)).join(",") + cameraQuery();
   if (testIndex !== null) url += `&test=${testIndex}`;
   const started = performance.now();
   const out = await getJSON(url);
@@ -123,7 +123,7 @@ const render = latestOnly(async () => {
 async function randomTest() {
   let out;
   try {
-    out = await getJSON("api/test");
+    out = await getJSON("api/test?" + cameraQuery().slice(1));
   } catch (err) {
     showError(err);
     return;
@@ -143,6 +143,7 @@ async function start() {
   $("wheel").src = info.wheel;
   $("wheel-note").hidden = !info.flow;
   buildSliders();
+  cameraPicker(info.cameras, () => { clearTest(); render(); });
   if (info.test_frames > 0) {
     $("random").hidden = false;
     $("random").addEventListener("click", randomTest);

@@ -86,7 +86,7 @@ function moveCursor(i) {
 const showFrame = latestOnly(async () => {
   const i = Number($("scrubber").value);
   moveCursor(i);
-  const out = info.video || info.outliers ? await getJSON(`api/frame?i=${i}`) : null;
+  const out = info.video || info.outliers ? await getJSON(`api/frame?i=${i}${cameraQuery()}`) : null;
   if (info.video) {
     $("footage").src = out.footage;
     $("prediction").src = out.prediction;
@@ -130,6 +130,7 @@ async function start() {
   $("video-panels").hidden = !info.video;
   $("no-video").hidden = info.video;
   $("outlier-panels").hidden = !info.outliers;
+  cameraPicker(info.cameras, showFrame);
   const plots = $("plots");
   info.joints.forEach((_, j) => plots.append(plot(j)));
   $("scrubber").addEventListener("input", showFrame);
