@@ -313,12 +313,18 @@ class _Frames:
     cameras: dict = dataclasses.field(default_factory=dict)  # per camera: box, frame size, steps, estimates
 
 
+def takes_any_name(model, sources: int) -> bool:
+    """Whether a model takes its sources whatever their names: one source, for a model of one
+    camera that its store did not name."""
+    return sources == 1 and not model.others and model.camera is None
+
+
 def step_frames(image, model) -> dict:
     """A footage frame's image(s) by the model's camera names: an image alone is the first
-    camera's, and a model of one camera takes one source of any name as its camera."""
+    camera's, and so is one source of any name where :func:`takes_any_name`."""
     if not isinstance(image, dict):
         return {model.camera: image}
-    if len(image) == 1 and not model.others and model.camera is None:
+    if takes_any_name(model, len(image)):
         return {model.camera: next(iter(image.values()))}
     return image
 
@@ -351,7 +357,7 @@ def track_footage(
     model = load(model_path, device=s.device)
     if isinstance(footage, StoreFootage):  # a store's frames as the model's cameras saw them
         footage.see_through(list(model.views))
-    if isinstance(footage, SyncedFootage) and (model.others or model.camera is not None or len(footage.sources) > 1):
+    if isinstance(footage, SyncedFootage) and not takes_any_name(model, len(footage.sources)):
         unknown = [name for name in footage.sources if name not in model.views]
         if unknown:
             cameras = ", ".join(str(name) for name in model.views)

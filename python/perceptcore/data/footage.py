@@ -242,17 +242,15 @@ class StoreFootage(Footage):
                 )
                 previous = traj
 
-    def see_through(self, cameras) -> None:
-        """Gives the frames of the store's camera ``cameras`` (None: its first), the rows the
-        same; a list of several gives each row's frame of each, by name (None: the first)."""
+    def see_through(self, cameras: list) -> None:
+        """Gives the frames of the store's ``cameras`` (None: its first), the rows the same: one
+        camera's as images, several cameras' as each row's frame of each, by name."""
         from .store import open as open_store
 
-        if isinstance(cameras, list) and len(cameras) > 1:
+        if len(cameras) > 1:
             self.views = {name: open_store(self.store.path, split=self.split, camera=name) for name in cameras}
-            return
-        camera = cameras[0] if isinstance(cameras, list) else cameras
-        if camera not in (None, self.store.camera):
-            self.store = open_store(self.store.path, split=self.split, camera=camera)
+        elif cameras[0] not in (None, self.store.camera):
+            self.store = open_store(self.store.path, split=self.split, camera=cameras[0])
 
     def describe(self) -> dict:
         camera = list(self.views) if self.views is not None else self.store.camera
