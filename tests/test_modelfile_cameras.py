@@ -94,22 +94,32 @@ def _constant_camera(camera, value):
     model.inverse.normalizer.mean.copy_(torch.tensor(value))
     config = ForwardSettings("deconv").resolve(2, (16, 16))
     model.forward, model.forward_config = build_forward(config).eval(), config
-    model.pixel_noise = PixelNoise(torch.zeros(3 * 16 * 16, 0), torch.zeros(0), 1.0)
+    model.pixel_noise = PixelNoise(torch.zeros(3 * 16 * 16, 0), torch.zeros(0), 1e-4)
     return model
 
 
-def test_a_camera_whose_estimate_disagrees_with_the_others_is_left_out_of_the_step():
-    front, side = _constant_camera("front", [0.1, -0.1]), _constant_camera("side", [0.1, -0.1])
+def test_a_camera_whose_estimate_disagrees_with_the_others_is_left_out_of_the_step_as_the_images_say():
+    """Frames rendered at the truth by each camera's forward model: a camera knocked askew is
+    left out, also once the track's prediction sides with it; both agreeing leave none out."""
+    truth, askew = [0.1, -0.1], [0.8, 0.8]
+    front, side = _constant_camera("front", truth), _constant_camera("side", truth)
     model = perceptcore.PerceptModel(**{**front.__dict__, "others": [side], "gamma": 1e-4})
     tracker = perceptcore.Tracker(model, "hybrid")
-    frames = {name: np.random.randint(0, 256, (16, 16, 3), np.uint8) for name in ("front", "side")}
+    with torch.no_grad():
+        state = torch.tensor([truth])
+        frames = {
+            v.camera: (v.forward.render(state)[0].permute(1, 2, 0) * 255).round().byte().numpy() for v in (front, side)
+        }
     for _ in range(4):
         tracker.update(frames)
         assert tracker.left_out == []
-    side.inverse.normalizer.mean.copy_(torch.tensor([1.0, 1.0]))  # the side camera is knocked askew
+    side.inverse.normalizer.mean.copy_(torch.tensor(askew))  # the side camera is knocked askew
     estimate = tracker.update(frames)
     assert tracker.left_out == ["side"] and list(tracker.images) == ["front", "side"]
-    assert np.allclose(estimate.x, [0.1, -0.1], atol=0.02)
-    front.inverse.normalizer.mean.copy_(torch.tensor([1.0, 1.0]))  # both agree: the track is what is off
+    assert np.allclose(estimate.x, truth, atol=0.02)
+    tracker.filter.restart(torch.tensor(askew, dtype=torch.float64), 1e-4 * torch.eye(2, dtype=torch.float64))
+    tracker.update(frames)  # the prediction sides with the side camera; the images do not
+    assert tracker.left_out == ["side"]
+    front.inverse.normalizer.mean.copy_(torch.tensor(askew))  # both agree: the track is what is off
     tracker.update(frames)
     assert tracker.left_out == []

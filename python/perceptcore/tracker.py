@@ -33,8 +33,10 @@ fused (:func:`~perceptcore.tracking.filters.fuse_estimates`) into the one invers
 the step, which the gate, the hybrid's measurement and the ``inverse`` method take; the EKFs
 then update by each camera's image in turn. :attr:`Tracker.camera_estimates` keeps each camera's
 own inverse estimate of the last step. A camera whose own estimate disagrees with the others'
-beyond the gate bound is left out of that step, image and estimate (:attr:`Tracker.left_out`):
-a view blacked out or covered then costs the track that camera's information, not the track.
+beyond the gate bound is left out of that step, image and estimate (:attr:`Tracker.left_out`;
+of two that disagree, the one whose estimate explains the step's frames worse): a view blacked
+out, covered or blind to part of the robot then costs the track that camera's information, not
+the track.
 
 Time: the transition extrapolates the last step's velocity over the next interval, so with
 frame times the step is scaled by the ratio of the two intervals (1 for even spacing, or when
@@ -88,7 +90,7 @@ class Tracker:
     (x, y, w, h) is cut out (default: the largest centred box of the model's aspect ratio, as
     the importers cut frames) and resized to the model's size.
     ``gamma`` is the process noise per frame (default: the model file's, at least
-    ``HYBRID_GAMMA`` for the hybrid). ``robust`` (True for the tuned Student-t, its degrees of
+    ``HYBRID_GAMMA`` for the hybrid of one camera). ``robust`` (True for the tuned Student-t, its degrees of
     freedom, or None) weighs each pixel of the image update by how well the prediction explains it
     (:func:`perceptcore.tracking.filters.pixel_weights`); ``weights`` is then the last frame's
     [H, W] map. ``x`` and ``P`` read like filterpy's (the last estimate, float64 arrays). The
@@ -150,7 +152,9 @@ class Tracker:
         if not 0.5 < gate_probability < 1:
             raise ValueError(f"gate_probability must be in (0.5, 1), got {gate_probability}")
         if gamma is None:
-            gamma = max(model.gamma, HYBRID_GAMMA) if method == "hybrid" else model.gamma
+            # Several cameras' images outweigh the inverse estimate: with more process noise
+            # they ran the hybrid away (docs/results.md, several cameras).
+            gamma = max(model.gamma, HYBRID_GAMMA) if method == "hybrid" and not model.others else model.gamma
         self.gamma = float(gamma)
         if not (math.isfinite(self.gamma) and self.gamma > 0):
             raise ValueError(f"gamma (process noise) must be a finite number > 0, got {gamma}")
@@ -270,19 +274,25 @@ class Tracker:
 
     def _consistent_cameras(self, images: dict, z: torch.Tensor, R: torch.Tensor) -> tuple:
         """A step's frames and fused inverse estimate without the cameras whose own estimate
-        disagrees with the others' (a camera blacked out, covered or knocked askew): while some
-        camera's estimate lies beyond the gate bound of the fusion of the others' (normalised by
-        the sum of their covariances), the one of those farthest from the filter's prediction
-        (under P + its covariance) is left out, image too, and listed in :attr:`left_out`, as
-        long as two cameras remain to compare."""
+        disagrees with the others' (a camera blacked out, covered, knocked askew or blind to a
+        part of the robot): while some camera's estimate lies beyond the gate bound of the
+        fusion of the others' (normalised by the sum of their covariances), one of those is left
+        out, image too, and listed in :attr:`left_out`, as long as two cameras remain to
+        compare. Which one the images decide: the one whose own estimate explains the fewest
+        pixels of the step's frames (:meth:`ForwardEKF.explained_pixels`, over the cameras not
+        yet left out), not the filter's prediction, which the wrong camera may already have
+        pulled, nor a fusion of the others, which blends a wrong estimate in."""
         estimates = dict(self.camera_estimates)
-        if len(estimates) < 2 or not bool(torch.isfinite(self.filter.x).all()):
+        if len(estimates) < 2:
             return images, z, R
         while len(estimates) > 1:
             suspects = [name for name in estimates if self._disagreement(name, estimates) > self.gate_bound]
             if not suspects:
                 break
-            worst = max(suspects, key=lambda name: self.filter.state_nis(*estimates[name]))
+            worst = suspects[0]
+            if len(suspects) > 1:
+                kept, own = {name: images[name] for name in estimates}, [estimates[name][0] for name in suspects]
+                worst = suspects[int(torch.argmin(self.filter.explained_pixels(kept, torch.stack(own))))]
             self.left_out.append(worst)
             del estimates[worst]
         if not self.left_out:

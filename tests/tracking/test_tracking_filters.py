@@ -183,19 +183,33 @@ def test_ekf_of_two_cameras_is_the_kalman_filter_of_their_stacked_images_and_ski
         ekf.update({})
 
 
-def test_fused_inverse_estimates_are_the_sequential_measurements_of_each():
+def test_fused_inverse_estimates_weigh_each_joint_by_its_variance_and_report_that_sums_covariance():
+    """Diagonal covariances: the fusion is the sequential measurement by each estimate. Full
+    ones: each joint of the fusion lies between the cameras' estimates of it, and R is the
+    covariance of the weighted sum, checked by sampling independent errors."""
     rng = np.random.default_rng(1)
-    estimates = []
-    for _ in range(3):
-        L = torch.from_numpy(rng.standard_normal((3, 3)))
-        estimates.append((torch.from_numpy(rng.standard_normal(3)), L @ L.T + 0.1 * torch.eye(3, dtype=torch.float64)))
-    z, R = fuse_estimates(estimates)
-    sequential = ForwardEKF(LinearCamera(3, 2), _lowrank_noise(12, [], 0.1), estimates[0][0], estimates[0][1])
-    for measured in estimates[1:]:
+    diagonal = [
+        (torch.from_numpy(rng.standard_normal(3)), torch.diag(torch.from_numpy(rng.uniform(0.1, 2, 3))))
+        for _ in range(3)
+    ]
+    z, R = fuse_estimates(diagonal)
+    sequential = ForwardEKF(LinearCamera(3, 2), _lowrank_noise(12, [], 0.1), diagonal[0][0], diagonal[0][1])
+    for measured in diagonal[1:]:
         sequential.measure_state(*measured)
     assert torch.allclose(z, sequential.x, atol=1e-10) and torch.allclose(R, sequential.P, atol=1e-10)
-    one = fuse_estimates(estimates[:1])
-    assert torch.equal(one[0], estimates[0][0]) and torch.equal(one[1], estimates[0][1])
+    full = []
+    for _ in range(3):
+        L = torch.from_numpy(rng.standard_normal((3, 3)))
+        full.append((torch.from_numpy(rng.standard_normal(3)), L @ L.T + 0.1 * torch.eye(3, dtype=torch.float64)))
+    z, R = fuse_estimates(full)
+    each = torch.stack([z for z, _ in full])
+    assert bool(((each.min(0).values <= z) & (z <= each.max(0).values)).all())
+    errors = [torch.from_numpy(rng.multivariate_normal(np.zeros(3), C.numpy(), 5000)) for _, C in full]
+    fused = torch.stack([fuse_estimates([(e[i], C) for e, (_, C) in zip(errors, full)])[0] for i in range(5000)])
+    sampled = torch.cov(fused.T)
+    assert torch.allclose(sampled, R, atol=0.08 * float(R.diagonal().max())), (sampled, R)
+    one = fuse_estimates(full[:1])
+    assert torch.equal(one[0], full[0][0]) and torch.equal(one[1], full[0][1])
 
 
 def test_lowrank_log_likelihood_matches_a_dense_gaussian():
@@ -482,7 +496,7 @@ def test_robust_ekf_ignores_a_distractor_that_pulls_the_gaussian_one(iterations)
 def test_the_image_cost_prefers_the_state_that_explains_most_of_the_image_not_the_least_squares_one():
     """The blob camera's frame with a box over part of it: the Student-t cost is least at the
     truth, though a state that moves the blob towards the box has the smaller squared residual,
-    and it is the sum of the per-pixel costs."""
+    and it is the sum of the per-pixel costs; the truth explains every pixel but the box's."""
     camera, truth = BlobCamera(spread=16.0), torch.tensor([0.1, -0.1], dtype=torch.float64)
     frame = camera.render(truth)[0].clone()
     frame[:, 9:15, 9:15] = torch.tensor([1.0, 0.5, 0.0]).view(3, 1, 1)
@@ -499,6 +513,9 @@ def test_the_image_cost_prefers_the_state_that_explains_most_of_the_image_not_th
     assert math.isclose(float(student_t_cost(residual, ekf.variance, 4.0)), float(cost[0]), rel_tol=1e-6)
     with pytest.raises(ValueError, match="robust"):
         ForwardEKF(camera, noise, truth, 0.01 * torch.eye(2)).image_cost(frame, states)
+    explained = ekf.explained_pixels(frame, states)
+    assert 256 - 36 <= int(explained[0]) < 256 and int(explained[1]) < int(explained[0]), explained
+    assert ekf.explained_pixels(torch.full_like(frame, 5.0), states).tolist() == [0, 0]  # nothing explains it
 
 
 def test_a_robust_tracker_restarts_only_where_the_image_sides_with_the_inverse_estimate():

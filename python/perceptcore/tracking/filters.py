@@ -58,8 +58,11 @@ MIN_GAMMA = 1e-6
 # model's estimate and the image, repeat their errors from frame to frame, and a filter that takes
 # them as independent grows too sure; more process noise lets it forget them. Chosen on
 # validation footage (docs/results.md, the hybrid's process noise); the EKF alone did best with
-# the least process noise.
+# the least process noise, and so did the hybrid of several cameras (``Tracker``).
 HYBRID_GAMMA = 1e-3
+# A pixel a prediction explains: its squared residual over its variance, summed over the three
+# channels, within the 99% quantile of chi-squared with 3 degrees of freedom.
+EXPLAINED_BOUND = 11.345
 # A robust hybrid's Student-t on the inverse estimate: heavier-tailed than the pixels', since a
 # distractor moves the whole estimate at once. Chosen on validation footage over 0.25, 1, 4 and
 # 30 (docs/results.md).
@@ -171,16 +174,23 @@ def kept_information(J: Tensor, variance: Tensor, weights: Tensor) -> Tensor:
 
 def fuse_estimates(estimates: list[tuple[Tensor, Tensor]]) -> tuple[Tensor, Tensor]:
     """One estimate (z [n], R [n, n]) from several independent ones of the same state, each a
-    camera's inverse estimate with its covariance: R = (sum R_c^-1)^-1 and z = R sum R_c^-1 z_c,
-    the same as measuring the state by each in turn. One estimate is returned as it is."""
+    camera's inverse estimate with its covariance: per joint j, each camera c weighs by the
+    inverse of its variance, w_cj = R_c,jj^-1 / sum_c' R_c',jj^-1, so z = sum_c W_c z_c with
+    W_c = diag(w_c), and R = sum_c W_c R_c W_c is that sum's covariance. Per joint rather than in
+    full information form, so that one camera's sure joint does not move the other joints of
+    another camera's estimate through the correlations of that camera's covariance: those are a
+    val average, not the errors of a given frame, and through them the full form lands outside
+    every camera's estimate (docs/results.md, several cameras). Where the covariances are
+    diagonal the two forms agree. One estimate is returned as it is."""
     if not estimates:
         raise ValueError("fuse_estimates needs at least one estimate")
     if len(estimates) == 1:
         z, R = estimates[0]
         return z.double(), R.double()
-    information = [torch.linalg.inv(R.double()) for _, R in estimates]
-    R = torch.linalg.inv(sum(information))
-    z = R @ sum(L @ z.double() for L, (z, _) in zip(information, estimates))
+    precision = torch.stack([1 / R.double().diagonal() for _, R in estimates])
+    weights = precision / precision.sum(0)
+    z = sum(w * z.double() for w, (z, _) in zip(weights, estimates))
+    R = sum(w[:, None] * R.double() * w[None, :] for w, (_, R) in zip(weights, estimates))
     return z, 0.5 * (R + R.T)
 
 
@@ -467,24 +477,36 @@ class ForwardEKF(_Dynamics):
         """A frame as the update compares it: blurred like the prediction, flat [m], float64."""
         return gaussian_blur(as_image(image, view.size), self.blur).reshape(-1).double()
 
+    def _predictions(self, image, states: Tensor):
+        """Per camera of ``image`` (a frame, or a step's frames by camera): the frame as the
+        update compares it [m], the forward model's predictions at ``states`` [K, n] as [K, m],
+        and the variance [m] that judges each value."""
+        for name, frame in self.frames(image).items():
+            view = self.views[name]
+            reference = next(iter(view.model.buffers()))  # the model's device and dtype
+            with torch.no_grad():
+                g = view.model.render(states.to(reference.device, reference.dtype))
+            yield self._observed(frame, view), gaussian_blur(g, self.blur).flatten(1).cpu().double(), view.variance
+
     def image_cost(self, image, states: Tensor) -> Tensor:
         """[K]: the Student-t cost (:func:`student_t_cost`) of ``image`` (or of a step's frames
         by camera, summed) under the forward model's prediction at each of ``states`` [K, n];
         lower explains more of it. Robust filters only (the cost needs their degrees of freedom)."""
         if self.robust is None:
             raise ValueError("image_cost needs a robust filter (robust degrees of freedom)")
-        cost = torch.zeros(len(states), dtype=torch.float64)
-        for name, frame in self.frames(image).items():
-            view = self.views[name]
-            z = self._observed(frame, view)
-            reference = next(iter(view.model.buffers()))  # the model's device and dtype
-            with torch.no_grad():
-                g = torch.stack(
-                    [view.model.measurement_function(v)(v) for v in states.to(reference.device, reference.dtype)]
-                )
-            g = gaussian_blur(g, self.blur).flatten(1).cpu().double()
-            cost += student_t_cost(z - g, view.variance, self.robust)
-        return cost
+        return sum(student_t_cost(z - g, variance, self.robust) for z, g, variance in self._predictions(image, states))
+
+    def explained_pixels(self, image, states: Tensor) -> Tensor:
+        """[K]: how many pixels of ``image`` (or of a step's frames by camera, summed) the
+        forward model's prediction at each of ``states`` [K, n] explains, its squared residual
+        over its variance, summed over the three channels, within ``EXPLAINED_BOUND``. A pixel
+        counts once however far off, so one that no state explains (a frame blacked out, a
+        distractor) counts alike for every state, and the rest of the frames decide."""
+        counts = torch.zeros(len(states), dtype=torch.int64)
+        for z, g, variance in self._predictions(image, states):
+            e = ((z - g).square() / variance).unflatten(-1, (3, -1)).sum(-2)
+            counts += (e <= EXPLAINED_BOUND).sum(-1)
+        return counts
 
     def update(self, image) -> None:
         """The image update by a frame, or by a step's frames by camera (see the class docstring)."""
