@@ -17,8 +17,9 @@ from pathlib import Path
 from perceptcore.commands.eval_forward import evaluate_forward, table_markdown
 from perceptcore.data import info, sim
 from perceptcore.models import TrainOptions, read_config
+from perceptcore.models.config import PRECISIONS
 from perceptcore.training.forward import ForwardSettings, train_forward
-from perceptcore.training.loop import PRECISIONS, native_bf16
+from perceptcore.training.loop import native_bf16
 
 MODELS = [("knnflow", 1), ("knnflow", 2), ("knnflow", 5), ("deconv", 1), ("gan", 1), ("nn", 1)]
 PAPER_MARGINS = {("DECONV", "mean_l1"): 0.25, ("1-NN", "mean_l1"): 0.22, ("DECONV", "rms"): 0.66, ("1-NN", "rms"): 0.29}

@@ -30,8 +30,8 @@ import numpy as np
 
 import perceptcore
 from perceptcore import data
-from perceptcore.commands.track import ROBUST_DOF
 from perceptcore.tracking import filters
+from perceptcore.tracking.filters import ROBUST_PIXEL_DOF
 from perceptcore.training.loop import cpu_name
 
 METHODS = ["inverse", "ekf", "ekf robust", "hybrid", "hybrid robust"]
@@ -76,7 +76,7 @@ def main() -> None:
     p.add_argument("--busy", help="the same trajectories rendered with --distractors")
     p.add_argument("--cover", type=float, default=0.3, help="share of the robot's pixels the box covers")
     p.add_argument("--min-cover", type=float, default=0.1, help="with --busy: a frame is occluded from this cover on")
-    p.add_argument("--dof", type=float, default=ROBUST_DOF, help="the robust Student-t's degrees of freedom")
+    p.add_argument("--dof", type=float, default=ROBUST_PIXEL_DOF, help="the robust Student-t's degrees of freedom")
     p.add_argument(
         "--inverse-power",
         type=float,

@@ -8,7 +8,8 @@ Each method's frames/s is the tracking loop's (decode, crop and resize, networks
 rows); its time is split into decode (PyAV decoding and RGB conversion), inverse CNN, forward
 model (render and Jacobian), filter (the Kalman updates and gating) and the rest (crop and
 resize, CSV rows). The anchor is decoding alone (PyAV, the same frames, cropped and resized): the ratio is the
-share of the decoder's speed the tracker keeps. Bars at 64 px: hybrid and EKF >= 30 frames/s,
+share of the decoder's speed the tracker keeps. A new tracker's first two frames run before the
+timing, so that the process's one-time set-up is not counted in a method's frames/s. Bars at 64 px: hybrid and EKF >= 30 frames/s,
 inverse >= 100.
 """
 
@@ -24,12 +25,13 @@ import cv2
 import numpy as np
 import torch
 
+import perceptcore
 from perceptcore.commands.figures import H264Writer
 from perceptcore.commands.track import track_footage
 from perceptcore.data import open as open_store
 from perceptcore.data import sim
 from perceptcore.data.footage import VideoFile
-from perceptcore.data.framing import square_resize
+from perceptcore.data.framing import fit_resize
 from perceptcore.modelfile import PerceptModel
 from perceptcore.models import (
     ForwardModelConfig,
@@ -103,8 +105,20 @@ def footage(path: Path, frames: int) -> Path:
 def decode_only(video: Path, size: int) -> float:
     """Frames/s of decoding the video and cropping and resizing each frame, nothing else."""
     start = time.perf_counter()
-    count = sum(1 for frame in VideoFile(video) if square_resize(frame.image, size) is not None)
+    count = sum(1 for frame in VideoFile(video) if fit_resize(frame.image, (size, size)) is not None)
     return count / (time.perf_counter() - start)
+
+
+def first_step(model: Path, video: VideoFile) -> float:
+    """Seconds of a new EKF's first two frames, untimed otherwise: in a fresh process they pay its
+    one-time set-up (torch imports ``torch._dynamo`` at the first call of a
+    ``torch.library.custom_op``), which would otherwise fall on the first method timed."""
+    tracker = perceptcore.Tracker(perceptcore.load(model), "ekf")
+    frames = iter(video)
+    started = time.perf_counter()
+    for _ in range(2):
+        tracker.update(next(frames).image)
+    return time.perf_counter() - started
 
 
 def main() -> None:
@@ -122,6 +136,7 @@ def main() -> None:
             model = model_file(tmp / f"model{size}.pcm", size, args.references)
             decode_only(video, size)  # warm the file cache and the decoder
             anchor = decode_only(video, size)
+            setup = first_step(model, VideoFile(video))
             for method in METHODS:
                 summary = track_footage(
                     model, VideoFile(video), tmp / f"{method}{size}", method=method, video=False, progress=False
@@ -141,6 +156,7 @@ def main() -> None:
                         * (s["total"] - s["decode"] - s["inverse"] - s["forward"] - s["filter"])
                         / summary["frames"],
                         "reinitialisations": summary["reinitialisations"]["count"],
+                        "setup_s": setup,
                     }
                 )
     print(
@@ -158,6 +174,8 @@ def main() -> None:
             f"{r['forward_ms']:.2f} | {r['filter_ms']:.2f} | {r['rest_ms']:.2f} | {r['decode_fps']:.0f} | "
             f"{r['fps'] / r['decode_fps']:.2f} |"
         )
+    for r in rows[::3]:
+        print(f"\n{r['size']} px: the first two frames of a new tracker took {r['setup_s']:.2f} s, before the timing")
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(
