@@ -20,7 +20,6 @@ import sys
 import time
 from pathlib import Path
 
-import h5py
 import numpy as np
 import torch
 from tqdm import tqdm
@@ -58,9 +57,7 @@ def side_by_side(source: Path, cameras: list[str], out: Path) -> Path:
                 trajectory=first.trajectory[rows].numpy(),
                 time=first.time[rows].numpy(),
             )
-        with h5py.File(source, "r") as f:
-            splits = {name: f["splits"][name][()] for name in f["splits"]}
-        writer.close(splits)
+        writer.close({name: open_store(source, split=name).indices.numpy() for name in first.splits})
     return out
 
 

@@ -174,7 +174,7 @@ def main() -> None:
             f"{r['forward_ms']:.2f} | {r['filter_ms']:.2f} | {r['rest_ms']:.2f} | {r['decode_fps']:.0f} | "
             f"{r['fps'] / r['decode_fps']:.2f} |"
         )
-    for r in rows[::3]:
+    for r in rows[:: len(METHODS)]:
         print(f"\n{r['size']} px: the first two frames of a new tracker took {r['setup_s']:.2f} s, before the timing")
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)

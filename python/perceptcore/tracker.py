@@ -283,8 +283,6 @@ class Tracker:
         yet left out), not the filter's prediction, which the wrong camera may already have
         pulled, nor a fusion of the others, which blends a wrong estimate in."""
         estimates = dict(self.camera_estimates)
-        if len(estimates) < 2:
-            return images, z, R
         while len(estimates) > 1:
             suspects = [name for name in estimates if self._disagreement(name, estimates) > self.gate_bound]
             if not suspects:
