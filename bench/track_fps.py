@@ -1,16 +1,22 @@
-"""``perceptcore track`` end to end, video file to CSV, per method and model size.
+"""``perceptcore track`` end to end, video file to CSV with the overlay video written, per
+method, model size and number of joints.
 
 A 640x480 H.264 video of a smooth arm4 trajectory (rendered at 256 px, letterboxed) is tracked
-by :func:`perceptcore.commands.track.track_footage` without the overlay video, with model
-files of small-preset networks with random weights (speed does not depend on what they learnt):
-a 2-NN-FLOW over ``--references`` random reference frames, the inverse CNN, rank-16 pixel noise.
-Each method's frames/s is the tracking loop's (decode, crop and resize, networks, filter, CSV
-rows); its time is split into decode (PyAV decoding and RGB conversion), inverse CNN, forward
-model (render and Jacobian), filter (the Kalman updates and gating) and the rest (crop and
-resize, CSV rows). The anchor is decoding alone (PyAV, the same frames, cropped and resized): the ratio is the
-share of the decoder's speed the tracker keeps. A new tracker's first two frames run before the
-timing, so that the process's one-time set-up is not counted in a method's frames/s. Bars at 64 px: hybrid and EKF >= 30 frames/s,
-inverse >= 100.
+by :func:`perceptcore.commands.track.track_footage` with model files of small-preset networks
+with random weights (speed does not depend on what they learnt): a 2-NN-FLOW over
+``--references`` reference frames (the video's own frames at random states, so that the
+overlay's predicted tiles look like a robot, not noise, to the H.264 encoder), the inverse CNN,
+rank-16 pixel noise. A model of n joints tracks the same video (its estimates are meaningless,
+its cost is that of n joints). Each method's frames/s is the tracking loop's (decode, crop and
+resize, networks, filter, CSV rows, the overlay's renders and encoding); its time is split into
+decode (PyAV decoding and RGB conversion), inverse CNN, forward model (render and Jacobian),
+filter (the Kalman updates and gating) and the rest (crop and resize, CSV rows, and the waits
+for the overlay's worker thread). The anchor is decoding alone (PyAV, the same frames, cropped
+and resized): the ratio is the share of the decoder's speed the tracker keeps. A new tracker's
+first two frames run before the timing, so that the process's one-time set-up is not counted.
+Goals, 2 cores: the hybrid >= 60 frames/s at 64 px and >= 30 at 128 px for 4 joints, >= 30 at
+64 px for 14 joints; the last column is frames/s over the goal (>= 1 meets it). The sweeps time
+the hybrid against the number of joints (at 64 px) and the image size (4 joints).
 """
 
 from __future__ import annotations
@@ -46,17 +52,21 @@ from perceptcore.tracking import fit_pixel_noise
 from perceptcore.training.loop import cpu_name
 
 METHODS = ("inverse", "ekf", "hybrid")
+GOALS = {(64, 4): 60.0, (128, 4): 30.0, (64, 14): 30.0}  # (size, joints): the hybrid's frames/s
 
 
-def model_file(path: Path, size: int, references: int) -> Path:
+def model_file(path: Path, size: int, references: int, images: np.ndarray, joints: int = 4) -> Path:
+    """A model file of ``joints`` joints at ``size`` px whose references are ``images`` (uint8
+    [T, h, w, 3], resized) drawn at random, at random states."""
     torch.manual_seed(0)
-    n = 4
+    n = joints
     trunk = trunk_preset("small", size)
     forward = KNNFlow(n, 2, trunk)
+    frames = np.stack([cv2.resize(image, (size, size), interpolation=cv2.INTER_AREA) for image in images])
     forward.set_references(
         ReferenceSet(
             torch.rand(references, n) * 2 - 1,
-            torch.randint(0, 256, (references, size, size, 3), dtype=torch.uint8),
+            torch.from_numpy(frames[torch.randint(0, len(frames), (references,)).numpy()]),
             torch.arange(references),
         )
     )
@@ -81,9 +91,10 @@ def model_file(path: Path, size: int, references: int) -> Path:
     return path
 
 
-def footage(path: Path, frames: int) -> Path:
+def scene(path: Path, frames: int) -> np.ndarray:
+    """The arm4 trajectory's frames, uint8 [frames, 256, 256, 3]."""
     store = sim.generate(
-        path.with_suffix(".h5"),
+        path,
         scene="arm4",
         mode="smooth",
         trajectories=1,
@@ -93,7 +104,11 @@ def footage(path: Path, frames: int) -> Path:
         progress=False,
         splits="test=1.0",
     )
-    images = open_store(store).images(range(frames)).numpy()
+    return open_store(store).images(range(frames)).numpy()
+
+
+def footage(path: Path, images: np.ndarray) -> Path:
+    """``images`` letterboxed into a 640x480 H.264 video."""
     with H264Writer(path, 30.0) as writer:
         for image in images:
             canvas = np.zeros((480, 640, 3), np.uint8)
@@ -121,68 +136,103 @@ def first_step(model: Path, video: VideoFile) -> float:
     return time.perf_counter() - started
 
 
+def timed(model: Path, video: Path, out: Path, method: str, frames: int | None = None) -> dict:
+    """One run of ``perceptcore track`` with the overlay written: frames/s and ms per frame by stage."""
+    summary = track_footage(model, VideoFile(video), out, method=method, progress=False, max_frames=frames)
+    s, count = summary["seconds"], summary["frames"]
+    stages = {f"{k}_ms": 1e3 * s[k] / count for k in ("decode", "inverse", "forward", "filter")}
+    rest = s["total"] - s["decode"] - s["inverse"] - s["forward"] - s["filter"]
+    return {"fps": summary["fps"], **stages, "rest_ms": 1e3 * rest / count}
+
+
+def goal_text(size: int, joints: int, method: str, fps: float) -> str:
+    goal = GOALS.get((size, joints)) if method == "hybrid" else None
+    return f"{goal:.0f} | {fps / goal:.2f}" if goal else "| "
+
+
+def print_tables(args, rows: list[dict], sweeps: dict[str, list[dict]]) -> None:
+    print(
+        f"\n## perceptcore track, 640x480 H.264 video -> CSV and overlay.mp4 ({args.frames} frames, "
+        f"{torch.get_num_threads()} threads, {cpu_name()})\n"
+    )
+    print(
+        "| model | joints | method | frames/s | decode (ms) | inverse CNN (ms) | forward model (ms) | filter (ms) | "
+        "rest (ms) | decode alone (frames/s) | share of decode alone | goal (frames/s) | frames/s / goal |"
+    )
+    print("|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for r in rows:
+        print(
+            f"| {r['size']} px | {r['joints']} | {r['method']} | {r['fps']:.1f} | {r['decode_ms']:.2f} | "
+            f"{r['inverse_ms']:.2f} | {r['forward_ms']:.2f} | {r['filter_ms']:.2f} | {r['rest_ms']:.2f} | "
+            f"{r['decode_fps']:.0f} | {r['fps'] / r['decode_fps']:.2f} | {goal_text(r['size'], r['joints'], r['method'], r['fps'])} |"
+        )
+    setups = {r["size"]: r["setup_s"] for r in rows}
+    for size, setup in setups.items():
+        print(f"\n{size} px: the first two frames of a new tracker took {setup:.2f} s, before the timing")
+    for label, key in (("joints, at 64 px", "joints"), ("image size, 4 joints", "size")):
+        if sweeps[key]:
+            print(f"\n### The hybrid against the {label} ({args.sweep_frames} frames, overlay written)\n")
+            print(f"| {key} | frames/s | inverse CNN (ms) | forward model (ms) | filter (ms) | rest (ms) |")
+            print("|---:|---:|---:|---:|---:|---:|")
+            for r in sweeps[key]:
+                print(
+                    f"| {r[key]}{' px' if key == 'size' else ''} | {r['fps']:.1f} | {r['inverse_ms']:.2f} | "
+                    f"{r['forward_ms']:.2f} | {r['filter_ms']:.2f} | {r['rest_ms']:.2f} |"
+                )
+
+
+def ints(text: str) -> list[int]:
+    return [int(v) for v in text.split(",") if v]
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--frames", type=int, default=300, help="frames of the video (default 300)")
     p.add_argument("--sizes", default="64,128", help="model sizes in pixels (default 64,128)")
     p.add_argument("--references", type=int, default=2000, help="k-NN reference frames (default 2000)")
+    p.add_argument("--many-joints", type=int, default=14, help="joints of the many-joint row at 64 px (default 14)")
+    p.add_argument("--sweep-joints", default="2,4,8,14,26", help="joints of the sweep at 64 px ('' for none)")
+    p.add_argument("--sweep-sizes", default="32,64,128,256", help="sizes of the sweep at 4 joints ('' for none)")
+    p.add_argument("--sweep-frames", type=int, default=100, help="frames tracked per sweep point (default 100)")
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args()
-    rows = []
+    rows, sweeps = [], {"joints": [], "size": []}
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        video = footage(tmp / "footage.mp4", args.frames)
-        for size in (int(s) for s in args.sizes.split(",")):
-            model = model_file(tmp / f"model{size}.pcm", size, args.references)
+        images = scene(tmp / "scene.h5", args.frames)
+        video = footage(tmp / "footage.mp4", images)
+        runs = 0
+
+        def model(size: int, joints: int) -> Path:
+            return model_file(tmp / f"model{size}x{joints}.pcm", size, args.references, images, joints)
+
+        def out() -> Path:
+            nonlocal runs
+            runs += 1
+            return tmp / f"run{runs}"
+
+        cases = [(size, 4, method) for size in ints(args.sizes) for method in METHODS]
+        cases += [(64, args.many_joints, "hybrid")] if args.many_joints else []
+        for size, joints, method in cases:
+            path = model(size, joints)
             decode_only(video, size)  # warm the file cache and the decoder
             anchor = decode_only(video, size)
-            setup = first_step(model, VideoFile(video))
-            for method in METHODS:
-                summary = track_footage(
-                    model, VideoFile(video), tmp / f"{method}{size}", method=method, video=False, progress=False
-                )
-                s = summary["seconds"]
-                rows.append(
-                    {
-                        "size": size,
-                        "method": method,
-                        "fps": summary["fps"],
-                        "decode_fps": anchor,
-                        **{
-                            f"{k}_ms": 1e3 * s[k] / summary["frames"]
-                            for k in ("decode", "inverse", "forward", "filter")
-                        },
-                        "rest_ms": 1e3
-                        * (s["total"] - s["decode"] - s["inverse"] - s["forward"] - s["filter"])
-                        / summary["frames"],
-                        "reinitialisations": summary["reinitialisations"]["count"],
-                        "setup_s": setup,
-                    }
-                )
-    print(
-        f"\n## perceptcore track, 640x480 H.264 video -> CSV ({args.frames} frames, {torch.get_num_threads()} threads, "
-        f"{cpu_name()})\n"
-    )
-    print(
-        "| model | method | frames/s | decode (ms) | inverse CNN (ms) | forward model (ms) | filter (ms) | "
-        "rest (ms) | decode alone (frames/s) | share of decode alone |"
-    )
-    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
-    for r in rows:
-        print(
-            f"| {r['size']} px | {r['method']} | {r['fps']:.1f} | {r['decode_ms']:.2f} | {r['inverse_ms']:.2f} | "
-            f"{r['forward_ms']:.2f} | {r['filter_ms']:.2f} | {r['rest_ms']:.2f} | {r['decode_fps']:.0f} | "
-            f"{r['fps'] / r['decode_fps']:.2f} |"
-        )
-    for r in rows[:: len(METHODS)]:
-        print(f"\n{r['size']} px: the first two frames of a new tracker took {r['setup_s']:.2f} s, before the timing")
+            setup = first_step(path, VideoFile(video))
+            rows.append(
+                {"size": size, "joints": joints, "method": method, **timed(path, video, out(), method)}
+                | {"decode_fps": anchor, "setup_s": setup}
+            )
+        for key, values in (("joints", ints(args.sweep_joints)), ("size", ints(args.sweep_sizes))):
+            for value in values:
+                size, joints = (64, value) if key == "joints" else (value, 4)
+                path = model(size, joints)
+                first_step(path, VideoFile(video))
+                sweeps[key].append({key: value, **timed(path, video, out(), "hybrid", args.sweep_frames)})
+    print_tables(args, rows, sweeps)
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(
-            json.dumps(
-                {"frames": args.frames, "threads": torch.get_num_threads(), "cpu": cpu_name(), "rows": rows}, indent=2
-            )
-        )
+        record = {"frames": args.frames, "threads": torch.get_num_threads(), "cpu": cpu_name()}
+        args.json.write_text(json.dumps(record | {"rows": rows, "sweeps": sweeps}, indent=2))
 
 
 if __name__ == "__main__":

@@ -7,6 +7,7 @@ import json
 import re
 import shutil
 
+import av
 import cv2
 import h5py
 import numpy as np
@@ -15,9 +16,11 @@ import torch
 
 import perceptcore
 from perceptcore.cli import main
+from perceptcore.commands import track_videos
 from perceptcore.commands.figures import H264Writer
 from perceptcore.commands.track import TrackSettings, track_footage
-from perceptcore.data.footage import Camera, natural_key
+from perceptcore.data.footage import Camera, VideoFile, natural_key
+from perceptcore.models import KNNFlow
 from perceptcore.settings import from_dict
 from perceptcore.tracking import filters
 from perceptcore.tracking.filters import ROBUST_PIXEL_DOF
@@ -390,6 +393,35 @@ def test_live_camera_writes_as_it_goes(tmp_path, model_file, unseen):
     assert summary["source"] == {"kind": "camera", "device": 0} and summary["frames"] == 5
     table = read_estimates(tmp_path / "live", perceptcore.load(model_file).joint_names)
     assert table[:, 0].tolist() == [0, 1, 2, 3, 4] and (np.diff(table[:, 1]) >= 0).all()
+
+
+def test_the_overlay_keeps_its_frames_in_order_through_the_worker(tmp_path, model_file, monkeypatch):
+    monkeypatch.setattr(track_videos, "OVERLAY_BATCH", 3)  # 10 frames: four batches queue behind each other
+    model = perceptcore.load(model_file)
+    overlay = track_videos.Overlay(tmp_path / "overlay.mp4", model)
+    levels = np.arange(10) * 25
+    for level in levels:
+        overlay.add({model.camera: np.full((32, 32, 3), level, np.uint8)}, np.zeros(4), level / 250)
+    overlay.close()
+    with av.open(str(tmp_path / "overlay.mp4")) as video:
+        stream = video.streams.video[0]
+        observed = [frame.to_ndarray(format="rgb24")[:, :192].mean() for frame in video.decode(stream)]
+        assert float(stream.average_rate) == pytest.approx(10.0)  # from the first batch's times
+    np.testing.assert_allclose(observed, levels, atol=3)
+
+
+def test_an_error_on_the_overlays_worker_fails_the_run_and_leaves_nothing(tmp_path, model_file, unseen, monkeypatch):
+    def fail(self, states, batch_size=64):
+        raise RuntimeError("the overlay's render failed")
+
+    video = tmp_path / "in.mp4"
+    with H264Writer(video, 30.0) as writer:
+        for frame in unseen["frames"]:
+            writer.write(frame)
+    monkeypatch.setattr(KNNFlow, "predict", fail)
+    with pytest.raises(RuntimeError, match="the overlay's render failed"):
+        track_footage(model_file, VideoFile(video), tmp_path / "out", progress=False)
+    assert [path.name for path in tmp_path.iterdir()] == ["in.mp4"]
 
 
 def test_natural_sort():

@@ -40,6 +40,19 @@ def test_predict_takes_float_or_uint8_and_returns_radians():
     assert net.predict(as_bytes).shape == (5, 3)
 
 
+def test_predict_runs_in_eval_mode_and_leaves_the_mode_as_it_found_it():
+    torch.manual_seed(0)
+    net = InverseCNN(3, inverse_preset("small", 32))
+    net.train()(torch.rand(8, 3, 32, 32))  # the batch norms' running statistics move off their start
+    images = torch.rand(2, 3, 32, 32)
+    in_training = net.predict(images)
+    assert net.training and all(m.training for m in net.modules())
+    in_eval = net.eval().predict(images)
+    assert not any(m.training for m in net.modules())
+    torch.testing.assert_close(in_training, in_eval, rtol=0, atol=0)
+    assert not torch.allclose(in_training, net.train()(images)), "a batch's own statistics give another answer"
+
+
 @pytest.mark.parametrize(
     ("images", "message"),
     [

@@ -125,11 +125,14 @@ def test_ekf_on_a_linear_gaussian_model_is_the_kalman_filter():
     ekf = ForwardEKF(camera, noise, x0, P0, dt=0.5, gamma=1e-4)
     s, S = np.concatenate([x0.numpy(), x0.numpy()]), np.tile(P0.numpy(), (2, 2))  # at rest: x_{-1} = x_0
     A, b = camera.A.numpy(), camera.b.numpy()
+    loglik = None
     for t in range(6):
         truth = np.array([0.05 * t, 0.02 * t, -0.03 * t])
         image = torch.from_numpy(A @ truth + b + 0.02 * np.random.default_rng(t).standard_normal(m)).view(3, 4, 4)
         if t:
             ekf.predict()
+            # Worked out when read: after the prediction that followed, still the last update's.
+            assert ekf.log_likelihood == pytest.approx(loglik, rel=1e-9)
         ekf.update(image.float())
         z = image.float().double().reshape(-1).numpy()
         s, S, loglik, residual = _dense_kalman(s, S, A, b, R, 1e-4 * np.eye(3), z, 0.5, t == 0)
@@ -138,7 +141,8 @@ def test_ekf_on_a_linear_gaussian_model_is_the_kalman_filter():
         assert np.allclose(ekf.P_prev.numpy(), S[3:, 3:], atol=1e-10)
         assert np.allclose(ekf.C.numpy(), S[:3, 3:], atol=1e-10)
         assert np.allclose(ekf.y.numpy(), residual, atol=1e-12)
-        assert ekf.log_likelihood == pytest.approx(loglik, rel=1e-9)
+        if t % 2:  # read every other step, so the next step's check is also its first reading
+            assert ekf.log_likelihood == pytest.approx(loglik, rel=1e-9)
     assert not np.allclose(ekf.x.numpy(), ekf.x_prev.numpy()), "the velocity was learned, not left at zero"
 
 

@@ -40,14 +40,12 @@ import argparse
 import csv
 import dataclasses
 import json
-import math
 import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from .._io import atomic_folder, progress_bar
 from ..data.csvfile import read_columns
@@ -67,12 +65,11 @@ from ..settings import (
 )
 from ..tracker import METHODS, Tracker
 from ..tracking.filters import ROBUST_PIXEL_DOF
-from .figures import H264Writer, plot_tracking, to_uint8
+from .figures import plot_tracking
+from .track_videos import Outliers, Overlay
 
 TRUTH_MAX_GAP = 0.1  # seconds between a frame and the truth samples it is interpolated from
 OUTPUTS = ("estimates.csv", "summary.json", "overlay.mp4", "tracking.png", "truth.csv", "outliers.mp4")
-OVERLAY_BATCH = 32  # frames rendered by the forward model at once for the overlay
-OVERLAY_TILE = 192  # the overlay's tiles are at least this many pixels wide
 
 
 def read_truth(path: str | os.PathLike, joint_names: list[str]) -> tuple[str, np.ndarray, np.ndarray]:
@@ -119,113 +116,6 @@ def _check_output(output: Path) -> bool:
             f"output {str(output)!r} exists and holds files that perceptcore track did not write; choose another -o"
         )
     return True
-
-
-def overlay_scale(size: tuple[int, int]) -> int:
-    """How many times a model's (H, W) image is enlarged in the overlay and outlier videos."""
-    return max(1, math.ceil(OVERLAY_TILE / size[1]))
-
-
-def _writer_for(path: Path, times: list[float]) -> H264Writer:
-    """An H.264 writer at the frame rate of the first frames' ``times`` (their median step)."""
-    steps = np.diff(times)
-    steps = steps[steps > 0]
-    fps = float(1 / np.median(steps)) if len(steps) else 30.0
-    return H264Writer(path, min(max(fps, 1.0), 240.0))
-
-
-def camera_rows(rows: list[np.ndarray]) -> np.ndarray:
-    """Each camera's row of tiles [T, h, w, 3], enlarged by :func:`overlay_scale`, one under
-    the other and padded with black on the right to the widest: [T, sum h, max w, 3]."""
-    width = max(row.shape[2] for row in rows)
-    return np.concatenate([np.pad(row, ((0, 0), (0, 0), (0, width - row.shape[2]), (0, 0))) for row in rows], axis=1)
-
-
-class Overlay:
-    """``overlay.mp4``: [observed | predicted at the estimate | residual] per frame, a row per
-    camera, rendered in batches by each camera's forward model; the frame rate is set from the
-    first batch's times. A camera without a frame at a step shows black."""
-
-    def __init__(self, path: Path, model) -> None:
-        self.path, self.views = path, model.views
-        self.images: list[dict] = []
-        self.states: list[np.ndarray] = []
-        self.times: list[float] = []
-        self.writer: H264Writer | None = None
-
-    def add(self, images: dict, state: np.ndarray, t: float) -> None:
-        self.images.append(images)
-        self.states.append(state)
-        self.times.append(t)
-        if len(self.images) == OVERLAY_BATCH:
-            self.flush()
-
-    def flush(self) -> None:
-        if not self.images:
-            return
-        if self.writer is None:
-            self.writer = _writer_for(self.path, self.times)
-        states = torch.from_numpy(np.stack(self.states)).float()
-        rows = []
-        for name, view in self.views.items():
-            predicted = to_uint8(view.forward.predict(states))
-            black = np.zeros_like(predicted[0])
-            observed = np.stack([images.get(name, black) for images in self.images])
-            residual = np.clip(128 + (observed.astype(np.int16) - predicted) // 2, 0, 255).astype(np.uint8)
-            residual[[name not in images for images in self.images]] = 0
-            scale = overlay_scale(view.image_size)
-            rows.append(np.concatenate([observed, predicted, residual], axis=2).repeat(scale, 1).repeat(scale, 2))
-        for tile in camera_rows(rows):
-            self.writer.write(tile)
-        self.images, self.states, self.times = [], [], []
-
-    def close(self) -> None:
-        self.flush()
-        if self.writer is not None:
-            self.writer.close()
-
-
-class Outliers:
-    """``outliers.mp4``: [the frame as the model saw it | the same with each pixel tinted red by
-    how little the robust update weighed it | the weights, black 0 to white 1] per frame, a row
-    per camera (black where it had no frame)."""
-
-    def __init__(self, path: Path, model) -> None:
-        self.path, self.sizes = path, {name: view.image_size for name, view in model.views.items()}
-        self.writer: H264Writer | None = None
-        self.times: list[float] = []
-        self.pending: list[np.ndarray] = []
-
-    def add(self, images: dict, weights: dict, t: float) -> None:
-        rows = []
-        for name, size in self.sizes.items():
-            scale = overlay_scale(size)
-            if name not in images:
-                rows.append(np.zeros((1, size[0] * scale, 3 * size[1] * scale, 3), np.uint8))
-                continue
-            image = images[name]
-            w = weights.get(name, np.ones(image.shape[:2], np.float32))
-            ignored = (1 - w)[..., None]
-            tinted = (image * (1 - ignored) + np.array([255.0, 0.0, 0.0]) * ignored).astype(np.uint8)
-            grey = np.repeat((w[..., None] * 255).round().astype(np.uint8), 3, axis=2)
-            rows.append(np.concatenate([image, tinted, grey], axis=1).repeat(scale, 0).repeat(scale, 1)[None])
-        tile = camera_rows(rows)[0]
-        self.pending.append(tile)
-        self.times.append(t)
-        if self.writer is None and len(self.pending) >= OVERLAY_BATCH:
-            self.writer = _writer_for(self.path, self.times)
-        if self.writer is not None:
-            for frame in self.pending:
-                self.writer.write(frame)
-            self.pending = []
-
-    def close(self) -> None:
-        if self.writer is None and self.pending:
-            self.writer = _writer_for(self.path, self.times)
-        if self.writer is not None:
-            for frame in self.pending:
-                self.writer.write(frame)
-            self.writer.close()
 
 
 def _crop(text: str) -> tuple[int, int, int, int]:
@@ -357,13 +247,7 @@ def track_footage(
     model = load(model_path, device=s.device)
     if isinstance(footage, StoreFootage):  # a store's frames as the model's cameras saw them
         footage.see_through(list(model.views))
-    if isinstance(footage, SyncedFootage) and not takes_any_name(model, len(footage.sources)):
-        unknown = [name for name in footage.sources if name not in model.views]
-        if unknown:
-            cameras = ", ".join(str(name) for name in model.views)
-            raise SettingError(
-                f"`sources` names camera {', '.join(unknown)}, which the model file lacks; its cameras: {cameras}"
-            )
+    _check_sources(footage, model)
     tracker = Tracker(model, s.method, crop=s.crop, gamma=s.gamma, robust=s.robust, device=s.device)
     names = model.joint_names
     if footage.joint_names is not None and footage.joint_names != names:
@@ -378,12 +262,17 @@ def track_footage(
     with atomic_folder(out, replace=replace) as tmp:
         overlay = Overlay(tmp / "overlay.mp4", model) if overlay_note is None else None
         outliers = Outliers(tmp / "outliers.mp4", model) if s.robust else None
-        run = _frame_loop(footage, tracker, s, tmp / "estimates.csv", overlay, outliers, progress)
-        tracked = time.perf_counter() - started
-        t_out = time.perf_counter()
-        for writer in (overlay, outliers):
-            if writer is not None:
-                writer.close()
+        videos = [video for video in (overlay, outliers) if video is not None]
+        try:
+            run = _frame_loop(footage, tracker, s, tmp / "estimates.csv", overlay, outliers, progress)
+            tracked = time.perf_counter() - started
+            t_out = time.perf_counter()
+            for video in videos:
+                video.close()
+        except BaseException:
+            for video in videos:  # their workers stop before the folder goes
+                video.abandon()
+            raise
         truth, rmse, coverage = _score(run, truth_table)
         if truth is not None:
             _write_truth(tmp / "truth.csv", names, run.times, truth)
@@ -405,6 +294,17 @@ def track_footage(
         )
         (tmp / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
+
+
+def _check_sources(footage: Footage, model) -> None:
+    """A SettingError where footage of several sources names a camera the model file lacks."""
+    if isinstance(footage, SyncedFootage) and not takes_any_name(model, len(footage.sources)):
+        unknown = [name for name in footage.sources if name not in model.views]
+        if unknown:
+            cameras = ", ".join(str(name) for name in model.views)
+            raise SettingError(
+                f"`sources` names camera {', '.join(unknown)}, which the model file lacks; its cameras: {cameras}"
+            )
 
 
 def _summary(

@@ -128,10 +128,10 @@ def _he_init(layer: nn.Module, slope: float = 0.2) -> None:
 
 def _layer_jvp(layer: nn.Module, y: Tensor, B: int) -> Tensor:
     """One layer of :meth:`Trunk.jvp` on y [(1 + V) B, ...], the primal in its first B rows."""
-    if isinstance(layer, nn.LeakyReLU):
+    if isinstance(layer, nn.LeakyReLU):  # in place: y is the previous layer's fresh output
         groups = y.unflatten(0, (-1, B))
-        slope = torch.full_like(groups[0], layer.negative_slope).masked_fill_(groups[0] > 0, 1.0)
-        return (groups * slope).flatten(0, 1)
+        groups.mul_(torch.full_like(groups[0], layer.negative_slope).masked_fill_(groups[0] > 0, 1.0))
+        return y
     if isinstance(layer, nn.Linear):
         y = nn.functional.linear(y, layer.weight)
         bias = layer.bias
@@ -215,12 +215,14 @@ class ForwardModel(nn.Module):
         if not bool(torch.isfinite(states).all()):
             raise ValueError("states contain NaN or infinite values")
         was_training = self.training
-        self.eval()
+        if was_training:  # a tracker's model is in eval mode: its overlay's worker thread leaves it so
+            self.eval()
         device = next(iter(self.buffers())).device
         try:
             out = [self.render(chunk.to(device)).cpu() for chunk in states.split(batch_size)]
         finally:
-            self.train(was_training)
+            if was_training:
+                self.train()
         return torch.cat(out) if out else torch.empty(0, 3, *self.image_size)
 
 

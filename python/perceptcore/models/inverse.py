@@ -182,7 +182,8 @@ class InverseCNN(nn.Module):
         if not bool(torch.isfinite(images).all()):
             raise ValueError("images contain NaN or infinite values")
         was_training = self.training
-        self.eval()
+        if was_training:  # train() and eval() walk every module: a tracker's per-frame call skips them
+            self.eval()
         device = self.normalizer.mean.device
         means, variances = [torch.empty(0, self.dof)], [torch.empty(0, self.dof)]
         try:
@@ -192,7 +193,8 @@ class InverseCNN(nn.Module):
                 if log_variance is not None:
                     variances.append(self.variance(log_variance).cpu())
         finally:
-            self.train(was_training)
+            if was_training:
+                self.train()
         return torch.cat(means), torch.cat(variances) if self.config.variance else None
 
 

@@ -251,7 +251,17 @@ class _Dynamics:
         self.dt, self.Q = dt, gamma * torch.eye(n, dtype=torch.float64)
         self.restart(x0, 0.5 * (P0 + P0.T))
         self.y: Tensor | None = None
-        self.log_likelihood: float | None = None
+        self._likelihood_terms: list[tuple] | None = None  # lowrank_log_likelihood's arguments, by camera
+        self._log_likelihood: float | None = None
+
+    @property
+    def log_likelihood(self) -> float | None:
+        """The log-likelihood of the last image update's frames under the prediction (summed
+        over cameras; None before the first), worked out when first read: it takes its own
+        products over every pixel, which a tracking loop that never reads it need not pay."""
+        if self._log_likelihood is None and self._likelihood_terms is not None:
+            self._log_likelihood = sum(lowrank_log_likelihood(*terms) for terms in self._likelihood_terms)
+        return self._log_likelihood
 
     def restart(self, x: Tensor, P: Tensor) -> None:
         """Sets the state to N(x, P) at rest: no velocity, none uncertain."""
@@ -511,26 +521,28 @@ class ForwardEKF(_Dynamics):
     def update(self, image) -> None:
         """The image update by a frame, or by a step's frames by camera (see the class docstring)."""
         frames = self.frames(image)
-        residuals, log_likelihood, information = [], 0.0, []
+        residuals, likelihood_terms, information = [], [], []
         self.camera_weights = {}
         for name, frame in frames.items():
-            y, likelihood, kept = self._image_update(name, frame)
+            y, terms, kept = self._image_update(name, frame)
             residuals.append(y)
-            log_likelihood += likelihood
+            likelihood_terms.append(terms)
             if kept is not None:
                 information.append(kept)
-        self.y, self.log_likelihood = torch.cat(residuals), log_likelihood
+        self.y = torch.cat(residuals)
+        self._likelihood_terms, self._log_likelihood = likelihood_terms, None
         if information:
             self.kept = kept_share(*(sum(parts) for parts in zip(*information)))
 
-    def _image_update(self, name: str | None, image) -> tuple[Tensor, float, tuple[Tensor, Tensor] | None]:
-        """One camera's image update of the state: (its residual at the prior, its log-likelihood,
-        and for a robust filter the image information per joint the weights kept, and all of it)."""
+    def _image_update(self, name: str | None, image) -> tuple[Tensor, tuple, tuple[Tensor, Tensor] | None]:
+        """One camera's image update of the state: (its residual at the prior, the arguments of
+        its log-likelihood, and for a robust filter the image information per joint the weights
+        kept, and all of it)."""
         view = self.views[name]
         z = self._observed(image, view)
         prior, P = self.x, self.P
         estimate, posterior = prior, P
-        y = likelihood = information = None
+        y = likelihood_terms = information = None
         for i in range(self.iterations):
             started = time.perf_counter()
             g, J = linearize(view.model, estimate, self.blur)
@@ -538,7 +550,7 @@ class ForwardEKF(_Dynamics):
             g, J = g.double(), J.double()
             if i == 0:
                 y = z - g
-                likelihood = lowrank_log_likelihood(y, J, P, view.noise)
+                likelihood_terms = (y, J, P, view.noise)
             # The iterated EKF's residual: the measurement linearised at the estimate, seen from the prior.
             residual = z - g - J @ (prior - estimate)
             if self.robust is not None:
@@ -551,7 +563,7 @@ class ForwardEKF(_Dynamics):
             if self.bounds is not None:
                 estimate = torch.clamp(estimate, *self.bounds)
         self.condition(estimate, posterior)
-        return y, likelihood, information
+        return y, likelihood_terms, information
 
 
 class InverseTracker:

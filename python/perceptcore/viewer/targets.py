@@ -201,7 +201,7 @@ class TrackTarget:
     kind = "track"
 
     def __init__(self, folder: str | os.PathLike, cleanup: Path | None = None) -> None:
-        from ..commands.track import overlay_scale
+        from ..commands.track_videos import overlay_scale
 
         self.folder, self.cleanup = Path(folder), cleanup
         where = str(self.folder / "summary.json")
