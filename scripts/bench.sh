@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The micro-benchmarks: set up, then run those of the C++ core and of the trackers, each
-# against its anchor in one process. Tables go to the terminal, JSON to bench/results/.
+# against its anchor in one process, and the kNN at scale with its goals. Tables go to the
+# terminal, JSON to bench/results/.
 set -euo pipefail
 repo="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 bash "$repo/scripts/setup.sh"
@@ -11,3 +12,6 @@ for name in warp knn kalman tracking; do
   echo "[main] bench_$name.py"
   ../.venv/bin/python "bench_$name.py" --json "results/$name.json" "$@"
 done
+echo
+echo "[main] knn_scaling.py (random walks in 4 and 14 dimensions, up to 10^6 states: about 2 minutes)"
+../.venv/bin/python knn_scaling.py --json results/knn_scaling.json

@@ -9,6 +9,8 @@ from hypothesis import strategies as st
 import perceptcore
 from perceptcore.ops import _knn_distinct
 
+SEARCHES = ("tree", "trajectories")  # each search forced; "auto" picks one of them
+
 
 def reference_knn(states, trajectory, queries, k, exclude=None):
     """Brute force: sort all points by distance, keep the first of each trajectory."""
@@ -66,12 +68,13 @@ def sample_inputs():
     return cases
 
 
+@pytest.mark.parametrize("search", SEARCHES)
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
-def test_matches_brute_force(dtype):
+def test_matches_brute_force(dtype, search):
     rng = np.random.default_rng(1)
     for states, trajectory, queries, k in sample_inputs():
         states, queries = states.astype(dtype), queries.astype(dtype)
-        index = perceptcore.NeighborIndex(states, trajectory)
+        index = perceptcore.NeighborIndex(states, trajectory, search=search)
         for exclude in (None, trajectory[rng.integers(0, len(trajectory), len(queries))]):
             indices, dist2 = index.query(queries, k, exclude=exclude)
             assert indices.dtype == torch.int64 and indices.shape == (len(queries), k)
@@ -86,12 +89,13 @@ def linear_trajectories(rng, count, frames, dim):
     return (start + t * (end - start)).reshape(-1, dim), np.repeat(np.arange(count), frames)
 
 
-def test_dense_linear_trajectories_where_query_then_filter_fails():
+@pytest.mark.parametrize("search", SEARCHES)
+def test_dense_linear_trajectories_where_query_then_filter_fails(search):
     # 300 frames a trajectory: the 64 plain nearest neighbours of a frame lie on one or two
     # trajectories, so querying k0 = 64 and filtering cannot find 10 distinct ones.
     rng = np.random.default_rng(2)
     states, trajectory = linear_trajectories(rng, 30, 300, 4)
-    index = perceptcore.NeighborIndex(states, trajectory)
+    index = perceptcore.NeighborIndex(states, trajectory, search=search)
     pick = rng.integers(0, len(states), 40)
     queries, exclude = states[pick] + rng.normal(0, 1e-3, (40, 4)), trajectory[pick]
     plain = np.argsort(((queries[:, None] - states[None]) ** 2).sum(-1), axis=1)[:, :64]
@@ -100,14 +104,15 @@ def test_dense_linear_trajectories_where_query_then_filter_fails():
     check_result(states, trajectory, queries, 10, exclude, indices, dist2)
 
 
+@pytest.mark.parametrize("search", SEARCHES)
 @pytest.mark.parametrize("offset", [0.0, 1e4])
-def test_winding_trajectories_far_from_the_origin(offset):
+def test_winding_trajectories_far_from_the_origin(offset, search):
     # Random walks: the index cuts them into pieces that stray from their lines, and the bounds
     # it prunes with must hold when the coordinates are large next to the steps.
     rng = np.random.default_rng(5)
     steps = rng.normal(0, 0.05, (60, 400, 5)).cumsum(axis=1) + rng.uniform(-2, 2, (60, 1, 5))
     states, trajectory = steps.reshape(-1, 5) + offset, np.repeat(np.arange(60), 400)
-    index = perceptcore.NeighborIndex(states, trajectory)
+    index = perceptcore.NeighborIndex(states, trajectory, search=search)
     pick = rng.integers(0, len(states), 50)
     queries = np.concatenate([states[pick] + rng.normal(0, 0.02, (50, 5)), rng.uniform(-4, 4, (10, 5)) + offset])
     exclude = np.concatenate([trajectory[pick], rng.integers(0, 60, 10)])
@@ -115,9 +120,10 @@ def test_winding_trajectories_far_from_the_origin(offset):
         check_result(states, trajectory, queries, k, exclude, *index.query(queries, k, exclude=exclude))
 
 
-def test_fewer_trajectories_than_k_pads_with_minus_one_and_inf():
+@pytest.mark.parametrize("search", SEARCHES)
+def test_fewer_trajectories_than_k_pads_with_minus_one_and_inf(search):
     states = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [3.0, 0.0]])
-    index = perceptcore.NeighborIndex(states, np.array([5, 5, 9, 9]))
+    index = perceptcore.NeighborIndex(states, np.array([5, 5, 9, 9]), search=search)
     indices, dist2 = index.query(np.array([[0.1, 0.0]]), 4)
     assert indices.tolist() == [[0, 2, -1, -1]]
     assert dist2[0, :2].tolist() == pytest.approx([0.01, 3.61]) and torch.isinf(dist2[0, 2:]).all()
@@ -167,8 +173,9 @@ def test_opcheck():
     k=st.integers(1, 15),
     duplicates=st.booleans(),
     use_exclude=st.booleans(),
+    search=st.sampled_from(SEARCHES),
 )
-def test_hypothesis(data, n_points, dim, n_traj, k, duplicates, use_exclude):
+def test_hypothesis(data, n_points, dim, n_traj, k, duplicates, use_exclude, search):
     # Small integer grids make exact ties and duplicate points common.
     coords = st.integers(-3, 3) if duplicates else st.floats(-10, 10, allow_nan=False, width=32)
     states = np.array(
@@ -184,16 +191,46 @@ def test_hypothesis(data, n_points, dim, n_traj, k, duplicates, use_exclude):
         if use_exclude
         else None
     )
-    index = perceptcore.NeighborIndex(states, trajectory)
+    index = perceptcore.NeighborIndex(states, trajectory, search=search)
     check_result(states, trajectory, queries, k, exclude, *index.query(queries, k, exclude=exclude))
 
 
-def test_single_point_trajectories():
+@pytest.mark.parametrize("search", SEARCHES)
+def test_single_point_trajectories(search):
     states = np.random.default_rng(4).normal(size=(200, 4))
-    index = perceptcore.NeighborIndex(states, np.arange(200))
+    index = perceptcore.NeighborIndex(states, np.arange(200), search=search)
     indices, dist2 = index.query(states[:10], 5)
     assert indices[:, 0].tolist() == list(range(10)) and torch.all(dist2[:, 0] == 0)
     check_result(states, np.arange(200), states[:10], 5, None, indices, dist2)
+
+
+def random_walks(rng, count, frames, dim, step):
+    steps = rng.normal(0, step, (count, frames, dim)).cumsum(axis=1) + rng.uniform(-np.pi, np.pi, (count, 1, dim))
+    return steps.reshape(-1, dim), np.repeat(np.arange(count), frames)
+
+
+def test_auto_picks_the_search_by_trajectories_where_they_lie_apart_and_the_tree_where_they_cross():
+    rng = np.random.default_rng(6)
+    # 14 joints: each walk's 100 states lie within about 1.2 of its mean, the walks about 9 apart.
+    apart = perceptcore.NeighborIndex(*random_walks(rng, 400, 100, 14, 0.05))
+    # One joint: forty back-and-forth sweeps over the same range, every one crossing every other.
+    sweeps = np.tile(np.sin(np.linspace(0, 6 * np.pi, 500)), 40)[:, None] + rng.normal(0, 1e-3, (20000, 1))
+    crossing = perceptcore.NeighborIndex(sweeps, np.repeat(np.arange(40), 500))
+    assert (apart.search, crossing.search) == ("trajectories", "tree")
+    assert (
+        perceptcore.NeighborIndex(sweeps, np.repeat(np.arange(40), 500), search="trajectories").search == "trajectories"
+    )
+
+
+@pytest.mark.parametrize("search", SEARCHES)
+def test_random_walks_in_many_dimensions_match_brute_force(search):
+    rng = np.random.default_rng(7)
+    states, trajectory = random_walks(rng, 150, 100, 14, 0.05)
+    index = perceptcore.NeighborIndex(states, trajectory, search=search)
+    pick = rng.integers(0, len(states), 40)
+    for k in (2, 10):
+        queries, exclude = states[pick], trajectory[pick]
+        check_result(states, trajectory, queries, k, exclude, *index.query(queries, k, exclude=exclude))
 
 
 @pytest.mark.parametrize(
@@ -261,3 +298,8 @@ def test_bad_query_input(queries, k, exclude, error, match):
     index = perceptcore.NeighborIndex(np.random.default_rng(0).normal(size=(10, 2)), np.arange(10))
     with pytest.raises(error, match=match):
         index.query(queries, k, exclude=exclude)
+
+
+def test_an_unknown_search_is_refused():
+    with pytest.raises(ValueError, match="search must be one of 'auto', 'tree', 'trajectories', got 'fast'"):
+        perceptcore.NeighborIndex(np.zeros((3, 2)), np.arange(3), search="fast")

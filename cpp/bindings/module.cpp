@@ -60,14 +60,19 @@ Padding to_padding(int padding) {
 
 void bind_knn(py::module_& m) {
   py::class_<NeighborIndex>(m, "NeighborIndex")
-      .def(py::init([](const py::array& states, const py::array& trajectory) {
+      .def(py::init([](const py::array& states, const py::array& trajectory, int search) {
              require<double>(states, "states", {-1, -1});
              require<std::int64_t>(trajectory, "trajectory", {states.shape(0)});
+             if (search < 0 || search > 2) {
+               throw std::invalid_argument("search must be 0 (auto), 1 (tree) or 2 (trajectories)");
+             }
              return std::make_unique<NeighborIndex>(cdata<double>(states),
                                                     cdata<std::int64_t>(trajectory),
-                                                    states.shape(0), states.shape(1));
+                                                    states.shape(0), states.shape(1),
+                                                    static_cast<NeighborIndex::Search>(search));
            }),
-           py::arg("states"), py::arg("trajectory"))
+           py::arg("states"), py::arg("trajectory"), py::arg("search") = 0)
+      .def_property_readonly("searches_by_trajectories", &NeighborIndex::searches_by_trajectories)
       .def_property_readonly("size", &NeighborIndex::size)
       .def_property_readonly("dim", &NeighborIndex::dim)
       .def_property_readonly("num_trajectories", &NeighborIndex::num_trajectories)

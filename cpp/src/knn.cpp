@@ -4,7 +4,9 @@
 #include <nanoflann.hpp>
 
 #include <algorithm>
+#include <atomic>
 #include <cmath>
+#include <functional>
 #include <cstring>
 #include <limits>
 #include <numeric>
@@ -26,6 +28,16 @@
 // line and to it rule out the rest. Along densely sampled trajectories this measures a few
 // points per trajectory near the query, where a point-by-point search with the same constraint
 // visits every point inside the k-th trajectory's radius.
+//
+// In many dimensions the tree fails: its depth splits fewer axes than there are, and a box that
+// spans most of the others bounds nothing, so the search reads the boxes of most leaves. There
+// each trajectory, compact where the set of all of them is not, bounds better: the second
+// search keeps a heap of blocks of nearby trajectories (the leaves of a KD-tree that nanoflann
+// builds over their centres) and of trajectories, each under its bound (the larger of its box's
+// and of its ball's distance), computed four at a time. It takes the nearest: a block puts its
+// trajectories in the heap, a trajectory has its chunks read, until the nearest bound lies
+// beyond the k-th trajectory. The index picks one search when it is built, by the coordinates
+// each reads to answer some of its own points.
 
 // Everything the search calls is inlined into search_all, so that all of it is compiled for the
 // vector units that search_all's clone was picked for.
@@ -47,6 +59,9 @@ const auto* root_of(const Tree& t) { return t.root_node_; }
 #endif
 
 constexpr std::size_t kChunk = 32;       // points a chunk holds at most
+constexpr std::int64_t kCalibrationQueries = 256;  // queries that weigh the two searches
+constexpr std::int64_t kCalibrationK = 5;          // and their k
+constexpr std::size_t kBlockTrajectories = 16;      // trajectories a block holds at most (by trajectories)
 constexpr std::size_t kLeafChunks = 64;  // chunks a tree leaf holds at most (a multiple of kBoxPad)
 constexpr std::int64_t kBoxPad = 4;      // chunks the leaf's vector loop reads at once
 static_assert(kLeafChunks % kBoxPad == 0, "a leaf's rounded-up chunk count must fit its bounds");
@@ -96,6 +111,19 @@ struct NeighborIndex::Layout {
   std::vector<std::int64_t> original_index;  // the caller's index of each point
   std::vector<Node> nodes;                   // nodes[0] is the root
   std::vector<double> node_box;              // [nodes, 2, dim]: low corner, high corner
+  // The search by trajectories: each trajectory's chunks by_trajectory[first_chunk[t]:
+  // first_chunk[t + 1]] and their boxes dimension-major in that order (and kBoxPad empty ones
+  // past the end). The trajectories in blocks of nearby ones (the leaves of a KD-tree over their
+  // centres): trajectory_at[p], block b the positions block_first[b] to block_first[b + 1].
+  // Bounds tables [3 dim + 1, count + kBoxPad], a row per coordinate: the box's low and high
+  // corners, the ball's centre and radius, of each trajectory (by position) and of each block.
+  bool by_trajectories = false;
+  std::vector<std::int32_t> by_trajectory;
+  std::vector<std::int64_t> first_chunk;
+  std::vector<double> trajectory_low, trajectory_high;
+  std::vector<std::int32_t> trajectory_at;
+  std::vector<std::int64_t> block_first;
+  std::vector<double> trajectory_bounds, block_bounds;
   std::unordered_map<std::int64_t, std::int32_t> dense;  // the caller's id -> dense id
 };
 
@@ -117,7 +145,8 @@ PERCEPTCORE_INLINE double box_dist2(const double* query, const double* box, std:
 struct Scratch {
   std::vector<std::int32_t> slot_of;
   std::vector<std::int64_t> slot_trajectory;
-  std::vector<std::pair<double, std::int32_t>> stack;
+  std::vector<std::pair<double, std::int32_t>> stack;  // the tree's nodes, or the trajectories by bound
+  std::int64_t work = 0;  // coordinates the searches read, for the choice between them
 };
 
 // One query's search: keeps the k nearest trajectories, each with its nearest point measured
@@ -136,10 +165,87 @@ class DistinctSearch {
         dist2_(dist2),
         slot_of_(scratch.slot_of.data()),
         trajectory_(scratch.slot_trajectory.data()),
-        stack_(scratch.stack) {}
+        stack_(scratch.stack),
+        work_(scratch.work) {}
+
+  PERCEPTCORE_INLINE void run() {
+    if (L_.by_trajectories) {
+      by_trajectories();
+    } else {
+      by_tree();
+    }
+    // Hand back the slots' points by the caller's indices, and leave slot_of clean.
+    for (std::int64_t j = 0; j < count_; ++j) {
+      slot_of_[trajectory_[j]] = -1;
+      indices_[j] = L_.original_index[static_cast<std::size_t>(indices_[j])];
+    }
+  }
+
+ private:
+  // Every trajectory's bound first; then the trajectories, nearest bound first, each while its
+  // bound is below the k-th trajectory's distance, their chunks a leaf's worth at a time.
+  PERCEPTCORE_INLINE void by_trajectories() {
+    stack_.clear();
+    const auto blocks = static_cast<std::int64_t>(L_.block_first.size()) - 1;
+    const auto trajectories = static_cast<std::int64_t>(L_.trajectory_at.size());
+    bounds(L_.block_bounds.data(), blocks + kBoxPad, 0, blocks, [&](double d, std::int64_t b) {
+      stack_.emplace_back(d, static_cast<std::int32_t>(-1 - b));
+    });
+    std::make_heap(stack_.begin(), stack_.end(), std::greater<>());
+    const auto chunks = static_cast<std::int64_t>(L_.info.size());
+    while (!stack_.empty() && stack_.front().first < worst_) {
+      std::pop_heap(stack_.begin(), stack_.end(), std::greater<>());
+      const std::int32_t code = stack_.back().second;
+      stack_.pop_back();
+      if (code < 0) {  // a block: its trajectories join the heap
+        const auto b = static_cast<std::size_t>(-1 - code);
+        bounds(L_.trajectory_bounds.data(), trajectories + kBoxPad, L_.block_first[b], L_.block_first[b + 1],
+               [&](double d, std::int64_t p) {
+                 if (L_.trajectory_at[static_cast<std::size_t>(p)] == excluded_) return;
+                 stack_.emplace_back(d, static_cast<std::int32_t>(p));
+                 std::push_heap(stack_.begin(), stack_.end(), std::greater<>());
+               });
+        continue;
+      }
+      const auto t = static_cast<std::size_t>(L_.trajectory_at[static_cast<std::size_t>(code)]);
+      const std::int64_t last = L_.first_chunk[t + 1];
+      for (std::int64_t c = L_.first_chunk[t]; c < last; c += kLeafChunks) {
+        leaf(L_.trajectory_low.data() + c, L_.trajectory_high.data() + c, chunks,
+             std::min<std::int64_t>(kLeafChunks, last - c), L_.by_trajectory.data() + c);
+      }
+    }
+  }
+
+  // Entries [first, last) of a bounds table with `stride` columns, four at a time as in leaf():
+  // each one's bound, the larger of its box's and its ball's squared distances, to found(d, i).
+  template <class Found>
+  PERCEPTCORE_INLINE void bounds(const double* rows, std::int64_t stride, std::int64_t first,
+                                 std::int64_t last, Found&& found) {
+    using Lanes = double __attribute__((vector_size(kBoxPad * sizeof(double))));
+    work_ += (last - first) * (3 * dim_ + 1);
+    for (std::int64_t i = first; i < last; i += kBoxPad) {
+      Lanes box = {}, ball = {}, lo, hi, centre, radius;
+      for (std::int64_t j = 0; j < dim_; ++j) {
+        std::memcpy(&lo, rows + j * stride + i, sizeof(Lanes));
+        std::memcpy(&hi, rows + (dim_ + j) * stride + i, sizeof(Lanes));
+        std::memcpy(&centre, rows + (2 * dim_ + j) * stride + i, sizeof(Lanes));
+        const Lanes below = lo - query_[j], above = query_[j] - hi, v = query_[j] - centre;
+        Lanes gap = below > above ? below : above;
+        gap = gap > 0.0 ? gap : 0.0;
+        box += gap * gap;
+        ball += v * v;
+      }
+      std::memcpy(&radius, rows + 3 * dim_ * stride + i, sizeof(Lanes));
+      for (std::int64_t lane = 0; lane < kBoxPad && i + lane < last; ++lane) {
+        // The square root rounds: less a relative 1e-12, the ball's bound never exceeds a true distance.
+        const double outside = std::sqrt(ball[lane]) * (1 - 1e-12) - radius[lane];
+        found(std::max(box[lane], outside > 0 ? outside * outside : 0.0), i + lane);
+      }
+    }
+  }
 
   // Depth first, nearer child first, pruning by the boxes.
-  PERCEPTCORE_INLINE void run() {
+  PERCEPTCORE_INLINE void by_tree() {
     stack_.clear();
     stack_.emplace_back(0.0, 0);
     while (!stack_.empty()) {
@@ -148,9 +254,12 @@ class DistinctSearch {
       if (d >= worst_) continue;
       const Node& node = L_.nodes[static_cast<std::size_t>(index)];
       if (node.child1 < 0) {
-        leaf(node.first, node.last - node.first);
+        const auto chunks = static_cast<std::int64_t>(L_.info.size());
+        leaf(L_.low.data() + node.first, L_.high.data() + node.first, chunks, node.last - node.first, nullptr,
+             node.first);
         continue;
       }
+      work_ += 4 * dim_;
       const double d1 = box_dist2<DIM>(query_, node_box(node.child1), dim_);
       const double d2 = box_dist2<DIM>(query_, node_box(node.child2), dim_);
       if (d1 <= d2) {
@@ -161,28 +270,22 @@ class DistinctSearch {
         stack_.emplace_back(d2, node.child2);
       }
     }
-    // Hand back the slots' points by the caller's indices, and leave slot_of clean.
-    for (std::int64_t j = 0; j < count_; ++j) {
-      slot_of_[trajectory_[j]] = -1;
-      indices_[j] = L_.original_index[static_cast<std::size_t>(indices_[j])];
-    }
   }
 
- private:
   PERCEPTCORE_INLINE const double* node_box(std::int32_t i) const {
     return L_.node_box.data() + static_cast<std::int64_t>(i) * 2 * dim_;
   }
 
-  // The chunks [first, first + n) of a leaf: their box distances together, four at a time in
-  // GCC's generic vectors from the dimension-major boxes, then the near ones one by one. (Left
+  // n <= kLeafChunks chunks whose boxes are low/high[j * stride + i] (dimension j, chunk i):
+  // chunk ids[i], or first + i where ids is null. Their box distances together, four at a time
+  // in GCC's generic vectors from the dimension-major boxes, then the near ones one by one. (Left
   // to itself, GCC kept the AVX2 clone of this loop scalar, with a branch per coordinate.) The
-  // last vector may reach past the leaf, into the next chunks or the padding: read, not used.
-  PERCEPTCORE_INLINE void leaf(std::int32_t first, std::int64_t n) {
+  // last vector may reach past the n, into the next chunks or the padding: read, not used.
+  PERCEPTCORE_INLINE void leaf(const double* low, const double* high, std::int64_t stride, std::int64_t n,
+                               const std::int32_t* ids, std::int32_t first = 0) {
     using Lanes = double __attribute__((vector_size(kBoxPad * sizeof(double))));
     double bound[kLeafChunks];
-    const auto stride = static_cast<std::int64_t>(L_.info.size());
-    const double* low = L_.low.data() + first;
-    const double* high = L_.high.data() + first;
+    work_ += 2 * dim_ * n;
     std::int64_t i = 0;
     for (; i < n; i += kBoxPad) {
       Lanes sum = {};
@@ -207,7 +310,7 @@ class DistinctSearch {
     }
     for (std::int64_t c = 0; c < count; ++c) {
       const std::int32_t at = near[c];
-      if (bound[at] < worst_) chunk(first + at, bound[at]);
+      if (bound[at] < worst_) chunk(ids != nullptr ? ids[at] : first + at, bound[at]);
     }
   }
 
@@ -217,6 +320,7 @@ class DistinctSearch {
     const std::int32_t slot = slot_of_[info.trajectory];
     double best = slot >= 0 ? dist2_[slot] : worst_;
     if (bound >= best) return;
+    work_ += 2 * dim_;
     // The capsule: no point is nearer than the segment less rho, nor than the line less rho.
     const double* centre = L_.line.data() + static_cast<std::int64_t>(c) * 2 * dim_;
     const double* direction = centre + dim_;
@@ -262,7 +366,8 @@ class DistinctSearch {
     if (best_point >= 0) place(slot, info.trajectory, best, info.begin + best_point);
   }
 
-  PERCEPTCORE_INLINE double point_dist2(const double* x) const {
+  PERCEPTCORE_INLINE double point_dist2(const double* x) {
+    work_ += dim_;
     double d = 0;
     for (std::int64_t j = 0; j < dim_; ++j) {
       const double diff = query_[j] - x[j];
@@ -305,6 +410,7 @@ class DistinctSearch {
   std::int32_t* slot_of_;
   std::int64_t* trajectory_;
   std::vector<std::pair<double, std::int32_t>>& stack_;
+  std::int64_t& work_;
   std::int64_t count_ = 0;
   double worst_ = std::numeric_limits<double>::infinity();
 };
@@ -479,10 +585,50 @@ std::int32_t flatten(const TreeNode* node, NeighborIndex::Layout& layout) {
   return index;
 }
 
+// The positions of nanoflann's tree below `node`, leaf by leaf: layout.trajectory_at and the
+// blocks' bounds in it, layout.block_first.
+template <class TreeNode, class Order>
+void collect_blocks(const TreeNode* node, const Order& order, NeighborIndex::Layout& layout) {
+  if (node->child1 != nullptr) {
+    collect_blocks(node->child1, order, layout);
+    collect_blocks(node->child2, order, layout);
+    return;
+  }
+  if (layout.block_first.empty()) layout.block_first.push_back(0);
+  for (auto i = node->node_type.lr.left; i < node->node_type.lr.right; ++i) {
+    layout.trajectory_at.push_back(static_cast<std::int32_t>(order[i]));
+  }
+  layout.block_first.push_back(static_cast<std::int64_t>(layout.trajectory_at.size()));
+}
+
+// A bounds table of `count` entries whose boxes, until set, hold nothing.
+std::vector<double> empty_bounds(std::int64_t dim, std::int64_t count) {
+  const std::int64_t stride = count + kBoxPad;
+  std::vector<double> table((3 * dim + 1) * stride, 0.0);
+  std::fill(table.begin(), table.begin() + dim * stride, std::numeric_limits<double>::infinity());
+  std::fill(table.begin() + dim * stride, table.begin() + 2 * dim * stride,
+            -std::numeric_limits<double>::infinity());
+  return table;
+}
+
+// Entry i of a bounds table of `count` entries; the radius rounded up, so that the ball never
+// bounds above a true distance.
+void set_bounds(std::vector<double>& table, std::int64_t dim, std::int64_t count, std::int64_t i,
+                const Eigen::VectorXd& low, const Eigen::VectorXd& high, const Eigen::VectorXd& centre,
+                double radius) {
+  const std::int64_t stride = count + kBoxPad;
+  for (std::int64_t d = 0; d < dim; ++d) {
+    table[d * stride + i] = low[d];
+    table[(dim + d) * stride + i] = high[d];
+    table[(2 * dim + d) * stride + i] = centre[d];
+  }
+  table[3 * dim * stride + i] = radius * (1 + 1e-9) + 1e-12;
+}
+
 }  // namespace
 
 NeighborIndex::NeighborIndex(const double* states, const std::int64_t* trajectory,
-                             std::int64_t num_points, std::int64_t dim)
+                             std::int64_t num_points, std::int64_t dim, Search search)
     : num_points_(num_points), dim_(dim), layout_(std::make_unique<Layout>()) {
   if (num_points < 1) throw std::invalid_argument("NeighborIndex needs at least one point");
   if (dim < 1) throw std::invalid_argument("NeighborIndex needs dim >= 1");
@@ -567,13 +713,105 @@ NeighborIndex::NeighborIndex(const double* states, const std::int64_t* trajector
                           line.t_low, line.t_high, line.rho * (1 + 1e-9) + 1e-12};
   }
   flatten(root_of(tree), L);
+
+  // The search by trajectories: the same chunks, grouped by trajectory.
+  L.first_chunk.assign(members.size() + 1, 0);
+  for (const ChunkInfo& info : L.info) ++L.first_chunk[static_cast<std::size_t>(info.trajectory) + 1];
+  std::partial_sum(L.first_chunk.begin(), L.first_chunk.end(), L.first_chunk.begin());
+  L.by_trajectory.resize(num_chunks);
+  L.trajectory_low.assign(num_chunks * dim + kBoxPad, std::numeric_limits<double>::infinity());
+  L.trajectory_high.assign(num_chunks * dim + kBoxPad, -std::numeric_limits<double>::infinity());
+  std::vector<std::int64_t> cursor(L.first_chunk.begin(), L.first_chunk.end() - 1);
+  for (std::int64_t c = 0; c < num_chunks; ++c) {
+    const std::int64_t at = cursor[static_cast<std::size_t>(L.info[c].trajectory)]++;
+    L.by_trajectory[at] = static_cast<std::int32_t>(c);
+    for (std::int64_t d = 0; d < dim; ++d) {
+      L.trajectory_low[d * num_chunks + at] = L.low[d * num_chunks + c];
+      L.trajectory_high[d * num_chunks + at] = L.high[d * num_chunks + c];
+    }
+  }
+  // Each trajectory's box and ball, then the trajectories in blocks of nearby ones.
+  const auto count = static_cast<std::int64_t>(members.size());
+  Eigen::MatrixXd low(dim, count), high(dim, count), centre(dim, count);
+  Eigen::VectorXd radius(count);
+  for (std::int64_t t = 0; t < count; ++t) {
+    const auto& ids = members[static_cast<std::size_t>(t)];
+    Eigen::MatrixXd x(dim, static_cast<Eigen::Index>(ids.size()));
+    for (std::size_t i = 0; i < ids.size(); ++i) {
+      x.col(static_cast<Eigen::Index>(i)) = Eigen::Map<const Eigen::VectorXd>(states + ids[i] * dim, dim);
+    }
+    low.col(t) = x.rowwise().minCoeff();
+    high.col(t) = x.rowwise().maxCoeff();
+    centre.col(t) = x.rowwise().mean();
+    radius[t] = std::sqrt((x.colwise() - centre.col(t)).colwise().squaredNorm().maxCoeff());
+  }
+  const CentreCloud trajectory_cloud{centre.data(), count, dim};
+  const CentreTree blocks(static_cast<std::size_t>(dim), trajectory_cloud,
+                          nanoflann::KDTreeSingleIndexAdaptorParams(kBlockTrajectories));
+  collect_blocks(root_of(blocks), leaf_order(blocks), L);
+  const auto num_blocks = static_cast<std::int64_t>(L.block_first.size()) - 1;
+  L.trajectory_bounds = empty_bounds(dim, count);
+  L.block_bounds = empty_bounds(dim, num_blocks);
+  for (std::int64_t b = 0; b < num_blocks; ++b) {
+    const std::int64_t first = L.block_first[b], last = L.block_first[b + 1];
+    Eigen::VectorXd block_low = low.col(L.trajectory_at[first]);
+    Eigen::VectorXd block_high = high.col(L.trajectory_at[first]);
+    Eigen::VectorXd block_centre = Eigen::VectorXd::Zero(dim);
+    for (std::int64_t p = first; p < last; ++p) {
+      const std::int32_t t = L.trajectory_at[p];
+      set_bounds(L.trajectory_bounds, dim, count, p, low.col(t), high.col(t), centre.col(t), radius[t]);
+      block_low = block_low.cwiseMin(low.col(t));
+      block_high = block_high.cwiseMax(high.col(t));
+      block_centre += centre.col(t) / static_cast<double>(last - first);
+    }
+    double block_radius = 0;
+    for (std::int64_t p = first; p < last; ++p) {
+      const std::int32_t t = L.trajectory_at[p];
+      block_radius = std::max(block_radius, (centre.col(t) - block_centre).norm() + radius[t]);
+    }
+    set_bounds(L.block_bounds, dim, num_blocks, b, block_low, block_high, block_centre, block_radius);
+  }
+  L.by_trajectories = search == Search::kAuto ? trajectories_search_faster(states, trajectory)
+                                               : search == Search::kTrajectories;
+}
+
+bool NeighborIndex::trajectories_search_faster(const double* states, const std::int64_t* trajectory) {
+  // Which search suits these points, by the coordinates each reads to answer some of them, each
+  // excluding its own trajectory:
+  // the tree where many trajectories pass near each other (few dimensions, or repeats of one
+  // motion), the trajectories where most lie apart from each other (many dimensions). Both give
+  // the same answers; a count, unlike a time, picks the same search on every machine.
+  const std::int64_t count = std::min<std::int64_t>(kCalibrationQueries, num_points_);
+  const std::int64_t k = std::min<std::int64_t>(kCalibrationK, num_trajectories_);
+  std::vector<double> queries(count * dim_), dist2(count * k);
+  std::vector<std::int64_t> exclude(count), indices(count * k);
+  for (std::int64_t q = 0; q < count; ++q) {
+    const std::int64_t i = q * num_points_ / count;
+    std::copy(states + i * dim_, states + (i + 1) * dim_, queries.data() + q * dim_);
+    exclude[q] = trajectory[i];
+  }
+  auto work = [&](bool by_trajectories) {
+    layout_->by_trajectories = by_trajectories;
+    return search(queries.data(), count, k, exclude.data(), indices.data(), dist2.data(), 1);
+  };
+  const std::int64_t by_tree = work(false);
+  const std::int64_t by_trajectories = work(true);
+  return by_trajectories < by_tree;
 }
 
 NeighborIndex::~NeighborIndex() = default;
 
+bool NeighborIndex::searches_by_trajectories() const { return layout_->by_trajectories; }
+
 void NeighborIndex::knn_distinct(const double* queries, std::int64_t num_queries, std::int64_t k,
                                  const std::int64_t* exclude, std::int64_t* indices,
                                  double* dist2, int num_threads) const {
+  search(queries, num_queries, k, exclude, indices, dist2, num_threads);
+}
+
+std::int64_t NeighborIndex::search(const double* queries, std::int64_t num_queries, std::int64_t k,
+                                   const std::int64_t* exclude, std::int64_t* indices, double* dist2,
+                                   int num_threads) const {
   if (k < 1) throw std::invalid_argument("k must be >= 1");
   const Layout& L = *layout_;
   // Queries near each other in space go one after another, so each finds the last one's
@@ -586,12 +824,15 @@ void NeighborIndex::knn_distinct(const double* queries, std::int64_t num_queries
       if (it != L.dense.end()) excluded[q] = it->second;
     }
   }
+  std::atomic<std::int64_t> work{0};
   parallel_for(num_queries, num_threads, 16, [&](std::int64_t begin, std::int64_t end) {
     Scratch scratch;
     scratch.slot_of.assign(static_cast<std::size_t>(num_trajectories_), -1);
     scratch.slot_trajectory.resize(static_cast<std::size_t>(k));
     search_all(L, queries, rows.data() + begin, end - begin, k, excluded.data(), indices, dist2, scratch);
+    work += scratch.work;
   });
+  return work;
 }
 
 }  // namespace perceptcore

@@ -340,13 +340,21 @@ def _(handle, queries, k, exclude):
     return queries.new_empty((queries.shape[0], k), dtype=torch.int64), queries.new_empty((queries.shape[0], k))
 
 
+SEARCHES = ("auto", "tree", "trajectories")  # NeighborIndex's searches, in the core's order
+
+
 class NeighborIndex:
     r"""Exact k-nearest-neighbour search over joint states, at most one result per trajectory.
 
-    Built once: each trajectory's states are cut into short, thin pieces, and a KD-tree built by
-    nanoflann over the pieces' centres finds them; whole pieces are skipped by their boxes and
-    capsules, so along densely sampled trajectories only a few states per trajectory are
-    measured. The search is exact. The index keeps its own copy of the data.
+    Built once: each trajectory's states are cut into short, thin pieces, whole pieces are
+    skipped by their boxes and capsules, so along densely sampled trajectories only a few states
+    per trajectory are measured. Two searches find the pieces: a KD-tree built by nanoflann over
+    their centres (``search="tree"``), fast where many trajectories pass near each other (few
+    joints, or many repeats of one motion), or the trajectories one by one in the order of a box
+    and a ball around each (``search="trajectories"``), fast where most trajectories lie apart
+    from each other (many joints, where a KD-tree's boxes bound little). ``"auto"`` times both on
+    some of the index's own states and keeps the faster (:attr:`search` says which). Every search
+    is exact and gives the same answers. The index keeps its own copy of the data.
     :meth:`query` returns, for each query, the nearest point of each of the k nearest trajectories
     by squared L2 distance:
 
@@ -356,6 +364,7 @@ class NeighborIndex:
     Args:
         states: ``[N, n]`` float tensor or array of reference joint states (radians).
         trajectory: ``[N]`` integer trajectory id of each reference state.
+        search: ``"auto"``, ``"tree"`` or ``"trajectories"``.
 
     Example:
         >>> import torch
@@ -368,7 +377,9 @@ class NeighborIndex:
         [[2]]
     """
 
-    def __init__(self, states: Tensor | np.ndarray, trajectory: Tensor | np.ndarray) -> None:
+    def __init__(self, states: Tensor | np.ndarray, trajectory: Tensor | np.ndarray, search: str = "auto") -> None:
+        if search not in SEARCHES:
+            raise ValueError(f"search must be one of {', '.join(map(repr, SEARCHES))}, got {search!r}")
         states_t = as_tensor(states, "states")
         trajectory_t = as_tensor(trajectory, "trajectory", integer=True)
         if states_t.dim() != 2 or states_t.shape[0] < 1 or states_t.shape[1] < 1:
@@ -381,7 +392,7 @@ class NeighborIndex:
         self._trajectory = trajectory_t.detach().to("cpu", torch.int64).contiguous().clone()
         check_finite(self._states, "states")
         self._dtype = states_t.dtype
-        self._core = _core.NeighborIndex(self._states.numpy(), self._trajectory.numpy())
+        self._core = _core.NeighborIndex(self._states.numpy(), self._trajectory.numpy(), SEARCHES.index(search))
         self._handle = next(_handles)
         _indexes[self._handle] = self
         self._device_copies: dict[torch.device, tuple[Tensor, Tensor, Tensor]] = {}
@@ -398,6 +409,11 @@ class NeighborIndex:
     def num_trajectories(self) -> int:
         """Number of distinct trajectory ids."""
         return self._core.num_trajectories
+
+    @property
+    def search(self) -> str:
+        """The search the index uses, ``"tree"`` or ``"trajectories"``."""
+        return "trajectories" if self._core.searches_by_trajectories else "tree"
 
     @property
     def states(self) -> Tensor:
