@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The micro-benchmarks: set up, then run those of the C++ core and of the trackers, each
-# against its anchor in one process, and the kNN at scale with its goals. Tables go to the
+# against its anchor in one process, the kNN at scale with its goals, and how the cost of
+# making data and of training grows. Tables go to the
 # terminal, JSON to bench/results/.
 set -euo pipefail
 repo="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -15,3 +16,6 @@ done
 echo
 echo "[main] knn_scaling.py (random walks in 4 and 14 dimensions, up to 10^6 states: about 2 minutes)"
 ../.venv/bin/python knn_scaling.py --json results/knn_scaling.json
+echo
+echo "[main] cost_scaling.py (data generate and training against size, workers, batch and threads: about 3 minutes)"
+../.venv/bin/python cost_scaling.py --json results/cost_scaling.json
