@@ -1,8 +1,7 @@
 #!/usr/bin/env bash
 # The micro-benchmarks: set up, then run those of the C++ core and of the trackers, each
 # against its anchor in one process, the kNN at scale with its goals, and how the cost of
-# making data and of training grows. Tables go to the
-# terminal, JSON to bench/results/.
+# making data and of training grows. Tables go to the terminal, JSON to bench/results/.
 set -euo pipefail
 repo="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 bash "$repo/scripts/setup.sh"
