@@ -64,7 +64,7 @@ def row(name: str, ours: Callable[[], object], anchor_name: str, anchor: Callabl
     a core from the next row's first calls of ours (8 ms instead of 1.7 for the Kalman update).
     The warm-up: on a shared virtual machine a core left idle for a while can come back slowly,
     and the first two-thread calls after it take up to twice their time (the warp's first five
-    to eight calls after the 2 s import of torch._dynamo that the first custom op call makes)."""
+    to eight calls after a 2 s pause)."""
     time.sleep(POOLS_IDLE_SECONDS)
     start = time.perf_counter()
     while time.perf_counter() - start < WARM_UP_SECONDS:

@@ -126,8 +126,8 @@ def decode_only(video: Path, size: int) -> float:
 
 def first_step(model: Path, video: VideoFile) -> float:
     """Seconds of a new EKF's first two frames, untimed otherwise: in a fresh process they pay its
-    one-time set-up (torch imports ``torch._dynamo`` at the first call of a
-    ``torch.library.custom_op``), which would otherwise fall on the first method timed."""
+    one-time set-up (oneDNN prepares each convolution at its first call), which would otherwise
+    fall on the first method timed."""
     tracker = perceptcore.Tracker(perceptcore.load(model), "ekf")
     frames = iter(video)
     started = time.perf_counter()

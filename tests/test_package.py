@@ -44,6 +44,24 @@ def test_core_imports_without_torch():
     assert out.strip() == "NeighborIndex"
 
 
+def test_a_first_kernel_call_does_not_import_torch_dynamo():
+    # torch.library.custom_op's kernels import torch._dynamo (one to two seconds) at their first
+    # call; the operators, defined through torch.library.Library, run without it, gradients too.
+    code = """
+import sys, torch, perceptcore
+image, flow = torch.rand(1, 3, 8, 8), torch.zeros(1, 2, 8, 8, requires_grad=True)
+perceptcore.warp(image, flow).sum().backward()
+perceptcore.warp_jvp(image, flow.detach(), torch.ones(2, 1, 2, 8, 8))
+perceptcore.NeighborIndex(torch.rand(50, 3), torch.arange(50) // 5).query(torch.rand(4, 3), 2)
+f64 = torch.float64
+perceptcore.kalman_update(torch.zeros(2, dtype=f64), torch.eye(2, dtype=f64), torch.ones(6, 2, dtype=f64),
+                          torch.ones(6, dtype=f64), torch.zeros(6, 0, dtype=f64), torch.zeros(0, dtype=f64), 1.0)
+print("torch._dynamo" in sys.modules, flow.grad is not None)
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    assert out.stdout.split() == ["False", "True"]
+
+
 def test_kernels_run_in_a_forked_child():
     # The parent's OpenMP team does not survive fork(); the child must fall back to threads of
     # its own rather than wait for it forever.

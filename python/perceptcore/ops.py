@@ -1,11 +1,14 @@
 """Torch operators over perceptcore's C++ core; the only module that calls ``perceptcore._core``.
 
-Each kernel is a ``torch.library`` custom op in the ``perceptcore`` namespace with a fake kernel,
-so it traces under ``torch.compile(fullgraph=True)``. The warp's backward and forward-mode (JVP)
-kernels are custom ops too, with vmap rules. Because ``custom_op`` + ``register_autograd`` gives
-silent zero tangents under ``torch.func.jvp``/``jacfwd``, :func:`warp` runs through an
-``autograd.Function`` with ``backward``, ``jvp`` and a generated vmap rule in eager mode and calls the
-custom op only while compiling. Tensors on other devices than the CPU take the pure-torch path in
+Each kernel is an operator of the ``perceptcore`` namespace, defined through a
+``torch.library.Library`` with its CPU kernel and a fake kernel, so it traces under
+``torch.compile(fullgraph=True)``. (``torch.library.custom_op`` would do the same, but its
+kernels' first call imports ``torch._dynamo``, one to two seconds of every process's first
+frame.) The warp's backward and forward-mode (JVP) kernels are operators too, with vmap rules.
+Because an operator's ``register_autograd`` gives silent zero tangents under
+``torch.func.jvp``/``jacfwd``, :func:`warp` runs through an ``autograd.Function`` with
+``backward``, ``jvp`` and a generated vmap rule in eager mode and calls the operator only while
+compiling. Tensors on other devices than the CPU take the pure-torch path in
 ``perceptcore._pure_torch``, which has the same semantics.
 """
 
@@ -49,11 +52,28 @@ def _np(x: Tensor) -> np.ndarray:
     return x.detach().contiguous().numpy()
 
 
+_library = torch.library.Library("perceptcore", "DEF")
+
+
+def _operator(schema: str):
+    """Defines ``perceptcore::NAME`` by its schema; the decorated function is its CPU kernel.
+    Returns the operator (an ``OpOverload``); its fake kernel follows with
+    ``torch.library.register_fake``."""
+
+    def define(kernel):
+        name = schema.split("(", 1)[0]
+        _library.define(schema)
+        _library.impl(name, kernel, "CPU")
+        return getattr(torch.ops.perceptcore, name).default
+
+    return define
+
+
 # ----------------------------------------------------------------------------------------------
 # warp
 
 
-@torch.library.custom_op("perceptcore::warp_bilinear", mutates_args=(), device_types="cpu")
+@_operator("warp_bilinear(Tensor image, Tensor flow, str padding) -> Tensor")
 def _warp_bilinear(image: Tensor, flow: Tensor, padding: str) -> Tensor:
     image = image.contiguous()
     out = torch.empty_like(image)
@@ -61,12 +81,12 @@ def _warp_bilinear(image: Tensor, flow: Tensor, padding: str) -> Tensor:
     return out
 
 
-@_warp_bilinear.register_fake
+@torch.library.register_fake(_warp_bilinear)
 def _(image: Tensor, flow: Tensor, padding: str) -> Tensor:
     return torch.empty_like(image, memory_format=torch.contiguous_format)
 
 
-@torch.library.custom_op("perceptcore::warp_bilinear_backward", mutates_args=(), device_types="cpu")
+@_operator("warp_bilinear_backward(Tensor grad_out, Tensor image, Tensor flow, str padding) -> (Tensor, Tensor)")
 def _warp_bilinear_backward(grad_out: Tensor, image: Tensor, flow: Tensor, padding: str) -> tuple[Tensor, Tensor]:
     image = image.contiguous()
     grad_image = torch.empty_like(image)
@@ -83,7 +103,7 @@ def _warp_bilinear_backward(grad_out: Tensor, image: Tensor, flow: Tensor, paddi
     return grad_image, grad_flow
 
 
-@_warp_bilinear_backward.register_fake
+@torch.library.register_fake(_warp_bilinear_backward)
 def _(grad_out: Tensor, image: Tensor, flow: Tensor, padding: str) -> tuple[Tensor, Tensor]:
     return (
         torch.empty_like(image, memory_format=torch.contiguous_format),
@@ -91,7 +111,9 @@ def _(grad_out: Tensor, image: Tensor, flow: Tensor, padding: str) -> tuple[Tens
     )
 
 
-@torch.library.custom_op("perceptcore::warp_bilinear_jvp", mutates_args=(), device_types="cpu")
+@_operator(
+    "warp_bilinear_jvp(Tensor image, Tensor flow, Tensor? image_tangent, Tensor? flow_tangent, str padding) -> Tensor"
+)
 def _warp_bilinear_jvp(
     image: Tensor,
     flow: Tensor,
@@ -114,7 +136,7 @@ def _warp_bilinear_jvp(
     return out
 
 
-@_warp_bilinear_jvp.register_fake
+@torch.library.register_fake(_warp_bilinear_jvp)
 def _(image, flow, image_tangent, flow_tangent, padding):
     V = (image_tangent if image_tangent is not None else flow_tangent).shape[0]
     return image.new_empty((V, *image.shape))
@@ -190,11 +212,11 @@ def _warp_backward(ctx, grad_out):
     return grad_image, grad_flow, None
 
 
-_warp_bilinear.register_autograd(_warp_backward, setup_context=_warp_setup_context)
+torch.library.register_autograd(_warp_bilinear, _warp_backward, setup_context=_warp_setup_context)
 
 
 class _Warp(torch.autograd.Function):
-    """Eager-mode warp with reverse mode, forward mode and (generated) vmap, all via custom ops."""
+    """Eager-mode warp with reverse mode, forward mode and (generated) vmap, all via the operators."""
 
     generate_vmap_rule = True
 
@@ -321,7 +343,7 @@ _indexes: weakref.WeakValueDictionary[int, NeighborIndex] = weakref.WeakValueDic
 _handles = itertools.count()
 
 
-@torch.library.custom_op("perceptcore::knn_distinct", mutates_args=(), device_types="cpu")
+@_operator("knn_distinct(int handle, Tensor queries, int k, Tensor? exclude) -> (Tensor, Tensor)")
 def _knn_distinct(handle: int, queries: Tensor, k: int, exclude: Tensor | None) -> tuple[Tensor, Tensor]:
     index = _indexes.get(handle)
     if index is None:
@@ -335,7 +357,7 @@ def _knn_distinct(handle: int, queries: Tensor, k: int, exclude: Tensor | None) 
     return indices, dist2.to(queries.dtype)
 
 
-@_knn_distinct.register_fake
+@torch.library.register_fake(_knn_distinct)
 def _(handle, queries, k, exclude):
     return queries.new_empty((queries.shape[0], k), dtype=torch.int64), queries.new_empty((queries.shape[0], k))
 
@@ -476,7 +498,10 @@ class NeighborIndex:
 # Kalman update
 
 
-@torch.library.custom_op("perceptcore::kalman_update_lowrank", mutates_args=(), device_types="cpu")
+@_operator(
+    "kalman_update_lowrank(Tensor mean, Tensor cov, Tensor jacobian, Tensor residual, Tensor U, Tensor s, "
+    "float sigma2) -> (Tensor, Tensor)"
+)
 def _kalman_update_lowrank(
     mean: Tensor, cov: Tensor, jacobian: Tensor, residual: Tensor, U: Tensor, s: Tensor, sigma2: float
 ) -> tuple[Tensor, Tensor]:
@@ -497,7 +522,7 @@ def _kalman_update_lowrank(
     return mean_out, cov_out
 
 
-@_kalman_update_lowrank.register_fake
+@torch.library.register_fake(_kalman_update_lowrank)
 def _(mean, cov, jacobian, residual, U, s, sigma2):
     return torch.empty_like(mean), torch.empty_like(cov)
 
