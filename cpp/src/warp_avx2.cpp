@@ -66,15 +66,38 @@ PERCEPTCORE_AVX2 inline void load_pixels(const float* tensor, std::int64_t g, st
   transpose(v);
 }
 
-// Interleaved's fill: rows [begin, end) of every group, four pixels at a time.
+// Interleaved's fill: rows [begin, end) of every group, eight pixels at a time in 256-bit
+// registers and the row's last few four at a time.
 struct Fill {
   PERCEPTCORE_AVX2 static void rows(const float* image, std::int64_t C, std::int64_t H, std::int64_t W,
                                     float* data, std::int64_t begin, std::int64_t end) {
     const std::int64_t plane = H * W;
     for (std::int64_t g = 0; g < (C + 3) / 4; ++g) {
+      const std::int64_t channels = std::min<std::int64_t>(C - 4 * g, 4);
       for (std::int64_t r = begin; r < end; ++r) {
         float* to = data + (g * plane + r * W) * 4;
-        for (std::int64_t x = 0; x < W; x += 4) {
+        const float* from = image + 4 * g * plane + r * W;
+        std::int64_t x = 0;
+        for (; x + 8 <= W; x += 8) {
+          __m256 c[4];
+          // Two rows ahead too: the image comes from memory, and the hardware's prefetch alone
+          // trails the fill's short runs of rows.
+          for (int i = 0; i < 4; ++i) {
+            c[i] = i < channels ? _mm256_loadu_ps(from + i * plane + x) : _mm256_setzero_ps();
+            if (i < channels) _mm_prefetch(reinterpret_cast<const char*>(from + i * plane + x + 2 * W), _MM_HINT_T0);
+          }
+          const __m256 t0 = _mm256_unpacklo_ps(c[0], c[1]), t1 = _mm256_unpackhi_ps(c[0], c[1]);
+          const __m256 t2 = _mm256_unpacklo_ps(c[2], c[3]), t3 = _mm256_unpackhi_ps(c[2], c[3]);
+          // Pixels j and j + 4 of the eight, each with its four channels.
+          const __m256 p0 = _mm256_shuffle_ps(t0, t2, 0x44), p1 = _mm256_shuffle_ps(t0, t2, 0xEE);
+          const __m256 p2 = _mm256_shuffle_ps(t1, t3, 0x44), p3 = _mm256_shuffle_ps(t1, t3, 0xEE);
+          float* at = to + 4 * x;
+          _mm256_storeu_ps(at, _mm256_permute2f128_ps(p0, p1, 0x20));
+          _mm256_storeu_ps(at + 8, _mm256_permute2f128_ps(p2, p3, 0x20));
+          _mm256_storeu_ps(at + 16, _mm256_permute2f128_ps(p0, p1, 0x31));
+          _mm256_storeu_ps(at + 24, _mm256_permute2f128_ps(p2, p3, 0x31));
+        }
+        for (; x < W; x += 4) {
           const std::int64_t n = std::min<std::int64_t>(W - x, 4);
           __m128 p[4];
           load_pixels(image, g, C, plane, r * W + x, n, p);
@@ -172,6 +195,9 @@ PERCEPTCORE_AVX2 std::pair<std::int64_t, std::int64_t> plan_row(const float* flo
     const bool whole = x + 8 <= W;
     const __m256 fx = whole ? _mm256_loadu_ps(flow_x + x) : _mm256_maskload_ps(flow_x + x, inside);
     const __m256 fy = whole ? _mm256_loadu_ps(flow_y + x) : _mm256_maskload_ps(flow_y + x, inside);
+    // The next row's flow, which comes from memory.
+    _mm_prefetch(reinterpret_cast<const char*>(flow_x + x + W), _MM_HINT_T0);
+    _mm_prefetch(reinterpret_cast<const char*>(flow_y + x + W), _MM_HINT_T0);
     __m256 sx = _mm256_add_ps(_mm256_cvtepi32_ps(x_lane), fx);
     __m256 sy = _mm256_add_ps(_mm256_set1_ps(static_cast<float>(y)), fy);
     // s - s is 0 exactly for finite s (the ordered compare is false for NaN).
