@@ -28,6 +28,8 @@ SECTIONS = [
     ("", "perceptcore.data.rosbag", ["import_rosbags", "RosbagSettings"]),
     ("", "perceptcore.data.video", ["import_video", "VideoSettings"]),
     ("", "perceptcore.data.preview", ["preview", "PreviewSettings"]),
+    ("Stores made in shards", "perceptcore.data.shards", ["Shard", "merge"]),
+    ("", "perceptcore.cluster", ["make_in_shards", "connect"]),
     (
         "Models",
         "perceptcore.models",

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The micro-benchmarks: set up, then run those of the C++ core and of the trackers, each
 # against its anchor in one process, the kNN at scale with its goals, and how the cost of
-# making data and of training grows. Tables go to the terminal, JSON to bench/results/.
+# making data and of training grows, and data made in shards on a Dask cluster. Tables go to the
+# terminal, JSON to bench/results/.
 set -euo pipefail
 repo="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 bash "$repo/scripts/setup.sh"
@@ -18,3 +19,6 @@ echo "[main] knn_scaling.py (random walks in 4 and 14 dimensions, up to 10^6 sta
 echo
 echo "[main] cost_scaling.py (data generate and training against size, workers, batch and threads: about 3 minutes)"
 ../.venv/bin/python cost_scaling.py --json results/cost_scaling.json
+echo
+echo "[main] cluster_scaling.py (data generate through a local Dask cluster of 1 and 2 workers: about 2.5 minutes)"
+../.venv/bin/python cluster_scaling.py --trajectories 96 --json results/cluster_scaling.json

@@ -19,6 +19,7 @@ MODULES = [
     "perceptcore.data.video",
     "perceptcore.data.rosbag",
     "perceptcore.data.lerobot",
+    "perceptcore.data.shards",
 ]
 FLAGS = doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE
 

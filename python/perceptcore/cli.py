@@ -10,6 +10,7 @@ end, so a failed command leaves nothing behind.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -51,6 +52,11 @@ def _add_data(commands: argparse._SubParsersAction) -> None:
     add_arguments(le, LeRobotSettings)
     for p in (g, r, v, le):
         p.add_argument("-o", "--output", required=True, metavar="OUT.h5")
+    for p in (g, le):
+        _add_cluster(p)
+    m = sub.add_parser("merge", help="join the shards of a store (written with --shard I/N) into one store")
+    m.add_argument("shards", nargs="+", metavar="SHARD", help="every shard's file, in any order")
+    m.add_argument("-o", "--output", required=True, metavar="OUT.h5")
     i = sub.add_parser("info", help="counts, splits, joint ranges and size of a dataset")
     i.add_argument("file", metavar="FILE")
     i.add_argument("--json", action="store_true", help="print JSON")
@@ -58,6 +64,39 @@ def _add_data(commands: argparse._SubParsersAction) -> None:
     p.add_argument("file", metavar="FILE")
     add_arguments(p, PreviewSettings)
     p.add_argument("-o", "--output", required=True, metavar="grid.png")
+
+
+def _add_cluster(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--cluster",
+        metavar="ADDRESS",
+        help="make the store in shards on a Dask cluster: its scheduler's address (tcp://host:8786), or "
+        "local for a cluster of this machine's cores; the workers must see the output's folder",
+    )
+    p.add_argument("--shards", type=int, metavar="N", help="with --cluster: how many parts (default: one per worker)")
+
+
+def _in_shards(args: argparse.Namespace, function, inputs: tuple, settings):
+    """The store of ``function(*inputs, out, settings)`` made in shards on the cluster of
+    ``--cluster`` (None without it)."""
+    if args.cluster is None:
+        if args.shards is not None:
+            raise ValueError("--shards needs --cluster")
+        return None
+    from functools import partial
+
+    from .cluster import make_in_shards, run_shard
+
+    if settings.shard is not None:
+        raise ValueError("--shard writes one part by hand; --cluster writes every part itself")
+    # --workers > 1 sizes a local cluster; each shard renders in its worker's own process.
+    workers = getattr(settings, "workers", 1)
+    if workers > 1:
+        settings = dataclasses.replace(settings, workers=1)
+    make = partial(run_shard, function, inputs, settings)
+    return make_in_shards(
+        make, args.output, address=args.cluster, shards=args.shards, workers=workers if workers > 1 else None
+    )
 
 
 def _print_info(summary: dict) -> None:
@@ -99,7 +138,8 @@ def _run_data(args: argparse.Namespace) -> None:
     if args.action == "generate":
         from .data import sim
 
-        path = sim.generate(args.output, from_args(GenerateSettings, args))
+        settings = from_args(GenerateSettings, args)
+        path = _in_shards(args, sim.generate, (), settings) or sim.generate(args.output, settings)
         frames = len(data.open(path))  # info would read every mask again
         seconds = time.perf_counter() - start
         print(f"wrote {path}: {frames} frames in {seconds:.1f} s ({frames / seconds:.1f} frames/s)")
@@ -115,7 +155,13 @@ def _run_data(args: argparse.Namespace) -> None:
     elif args.action == "import-lerobot":
         from .data.lerobot import import_lerobot
 
-        _print_info(data.info(import_lerobot(args.root, args.output, from_args(LeRobotSettings, args))))
+        settings = from_args(LeRobotSettings, args)
+        path = _in_shards(args, import_lerobot, (args.root,), settings)
+        _print_info(data.info(path or import_lerobot(args.root, args.output, settings)))
+    elif args.action == "merge":
+        from .data.shards import merge
+
+        _print_info(data.info(merge(args.shards, args.output)))
     elif args.action == "info":
         summary = data.info(args.file)
         print(json.dumps(summary, indent=2)) if args.json else _print_info(summary)

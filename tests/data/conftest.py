@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import h5py
+import numpy as np
 import pytest
 
 from perceptcore.data import sim
@@ -19,3 +21,56 @@ def arm4_linear(tmp_path_factory):
     return sim.generate(
         path, scene="arm4", mode="linear", trajectories=8, frames=6, image_size=32, seed=4, depth=True, progress=False
     )
+
+
+def contents(path) -> tuple[dict, dict]:
+    """Every dataset's values (images' compressed chunks too) and every attribute of a store."""
+    values, attrs = {}, {}
+
+    def visit(name, item):
+        attrs.update({f"{name}@{k}": v for k, v in item.attrs.items()})
+        if isinstance(item, h5py.Dataset):
+            values[name] = item[()]
+            if item.chunks is not None and item.chunks[0] == 1:
+                values[f"{name} chunks"] = [
+                    item.id.read_direct_chunk((row,) + (0,) * (item.ndim - 1)) for row in range(len(item))
+                ]
+
+    with h5py.File(path, "r") as f:
+        attrs.update({f"@{k}": v for k, v in f.attrs.items()})
+        f.visititems(visit)
+    return values, attrs
+
+
+@pytest.fixture
+def same_store():
+    """Asserts that two stores hold the same datasets (frames' compressed chunks included) and attributes."""
+
+    def check(a, b):
+        (va, aa), (vb, ab) = contents(a), contents(b)
+        assert sorted(va) == sorted(vb) and sorted(aa) == sorted(ab)
+        for name in va:
+            if name.endswith("chunks"):
+                assert va[name] == vb[name], name
+            else:
+                assert np.array_equal(va[name], vb[name]), name
+        for name in aa:
+            assert np.array_equal(aa[name], ab[name]), name
+
+    return check
+
+
+@pytest.fixture(scope="module")
+def scheduler():
+    """A real two-worker Dask cluster on the loopback, reached by its address as a remote one;
+    one a test module, stopped after it."""
+    distributed = pytest.importorskip("dask.distributed")
+    with distributed.LocalCluster(
+        n_workers=2,
+        threads_per_worker=1,
+        processes=True,
+        host="127.0.0.1",
+        dashboard_address="127.0.0.1:0",
+        scheduler_kwargs={"dashboard": False},
+    ) as cluster:
+        yield cluster.scheduler_address

@@ -15,6 +15,7 @@ import pytest
 from perceptcore import data, load
 from perceptcore.cli import main
 from perceptcore.data.lerobot import LeRobotSettings, import_lerobot, parse_episodes
+from perceptcore.data.shards import merge
 
 FPS = 10
 LENGTHS = [7, 5, 6]  # frames of episodes 0, 1, 2
@@ -416,3 +417,44 @@ def test_two_cameras_imported_trained_exported_and_tracked_with_a_source_each(tm
     summary = json.loads((out / "summary.json").read_text())
     assert summary["frames"] == LENGTHS[1] and list(summary["cameras"]) == [CAMERA, WRIST]
     assert all(camera["frames"] == LENGTHS[1] for camera in summary["cameras"].values())
+
+
+def test_episodes_imported_in_shards_merge_into_the_import_of_all(v30, tmp_path, same_store):
+    settings = LeRobotSettings(CAMERA, image_size=16, splits="train=1,test=1,val=1")
+    whole = import_lerobot(v30, tmp_path / "whole.h5", settings, progress=False)
+    parts = [import_lerobot(v30, tmp_path / f"p{i}.h5", settings, shard=f"{i}/2", progress=False) for i in range(2)]
+    assert [data.open(p).trajectory.unique().tolist() for p in parts] == [[0], [1, 2]]
+    same_store(whole, merge(parts, tmp_path / "merged.h5", progress=False))
+    # Each part's splits are the whole import's, there: part 0 holds the first episode's frames.
+    first = LENGTHS[0]
+    for split in ("train", "val", "test"):
+        indices = data.open(whole, split=split).indices.numpy()
+        assert data.open(parts[0], split=split).indices.tolist() == indices[indices < first].tolist()
+
+
+def test_an_import_on_a_cluster_equals_one_process(v21, scheduler, tmp_path, same_store):
+    argv = ["--quiet", "data", "import-lerobot", str(v21), "--camera", CAMERA, "--size", "16", "--unit", "deg"]
+    assert main([*argv, "-o", str(tmp_path / "one.h5")]) == 0
+    assert main([*argv, "--cluster", scheduler, "--shards", "3", "-o", str(tmp_path / "c.h5")]) == 0
+    same_store(tmp_path / "one.h5", tmp_path / "c.h5")
+
+
+def test_a_shard_that_fails_on_the_cluster_is_named_and_leaves_nothing(
+    v21, scheduler, tmp_path, failing_cli, leftovers
+):
+    root = tmp_path / "broken"
+    (root / "meta").mkdir(parents=True)
+    (root / "data").symlink_to(v21 / "data")
+    for name in ("info.json", "episodes.jsonl"):
+        (root / "meta" / name).write_bytes((v21 / "meta" / name).read_bytes())
+    for e in range(len(LENGTHS)):
+        video = root / f"videos/chunk-000/{CAMERA}/episode_{e:06d}.mp4"
+        video.parent.mkdir(parents=True, exist_ok=True)
+        source = v21 / video.relative_to(root)
+        video.write_bytes(source.read_bytes() if e < 2 else b"\x00not a video" * 50)
+    out = tmp_path / "out"
+    out.mkdir()
+    argv = ["data", "import-lerobot", str(root), "--camera", CAMERA, "--size", "16", "--cluster", scheduler]
+    code, err = failing_cli([*argv, "--shards", "3", "-o", str(out / "s.h5")])
+    assert code == 1 and "shard 2/3 failed on the cluster: episode 2's video" in err, err
+    assert leftovers(out) == []

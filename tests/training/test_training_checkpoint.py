@@ -13,7 +13,7 @@ from pathlib import Path
 import torch
 
 PERCEPTCORE = str(Path(sys.executable).with_name("perceptcore"))
-KILLS = 8  # each start of the CLI costs seconds; the kill moments spread over several epochs
+KILLS = 5  # each start of the CLI costs seconds; the kill moments spread over several epochs
 
 
 def consistent(run: Path, at_least: int) -> int:

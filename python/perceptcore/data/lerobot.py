@@ -41,6 +41,7 @@ from .._io import progress_bar
 from ..settings import ImageSize, SettingError, check_distinct, names, setting
 from .framing import camera_size, fit_resize
 from .pairing import ImportSettings, pair_with_joints
+from .shards import Shard
 from .splits import assign_splits, parse_splits
 from .store import Camera, StoreWriter
 
@@ -84,6 +85,13 @@ class LeRobotSettings(ImportSettings):
     state_key: str = setting("observation.state", "the feature holding the joint state")
     unit: str = setting("rad", "what the state's values are: rad or deg (the store holds radians)", choices=UNITS)
     episodes: str | None = setting(None, "episodes to import, e.g. 0:50 or 3,7,9 (default: all)", metavar="SPEC")
+    shard: Shard | None = setting(
+        None,
+        "import only part I of N (0 <= I < N) of the episodes; perceptcore data merge joins the N parts "
+        "into the store one process writes",
+        parse=Shard.parse,
+        metavar="I/N",
+    )
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -92,6 +100,8 @@ class LeRobotSettings(ImportSettings):
             raise SettingError(f"`unit` must be rad or deg, got {self.unit!r}")
         if self.episodes is not None:
             parse_episodes(self.episodes)
+        if self.shard is not None:
+            object.__setattr__(self, "shard", Shard.parse(self.shard))
 
 
 @dataclass
@@ -367,6 +377,19 @@ def _source(root, dataset: LeRobotDataset, settings: LeRobotSettings, joints: li
     }
 
 
+def _chosen_episodes(root, dataset: LeRobotDataset, settings: LeRobotSettings) -> list[int]:
+    """The episodes ``settings`` selects (default: all), each checked to be in the dataset."""
+    episodes = dataset.episode_indices if settings.episodes is None else parse_episodes(settings.episodes)
+    unknown = sorted(set(episodes) - set(dataset.episode_indices))
+    if unknown:
+        raise SettingError(
+            f"`episodes`: the dataset has no episode {unknown[0]}; it has {_ranges(dataset.episode_indices)}"
+        )
+    if not episodes:
+        raise ValueError(f"{str(root)!r} lists no episodes")
+    return episodes
+
+
 def import_lerobot(
     root: str | os.PathLike,
     out: str | os.PathLike,
@@ -404,20 +427,17 @@ def import_lerobot(
             f"feature {settings.state_key!r} has no joint {missing[0]!r}; its joints: {', '.join(available)}"
         )
     columns = [available.index(j) for j in chosen]
-    episodes = dataset.episode_indices if settings.episodes is None else parse_episodes(settings.episodes)
-    unknown = sorted(set(episodes) - set(dataset.episode_indices))
-    if unknown:
-        raise SettingError(
-            f"`episodes`: the dataset has no episode {unknown[0]}; it has {_ranges(dataset.episode_indices)}"
-        )
-    if not episodes:
-        raise ValueError(f"{str(root)!r} lists no episodes")
+    episodes = _chosen_episodes(root, dataset, settings)
     frame_sizes = [video_size(dataset.episode(episodes[0], camera, settings.state_key)) for camera in settings.camera]
     sizes = [settings.image_size or camera_size(*frame_size) for frame_size in frame_sizes]
     source = _source(root, dataset, settings, chosen, sizes[0])
     more = [Camera(name, size, frame_size=f) for name, size, f in zip(settings.camera[1:], sizes[1:], frame_sizes[1:])]
     store = {"camera_name": settings.camera[0], "cameras": more} if more else {}
     store["camera_frame_size"] = frame_sizes[0]
+    every = episodes
+    if settings.shard is not None:
+        store["shard"] = settings.shard.attribute(settings.splits, settings.seed)
+        episodes = settings.shard.take(every)
     trajectory, largest = [], 0.0
     with (
         StoreWriter(
@@ -436,7 +456,8 @@ def import_lerobot(
                 time=times,
             )
             trajectory.append(np.full(len(states), index, np.int64))
-        path = writer.close(assign_splits(np.concatenate(trajectory), parse_splits(settings.splits), settings.seed))
+        splits = parse_splits(settings.splits)
+        path = writer.close(assign_splits(np.concatenate(trajectory), splits, settings.seed, np.asarray(every)))
     if settings.unit == "rad" and largest > DEGREES_LIKELY:
         print(
             f"perceptcore: warning: joint values reach {largest:.1f}, more than a joint turns in radians; "

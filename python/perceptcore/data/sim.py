@@ -47,6 +47,7 @@ from ..settings import (
 )
 from .camera import DEFAULT_FOV, RobotExtent, View, camera_view
 from .scenes import Renderer, SceneSpec, make_scene
+from .shards import Shard
 from .splits import DEFAULT_SPLITS, assign_splits, parse_splits
 from .store import Camera, StoreWriter
 
@@ -324,6 +325,13 @@ class GenerateSettings:
         "degrees between neighbouring cameras of --cameras (default 360/N): 90 puts two side by side",
         metavar="DEG",
     )
+    shard: Shard | None = setting(
+        None,
+        "render only part I of N (0 <= I < N) of the trajectories; perceptcore data merge joins the N parts "
+        "into the store one process writes",
+        parse=Shard.parse,
+        metavar="I/N",
+    )
 
     def __post_init__(self) -> None:
         if self.urdf and self.scene != "urdf":
@@ -342,6 +350,8 @@ class GenerateSettings:
         if not (self.max_speed > 0 and self.fps > 0):
             raise SettingError(f"`max_speed` and `fps` must be > 0, got {self.max_speed} and {self.fps}")
         parse_splits(self.splits)
+        if self.shard is not None:
+            self.shard = Shard.parse(self.shard)
 
 
 def generate(
@@ -386,6 +396,12 @@ def generate(
             max_speed=math.radians(s.max_speed),
         )
         paths = distractor_paths(renderer, s.distractors, trajectory, time, rng) if s.distractors else None
+        ids = np.unique(trajectory)
+        if s.shard is not None:
+            rows = np.flatnonzero(np.isin(trajectory, s.shard.take(ids)))
+            part = slice(rows[0], rows[-1] + 1)  # a trajectory's frames are consecutive
+            states, trajectory, time = states[part], trajectory[part], time[part]
+            paths = None if paths is None else paths[part]
         chunks = [
             (states[i : i + CHUNK], None if paths is None else paths[i : i + CHUNK])
             for i in range(0, len(states), CHUNK)
@@ -394,18 +410,7 @@ def generate(
             renderers = [renderer] + [
                 stack.enter_context(contextlib.closing(Renderer(sp, s.image_size, s.supersample))) for sp in specs[1:]
             ]
-            store = {
-                "joint_names": renderer.joint_names,
-                "image_size": s.image_size,
-                "robot": _robot_name(spec, s),
-                "source": _source(s, renderer, placed, view),
-                "fps": 0.0 if s.mode == "uniform" else s.fps,
-                "masks": True,
-                "depth": s.depth,
-                "camera_intrinsics": renderer.intrinsics(),
-                "camera_extrinsics": renderer.extrinsics(),
-                **_more_cameras(renderers),
-            }
+            store = _store_arguments(s, spec, renderers, placed, view)
             if s.workers > 1:
                 pools = [
                     stack.enter_context(contextlib.closing(RenderPool(s.workers, sp, s.image_size, s.supersample)))
@@ -416,11 +421,29 @@ def generate(
                 results = (tuple(_render_all(r, c) for r in renderers) for c in chunks)
             with StoreWriter(out, **store) as writer:
                 extent = _write_chunks(writer, chunks, results, trajectory, time, s, progress)
-                path = writer.close(assign_splits(trajectory, split_sizes, s.seed))
+                path = writer.close(assign_splits(trajectory, split_sizes, s.seed, ids))
             _warn_if_small(extent.summary())
             return path
     finally:
         renderer.close()
+
+
+def _store_arguments(s: GenerateSettings, spec: SceneSpec, renderers: list[Renderer], placed: View, view) -> dict:
+    """StoreWriter's arguments for the rendered store, cam0's renderer first."""
+    renderer = renderers[0]
+    return {
+        "joint_names": renderer.joint_names,
+        "image_size": s.image_size,
+        "robot": _robot_name(spec, s),
+        "source": _source(s, renderer, placed, view),
+        "fps": 0.0 if s.mode == "uniform" else s.fps,
+        "masks": True,
+        "depth": s.depth,
+        "camera_intrinsics": renderer.intrinsics(),
+        "camera_extrinsics": renderer.extrinsics(),
+        "shard": None if s.shard is None else s.shard.attribute(s.splits, s.seed),
+        **_more_cameras(renderers),
+    }
 
 
 def _robot_name(spec: SceneSpec, s: GenerateSettings) -> str:

@@ -40,14 +40,18 @@ def parse_splits(spec: str) -> dict[str, float | int]:
     return sizes
 
 
-def assign_splits(trajectory: np.ndarray, sizes: dict[str, float | int], seed: int) -> dict[str, np.ndarray]:
+def assign_splits(
+    trajectory: np.ndarray, sizes: dict[str, float | int], seed: int, ids: np.ndarray | None = None
+) -> dict[str, np.ndarray]:
     """Deals whole trajectories out to the splits and returns each split's sorted frame indices.
 
     Counts are taken first, then fractions of the trajectories left, rounded by largest
     remainder; a split with a non-zero fraction gets at least one trajectory while any are left.
-    Raises ValueError when the counts ask for more trajectories than exist.
+    ``ids``: the trajectories to deal out (default: those in ``trajectory``), where the frames
+    are a shard of a larger store, so that each shard's splits are the whole store's. Raises
+    ValueError when the counts ask for more trajectories than exist.
     """
-    ids = np.unique(trajectory)
+    ids = np.unique(trajectory if ids is None else ids)
     order = np.random.default_rng(seed).permutation(len(ids))
     counts = {name: size for name, size in sizes.items() if isinstance(size, int)}
     rest = len(ids) - sum(counts.values())

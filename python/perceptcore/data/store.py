@@ -98,6 +98,8 @@ class StoreWriter:
             resized, where imported.
         camera_name: the first camera's name, where there are several.
         cameras: the further cameras; :meth:`append` then takes each one's frames in ``views``.
+        shard: for a shard of a store made in parts, which part and how the whole is split
+            (:mod:`perceptcore.data.shards`), kept as the attribute ``shard``.
 
     Example:
         >>> import os, tempfile
@@ -133,6 +135,7 @@ class StoreWriter:
         camera_frame_size: tuple[int, int] | None = None,
         camera_name: str = DEFAULT_CAMERA,
         cameras: Sequence[Camera] = (),
+        shard: dict | None = None,
     ) -> None:
         self.path = Path(path)
         size = as_image_size(image_size, "image_size", STORE_SIDES)
@@ -153,6 +156,8 @@ class StoreWriter:
         }
         if cameras:
             attrs["camera_names"] = np.array([camera_name, *(c.name for c in cameras)], dtype=h5py.string_dtype())
+        if shard is not None:
+            attrs["shard"] = json.dumps(shard, sort_keys=True)
         f.attrs.update(attrs)
         # No time stamps in the file, so that the same input gives the same bytes.
         self._opts = opts = {"track_times": False}
@@ -232,6 +237,23 @@ class StoreWriter:
             ds[self._n :] = np.asarray(value)
         self._n += b
 
+    def copy_frames(self, f: h5py.File, progress=None) -> None:
+        """Appends every frame of the open store ``f``, whose cameras and parts are this store's:
+        images, masks and depth as their compressed chunks are, where both use one chunk a frame
+        and the same filter (the same bytes a decode and an encode would give), else decoded and
+        encoded again. ``progress``, a tqdm bar, advances by the frames copied."""
+        n, b = self._n, len(f["states"])
+        groups = [(self._data, f)] + [(self._views[name], f["cameras"][name]) for name in self._views]
+        for target, source in groups:
+            for name, ds in target.items():
+                if name not in source:
+                    raise ValueError(f"{str(f.filename)!r} has no {name}, which this store holds")
+                ds.resize(n + b, axis=0)
+                _copy_rows(source[name], ds, n)
+        self._n += b
+        if progress is not None:
+            progress.update(b)
+
     def close(self, splits: dict[str, np.ndarray]) -> Path:
         """Writes the splits, closes the file and renames it into place; returns the path."""
         if self._n == 0:
@@ -242,6 +264,22 @@ class StoreWriter:
         self._file.close()
         os.replace(self._tmp, self.path)
         return self.path
+
+
+def _copy_rows(source: h5py.Dataset, target: h5py.Dataset, at: int) -> None:
+    """Writes all rows of ``source`` into ``target`` from row ``at``: chunk by chunk, without
+    decoding, where both have one chunk a row and the same filter."""
+    same = source.chunks == target.chunks and source.chunks is not None and source.chunks[0] == 1
+    same = same and (source.compression, source.compression_opts) == (target.compression, target.compression_opts)
+    if not same or source.shape[1:] != target.shape[1:]:
+        rows = max(1, (8 << 20) // max(1, source.dtype.itemsize * int(np.prod(source.shape[1:]))))  # 8 MB a step
+        for start in range(0, len(source), rows):
+            target[at + start : at + min(start + rows, len(source))] = source[start : start + rows]
+        return
+    zeros = (0,) * (source.ndim - 1)
+    for row in range(len(source)):
+        mask, chunk = source.id.read_direct_chunk((row, *zeros))
+        target.id.write_direct_chunk((at + row, *zeros), chunk, mask)
 
 
 def _open_h5(path: str | os.PathLike) -> h5py.File:
