@@ -4,6 +4,7 @@ import json
 import math
 import os
 import re
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -317,6 +318,36 @@ def test_ddp_with_two_cpu_processes(tmp_path, tiny_arm4):
     config = json.loads((run / "config.json").read_text())
     assert config["epoch"] == 1 and config["history"][0]["samples_per_s"] > 0
     assert done.stdout.count("wrote ") == 1, "only rank 0 reports and writes"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_ddp_across_two_nodes_on_the_loopback(tmp_path, tiny_arm4):
+    # Two torchrun launches, a node each, meeting at a c10d rendezvous as the guide's nodes do.
+    # After each epoch the trainer checks that both processes hold the same parameters, bit for
+    # bit (tests/training/test_training_distributed.py shows the check fails when they do not).
+    torchrun = Path(sys.executable).with_name("torchrun")
+    run = tmp_path / "ddp"
+    port = free_port()
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    launch = [str(torchrun), "--nnodes", "2", "--nproc-per-node", "1", "--rdzv-backend", "c10d"]
+    launch += ["--rdzv-endpoint", f"127.0.0.1:{port}", "--rdzv-id", "loopback", "-m", "perceptcore.cli"]
+    train = ["train", "forward", "--model", "knnflow", "--data", str(tiny_arm4), "--epochs", "2"]
+    train += ["--batch-size", "8", "--device", "cpu", "-o", str(run)]
+    nodes = [
+        subprocess.Popen([*launch, *train], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+        for _ in range(2)
+    ]
+    outputs = [node.communicate(timeout=300) for node in nodes]
+    for node, (_, err) in zip(nodes, outputs):
+        assert node.returncode == 0, err[-3000:]
+    config = json.loads((run / "config.json").read_text())
+    assert config["epoch"] == 2
+    assert sum(out.count("wrote ") for out, _ in outputs) == 1, "only rank 0 reports and writes"
 
 
 def test_data_with_other_joints_is_rejected(tmp_path, runs, capsys):

@@ -152,6 +152,27 @@ class Distributed:
         dist.all_reduce(t)
         return bool(t)
 
+    def check_agree(self, net: torch.nn.Module) -> None:
+        """Raises RuntimeError unless every rank holds the same parameters, bit for bit, as
+        data-parallel training keeps them (the same averaged gradients, the same steps): the
+        elementwise minimum and maximum over the ranks must be equal. Buffers are left out: a
+        rank's last forward pass updates its own (DDP broadcasts them at the next one)."""
+        if self.world == 1:
+            return
+        tensors = [t.detach().reshape(-1).double().cpu() for t in net.parameters()]
+        if not tensors:
+            return
+        low = torch.cat(tensors)
+        high = low.clone()
+        dist.all_reduce(low, op=dist.ReduceOp.MIN)
+        dist.all_reduce(high, op=dist.ReduceOp.MAX)
+        differ = int((low != high).sum())
+        if differ:
+            raise RuntimeError(
+                f"the {self.world} processes' models differ in {differ} of {len(low)} values after training: "
+                "the replicas have diverged"
+            )
+
     def mean(self, value: float) -> float:
         if self.world == 1:
             return value
@@ -366,6 +387,7 @@ def fit(
             board.scalar("val/loss", metrics["val_loss"], config.step)
             _check_learning(config, metrics["val_loss"], baseline, opts.lr)
             config.seconds = time.monotonic() - started
+            ranks.check_agree(net)
             if ranks.main:
                 tqdm.write(f"{config.name} epoch {epoch + 1}: train {train_loss:.5f}  val {metrics['val_loss']:.5f}")
                 save_run(run, net, config, optimizers)
