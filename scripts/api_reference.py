@@ -29,7 +29,7 @@ SECTIONS = [
     ("", "perceptcore.data.video", ["import_video", "VideoSettings"]),
     ("", "perceptcore.data.preview", ["preview", "PreviewSettings"]),
     ("Stores made in shards", "perceptcore.data.shards", ["Shard", "merge"]),
-    ("", "perceptcore.cluster", ["make_in_shards", "connect"]),
+    ("", "perceptcore.cluster", ["make_in_shards", "run_each", "connect"]),
     (
         "Models",
         "perceptcore.models",
@@ -68,6 +68,7 @@ SECTIONS = [
     ("", "perceptcore.commands.eval_forward", ["evaluate_forward", "EvalForwardSettings"]),
     ("Model files from runs", "perceptcore.commands.export", ["export_model", "ExportSettings"]),
     ("Tracking footage", "perceptcore.commands.track", ["track", "track_footage", "TrackSettings"]),
+    ("", "perceptcore.commands.track_batch", ["track_batch", "recordings"]),
     ("", "perceptcore.commands.align", ["align", "AlignSettings"]),
     ("Prediction", "perceptcore.commands.predict", ["predict_video", "PredictSettings"]),
     ("The paper's experiments", "perceptcore.experiments.eval_tracking", ["track_experiment", "TrackingSettings"]),

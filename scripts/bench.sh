@@ -22,3 +22,6 @@ echo "[main] cost_scaling.py (data generate and training against size, workers, 
 echo
 echo "[main] cluster_scaling.py (data generate through a local Dask cluster of 1 and 2 workers: about 2.5 minutes)"
 ../.venv/bin/python cluster_scaling.py --trajectories 96 --json results/cluster_scaling.json
+echo
+echo "[main] track_batch.py (8 videos tracked one after the other and on a local Dask cluster: about 1.5 minutes)"
+../.venv/bin/python track_batch.py --json results/track_batch.json

@@ -223,3 +223,19 @@ def two_cameras(two_camera_ring, tmp_path_factory):
     with contextlib.redirect_stdout(printed):
         assert main(argv) == 0
     return path, printed.getvalue()
+
+
+@pytest.fixture(scope="module")
+def scheduler():
+    """A real two-worker Dask cluster on the loopback, reached by its address as a remote one;
+    one a test module, stopped after it."""
+    distributed = pytest.importorskip("dask.distributed")
+    with distributed.LocalCluster(
+        n_workers=2,
+        threads_per_worker=1,
+        processes=True,
+        host="127.0.0.1",
+        dashboard_address="127.0.0.1:0",
+        scheduler_kwargs={"dashboard": False},
+    ) as cluster:
+        yield cluster.scheduler_address

@@ -271,10 +271,17 @@ def _add_export_track(commands: argparse._SubParsersAction) -> None:
     t.add_argument(
         "source",
         metavar="SOURCE",
-        nargs="?",
-        help="a video file, a folder of PNG/JPEG images, a ROS 1 or 2 bag, or a perceptcore store",
+        nargs="*",
+        help="a video file, a folder of PNG/JPEG images, a ROS 1 or 2 bag, or a perceptcore store; several "
+        "(or a pattern, @LIST, a folder of recordings): each into its own folder of OUT_DIR, with a summary",
     )
     add_arguments(t, TrackSettings)
+    t.add_argument(
+        "--cluster",
+        metavar="ADDRESS",
+        help="track several recordings a task each on a Dask cluster (its scheduler's address, or local)",
+    )
+    t.add_argument("--workers", type=int, metavar="N", help="with --cluster local: its processes (default: cores)")
     t.add_argument("-o", "--output", required=True, metavar="OUT_DIR")
 
 
@@ -309,8 +316,14 @@ def _run_export(args: argparse.Namespace) -> None:
 
 def _run_track(args: argparse.Namespace) -> None:
     from .commands.track import track
+    from .commands.track_batch import is_batch
 
-    summary = track(args.model, args.source, args.output, from_args(TrackSettings, args))
+    if is_batch(args.source):
+        return _run_track_batch(args)
+    if args.cluster is not None or args.workers is not None:
+        raise ValueError("--cluster and --workers are for several recordings; give more than one SOURCE")
+    source = args.source[0] if args.source else None
+    summary = track(args.model, source, args.output, from_args(TrackSettings, args))
     line = (
         f"tracked {summary['frames']} frames ({summary['method']}) at {summary['fps']:.1f} frames/s, "
         f"{summary['reinitialisations']['count']} re-initialisations"
@@ -322,6 +335,23 @@ def _run_track(args: argparse.Namespace) -> None:
         f"wrote {args.output}/estimates.csv, summary.json, tracking.png"
         f"{', truth.csv' if summary['truth'] else ''}{', overlay.mp4' if summary['overlay'] == 'overlay.mp4' else ''}"
     )
+
+
+def _run_track_batch(args: argparse.Namespace) -> None:
+    from .commands.track_batch import table, track_batch
+
+    if args.workers is not None and args.cluster != "local":
+        raise ValueError("--workers sizes a local cluster: give it with --cluster local")
+    rows = track_batch(
+        args.model, args.source, args.output, from_args(TrackSettings, args), cluster=args.cluster, workers=args.workers
+    )
+    print(table(rows), end="")
+    failed = [r for r in rows if r["status"] == "failed"]
+    print(f"tracked {len(rows) - len(failed)} of {len(rows)} recordings into {args.output}/ (summary.csv, summary.md)")
+    if failed:
+        raise ValueError(
+            f"{len(failed)} of {len(rows)} recordings failed; the first, {failed[0]['recording']}: {failed[0]['error']}"
+        )
 
 
 def _add_align(commands: argparse._SubParsersAction) -> None:

@@ -1,11 +1,13 @@
-"""Stores made in shards on a Dask cluster (``--cluster ADDRESS``, or ``local`` for a cluster of
-this machine's cores): each shard is a task, written into a folder beside the output, and the
-shards are merged into the output when all are done (:mod:`perceptcore.data.shards`).
+"""Work on a Dask cluster (``--cluster ADDRESS``, or ``local`` for a cluster of this machine's
+cores): stores made in shards, each shard a task written into a folder beside the output and
+the shards merged into the output when all are done (:mod:`perceptcore.data.shards`), and
+recordings tracked a task each (:mod:`perceptcore.commands.track_batch`).
 
 Dask is imported only here, and only with ``--cluster``: without it nothing changes. A remote
 cluster's workers must have perceptcore installed and see the output's folder (a shared file
-system, as on a Slurm cluster). A shard whose task fails is run once more; a shard that fails
-again stops the run with one line naming it, and no output is left.
+system, as on a Slurm cluster). A task that fails is run once more; a shard that fails again
+stops the run with one line naming it, and no output is left; a recording that fails again is
+reported in the batch's summary.
 """
 
 from __future__ import annotations
@@ -56,6 +58,28 @@ def connect(address: str, workers: int | None = None) -> Iterator[object]:
     )
     with cluster, Client(cluster) as client:
         yield client
+
+
+def run_each(
+    function: Callable, items: list, *, address: str, workers: int | None = None, progress: bool = True, unit="task"
+) -> list:
+    """``function(item)`` for every item, a task each on the cluster at ``address`` (retried
+    once, as a shard); each item's result, or the exception its task raised, in the items'
+    order. A failed item does not stop the others."""
+    from dask.distributed import as_completed
+
+    results: list = [None] * len(items)
+    with connect(address, workers) as client:
+        tag = uuid.uuid4().hex[:8]
+        keys = [f"{unit}-{i}-{tag}" for i in range(len(items))]
+        futures = client.map(function, items, key=keys, retries=RETRIES, pure=False)
+        index = {key: i for i, key in enumerate(keys)}
+        with progress_bar(total=len(items), unit=unit, desc=f"{unit}s", enabled=progress) as bar:
+            for future in as_completed(futures):
+                i = index[future.key]
+                results[i] = future.result() if future.status == "finished" else future.exception()
+                bar.update(1)
+    return results
 
 
 def run_shard(function: Callable, args: tuple, settings, shard: Shard, path: str) -> str:

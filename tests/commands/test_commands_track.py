@@ -626,3 +626,97 @@ def test_export_scales_each_trackers_std_to_be_honest_on_the_val_trajectories(tm
                 inside.append(np.abs(a.x - state) <= 2 * a.std)
         assert np.allclose(ratios, scale)
         assert np.mean(inside, axis=0).min() >= 0.95  # 95.4% by construction, to the quantile's interpolation
+
+
+def _videos(folder, unseen, names):
+    """Short videos of the unseen trajectory at the given paths under ``folder``."""
+    paths = []
+    for k, name in enumerate(names):
+        path = folder / name
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with H264Writer(path, 30.0) as writer:
+            for frame in unseen["frames"][k : k + 6]:
+                writer.write(frame)
+        paths.append(path)
+    return paths
+
+
+def test_several_recordings_each_into_its_folder_one_failing(tmp_path, model_file, unseen, failing_cli):
+    a, b, c = _videos(tmp_path, unseen, ["a/run.mp4", "b/run.mp4", "c.mp4"])
+    broken = tmp_path / "broken.mp4"
+    broken.write_bytes(b"\x00not a video" * 40)
+    out = tmp_path / "out"
+    code, err = failing_cli(
+        ["track", str(model_file), str(a), str(b), str(broken), str(c), "--no-video", "-o", str(out)]
+    )
+    assert code == 1 and "1 of 4 recordings failed; the first, " in err and "broken.mp4" in err, err
+    assert sorted(p.name for p in out.iterdir()) == ["c", "run", "run-2", "summary.csv", "summary.md"]
+    with open(out / "summary.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [(r["folder"], r["status"], r["frames"]) for r in rows] == [
+        ("run", "tracked", "6"),
+        ("run-2", "tracked", "6"),
+        ("broken", "failed", ""),
+        ("c", "tracked", "6"),
+    ]
+    assert "broken.mp4" in rows[2]["error"] and rows[2]["error"]
+    # Each folder is what tracking that recording alone writes.
+    assert main(["track", str(model_file), str(c), "--no-video", "-o", str(tmp_path / "alone")]) == 0
+    np.testing.assert_array_equal(
+        read_estimates(out / "c", unseen["names"]), read_estimates(tmp_path / "alone", unseen["names"])
+    )
+
+
+def test_patterns_lists_and_folders_name_the_recordings(tmp_path):
+    from perceptcore.commands.track_batch import is_batch, recordings
+
+    folder = tmp_path / "takes"
+    folder.mkdir()
+    for name in ("b.mp4", "a.mp4", "notes.txt"):
+        (folder / name).write_bytes(b"")
+    (tmp_path / "list.txt").write_text("# the takes\ntakes/b.mp4\n\ntakes/a.mp4\n")
+    images = tmp_path / "pngs"
+    images.mkdir()
+    (images / "0.png").write_bytes(b"")
+    both = [folder / "a.mp4", folder / "b.mp4"]
+    assert recordings([str(folder / "*.mp4")]) == both
+    assert recordings([str(folder)]) == both
+    assert recordings([f"@{tmp_path / 'list.txt'}"]) == [tmp_path / "takes/b.mp4", tmp_path / "takes/a.mp4"]
+    assert recordings([str(folder / "a.mp4"), str(folder / "*.mp4")]) == both, "each once"
+    assert is_batch([str(folder)]) and is_batch(["x.mp4", "y.mp4"]) and is_batch(["runs/*.mp4"])
+    assert not is_batch([str(images)]) and not is_batch([str(folder / "a.mp4")]), "an image folder is one recording"
+
+
+def test_recordings_tracked_on_a_cluster_equal_one_after_the_other(tmp_path, model_file, unseen, scheduler, capsys):
+    videos = _videos(tmp_path, unseen, ["one.mp4", "two.mp4"])
+    common = ["--quiet", "track", str(model_file), *map(str, videos), "--no-video"]
+    assert main([*common, "-o", str(tmp_path / "here")]) == 0
+    assert main([*common, "--cluster", scheduler, "-o", str(tmp_path / "there")]) == 0
+    out = capsys.readouterr().out
+    assert "| one.mp4" not in out and f"{tmp_path}/one.mp4 | one | tracked | 6 |" in out
+    assert "tracked 2 of 2 recordings" in out
+    for name in ("one", "two"):
+        np.testing.assert_allclose(
+            read_estimates(tmp_path / "there" / name, unseen["names"]),
+            read_estimates(tmp_path / "here" / name, unseen["names"]),
+            atol=1e-5,
+        )
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["{v}", "{v}", "--truth", "{v}"], "--truth is one recording.s"),
+        (["{v}", "--cluster", "local"], "--cluster and --workers are for several recordings"),
+        (["{v}", "{v}", "--workers", "2"], "--workers sizes a local cluster"),
+        (["{tmp}/none/*.mp4"], "matches no recording"),
+        (["@{tmp}/missing.txt"], "list of recordings .*missing.txt' does not exist"),
+    ],
+)
+def test_bad_batches(tmp_path, model_file, failing_cli, args, message):
+    video = tmp_path / "v.mp4"
+    video.write_bytes(b"")
+    filled = [a.format(v=video, tmp=tmp_path) for a in args]
+    code, err = failing_cli(["track", str(model_file), *filled, "-o", str(tmp_path / "out")])
+    assert code == 1 and re.search(message, err), err
+    assert not (tmp_path / "out").exists()

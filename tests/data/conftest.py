@@ -58,19 +58,3 @@ def same_store():
             assert np.array_equal(aa[name], ab[name]), name
 
     return check
-
-
-@pytest.fixture(scope="module")
-def scheduler():
-    """A real two-worker Dask cluster on the loopback, reached by its address as a remote one;
-    one a test module, stopped after it."""
-    distributed = pytest.importorskip("dask.distributed")
-    with distributed.LocalCluster(
-        n_workers=2,
-        threads_per_worker=1,
-        processes=True,
-        host="127.0.0.1",
-        dashboard_address="127.0.0.1:0",
-        scheduler_kwargs={"dashboard": False},
-    ) as cluster:
-        yield cluster.scheduler_address
