@@ -25,3 +25,6 @@ echo "[main] cluster_scaling.py (data generate through a local Dask cluster of 1
 echo
 echo "[main] track_batch.py (8 videos tracked one after the other and on a local Dask cluster: about 1.5 minutes)"
 ../.venv/bin/python track_batch.py --json results/track_batch.json
+echo
+echo "[main] store_memory.py (training with its frames in memory and streamed from the store: about 4 minutes)"
+../.venv/bin/python store_memory.py --frames 18000 --json results/store_memory.json

@@ -451,3 +451,30 @@ def joint_range(text: str) -> tuple[str, tuple[float, float]]:
     if not (name.strip() and math.isfinite(low) and math.isfinite(high) and low < high):
         raise argparse.ArgumentTypeError(f"{text!r} is not NAME=LO:HI with finite LO < HI")
     return name.strip(), (low, high)
+
+
+MEMORY_UNITS = {"": 1, "K": 1 << 10, "M": 1 << 20, "G": 1 << 30, "T": 1 << 40}
+AUTO_MEMORY_SHARE = 0.5  # of MemAvailable, for a memory size of auto
+
+
+def memory_bytes(text: str) -> int:
+    """``frame_memory``'s bytes: a size (``512M``, ``2G``, ``1.5T``, bytes without a unit) or
+    ``auto`` (half of the system's MemAvailable; all of it unknown: no limit)."""
+    if text == "auto":
+        available = _available_memory()
+        return int(AUTO_MEMORY_SHARE * available) if available is not None else 1 << 62
+    match = re.fullmatch(r"\s*([0-9]*\.?[0-9]+)\s*([KMGT]?)B?\s*", text.upper())
+    if match is None:
+        raise SettingError(f"`frame_memory` must be auto or a size such as 512M or 2G, got {text!r}")
+    return int(float(match.group(1)) * MEMORY_UNITS[match.group(2)])
+
+
+def _available_memory() -> int | None:
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None

@@ -115,7 +115,7 @@ def test_reference_frames_as_targets_draw_references_of_other_trajectories(tmp_p
     from perceptcore.data import open as open_dataset
     from perceptcore.models.forward import ReferenceSet
     from perceptcore.training.forward import _candidates
-    from perceptcore.training.loop import Split
+    from perceptcore.training.frames import Split
 
     refs = ReferenceSet.from_dataset(open_dataset(tiny_arm4, split="reference"))
     targets = Split(tiny_arm4, "train,reference")

@@ -18,8 +18,8 @@ from .._io import progress_bar
 from ..data import open as open_dataset
 from ..tracker import METHODS, Tracker
 from ..tracking import PixelNoise, fit_pixel_noise, fit_state_noise, gaussian_blur, image_steps, linearize
+from ..training.frames import Split
 from ..training.inverse import joint_errors
-from ..training.loop import Split
 
 NOISE_FRAMES = 512  # val frames the noise models are fitted on
 CALIBRATION_EVERY = 4  # every fourth of them calibrates the pixel noise's scale instead

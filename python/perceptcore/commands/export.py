@@ -37,8 +37,9 @@ from ..models.forward import NearestNeighbor
 from ..settings import OnDevice, SettingError, check_at_least, check_positive, setting, size_text
 from ..tracking import fit_state_noise
 from ..tracking.filters import MIN_GAMMA
+from ..training.frames import Split
 from ..training.inverse import joint_errors
-from ..training.loop import Split, resolve_device
+from ..training.loop import resolve_device
 from .calibration import NOISE_FRAMES, inverse_standardised_covariance, pixel_noise, rmse_deg, track_std_scales
 
 

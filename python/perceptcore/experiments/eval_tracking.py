@@ -37,7 +37,8 @@ from ..models.checkpoint import load_model
 from ..settings import OnDevice, SettingError, check_at_least, check_positive, numbers, setting, size_text
 from ..tracking import ForwardEKF, HybridTracker, InverseTracker
 from ..tracking.filters import MIN_GAMMA
-from ..training.loop import Split, resolve_device
+from ..training.frames import Split
+from ..training.loop import resolve_device
 
 
 def run_tracker(tracker, images: torch.Tensor, dof: int, desc: str, progress: bool) -> tuple[np.ndarray, float, bool]:

@@ -21,6 +21,7 @@ from ..settings import (
     check_positive,
     device_setting,
     from_dict,
+    memory_bytes,
     seed_setting,
     setting,
     size_text,
@@ -125,6 +126,12 @@ class TrainOptions:
     seed: int = seed_setting("the weights and the sample order")
     device: str = device_setting(BATCH_DEVICE)
     tensorboard: bool = setting(False, "log to RUN_DIR/tensorboard")
+    frame_memory: str = setting(
+        "auto",
+        "memory the training frames may take; a larger split is read from the store batch by batch "
+        "(auto: half the memory available; or a size such as 2G)",
+        metavar="SIZE",
+    )
     max_val: int = setting(512, "validation frames used each epoch", cli=False)
     progress: bool = setting(True, "progress bars", cli=False)
 
@@ -139,6 +146,7 @@ class TrainOptions:
         check_positive(self, "lr", "minutes")
         check_positive(self, "weight_decay", inclusive=True)
         check_device(self.device)
+        memory_bytes(self.frame_memory)
 
 
 @dataclass(frozen=True)

@@ -28,9 +28,9 @@ from ..models.checkpoint import CONV_LAYOUT, build_forward, save_run
 from ..models.config import FORWARD_MODELS, Baseline, ForwardModelConfig, RunConfig, TrainOptions
 from ..models.forward import CGAN, Deconv, KNNFlow, NearestNeighbor, ReferenceSet, default_flow_scale
 from ..models.presets import PRESETS, trunk_preset
-from ..settings import SettingError, as_image_size, camera_setting, setting, widths
+from ..settings import SettingError, as_image_size, camera_setting, memory_bytes, setting, widths
+from .frames import Split
 from .loop import (
-    Split,
     autocast,
     begin_training,
     distributed,
@@ -150,7 +150,7 @@ def train_forward(
     opts, run, data, budget, device = begin_training(run_dir, data, options)
     with distributed(device) as (ranks, device), run_lock(run, ranks):
         seed_everything(opts.seed)
-        train = Split(data, settings.train_splits, camera=settings.camera)
+        train = Split(data, settings.train_splits, camera=settings.camera, memory=memory_bytes(opts.frame_memory))
         val = Split(data, "val", opts.max_val, settings.camera)
         refs = ReferenceSet.from_dataset(open_dataset(data, split="reference", camera=settings.camera))
         section = settings.resolve(train.states.shape[1], tuple(train.images.shape[1:3]))
@@ -196,6 +196,7 @@ def train_forward(
             step,
             lambda: {"val_loss": _validate(net, val, device)},
             baseline,
+            train.prefetch,
         )
 
 

@@ -23,7 +23,7 @@ from .._io import results_folder, write_results
 from ..models.checkpoint import CONV_LAYOUT, build_inverse, load_model
 from ..models.config import Baseline, InverseModelConfig, RunConfig, TrainOptions
 from ..models.inverse import HEADS, INVERSE_PRESETS, InverseCNN, inverse_preset
-from ..settings import SettingError, as_image_size, camera_setting, setting, size_text
+from ..settings import SettingError, as_image_size, camera_setting, memory_bytes, setting, size_text
 from .augment import AUGMENTATIONS, DistractorPaster
 from .loop import (
     EvalSettings,
@@ -97,7 +97,7 @@ def train_inverse(
     opts, run, data, budget, device = begin_training(run_dir, data, options)
     with distributed(device) as (ranks, device), run_lock(run, ranks):
         seed_everything(opts.seed)
-        train = Split(data, settings.train_splits, camera=settings.camera)
+        train = Split(data, settings.train_splits, camera=settings.camera, memory=memory_bytes(opts.frame_memory))
         val = Split(data, "val", opts.max_val, settings.camera)
         section = settings.resolve(train.states.shape[1], tuple(train.images.shape[1:3]))
         config = new_run_config(
@@ -149,7 +149,9 @@ def train_inverse(
 
         constant = ((val.states - net.normalizer.mean.cpu()) / net.normalizer.scale.cpu()).pow(2).mean()
         baseline = Baseline(float(constant), "the mean training state")
-        return fit(run, net, optimizers, config, opts, budget, ranks, len(train), step, validate, baseline)
+        return fit(
+            run, net, optimizers, config, opts, budget, ranks, len(train), step, validate, baseline, train.prefetch
+        )
 
 
 def gaussian_nll(error: torch.Tensor, log_variance: torch.Tensor) -> torch.Tensor:

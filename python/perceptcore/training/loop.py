@@ -1,6 +1,6 @@
 """What every training command shares: device choice, seeds, torchrun/DDP set-up, the time
-budget, the splits in memory, the epoch loop with its progress bar, checkpoints and optional
-TensorBoard."""
+budget, the epoch loop with its progress bar, checkpoints and optional TensorBoard (the splits'
+frames: :mod:`perceptcore.training.frames`)."""
 
 from __future__ import annotations
 
@@ -19,10 +19,10 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from .._io import folder_lock, progress_bar
-from ..data import open as open_dataset
 from ..models.checkpoint import CHECKPOINT, read_checkpoint, save_run
 from ..models.config import Baseline, RunConfig, TrainOptions
 from ..settings import OnBatchDevice, SettingError, check_device, setting
+from .frames import Split
 
 
 def check_environment(opts: TrainOptions) -> None:
@@ -30,45 +30,6 @@ def check_environment(opts: TrainOptions) -> None:
     resolve_device(opts.device)
     if opts.tensorboard:
         TensorBoard.check_available()
-
-
-class Split:
-    """One or more splits in memory: states [N, n], images uint8 [N, H, W, 3], trajectory [N].
-    ``name`` may join splits with commas (``train,reference``); ``limit`` takes evenly spaced
-    frames; the images are ``camera``'s (default: the store's first)."""
-
-    def __init__(self, path, name: str, limit: int | None = None, camera: str | None = None) -> None:
-        parts = [open_dataset(path, split=part.strip(), camera=camera) for part in name.split(",")]
-        total = sum(len(ds) for ds in parts)
-        if total == 0:
-            raise ValueError(f"split {name!r} of {str(path)!r} is empty")
-        keep = torch.arange(total)
-        if limit is not None and total > limit:
-            keep = torch.linspace(0, total - 1, limit).round().long()
-        states, trajectory, images = [], [], []
-        start = 0
-        for ds in parts:  # only the kept frames' images are read
-            items = keep[(keep >= start) & (keep < start + len(ds))] - start
-            start += len(ds)
-            states.append(ds.states[items].float())
-            trajectory.append(ds.trajectory[items])
-            images.append(ds.images(items))
-        self.dataset = parts[0]
-        self.states, self.trajectory, self.images = torch.cat(states), torch.cat(trajectory), torch.cat(images)
-
-    def __len__(self) -> int:
-        return len(self.states)
-
-    def targets(self, rows: torch.Tensor, device: torch.device) -> torch.Tensor:
-        """Images of ``rows`` as float [b, 3, H, W] in [0, 1] on ``device``."""
-        return self.images[rows].to(device).permute(0, 3, 1, 2).float().div_(255)
-
-    def mean_image(self) -> torch.Tensor:
-        """The per-pixel mean of the split's images, float [3, H, W] in [0, 1]."""
-        total = torch.zeros(self.images.shape[1:], dtype=torch.float64)
-        for chunk in self.images.split(1024):
-            total += chunk.sum(0, dtype=torch.float64)
-        return (total / (255 * len(self))).permute(2, 0, 1).float()
 
 
 @dataclass(frozen=True)
@@ -345,13 +306,15 @@ def fit(
     step: Callable[[torch.Tensor], float],
     validate: Callable[[], dict],
     baseline: Baseline | None = None,
+    prefetch: Callable[[torch.Tensor], None] | None = None,
 ) -> RunConfig:
     """The epoch loop: shuffled (and, under torchrun, sharded) batches of row indices into
     ``step`` (which returns the batch loss), the learning-rate schedule, a progress bar with loss
     and samples/s, ``validate`` (a dict with at least ``val_loss``) after each epoch, the history
     in ``config`` and a checkpoint after each epoch. With a ``baseline``, an epoch that ends at
     its level after ``STALL_STEPS`` steps raises :class:`TrainingStalled` (the epochs saved
-    before stay). Returns the final config."""
+    before stay). ``prefetch(rows)`` is told each next batch's rows before a step, so that a
+    streamed split reads them meanwhile. Returns the final config."""
     if baseline is not None:
         config.baseline = baseline
     board = TensorBoard(run, opts.tensorboard and ranks.main)
@@ -367,7 +330,7 @@ def fit(
             )
             t0 = time.monotonic()
             total, seen = _epoch_steps(
-                bar, batches, optimizers, config, opts, budget, ranks, step, board, epoch - first_epoch
+                bar, batches, optimizers, config, opts, budget, ranks, step, board, epoch - first_epoch, prefetch
             )
             bar.close()
             net.eval()
@@ -400,11 +363,13 @@ def fit(
 
 
 def _epoch_steps(
-    bar, batches, optimizers, config: RunConfig, opts: TrainOptions, budget, ranks, step, board, done: int
+    bar, batches, optimizers, config: RunConfig, opts: TrainOptions, budget, ranks, step, board, done: int, prefetch
 ):
     """One epoch's optimiser steps (``done`` epochs of this call before it), the learning rate
     following the schedule; (the summed batch loss, the samples seen) on this rank."""
     total, seen, t0 = 0.0, 0, time.monotonic()
+    if prefetch is not None and batches:
+        prefetch(batches[0])
     for i, rows in enumerate(bar):
         if opts.lr_schedule == "cosine":
             # Ranks average their progress so that they keep identical weights.
@@ -412,6 +377,8 @@ def _epoch_steps(
             for opt in optimizers.values():
                 for group in opt.param_groups:
                     group["lr"] = cosine_lr(group["initial_lr"], progress)
+        if prefetch is not None and i + 1 < len(batches):
+            prefetch(batches[i + 1])
         loss = step(rows)
         total += loss * len(rows)
         seen += len(rows)
