@@ -9,6 +9,7 @@ import sys
 import h5py
 import numpy as np
 import pytest
+import torch
 
 from perceptcore import cluster, data
 from perceptcore.cli import main
@@ -142,3 +143,38 @@ def test_without_cluster_dask_is_not_imported(tmp_path):
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip().splitlines()[-1] == "[]"
+
+
+def test_a_store_made_on_a_cluster_trains_exports_and_tracks_as_one_made_in_one_process(scheduler, tmp_path):
+    argv = ["--quiet", "data", "generate", "--mode", "linear", "--trajectories", "12", "--frames", "8", "--size", "32"]
+    stores = {"one": tmp_path / "one.h5", "cluster": tmp_path / "cluster.h5"}
+    assert main([*argv, "-o", str(stores["one"])]) == 0
+    assert main([*argv, "--cluster", scheduler, "--shards", "3", "-o", str(stores["cluster"])]) == 0
+    made = {}
+    for name, store in stores.items():
+        run, model, track = (tmp_path / f"{name}_{part}" for part in ("run", "model.pcm", "track"))
+        common = ["--data", str(store), "--device", "cpu", "--batch-size", "16"]
+        assert main(["--quiet", "train", "inverse", "--epochs", "2", *common, "-o", str(run)]) == 0
+        assert main(["--quiet", "export", "--inverse", str(run), "-o", str(model)]) == 0
+        assert (
+            main(
+                [
+                    "--quiet",
+                    "track",
+                    str(model),
+                    str(store),
+                    "--split",
+                    "test",
+                    "--method",
+                    "inverse",
+                    "--no-video",
+                    "-o",
+                    str(track),
+                ]
+            )
+            == 0
+        )
+        made[name] = (torch.load(run / "weights.pt", weights_only=True), (track / "estimates.csv").read_text())
+    (weights_one, estimates_one), (weights_cluster, estimates_cluster) = made.values()
+    assert all(torch.equal(weights_one[k], weights_cluster[k]) for k in weights_one)
+    assert estimates_one == estimates_cluster
