@@ -28,7 +28,7 @@ SECTIONS = [
     ("", "perceptcore.data.rosbag", ["import_rosbags", "RosbagSettings"]),
     ("", "perceptcore.data.video", ["import_video", "VideoSettings"]),
     ("", "perceptcore.data.preview", ["preview", "PreviewSettings"]),
-    ("Stores made in shards", "perceptcore.data.shards", ["Shard", "merge"]),
+    ("Stores made in shards", "perceptcore.data.shards", ["Shard", "merge", "ShardedStore"]),
     ("", "perceptcore.cluster", ["make_in_shards", "run_each", "connect"]),
     (
         "Models",

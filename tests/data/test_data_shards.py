@@ -178,3 +178,38 @@ def test_a_store_made_on_a_cluster_trains_exports_and_tracks_as_one_made_in_one_
     (weights_one, estimates_one), (weights_cluster, estimates_cluster) = made.values()
     assert all(torch.equal(weights_one[k], weights_cluster[k]) for k in weights_one)
     assert estimates_one == estimates_cluster
+
+
+def test_shards_open_as_the_merged_store(three, tmp_path):
+    merged = shards.merge(three, tmp_path / "m.h5", progress=False)
+    pattern = str(three[0].parent / "p*.h5")
+    for split in (None, "reference", "train", "val", "test"):
+        a, b = data.open(pattern, split=split), data.open(merged, split=split)
+        assert isinstance(a, shards.ShardedStore) and len(a) == len(b)
+        for name in ("indices", "states", "trajectory", "time"):
+            assert torch.equal(getattr(a, name), getattr(b, name)), (split, name)
+        rows = list(range(len(b)))[::-1]
+        assert torch.equal(a.images(rows), b.images(rows))
+        for item in (0, len(b) - 1):
+            assert all(torch.equal(a[item][k], b[item][k]) for k in b[item])
+    assert (
+        data.open([str(p) for p in reversed(three)], split="train").indices.tolist()
+        == data.open(merged, split="train").indices.tolist()
+    )
+    assert "shard" not in data.open(pattern).attrs
+
+
+def test_training_reads_the_shards_as_one_store(three, tmp_path):
+    pattern = str(three[0].parent / "p*.h5")
+    merged = shards.merge(three, tmp_path / "m.h5", progress=False)
+    weights = []
+    for store, name in ((pattern, "shards"), (str(merged), "merged")):
+        argv = ["--quiet", "train", "forward", "--model", "knnflow", "--k", "1", "--data", store, "--epochs", "1"]
+        assert main([*argv, "--batch-size", "8", "--device", "cpu", "-o", str(tmp_path / name)]) == 0
+        weights.append(torch.load(tmp_path / name / "weights.pt", weights_only=True))
+    assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[1])
+
+
+def test_a_pattern_that_matches_no_shard(tmp_path):
+    with pytest.raises(FileNotFoundError, match="matches no store"):
+        data.open(str(tmp_path / "none-*.h5"))

@@ -29,6 +29,7 @@ filter open as well.
 
 from __future__ import annotations
 
+import glob
 import json
 import os
 from collections.abc import Sequence
@@ -523,17 +524,24 @@ class PerceptDataset(torch.utils.data.Dataset):
         )
 
 
-def open(path: str | os.PathLike, split: str | None = None, camera: str | None = None) -> PerceptDataset:  # noqa: A001
+def open(  # noqa: A001
+    path: str | os.PathLike | Sequence[str | os.PathLike], split: str | None = None, camera: str | None = None
+) -> PerceptDataset:
     """Opens a store as a :class:`PerceptDataset` (an example: :class:`StoreWriter`).
 
     Args:
-        path: a store (``.h5``).
+        path: a store (``.h5``); or every shard of one (:mod:`perceptcore.data.shards`), as a
+            pattern such as ``parts/wam-*.h5`` or a list of paths, opened as the merged store.
         split: one of its named splits (``reference``, ``train``, ``val``, ``test``); None: every frame.
         camera: which camera's frames (default: the first); ``.cameras`` lists them.
 
     Returns:
         The split's frames, a torch ``Dataset``.
     """
+    if isinstance(path, list | tuple) or glob.has_magic(str(path)):
+        from .shards import ShardedStore
+
+        return ShardedStore(path if isinstance(path, list | tuple) else str(path), split, camera)
     return PerceptDataset(path, split, camera)
 
 
