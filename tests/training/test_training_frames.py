@@ -6,6 +6,8 @@ from __future__ import annotations
 import pytest
 import torch
 
+from perceptcore import data
+from perceptcore.models import ReferenceSet
 from perceptcore.models.config import TrainOptions
 from perceptcore.settings import SettingError, memory_bytes
 from perceptcore.training.forward import ForwardSettings, train_forward
@@ -27,7 +29,7 @@ def test_a_streamed_split_reads_the_frames_an_in_memory_one_holds(tiny_arm4):
     assert torch.equal(limited.images[torch.arange(7)], Split(tiny_arm4, "train", limit=7).images)
 
 
-@pytest.mark.parametrize("model", ["inverse", "deconv"])
+@pytest.mark.parametrize("model", ["inverse", "deconv", "knnflow"])
 def test_training_from_the_store_equals_training_in_memory(tmp_path, tiny_arm4, model):
     weights = {}
     for memory in ("auto", "4K"):
@@ -36,11 +38,20 @@ def test_training_from_the_store_equals_training_in_memory(tmp_path, tiny_arm4, 
         if model == "inverse":
             config = train_inverse(run, InverseSettings(), data=tiny_arm4, options=options)
         else:
-            config = train_forward(run, ForwardSettings("deconv"), data=tiny_arm4, options=options)
+            config = train_forward(run, ForwardSettings(model, k=2), data=tiny_arm4, options=options)
         weights[memory] = (torch.load(run / "weights.pt", weights_only=True), config.history[-1]["train_loss"])
     (a, loss_a), (b, loss_b) = weights.values()
     assert loss_a == loss_b
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_a_reference_set_read_from_the_store_gives_the_images_one_in_memory_holds(tiny_arm4):
+    references = data.open(tiny_arm4, split="reference")
+    held, paged = ReferenceSet.from_dataset(references), ReferenceSet.from_dataset(references, memory=1000)
+    assert not held.paged and paged.paged
+    indices = held.neighbours(held.states[:5] + 0.01, 2)
+    for a, b in zip(held.gather(indices, torch.device("cpu")), paged.gather(indices, torch.device("cpu"))):
+        assert torch.equal(a, b)
 
 
 @pytest.mark.parametrize(("text", "expected"), [("512M", 512 << 20), ("2G", 2 << 30), ("1.5g", 3 << 29), ("100", 100)])

@@ -23,6 +23,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from ..data.paging import StoreFrames, image_bytes
 from ..ops import NeighborIndex, warp, warp_jvp
 from ..settings import as_image_size, size_text
 from .presets import TrunkConfig, start_grid
@@ -167,9 +168,20 @@ class ReferenceSet:
         self.index = NeighborIndex(self.states, trajectory)
 
     @staticmethod
-    def from_dataset(dataset) -> ReferenceSet:
-        """All frames of a :class:`perceptcore.data.PerceptDataset` split."""
-        return ReferenceSet(dataset.states, dataset.images(range(len(dataset))), dataset.trajectory)
+    def from_dataset(dataset, memory: int | None = None) -> ReferenceSet:
+        """All frames of a :class:`perceptcore.data.PerceptDataset` split; their images in
+        memory where they take at most ``memory`` bytes (None: always), else read from the store
+        as batches ask for them (:class:`perceptcore.data.paging.StoreFrames`)."""
+        if memory is not None and image_bytes(dataset) > memory:
+            images = StoreFrames([(dataset, torch.arange(len(dataset)))])
+        else:
+            images = dataset.images(range(len(dataset)))
+        return ReferenceSet(dataset.states, images, dataset.trajectory)
+
+    @property
+    def paged(self) -> bool:
+        """Whether the images are read from the store rather than held."""
+        return isinstance(self.images, StoreFrames)
 
     def __len__(self) -> int:
         return len(self.states)

@@ -24,6 +24,7 @@ import torch.nn.functional as F
 from torch.nn.parallel import DistributedDataParallel
 
 from ..data import open as open_dataset
+from ..data.paging import image_bytes
 from ..models.checkpoint import CONV_LAYOUT, build_forward, save_run
 from ..models.config import FORWARD_MODELS, Baseline, ForwardModelConfig, RunConfig, TrainOptions
 from ..models.forward import CGAN, Deconv, KNNFlow, NearestNeighbor, ReferenceSet, default_flow_scale
@@ -150,9 +151,14 @@ def train_forward(
     opts, run, data, budget, device = begin_training(run_dir, data, options)
     with distributed(device) as (ranks, device), run_lock(run, ranks):
         seed_everything(opts.seed)
-        train = Split(data, settings.train_splits, camera=settings.camera, memory=memory_bytes(opts.frame_memory))
+        # The frame memory goes to the references first (each sample reads k of them), the
+        # training frames get what is left.
+        memory = memory_bytes(opts.frame_memory)
+        references = open_dataset(data, split="reference", camera=settings.camera)
+        refs = ReferenceSet.from_dataset(references, memory)
+        left = memory if refs.paged else memory - image_bytes(references)
+        train = Split(data, settings.train_splits, camera=settings.camera, memory=max(left, 0))
         val = Split(data, "val", opts.max_val, settings.camera)
-        refs = ReferenceSet.from_dataset(open_dataset(data, split="reference", camera=settings.camera))
         section = settings.resolve(train.states.shape[1], tuple(train.images.shape[1:3]))
         config = new_run_config("forward", section, data, settings.train_splits, train, opts, camera=settings.camera)
         net = build_forward(section)
