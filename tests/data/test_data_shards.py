@@ -213,3 +213,13 @@ def test_training_reads_the_shards_as_one_store(three, tmp_path):
 def test_a_pattern_that_matches_no_shard(tmp_path):
     with pytest.raises(FileNotFoundError, match="matches no store"):
         data.open(str(tmp_path / "none-*.h5"))
+
+
+def test_data_info_reads_the_shards_as_the_merged_store(three, tmp_path, capsys):
+    merged = shards.merge(three, tmp_path / "m.h5", progress=False)
+    pattern = str(three[0].parent / "p*.h5")
+    shown, whole = data.info(pattern), data.info(merged)
+    assert shown.pop("path") == pattern and whole.pop("path") == str(merged)
+    assert shown == whole
+    assert main(["data", "info", pattern]) == 0
+    assert f"{pattern}: 20 frames, 5 trajectories" in capsys.readouterr().out

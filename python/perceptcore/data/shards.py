@@ -259,6 +259,7 @@ class ShardedStore(PerceptDataset):
         trajectory = torch.cat([p.trajectory for p in self.parts])
         splits = assign_splits(trajectory.numpy(), parse_splits(shard["splits"]), int(shard["seed"]))
         self.splits = list(splits)
+        self.split_rows = splits  # each split's rows of the whole store
         if split is not None and split not in splits:
             raise ValueError(f"the shards {str(paths)!r} have no split {split!r}; they have {self.splits or 'none'}")
         indices = np.arange(len(trajectory), dtype=np.int64) if split is None else splits[split]

@@ -29,6 +29,7 @@ filter open as well.
 
 from __future__ import annotations
 
+import contextlib
 import glob
 import json
 import os
@@ -524,6 +525,11 @@ class PerceptDataset(torch.utils.data.Dataset):
         )
 
 
+def _names_shards(path) -> bool:
+    """Whether ``path`` names the shards of a store: a list of paths or a pattern."""
+    return isinstance(path, list | tuple) or glob.has_magic(str(path))
+
+
 def open(  # noqa: A001
     path: str | os.PathLike | Sequence[str | os.PathLike], split: str | None = None, camera: str | None = None
 ) -> PerceptDataset:
@@ -538,7 +544,7 @@ def open(  # noqa: A001
     Returns:
         The split's frames, a torch ``Dataset``.
     """
-    if isinstance(path, list | tuple) or glob.has_magic(str(path)):
+    if _names_shards(path):
         from .shards import ShardedStore
 
         return ShardedStore(path if isinstance(path, list | tuple) else str(path), split, camera)
@@ -549,7 +555,7 @@ def info(path: str | os.PathLike) -> dict:
     """A summary of a store (what ``perceptcore data info`` prints).
 
     Args:
-        path: a store (``.h5``).
+        path: a store (``.h5``), or the shards of one as :func:`open` takes them.
 
     Returns:
         Frames, trajectories, splits, joint ranges, image size, attributes, and, where it has
@@ -568,26 +574,39 @@ def info(path: str | os.PathLike) -> dict:
     """
     from .camera import RobotExtent
 
-    with _open_h5(path) as f:
+    if _names_shards(path):
+        from .shards import ShardedStore
+
+        store = ShardedStore(path if isinstance(path, list | tuple) else str(path))
+        paths = [part.path for part in store.parts]
+        states, trajectory, split_rows = store.states.numpy(), store.trajectory.numpy(), store.split_rows
+    else:
+        paths, split_rows = [path], None
+    with contextlib.ExitStack() as stack:
+        files = [stack.enter_context(_open_h5(p)) for p in paths]
+        f = files[0]
         attrs = _attrs(f)
-        states = f["states"][()]
-        trajectory = f["trajectory"][()]
-        splits = {}
-        for name in f["splits"] if "splits" in f else []:
-            rows = f["splits"][name][()]
-            splits[name] = {"frames": len(rows), "trajectories": len(np.unique(trajectory[rows]))}
+        attrs.pop("shard", None)
+        if split_rows is None:
+            states, trajectory = f["states"][()], f["trajectory"][()]
+            split_rows = {name: f["splits"][name][()] for name in (f["splits"] if "splits" in f else [])}
+        splits = {
+            name: {"frames": len(rows), "trajectories": len(np.unique(trajectory[rows]))}
+            for name, rows in split_rows.items()
+        }
         cameras = {}
         for name in camera_names(f):
-            group = _camera_group(f, name)
+            groups = [_camera_group(g, name) for g in files]
             extent = None
-            if "masks" in group:
+            if "masks" in groups[0]:
                 accumulate = RobotExtent()
-                for start in range(0, len(group["masks"]), 1024):
-                    accumulate.add(group["masks"][start : start + 1024])
+                for group in groups:
+                    for start in range(0, len(group["masks"]), 1024):
+                        accumulate.add(group["masks"][start : start + 1024])
                 extent = accumulate.summary()
             cameras[name] = {
-                "image_size": [int(v) for v in group.attrs["image_size"]],
-                "optional": [part for part in ("masks", "depth") if part in group],
+                "image_size": [int(v) for v in groups[0].attrs["image_size"]],
+                "optional": [part for part in ("masks", "depth") if part in groups[0]],
                 "robot_extent": extent,
             }
         first = next(iter(cameras.values()))
