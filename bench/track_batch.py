@@ -2,9 +2,9 @@
 videos one after the other against a task each on a local Dask cluster of 2 workers, in one run.
 
 The videos are those of ``bench/track_fps.py``: a 640x480 H.264 video of a smooth arm4
-trajectory, here ``--frames`` frames each (each video a different stretch of one trajectory),
+trajectory, ``--frames`` frames each (each video a different stretch of one trajectory),
 tracked by the hybrid with the overlay written, with a 64 px small-preset model of random
-weights. One after the other, each recording uses torch's threads (2 here); on the cluster,
+weights. One after the other, each recording uses torch's threads (one a core); on the cluster,
 each worker one thread (Dask's workers set OMP_NUM_THREADS=1). The cluster's time includes
 its start and stop. Every recording's estimates are checked equal (within 1e-5 rad) between
 the two.

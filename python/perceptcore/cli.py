@@ -71,7 +71,7 @@ def _add_cluster(p: argparse.ArgumentParser) -> None:
         "--cluster",
         metavar="ADDRESS",
         help="make the store in shards on a Dask cluster: its scheduler's address (tcp://host:8786), or "
-        "local for a cluster of this machine's cores; the workers must see the output's folder",
+        "local for a cluster of the local cores, a worker each; the workers must see the output's folder",
     )
     p.add_argument("--shards", type=int, metavar="N", help="with --cluster: how many parts (default: one per worker)")
 

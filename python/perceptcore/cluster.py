@@ -1,4 +1,4 @@
-"""Work on a Dask cluster (``--cluster ADDRESS``, or ``local`` for a cluster of this machine's
+"""Work on a Dask cluster (``--cluster ADDRESS``, or ``local`` for a cluster of the local
 cores): stores made in shards, each shard a task written into a folder beside the output and
 the shards merged into the output when all are done (:mod:`perceptcore.data.shards`), and
 recordings tracked a task each (:mod:`perceptcore.commands.track_batch`).
@@ -31,7 +31,7 @@ CONNECT_TIMEOUT = "20s"  # how long to try to reach a scheduler
 @contextlib.contextmanager
 def connect(address: str, workers: int | None = None) -> Iterator[object]:
     """A Dask ``Client`` of the scheduler at ``address`` (``tcp://host:8786``), or of a local
-    cluster of ``workers`` processes (default: this machine's cores) on the loopback for
+    cluster of ``workers`` processes (default: one a core) on the loopback for
     ``local``; closed (the local cluster stopped) on leaving."""
     try:
         from dask.distributed import Client, LocalCluster

@@ -138,7 +138,7 @@ def track_batch(
         settings: :class:`TrackSettings` for every recording (``truth``, ``camera`` and
             ``sources`` are one recording's, and refused).
         cluster: a Dask scheduler's address or ``local``: a task a recording there; None: one
-            after the other here.
+            after the other in this process.
         workers: the local cluster's processes (with ``local``).
         progress: show a progress bar over the recordings.
 

@@ -27,23 +27,30 @@ class StoreFrames:
         self.starts = np.cumsum([0] + [len(items) for _, items in parts])
         H, W = parts[0][0].image_size
         self.shape = (int(self.starts[-1]), H, W, 3)
-        self._reader = ThreadPoolExecutor(max_workers=1, thread_name_prefix="perceptcore-frames")
+        self._reader: ThreadPoolExecutor | None = None  # made at the first prefetch
         self._ahead: tuple[torch.Tensor, Future] | None = None
 
     def __len__(self) -> int:
         return self.shape[0]
 
+    def locate(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Each of ``rows`` as (its part, its item there)."""
+        part = np.searchsorted(self.starts, rows, side="right") - 1
+        return part, rows - self.starts[part]
+
     def _read(self, rows: torch.Tensor) -> torch.Tensor:
         rows = torch.as_tensor(rows, dtype=torch.int64).reshape(-1)
         out = torch.empty((len(rows), *self.shape[1:]), dtype=torch.uint8)
-        part = np.searchsorted(self.starts, rows.numpy(), side="right") - 1
+        part, local = self.locate(rows.numpy())
         for p, (dataset, items) in enumerate(self.parts):
             mine = np.flatnonzero(part == p)
             if len(mine):
-                out[mine] = dataset.images(items[rows[mine] - int(self.starts[p])])
+                out[mine] = dataset.images(items[local[mine]])
         return out
 
     def prefetch(self, rows: torch.Tensor) -> None:
+        if self._reader is None:
+            self._reader = ThreadPoolExecutor(max_workers=1, thread_name_prefix="perceptcore-frames")
         self._ahead = (rows, self._reader.submit(self._read, rows))
 
     def __getitem__(self, rows) -> torch.Tensor:

@@ -39,6 +39,7 @@ import torch
 
 from .._io import progress_bar
 from ..settings import SettingError
+from .paging import StoreFrames
 from .splits import assign_splits, parse_splits
 from .store import CAMERA_ATTRIBUTES, Camera, PerceptDataset, StoreWriter, _camera_group, _open_h5, camera_names
 
@@ -236,8 +237,14 @@ class ShardedStore(PerceptDataset):
     shards' in shard order, the splits dealt over all of them as :func:`merge` deals them, and
     images read from each shard's file; everything else is :class:`PerceptDataset`'s."""
 
-    def __init__(self, paths: str | Sequence[str | os.PathLike], split: str | None = None, camera: str | None = None):
-        found = sorted(glob.glob(paths)) if isinstance(paths, str) else [str(p) for p in paths]
+    def __init__(
+        self,
+        paths: str | os.PathLike | Sequence[str | os.PathLike],
+        split: str | None = None,
+        camera: str | None = None,
+    ):
+        pattern = isinstance(paths, str | os.PathLike)
+        found = sorted(glob.glob(str(paths))) if pattern else [str(p) for p in paths]
         if not found:
             raise FileNotFoundError(f"pattern {paths!r} matches no store")
         files = []
@@ -251,11 +258,11 @@ class ShardedStore(PerceptDataset):
                 f.close()
         self.parts = [PerceptDataset(found[i], None, camera) for i in order]
         first = self.parts[0]
-        self.path = Path(paths) if isinstance(paths, str) else Path(found[order[0]])
+        self.path = Path(paths) if pattern else Path(found[order[0]])
         self.attrs = {k: v for k, v in first.attrs.items() if k != "shard"}
         self.cameras, self.camera, self.camera_attrs = first.cameras, first.camera, first.camera_attrs
         self.has_masks, self.has_depth = first.has_masks, first.has_depth
-        self._starts = np.cumsum([0] + [len(p) for p in self.parts])
+        self._frames = StoreFrames([(p, torch.arange(len(p))) for p in self.parts])
         trajectory = torch.cat([p.trajectory for p in self.parts])
         splits = assign_splits(trajectory.numpy(), parse_splits(shard["splits"]), int(shard["seed"]))
         self.splits = list(splits)
@@ -270,27 +277,14 @@ class ShardedStore(PerceptDataset):
         self.time = torch.cat([p.time for p in self.parts])[self.indices]
         self._file, self._pid = None, None
 
-    def _locate(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Each of the store's rows as (its shard, its row there)."""
-        part = np.searchsorted(self._starts, rows, side="right") - 1
-        return part, rows - self._starts[part]
-
     def images(self, items) -> torch.Tensor:
-        rows = self.indices[torch.as_tensor(items, dtype=torch.int64)].numpy()
-        part, local = self._locate(rows)
-        H, W = self.image_size
-        out = torch.empty((len(rows), H, W, 3), dtype=torch.uint8)
-        for p, dataset in enumerate(self.parts):
-            mine = np.flatnonzero(part == p)
-            if len(mine):
-                out[mine] = dataset.images(local[mine])
-        return out
+        return self._frames[self.indices[torch.as_tensor(items, dtype=torch.int64)]]
 
     def __getitem__(self, item: int) -> dict[str, torch.Tensor]:
         if not -len(self) <= item < len(self):
             raise IndexError(f"item {item} is out of range for a split of {len(self)} frames")
         row = int(self.indices[item])
-        part, local = self._locate(np.array([row]))
+        part, local = self._frames.locate(np.array([row]))
         sample = self.parts[int(part[0])][int(local[0])]
         sample.update(index=self.indices[item])
         return sample

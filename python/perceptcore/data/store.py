@@ -547,7 +547,7 @@ def open(  # noqa: A001
     if _names_shards(path):
         from .shards import ShardedStore
 
-        return ShardedStore(path if isinstance(path, list | tuple) else str(path), split, camera)
+        return ShardedStore(path, split, camera)
     return PerceptDataset(path, split, camera)
 
 
@@ -577,7 +577,7 @@ def info(path: str | os.PathLike) -> dict:
     if _names_shards(path):
         from .shards import ShardedStore
 
-        store = ShardedStore(path if isinstance(path, list | tuple) else str(path))
+        store = ShardedStore(path)
         paths = [part.path for part in store.parts]
         states, trajectory, split_rows = store.states.numpy(), store.trajectory.numpy(), store.split_rows
     else:

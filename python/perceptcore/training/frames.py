@@ -40,12 +40,17 @@ class Split:
         self.states = torch.cat([ds.states[items].float() for ds, items in chosen])
         self.trajectory = torch.cat([ds.trajectory[items] for ds, items in chosen])
         H, W = parts[0].image_size
-        self.streamed = memory is not None and len(keep) * H * W * 3 > memory
+        streamed = memory is not None and len(keep) * H * W * 3 > memory
         # Only the kept frames' images are read.
-        self.images = StoreFrames(chosen) if self.streamed else torch.cat([ds.images(i) for ds, i in chosen])
+        self.images = StoreFrames(chosen) if streamed else torch.cat([ds.images(i) for ds, i in chosen])
 
     def __len__(self) -> int:
         return len(self.states)
+
+    @property
+    def streamed(self) -> bool:
+        """Whether the images are read from the store rather than held."""
+        return isinstance(self.images, StoreFrames)
 
     def prefetch(self, rows: torch.Tensor) -> None:
         """Starts reading the images of ``rows`` (the next batch) where they are streamed."""
