@@ -52,7 +52,7 @@ def _add_data(commands: argparse._SubParsersAction) -> None:
     add_arguments(le, LeRobotSettings)
     for p in (g, r, v, le):
         p.add_argument("-o", "--output", required=True, metavar="OUT.h5")
-    for p in (g, le):
+    for p in (g, r, le):
         _add_cluster(p)
     m = sub.add_parser("merge", help="join the shards of a store (written with --shard I/N) into one store")
     m.add_argument("shards", nargs="+", metavar="SHARD", help="every shard's file, in any order")
@@ -146,7 +146,9 @@ def _run_data(args: argparse.Namespace) -> None:
     elif args.action == "import-rosbag":
         from .data.rosbag import RosbagSettings, import_rosbags
 
-        _print_info(data.info(import_rosbags(args.bags, args.output, from_args(RosbagSettings, args))))
+        settings = from_args(RosbagSettings, args)
+        path = _in_shards(args, import_rosbags, (args.bags,), settings)
+        _print_info(data.info(path or import_rosbags(args.bags, args.output, settings)))
     elif args.action == "import-video":
         from .data.video import VideoSettings, import_video
 

@@ -84,7 +84,7 @@ def run_each(
 
 def run_shard(function: Callable, args: tuple, settings, shard: Shard, path: str) -> str:
     """``function(*args, path, settings with shard)``, quietly: a shard's task on a worker
-    (``sim.generate``, ``lerobot.import_lerobot``)."""
+    (``sim.generate``, ``lerobot.import_lerobot``, ``rosbag.import_rosbags``)."""
     return str(function(*args, path, dataclasses.replace(settings, shard=shard), progress=False))
 
 

@@ -49,18 +49,20 @@ import numpy as np
 import torch
 
 from ._io import atomic_output
+from .data.paging import FileImages, StoreFrames
 from .data.store import FRAMES
 from .models.checkpoint import CONV_LAYOUT, build_forward, build_inverse
 from .models.config import ForwardModelConfig, InverseModelConfig
 from .models.forward import ForwardModel, KNNFlow, NearestNeighbor, ReferenceSet
 from .models.inverse import InverseCNN
-from .settings import ImageSize, as_image_size, from_dict, size_text, to_dict
+from .settings import ImageSize, as_image_size, from_dict, memory_bytes, size_text, to_dict
 from .tracking.filters import MIN_GAMMA
 from .tracking.noise import PixelNoise
 
 FORMAT = "perceptcore-model"
 FORMAT_VERSION = 4
 ONE_CAMERA_VERSION = 3  # what a file of one camera is written as
+WRITE_ROWS = 1024  # reference frames written at a time, so that paged ones need not fit in memory
 
 
 @dataclass
@@ -258,8 +260,10 @@ class PerceptModel:
                 r = g.create_group("references")
                 r.create_dataset("states", data=refs.states.numpy().astype(np.float32))
                 r.create_dataset("trajectory", data=refs.trajectory.numpy().astype(np.int64))
-                images = np.asarray(refs.images)
-                r.create_dataset("images", data=images, chunks=(1, *images.shape[1:]), **FRAMES)
+                shape = tuple(refs.images.shape)
+                images = r.create_dataset("images", shape=shape, dtype=np.uint8, chunks=(1, *shape[1:]), **FRAMES)
+                for start, chunk in zip(range(0, shape[0], WRITE_ROWS), refs.images.split(WRITE_ROWS)):
+                    images[start : start + len(chunk)] = np.asarray(chunk)
             noise = g.create_group("noise")
             noise.create_dataset("U", data=self.pixel_noise.U.numpy().astype(np.float32))
             noise.create_dataset("s", data=self.pixel_noise.s.numpy().astype(np.float64))
@@ -304,20 +308,23 @@ def _check_format(f: h5py.File, where: str) -> int:
     return int(file_version)
 
 
-def _read_networks(f: h5py.Group, where: str, device: str | torch.device) -> dict:
-    """A camera's networks, references and noise models, as PerceptModel's fields."""
+def _read_networks(f: h5py.Group, where: str, device: str | torch.device, memory: int) -> dict:
+    """A camera's networks, references (paged from the file where their images take more than
+    ``memory`` bytes) and noise models, as PerceptModel's fields."""
     parts: dict = {}
     if "forward" in f:
         config, weights = _read_network(f, "forward", where, ForwardModelConfig)
         forward = build_forward(config)
         if isinstance(forward, KNNFlow | NearestNeighbor):
             r = f["forward/references"]
+            stored = r["images"]
+            if stored.size > memory:
+                paged = FileImages(f.file.filename, stored.name)
+                images = StoreFrames([(paged, torch.arange(len(paged)))])
+            else:
+                images = torch.from_numpy(stored[()])
             forward.set_references(
-                ReferenceSet(
-                    torch.from_numpy(r["states"][()]),
-                    torch.from_numpy(r["images"][()]),
-                    torch.from_numpy(r["trajectory"][()]),
-                )
+                ReferenceSet(torch.from_numpy(r["states"][()]), images, torch.from_numpy(r["trajectory"][()]))
             )
         forward.load_state_dict(weights)
         n = f["forward/noise"]
@@ -344,7 +351,7 @@ def _read_networks(f: h5py.Group, where: str, device: str | torch.device) -> dic
     return parts
 
 
-def _read(f: h5py.File, where: str, device: str | torch.device) -> PerceptModel:
+def _read(f: h5py.File, where: str, device: str | torch.device, memory: int) -> PerceptModel:
     meta = json.loads(f.attrs["metadata"])
     joints = (list(meta["joint_names"]), np.asarray(meta["joint_low"]), np.asarray(meta["joint_high"]))
     others = []
@@ -352,7 +359,7 @@ def _read(f: h5py.File, where: str, device: str | torch.device) -> PerceptModel:
         group = f[f"cameras/{name}"]
         view = json.loads(group.attrs["metadata"])
         info = {k: v for k, v in view.items() if k not in ("camera", "image_size")}
-        parts = _read_networks(group, f"{where}, camera {name!r}", device)
+        parts = _read_networks(group, f"{where}, camera {name!r}", device, memory)
         size = as_image_size(view["image_size"])
         others.append(PerceptModel(joints[0], size, *joints[1:], info=info, camera=str(view["camera"]), **parts))
     info = {k: v for k, v in meta.items() if k not in _FIELDS}
@@ -365,19 +372,22 @@ def _read(f: h5py.File, where: str, device: str | torch.device) -> PerceptModel:
         info=info,
         camera=meta.get("camera"),
         others=others,
-        **_read_networks(f, where, device),
+        **_read_networks(f, where, device, memory),
     )
 
 
 _FIELDS = ("robot", "joint_names", "image_size", "joint_low", "joint_high", "gamma", "camera", "cameras")
 
 
-def load(path: str | os.PathLike, device: str | torch.device = "cpu") -> PerceptModel:
+def load(path: str | os.PathLike, device: str | torch.device = "cpu", frame_memory: str = "auto") -> PerceptModel:
     """Reads a model file (see the module docstring); errors name the file and what is wrong.
 
     Args:
         path: a model file (``perceptcore export``, :meth:`PerceptModel.save`).
         device: where its networks go.
+        frame_memory: the most a reference set's images may take in memory (a size such as
+            ``512M``, or ``auto``: half the memory available); a larger set's images are read
+            from the file as tracking asks for them.
 
     Returns:
         The :class:`PerceptModel` it holds, its networks in eval mode.
@@ -390,6 +400,7 @@ def load(path: str | os.PathLike, device: str | torch.device = "cpu") -> Percept
     """
     path = Path(path)
     where = f"model file {str(path)!r}"
+    memory = memory_bytes(frame_memory)
     if not path.is_file():
         raise FileNotFoundError(f"{where} does not exist")
     if not h5py.is_hdf5(path):
@@ -398,7 +409,7 @@ def load(path: str | os.PathLike, device: str | torch.device = "cpu") -> Percept
         with h5py.File(path, "r") as f:
             file_version = _check_format(f, where)
             try:
-                model = _read(f, where, device)
+                model = _read(f, where, device, memory)
             except (KeyError, ValueError, RuntimeError, TypeError) as err:  # json errors are ValueErrors
                 raise ValueError(f"{where} is damaged or incomplete ({type(err).__name__}: {err})") from None
     except OSError as err:

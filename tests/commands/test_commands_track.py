@@ -129,6 +129,25 @@ def test_model_file_round_trip(model_file):
         assert kinds <= {"f", "i", "u"}
 
 
+def test_references_paged_from_the_file_render_track_and_save_as_held_ones(tmp_path, model_file, unseen):
+    held, paged = perceptcore.load(model_file), perceptcore.load(model_file, frame_memory="0")
+    references = paged.forward.references
+    assert references.paged and not held.forward.references.paged
+    assert torch.equal(references.images[5], held.forward.references.images[5])
+    with pytest.raises(IndexError, match="within the 64 frames"):
+        references.images[torch.tensor([3, 64])]
+    states = torch.from_numpy(np.linspace(paged.joint_low, paged.joint_high, 5)).float()
+    assert torch.equal(held.forward.predict(states), paged.forward.predict(states))
+    for method in ("hybrid", "ekf"):
+        a, b = perceptcore.Tracker(held, method=method), perceptcore.Tracker(paged, method=method)
+        for frame in unseen["frames"][:4]:
+            np.testing.assert_array_equal(a.update(frame).x, b.update(frame).x)
+    again = paged.save(tmp_path / "again.pcm")  # written a run of frames at a time
+    with h5py.File(model_file) as f, h5py.File(again) as g:
+        name = "forward/references/images"
+        assert np.array_equal(f[name][()], g[name][()]) and g[name].chunks == f[name].chunks
+
+
 def test_track_video_folder_and_bag_without_the_store(tmp_path, model_file, unseen, write_image_bag, capsys):
     names, truth = unseen["names"], unseen["truth"]
     video = tmp_path / "unseen.mp4"

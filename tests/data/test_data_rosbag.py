@@ -14,7 +14,8 @@ from rosbags.typesys import Stores, get_typestore
 
 import perceptcore.data as data
 from perceptcore.cli import main
-from perceptcore.data.rosbag import BagError, import_rosbags
+from perceptcore.data.rosbag import BagError, RosbagSettings, import_rosbags
+from perceptcore.data.shards import merge
 
 JOINTS = ["shoulder", "elbow", "wrist"]
 
@@ -304,3 +305,71 @@ def test_missing_bag(tmp_path):
 
 def test_bag_error_is_a_value_error():
     assert issubclass(BagError, ValueError)
+
+
+@pytest.fixture(scope="module")
+def three_bags(tmp_path_factory):
+    """Three bags of two cameras: a ROS1 one whose joint log has a gap (two trajectories), an
+    mcap one at 10 frames/s of wider frames (resized to the first bag's size), a ROS1 one of
+    compressed images."""
+    folder = tmp_path_factory.mktemp("bags")
+    side = 100.01 + np.arange(0, 3.0, 1 / 30)
+    later = 200.0 + np.arange(0, 2.0, 1 / 10)
+    return [
+        str(write_bag(folder / "a.bag", "ros1", image_times=IMAGE_TIMES, joint_times=JOINT_TIMES, side_times=side)),
+        str(
+            write_bag(
+                folder / "b",
+                "mcap",
+                image_times=later,
+                joint_times=200.0 + np.arange(-0.2, 2.2, 0.02),
+                shape=(30, 50),
+                side_times=later + 0.01,
+            )
+        ),
+        str(
+            write_bag(
+                folder / "c.bag",
+                "ros1",
+                image_times=IMAGE_TIMES[:12],
+                joint_times=JOINT_TIMES,
+                compressed=True,
+                side_times=side,
+            )
+        ),
+    ]
+
+
+BAG_SETTINGS = RosbagSettings(
+    image_topic=["/camera/image", "/side/image"],
+    joint_topic="/joint_states",
+    joints=JOINTS,
+    splits="train=2,val=1,test=0.5",
+)
+
+
+@pytest.mark.parametrize("count", [1, 2, 3])
+def test_bags_imported_in_shards_merge_into_the_import_of_all(three_bags, tmp_path, same_store, count):
+    whole = import_rosbags(three_bags, tmp_path / "whole.h5", BAG_SETTINGS, progress=False)
+    parts = [
+        import_rosbags(three_bags, tmp_path / f"p{i}.h5", BAG_SETTINGS, shard=f"{i}/{count}", progress=False)
+        for i in range(count)
+    ]
+    assert sorted(data.open(whole).trajectory.unique().tolist()) == [0, 1, 2, 3]
+    assert data.open(whole).image_size == (48, 64)  # the first bag's 4:3, not the second's 5:3
+    if count == 3:  # the first bag's two trajectories, then one a bag
+        assert [data.open(p).trajectory.unique().tolist() for p in parts] == [[0, 1], [2], [3]]
+    same_store(whole, merge(parts, tmp_path / "merged.h5", progress=False))
+
+
+def test_bags_on_a_cluster_equal_one_process_and_more_shards_than_bags_fail(
+    three_bags, scheduler, tmp_path, same_store, failing_cli
+):
+    argv = ["--quiet", "data", "import-rosbag", *three_bags, "--image-topic", "/camera/image"]
+    argv += ["--joint-topic", "/joint_states", "--joints", ",".join(JOINTS)]
+    assert main([*argv, "-o", str(tmp_path / "one.h5")]) == 0
+    assert main([*argv, "--cluster", scheduler, "--shards", "2", "-o", str(tmp_path / "c.h5")]) == 0
+    same_store(tmp_path / "one.h5", tmp_path / "c.h5")
+    code, err = failing_cli([*argv, "--shard", "0/4", "-o", str(tmp_path / "s.h5")])
+    assert code == 1 and "the work has 3 bags, fewer than the 4 shards" in err, err
+    assert not (tmp_path / "s.h5").exists()

@@ -86,6 +86,32 @@ def test_inverse_run_folder_and_evaluation(tmp_path, runs, tiny_arm4, capsys):
     assert "| INVERSE |" in capsys.readouterr().out and (tmp_path / "e" / "table.md").is_file()
 
 
+def test_evaluations_and_export_read_the_frames_from_the_store_when_memory_is_short(
+    tmp_path, runs, tiny_arm4, monkeypatch
+):
+    """Half the memory available (``auto``) is the most the references and the scored split's
+    frames may take; with 2 bytes available they are read from the store, to the same figures."""
+    import h5py
+
+    from perceptcore import settings
+    from perceptcore.commands.eval_forward import evaluate_forward
+    from perceptcore.training.inverse import evaluate_inverse
+
+    def evaluate(folder):
+        folder.mkdir()
+        forward = evaluate_forward([runs["knn2"], runs["nn"]], tiny_arm4, folder / "forward", progress=False)
+        inverse = evaluate_inverse(runs["inverse"], tiny_arm4, folder / "inverse")
+        assert main(["--quiet", "export", "--forward", str(runs["knn2"]), "-o", str(folder / "m.pcm")]) == 0
+        with h5py.File(folder / "m.pcm") as f:
+            return forward["rows"], inverse["rmse_deg"], f["forward/references/images"][()]
+
+    held = evaluate(tmp_path / "held")
+    monkeypatch.setattr(settings, "_available_memory", lambda: 2)
+    assert load_model(runs["knn2"]).model.references.paged
+    paged = evaluate(tmp_path / "paged")
+    assert paged[0] == held[0] and paged[1] == held[1] and np.array_equal(paged[2], held[2])
+
+
 @pytest.mark.parametrize(("precision", "epochs"), [("fp32", 25), ("bf16", 14)])
 def test_inverse_training_lowers_the_loss(tmp_path, tiny_arm4, precision, epochs):
     # bf16 gets fewer epochs: a CPU without bfloat16 instructions emulates it at a fifth of the

@@ -18,8 +18,9 @@ import torch
 
 from .._io import progress_bar, results_folder, write_png, write_results
 from ..data import open as open_dataset
+from ..data.paging import frames_of
 from ..models.checkpoint import load_model, read_config
-from ..settings import setting, size_text
+from ..settings import memory_bytes, setting, size_text
 from ..training.loop import EvalSettings, resolve_device
 from .figures import grid_scale, labelled_grid, to_uint8
 
@@ -84,7 +85,7 @@ def evaluate_forward(
     test = open_dataset(data, split=split, camera=cameras.pop())
     if len(test) == 0:
         raise ValueError(f"split {split!r} of {str(data)!r} is empty")
-    truth = test.images(range(len(test)))
+    truth = frames_of(test, memory_bytes("auto"))
     shown = np.unique(np.linspace(0, len(test) - 1, min(columns, len(test))).round().astype(np.int64))
     grid_rows = [("ground truth", truth[shown].numpy())]
     rows = []

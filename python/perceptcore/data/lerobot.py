@@ -41,7 +41,7 @@ from .._io import progress_bar
 from ..settings import ImageSize, SettingError, check_distinct, names, setting
 from .framing import camera_size, fit_resize
 from .pairing import ImportSettings, pair_with_joints
-from .shards import Shard
+from .shards import Shard, shard_setting
 from .splits import assign_splits, parse_splits
 from .store import Camera, StoreWriter
 
@@ -85,13 +85,7 @@ class LeRobotSettings(ImportSettings):
     state_key: str = setting("observation.state", "the feature holding the joint state")
     unit: str = setting("rad", "what the state's values are: rad or deg (the store holds radians)", choices=UNITS)
     episodes: str | None = setting(None, "episodes to import, e.g. 0:50 or 3,7,9 (default: all)", metavar="SPEC")
-    shard: Shard | None = setting(
-        None,
-        "import only part I of N (0 <= I < N) of the episodes; perceptcore data merge joins the N parts "
-        "into the store one process writes",
-        parse=Shard.parse,
-        metavar="I/N",
-    )
+    shard: Shard | None = shard_setting("import", "episodes")
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -437,7 +431,7 @@ def import_lerobot(
     every = episodes
     if settings.shard is not None:
         store["shard"] = settings.shard.attribute(settings.splits, settings.seed)
-        episodes = settings.shard.take(every)
+        episodes = settings.shard.take(every, "episodes")
     trajectory, largest = [], 0.0
     with (
         StoreWriter(

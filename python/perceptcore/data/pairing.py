@@ -127,8 +127,9 @@ def pair_with_joints(
 
 @dataclass
 class Recording:
-    """One bag or video after pairing: its images [m, H, W, 3] and their times [m], increasing;
-    ``views``: each further camera's frames [m, H', W', 3] at the same times, by name;
+    """One bag or video after pairing: its images [m, H, W, 3] (None: read by its time stamps
+    alone) and their times [m], increasing; ``views``: each further camera's frames
+    [m, H', W', 3] at the same times (or None), by name;
     ``frame_sizes``: the (height, width) of each camera's source frames, the first's first."""
 
     name: str
@@ -142,12 +143,12 @@ class Recording:
 def match_streams(times: np.ndarray, streams: list[tuple[str, np.ndarray, np.ndarray, float]]) -> tuple:
     """Each further stream's frame nearest each of ``times``: for streams of (name, frame times,
     frames, tolerance in seconds), (whether every stream has one within its tolerance [m], the
-    frames [m, ...] by name)."""
+    frames [m, ...] by name; None for a stream whose frames are None)."""
     usable, views = np.ones(len(times), bool), {}
     for name, frame_times, frames, tolerance in streams:
         index, near = nearest_frames(times, frame_times, tolerance)
         usable &= near
-        views[name] = frames[index]
+        views[name] = None if frames is None else frames[index]
     return usable, views
 
 
@@ -167,7 +168,12 @@ def store_recordings(
     """Writes the kept frames of the recordings to one store, with the joints, robot name and
     splits of ``settings``; every recording starts at least one trajectory. ``fps`` is taken
     from the median frame interval. Recordings with ``views`` make a store of several cameras,
-    the first one called ``camera_name``."""
+    the first one called ``camera_name``.
+
+    With ``settings.shard`` (a :class:`~perceptcore.data.shards.Shard`), only the shard's run of
+    the recordings is written, as the store of all of them holds it; the others need only their
+    name, times, pairing and frame sizes (their images may be None, the recording read by its
+    time stamps alone)."""
     trajectory, next_id = [], 0
     for rec in recordings:
         if not rec.pairing.keep.any():
@@ -178,25 +184,28 @@ def store_recordings(
     intervals = np.concatenate([np.diff(rec.times) for rec in recordings])
     intervals = intervals[intervals > 0]
     fps = float(1.0 / np.median(intervals)) if len(intervals) else 0.0
-    all_trajectory = np.concatenate(trajectory)
-    split_sizes = parse_splits(settings.splits)
-    names = list(recordings[0].views)
     # The source's frame sizes where every recording had the same.
     shared = all(rec.frame_sizes == recordings[0].frame_sizes for rec in recordings)
-    frame_sizes = recordings[0].frame_sizes if shared and recordings[0].frame_sizes else [None] * (len(names) + 1)
-    cameras = [
-        Camera(name, recordings[0].views[name].shape[1:3], frame_size=f) for name, f in zip(names, frame_sizes[1:])
-    ]
+    frame_sizes = recordings[0].frame_sizes if shared and recordings[0].frame_sizes else None
+    every = np.arange(next_id)
+    shard = getattr(settings, "shard", None)
+    if shard is not None:
+        chosen = shard.take(range(len(recordings)), "recordings")
+        recordings, trajectory = [recordings[i] for i in chosen], [trajectory[i] for i in chosen]
+    first = recordings[0]
+    names = list(first.views)
+    frame_sizes = frame_sizes or [None] * (len(names) + 1)
+    cameras = [Camera(name, first.views[name].shape[1:3], frame_size=f) for name, f in zip(names, frame_sizes[1:])]
     more = {"camera_name": camera_name, "cameras": cameras} if cameras else {}
-    size = recordings[0].images.shape[1:3]
     with StoreWriter(
         out,
         joint_names=settings.joints,
-        image_size=size,
+        image_size=first.images.shape[1:3],
         robot=settings.robot,
         source=source,
         fps=fps,
         camera_frame_size=frame_sizes[0],
+        shard=None if shard is None else shard.attribute(settings.splits, settings.seed),
         **more,
     ) as writer:
         for rec, ids in zip(recordings, trajectory):
@@ -208,4 +217,6 @@ def store_recordings(
                 trajectory=ids.astype(np.int64),
                 time=rec.times[keep],
             )
-        return writer.close(assign_splits(all_trajectory, split_sizes, settings.seed))
+        return writer.close(
+            assign_splits(np.concatenate(trajectory), parse_splits(settings.splits), settings.seed, every)
+        )

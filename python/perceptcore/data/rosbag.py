@@ -24,6 +24,7 @@ from .._io import progress_bar
 from ..settings import ImageSize, check_distinct, setting
 from .framing import camera_size, fit_resize
 from .pairing import LogImportSettings, Recording, match_streams, pair_with_joints, store_recordings
+from .shards import Shard, shard_setting
 from .store import DEFAULT_CAMERA
 
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
@@ -69,13 +70,18 @@ def camera_name(topic: str) -> str:
 
 
 def read_bag(
-    bag: str | os.PathLike, settings: RosbagSettings, sizes: dict[str, ImageSize | None], progress: bool = True
+    bag: str | os.PathLike,
+    settings: RosbagSettings,
+    sizes: dict[str, ImageSize | None],
+    progress: bool = True,
+    images: bool = True,
 ) -> Recording:
     """Reads one bag's images and joint samples and pairs them as ``settings`` say. Each image
     topic's frames are resized to its entry of ``sizes`` (None: set to
     :func:`~perceptcore.data.framing.camera_size` of its first image); the first topic's frames
     are the rows, each further topic gives its frame nearest each row's stamp (within half its
-    median interval; a row without one is dropped)."""
+    median interval; a row without one is dropped). ``images=False`` decodes only each topic's
+    first image: the recording's pairing from its stamps, its images None."""
     from rosbags.highlevel import AnyReader
     from rosbags.typesys import Stores, get_typestore
 
@@ -92,7 +98,9 @@ def read_bag(
                     raise BagError(f"bag {name!r} has no topic {topic!r}; its topics: {listing}")
                 if topics[topic] not in allowed:
                     raise BagError(f"topic {topic!r} in bag {name!r} is {topics[topic]}, not {' or '.join(allowed)}")
-            frames, joint_times, positions, seen, shapes = _read_messages(reader, path, settings, sizes, progress)
+            frames, joint_times, positions, seen, shapes = _read_messages(
+                reader, path, settings, sizes, progress, images
+            )
     except (BagError, FileNotFoundError):
         raise
     except Exception as err:  # rosbags reports a damaged bag with many exception types
@@ -113,9 +121,10 @@ def read_bag(
     return recording
 
 
-def _read_messages(reader, path: Path, settings: RosbagSettings, sizes: dict, progress: bool) -> tuple:
+def _read_messages(reader, path: Path, settings: RosbagSettings, sizes: dict, progress: bool, images: bool) -> tuple:
     """Every image topic's (stamps, frames), the joint samples' stamps, positions and the joint
-    names seen, in the bag's order, and each image topic's (height, width) of its first image."""
+    names seen, in the bag's order, and each image topic's (height, width) of its first image.
+    ``images=False``: the frames are left out (only the first of each topic is decoded)."""
     name, joints = str(path), settings.joints
     connections = [c for c in reader.connections if c.topic in (*settings.image_topic, settings.joint_topic)]
     frames = {topic: ([], []) for topic in settings.image_topic}
@@ -129,11 +138,14 @@ def _read_messages(reader, path: Path, settings: RosbagSettings, sizes: dict, pr
         t = _stamp(msg)
         where = f"bag {name!r}, {connection.topic} at {t:.6f} s"
         if connection.topic in frames:
+            frames[connection.topic][0].append(t)
+            if not images and connection.topic in shapes:
+                continue
             image = decode_image(msg, connection.msgtype, where)
             sizes[connection.topic] = sizes[connection.topic] or camera_size(*image.shape[:2])
             shapes.setdefault(connection.topic, image.shape[:2])
-            frames[connection.topic][0].append(t)
-            frames[connection.topic][1].append(fit_resize(image, sizes[connection.topic]))
+            if images:
+                frames[connection.topic][1].append(fit_resize(image, sizes[connection.topic]))
             continue
         names = list(msg.name)
         seen.update(names)
@@ -158,7 +170,7 @@ def _pair(
     for topic in settings.image_topic:
         times, images = frames[topic]
         order = np.argsort(times, kind="stable")
-        streams.append((np.asarray(times)[order] - settings.time_offset, np.stack(images)[order]))
+        streams.append((np.asarray(times)[order] - settings.time_offset, np.stack(images)[order] if images else None))
     times, images = streams[0]
     others = [
         (camera_name(topic), t, frames, 0.5 * float(np.median(np.diff(t))) if len(t) > 1 else math.inf)
@@ -179,10 +191,13 @@ class RosbagSettings(LogImportSettings):
         metavar="TOPIC",
     )
     joint_topic: str = setting(help="the sensor_msgs/JointState topic")
+    shard: Shard | None = shard_setting("import", "bags")
 
     def __post_init__(self) -> None:
         super().__post_init__()
         check_distinct(self, "image_topic", camera_name)  # topics of different cameras
+        if self.shard is not None:
+            object.__setattr__(self, "shard", Shard.parse(self.shard))
 
 
 def import_rosbags(
@@ -194,6 +209,11 @@ def import_rosbags(
     **fields,
 ) -> Path:
     """Imports one or more bags into the store at ``out``; each bag is at least one trajectory.
+
+    With ``settings.shard`` I/N, only the I-th of N runs of consecutive bags is imported, as the
+    store of all bags holds it (:mod:`perceptcore.data.shards`): the other bags are read for
+    their time stamps alone, since their trajectories come before or after the shard's and
+    their frame intervals set the store's fps.
 
     Args:
         bags: ROS 1 ``.bag`` files or ROS 2 bag folders.
@@ -218,8 +238,9 @@ def import_rosbags(
     if not bags:
         raise ValueError("give at least one bag")
     sizes = {topic: s.image_size for topic in s.image_topic}  # the first bag's set the others' where None
-    recordings = [read_bag(bag, s, sizes, progress) for bag in bags]
-    size = recordings[0].images.shape[1:3]
+    mine = set(range(len(bags)) if s.shard is None else s.shard.take(range(len(bags)), "bags"))
+    recordings = [read_bag(bag, s, sizes, progress, images=i in mine) for i, bag in enumerate(bags)]
+    size = sizes[s.image_topic[0]]
     source = {
         "importer": "perceptcore data import-rosbag",
         "perceptcore": version("perceptcore"),

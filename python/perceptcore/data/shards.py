@@ -38,7 +38,7 @@ import numpy as np
 import torch
 
 from .._io import progress_bar
-from ..settings import SettingError
+from ..settings import SettingError, setting
 from .paging import StoreFrames
 from .splits import assign_splits, parse_splits
 from .store import CAMERA_ATTRIBUTES, Camera, PerceptDataset, StoreWriter, _camera_group, _open_h5, camera_names
@@ -72,18 +72,28 @@ class Shard:
     def __str__(self) -> str:
         return f"{self.index}/{self.count}"
 
-    def take(self, units: Sequence) -> list:
-        """This shard's run of ``units`` (trajectory ids, episodes, recordings), in their order."""
+    def take(self, units: Sequence, what: str = "trajectories") -> list:
+        """This shard's run of ``units`` (trajectory ids, episodes, recordings: ``what``), in their order."""
         units = list(units)
         if len(units) < self.count:
-            raise SettingError(
-                f"`shard` {self}: the work has {len(units)} trajectories, fewer than the {self.count} shards"
-            )
+            raise SettingError(f"`shard` {self}: the work has {len(units)} {what}, fewer than the {self.count} shards")
         return units[len(units) * self.index // self.count : len(units) * (self.index + 1) // self.count]
 
     def attribute(self, splits: str, seed: int) -> dict:
         """The store's ``shard`` attribute: this part and how the whole store's splits are dealt."""
         return {"index": self.index, "count": self.count, "splits": splits, "seed": seed}
+
+
+def shard_setting(verb: str, what: str):
+    """The ``shard`` setting of a command that makes a store in parts: it ``verb``s only part I
+    of N of ``what``."""
+    return setting(
+        None,
+        f"{verb} only part I of N (0 <= I < N) of the {what}; perceptcore data merge joins the N parts "
+        "into the store one process writes",
+        parse=Shard.parse,
+        metavar="I/N",
+    )
 
 
 def shard_of(f: h5py.File) -> dict | None:

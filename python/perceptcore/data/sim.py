@@ -47,7 +47,7 @@ from ..settings import (
 )
 from .camera import DEFAULT_FOV, RobotExtent, View, camera_view
 from .scenes import Renderer, SceneSpec, make_scene
-from .shards import Shard
+from .shards import Shard, shard_setting
 from .splits import DEFAULT_SPLITS, assign_splits, parse_splits
 from .store import Camera, StoreWriter
 
@@ -149,8 +149,9 @@ def distractor_paths(
     up = np.cross(right, forward)
     half = math.tan(math.radians(renderer.view_spec.fov) / 2)
     out = np.empty((len(trajectory), count, 3))
-    for tid in np.unique(trajectory):
-        rows = np.flatnonzero(trajectory == tid)
+    order = np.argsort(trajectory, kind="stable")  # each trajectory's rows, in order, without a scan each
+    starts = np.unique(trajectory[order], return_index=True)[1]
+    for rows in np.split(order, starts[1:]):
         t = np.asarray(time, np.float64)[rows]
         for k in range(count):
             depth = rng.uniform(0.35, 0.65) * distance
@@ -325,13 +326,7 @@ class GenerateSettings:
         "degrees between neighbouring cameras of --cameras (default 360/N): 90 puts two side by side",
         metavar="DEG",
     )
-    shard: Shard | None = setting(
-        None,
-        "render only part I of N (0 <= I < N) of the trajectories; perceptcore data merge joins the N parts "
-        "into the store one process writes",
-        parse=Shard.parse,
-        metavar="I/N",
-    )
+    shard: Shard | None = shard_setting("render", "trajectories")
 
     def __post_init__(self) -> None:
         if self.urdf and self.scene != "urdf":

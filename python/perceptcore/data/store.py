@@ -284,6 +284,15 @@ def _copy_rows(source: h5py.Dataset, target: h5py.Dataset, at: int) -> None:
         target.id.write_direct_chunk((at + row, *zeros), chunk, mask)
 
 
+def read_rows(frames: h5py.Dataset, rows: np.ndarray) -> torch.Tensor:
+    """Rows of a dataset of frames (one a chunk) as uint8 [b, ...], in the order asked, read in
+    the file's order."""
+    out = np.empty((len(rows), *frames.shape[1:]), np.uint8)
+    for i in np.argsort(rows, kind="stable"):
+        frames.read_direct(out, np.s_[rows[i]], np.s_[i])
+    return torch.from_numpy(out)
+
+
 def _open_h5(path: str | os.PathLike) -> h5py.File:
     """Opens a store for reading, with errors that name the file and what is wrong with it."""
     path = Path(path)
@@ -490,13 +499,7 @@ class PerceptDataset(torch.utils.data.Dataset):
 
     def images(self, items: torch.Tensor | np.ndarray | list[int]) -> torch.Tensor:
         """Images of the given items of this split as uint8 [b, H, W, 3] (as stored)."""
-        rows = self.indices[torch.as_tensor(items, dtype=torch.int64)].numpy()
-        order = np.argsort(rows, kind="stable")
-        images = self._frames()["images"]
-        out = np.empty((len(rows), *images.shape[1:]), np.uint8)
-        for i in order:
-            images.read_direct(out, np.s_[rows[i]], np.s_[i])
-        return torch.from_numpy(out)
+        return read_rows(self._frames()["images"], self.indices[torch.as_tensor(items, dtype=torch.int64)].numpy())
 
     def __getitem__(self, item: int) -> dict[str, torch.Tensor]:
         if not -len(self) <= item < len(self):

@@ -19,6 +19,7 @@ from pathlib import Path
 import torch
 
 from .._io import atomic_output
+from ..settings import memory_bytes
 from .config import ForwardModelConfig, InverseModelConfig, RunConfig
 from .forward import CGAN, Deconv, ForwardModel, KNNFlow, NearestNeighbor, ReferenceSet
 from .inverse import InverseCNN
@@ -143,7 +144,8 @@ def load_model(
         if isinstance(model, KNNFlow | NearestNeighbor):
             model.set_references(
                 ReferenceSet.from_dataset(
-                    open_dataset(data or config.data, split=config.model.reference_split, camera=config.camera)
+                    open_dataset(data or config.data, split=config.model.reference_split, camera=config.camera),
+                    memory_bytes("auto"),
                 )
             )
     model.load_state_dict(load_weights(run_dir))

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from ..data.paging import StoreFrames, image_bytes
+from ..data.paging import StoreFrames, frames_of
 from ..ops import NeighborIndex, warp, warp_jvp
 from ..settings import as_image_size, size_text
 from .presets import TrunkConfig, start_grid
@@ -172,11 +172,7 @@ class ReferenceSet:
         """All frames of a :class:`perceptcore.data.PerceptDataset` split; their images in
         memory where they take at most ``memory`` bytes (None: always), else read from the store
         as batches ask for them (:class:`perceptcore.data.paging.StoreFrames`)."""
-        if memory is not None and image_bytes(dataset) > memory:
-            images = StoreFrames([(dataset, torch.arange(len(dataset)))])
-        else:
-            images = dataset.images(range(len(dataset)))
-        return ReferenceSet(dataset.states, images, dataset.trajectory)
+        return ReferenceSet(dataset.states, frames_of(dataset, memory), dataset.trajectory)
 
     @property
     def paged(self) -> bool:

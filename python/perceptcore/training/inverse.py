@@ -196,7 +196,7 @@ def evaluate_inverse(
     dev = resolve_device(s.device)
     loaded = load_model(run_dir, kind="inverse", device=dev)
     net, config = loaded.model, loaded.config
-    frames = Split(data, split, camera=config.camera)
+    frames = Split(data, split, camera=config.camera, memory=memory_bytes("auto"))
     size = tuple(frames.images.shape[1:3])
     if frames.states.shape[1] != net.dof or size != net.image_size:
         raise ValueError(
