@@ -20,11 +20,11 @@ echo
 echo "[main] cost_scaling.py (data generate and training against size, workers, batch and threads: about 3 minutes)"
 ../.venv/bin/python cost_scaling.py --json results/cost_scaling.json
 echo
-echo "[main] cluster_scaling.py (data generate through a local Dask cluster of 1 and 2 workers: about 2.5 minutes)"
-../.venv/bin/python cluster_scaling.py --trajectories 96 --json results/cluster_scaling.json
+echo "[main] cluster_scaling.py (data generate through a local Dask cluster of 1 and 2 workers: about 3 minutes)"
+../.venv/bin/python cluster_scaling.py --trajectories 192 --json results/cluster_scaling.json
 echo
 echo "[main] track_batch.py (8 videos tracked one after the other and on a local Dask cluster: about 1.5 minutes)"
 ../.venv/bin/python track_batch.py --json results/track_batch.json
 echo
-echo "[main] store_memory.py (training with its frames in memory and streamed from the store: about 4 minutes)"
-../.venv/bin/python store_memory.py --frames 18000 --json results/store_memory.json
+echo "[main] store_memory.py (training from a store in memory and from one 4x a 700 MiB cap, streamed: about 25 minutes)"
+../.venv/bin/python store_memory.py --cap 700M --json results/store_memory.json
