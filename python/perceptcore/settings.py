@@ -138,7 +138,8 @@ def add_arguments(parser: argparse.ArgumentParser, cls: type, *, skip: Sequence[
             kwargs.update(action=argparse.BooleanOptionalAction if default else "store_true", default=default)
         else:
             repeated_item = meta.get("repeat") and typing.get_origin(base) is list
-            kwargs["type"] = meta.get("parse") or (typing.get_args(base)[0] if repeated_item else base)
+            parse = meta.get("parse")
+            kwargs["type"] = _flag_parse(parse) if parse else (typing.get_args(base)[0] if repeated_item else base)
             if meta.get("repeat"):
                 kwargs["action"] = "append"
             if meta.get("choices"):
@@ -155,6 +156,19 @@ def add_arguments(parser: argparse.ArgumentParser, cls: type, *, skip: Sequence[
                 groups[meta["exclusive"]] = parser.add_mutually_exclusive_group()
             target = groups[meta["exclusive"]]
         target.add_argument(*names, **kwargs)
+
+
+def _flag_parse(parse: Callable[[str], Any]) -> Callable[[str], Any]:
+    """``parse`` with a SettingError read as argparse's, its message shown (argparse would
+    replace it with "invalid parse value")."""
+
+    def checked(text: str) -> Any:
+        try:
+            return parse(text)
+        except SettingError as err:
+            raise argparse.ArgumentTypeError(str(err)) from None
+
+    return checked
 
 
 def from_args(cls: type[T], args: argparse.Namespace, **values: Any) -> T:

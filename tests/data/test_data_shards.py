@@ -63,6 +63,11 @@ def test_a_shard_that_is_no_shard_is_refused(text, message):
         Shard.parse(text)
 
 
+def test_a_shard_flag_that_is_no_shard_says_why(tmp_path, failing_cli):
+    code, err = failing_cli(["data", "generate", "--shard", "3/2", "-o", str(tmp_path / "p.h5")])
+    assert code == 2 and "argument --shard: shard 3/2: I/N needs N >= 1 and 0 <= I < N" in err, err
+
+
 def test_more_shards_than_trajectories_is_refused(tmp_path, failing_cli, leftovers):
     code, err = failing_cli(
         ["data", "generate", "--mode", "linear", "--trajectories", "2", "--frames", "3", "--size", "16"]
